@@ -1,0 +1,98 @@
+//! 2D histograms of feature vectors that keep, per bin, the count, the sum of the vectors and
+//! their second moments about the bin centre, so grouped EM loses nothing to binning.
+
+use serde::{Deserialize, Serialize};
+
+/// A B_x × B_y histogram over [0, 1]² with per-bin first and second moments.
+///
+/// Bin (bx, by) has linear index `bx + bins[0] * by`; x (value') is the fast axis. A feature
+/// x falls into bin `min(floor(x·B), B−1)` per axis. Second moments are accumulated about the
+/// bin centre c (a shift, so nothing cancels): `m2 = Σ (x−c)(x−c)ᵀ` stored as [xx, xy, yy].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Histogram2D {
+    /// Bins along value' and gradient'.
+    pub bins: [usize; 2],
+    /// Per-bin count (weight sum).
+    pub count: Vec<f64>,
+    /// Per-bin Σ x (absolute feature coordinates).
+    pub sum: Vec<[f64; 2]>,
+    /// Per-bin Σ (x−c)(x−c)ᵀ about the bin centre c, as [xx, xy, yy].
+    pub m2: Vec<[f64; 3]>,
+}
+
+impl Histogram2D {
+    /// An empty histogram.
+    pub fn new(bins: [usize; 2]) -> Self {
+        let n = bins[0] * bins[1];
+        Self { bins, count: vec![0.0; n], sum: vec![[0.0; 2]; n], m2: vec![[0.0; 3]; n] }
+    }
+    /// Number of bins.
+    pub fn len(&self) -> usize {
+        self.bins[0] * self.bins[1]
+    }
+    /// True if the histogram has no bins.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// Bin index along one axis for a coordinate in [0, 1] (clamped).
+    #[inline]
+    pub fn axis_bin(x: f64, b: usize) -> usize {
+        let i = (x * b as f64).floor();
+        if i <= 0.0 {
+            0
+        } else {
+            (i as usize).min(b - 1)
+        }
+    }
+    /// Linear bin index of a feature vector.
+    #[inline]
+    pub fn bin_of(&self, x: [f64; 2]) -> usize {
+        Self::axis_bin(x[0], self.bins[0]) + self.bins[0] * Self::axis_bin(x[1], self.bins[1])
+    }
+    /// Centre of bin `b` in feature coordinates.
+    pub fn centre(&self, b: usize) -> [f64; 2] {
+        let bx = b % self.bins[0];
+        let by = b / self.bins[0];
+        [(bx as f64 + 0.5) / self.bins[0] as f64, (by as f64 + 0.5) / self.bins[1] as f64]
+    }
+    /// Adds one weighted feature vector (the f64 reference of the GPU histogram kernel).
+    pub fn add(&mut self, x: [f64; 2], w: f64) {
+        let b = self.bin_of(x);
+        let c = self.centre(b);
+        let d = [x[0] - c[0], x[1] - c[1]];
+        self.count[b] += w;
+        self.sum[b][0] += w * x[0];
+        self.sum[b][1] += w * x[1];
+        self.m2[b][0] += w * d[0] * d[0];
+        self.m2[b][1] += w * d[0] * d[1];
+        self.m2[b][2] += w * d[1] * d[1];
+    }
+    /// Total weight.
+    pub fn total(&self) -> f64 {
+        self.count.iter().sum()
+    }
+    /// Mean of the vectors in bin `b` (None for an empty bin).
+    pub fn bin_mean(&self, b: usize) -> Option<[f64; 2]> {
+        let n = self.count[b];
+        (n > 0.0).then(|| [self.sum[b][0] / n, self.sum[b][1] / n])
+    }
+    /// Covariance (1/n normalization) of the vectors in bin `b` as [xx, xy, yy]
+    /// (None for an empty bin). Computed from moments about the bin centre, whose deviations
+    /// are at most a bin width, so the subtraction below loses no significant digits.
+    pub fn bin_cov(&self, b: usize) -> Option<[f64; 3]> {
+        let n = self.count[b];
+        if n <= 0.0 {
+            return None;
+        }
+        let c = self.centre(b);
+        let m = [self.sum[b][0] / n - c[0], self.sum[b][1] / n - c[1]];
+        let xx = (self.m2[b][0] / n - m[0] * m[0]).max(0.0);
+        let yy = (self.m2[b][2] / n - m[1] * m[1]).max(0.0);
+        let xy = self.m2[b][1] / n - m[0] * m[1];
+        Some([xx, xy, yy])
+    }
+    /// Indices of non-empty bins.
+    pub fn occupied(&self) -> impl Iterator<Item = usize> + '_ {
+        (0..self.len()).filter(|&b| self.count[b] > 0.0)
+    }
+}

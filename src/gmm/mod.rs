@@ -1,0 +1,3 @@
+//! Gaussian mixture models of the 2D feature space (SPEC §3), fitted by EM.
+
+pub mod model;

@@ -1,0 +1,1 @@
+//! The Vulkan core: the only module that touches ash and gpu-allocator.

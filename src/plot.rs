@@ -1,0 +1,1 @@
+//! Pictures: histogram images, plots.

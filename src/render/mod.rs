@@ -1,0 +1,1 @@
+//! Ray casting of ETF-classified volumes (SPEC §4–5).

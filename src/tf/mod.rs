@@ -1,0 +1,1 @@
+//! Elliptical transfer functions (ETFs) and their analytic segment integrals.
