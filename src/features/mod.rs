@@ -1,9 +1,187 @@
 //! The 2D feature space (SPEC §2): normalized value × normalized gradient magnitude, and
 //! 2D histograms of it that keep per-bin moments.
 //!
-//! GPU-free: [`compute_features_f64`] is the f64 reference (the CPU twin of the GPU kernel
-//! in `features::gpu`), [`Histogram2D`] the binned form used by grouped EM.
+//! How it works: value' = (v − vmin)/(vmax − vmin) is computed on the host in f64 (exact for
+//! every voxel type, including 32-bit integers and f64 data that f32 would round badly) and
+//! handed to the GPU as f32. The gradient is numpy.gradient of value' with respect to world
+//! coordinates in units of the smallest spacing: second-order central differences inside,
+//! first-order one-sided differences on the border faces, and 0 along an axis with a single
+//! sample (numpy refuses such an axis; a 2D slice stack is still a valid volume here).
+//! gradient' = |∇value'| / max|∇value'|, 0 everywhere when the max is 0.
+//!
+//! [`compute_features_f64`] is the f64 reference, the CPU twin of `features::gpu`.
+//! [`Histogram2D`] is the binned form used by grouped EM.
 
+pub mod gpu;
 pub mod histogram;
 
 pub use histogram::Histogram2D;
+
+use crate::volume::Volume;
+
+/// Errors of feature computation.
+#[derive(Debug, thiserror::Error)]
+pub enum FeatureError {
+    /// The volume has one value only, so value' is undefined.
+    #[error("{file}: every voxel has the value {value}; a constant volume has no feature space (SPEC §2) — pick another volume or field")]
+    Constant { file: String, value: f64 },
+    /// A given value range is unusable.
+    #[error("{file}: value range [{lo}, {hi}] is empty or not finite; pass vmin < vmax")]
+    BadRange { file: String, lo: f64, hi: f64 },
+    /// GPU failure.
+    #[error(transparent)]
+    Gpu(#[from] crate::gpu::GpuError),
+    /// The data does not fit the device.
+    #[error("{0}")]
+    TooLarge(String),
+}
+
+/// The normalization that maps raw values and gradients to [0, 1] (SPEC §2).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Normalization {
+    /// Raw value mapped to value' = 0.
+    pub vmin: f64,
+    /// Raw value mapped to value' = 1.
+    pub vmax: f64,
+    /// max |∇value'| (per unit length, SPEC §1) mapped to gradient' = 1; 0 for flat data.
+    pub gmax: f64,
+}
+
+impl Normalization {
+    /// Factor turning |∇value'| into gradient' (0 when the volume has no gradient at all).
+    pub fn gradient_scale(&self) -> f64 {
+        if self.gmax > 0.0 {
+            1.0 / self.gmax
+        } else {
+            0.0
+        }
+    }
+}
+
+/// Checks and returns the value range to normalize with: the given one, or the volume's.
+///
+/// # Errors
+/// A constant volume or an empty/non-finite range.
+pub fn value_range(vol: &Volume, given: Option<(f64, f64)>) -> Result<(f64, f64), FeatureError> {
+    let (lo, hi) = match given {
+        Some(r) => r,
+        None => vol.value_range(),
+    };
+    if !(lo.is_finite() && hi.is_finite()) || hi < lo {
+        return Err(FeatureError::BadRange { file: vol.source.clone(), lo, hi });
+    }
+    if hi == lo {
+        return Err(FeatureError::Constant { file: vol.source.clone(), value: lo });
+    }
+    Ok((lo, hi))
+}
+
+/// Grid spacing along each axis in units of the smallest spacing (SPEC §1).
+pub fn unit_spacing(vol: &Volume) -> [f64; 3] {
+    let m = vol.unit_length();
+    [vol.spacing[0] / m, vol.spacing[1] / m, vol.spacing[2] / m]
+}
+
+/// value' of voxels in the half-open z-range, as f32 (computed in f64, then rounded once).
+pub fn normalized_layers(vol: &Volume, lo: f64, hi: f64, z0: usize, z1: usize) -> Vec<f32> {
+    let layer = vol.dims[0] * vol.dims[1];
+    let inv = 1.0 / (hi - lo);
+    (z0 * layer..z1 * layer).map(|i| ((vol.value_f64(i) - lo) * inv) as f32).collect()
+}
+
+/// One axis of numpy.gradient at index `i` of `n` samples.
+#[inline]
+fn deriv(fm: f64, f0: f64, fp: f64, i: usize, n: usize, h: f64) -> f64 {
+    if n < 2 {
+        0.0
+    } else if i == 0 {
+        (fp - f0) / h
+    } else if i == n - 1 {
+        (f0 - fm) / h
+    } else {
+        (fp - fm) / (2.0 * h)
+    }
+}
+
+/// Per-voxel features in f64 (the reference), together with the normalization used.
+#[derive(Clone, Debug)]
+pub struct Features64 {
+    /// Dims of the volume.
+    pub dims: [usize; 3],
+    /// The normalization.
+    pub norm: Normalization,
+    /// (value', gradient') per voxel, x fastest.
+    pub data: Vec<[f64; 2]>,
+}
+
+/// Computes SPEC §2's features in f64. `range` and `gmax` override the volume's own
+/// normalization (a time series shares one over all steps).
+///
+/// # Errors
+/// A constant volume or a bad range.
+pub fn compute_features_f64(
+    vol: &Volume,
+    range: Option<(f64, f64)>,
+    gmax: Option<f64>,
+) -> Result<Features64, FeatureError> {
+    let (lo, hi) = value_range(vol, range)?;
+    let [nx, ny, nz] = vol.dims;
+    let h = unit_spacing(vol);
+    let inv = 1.0 / (hi - lo);
+    let v = |i: usize, j: usize, k: usize| (vol.value_f64(vol.index(i, j, k)) - lo) * inv;
+    let mut grad = Vec::with_capacity(vol.len());
+    let mut vals = Vec::with_capacity(vol.len());
+    let mut m = 0.0f64;
+    for k in 0..nz {
+        for j in 0..ny {
+            for i in 0..nx {
+                let f0 = v(i, j, k);
+                let fx = deriv(
+                    if i > 0 { v(i - 1, j, k) } else { f0 },
+                    f0,
+                    if i + 1 < nx { v(i + 1, j, k) } else { f0 },
+                    i,
+                    nx,
+                    h[0],
+                );
+                let fy = deriv(
+                    if j > 0 { v(i, j - 1, k) } else { f0 },
+                    f0,
+                    if j + 1 < ny { v(i, j + 1, k) } else { f0 },
+                    j,
+                    ny,
+                    h[1],
+                );
+                let fz = deriv(
+                    if k > 0 { v(i, j, k - 1) } else { f0 },
+                    f0,
+                    if k + 1 < nz { v(i, j, k + 1) } else { f0 },
+                    k,
+                    nz,
+                    h[2],
+                );
+                let g = (fx * fx + fy * fy + fz * fz).sqrt();
+                m = m.max(g);
+                grad.push(g);
+                vals.push(f0);
+            }
+        }
+    }
+    let gmax = gmax.unwrap_or(m);
+    let norm = Normalization { vmin: lo, vmax: hi, gmax };
+    let s = norm.gradient_scale();
+    // Both axes are clamped to [0, 1]: only a user-given range can put value' outside it.
+    let data = vals.into_iter().zip(grad).map(|(a, g)| [a.clamp(0.0, 1.0), (g * s).min(1.0)]).collect();
+    Ok(Features64 { dims: vol.dims, norm, data })
+}
+
+impl Features64 {
+    /// The histogram of these features (f64 reference of the GPU histogram).
+    pub fn histogram(&self, bins: [usize; 2]) -> Histogram2D {
+        let mut h = Histogram2D::new(bins);
+        for x in &self.data {
+            h.add(*x, 1.0);
+        }
+        h
+    }
+}

@@ -1,0 +1,114 @@
+// SPDX-License-Identifier: MIT OR Apache-2.0
+// The feature space of SPEC §2 over one z-slab of a volume.
+// Input: value' (already min-max normalized on the host in f64) for the slab's layers plus
+// one halo layer on each side where they exist. Gradient: numpy.gradient semantics in units
+// of the smallest spacing (central differences inside, one-sided on border faces).
+// MODE 0: per-workgroup max |∇value'| (a partial for the global max).
+// MODE 1: features (value', |∇value'|·g_scale clamped to [0,1]) written as vec2 per voxel,
+//         optionally packed to unorm16x2 for the sampled 3D image, and a 2D histogram with
+//         per-bin count and moments about the bin centre in 64-bit fixed point.
+// Spaces: voxel index (i, j, k), k global; buffers hold slab-local voxel indices.
+#version 460
+#include "version.glsl"
+#include "fixed64.glsl"
+
+layout(local_size_x_id = 0) in;
+layout(constant_id = 1) const uint MODE = 0;
+layout(constant_id = 2) const bool WRITE_PACKED = false;
+layout(constant_id = 3) const bool WRITE_HISTOGRAM = true;
+
+layout(std430, binding = 0) readonly buffer Values { float values[]; };
+layout(std430, binding = 1) writeonly buffer Features { vec2 features[]; };
+layout(std430, binding = 2) writeonly buffer Packed { uint packed_uv[]; };
+layout(std430, binding = 3) buffer Hist { uint hist[]; };
+layout(std430, binding = 4) writeonly buffer Partials { float partial_max[]; };
+
+layout(push_constant) uniform Push {
+    uint nx, ny, nz;       // whole-volume dims
+    uint z_begin;          // first layer (global) this dispatch outputs
+    uint z_count;          // layers output
+    uint buf_z0;           // global layer stored at values[0]
+    float inv_hx, inv_hy, inv_hz; // 1 / (spacing / min spacing)
+    float g_scale;         // 1 / max |∇value'| (MODE 1)
+    uint bins_x, bins_y;
+} pc;
+
+shared float s_max[64];
+
+float val(uint i, uint j, uint k) {
+    return values[i + pc.nx * (j + pc.ny * (k - pc.buf_z0))];
+}
+
+// One axis of numpy.gradient: central inside, one-sided at the faces, 0 if the axis has one sample.
+float deriv(float fm, float f0, float fp, uint idx, uint n, float inv_h) {
+    if (n < 2u) return 0.0;
+    if (idx == 0u) return (fp - f0) * inv_h;
+    if (idx == n - 1u) return (f0 - fm) * inv_h;
+    return (fp - fm) * (0.5 * inv_h);
+}
+
+float grad_mag(uint i, uint j, uint k) {
+    float f0 = val(i, j, k);
+    float fxm = i > 0u ? val(i - 1u, j, k) : f0;
+    float fxp = i + 1u < pc.nx ? val(i + 1u, j, k) : f0;
+    float fym = j > 0u ? val(i, j - 1u, k) : f0;
+    float fyp = j + 1u < pc.ny ? val(i, j + 1u, k) : f0;
+    float fzm = k > 0u ? val(i, j, k - 1u) : f0;
+    float fzp = k + 1u < pc.nz ? val(i, j, k + 1u) : f0;
+    vec3 g = vec3(deriv(fxm, f0, fxp, i, pc.nx, pc.inv_hx),
+                  deriv(fym, f0, fyp, j, pc.ny, pc.inv_hy),
+                  deriv(fzm, f0, fzp, k, pc.nz, pc.inv_hz));
+    return length(g);
+}
+
+uint axis_bin(float x, uint b) {
+    return min(uint(max(floor(x * float(b)), 0.0)), b - 1u);
+}
+
+void main() {
+    uint layer = pc.nx * pc.ny;
+    uint n = layer * pc.z_count;
+    uint stride = gl_NumWorkGroups.x * gl_WorkGroupSize.x;
+    float local_max = 0.0;
+    for (uint t = gl_GlobalInvocationID.x; t < n; t += stride) {
+        uint i = t % pc.nx;
+        uint j = (t / pc.nx) % pc.ny;
+        uint k = pc.z_begin + t / layer;
+        float g = grad_mag(i, j, k);
+        if (MODE == 0u) {
+            local_max = max(local_max, g);
+        } else {
+            float v = clamp(val(i, j, k), 0.0, 1.0);
+            float gn = clamp(g * pc.g_scale, 0.0, 1.0);
+            features[t] = vec2(v, gn);
+            if (WRITE_PACKED) packed_uv[t] = packUnorm2x16(vec2(v, gn));
+            if (WRITE_HISTOGRAM) {
+                uint bx = axis_bin(v, pc.bins_x);
+                uint by = axis_bin(gn, pc.bins_y);
+                // Deviation from the bin centre in units of the bin width, in [-0.5, 0.5].
+                // fma rounds once, so the deviation is exact to 2^-25 bin widths.
+                float dx = fma(v, float(pc.bins_x), -(float(bx) + 0.5));
+                float dy = fma(gn, float(pc.bins_y), -(float(by) + 0.5));
+                const float S = 2147483648.0; // 2^31: |dx|·S ≤ 2^30 fits an int
+                uint base = (bx + pc.bins_x * by) * 12u;
+                ACC64_ADD(hist, base + 0u, 1);
+                ACC64_ADD(hist, base + 2u, int(round(dx * S)));
+                ACC64_ADD(hist, base + 4u, int(round(dy * S)));
+                ACC64_ADD(hist, base + 6u, int(round(dx * dx * S)));
+                ACC64_ADD(hist, base + 8u, int(round(dx * dy * S)));
+                ACC64_ADD(hist, base + 10u, int(round(dy * dy * S)));
+            }
+        }
+    }
+    if (MODE == 0u) {
+        // Subgroup reduction first, one shared-memory step, a single barrier (LAVAPIPE.md).
+        float m = subgroupMax(local_max);
+        if (subgroupElect()) s_max[gl_SubgroupID] = m;
+        barrier();
+        if (gl_LocalInvocationIndex == 0u) {
+            float r = 0.0;
+            for (uint s = 0u; s < gl_NumSubgroups; ++s) r = max(r, s_max[s]);
+            partial_max[gl_WorkGroupID.x] = r;
+        }
+    }
+}

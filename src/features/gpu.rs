@@ -1,0 +1,461 @@
+//! GPU feature space: gradients, normalization, the sampled feature image and the 2D
+//! histogram with per-bin moments (`glsl/features/features.comp`), processed in z-slabs.
+//!
+//! How it works: the volume is cut into slabs of whole z-layers such that one slab's
+//! features fit a single storage-buffer binding (`maxStorageBufferRange`, 128 MiB on
+//! lavapipe). Pass 1 streams the slabs (value' plus a halo layer on each side, normalized on
+//! the host in f64) and reduces max |∇value'| per workgroup; pass 2 streams them again,
+//! writes (value', gradient') per voxel into one buffer per slab (kept for voxel EM when
+//! asked), packs them into the 3D feature image for rendering and accumulates the
+//! histogram with 32-bit atomics in exact 64-bit fixed point (`glsl/common/fixed64.glsl`).
+//! The f64 twin is [`super::compute_features_f64`].
+//!
+//! # Limitations
+//! A single z-layer must fit one storage binding (nx·ny·8 bytes). The kept per-voxel features
+//! must fit device memory; otherwise ask for the histogram only (`keep_features = false`),
+//! which streams and needs O(slab) memory. Per-bin moment sums are exact up to 2^33 voxels
+//! in one bin.
+
+use super::{normalized_layers, unit_spacing, value_range, FeatureError, Histogram2D, Normalization};
+use crate::gpu::{
+    self, shaders, Bind, BindingKind, Buffer, BufferDesc, ComputePipeline, Context, Format, Image, ImageDesc,
+    ImageUsage, PipelineDesc, SpecValue, Timings,
+};
+use crate::volume::Volume;
+
+/// Workgroup width of the feature kernel (its shared array holds one slot per subgroup).
+const LOCAL: u32 = 64;
+
+/// What to compute on the GPU.
+#[derive(Clone, Debug)]
+pub struct FeatureOptions {
+    /// Histogram bins (value', gradient'); `None` skips the histogram.
+    pub bins: Option<[usize; 2]>,
+    /// Format of the sampled 3D feature image; `None` skips it.
+    pub image: Option<Format>,
+    /// Keep per-voxel features on the GPU (for voxel EM).
+    pub keep_features: bool,
+    /// Value range to normalize with (default: the volume's).
+    pub value_range: Option<(f64, f64)>,
+    /// Gradient normalization (default: this volume's max).
+    pub gradient_max: Option<f64>,
+    /// Workgroups per dispatch (grid-stride loops cover the rest).
+    pub workgroups: u32,
+    /// Upper bound on one slab's feature bytes (default: the device's storage range); tests
+    /// lower it to force many slabs on small volumes.
+    pub max_slab_bytes: Option<u64>,
+}
+
+impl Default for FeatureOptions {
+    fn default() -> Self {
+        Self {
+            bins: Some([256, 256]),
+            image: Some(Format::Rg16Unorm),
+            keep_features: false,
+            value_range: None,
+            gradient_max: None,
+            workgroups: 512,
+            max_slab_bytes: None,
+        }
+    }
+}
+
+/// Per-voxel features of one slab on the GPU: voxels `[first_voxel, first_voxel + voxels)`
+/// as tightly packed `vec2` (value', gradient').
+pub struct FeatureChunk {
+    /// The buffer (8 bytes per voxel).
+    pub buffer: Buffer,
+    /// Linear index of the first voxel.
+    pub first_voxel: u64,
+    /// Number of voxels.
+    pub voxels: u64,
+}
+
+/// Results of [`compute_features_gpu`]. Release with [`GpuFeatures::destroy`].
+pub struct GpuFeatures {
+    /// Volume dims.
+    pub dims: [usize; 3],
+    /// Volume spacing.
+    pub spacing: [f64; 3],
+    /// The normalization used.
+    pub norm: Normalization,
+    /// Per-voxel features (empty unless `keep_features`).
+    pub chunks: Vec<FeatureChunk>,
+    /// Sampled 3D feature image (if asked).
+    pub image: Option<Image>,
+    /// The histogram (if asked).
+    pub histogram: Option<Histogram2D>,
+    /// Number of z-slabs processed.
+    pub slabs: usize,
+    /// GPU time per pass, summed over slabs.
+    pub timings: Timings,
+}
+
+impl GpuFeatures {
+    /// Frees the GPU resources.
+    pub fn destroy(self, ctx: &Context) {
+        for c in self.chunks {
+            ctx.destroy_buffer(c.buffer);
+        }
+        if let Some(i) = self.image {
+            ctx.destroy_image(i);
+        }
+    }
+
+    /// Reads the kept per-voxel features back (tests and CPU fallbacks).
+    ///
+    /// # Errors
+    /// Readback failures.
+    pub fn read_features(&self, ctx: &Context) -> Result<Vec<[f32; 2]>, FeatureError> {
+        let mut out = Vec::with_capacity(self.chunks.iter().map(|c| c.voxels as usize).sum());
+        for c in &self.chunks {
+            let bytes = ctx.read_buffer(&c.buffer, 0, c.voxels * 8)?;
+            out.extend(bytemuck::cast_slice::<u8, f32>(&bytes).chunks_exact(2).map(|p| [p[0], p[1]]));
+        }
+        Ok(out)
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Push {
+    nx: u32,
+    ny: u32,
+    nz: u32,
+    z_begin: u32,
+    z_count: u32,
+    buf_z0: u32,
+    inv_hx: f32,
+    inv_hy: f32,
+    inv_hz: f32,
+    g_scale: f32,
+    bins_x: u32,
+    bins_y: u32,
+}
+
+/// Converts the GPU histogram words (12 u32 per bin: six 64-bit fixed-point sums) to f64.
+pub fn decode_histogram(words: &[u32], bins: [usize; 2]) -> Histogram2D {
+    let mut h = Histogram2D::new(bins);
+    let s = 2f64.powi(-31);
+    let (wx, wy) = (1.0 / bins[0] as f64, 1.0 / bins[1] as f64);
+    for b in 0..h.len() {
+        let w = &words[b * 12..b * 12 + 12];
+        let q = |i: usize| ((w[2 * i] as u64) | ((w[2 * i + 1] as u64) << 32)) as i64 as f64;
+        let n = q(0);
+        if n == 0.0 {
+            continue;
+        }
+        let c = h.centre(b);
+        let (dx, dy) = (q(1) * s * wx, q(2) * s * wy);
+        h.count[b] = n;
+        h.sum[b] = [n * c[0] + dx, n * c[1] + dy];
+        h.m2[b] = [q(3) * s * wx * wx, q(4) * s * wx * wy, q(5) * s * wy * wy];
+    }
+    h
+}
+
+struct Plan {
+    layers_per_slab: usize,
+    slabs: usize,
+}
+
+fn plan(ctx: &Context, vol: &Volume, opts: &FeatureOptions) -> Result<Plan, FeatureError> {
+    let info = ctx.info();
+    let layer = (vol.dims[0] * vol.dims[1]) as u64;
+    let mut range = info.max_storage_buffer_range.min(info.max_memory_allocation_size);
+    if let Some(m) = opts.max_slab_bytes {
+        range = range.min(m);
+    }
+    // Feature bytes per layer: 8 (vec2). The value slab (4 bytes, + 2 halo layers) is smaller.
+    let per_layer = 8 * layer;
+    if per_layer > range || 4 * 3 * layer > range {
+        return Err(FeatureError::TooLarge(format!(
+            "{}: one z-layer of {}×{} voxels needs {} bytes of features, more than one storage binding ({} bytes) on `{}`",
+            vol.source, vol.dims[0], vol.dims[1], per_layer, range, info.name
+        )));
+    }
+    let mut lps = (range / per_layer) as usize;
+    // The value slab holds lps + 2 layers of f32 and must fit the range too.
+    while lps > 1 && 4 * (lps as u64 + 2) * layer > range {
+        lps -= 1;
+    }
+    let lps = lps.min(vol.dims[2]).max(1);
+    let slabs = vol.dims[2].div_ceil(lps);
+    // Memory: kept features (8 B/voxel) + image + one value slab + one feature slab + histogram.
+    let n = vol.len() as u64;
+    let image_bytes = opts.image.map(|f| f.texel_size() * n).unwrap_or(0);
+    let kept = if opts.keep_features { 8 * n } else { 8 * lps as u64 * layer };
+    let need = kept + image_bytes + 4 * (lps as u64 + 2) * layer;
+    let budget = info.device_local_heap / 10 * 8;
+    if need > budget {
+        return Err(FeatureError::TooLarge(format!(
+            "{}: {} voxels need {} MiB on `{}` whose device heap is {} MiB; {}",
+            vol.source,
+            n,
+            need >> 20,
+            info.name,
+            info.device_local_heap >> 20,
+            if opts.keep_features {
+                "fit on the histogram instead (--method histogram), which streams the volume in slabs"
+            } else {
+                "render a downsampled copy of the volume"
+            }
+        )));
+    }
+    Ok(Plan { layers_per_slab: lps, slabs })
+}
+
+fn make_pipeline(ctx: &Context, mode: u32, packed: bool, hist: bool) -> gpu::Result<ComputePipeline> {
+    ctx.create_pipeline(&PipelineDesc {
+        name: if mode == 0 { "features: gradient max" } else { "features: classify + histogram" },
+        spirv: shaders::FEATURES_FEATURES_COMP,
+        bindings: &[BindingKind::StorageBuffer; 5],
+        push_constant_bytes: std::mem::size_of::<Push>() as u32,
+        spec: &[
+            (0, SpecValue::U32(LOCAL)),
+            (1, SpecValue::U32(mode)),
+            (2, SpecValue::Bool(packed)),
+            (3, SpecValue::Bool(hist)),
+        ],
+    })
+}
+
+/// Computes SPEC §2's features of `vol` on the GPU (see the module docs).
+///
+/// # Errors
+/// Constant volumes, data too large for the device, GPU failures.
+pub fn compute_features_gpu(ctx: &Context, vol: &Volume, opts: &FeatureOptions) -> Result<GpuFeatures, FeatureError> {
+    let (lo, hi) = value_range(vol, opts.value_range)?;
+    let p = plan(ctx, vol, opts)?;
+    let mut owned = Owned { buffers: Vec::new(), pipelines: Vec::new(), ctx };
+    let res = run(ctx, vol, opts, lo, hi, &p, &mut owned);
+    owned.release();
+    res
+}
+
+/// Resources that live only during [`compute_features_gpu`] (released on every path).
+struct Owned<'c> {
+    buffers: Vec<Buffer>,
+    pipelines: Vec<ComputePipeline>,
+    ctx: &'c Context,
+}
+
+impl Owned<'_> {
+    fn release(&mut self) {
+        for b in self.buffers.drain(..) {
+            self.ctx.destroy_buffer(b);
+        }
+        for p in self.pipelines.drain(..) {
+            self.ctx.destroy_pipeline(p);
+        }
+    }
+}
+
+fn run(
+    ctx: &Context,
+    vol: &Volume,
+    opts: &FeatureOptions,
+    lo: f64,
+    hi: f64,
+    p: &Plan,
+    owned: &mut Owned<'_>,
+) -> Result<GpuFeatures, FeatureError> {
+    let [nx, ny, nz] = vol.dims;
+    let layer = nx * ny;
+    let h = unit_spacing(vol);
+    let groups = opts.workgroups.clamp(1, ctx.info().max_compute_workgroup_count[0]);
+    let bins = opts.bins.unwrap_or([1, 1]);
+    let mut timings = Timings::default();
+
+    owned.buffers.push(ctx.create_buffer(
+        BufferDesc::gpu_only(4 * (p.layers_per_slab as u64 + 2) * layer as u64),
+        "features: value' slab",
+    )?);
+    owned.buffers.push(ctx.create_buffer(BufferDesc::gpu_only(4 * groups as u64), "features: partial max")?);
+    owned.buffers.push(ctx.create_buffer(BufferDesc::gpu_only(16), "features: unused binding")?);
+    let (i_values, i_partials, i_dummy) = (0, 1, 2);
+
+    let push_for = |z0: usize, zc: usize, bz0: usize, g_scale: f64| Push {
+        nx: nx as u32,
+        ny: ny as u32,
+        nz: nz as u32,
+        z_begin: z0 as u32,
+        z_count: zc as u32,
+        buf_z0: bz0 as u32,
+        inv_hx: (1.0 / h[0]) as f32,
+        inv_hy: (1.0 / h[1]) as f32,
+        inv_hz: (1.0 / h[2]) as f32,
+        g_scale: g_scale as f32,
+        bins_x: bins[0] as u32,
+        bins_y: bins[1] as u32,
+    };
+    let slab = |s: usize| {
+        let z0 = s * p.layers_per_slab;
+        let z1 = (z0 + p.layers_per_slab).min(nz);
+        let bz0 = z0.saturating_sub(1);
+        let bz1 = (z1 + 1).min(nz);
+        (z0, z1, bz0, bz1)
+    };
+
+    // Pass 1: max |∇value'| unless given.
+    let gmax = match opts.gradient_max {
+        Some(g) => g,
+        None => {
+            owned.pipelines.push(make_pipeline(ctx, 0, false, false)?);
+            let mut m = 0.0f64;
+            for s in 0..p.slabs {
+                let (z0, z1, bz0, bz1) = slab(s);
+                let vals = normalized_layers(vol, lo, hi, bz0, bz1);
+                ctx.write_buffer(&mut owned.buffers[i_values], 0, bytemuck::cast_slice(&vals))?;
+                let push = push_for(z0, z1 - z0, bz0, 0.0);
+                let mut rec = ctx.begin()?;
+                rec.begin_pass("features: gradient max");
+                let (v, pm, d) = (&owned.buffers[i_values], &owned.buffers[i_partials], &owned.buffers[i_dummy]);
+                rec.dispatch(
+                    &owned.pipelines[0],
+                    &[Bind::Buffer(v), Bind::Buffer(d), Bind::Buffer(d), Bind::Buffer(d), Bind::Buffer(pm)],
+                    bytemuck::bytes_of(&push),
+                    [groups, 1, 1],
+                )?;
+                rec.end_pass();
+                timings.passes.extend(rec.submit()?.passes);
+                let bytes = ctx.read_buffer(&owned.buffers[i_partials], 0, 4 * groups as u64)?;
+                for &x in bytemuck::cast_slice::<u8, f32>(&bytes) {
+                    m = m.max(x as f64);
+                }
+            }
+            owned.pipelines.clear_into(ctx);
+            m
+        }
+    };
+    let norm = Normalization { vmin: lo, vmax: hi, gmax };
+    let g_scale = norm.gradient_scale();
+
+    // Pass 2: classify, pack, histogram.
+    let want_packed = opts.image == Some(Format::Rg16Unorm);
+    owned.pipelines.push(make_pipeline(ctx, 1, want_packed, opts.bins.is_some())?);
+    let hist_words = (bins[0] * bins[1] * 12) as u64;
+    owned.buffers.push(ctx.create_buffer(BufferDesc::gpu_only(4 * hist_words), "features: histogram")?);
+    let i_hist = owned.buffers.len() - 1;
+    let i_packed = if want_packed {
+        owned.buffers.push(ctx.create_buffer(
+            BufferDesc::gpu_only(4 * (p.layers_per_slab * layer) as u64),
+            "features: packed unorm16x2 slab",
+        )?);
+        Some(owned.buffers.len() - 1)
+    } else {
+        None
+    };
+    let image = match opts.image {
+        Some(f) => Some(ctx.create_image(
+            ImageDesc { extent: [nx as u32, ny as u32, nz as u32], format: f, usage: ImageUsage::Sampled },
+            "features: 3D image",
+        )?),
+        None => None,
+    };
+    let mut out = GpuFeatures {
+        dims: vol.dims,
+        spacing: vol.spacing,
+        norm,
+        chunks: Vec::new(),
+        image,
+        histogram: None,
+        slabs: p.slabs,
+        timings: Timings::default(),
+    };
+    let result = (|| -> Result<(), FeatureError> {
+        let mut scratch: Option<Buffer> = None;
+        {
+            let mut rec = ctx.begin()?;
+            rec.fill_buffer(&owned.buffers[i_hist], 0, None, 0);
+            rec.submit()?;
+        }
+        for s in 0..p.slabs {
+            let (z0, z1, bz0, bz1) = slab(s);
+            let nvox = ((z1 - z0) * layer) as u64;
+            let vals = normalized_layers(vol, lo, hi, bz0, bz1);
+            ctx.write_buffer(&mut owned.buffers[i_values], 0, bytemuck::cast_slice(&vals))?;
+            let feat = if opts.keep_features {
+                ctx.create_buffer(BufferDesc::gpu_only(8 * nvox), &format!("features: slab {s}"))?
+            } else {
+                match scratch.take() {
+                    Some(b) => b,
+                    None => ctx.create_buffer(
+                        BufferDesc::gpu_only(8 * (p.layers_per_slab * layer) as u64),
+                        "features: scratch slab",
+                    )?,
+                }
+            };
+            let push = push_for(z0, z1 - z0, bz0, g_scale);
+            let run_slab = (|| -> Result<(), FeatureError> {
+                let mut rec = ctx.begin()?;
+                rec.begin_pass("features: classify + histogram");
+                let d = &owned.buffers[i_dummy];
+                let packed = i_packed.map(|i| &owned.buffers[i]).unwrap_or(d);
+                rec.dispatch(
+                    &owned.pipelines[0],
+                    &[
+                        Bind::Buffer(&owned.buffers[i_values]),
+                        Bind::Range(&feat, 0, 8 * nvox),
+                        Bind::Buffer(packed),
+                        Bind::Buffer(&owned.buffers[i_hist]),
+                        Bind::Buffer(d),
+                    ],
+                    bytemuck::bytes_of(&push),
+                    [groups, 1, 1],
+                )?;
+                rec.end_pass();
+                if let Some(img) = &out.image {
+                    rec.begin_pass("features: copy to 3D image");
+                    let src = if want_packed { packed } else { &feat };
+                    rec.copy_buffer_to_image(src, 0, img, z0 as u32, (z1 - z0) as u32);
+                    rec.end_pass();
+                }
+                out.timings.passes.extend(rec.submit()?.passes);
+                Ok(())
+            })();
+            if let Err(e) = run_slab {
+                ctx.destroy_buffer(feat);
+                if let Some(b) = scratch.take() {
+                    ctx.destroy_buffer(b);
+                }
+                return Err(e);
+            }
+            if opts.keep_features {
+                out.chunks.push(FeatureChunk { buffer: feat, first_voxel: (z0 * layer) as u64, voxels: nvox });
+            } else {
+                scratch = Some(feat);
+            }
+        }
+        if let Some(b) = scratch.take() {
+            ctx.destroy_buffer(b);
+        }
+        if let Some(b) = opts.bins {
+            let bytes = ctx.read_buffer(&owned.buffers[i_hist], 0, 4 * hist_words)?;
+            out.histogram = Some(decode_histogram(bytemuck::cast_slice(&bytes), b));
+        }
+        Ok(())
+    })();
+    let mut all = timings;
+    all.passes.append(&mut out.timings.passes);
+    out.timings = all;
+    match result {
+        Ok(()) => Ok(out),
+        Err(e) => {
+            out.destroy(ctx);
+            Err(e)
+        }
+    }
+}
+
+trait ClearInto {
+    fn clear_into(&mut self, ctx: &Context);
+}
+
+impl ClearInto for Vec<ComputePipeline> {
+    fn clear_into(&mut self, ctx: &Context) {
+        for p in self.drain(..) {
+            ctx.destroy_pipeline(p);
+        }
+    }
+}

@@ -1,0 +1,634 @@
+//! [`Context`]: the single owner of the Vulkan instance, debug messenger, device, queue and
+//! allocator; device selection and the queried limits ([`DeviceInfo`]).
+//!
+//! How it works: [`Context::new`] loads the loader at run time (`ash::Entry::load`), creates
+//! an instance (with `VK_LAYER_KHRONOS_validation` and a debug-utils messenger when
+//! [`GpuOptions::validation`] is set), scores the physical devices (discrete > integrated >
+//! virtual > CPU; [`GpuOptions::device_index`] or `VOXMIX_DEVICE` overrides), and creates a
+//! device with one compute queue. The messenger counts warnings and errors in
+//! [`ValidationCounter`], which every GPU test asserts to be zero. Teardown in `Drop` waits
+//! for the device, reports leaked allocations, and destroys in reverse creation order.
+
+use std::ffi::{c_void, CStr, CString};
+use std::mem::ManuallyDrop;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+
+use ash::vk;
+use gpu_allocator::vulkan::{Allocator, AllocatorCreateDesc};
+
+use super::error::{GpuError, Result, VkCtx};
+
+const VALIDATION_LAYER: &CStr = c"VK_LAYER_KHRONOS_validation";
+
+/// How to open the GPU.
+#[derive(Clone, Debug, Default)]
+pub struct GpuOptions {
+    /// Enable the Khronos validation layer and count its messages.
+    pub validation: bool,
+    /// Use this physical device (index in [`list_devices`]) instead of the best scored one.
+    pub device_index: Option<usize>,
+}
+
+impl GpuOptions {
+    /// Options for tests: validation on, device from `VOXMIX_DEVICE` if set.
+    pub fn for_tests() -> Self {
+        Self { validation: true, device_index: None }
+    }
+}
+
+/// Kind of physical device, in order of preference.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub enum DeviceKind {
+    Other,
+    Cpu,
+    Virtual,
+    Integrated,
+    Discrete,
+}
+
+impl DeviceKind {
+    fn from_vk(t: vk::PhysicalDeviceType) -> Self {
+        match t {
+            vk::PhysicalDeviceType::DISCRETE_GPU => Self::Discrete,
+            vk::PhysicalDeviceType::INTEGRATED_GPU => Self::Integrated,
+            vk::PhysicalDeviceType::VIRTUAL_GPU => Self::Virtual,
+            vk::PhysicalDeviceType::CPU => Self::Cpu,
+            _ => Self::Other,
+        }
+    }
+    /// Lowercase name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Discrete => "discrete GPU",
+            Self::Integrated => "integrated GPU",
+            Self::Virtual => "virtual GPU",
+            Self::Cpu => "CPU",
+            Self::Other => "other",
+        }
+    }
+}
+
+/// What voxmix knows about a physical device: identity and the limits it respects.
+#[derive(Clone, Debug)]
+pub struct DeviceInfo {
+    /// Index among the instance's physical devices.
+    pub index: usize,
+    /// Device name, e.g. `llvmpipe (LLVM 15.0.6, 256 bits)`.
+    pub name: String,
+    /// Device type.
+    pub kind: DeviceKind,
+    /// Driver name and info.
+    pub driver: String,
+    /// Vulkan API version as "major.minor.patch".
+    pub api_version: String,
+    /// Subgroup size (8 on lavapipe, 32 on NVIDIA, 64 on some AMD).
+    pub subgroup_size: u32,
+    /// Whether compute shaders may use subgroup arithmetic (`subgroupAdd`).
+    pub subgroup_arithmetic: bool,
+    /// Largest range of one storage-buffer binding, bytes.
+    pub max_storage_buffer_range: u64,
+    /// Largest single memory allocation, bytes.
+    pub max_memory_allocation_size: u64,
+    /// Largest 3D image extent per axis.
+    pub max_image_dimension_3d: u32,
+    /// Largest 2D image extent per axis.
+    pub max_image_dimension_2d: u32,
+    /// Shared (workgroup) memory per workgroup, bytes.
+    pub max_compute_shared_memory: u32,
+    /// Invocations per workgroup.
+    pub max_compute_workgroup_invocations: u32,
+    /// Workgroups per dispatch, per axis.
+    pub max_compute_workgroup_count: [u32; 3],
+    /// Push-constant bytes.
+    pub max_push_constants_size: u32,
+    /// Nanoseconds per timestamp tick.
+    pub timestamp_period_ns: f64,
+    /// Size of the largest device-local heap, bytes.
+    pub device_local_heap: u64,
+    /// True when some memory type is both device-local and host-visible (staging can be skipped).
+    pub unified_memory: bool,
+    /// Whether the device supports 64-bit floats in shaders.
+    pub shader_float64: bool,
+}
+
+impl DeviceInfo {
+    /// One-line description for logs and `voxmix devices`.
+    pub fn summary(&self) -> String {
+        format!(
+            "[{}] {} ({}, Vulkan {}, {}) subgroup {} · storage range {} MiB · 3D image {} · shared {} KiB · heap {} MiB",
+            self.index,
+            self.name,
+            self.kind.name(),
+            self.api_version,
+            self.driver,
+            self.subgroup_size,
+            self.max_storage_buffer_range >> 20,
+            self.max_image_dimension_3d,
+            self.max_compute_shared_memory >> 10,
+            self.device_local_heap >> 20
+        )
+    }
+}
+
+/// Counts validation-layer messages (warnings and errors) and keeps their text.
+#[derive(Debug, Default)]
+pub struct ValidationCounter {
+    errors: AtomicU64,
+    warnings: AtomicU64,
+    messages: Mutex<Vec<String>>,
+}
+
+impl ValidationCounter {
+    /// Number of error messages so far.
+    pub fn errors(&self) -> u64 {
+        self.errors.load(Ordering::SeqCst)
+    }
+    /// Number of warning messages so far.
+    pub fn warnings(&self) -> u64 {
+        self.warnings.load(Ordering::SeqCst)
+    }
+    /// Errors plus warnings.
+    pub fn total(&self) -> u64 {
+        self.errors() + self.warnings()
+    }
+    /// The text of every counted message.
+    pub fn messages(&self) -> Vec<String> {
+        self.messages.lock().map(|m| m.clone()).unwrap_or_default()
+    }
+}
+
+unsafe extern "system" fn debug_callback(
+    severity: vk::DebugUtilsMessageSeverityFlagsEXT,
+    types: vk::DebugUtilsMessageTypeFlagsEXT,
+    data: *const vk::DebugUtilsMessengerCallbackDataEXT<'_>,
+    user: *mut c_void,
+) -> vk::Bool32 {
+    // SAFETY: the layer passes a valid callback-data pointer for the duration of the call, and
+    // `user` is the `ValidationCounter` kept alive by the `Context` that owns the messenger.
+    let (msg, id) = unsafe {
+        let d = &*data;
+        let msg = if d.p_message.is_null() {
+            String::new()
+        } else {
+            CStr::from_ptr(d.p_message).to_string_lossy().into_owned()
+        };
+        let id = if d.p_message_id_name.is_null() {
+            String::new()
+        } else {
+            CStr::from_ptr(d.p_message_id_name).to_string_lossy().into_owned()
+        };
+        (msg, id)
+    };
+    let counter = user as *const ValidationCounter;
+    let text = format!("[{types:?}] {id}: {msg}");
+    // The loader itself emits GENERAL-type warnings about unrelated layer manifests on some
+    // systems; only validation and performance messages are counted against our code.
+    let counted = types.intersects(
+        vk::DebugUtilsMessageTypeFlagsEXT::VALIDATION | vk::DebugUtilsMessageTypeFlagsEXT::PERFORMANCE,
+    );
+    if severity.contains(vk::DebugUtilsMessageSeverityFlagsEXT::ERROR) {
+        log::error!("vulkan: {text}");
+        if counted && !counter.is_null() {
+            // SAFETY: see above; the counter outlives the messenger.
+            let c = unsafe { &*counter };
+            c.errors.fetch_add(1, Ordering::SeqCst);
+            if let Ok(mut m) = c.messages.lock() {
+                m.push(text);
+            }
+        }
+    } else if severity.contains(vk::DebugUtilsMessageSeverityFlagsEXT::WARNING) {
+        log::warn!("vulkan: {text}");
+        if counted && !counter.is_null() {
+            // SAFETY: see above.
+            let c = unsafe { &*counter };
+            c.warnings.fetch_add(1, Ordering::SeqCst);
+            if let Ok(mut m) = c.messages.lock() {
+                m.push(text);
+            }
+        }
+    } else {
+        log::debug!("vulkan: {text}");
+    }
+    vk::FALSE
+}
+
+/// The Vulkan device and everything that lives as long as it.
+pub struct Context {
+    pub(crate) entry: ash::Entry,
+    pub(crate) instance: ash::Instance,
+    debug: Option<(ash::ext::debug_utils::Instance, vk::DebugUtilsMessengerEXT)>,
+    pub(crate) debug_device: Option<ash::ext::debug_utils::Device>,
+    pub(crate) physical: vk::PhysicalDevice,
+    pub(crate) device: ash::Device,
+    pub(crate) queue: vk::Queue,
+    pub(crate) queue_family: u32,
+    pub(crate) allocator: ManuallyDrop<Mutex<Allocator>>,
+    pub(crate) command_pool: Mutex<vk::CommandPool>,
+    pub(crate) sampler_linear: vk::Sampler,
+    pub(crate) timestamps_supported: bool,
+    pub(crate) live_resources: AtomicU64,
+    info: DeviceInfo,
+    validation: Arc<ValidationCounter>,
+}
+
+fn version_string(v: u32) -> String {
+    format!("{}.{}.{}", vk::api_version_major(v), vk::api_version_minor(v), vk::api_version_patch(v))
+}
+
+fn load_entry() -> Result<ash::Entry> {
+    // SAFETY: loading the system Vulkan loader runs its initialisers; nothing else in voxmix
+    // loads or unloads it concurrently.
+    unsafe { ash::Entry::load() }.map_err(|e| GpuError::Loading(e.to_string()))
+}
+
+fn create_instance(entry: &ash::Entry, validation: bool) -> Result<ash::Instance> {
+    let app_name = c"voxmix";
+    let app = vk::ApplicationInfo::default()
+        .application_name(app_name)
+        .application_version(1)
+        .engine_name(app_name)
+        .api_version(vk::API_VERSION_1_2);
+    let mut layers: Vec<*const std::ffi::c_char> = Vec::new();
+    let mut exts: Vec<*const std::ffi::c_char> = Vec::new();
+    if validation {
+        // SAFETY: plain query of the loader.
+        let available = unsafe { entry.enumerate_instance_layer_properties() }
+            .vk("vkEnumerateInstanceLayerProperties")?;
+        let found = available
+            .iter()
+            .any(|l| l.layer_name_as_c_str().map(|n| n == VALIDATION_LAYER).unwrap_or(false));
+        if !found {
+            return Err(GpuError::NoValidationLayer);
+        }
+        layers.push(VALIDATION_LAYER.as_ptr());
+        exts.push(ash::ext::debug_utils::NAME.as_ptr());
+    }
+    let info = vk::InstanceCreateInfo::default()
+        .application_info(&app)
+        .enabled_layer_names(&layers)
+        .enabled_extension_names(&exts);
+    // SAFETY: the create-info and the strings it points to outlive the call.
+    unsafe { entry.create_instance(&info, None) }.vk("vkCreateInstance")
+}
+
+fn query_info(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) -> DeviceInfo {
+    let mut subgroup = vk::PhysicalDeviceSubgroupProperties::default();
+    let mut driver = vk::PhysicalDeviceDriverProperties::default();
+    let mut props2 = vk::PhysicalDeviceProperties2::default().push_next(&mut subgroup).push_next(&mut driver);
+    // SAFETY: `pd` came from this instance; the chained structs outlive the call.
+    unsafe { instance.get_physical_device_properties2(pd, &mut props2) };
+    let props = props2.properties;
+    let mut f2 = vk::PhysicalDeviceFeatures2::default();
+    // SAFETY: as above.
+    unsafe { instance.get_physical_device_features2(pd, &mut f2) };
+    // SAFETY: as above.
+    let mem = unsafe { instance.get_physical_device_memory_properties(pd) };
+    let mut device_local_heap = 0u64;
+    for h in &mem.memory_heaps[..mem.memory_heap_count as usize] {
+        if h.flags.contains(vk::MemoryHeapFlags::DEVICE_LOCAL) {
+            device_local_heap = device_local_heap.max(h.size);
+        }
+    }
+    let unified = mem.memory_types[..mem.memory_type_count as usize].iter().any(|t| {
+        t.property_flags
+            .contains(vk::MemoryPropertyFlags::DEVICE_LOCAL | vk::MemoryPropertyFlags::HOST_VISIBLE)
+    });
+    let name = props.device_name_as_c_str().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    let drv = format!(
+        "{} {}",
+        driver.driver_name_as_c_str().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(),
+        driver.driver_info_as_c_str().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
+    );
+    let mut max_alloc = vk::PhysicalDeviceMaintenance3Properties::default();
+    let mut p2b = vk::PhysicalDeviceProperties2::default().push_next(&mut max_alloc);
+    // SAFETY: as above.
+    unsafe { instance.get_physical_device_properties2(pd, &mut p2b) };
+    let l = &props.limits;
+    DeviceInfo {
+        index,
+        name,
+        kind: DeviceKind::from_vk(props.device_type),
+        driver: drv.trim().to_string(),
+        api_version: version_string(props.api_version),
+        subgroup_size: subgroup.subgroup_size.max(1),
+        subgroup_arithmetic: subgroup.supported_stages.contains(vk::ShaderStageFlags::COMPUTE)
+            && subgroup.supported_operations.contains(vk::SubgroupFeatureFlags::ARITHMETIC),
+        max_storage_buffer_range: l.max_storage_buffer_range as u64,
+        max_memory_allocation_size: max_alloc.max_memory_allocation_size,
+        max_image_dimension_3d: l.max_image_dimension3_d,
+        max_image_dimension_2d: l.max_image_dimension2_d,
+        max_compute_shared_memory: l.max_compute_shared_memory_size,
+        max_compute_workgroup_invocations: l.max_compute_work_group_invocations,
+        max_compute_workgroup_count: l.max_compute_work_group_count,
+        max_push_constants_size: l.max_push_constants_size,
+        timestamp_period_ns: l.timestamp_period as f64,
+        device_local_heap,
+        unified_memory: unified,
+        shader_float64: f2.features.shader_float64 == vk::TRUE,
+    }
+}
+
+/// Lists the physical devices with their limits, in instance order.
+///
+/// # Errors
+/// Loader or instance creation failures.
+pub fn list_devices() -> Result<Vec<DeviceInfo>> {
+    let entry = load_entry()?;
+    let instance = create_instance(&entry, false)?;
+    // SAFETY: the instance is valid until destroyed below.
+    let pds = unsafe { instance.enumerate_physical_devices() }.vk("vkEnumeratePhysicalDevices");
+    let out = pds.map(|pds| pds.iter().enumerate().map(|(i, &pd)| query_info(&instance, pd, i)).collect());
+    // SAFETY: nothing created from this instance is alive any more.
+    unsafe { instance.destroy_instance(None) };
+    out
+}
+
+fn pick_device(infos: &[DeviceInfo], requested: Option<usize>) -> Result<usize> {
+    if let Some(i) = requested {
+        return if i < infos.len() {
+            Ok(i)
+        } else {
+            Err(GpuError::NoDevice(format!(
+                "device index {i} requested but only {} device(s) exist (see `voxmix devices`)",
+                infos.len()
+            )))
+        };
+    }
+    infos
+        .iter()
+        .max_by_key(|d| (d.kind, std::cmp::Reverse(d.index)))
+        .map(|d| d.index)
+        .ok_or_else(|| GpuError::NoDevice("the Vulkan loader reports no physical device".into()))
+}
+
+impl Context {
+    /// Opens the best (or the requested) device with a compute queue.
+    ///
+    /// # Errors
+    /// Missing loader, layer, device, or a device without Vulkan 1.2 / subgroup arithmetic.
+    pub fn new(opts: &GpuOptions) -> Result<Self> {
+        let entry = load_entry()?;
+        let instance = create_instance(&entry, opts.validation)?;
+        let validation = Arc::new(ValidationCounter::default());
+        let debug = if opts.validation {
+            let loader = ash::ext::debug_utils::Instance::new(&entry, &instance);
+            let info = vk::DebugUtilsMessengerCreateInfoEXT::default()
+                .message_severity(
+                    vk::DebugUtilsMessageSeverityFlagsEXT::ERROR
+                        | vk::DebugUtilsMessageSeverityFlagsEXT::WARNING
+                        | vk::DebugUtilsMessageSeverityFlagsEXT::INFO,
+                )
+                .message_type(
+                    vk::DebugUtilsMessageTypeFlagsEXT::GENERAL
+                        | vk::DebugUtilsMessageTypeFlagsEXT::VALIDATION
+                        | vk::DebugUtilsMessageTypeFlagsEXT::PERFORMANCE,
+                )
+                .pfn_user_callback(Some(debug_callback))
+                .user_data(Arc::as_ptr(&validation) as *mut c_void);
+            // SAFETY: the counter behind user_data lives in `validation`, which the Context
+            // keeps until after the messenger is destroyed in Drop.
+            let m = unsafe { loader.create_debug_utils_messenger(&info, None) }
+                .vk("vkCreateDebugUtilsMessengerEXT")?;
+            Some((loader, m))
+        } else {
+            None
+        };
+        let requested = opts.device_index.or_else(|| {
+            std::env::var("VOXMIX_DEVICE").ok().and_then(|s| s.trim().parse::<usize>().ok())
+        });
+        // SAFETY: valid instance.
+        let pds = unsafe { instance.enumerate_physical_devices() }.vk("vkEnumeratePhysicalDevices")?;
+        let infos: Vec<DeviceInfo> = pds.iter().enumerate().map(|(i, &pd)| query_info(&instance, pd, i)).collect();
+        let chosen = match pick_device(&infos, requested) {
+            Ok(c) => c,
+            Err(e) => {
+                // SAFETY: destroy what was created so far, in reverse order.
+                unsafe {
+                    if let Some((l, m)) = &debug {
+                        l.destroy_debug_utils_messenger(*m, None);
+                    }
+                    instance.destroy_instance(None);
+                }
+                return Err(e);
+            }
+        };
+        let info = infos[chosen].clone();
+        let physical = pds[chosen];
+        match Self::create_device(&entry, &instance, physical, &info, debug.is_some()) {
+            Ok((device, queue_family, queue, debug_device)) => {
+                let ctx = Self::finish(
+                    entry, instance, debug, debug_device, physical, device, queue, queue_family, info, validation,
+                );
+                if let Ok(c) = &ctx {
+                    log::info!("using Vulkan device {}", c.info.summary());
+                }
+                ctx
+            }
+            Err(e) => {
+                // SAFETY: reverse-order cleanup of the instance-level objects.
+                unsafe {
+                    if let Some((l, m)) = &debug {
+                        l.destroy_debug_utils_messenger(*m, None);
+                    }
+                    instance.destroy_instance(None);
+                }
+                Err(e)
+            }
+        }
+    }
+
+    #[allow(clippy::type_complexity)]
+    fn create_device(
+        _entry: &ash::Entry,
+        instance: &ash::Instance,
+        physical: vk::PhysicalDevice,
+        info: &DeviceInfo,
+        debug: bool,
+    ) -> Result<(ash::Device, u32, vk::Queue, Option<ash::ext::debug_utils::Device>)> {
+        // SAFETY: `physical` belongs to `instance`.
+        let api = unsafe { instance.get_physical_device_properties(physical) }.api_version;
+        if vk::api_version_major(api) == 1 && vk::api_version_minor(api) < 2 {
+            return Err(GpuError::Unsupported {
+                device: info.name.clone(),
+                what: format!("Vulkan {} < 1.2 (SPIR-V 1.5 shaders need 1.2)", info.api_version),
+            });
+        }
+        if !info.subgroup_arithmetic {
+            return Err(GpuError::Unsupported {
+                device: info.name.clone(),
+                what: "no subgroup arithmetic in compute shaders (needed by the EM reductions)".into(),
+            });
+        }
+        // SAFETY: as above.
+        let families = unsafe { instance.get_physical_device_queue_family_properties(physical) };
+        // Prefer a family with graphics+compute (the viewer presents from it), else any compute.
+        let family = families
+            .iter()
+            .position(|f| f.queue_flags.contains(vk::QueueFlags::COMPUTE | vk::QueueFlags::GRAPHICS))
+            .or_else(|| families.iter().position(|f| f.queue_flags.contains(vk::QueueFlags::COMPUTE)))
+            .ok_or_else(|| GpuError::Unsupported { device: info.name.clone(), what: "no compute queue".into() })?
+            as u32;
+        let prio = [1.0f32];
+        let qinfo = vk::DeviceQueueCreateInfo::default().queue_family_index(family).queue_priorities(&prio);
+        // SAFETY: as above.
+        let supported = unsafe { instance.get_physical_device_features(physical) };
+        let features = vk::PhysicalDeviceFeatures::default()
+            .shader_float64(info.shader_float64)
+            .shader_int64(supported.shader_int64 == vk::TRUE);
+        let dinfo = vk::DeviceCreateInfo::default()
+            .queue_create_infos(std::slice::from_ref(&qinfo))
+            .enabled_features(&features);
+        // SAFETY: create-info chain outlives the call.
+        let device = unsafe { instance.create_device(physical, &dinfo, None) }.vk("vkCreateDevice")?;
+        // SAFETY: family/index were requested above.
+        let queue = unsafe { device.get_device_queue(family, 0) };
+        let debug_device = debug.then(|| ash::ext::debug_utils::Device::new(instance, &device));
+        Ok((device, family, queue, debug_device))
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn finish(
+        entry: ash::Entry,
+        instance: ash::Instance,
+        debug: Option<(ash::ext::debug_utils::Instance, vk::DebugUtilsMessengerEXT)>,
+        debug_device: Option<ash::ext::debug_utils::Device>,
+        physical: vk::PhysicalDevice,
+        device: ash::Device,
+        queue: vk::Queue,
+        queue_family: u32,
+        info: DeviceInfo,
+        validation: Arc<ValidationCounter>,
+    ) -> Result<Self> {
+        let mut debug_settings = gpu_allocator::AllocatorDebugSettings::default();
+        debug_settings.log_leaks_on_shutdown = true;
+        let allocator = Allocator::new(&AllocatorCreateDesc {
+            instance: instance.clone(),
+            device: device.clone(),
+            physical_device: physical,
+            debug_settings,
+            buffer_device_address: false,
+            allocation_sizes: gpu_allocator::AllocationSizes::default(),
+        })
+        .map_err(|source| GpuError::Alloc { name: "allocator".into(), bytes: 0, source })?;
+        let pool_info = vk::CommandPoolCreateInfo::default()
+            .queue_family_index(queue_family)
+            .flags(vk::CommandPoolCreateFlags::RESET_COMMAND_BUFFER | vk::CommandPoolCreateFlags::TRANSIENT);
+        // SAFETY: valid device.
+        let command_pool = unsafe { device.create_command_pool(&pool_info, None) }.vk("vkCreateCommandPool")?;
+        let sampler_info = vk::SamplerCreateInfo::default()
+            .mag_filter(vk::Filter::LINEAR)
+            .min_filter(vk::Filter::LINEAR)
+            .mipmap_mode(vk::SamplerMipmapMode::NEAREST)
+            .address_mode_u(vk::SamplerAddressMode::CLAMP_TO_EDGE)
+            .address_mode_v(vk::SamplerAddressMode::CLAMP_TO_EDGE)
+            .address_mode_w(vk::SamplerAddressMode::CLAMP_TO_EDGE)
+            .max_lod(0.0);
+        // SAFETY: valid device.
+        let sampler_linear = unsafe { device.create_sampler(&sampler_info, None) }.vk("vkCreateSampler")?;
+        // SAFETY: `physical` belongs to `instance`.
+        let families = unsafe { instance.get_physical_device_queue_family_properties(physical) };
+        let timestamps_supported = families[queue_family as usize].timestamp_valid_bits > 0
+            && info.timestamp_period_ns > 0.0;
+        let ctx = Self {
+            entry,
+            instance,
+            debug,
+            debug_device,
+            physical,
+            device,
+            queue,
+            queue_family,
+            allocator: ManuallyDrop::new(Mutex::new(allocator)),
+            command_pool: Mutex::new(command_pool),
+            sampler_linear,
+            timestamps_supported,
+            live_resources: AtomicU64::new(0),
+            info,
+            validation,
+        };
+        ctx.set_name(ctx.sampler_linear, "sampler: linear clamp-to-edge");
+        Ok(ctx)
+    }
+
+    /// The device in use and its limits.
+    pub fn info(&self) -> &DeviceInfo {
+        &self.info
+    }
+
+    /// The validation-message counter (all zero when validation is off).
+    pub fn validation(&self) -> &ValidationCounter {
+        &self.validation
+    }
+
+    /// True when validation was enabled at creation.
+    pub fn validation_enabled(&self) -> bool {
+        self.debug.is_some()
+    }
+
+    /// Buffers and images created and not yet destroyed.
+    pub fn live_resources(&self) -> u64 {
+        self.live_resources.load(Ordering::SeqCst)
+    }
+
+    /// Allocations the allocator still holds (0 after every resource was destroyed).
+    pub fn live_allocations(&self) -> usize {
+        self.allocator.lock().map(|a| a.generate_report().allocations.len()).unwrap_or(usize::MAX)
+    }
+
+    /// Queue family of the compute queue (the viewer presents from it).
+    pub fn queue_family(&self) -> u32 {
+        self.queue_family
+    }
+
+    /// Whether GPU timestamps are available on the compute queue.
+    pub fn timestamps_supported(&self) -> bool {
+        self.timestamps_supported
+    }
+
+    /// Gives a Vulkan object a debug name (no-op without validation).
+    pub(crate) fn set_name<H: vk::Handle>(&self, handle: H, name: &str) {
+        if let Some(d) = &self.debug_device {
+            if let Ok(cname) = CString::new(name) {
+                let info = vk::DebugUtilsObjectNameInfoEXT::default().object_handle(handle).object_name(&cname);
+                // SAFETY: the handle belongs to this device; the name outlives the call.
+                let _ = unsafe { d.set_debug_utils_object_name(&info) };
+            }
+        }
+    }
+
+    /// Blocks until the device is idle (teardown and load-time setup only).
+    ///
+    /// # Errors
+    /// Device loss.
+    pub fn wait_idle(&self) -> Result<()> {
+        // SAFETY: valid device; callers hold no queue submission locks.
+        unsafe { self.device.device_wait_idle() }.vk("vkDeviceWaitIdle")
+    }
+}
+
+impl Drop for Context {
+    fn drop(&mut self) {
+        // SAFETY: teardown in reverse creation order after the device is idle; every handle
+        // below was created by this context and is destroyed exactly once.
+        unsafe {
+            let _ = self.device.device_wait_idle();
+            let live = self.live_resources.load(Ordering::SeqCst);
+            if live != 0 {
+                log::error!("gpu: {live} buffer(s)/image(s) were never destroyed (leak)");
+            }
+            self.device.destroy_sampler(self.sampler_linear, None);
+            if let Ok(pool) = self.command_pool.lock() {
+                self.device.destroy_command_pool(*pool, None);
+            }
+            // The allocator frees its memory blocks in Drop and logs leaked allocations.
+            ManuallyDrop::drop(&mut self.allocator);
+            self.device.destroy_device(None);
+            if let Some((l, m)) = self.debug.take() {
+                l.destroy_debug_utils_messenger(m, None);
+            }
+            self.instance.destroy_instance(None);
+        }
+        let _ = &self.entry;
+    }
+}
