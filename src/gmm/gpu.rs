@@ -1,0 +1,298 @@
+//! GPU EM passes (`glsl/gmm/estep.comp`): the E-step and the M-step's sufficient statistics
+//! over all voxels (or over weighted histogram groups), reduced on the GPU to one partial per
+//! workgroup and summed on the host in f64.
+//!
+//! How it works: per iteration the host writes K component records (log-normalizer, shift =
+//! current mean, precision matrix) into a small buffer, dispatches the pass over every
+//! feature chunk (one storage binding each, so volumes larger than `maxStorageBufferRange`
+//! work), and reads back `groups × (6K + 1)` floats. K is a specialization constant, so a fit
+//! with K components runs a pipeline compiled for exactly K; pipelines are cached per K. The
+//! subgroup count per workgroup is derived from the queried subgroup size, never assumed.
+//! The f64 twin is the CPU EM in this module's siblings.
+//!
+//! # Limitations
+//! Per-invocation partial sums are f32 (each invocation adds count/(groups·64) voxels,
+//! ~500 for a 256³ volume with 512 groups); the host sums the per-workgroup partials in f64.
+//! Statistics are about the component means, so no large offsets cancel.
+
+use std::collections::HashMap;
+
+use crate::features::gpu::GpuFeatures;
+use crate::features::Histogram2D;
+use crate::gpu::{
+    shaders, Bind, BindingKind, Buffer, BufferDesc, ComputePipeline, Context, GpuError, PipelineDesc, SpecValue,
+    Timings,
+};
+
+/// Threads per workgroup of the EM pass.
+const LOCAL: u32 = 64;
+
+/// Largest K a GPU pass supports (registers: 6K accumulators per invocation).
+pub const MAX_GPU_COMPONENTS: usize = 32;
+
+/// Raw per-component sums of one pass (see the module docs), in f64.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PassStats {
+    /// Σ w r_j.
+    pub n: Vec<f64>,
+    /// Σ w r_j (x − shift_j).
+    pub s: Vec<[f64; 2]>,
+    /// Σ w r_j (x − shift_j)(x − shift_j)ᵀ (+ within-group covariance) as [xx, xy, yy].
+    pub m: Vec<[f64; 3]>,
+    /// Σ w log p(x) (or the grouped lower bound).
+    pub loglik: f64,
+}
+
+/// One component as the GPU pass needs it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PassComponent {
+    /// Mixture weight π_j (> 0).
+    pub weight: f64,
+    /// Mean μ_j (also the shift of the statistics).
+    pub mean: [f64; 2],
+    /// Covariance [xx, xy, yy], positive definite.
+    pub cov: [f64; 3],
+}
+
+enum Source {
+    /// Borrowed feature chunks: (buffer index into `chunks`, count).
+    Points,
+    /// Owned group buffer and group count.
+    Groups { buffer: Buffer, count: u64 },
+}
+
+/// EM data resident on the GPU: either the per-voxel features of [`GpuFeatures`] or the
+/// occupied bins of a histogram as weighted groups. Release with [`GpuEmData::destroy`].
+pub struct GpuEmData<'a> {
+    ctx: &'a Context,
+    chunks: Vec<(&'a Buffer, u64)>,
+    source: Source,
+    total_weight: f64,
+    params: Buffer,
+    partials: Buffer,
+    workgroups: u32,
+    pipelines: HashMap<usize, ComputePipeline>,
+    /// GPU time of all passes so far.
+    pub timings: Timings,
+    /// Number of passes run.
+    pub passes: u64,
+}
+
+impl<'a> GpuEmData<'a> {
+    /// EM over every voxel of `features` (which must have been computed with
+    /// `keep_features`).
+    ///
+    /// # Errors
+    /// Missing per-voxel features, GPU failures.
+    pub fn from_features(ctx: &'a Context, features: &'a GpuFeatures, workgroups: u32) -> Result<Self, GpuError> {
+        if features.chunks.is_empty() {
+            return Err(GpuError::Usage(
+                "voxel EM needs per-voxel features on the GPU (compute them with keep_features)".into(),
+            ));
+        }
+        let chunks: Vec<(&Buffer, u64)> = features.chunks.iter().map(|c| (&c.buffer, c.voxels)).collect();
+        let total = chunks.iter().map(|c| c.1).sum::<u64>() as f64;
+        Self::new(ctx, chunks, Source::Points, total, workgroups)
+    }
+
+    /// EM over the occupied bins of a histogram: group mean, count and within-bin covariance.
+    ///
+    /// # Errors
+    /// An empty histogram, GPU failures.
+    pub fn from_histogram(ctx: &'a Context, h: &Histogram2D, workgroups: u32) -> Result<Self, GpuError> {
+        let mut data: Vec<f32> = Vec::new();
+        let mut total = 0.0;
+        for b in h.occupied() {
+            let (Some(m), Some(c)) = (h.bin_mean(b), h.bin_cov(b)) else { continue };
+            data.extend_from_slice(&[m[0] as f32, m[1] as f32, h.count[b] as f32, 0.0]);
+            data.extend_from_slice(&[c[0] as f32, c[1] as f32, c[2] as f32, 0.0]);
+            total += h.count[b];
+        }
+        if data.is_empty() {
+            return Err(GpuError::Usage("the histogram is empty".into()));
+        }
+        let count = (data.len() / 8) as u64;
+        let mut buffer = ctx.create_buffer(BufferDesc::gpu_only(4 * data.len() as u64), "gmm: histogram groups")?;
+        if let Err(e) = ctx.write_buffer(&mut buffer, 0, bytemuck::cast_slice(&data)) {
+            ctx.destroy_buffer(buffer);
+            return Err(e);
+        }
+        Self::new(ctx, Vec::new(), Source::Groups { buffer, count }, total, workgroups)
+    }
+
+    fn new(
+        ctx: &'a Context,
+        chunks: Vec<(&'a Buffer, u64)>,
+        source: Source,
+        total_weight: f64,
+        workgroups: u32,
+    ) -> Result<Self, GpuError> {
+        let workgroups = workgroups.clamp(1, ctx.info().max_compute_workgroup_count[0]);
+        let n_dispatch = chunks.len().max(1) as u64;
+        let stats = (6 * MAX_GPU_COMPONENTS + 1) as u64;
+        let params = ctx.create_buffer(BufferDesc::gpu_only(32 * MAX_GPU_COMPONENTS as u64), "gmm: component params");
+        let params = match params {
+            Ok(p) => p,
+            Err(e) => {
+                if let Source::Groups { buffer, .. } = source {
+                    ctx.destroy_buffer(buffer);
+                }
+                return Err(e);
+            }
+        };
+        let partials =
+            ctx.create_buffer(BufferDesc::gpu_only(4 * stats * workgroups as u64 * n_dispatch), "gmm: partials");
+        let partials = match partials {
+            Ok(p) => p,
+            Err(e) => {
+                ctx.destroy_buffer(params);
+                if let Source::Groups { buffer, .. } = source {
+                    ctx.destroy_buffer(buffer);
+                }
+                return Err(e);
+            }
+        };
+        Ok(Self {
+            ctx,
+            chunks,
+            source,
+            total_weight,
+            params,
+            partials,
+            workgroups,
+            pipelines: HashMap::new(),
+            timings: Timings::default(),
+            passes: 0,
+        })
+    }
+
+    /// Σ of the data weights (voxel count for voxel data).
+    pub fn total_weight(&self) -> f64 {
+        self.total_weight
+    }
+
+    /// Number of points (voxels or groups) a pass visits.
+    pub fn len(&self) -> u64 {
+        match &self.source {
+            Source::Points => self.chunks.iter().map(|c| c.1).sum(),
+            Source::Groups { count, .. } => *count,
+        }
+    }
+
+    /// True when there is nothing to fit.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    fn pipeline(&mut self, k: usize) -> Result<&ComputePipeline, GpuError> {
+        if !self.pipelines.contains_key(&k) {
+            let sg = self.ctx.info().subgroup_size.max(1);
+            // Room for the subgroups of one workgroup: from the reported size, but at least as
+            // many as 8-wide subgroups would need, since some drivers run compute narrower
+            // than the size they report.
+            let nsub = LOCAL.div_ceil(sg).max(LOCAL / 8);
+            let input = matches!(self.source, Source::Groups { .. }) as u32;
+            let p = self.ctx.create_pipeline(&PipelineDesc {
+                name: if input == 1 { "gmm: grouped E-step + statistics" } else { "gmm: E-step + statistics" },
+                spirv: shaders::GMM_ESTEP_COMP,
+                bindings: &[BindingKind::StorageBuffer; 4],
+                push_constant_bytes: 8,
+                spec: &[
+                    (0, SpecValue::U32(LOCAL)),
+                    (1, SpecValue::U32(k as u32)),
+                    (2, SpecValue::U32(nsub)),
+                    (3, SpecValue::U32(input)),
+                ],
+            })?;
+            self.pipelines.insert(k, p);
+        }
+        Ok(&self.pipelines[&k])
+    }
+
+    /// One E-step + statistics pass for the given components (shift = each mean).
+    ///
+    /// # Errors
+    /// More than [`MAX_GPU_COMPONENTS`] components, non-PD covariances, GPU failures.
+    pub fn pass(&mut self, comps: &[PassComponent]) -> Result<PassStats, GpuError> {
+        let k = comps.len();
+        if k == 0 || k > MAX_GPU_COMPONENTS {
+            return Err(GpuError::Usage(format!(
+                "GPU EM supports 1..={MAX_GPU_COMPONENTS} components, {k} requested"
+            )));
+        }
+        let mut rec_params: Vec<f32> = Vec::with_capacity(8 * k);
+        for (j, c) in comps.iter().enumerate() {
+            let [a, b, d] = c.cov;
+            let det = a * d - b * b;
+            if !(det > 0.0 && a > 0.0 && c.weight > 0.0) || !det.is_finite() {
+                return Err(GpuError::Usage(format!(
+                    "component {j}: covariance {:?} is not positive definite or weight {} ≤ 0",
+                    c.cov, c.weight
+                )));
+            }
+            let log_norm = c.weight.ln() - (2.0 * std::f64::consts::PI).ln() - 0.5 * det.ln();
+            rec_params.extend_from_slice(&[log_norm as f32, c.mean[0] as f32, c.mean[1] as f32, 0.0]);
+            rec_params.extend_from_slice(&[(d / det) as f32, (-b / det) as f32, (a / det) as f32, 0.0]);
+        }
+        let ctx = self.ctx;
+        ctx.write_buffer(&mut self.params, 0, bytemuck::cast_slice(&rec_params))?;
+        let groups = self.workgroups;
+        let stats = 6 * k + 1;
+        let dispatches: Vec<(Option<usize>, u64)> = match &self.source {
+            Source::Points => self.chunks.iter().enumerate().map(|(i, c)| (Some(i), c.1)).collect(),
+            Source::Groups { count, .. } => vec![(None, *count)],
+        };
+        self.pipeline(k)?;
+        let p = &self.pipelines[&k];
+        let mut rec = ctx.begin()?;
+        rec.begin_pass("gmm: E-step + statistics");
+        for (di, (chunk, count)) in dispatches.iter().enumerate() {
+            let push: [u32; 2] = [*count as u32, di as u32 * groups];
+            let (pts, grp) = match (&self.source, chunk) {
+                (Source::Points, Some(i)) => (self.chunks[*i].0, &self.params),
+                (Source::Groups { buffer, .. }, _) => (&self.params, buffer),
+                _ => unreachable!("points always come with a chunk"),
+            };
+            rec.dispatch(
+                p,
+                &[Bind::Buffer(pts), Bind::Buffer(grp), Bind::Range(&self.params, 0, 32 * k as u64), Bind::Buffer(&self.partials)],
+                bytemuck::cast_slice(&push),
+                [groups, 1, 1],
+            )?;
+        }
+        rec.end_pass();
+        let t = rec.submit()?;
+        self.timings.passes.extend(t.passes);
+        self.passes += 1;
+        let n_slots = dispatches.len() as u64 * groups as u64;
+        let bytes = ctx.read_buffer(&self.partials, 0, 4 * stats as u64 * n_slots)?;
+        let vals: &[f32] = bytemuck::cast_slice(&bytes);
+        let mut sums = vec![0.0f64; stats];
+        for slot in vals.chunks_exact(stats) {
+            for (acc, v) in sums.iter_mut().zip(slot) {
+                *acc += *v as f64;
+            }
+        }
+        let mut out = PassStats { n: vec![0.0; k], s: vec![[0.0; 2]; k], m: vec![[0.0; 3]; k], loglik: sums[6 * k] };
+        for j in 0..k {
+            let o = 6 * j;
+            out.n[j] = sums[o];
+            out.s[j] = [sums[o + 1], sums[o + 2]];
+            out.m[j] = [sums[o + 3], sums[o + 4], sums[o + 5]];
+        }
+        Ok(out)
+    }
+
+    /// Frees the GPU resources of this data set (not the borrowed feature chunks).
+    pub fn destroy(self) {
+        let ctx = self.ctx;
+        for (_, p) in self.pipelines {
+            ctx.destroy_pipeline(p);
+        }
+        ctx.destroy_buffer(self.params);
+        ctx.destroy_buffer(self.partials);
+        if let Source::Groups { buffer, .. } = self.source {
+            ctx.destroy_buffer(buffer);
+        }
+    }
+}
