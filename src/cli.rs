@@ -1,6 +1,358 @@
-//! Command-line interface.
+//! Command-line interface (clap derive): `voxmix devices | info | histogram | …`.
+//!
+//! Every subcommand returns `anyhow::Result`; [`main`] prints the error chain on one line
+//! (`voxmix: error: …`) and exits with status 1, so scripts see a cause and never a panic.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context as _, Result};
+use clap::{Args, Parser, Subcommand};
+
+use crate::features::{self, Histogram2D, Normalization};
+use crate::gpu::{self, Context, GpuOptions};
+use crate::volume::{self, Endian, OpenOptions, RawSpec, Volume, VoxelType};
+
+/// voxmix: explore volumes with Gaussian mixtures and elliptical transfer functions.
+#[derive(Parser, Debug)]
+#[command(name = "voxmix", version, about, long_about = None)]
+pub struct Cli {
+    /// Physical device index (see `voxmix devices`); default: the best scored device.
+    #[arg(long, global = true, value_name = "N")]
+    pub device: Option<usize>,
+    /// Enable the Khronos validation layer and report its messages.
+    #[arg(long, global = true)]
+    pub validation: bool,
+    /// More log output (-v info, -vv debug).
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    pub verbose: u8,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// Subcommands.
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// List Vulkan devices with the limits voxmix respects.
+    Devices,
+    /// Dims, type, spacing, value range and memory needs of a volume.
+    Info(InfoArgs),
+    /// The 2D feature histogram (value × gradient magnitude) as a PNG.
+    Histogram(HistogramArgs),
+}
+
+/// How to read a volume; raw layouts for headerless files.
+#[derive(Args, Debug, Clone, Default)]
+pub struct VolumeArgs {
+    /// The volume: .nrrd/.nhdr, .nii/.nii.gz, .mhd/.mha, .vtk, or raw (.raw, .raw.gz).
+    pub volume: PathBuf,
+    /// Raw layout: dims as X,Y,Z (or XxYxZ).
+    #[arg(long, value_name = "X,Y,Z")]
+    pub raw_dims: Option<String>,
+    /// Raw voxel type: uint8 int8 uint16 int16 uint32 int32 float32 float64.
+    #[arg(long, value_name = "TYPE")]
+    pub raw_type: Option<String>,
+    /// Raw byte order: little or big.
+    #[arg(long, value_name = "little|big", default_value = "little")]
+    pub raw_endian: String,
+    /// Raw header bytes to skip.
+    #[arg(long, default_value_t = 0)]
+    pub raw_header_bytes: u64,
+    /// Override the spacing: X,Y,Z.
+    #[arg(long, value_name = "X,Y,Z")]
+    pub spacing: Option<String>,
+    /// Field to read from multi-field files (VTK SCALARS name).
+    #[arg(long)]
+    pub field: Option<String>,
+}
+
+/// `voxmix info`.
+#[derive(Args, Debug)]
+pub struct InfoArgs {
+    #[command(flatten)]
+    pub vol: VolumeArgs,
+    /// Print JSON instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `voxmix histogram`.
+#[derive(Args, Debug)]
+pub struct HistogramArgs {
+    #[command(flatten)]
+    pub vol: VolumeArgs,
+    /// Output PNG.
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Bins: B or BXxBY.
+    #[arg(long, default_value = "256")]
+    pub bins: String,
+    /// Compute on the CPU (the f64 reference) instead of the GPU.
+    #[arg(long)]
+    pub cpu: bool,
+    /// Also write the histogram (counts and moments) as JSON.
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
+}
+
+fn parse_triple<T: std::str::FromStr>(s: &str, what: &str) -> Result<[T; 3]> {
+    let parts: Vec<&str> = s.split([',', 'x', 'X', ' ']).filter(|p| !p.is_empty()).collect();
+    if parts.len() != 3 {
+        bail!("{what}: expected three numbers like 64,64,93, got `{s}`");
+    }
+    let mut out = Vec::with_capacity(3);
+    for p in parts {
+        out.push(p.parse::<T>().map_err(|_| anyhow::anyhow!("{what}: `{p}` is not a valid number in `{s}`"))?);
+    }
+    match <[T; 3]>::try_from(out) {
+        Ok(a) => Ok(a),
+        Err(_) => bail!("{what}: expected three numbers"),
+    }
+}
+
+/// Parses `B` or `BXxBY` (each 1..=4096).
+pub fn parse_bins(s: &str) -> Result<[usize; 2]> {
+    let parts: Vec<&str> = s.split(['x', 'X', ',']).collect();
+    let v: Vec<usize> = parts
+        .iter()
+        .map(|p| p.trim().parse::<usize>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| anyhow::anyhow!("--bins: expected B or BXxBY (e.g. 256 or 128x64), got `{s}`"))?;
+    let b = match v.as_slice() {
+        [b] => [*b, *b],
+        [x, y] => [*x, *y],
+        _ => bail!("--bins: expected B or BXxBY, got `{s}`"),
+    };
+    if b.iter().any(|&x| x == 0 || x > 4096) {
+        bail!("--bins: each count must be in 1..=4096, got `{s}`");
+    }
+    Ok(b)
+}
+
+fn voxel_type(s: &str) -> Result<VoxelType> {
+    Ok(match s.to_ascii_lowercase().as_str() {
+        "uint8" | "u8" | "uchar" => VoxelType::U8,
+        "int8" | "i8" | "char" => VoxelType::I8,
+        "uint16" | "u16" | "ushort" => VoxelType::U16,
+        "int16" | "i16" | "short" => VoxelType::I16,
+        "uint32" | "u32" | "uint" => VoxelType::U32,
+        "int32" | "i32" | "int" => VoxelType::I32,
+        "float32" | "f32" | "float" => VoxelType::F32,
+        "float64" | "f64" | "double" => VoxelType::F64,
+        other => bail!("--raw-type: unknown voxel type `{other}`; use uint8, int8, uint16, int16, uint32, int32, float32 or float64"),
+    })
+}
+
+impl VolumeArgs {
+    /// Reader options from the flags.
+    ///
+    /// # Errors
+    /// Malformed flag values.
+    pub fn options(&self) -> Result<OpenOptions> {
+        let mut o = OpenOptions::default();
+        if let Some(s) = &self.spacing {
+            o.spacing = Some(parse_triple::<f64>(s, "--spacing")?);
+        }
+        o.field.clone_from(&self.field);
+        match (&self.raw_dims, &self.raw_type) {
+            (Some(d), Some(t)) => {
+                let dims = parse_triple::<usize>(d, "--raw-dims")?;
+                let endian = match self.raw_endian.to_ascii_lowercase().as_str() {
+                    "little" | "le" => Endian::Little,
+                    "big" | "be" => Endian::Big,
+                    other => bail!("--raw-endian: expected little or big, got `{other}`"),
+                };
+                let mut spec = RawSpec::new(dims, voxel_type(t)?, endian);
+                spec.header_bytes = self.raw_header_bytes;
+                if let Some(s) = o.spacing {
+                    spec.spacing = s;
+                }
+                o.raw = Some(spec);
+            }
+            (None, None) => {}
+            _ => bail!("raw volumes need both --raw-dims and --raw-type"),
+        }
+        Ok(o)
+    }
+
+    /// Opens the volume.
+    ///
+    /// # Errors
+    /// Reader errors (which name the file and field).
+    pub fn open(&self) -> Result<Volume> {
+        let o = self.options()?;
+        Ok(volume::open(&self.volume, &o)?)
+    }
+}
+
+fn gpu_context(cli: &Cli) -> Result<Context> {
+    let ctx = Context::new(&GpuOptions { validation: cli.validation, device_index: cli.device })?;
+    log::info!("GPU: {}", ctx.info().summary());
+    Ok(ctx)
+}
+
+/// Reports validation messages at the end of a GPU command.
+fn finish_gpu(ctx: &Context) -> Result<()> {
+    if ctx.validation_enabled() && ctx.validation().total() > 0 {
+        bail!(
+            "{} Vulkan validation message(s) (run with -v to see them): {}",
+            ctx.validation().total(),
+            ctx.validation().messages().first().cloned().unwrap_or_default()
+        );
+    }
+    Ok(())
+}
+
+fn cmd_devices() -> Result<()> {
+    let devs = gpu::list_devices()?;
+    if devs.is_empty() {
+        bail!("the Vulkan loader reports no device; install Mesa's lavapipe: apt-get install mesa-vulkan-drivers");
+    }
+    let chosen = devs.iter().max_by_key(|d| (d.kind, std::cmp::Reverse(d.index))).map(|d| d.index);
+    for d in &devs {
+        let mark = if Some(d.index) == chosen { "*" } else { " " };
+        println!("{mark} {}", d.summary());
+    }
+    println!("(* = chosen by default; override with --device N or VOXMIX_DEVICE=N)");
+    Ok(())
+}
+
+fn human_bytes(b: u64) -> String {
+    let b = b as f64;
+    if b >= (1u64 << 30) as f64 {
+        format!("{:.2} GiB", b / (1u64 << 30) as f64)
+    } else if b >= (1u64 << 20) as f64 {
+        format!("{:.1} MiB", b / (1u64 << 20) as f64)
+    } else {
+        format!("{:.1} KiB", b / 1024.0)
+    }
+}
+
+fn cmd_info(a: &InfoArgs) -> Result<()> {
+    let o = a.vol.options()?;
+    let h = volume::probe(&a.vol.volume, &o)?;
+    let vol = volume::open(&a.vol.volume, &o)?;
+    let (lo, hi) = vol.value_range();
+    let n = vol.len() as u64;
+    // What voxmix will hold: the voxels, per-voxel features (2 × f32) for voxel EM, the
+    // unorm16×2 feature image for rendering.
+    let features_bytes = 8 * n;
+    let image_bytes = 4 * n;
+    if a.json {
+        let j = serde_json::json!({
+            "file": a.vol.volume.display().to_string(),
+            "format": format!("{:?}", h.format),
+            "dims": vol.dims,
+            "spacing": vol.spacing,
+            "voxel_type": vol.data.voxel_type().name(),
+            "stored_type": h.stored_type.name(),
+            "endian": format!("{:?}", h.endian),
+            "encoding": format!("{:?}", h.encoding),
+            "value_range": [lo, hi],
+            "voxels": n,
+            "memory": {"voxels": h.memory_bytes(), "features": features_bytes, "feature_image": image_bytes},
+        });
+        println!("{}", serde_json::to_string_pretty(&j)?);
+        return Ok(());
+    }
+    println!("file        {}", a.vol.volume.display());
+    println!("format      {:?} ({:?}, {:?})", h.format, h.encoding, h.endian);
+    println!("dims        {} x {} x {}  ({} voxels)", vol.dims[0], vol.dims[1], vol.dims[2], n);
+    println!("spacing     {} x {} x {}", vol.spacing[0], vol.spacing[1], vol.spacing[2]);
+    let ty = vol.data.voxel_type().name();
+    if h.stored_type != vol.data.voxel_type() {
+        println!("voxel type  {ty} (stored as {}, scaled)", h.stored_type.name());
+    } else {
+        println!("voxel type  {ty}");
+    }
+    if let Some(f) = &h.field {
+        println!("field       {f}");
+    }
+    println!("value range [{lo}, {hi}]");
+    println!(
+        "memory      voxels {} · per-voxel features {} · feature image {}",
+        human_bytes(h.memory_bytes()),
+        human_bytes(features_bytes),
+        human_bytes(image_bytes)
+    );
+    Ok(())
+}
+
+/// Histogram + normalization of a volume, on the GPU or with the f64 reference.
+///
+/// # Errors
+/// Feature or GPU errors.
+pub fn volume_histogram(cli: &Cli, vol: &Volume, bins: [usize; 2], cpu: bool) -> Result<(Histogram2D, Normalization, f64)> {
+    let t = Instant::now();
+    if cpu {
+        let f = features::compute_features_f64(vol, None, None)?;
+        let h = f.histogram(bins);
+        return Ok((h, f.norm, t.elapsed().as_secs_f64()));
+    }
+    let ctx = gpu_context(cli)?;
+    let opts = features::gpu::FeatureOptions { bins: Some(bins), image: None, ..Default::default() };
+    let g = features::gpu::compute_features_gpu(&ctx, vol, &opts)?;
+    let norm = g.norm;
+    let hist = g.histogram.clone();
+    log::info!("GPU feature passes: {:.2} ms over {} slab(s)", g.timings.total_ms(), g.slabs);
+    g.destroy(&ctx);
+    finish_gpu(&ctx)?;
+    let h = hist.context("GPU histogram missing")?;
+    Ok((h, norm, t.elapsed().as_secs_f64()))
+}
+
+fn cmd_histogram(cli: &Cli, a: &HistogramArgs) -> Result<()> {
+    let bins = parse_bins(&a.bins)?;
+    let vol = a.vol.open()?;
+    let (h, norm, secs) = volume_histogram(cli, &vol, bins, a.cpu)?;
+    let name = a.vol.volume.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    let pic = crate::plot::histogram_picture(&h, &norm, &name, &[]);
+    write_png(&pic, &a.output)?;
+    if let Some(j) = &a.json {
+        let doc = serde_json::json!({"normalization": norm, "histogram": h});
+        crate::util::write_atomic(j, serde_json::to_string(&doc)?.as_bytes())
+            .with_context(|| format!("writing {}", j.display()))?;
+    }
+    println!(
+        "{}: {} voxels, value [{}, {}], max |grad| {:.4} per unit length, {}x{} bins, {:.3} s -> {}",
+        name,
+        vol.len(),
+        norm.vmin,
+        norm.vmax,
+        norm.gmax,
+        bins[0],
+        bins[1],
+        secs,
+        a.output.display()
+    );
+    Ok(())
+}
+
+fn write_png(c: &crate::plot::Canvas, path: &Path) -> Result<()> {
+    c.save_png(path).with_context(|| format!("writing {}", path.display()))
+}
 
 /// Runs the command line; returns the process exit code.
 pub fn main() -> i32 {
-    0
+    let cli = Cli::parse();
+    let level = match cli.verbose {
+        0 => "warn",
+        1 => "info",
+        _ => "debug",
+    };
+    let _ = env_logger::Builder::from_env(env_logger::Env::default().default_filter_or(level))
+        .format_timestamp(None)
+        .try_init();
+    let r = match &cli.command {
+        Command::Devices => cmd_devices(),
+        Command::Info(a) => cmd_info(a),
+        Command::Histogram(a) => cmd_histogram(&cli, a),
+    };
+    match r {
+        Ok(()) => 0,
+        Err(e) => {
+            eprintln!("voxmix: error: {e:#}");
+            1
+        }
+    }
 }

@@ -11,6 +11,9 @@
 //! SPIRV-Tools archives it needs are linked here. Debian's `libshaderc.so` crashes when
 //! linked into a build script, which is why the static route is taken.
 
+// Several `link` attributes on one block are the point here, not a mistake.
+#![allow(clippy::duplicated_attributes)]
+
 #[cfg_attr(feature = "debian-shaderc", link(name = "glslang", kind = "static"))]
 #[cfg_attr(feature = "debian-shaderc", link(name = "MachineIndependent", kind = "static"))]
 #[cfg_attr(feature = "debian-shaderc", link(name = "GenericCodeGen", kind = "static"))]

@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# Installs the Debian packages voxmix needs to build and to run on Vulkan, if missing:
+# the Vulkan loader, Mesa's lavapipe (a software Vulkan device, so everything works without
+# a GPU), the Khronos validation layer, and Debian's static shaderc/glslang/SPIRV-Tools that
+# tools/build.rs links. Idempotent: does nothing when everything is present.
+set -euo pipefail
+PKGS=(mesa-vulkan-drivers libvulkan1 libvulkan-dev vulkan-validationlayers vulkan-tools
+      libshaderc-dev glslang-dev glslang-tools spirv-tools pkg-config)
+if [[ "${VOXMIX_WITH_XVFB:-0}" == 1 ]]; then PKGS+=(xvfb); fi
+missing=()
+for p in "${PKGS[@]}"; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+done
+if ((${#missing[@]})); then
+  echo "voxmix setup: installing ${missing[*]}" >&2
+  SUDO=""
+  if [[ $(id -u) -ne 0 ]]; then SUDO="sudo"; fi
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+fi
+if ! command -v cargo >/dev/null 2>&1; then
+  echo "voxmix setup: cargo not found; install Rust (https://rustup.rs) and re-run" >&2
+  exit 1
+fi
