@@ -14,12 +14,18 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
         _ => Path::new("."),
     };
     let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(|e| {
-        std::io::Error::new(e.kind(), format!("cannot create a temporary file in {}: {e}", dir.display()))
+        std::io::Error::new(
+            e.kind(),
+            format!("cannot create a temporary file in {}: {e}", dir.display()),
+        )
     })?;
     tmp.write_all(bytes)?;
     tmp.as_file().sync_all()?;
     tmp.persist(path).map_err(|e| {
-        std::io::Error::new(e.error.kind(), format!("cannot write {}: {}", path.display(), e.error))
+        std::io::Error::new(
+            e.error.kind(),
+            format!("cannot write {}: {}", path.display(), e.error),
+        )
     })?;
     Ok(())
 }

@@ -12,13 +12,31 @@
 //! linked into a build script, which is why the static route is taken.
 
 #[cfg_attr(feature = "debian-shaderc", link(name = "glslang", kind = "static"))]
-#[cfg_attr(feature = "debian-shaderc", link(name = "MachineIndependent", kind = "static"))]
-#[cfg_attr(feature = "debian-shaderc", link(name = "GenericCodeGen", kind = "static"))]
-#[cfg_attr(feature = "debian-shaderc", link(name = "OSDependent", kind = "static"))]
-#[cfg_attr(feature = "debian-shaderc", link(name = "OGLCompiler", kind = "static"))]
+#[cfg_attr(
+    feature = "debian-shaderc",
+    link(name = "MachineIndependent", kind = "static")
+)]
+#[cfg_attr(
+    feature = "debian-shaderc",
+    link(name = "GenericCodeGen", kind = "static")
+)]
+#[cfg_attr(
+    feature = "debian-shaderc",
+    link(name = "OSDependent", kind = "static")
+)]
+#[cfg_attr(
+    feature = "debian-shaderc",
+    link(name = "OGLCompiler", kind = "static")
+)]
 #[cfg_attr(feature = "debian-shaderc", link(name = "SPIRV", kind = "static"))]
-#[cfg_attr(feature = "debian-shaderc", link(name = "SPIRV-Tools-opt", kind = "static"))]
-#[cfg_attr(feature = "debian-shaderc", link(name = "SPIRV-Tools", kind = "static"))]
+#[cfg_attr(
+    feature = "debian-shaderc",
+    link(name = "SPIRV-Tools-opt", kind = "static")
+)]
+#[cfg_attr(
+    feature = "debian-shaderc",
+    link(name = "SPIRV-Tools", kind = "static")
+)]
 #[cfg_attr(
     feature = "debian-shaderc",
     link(name = "glslang-default-resource-limits", kind = "static")
@@ -96,7 +114,11 @@ fn main() {
                 .parent()
                 .map(Path::to_path_buf)
                 .unwrap_or_else(|| glsl_root.clone());
-            for cand in [includer_dir.join(name), common.join(name), glsl_root.join(name)] {
+            for cand in [
+                includer_dir.join(name),
+                common.join(name),
+                glsl_root.join(name),
+            ] {
                 if let Ok(content) = std::fs::read_to_string(&cand) {
                     let resolved = cand
                         .strip_prefix(&glsl_root)
@@ -108,7 +130,9 @@ fn main() {
                     });
                 }
             }
-            Err(format!("include \"{name}\" not found next to {includer} or in glsl/common"))
+            Err(format!(
+                "include \"{name}\" not found next to {includer} or in glsl/common"
+            ))
         });
         match compiler.compile_into_spirv(&text, kind, &rel_str, "main", Some(&opts)) {
             Ok(art) => {
@@ -117,7 +141,13 @@ fn main() {
                     .unwrap_or_else(|e| panic!("cannot write {}: {e}", spv_path.display()));
                 let ident: String = rel_str
                     .chars()
-                    .map(|c| if c.is_ascii_alphanumeric() { c.to_ascii_uppercase() } else { '_' })
+                    .map(|c| {
+                        if c.is_ascii_alphanumeric() {
+                            c.to_ascii_uppercase()
+                        } else {
+                            '_'
+                        }
+                    })
                     .collect();
                 let _ = writeln!(
                     generated,

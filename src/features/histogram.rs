@@ -24,7 +24,12 @@ impl Histogram2D {
     /// An empty histogram.
     pub fn new(bins: [usize; 2]) -> Self {
         let n = bins[0] * bins[1];
-        Self { bins, count: vec![0.0; n], sum: vec![[0.0; 2]; n], m2: vec![[0.0; 3]; n] }
+        Self {
+            bins,
+            count: vec![0.0; n],
+            sum: vec![[0.0; 2]; n],
+            m2: vec![[0.0; 3]; n],
+        }
     }
     /// Number of bins.
     pub fn len(&self) -> usize {
@@ -53,7 +58,10 @@ impl Histogram2D {
     pub fn centre(&self, b: usize) -> [f64; 2] {
         let bx = b % self.bins[0];
         let by = b / self.bins[0];
-        [(bx as f64 + 0.5) / self.bins[0] as f64, (by as f64 + 0.5) / self.bins[1] as f64]
+        [
+            (bx as f64 + 0.5) / self.bins[0] as f64,
+            (by as f64 + 0.5) / self.bins[1] as f64,
+        ]
     }
     /// Adds one weighted feature vector (the f64 reference of the GPU histogram kernel).
     pub fn add(&mut self, x: [f64; 2], w: f64) {

@@ -1,6 +1,9 @@
 //! Errors of volume I/O: each names the file and what to do about it.
 
 /// What went wrong reading a volume.
+///
+/// Every variant names the file (`path`, as given by the user or resolved relative to a
+/// header) and its message says which field is at fault and how to fix it.
 #[derive(Debug, thiserror::Error)]
 pub enum VolumeError {
     /// I/O failure on a named file.
@@ -13,11 +16,65 @@ pub enum VolumeError {
     /// The file's header or content is malformed; `what` says which field and how to fix it.
     #[error("{path}: {what}")]
     Format { path: String, what: String },
+    /// The data stream ended before the header's dims × type were delivered.
+    #[error(
+        "{path}: truncated data: expected {expected} bytes of voxel data, found {actual}; \
+         the file is incomplete or the header's dims/type are too large"
+    )]
+    Truncated {
+        path: String,
+        expected: u64,
+        actual: u64,
+    },
+    /// The data holds more bytes than the header's dims × type (headerless or detached data).
+    #[error(
+        "{path}: size mismatch: dims × type need {expected} bytes of voxel data but the file \
+         holds {actual}; {hint}"
+    )]
+    SizeMismatch {
+        path: String,
+        expected: u64,
+        actual: u64,
+        hint: String,
+    },
+    /// Loading would need more memory than [`super::OpenOptions::max_bytes`] allows.
+    #[error(
+        "{path}: the volume needs {needed} bytes in memory, above the limit of {limit} bytes; \
+         check the header's dims, or raise the limit (OpenOptions::max_bytes, `--max-memory`)"
+    )]
+    TooLarge {
+        path: String,
+        needed: u64,
+        limit: u64,
+    },
+    /// NaN or infinite voxels (rejected by policy, see the module docs of [`super`]).
+    #[error(
+        "{path}: {count} voxels are NaN or infinite (first at voxel (x, y, z) = ({}, {}, {}){step}); \
+         voxmix needs finite values: replace them in the source (e.g. numpy.nan_to_num) \
+         or mask them to a finite value",
+        first[0], first[1], first[2], step = match step { Some(t) => format!(", step {t}"), None => String::new() }
+    )]
+    NonFinite {
+        path: String,
+        count: u64,
+        first: [usize; 3],
+        step: Option<usize>,
+    },
 }
 
 impl VolumeError {
     /// A format error for `path`.
     pub fn format(path: impl Into<String>, what: impl Into<String>) -> Self {
-        Self::Format { path: path.into(), what: what.into() }
+        Self::Format {
+            path: path.into(),
+            what: what.into(),
+        }
+    }
+    /// An I/O error for `path`.
+    pub fn io(path: impl Into<String>, source: std::io::Error) -> Self {
+        Self::Io {
+            path: path.into(),
+            source,
+        }
     }
 }

@@ -3,10 +3,52 @@
 //! GPU-free. Data is kept in its file type ([`VoxelData`]) so nothing is lost before
 //! normalization; [`Volume::value_f64`] and [`Volume::value_range`] read any type uniformly.
 //! Layout is x fastest, then y, then z; voxel (i, j, k) sits at index i + nx·(j + ny·k).
+//!
+//! # Reading
+//! [`open`] loads one 3D volume, [`open_4d`] a 4D file as a series, [`probe`] reads only
+//! the header ([`VolumeHeader`]: dims, types, spacing, encoding, bytes needed). The format
+//! comes from [`OpenOptions::raw`], the file name, or the first bytes ([`detect`]):
+//! raw ([`raw`]: layout from options > sidecar JSON > `name_XxYxZ_type[le|be].raw`),
+//! NRRD ([`nrrd`]), NIfTI-1 ([`nifti`]), MetaImage ([`metaimage`]), legacy VTK ([`vtk`]).
+//! One loader serves all formats: headers become [`DataSource`]s that it reads.
+//!
+//! # Policies
+//! - **Spacing** must be finite and > 0 on every axis, else the file is refused;
+//!   [`OpenOptions::spacing`] overrides it (and so fixes such files). NIfTI uses
+//!   |pixdim|; NRRD `space directions` give spacing as vector norms. Files without any
+//!   spacing get 1.
+//! - **NaN / Inf voxels are rejected** ([`VolumeError::NonFinite`]) with their count and
+//!   the (x, y, z) of the first, because min/max normalization and the GMM fit (SPEC §2–3)
+//!   have no meaning for them. Replace them in the source (e.g. `numpy.nan_to_num`).
+//! - **NIfTI scaling** (`scl_slope` ≠ 0, (slope, inter) ≠ (1, 0)) is applied on load; the
+//!   volume is then F32 (8/16-bit and float32 sources) or F64 (32-bit integer and float64
+//!   sources). See [`nifti`].
+//! - **Memory**: a load never needs more than [`OpenOptions::max_bytes`] (default 3/4 of
+//!   RAM) and never allocates beyond what the file or stream actually delivers:
+//!   uncompressed sizes are checked against the file size before allocating, compressed
+//!   streams are read in bounded chunks.
+//! - **Size checks**: headerless and detached data files must hold exactly dims × type
+//!   bytes (after declared skips); attached data may be followed by other content.
+//! - Readers never panic on malformed input (property-tested with random and mutated
+//!   headers); every error names the file, the field and what to do.
 
 pub mod error;
+mod header;
+mod load;
+pub mod metaimage;
+pub mod nifti;
+pub mod nrrd;
+mod open;
+pub mod raw;
+mod text;
+pub mod vtk;
 
 pub use error::VolumeError;
+pub use header::{
+    default_max_bytes, DataSource, Encoding, Endian, FileFormat, OpenOptions, RawSpec, VolumeHeader,
+};
+pub use open::{detect, load, open, open_4d, probe};
+pub use raw::{parse_endian, parse_voxel_type};
 
 /// Result alias for volume I/O.
 pub type Result<T, E = VolumeError> = std::result::Result<T, E>;
@@ -102,6 +144,7 @@ impl VoxelData {
     }
     /// Value at linear index `i` as f64 (exact for every stored type).
     #[inline]
+    #[allow(clippy::unnecessary_cast)] // the macro also expands for f64
     pub fn get_f64(&self, i: usize) -> f64 {
         each_data!(self, v => v[i] as f64)
     }
@@ -140,6 +183,7 @@ impl Volume {
         self.data.get_f64(idx)
     }
     /// (min, max) over all voxels. Readers reject NaN/Inf, so this is well defined.
+    #[allow(clippy::unnecessary_cast)] // the macro also expands for f64
     pub fn value_range(&self) -> (f64, f64) {
         let mut lo = f64::INFINITY;
         let mut hi = f64::NEG_INFINITY;

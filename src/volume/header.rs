@@ -1,0 +1,358 @@
+//! What a reader learns from a header before touching the voxels: [`VolumeHeader`], and the
+//! options that steer reading ([`OpenOptions`], [`RawSpec`]).
+//!
+//! A header is format-neutral: every format's parser turns its text or binary header into a
+//! [`VolumeHeader`] whose [`DataSource`]s say where the voxel bytes are and how they are
+//! encoded; one loader (`load.rs`) then reads any of them the same way.
+
+use std::path::{Path, PathBuf};
+
+use super::{Result, VolumeError, VoxelType};
+
+/// Byte order of multi-byte voxels in a file.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Endian {
+    Little,
+    Big,
+}
+
+impl Endian {
+    /// `"little"` or `"big"`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Little => "little",
+            Self::Big => "big",
+        }
+    }
+}
+
+/// How the voxel bytes are stored.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Encoding {
+    /// Plain binary.
+    Raw,
+    /// A gzip stream (concatenated members allowed).
+    Gzip,
+    /// A zlib stream (MetaImage `CompressedData = True`).
+    Zlib,
+    /// Whitespace-separated decimal text.
+    Ascii,
+}
+
+impl Encoding {
+    /// Lowercase name (`raw`, `gzip`, `zlib`, `ascii`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Raw => "raw",
+            Self::Gzip => "gzip",
+            Self::Zlib => "zlib",
+            Self::Ascii => "ascii",
+        }
+    }
+    /// True for streams whose size on disk says nothing about the decoded size.
+    pub fn is_compressed(self) -> bool {
+        matches!(self, Self::Gzip | Self::Zlib)
+    }
+}
+
+/// The file formats voxmix reads.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FileFormat {
+    /// Headerless raw (`.raw`, `.raw.gz`, anything else given a [`RawSpec`]).
+    Raw,
+    /// NRRD, attached (`.nrrd`) or detached (`.nhdr`) header.
+    Nrrd,
+    /// NIfTI-1 (`.nii`, `.nii.gz`, `.hdr`/`.img` pair).
+    Nifti,
+    /// MetaImage (`.mhd` with a data file, `.mha` with LOCAL data).
+    MetaImage,
+    /// Legacy VTK structured points (`.vtk`).
+    Vtk,
+}
+
+impl FileFormat {
+    /// Human name for messages and `voxmix info`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Raw => "raw",
+            Self::Nrrd => "NRRD",
+            Self::Nifti => "NIfTI-1",
+            Self::MetaImage => "MetaImage",
+            Self::Vtk => "legacy VTK",
+        }
+    }
+}
+
+/// One stretch of voxel bytes in one file. Several sources (NRRD/MetaImage multi-file
+/// data) are read one after the other; each must deliver an equal share of the data.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DataSource {
+    /// The file holding the bytes.
+    pub path: PathBuf,
+    /// Bytes of the file before the stream starts (attached header length, NIfTI vox_offset
+    /// of an uncompressed file, raw `header_bytes`).
+    pub offset: u64,
+    /// Lines to skip after `offset` before the stream starts (NRRD `line skip`).
+    pub line_skip: u64,
+    /// Bytes to skip at the start of the stream; for compressed streams they are skipped
+    /// after decompression (NRRD `byte skip`, the vox_offset inside a `.nii.gz`).
+    pub skip: u64,
+    /// The data are the last bytes of the file (NRRD `byte skip: -1`, MetaImage
+    /// `HeaderSize = -1`); only for raw encoding.
+    pub from_end: bool,
+    /// Bytes left over after the data are an error (headerless and detached data files,
+    /// where they mean wrong dims), not ignored (attached data followed by other content).
+    pub exact: bool,
+}
+
+impl DataSource {
+    /// A source starting at `offset` of `path`, nothing skipped, trailing bytes ignored.
+    pub fn at(path: impl Into<PathBuf>, offset: u64) -> Self {
+        Self {
+            path: path.into(),
+            offset,
+            line_skip: 0,
+            skip: 0,
+            from_end: false,
+            exact: false,
+        }
+    }
+}
+
+/// Everything known about a volume file without reading its voxels (for `voxmix info`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct VolumeHeader {
+    /// The file that was opened (the header for detached formats).
+    pub path: PathBuf,
+    /// Which format it is.
+    pub format: FileFormat,
+    /// Voxels along x, y, z (each ≥ 1).
+    pub dims: [usize; 3],
+    /// Number of 3D volumes (time steps): 1 for a 3D file, the 4th size of a 4D file.
+    pub steps: usize,
+    /// Spacing along x, y, z (finite, > 0; after [`OpenOptions::spacing`] overrides).
+    pub spacing: [f64; 3],
+    /// Voxel type as stored in the file.
+    pub stored_type: VoxelType,
+    /// Voxel type in memory after loading: `stored_type`, or F32/F64 when NIfTI scaling
+    /// applies (see [`VolumeHeader::scaling`]).
+    pub voxel_type: VoxelType,
+    /// Byte order of the stored voxels.
+    pub endian: Endian,
+    /// How the voxel bytes are encoded.
+    pub encoding: Encoding,
+    /// Where the voxel bytes are, in order.
+    pub sources: Vec<DataSource>,
+    /// NIfTI `(scl_slope, scl_inter)` when applied: value = slope · stored + inter.
+    pub scaling: Option<(f64, f64)>,
+    /// Name of the field read (VTK `SCALARS` name), if the format names fields.
+    pub field: Option<String>,
+}
+
+impl VolumeHeader {
+    /// Voxels per 3D volume.
+    pub fn voxels_per_step(&self) -> u64 {
+        self.dims.iter().map(|&d| d as u64).product()
+    }
+    /// Decoded bytes of stored voxel data, all steps (checked against the stream).
+    pub fn data_bytes(&self) -> u64 {
+        self.voxels_per_step() * self.steps as u64 * self.stored_type.size() as u64
+    }
+    /// Bytes the loaded voxels occupy in memory, all steps.
+    pub fn memory_bytes(&self) -> u64 {
+        self.voxels_per_step() * self.steps as u64 * self.voxel_type.size() as u64
+    }
+    /// Peak bytes while loading (stored data plus, when scaling, the converted copy).
+    pub fn peak_bytes(&self) -> u64 {
+        if self.scaling.is_some() {
+            self.data_bytes() + self.memory_bytes()
+        } else {
+            self.data_bytes()
+        }
+    }
+}
+
+/// How the voxels of a headerless raw file are laid out.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RawSpec {
+    /// Voxels along x, y, z (x fastest).
+    pub dims: [usize; 3],
+    /// Stored voxel type.
+    pub voxel_type: VoxelType,
+    /// Byte order (irrelevant for 8-bit types).
+    pub endian: Endian,
+    /// Spacing along x, y, z (finite, > 0).
+    pub spacing: [f64; 3],
+    /// Bytes to skip at the start of the file (of the decompressed stream for `.raw.gz`).
+    pub header_bytes: u64,
+}
+
+impl RawSpec {
+    /// A spec with unit spacing and no header.
+    pub fn new(dims: [usize; 3], voxel_type: VoxelType, endian: Endian) -> Self {
+        Self {
+            dims,
+            voxel_type,
+            endian,
+            spacing: [1.0; 3],
+            header_bytes: 0,
+        }
+    }
+}
+
+/// Options for [`super::open`] and [`super::probe`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct OpenOptions {
+    /// Read the file as headerless raw with this layout, whatever its name (highest
+    /// precedence for raw files; see the module docs of [`super`]).
+    pub raw: Option<RawSpec>,
+    /// Replace the file's spacing (also the fix for headers with zero or NaN spacing).
+    pub spacing: Option<[f64; 3]>,
+    /// Most bytes a load may hold in memory (stored data plus any converted copy).
+    /// Default: 3/4 of physical RAM from `/proc/meminfo`, else 16 GiB.
+    pub max_bytes: u64,
+    /// Field to read from files with several (VTK `SCALARS` name); `None`: the first.
+    pub field: Option<String>,
+}
+
+impl Default for OpenOptions {
+    fn default() -> Self {
+        Self {
+            raw: None,
+            spacing: None,
+            max_bytes: default_max_bytes(),
+            field: None,
+        }
+    }
+}
+
+impl OpenOptions {
+    /// Default options (same as [`Default::default`]).
+    pub fn new() -> Self {
+        Self::default()
+    }
+    /// Options that read `path` as raw with `spec`.
+    pub fn with_raw(spec: RawSpec) -> Self {
+        Self {
+            raw: Some(spec),
+            ..Self::default()
+        }
+    }
+}
+
+/// 3/4 of `MemTotal` in `/proc/meminfo`; 16 GiB where that cannot be read.
+pub fn default_max_bytes() -> u64 {
+    const FALLBACK: u64 = 16 << 30;
+    std::fs::read_to_string("/proc/meminfo")
+        .ok()
+        .and_then(|s| parse_meminfo_total(&s))
+        .map_or(FALLBACK, |total| total / 4 * 3)
+}
+
+/// `MemTotal` in bytes from the text of `/proc/meminfo`.
+fn parse_meminfo_total(text: &str) -> Option<u64> {
+    let line = text.lines().find(|l| l.starts_with("MemTotal:"))?;
+    let mut it = line["MemTotal:".len()..].split_whitespace();
+    let value: u64 = it.next()?.parse().ok()?;
+    let unit = it.next().unwrap_or("B");
+    let scale = match unit {
+        "kB" | "KB" | "kb" => 1024,
+        "B" => 1,
+        _ => return None,
+    };
+    value.checked_mul(scale).filter(|&b| b > 0)
+}
+
+/// Checks spacing: each component finite and > 0. `field` names the header field.
+pub(crate) fn check_spacing(path: &Path, field: &str, s: [f64; 3]) -> Result<[f64; 3]> {
+    for (axis, &v) in ["x", "y", "z"].iter().zip(s.iter()) {
+        if !(v.is_finite() && v > 0.0) {
+            return Err(VolumeError::format(
+                path.display().to_string(),
+                format!(
+                    "field `{field}`: spacing along {axis} is {v}, but spacing must be finite and > 0; \
+                     fix the header or override the spacing (OpenOptions::spacing, `--spacing sx,sy,sz`)"
+                ),
+            ));
+        }
+    }
+    Ok(s)
+}
+
+/// Total voxels × bytes, refusing overflow and zero dims. `field` names the header field.
+pub(crate) fn checked_bytes(path: &Path, field: &str, dims: &[usize], size: usize) -> Result<u64> {
+    let err = |what: String| {
+        VolumeError::format(
+            path.display().to_string(),
+            format!("field `{field}`: {what}"),
+        )
+    };
+    if let Some(i) = dims.iter().position(|&d| d == 0) {
+        return Err(err(format!(
+            "size of axis {i} is 0 in {dims:?}; every axis needs at least 1 voxel"
+        )));
+    }
+    let mut total: u64 = size as u64;
+    for &d in dims {
+        total = total.checked_mul(d as u64).ok_or_else(|| {
+            err(format!(
+                "sizes {dims:?} × {size} bytes overflow 64 bits; the sizes are corrupt"
+            ))
+        })?;
+    }
+    if usize::try_from(total).is_err() {
+        return Err(err(format!(
+            "sizes {dims:?} need {total} bytes, more than this machine can address"
+        )));
+    }
+    Ok(total)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn meminfo_parses_kb() {
+        let t = "MemTotal:       24000000 kB\nMemFree: 1 kB\n";
+        assert_eq!(parse_meminfo_total(t), Some(24_000_000 * 1024));
+        assert_eq!(parse_meminfo_total("nothing"), None);
+        assert_eq!(parse_meminfo_total("MemTotal: x kB"), None);
+        assert_eq!(parse_meminfo_total("MemTotal: 0 kB"), None);
+    }
+
+    #[test]
+    fn default_limit_is_positive_and_below_ram() {
+        let m = default_max_bytes();
+        assert!(m > 0);
+        if let Some(total) = std::fs::read_to_string("/proc/meminfo")
+            .ok()
+            .and_then(|s| parse_meminfo_total(&s))
+        {
+            assert!(m < total);
+        }
+    }
+
+    #[test]
+    fn checked_bytes_refuses_zero_and_overflow() {
+        let p = Path::new("x.nrrd");
+        assert_eq!(checked_bytes(p, "sizes", &[2, 3, 4], 2).ok(), Some(48));
+        assert!(checked_bytes(p, "sizes", &[2, 0, 4], 2).is_err());
+        let e = checked_bytes(p, "sizes", &[usize::MAX, 2, 2], 2)
+            .err()
+            .map(|e| e.to_string());
+        assert!(e.is_some_and(|m| m.contains("overflow")));
+    }
+
+    #[test]
+    fn spacing_must_be_positive_finite() {
+        let p = Path::new("x");
+        assert!(check_spacing(p, "s", [1.0, 2.0, 0.5]).is_ok());
+        for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+            assert!(check_spacing(p, "s", [1.0, bad, 1.0]).is_err());
+        }
+    }
+}

@@ -1,0 +1,156 @@
+//! Entry points: [`probe`], [`open`], [`open_4d`], and format detection.
+//!
+//! Detection: an explicit [`OpenOptions::raw`] means raw; else the file name decides
+//! (`.nrrd`/`.nhdr`, `.nii`/`.nii.gz`/`.hdr`, `.mhd`/`.mha`, `.vtk`, `.raw`/`.raw.gz`);
+//! else the first bytes (NRRD magic, VTK banner, NIfTI `sizeof_hdr`, gzip holding a NIfTI
+//! header, MetaImage `NDims`/`ObjectType` keys); else raw (sidecar or name convention).
+
+use std::io::Read;
+use std::path::Path;
+
+use super::header::{FileFormat, OpenOptions, VolumeHeader};
+use super::load as loader;
+use super::{metaimage, nifti, nrrd, raw, vtk, Result, Volume, VolumeError};
+
+/// Decides the format of `path`.
+///
+/// # Errors
+/// I/O errors while sniffing a file whose name says nothing.
+pub fn detect(path: &Path, opts: &OpenOptions) -> Result<FileFormat> {
+    if opts.raw.is_some() {
+        return Ok(FileFormat::Raw);
+    }
+    let lower = path
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
+    let by_name = [
+        (".nrrd", FileFormat::Nrrd),
+        (".nhdr", FileFormat::Nrrd),
+        (".nii", FileFormat::Nifti),
+        (".nii.gz", FileFormat::Nifti),
+        (".hdr", FileFormat::Nifti),
+        (".mhd", FileFormat::MetaImage),
+        (".mha", FileFormat::MetaImage),
+        (".vtk", FileFormat::Vtk),
+        (".raw", FileFormat::Raw),
+        (".raw.gz", FileFormat::Raw),
+    ];
+    if let Some((_, f)) = by_name.iter().find(|(ext, _)| lower.ends_with(ext)) {
+        return Ok(*f);
+    }
+    let name = path.display().to_string();
+    let mut head = Vec::new();
+    std::fs::File::open(path)
+        .and_then(|f| f.take(4096).read_to_end(&mut head))
+        .map_err(|e| VolumeError::io(name, e))?;
+    Ok(sniff(&head))
+}
+
+/// Format from the first bytes of a file (raw when nothing matches).
+fn sniff(head: &[u8]) -> FileFormat {
+    if head.starts_with(b"NRRD000") {
+        return FileFormat::Nrrd;
+    }
+    if head.starts_with(b"# vtk DataFile") {
+        return FileFormat::Vtk;
+    }
+    if nifti::looks_like_nifti(head) {
+        return FileFormat::Nifti;
+    }
+    if head.starts_with(&[0x1f, 0x8b]) {
+        let mut dec = flate2::read::MultiGzDecoder::new(head);
+        let mut four = [0u8; 4];
+        if dec.read_exact(&mut four).is_ok() && nifti::looks_like_nifti(&four) {
+            return FileFormat::Nifti;
+        }
+        return FileFormat::Raw;
+    }
+    if let Ok(text) = std::str::from_utf8(&head[..head.len().min(1024)]) {
+        let meta = text.lines().any(|l| {
+            let k = l.split('=').next().unwrap_or("").trim();
+            k.eq_ignore_ascii_case("NDims") || k.eq_ignore_ascii_case("ObjectType")
+        });
+        if meta {
+            return FileFormat::MetaImage;
+        }
+    }
+    FileFormat::Raw
+}
+
+/// Reads only the header of `path`: dims, type, spacing, byte order, encoding and where
+/// the data are — enough for `voxmix info` to report memory needs without loading.
+///
+/// # Errors
+/// [`VolumeError`] naming the file and the field for every malformed header; missing files.
+pub fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
+    match detect(path, opts)? {
+        FileFormat::Raw => raw::probe(path, opts),
+        FileFormat::Nrrd => nrrd::probe(path, opts),
+        FileFormat::Nifti => nifti::probe(path, opts),
+        FileFormat::MetaImage => metaimage::probe(path, opts),
+        FileFormat::Vtk => vtk::probe(path, opts),
+    }
+}
+
+/// Loads the voxels of a probed header: one [`Volume`] per step.
+///
+/// # Errors
+/// See [`open`].
+pub fn load(header: &VolumeHeader, opts: &OpenOptions) -> Result<Vec<Volume>> {
+    loader::load(header, opts)
+}
+
+/// Opens a single 3D volume (SPEC §1).
+///
+/// # Errors
+/// Everything [`probe`] reports, a 4D file with more than one step (use [`open_4d`]),
+/// [`VolumeError::TooLarge`] above `opts.max_bytes`, [`VolumeError::Truncated`] /
+/// [`VolumeError::SizeMismatch`] when data and header disagree, [`VolumeError::NonFinite`]
+/// for NaN/Inf voxels, and I/O or decompression errors naming the file.
+pub fn open(path: &Path, opts: &OpenOptions) -> Result<Volume> {
+    let h = probe(path, opts)?;
+    if h.steps > 1 {
+        return Err(VolumeError::format(
+            path.display().to_string(),
+            format!(
+                "is a 4D series of {} volumes of {}×{}×{}; open it as a time series \
+                 (volume::open_4d), or extract one volume",
+                h.steps, h.dims[0], h.dims[1], h.dims[2]
+            ),
+        ));
+    }
+    let mut v = loader::load(&h, opts)?;
+    v.pop()
+        .ok_or_else(|| VolumeError::format(path.display().to_string(), "holds no volume"))
+}
+
+/// Opens a 4D file (NIfTI `dim[4]`, NRRD `dimension: 4`, MetaImage `NDims = 4`) as a
+/// series of equal 3D volumes, in file order; a 3D file gives a series of one.
+///
+/// # Errors
+/// As [`open`].
+pub fn open_4d(path: &Path, opts: &OpenOptions) -> Result<Vec<Volume>> {
+    let h = probe(path, opts)?;
+    loader::load(&h, opts)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sniffing() {
+        assert_eq!(sniff(b"NRRD0004\ntype: float\n"), FileFormat::Nrrd);
+        assert_eq!(sniff(b"# vtk DataFile Version 3.0\n"), FileFormat::Vtk);
+        assert_eq!(sniff(&348i32.to_le_bytes()), FileFormat::Nifti);
+        assert_eq!(
+            sniff(b"ObjectType = Image\nNDims = 3\n"),
+            FileFormat::MetaImage
+        );
+        assert_eq!(sniff(b"\x00\x01\x02"), FileFormat::Raw);
+        assert_eq!(sniff(b""), FileFormat::Raw);
+        assert_eq!(sniff(&[0x1f, 0x8b, 0, 0]), FileFormat::Raw);
+    }
+}
