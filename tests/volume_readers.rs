@@ -1264,4 +1264,20 @@ fn detection_by_content_and_probe_fields() {
     );
     assert_eq!(h.sources.len(), 1);
     assert_eq!(h.endian, Endian::Little);
+    let text = h.to_string();
+    assert!(
+        text.contains("dims:     5 x 4 x 3 (60 voxels)") && text.contains("uint16, little-endian"),
+        "{text}"
+    );
+    // Formats recognized only to be refused clearly.
+    let p = write(
+        dir.path(),
+        "h.vti",
+        b"<?xml version=\"1.0\"?>\n<VTKFile type=\"ImageData\">\n",
+    );
+    assert!(msg(&p, &o).contains("VTK XML"));
+    let e = volume::open(&shared("pydicom_emri_small/emri_small.dcm"), &o)
+        .err()
+        .map(|e| e.to_string());
+    assert!(e.is_some_and(|m| m.contains("DICOM")));
 }

@@ -175,6 +175,54 @@ impl VolumeHeader {
     }
 }
 
+/// A short multi-line summary for `voxmix info`.
+impl std::fmt::Display for VolumeHeader {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let [x, y, z] = self.dims;
+        writeln!(f, "file:     {}", self.path.display())?;
+        writeln!(
+            f,
+            "format:   {} ({} encoding)",
+            self.format.name(),
+            self.encoding.name()
+        )?;
+        write!(
+            f,
+            "dims:     {x} x {y} x {z} ({} voxels)",
+            self.voxels_per_step()
+        )?;
+        if self.steps > 1 {
+            write!(f, ", {} steps", self.steps)?;
+        }
+        writeln!(f)?;
+        let order = if self.stored_type.size() > 1 {
+            format!(", {}-endian", self.endian.name())
+        } else {
+            String::new()
+        };
+        write!(f, "type:     {}{order}", self.stored_type.name())?;
+        if let Some((slope, inter)) = self.scaling {
+            write!(
+                f,
+                ", scaled by {slope} and offset {inter} to {}",
+                self.voxel_type.name()
+            )?;
+        }
+        writeln!(f)?;
+        if let Some(field) = &self.field {
+            writeln!(f, "field:    {field}")?;
+        }
+        let [sx, sy, sz] = self.spacing;
+        writeln!(f, "spacing:  {sx} {sy} {sz}")?;
+        write!(
+            f,
+            "memory:   {} bytes of voxels ({} bytes peak while loading)",
+            self.memory_bytes(),
+            self.peak_bytes()
+        )
+    }
+}
+
 /// How the voxels of a headerless raw file are laid out.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RawSpec {

@@ -44,8 +44,26 @@ pub fn detect(path: &Path, opts: &OpenOptions) -> Result<FileFormat> {
     let mut head = Vec::new();
     std::fs::File::open(path)
         .and_then(|f| f.take(4096).read_to_end(&mut head))
-        .map_err(|e| VolumeError::io(name, e))?;
+        .map_err(|e| VolumeError::io(name.clone(), e))?;
+    if let Some(what) = unsupported(&head) {
+        return Err(VolumeError::format(name, what));
+    }
     Ok(sniff(&head))
+}
+
+/// Formats recognized only to refuse them with a useful message.
+fn unsupported(head: &[u8]) -> Option<&'static str> {
+    let text = String::from_utf8_lossy(&head[..head.len().min(512)]);
+    if text.trim_start().starts_with("<?xml") || text.contains("<VTKFile") {
+        return Some(
+            "is an XML file (VTK XML such as .vti?), which voxmix does not read; \
+             convert it to .nrrd, .mha or legacy .vtk (e.g. ParaView: Save Data)",
+        );
+    }
+    if head.len() >= 132 && &head[128..132] == b"DICM" {
+        return Some("is DICOM, which voxmix does not read; convert it to NIfTI (e.g. `dcm2niix`)");
+    }
+    None
 }
 
 /// Format from the first bytes of a file (raw when nothing matches).
@@ -152,5 +170,10 @@ mod tests {
         assert_eq!(sniff(b"\x00\x01\x02"), FileFormat::Raw);
         assert_eq!(sniff(b""), FileFormat::Raw);
         assert_eq!(sniff(&[0x1f, 0x8b, 0, 0]), FileFormat::Raw);
+        assert!(unsupported(b"<?xml version=\"1.0\"?>\n<VTKFile").is_some());
+        let mut dcm = vec![0u8; 128];
+        dcm.extend_from_slice(b"DICM");
+        assert!(unsupported(&dcm).is_some());
+        assert!(unsupported(b"NRRD0004").is_none());
     }
 }

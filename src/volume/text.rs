@@ -191,6 +191,7 @@ pub(crate) fn expand_pattern(path: &Path, field: &str, value: &str) -> Result<Op
     }
     let num = |t: &str| {
         t.parse::<i64>()
+            .map(i128::from)
             .map_err(|_| bad("has a non-integer min, max or step"))
     };
     let (lo, hi, step) = (num(toks[1])?, num(toks[2])?, num(toks[3])?);
@@ -282,6 +283,12 @@ mod tests {
         assert!(expand_pattern(p, "f", "a%s 1 5 1").is_err());
         assert!(expand_pattern(p, "f", "a%d%d 1 5 1").is_err());
         assert!(expand_pattern(p, "f", "a% 1 5 1").is_err());
+        let extreme = "a%d -9223372036854775808 9223372036854775807 1";
+        assert!(expand_pattern(p, "f", extreme).is_err());
+        let v = expand_pattern(p, "f", "a%d 9223372036854775807 9223372036854775806 -1")
+            .ok()
+            .flatten();
+        assert_eq!(v.map(|v| v.len()), Some(2));
     }
 
     #[test]
