@@ -39,8 +39,10 @@ pub enum VolumeError {
     },
     /// Loading would need more memory than [`super::OpenOptions::max_bytes`] allows.
     #[error(
-        "{path}: the volume needs {needed} bytes in memory, above the limit of {limit} bytes; \
-         check the header's dims, or raise the limit (OpenOptions::max_bytes, `--max-memory`)"
+        "{path}: the volume needs {needed} bytes ({}) in memory, above the limit of {limit} bytes ({}); \
+         check the header's dims, or raise the limit (OpenOptions::max_bytes, `--max-memory`)",
+        human_bytes(*needed),
+        human_bytes(*limit)
     )]
     TooLarge {
         path: String,
@@ -49,9 +51,10 @@ pub enum VolumeError {
     },
     /// NaN or infinite voxels (rejected by policy, see the module docs of [`super`]).
     #[error(
-        "{path}: {count} voxels are NaN or infinite (first at voxel (x, y, z) = ({}, {}, {}){step}); \
+        "{path}: {count} {} NaN or infinite (first at voxel (x, y, z) = ({}, {}, {}){step}); \
          voxmix needs finite values: replace them in the source (e.g. numpy.nan_to_num) \
          or mask them to a finite value",
+        if *count == 1 { "voxel is" } else { "voxels are" },
         first[0], first[1], first[2], step = match step { Some(t) => format!(", step {t}"), None => String::new() }
     )]
     NonFinite {
@@ -60,6 +63,22 @@ pub enum VolumeError {
         first: [usize; 3],
         step: Option<usize>,
     },
+}
+
+/// `bytes` in binary units with three significant digits (`1.50 GiB`).
+pub fn human_bytes(bytes: u64) -> String {
+    const UNITS: [&str; 6] = ["B", "KiB", "MiB", "GiB", "TiB", "PiB"];
+    let mut v = bytes as f64;
+    let mut u = 0;
+    while v >= 1024.0 && u + 1 < UNITS.len() {
+        v /= 1024.0;
+        u += 1;
+    }
+    if u == 0 {
+        format!("{bytes} B")
+    } else {
+        format!("{v:.2} {}", UNITS[u])
+    }
 }
 
 impl VolumeError {
@@ -76,5 +95,19 @@ impl VolumeError {
             path: path.into(),
             source,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn human_units() {
+        assert_eq!(human_bytes(0), "0 B");
+        assert_eq!(human_bytes(1023), "1023 B");
+        assert_eq!(human_bytes(1536), "1.50 KiB");
+        assert_eq!(human_bytes(3 << 30), "3.00 GiB");
+        assert_eq!(human_bytes(u64::MAX), "16384.00 PiB");
     }
 }

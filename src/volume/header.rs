@@ -216,9 +216,9 @@ impl std::fmt::Display for VolumeHeader {
         writeln!(f, "spacing:  {sx} {sy} {sz}")?;
         write!(
             f,
-            "memory:   {} bytes of voxels ({} bytes peak while loading)",
-            self.memory_bytes(),
-            self.peak_bytes()
+            "memory:   {} of voxels ({} peak while loading)",
+            super::error::human_bytes(self.memory_bytes()),
+            super::error::human_bytes(self.peak_bytes())
         )
     }
 }

@@ -43,7 +43,7 @@ pub mod raw;
 mod text;
 pub mod vtk;
 
-pub use error::VolumeError;
+pub use error::{human_bytes, VolumeError};
 pub use header::{
     default_max_bytes, DataSource, Encoding, Endian, FileFormat, OpenOptions, RawSpec, VolumeHeader,
 };
