@@ -1281,3 +1281,120 @@ fn detection_by_content_and_probe_fields() {
         .map(|e| e.to_string());
     assert!(e.is_some_and(|m| m.contains("DICOM")));
 }
+
+#[test]
+fn nifti_pair_and_file_lists() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let o = OpenOptions::default();
+    for (k, e) in [Endian::Little, Endian::Big].into_iter().enumerate() {
+        let d = random_data(VoxelType::F32, 60, 500 + k as u64);
+        let no = NiftiOpts {
+            endian: e,
+            vox_offset: 0.0,
+            pixdim: [2.0, 2.0, 2.0],
+            ..Default::default()
+        };
+        let mut hdr = nifti_bytes(&DIMS, &d, no)[..348].to_vec();
+        hdr[344..348].copy_from_slice(b"ni1\0");
+        let p = write(dir.path(), &format!("pair{k}.hdr"), &hdr);
+        write(dir.path(), &format!("pair{k}.img"), &to_bytes(&d, e));
+        assert_same(
+            &volume::open(&p, &o).expect("nifti pair"),
+            &d,
+            [2.0; 3],
+            "nifti pair",
+        );
+    }
+    // NRRD `data file: LIST` and MetaImage LIST / pattern: one file per slice.
+    let d = random_data(VoxelType::U16, 60, 600);
+    let b = to_bytes(&d, Endian::Little);
+    for z in 0..3 {
+        write(
+            dir.path(),
+            &format!("slice{z:02}.raw"),
+            &b[z * 40..(z + 1) * 40],
+        );
+    }
+    let h = format!(
+        "{}data file: LIST\nslice00.raw\nslice01.raw\nslice02.raw\n",
+        nrrd_header(DIMS, VoxelType::U16, Endian::Little, "raw", [1.0; 3])
+    );
+    let p = write(dir.path(), "list.nhdr", h.as_bytes());
+    assert_same(
+        &volume::open(&p, &o).expect("nrrd LIST"),
+        &d,
+        [1.0; 3],
+        "nrrd LIST",
+    );
+    let h = mhd_header(
+        DIMS,
+        VoxelType::U16,
+        false,
+        false,
+        [1.0; 3],
+        "LIST\nslice00.raw\nslice01.raw\nslice02.raw",
+    );
+    let p = write(dir.path(), "list.mhd", h.as_bytes());
+    assert_same(
+        &volume::open(&p, &o).expect("mhd LIST"),
+        &d,
+        [1.0; 3],
+        "mhd LIST",
+    );
+    let h = mhd_header(
+        DIMS,
+        VoxelType::U16,
+        false,
+        false,
+        [1.0; 3],
+        "slice%02d.raw 0 2 1",
+    );
+    let p = write(dir.path(), "pat.mhd", h.as_bytes());
+    assert_same(
+        &volume::open(&p, &o).expect("mhd pattern"),
+        &d,
+        [1.0; 3],
+        "mhd pattern",
+    );
+    // A slice file of the wrong size is named in the error.
+    write(dir.path(), "slice01.raw", &b[..39]);
+    let e = err_of(&p, &o);
+    assert!(
+        matches!(&e, VolumeError::Truncated { path, expected: 40, actual: 39 } if path.ends_with("slice01.raw")),
+        "{e}"
+    );
+}
+
+#[test]
+fn vtk_skips_other_sections() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let o = OpenOptions::default();
+    // ASCII: FIELD arrays and CELL_DATA scalars before the point scalars; a 3-component
+    // SCALARS array that is not a volume; then the wanted one.
+    let text = "# vtk DataFile Version 3.0\nmixed\nASCII\nDATASET STRUCTURED_POINTS\nDIMENSIONS 2 2 2\n\
+                ASPECT_RATIO 1 2 3\nORIGIN 0 0 0\nCELL_DATA 1\nSCALARS cells float 1\nLOOKUP_TABLE default\n7\n\
+                POINT_DATA 8\nFIELD FieldData 2\nA 1 8 int\n1 2 3 4\n5 6 7 8\nB 2 2 double\n1 2 3 4\n\
+                SCALARS rgb float 3\nLOOKUP_TABLE default\n0 0 0 1 1 1 2 2 2 3 3 3 4 4 4 5 5 5 6 6 6 7 7 7\n\
+                NORMALS n float\n0 0 1 0 0 1 0 0 1 0 0 1 0 0 1 0 0 1 0 0 1 0 0 1\n\
+                SCALARS wanted short\nLOOKUP_TABLE default\n-1 2 -3 4\n-5 6 -7 8\n";
+    let p = write(dir.path(), "mixed.vtk", text.as_bytes());
+    let v = volume::open(&p, &o).expect("mixed vtk");
+    assert_eq!(v.data, VoxelData::I16(vec![-1, 2, -3, 4, -5, 6, -7, 8]));
+    assert_eq!(v.spacing, [1.0, 2.0, 3.0]);
+    let named = OpenOptions {
+        field: Some("cells".into()),
+        ..OpenOptions::default()
+    };
+    let e = msg(&p, &named);
+    assert!(
+        e.contains("named `cells`") && e.contains("rgb (3 components)") && e.contains("wanted"),
+        "{e}"
+    );
+    // POINT_DATA that disagrees with DIMENSIONS.
+    let p = write(
+        dir.path(),
+        "bad.vtk",
+        text.replace("POINT_DATA 8", "POINT_DATA 9").as_bytes(),
+    );
+    assert!(msg(&p, &o).contains("disagrees with `DIMENSIONS"));
+}

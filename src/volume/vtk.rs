@@ -194,13 +194,22 @@ pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
             "ORIGIN" => {}
             "POINT_DATA" | "CELL_DATA" => {
                 let n = ints(&v, &toks, 1, &key)?[0];
+                if let (Some(d), true) = (dims, key == "POINT_DATA") {
+                    let points = d.iter().map(|&x| x as u128).product::<u128>();
+                    if u128::from(n) != points {
+                        return Err(v.err(format!(
+                            "`POINT_DATA {n}` disagrees with `DIMENSIONS {} {} {}` ({points} points)",
+                            d[0], d[1], d[2]
+                        )));
+                    }
+                }
                 section = Some((key == "POINT_DATA", n));
             }
             "FIELD" => {
-                let n_arrays = ints(&v, &toks, 2, "FIELD name")?
-                    .get(1)
-                    .copied()
-                    .unwrap_or(0);
+                let n_arrays: u64 = toks
+                    .get(2)
+                    .and_then(|t| t.parse().ok())
+                    .ok_or_else(|| v.err(format!("`{line}`: expected `FIELD name numArrays`")))?;
                 for _ in 0..n_arrays {
                     let l = v
                         .next()?
