@@ -1390,6 +1390,13 @@ fn vtk_skips_other_sections() {
         e.contains("named `cells`") && e.contains("rgb (3 components)") && e.contains("wanted"),
         "{e}"
     );
+    // ASCII sections far longer than any header limit are streamed past.
+    let big = [50, 50, 50];
+    let d = random_data(VoxelType::U8, 125_000, 700);
+    let f = vtk_bytes(big, &d, false, [1.0; 3], "s");
+    assert!(f.len() > 3 << 20);
+    let p = write(dir.path(), "big_ascii.vtk", &f);
+    assert_eq!(volume::open(&p, &o).expect("big ascii vtk").data, d);
     // POINT_DATA that disagrees with DIMENSIONS.
     let p = write(
         dir.path(),

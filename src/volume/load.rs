@@ -22,6 +22,8 @@ use super::{Result, Volume, VolumeError, VoxelData, VoxelType};
 
 /// Element types the loader handles.
 pub(crate) trait Elem: bytemuck::Pod + std::str::FromStr {
+    /// The voxel type it stores.
+    const TYPE: VoxelType;
     /// Reverses the byte order.
     fn swap(self) -> Self;
     /// False for NaN and ±Inf.
@@ -35,6 +37,7 @@ pub(crate) trait Elem: bytemuck::Pod + std::str::FromStr {
 macro_rules! int_elem {
     ($t:ty, $var:ident) => {
         impl Elem for $t {
+            const TYPE: VoxelType = VoxelType::$var;
             #[inline]
             fn swap(self) -> Self {
                 self.swap_bytes()
@@ -63,6 +66,7 @@ int_elem!(i32, I32);
 macro_rules! float_elem {
     ($t:ty, $var:ident) => {
         impl Elem for $t {
+            const TYPE: VoxelType = VoxelType::$var;
             #[inline]
             fn swap(self) -> Self {
                 <$t>::from_bits(self.to_bits().swap_bytes())
@@ -329,7 +333,7 @@ fn read_source<T: Elem>(
                         format!(
                             "ASCII voxel data: value #{n} `{}` is not a valid {}",
                             tok.chars().take(40).collect::<String>(),
-                            std::any::type_name::<T>()
+                            T::TYPE.name()
                         ),
                     )
                 })?;

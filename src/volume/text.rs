@@ -99,6 +99,50 @@ impl HeaderLines {
         })
     }
 
+    /// Skips `count` whitespace-separated tokens (ASCII data of a section not wanted),
+    /// streaming: neither the header budget nor line lengths limit it.
+    pub(crate) fn skip_tokens(&mut self, count: u64, what: &str) -> Result<()> {
+        let mut left = count;
+        let mut in_tok = false;
+        let name = self.name();
+        while left > 0 {
+            let buf = self
+                .reader
+                .fill_buf()
+                .map_err(|e| VolumeError::io(name.clone(), e))?;
+            if buf.is_empty() {
+                if in_tok {
+                    left -= 1;
+                }
+                if left == 0 {
+                    break;
+                }
+                return Err(VolumeError::format(
+                    name,
+                    format!("{what}: the file ends {left} values before the section does; it is truncated"),
+                ));
+            }
+            let mut used = 0;
+            for &b in buf {
+                used += 1;
+                if b.is_ascii_whitespace() {
+                    if in_tok {
+                        in_tok = false;
+                        left -= 1;
+                        if left == 0 {
+                            break;
+                        }
+                    }
+                } else {
+                    in_tok = true;
+                }
+            }
+            self.reader.consume(used);
+            self.pos += used as u64;
+        }
+        Ok(())
+    }
+
     /// Skips `n` bytes (binary data of a section not wanted), refusing to pass the end.
     pub(crate) fn skip(&mut self, n: u64, what: &str) -> Result<()> {
         let remaining = self.file_len.saturating_sub(self.pos);

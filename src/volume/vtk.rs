@@ -72,20 +72,7 @@ impl Vtk {
                 .ok_or_else(|| self.err(format!("{what}: {count} values overflow")))?;
             self.lines.skip(bytes, what)
         } else {
-            let mut left = count;
-            while left > 0 {
-                let l = self.lines.next_line()?.ok_or_else(|| {
-                    self.err(format!("{what}: the file ends {left} values early"))
-                })?;
-                let n = l.split_ascii_whitespace().count() as u64;
-                if n > left {
-                    return Err(self.err(format!(
-                        "{what}: a line of ASCII data runs past the {count} values the section holds"
-                    )));
-                }
-                left -= n;
-            }
-            Ok(())
+            self.lines.skip_tokens(count, what)
         }
     }
 }
