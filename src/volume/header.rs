@@ -153,22 +153,28 @@ pub struct VolumeHeader {
 }
 
 impl VolumeHeader {
-    /// Voxels per 3D volume.
+    /// Voxels per 3D volume (sizes saturate, so hand-made headers cannot overflow).
     pub fn voxels_per_step(&self) -> u64 {
-        self.dims.iter().map(|&d| d as u64).product()
+        self.dims
+            .iter()
+            .fold(1u64, |a, &d| a.saturating_mul(d as u64))
     }
     /// Decoded bytes of stored voxel data, all steps (checked against the stream).
     pub fn data_bytes(&self) -> u64 {
-        self.voxels_per_step() * self.steps as u64 * self.stored_type.size() as u64
+        self.voxels_per_step()
+            .saturating_mul(self.steps as u64)
+            .saturating_mul(self.stored_type.size() as u64)
     }
     /// Bytes the loaded voxels occupy in memory, all steps.
     pub fn memory_bytes(&self) -> u64 {
-        self.voxels_per_step() * self.steps as u64 * self.voxel_type.size() as u64
+        self.voxels_per_step()
+            .saturating_mul(self.steps as u64)
+            .saturating_mul(self.voxel_type.size() as u64)
     }
     /// Peak bytes while loading (stored data plus, when scaling, the converted copy).
     pub fn peak_bytes(&self) -> u64 {
         if self.scaling.is_some() {
-            self.data_bytes() + self.memory_bytes()
+            self.data_bytes().saturating_add(self.memory_bytes())
         } else {
             self.data_bytes()
         }

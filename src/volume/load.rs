@@ -234,7 +234,7 @@ fn read_source<T: Elem>(
                 if src.skip > avail {
                     return Err(VolumeError::Truncated {
                         path: name,
-                        expected: src.skip + share,
+                        expected: src.skip.saturating_add(share),
                         actual: avail,
                     });
                 }
@@ -278,7 +278,7 @@ fn read_source<T: Elem>(
             if skipped < src.skip {
                 return Err(VolumeError::Truncated {
                     path: name,
-                    expected: src.skip + share,
+                    expected: src.skip.saturating_add(share),
                     actual: skipped,
                 });
             }
@@ -298,7 +298,7 @@ fn read_source<T: Elem>(
                     return Err(VolumeError::SizeMismatch {
                         path: name,
                         expected: share,
-                        actual: share + extra,
+                        actual: share.saturating_add(extra),
                         hint: "the decompressed stream is longer than dims × type; check dims and voxel type".into(),
                     });
                 }
