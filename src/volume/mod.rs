@@ -48,7 +48,7 @@ pub use header::{
     default_max_bytes, DataSource, Encoding, Endian, FileFormat, OpenOptions, RawSpec, VolumeHeader,
 };
 pub use open::{detect, load, open, open_4d, probe};
-pub use raw::{parse_endian, parse_voxel_type};
+pub use raw::{parse_dims_arg, parse_endian, parse_spacing_arg, parse_voxel_type};
 
 /// Result alias for volume I/O.
 pub type Result<T, E = VolumeError> = std::result::Result<T, E>;

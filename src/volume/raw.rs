@@ -46,6 +46,36 @@ pub fn parse_endian(s: &str) -> Option<Endian> {
     }
 }
 
+/// Parses a command-line triple of positive integers: `64,64,93`, `64x64x93` or `64 64 93`.
+pub fn parse_dims_arg(s: &str) -> Option<[usize; 3]> {
+    let v: Vec<usize> = s
+        .split([',', 'x', 'X', ' '])
+        .filter(|t| !t.is_empty())
+        .map(|t| t.trim().parse::<usize>().ok().filter(|&d| d > 0))
+        .collect::<Option<Vec<_>>>()?;
+    <[usize; 3]>::try_from(v).ok()
+}
+
+/// Parses a command-line spacing: `3.2,3.2,1.5` (or space-separated); each finite and > 0.
+/// A single number means isotropic spacing.
+pub fn parse_spacing_arg(s: &str) -> Option<[f64; 3]> {
+    let v: Vec<f64> = s
+        .split([',', ' '])
+        .filter(|t| !t.is_empty())
+        .map(|t| {
+            t.trim()
+                .parse::<f64>()
+                .ok()
+                .filter(|x| x.is_finite() && *x > 0.0)
+        })
+        .collect::<Option<Vec<_>>>()?;
+    match v.len() {
+        1 => Some([v[0]; 3]),
+        3 => Some([v[0], v[1], v[2]]),
+        _ => None,
+    }
+}
+
 /// The file name without `.gz` and without its last extension (`a.raw.gz` → `a`).
 fn stem_of(path: &Path) -> Option<String> {
     let name = path.file_name()?.to_str()?;
@@ -297,6 +327,21 @@ mod tests {
             .ok()
             .flatten()
             .is_none());
+    }
+
+    #[test]
+    fn cli_args() {
+        assert_eq!(parse_dims_arg("64,64,93"), Some([64, 64, 93]));
+        assert_eq!(parse_dims_arg("64x64x93"), Some([64, 64, 93]));
+        assert_eq!(parse_dims_arg("64 64 93"), Some([64, 64, 93]));
+        assert_eq!(parse_dims_arg("64,0,93"), None);
+        assert_eq!(parse_dims_arg("64,64"), None);
+        assert_eq!(parse_dims_arg("a,b,c"), None);
+        assert_eq!(parse_spacing_arg("3.2,3.2,1.5"), Some([3.2, 3.2, 1.5]));
+        assert_eq!(parse_spacing_arg("2"), Some([2.0; 3]));
+        assert_eq!(parse_spacing_arg("1,-1,1"), None);
+        assert_eq!(parse_spacing_arg("1,nan,1"), None);
+        assert_eq!(parse_spacing_arg("1,1"), None);
     }
 
     #[test]
