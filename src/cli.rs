@@ -11,7 +11,7 @@ use clap::{Args, Parser, Subcommand};
 
 use crate::features::{self, Histogram2D, Normalization};
 use crate::gpu::{self, Context, GpuOptions};
-use crate::volume::{self, Endian, OpenOptions, RawSpec, Volume, VoxelType};
+use crate::volume::{self, Endian, OpenOptions, RawSpec, Volume};
 
 /// voxmix: explore volumes with Gaussian mixtures and elliptical transfer functions.
 #[derive(Parser, Debug)]
@@ -48,25 +48,27 @@ pub struct VolumeArgs {
     pub volume: PathBuf,
     /// Raw layout: dims as X,Y,Z (or XxYxZ).
     #[arg(long, value_name = "X,Y,Z")]
-    pub raw_dims: Option<String>,
+    pub dims: Option<String>,
     /// Raw voxel type: uint8 int8 uint16 int16 uint32 int32 float32 float64.
-    #[arg(long, value_name = "TYPE")]
-    pub raw_type: Option<String>,
+    #[arg(long = "type", value_name = "TYPE")]
+    pub voxel_type: Option<String>,
     /// Raw byte order: little or big.
-    #[arg(long, value_name = "little|big", default_value = "little")]
-    pub raw_endian: String,
+    #[arg(long, value_name = "little|big")]
+    pub endian: Option<String>,
     /// Raw header bytes to skip.
     #[arg(long, default_value_t = 0)]
-    pub raw_header_bytes: u64,
-    /// Override the spacing: X,Y,Z.
+    pub header_bytes: u64,
+    /// Override the spacing: X,Y,Z (or one number for isotropic).
     #[arg(long, value_name = "X,Y,Z")]
     pub spacing: Option<String>,
     /// Field to read from multi-field files (VTK SCALARS name).
     #[arg(long)]
     pub field: Option<String>,
+    /// Most memory a load may use, in MiB (default: 3/4 of RAM).
+    #[arg(long, value_name = "MiB")]
+    pub max_memory: Option<u64>,
 }
 
-/// `voxmix info`.
 #[derive(Args, Debug)]
 pub struct InfoArgs {
     #[command(flatten)]
@@ -95,22 +97,6 @@ pub struct HistogramArgs {
     pub json: Option<PathBuf>,
 }
 
-fn parse_triple<T: std::str::FromStr>(s: &str, what: &str) -> Result<[T; 3]> {
-    let parts: Vec<&str> = s.split([',', 'x', 'X', ' ']).filter(|p| !p.is_empty()).collect();
-    if parts.len() != 3 {
-        bail!("{what}: expected three numbers like 64,64,93, got `{s}`");
-    }
-    let mut out = Vec::with_capacity(3);
-    for p in parts {
-        out.push(p.parse::<T>().map_err(|_| anyhow::anyhow!("{what}: `{p}` is not a valid number in `{s}`"))?);
-    }
-    match <[T; 3]>::try_from(out) {
-        Ok(a) => Ok(a),
-        Err(_) => bail!("{what}: expected three numbers"),
-    }
-}
-
-/// Parses `B` or `BXxBY` (each 1..=4096).
 pub fn parse_bins(s: &str) -> Result<[usize; 2]> {
     let parts: Vec<&str> = s.split(['x', 'X', ',']).collect();
     let v: Vec<usize> = parts
@@ -129,20 +115,6 @@ pub fn parse_bins(s: &str) -> Result<[usize; 2]> {
     Ok(b)
 }
 
-fn voxel_type(s: &str) -> Result<VoxelType> {
-    Ok(match s.to_ascii_lowercase().as_str() {
-        "uint8" | "u8" | "uchar" => VoxelType::U8,
-        "int8" | "i8" | "char" => VoxelType::I8,
-        "uint16" | "u16" | "ushort" => VoxelType::U16,
-        "int16" | "i16" | "short" => VoxelType::I16,
-        "uint32" | "u32" | "uint" => VoxelType::U32,
-        "int32" | "i32" | "int" => VoxelType::I32,
-        "float32" | "f32" | "float" => VoxelType::F32,
-        "float64" | "f64" | "double" => VoxelType::F64,
-        other => bail!("--raw-type: unknown voxel type `{other}`; use uint8, int8, uint16, int16, uint32, int32, float32 or float64"),
-    })
-}
-
 impl VolumeArgs {
     /// Reader options from the flags.
     ///
@@ -151,26 +123,36 @@ impl VolumeArgs {
     pub fn options(&self) -> Result<OpenOptions> {
         let mut o = OpenOptions::default();
         if let Some(s) = &self.spacing {
-            o.spacing = Some(parse_triple::<f64>(s, "--spacing")?);
+            o.spacing = Some(volume::parse_spacing_arg(s).with_context(|| {
+                format!("--spacing: expected three positive numbers like 0.8,0.8,1.5 (or one), got `{s}`")
+            })?);
+        }
+        if let Some(m) = self.max_memory {
+            o.max_bytes = m.saturating_mul(1 << 20);
         }
         o.field.clone_from(&self.field);
-        match (&self.raw_dims, &self.raw_type) {
+        match (&self.dims, &self.voxel_type) {
             (Some(d), Some(t)) => {
-                let dims = parse_triple::<usize>(d, "--raw-dims")?;
-                let endian = match self.raw_endian.to_ascii_lowercase().as_str() {
-                    "little" | "le" => Endian::Little,
-                    "big" | "be" => Endian::Big,
-                    other => bail!("--raw-endian: expected little or big, got `{other}`"),
+                let dims = volume::parse_dims_arg(d)
+                    .with_context(|| format!("--dims: expected three positive integers like 64,64,93, got `{d}`"))?;
+                let ty = volume::parse_voxel_type(t).with_context(|| {
+                    format!("--type: unknown voxel type `{t}`; use uint8, int8, uint16, int16, uint32, int32, float32 or float64")
+                })?;
+                let endian = match &self.endian {
+                    Some(e) => volume::parse_endian(e)
+                        .with_context(|| format!("--endian: expected little or big, got `{e}`"))?,
+                    None if ty.size() == 1 => Endian::Little,
+                    None => bail!("--endian: a {}-byte voxel type needs --endian little or big", ty.size()),
                 };
-                let mut spec = RawSpec::new(dims, voxel_type(t)?, endian);
-                spec.header_bytes = self.raw_header_bytes;
+                let mut spec = RawSpec::new(dims, ty, endian);
+                spec.header_bytes = self.header_bytes;
                 if let Some(s) = o.spacing {
                     spec.spacing = s;
                 }
                 o.raw = Some(spec);
             }
             (None, None) => {}
-            _ => bail!("raw volumes need both --raw-dims and --raw-type"),
+            _ => bail!("raw volumes need both --dims and --type (and --endian for multi-byte types)"),
         }
         Ok(o)
     }
@@ -217,17 +199,6 @@ fn cmd_devices() -> Result<()> {
     Ok(())
 }
 
-fn human_bytes(b: u64) -> String {
-    let b = b as f64;
-    if b >= (1u64 << 30) as f64 {
-        format!("{:.2} GiB", b / (1u64 << 30) as f64)
-    } else if b >= (1u64 << 20) as f64 {
-        format!("{:.1} MiB", b / (1u64 << 20) as f64)
-    } else {
-        format!("{:.1} KiB", b / 1024.0)
-    }
-}
-
 fn cmd_info(a: &InfoArgs) -> Result<()> {
     let o = a.vol.options()?;
     let h = volume::probe(&a.vol.volume, &o)?;
@@ -241,13 +212,13 @@ fn cmd_info(a: &InfoArgs) -> Result<()> {
     if a.json {
         let j = serde_json::json!({
             "file": a.vol.volume.display().to_string(),
-            "format": format!("{:?}", h.format),
+            "format": h.format.name(),
             "dims": vol.dims,
             "spacing": vol.spacing,
             "voxel_type": vol.data.voxel_type().name(),
             "stored_type": h.stored_type.name(),
-            "endian": format!("{:?}", h.endian),
-            "encoding": format!("{:?}", h.encoding),
+            "endian": h.endian.name(),
+            "encoding": h.encoding.name(),
             "value_range": [lo, hi],
             "voxels": n,
             "memory": {"voxels": h.memory_bytes(), "features": features_bytes, "feature_image": image_bytes},
@@ -255,33 +226,21 @@ fn cmd_info(a: &InfoArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&j)?);
         return Ok(());
     }
-    println!("file        {}", a.vol.volume.display());
-    println!("format      {:?} ({:?}, {:?})", h.format, h.encoding, h.endian);
-    println!("dims        {} x {} x {}  ({} voxels)", vol.dims[0], vol.dims[1], vol.dims[2], n);
-    println!("spacing     {} x {} x {}", vol.spacing[0], vol.spacing[1], vol.spacing[2]);
-    let ty = vol.data.voxel_type().name();
-    if h.stored_type != vol.data.voxel_type() {
-        println!("voxel type  {ty} (stored as {}, scaled)", h.stored_type.name());
-    } else {
-        println!("voxel type  {ty}");
+    let text = h.to_string();
+    print!("{text}");
+    if !text.ends_with('\n') {
+        println!();
     }
-    if let Some(f) = &h.field {
-        println!("field       {f}");
-    }
-    println!("value range [{lo}, {hi}]");
+    println!("range:    [{lo}, {hi}]");
     println!(
-        "memory      voxels {} · per-voxel features {} · feature image {}",
-        human_bytes(h.memory_bytes()),
-        human_bytes(features_bytes),
-        human_bytes(image_bytes)
+        "needs:    voxels {} + per-voxel features {} (voxel EM) + feature image {} (rendering)",
+        volume::human_bytes(h.memory_bytes()),
+        volume::human_bytes(features_bytes),
+        volume::human_bytes(image_bytes)
     );
     Ok(())
 }
 
-/// Histogram + normalization of a volume, on the GPU or with the f64 reference.
-///
-/// # Errors
-/// Feature or GPU errors.
 pub fn volume_histogram(cli: &Cli, vol: &Volume, bins: [usize; 2], cpu: bool) -> Result<(Histogram2D, Normalization, f64)> {
     let t = Instant::now();
     if cpu {
@@ -351,8 +310,24 @@ pub fn main() -> i32 {
     match r {
         Ok(()) => 0,
         Err(e) => {
-            eprintln!("voxmix: error: {e:#}");
+            eprintln!("voxmix: error: {}", one_line(&e));
             1
         }
     }
+}
+
+/// The error chain on one line, without repeating causes that a message already quotes.
+fn one_line(e: &anyhow::Error) -> String {
+    let mut msg = String::new();
+    for part in e.chain() {
+        let p = part.to_string();
+        if msg.contains(&p) {
+            continue;
+        }
+        if !msg.is_empty() {
+            msg.push_str(": ");
+        }
+        msg.push_str(&p);
+    }
+    msg.replace('\n', " ")
 }
