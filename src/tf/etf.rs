@@ -350,7 +350,8 @@ pub fn segment_exact(etfs: &[Etf], xf: [f64; 2], xb: [f64; 2], d: f64, rel_tol: 
         let t = if d > 0.0 { lam / d } else { 0.0 };
         [xf[0] + t * (xb[0] - xf[0]), xf[1] + t * (xb[1] - xf[1])]
     };
-    // Break points where each ETF's Gaussian peaks along the segment, and ±1, ±4 widths.
+    // Break points where each ETF's Gaussian peaks along the segment and at ±1…16 widths:
+    // a GK15 rule whose nodes all miss a narrow peak reports error 0 (see `quad`).
     let mut breaks = Vec::new();
     for e in etfs.iter().filter(|e| e.visible) {
         let zf = e.whiten(xf);
@@ -360,7 +361,7 @@ pub fn segment_exact(etfs: &[Etf], xf: [f64; 2], xb: [f64; 2], d: f64, rel_tol: 
         if s2 > 0.0 {
             let t0 = -(zf[0] * w[0] + zf[1] * w[1]) / s2;
             let width = 1.0 / s2.sqrt();
-            for k in [-8.0, -4.0, -1.0, 0.0, 1.0, 4.0, 8.0] {
+            for k in [-16.0, -8.0, -4.0, -2.0, -1.0, 0.0, 1.0, 2.0, 4.0, 8.0, 16.0] {
                 breaks.push((t0 + k * width) * d);
             }
         }

@@ -138,7 +138,10 @@ mod tests {
         let f = |x: f64| (-0.5 * ((x - 0.3) / s).powi(2)).exp();
         // Without breaks every node of [0.3, 1] sits > 20σ from the peak: the estimate there is
         // 0 with error 0 — the reason callers must pass breaks around narrow features.
-        let breaks = [0.3 - 4.0 * s, 0.3 - s, 0.3, 0.3 + s, 0.3 + 4.0 * s];
+        let breaks: Vec<f64> = [-16.0, -8.0, -4.0, -2.0, -1.0, 0.0, 1.0, 2.0, 4.0, 8.0, 16.0]
+            .iter()
+            .map(|k| 0.3 + k * s)
+            .collect();
         let q = integrate(f, 0.0, 1.0, &breaks, 1e-14, 0.0, 1000);
         let exact = s * (2.0 * std::f64::consts::PI).sqrt();
         assert!((q.value / exact - 1.0).abs() < 1e-13, "{} vs {exact}", q.value);
