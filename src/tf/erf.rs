@@ -17,9 +17,9 @@
 //! the exponent (Cody's trick).
 //!
 //! # Accuracy (measured by `tests/tf_erf.rs` against a double-double reference)
-//! Over a dense sweep of [−6, 27]: erf within 2 ulp relative (≈ 2.3e-16 relative); erfc for
-//! x ≥ −6 within 5e-16 relative (x > 26.54 returns 0, the value underflows); erfcx for
-//! x ∈ [−6, 1e8] within 5e-16 relative. The theoretical accuracy of the rational
+//! Over a dense sweep of [−6, 26.5] (6000 points plus the branch boundaries): erf
+//! 4.1e-16 relative, erfc 7.1e-16 relative (x > 26.54 returns 0, the value underflows),
+//! erfcx 5.9e-16 relative on [−6, 1e8]; the test asserts 6e-16, 1e-15, 1e-15. The theoretical accuracy of the rational
 //! approximations themselves is better than 1e-18 (Cody), so the error is rounding only.
 //!
 //! The same algorithm in f32 arithmetic, as the shaders run it, is [`crate::tf::shader`].

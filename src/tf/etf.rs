@@ -366,6 +366,12 @@ pub fn segment_exact(etfs: &[Etf], xf: [f64; 2], xb: [f64; 2], d: f64, rel_tol: 
             }
         }
     }
+    // Geometric breaks towards both ends resolve a boundary layer when a peak lies just
+    // outside the segment.
+    for k in 1..=14 {
+        let t = 10f64.powi(-k);
+        breaks.extend([t * d, (1.0 - t) * d]);
+    }
     let mut emission = [0.0; 3];
     for (ch, out) in emission.iter_mut().enumerate() {
         let f = |lam: f64| {
