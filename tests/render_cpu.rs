@@ -1,9 +1,11 @@
 //! The CPU reference ray caster against closed forms, against its continuum reference, and
 //! for SPEC §4–5 conventions. Prints the measured convergence table.
+#![allow(clippy::unwrap_used)] // tests may unwrap
 
 use voxmix::render::camera::{intersect_box, Camera, Projection};
 use voxmix::render::cpu::{
-    reference_ray, render, render_ray, render_reference, CpuParams, FeatureVolume, Integration, ReferenceParams,
+    reference_ray, render, render_ray, render_reference, CpuParams, FeatureVolume, Integration,
+    ReferenceParams,
 };
 use voxmix::tf::Etf;
 
@@ -42,12 +44,25 @@ fn constant_field_is_exact_beer_lambert() {
     let x = [f64::from(0.4f32), f64::from(0.2f32)];
     let taus: Vec<f64> = etfs.iter().map(|e| e.extinction(x)).collect();
     let tau: f64 = taus.iter().sum();
-    let mix: Vec<f64> = (0..3).map(|c| etfs.iter().zip(&taus).map(|(e, t)| t * e.color[c]).sum::<f64>() / tau).collect();
+    let mix: Vec<f64> = (0..3)
+        .map(|c| {
+            etfs.iter()
+                .zip(&taus)
+                .map(|(e, t)| t * e.color[c])
+                .sum::<f64>()
+                / tau
+        })
+        .collect();
     let bg = [0.2, 0.4, 0.6, 1.0];
     let cam = Camera::default_for_box(vol.extent(), 16, 12);
     let mut hits = 0;
     for integration in [Integration::Analytic, Integration::Numeric] {
-        let p = CpuParams { step: 0.37, integration, termination: 0.0, background: bg };
+        let p = CpuParams {
+            step: 0.37,
+            integration,
+            termination: 0.0,
+            background: bg,
+        };
         for v in 0..12 {
             for u in 0..16 {
                 let ray = cam.ray(u, v);
@@ -58,24 +73,58 @@ fn constant_field_is_exact_beer_lambert() {
                 let got = render_ray(&vol, &etfs, &ray, &p);
                 for c in 0..3 {
                     let want = mix[c] * (1.0 - t) + t * bg[c];
-                    assert!((got[c] - want).abs() < 1e-13, "{integration:?} ({u},{v}) ch{c}: {} vs {want}", got[c]);
+                    assert!(
+                        (got[c] - want).abs() < 1e-13,
+                        "{integration:?} ({u},{v}) ch{c}: {} vs {want}",
+                        got[c]
+                    );
                 }
                 assert!((got[3] - 1.0).abs() < 1e-15);
             }
         }
-        let rp = ReferenceParams { max_substep: 1.0 / 16.0, background: bg };
+        let rp = ReferenceParams {
+            max_substep: 1.0 / 16.0,
+            background: bg,
+        };
         let ray = cam.ray(8, 6);
         let (a, b) = intersect_box(ray.origin, ray.direction, [0.0; 3], vol.extent()).unwrap();
         let t = (-tau * (b - a) / vol.unit()).exp();
         let r = reference_ray(&vol, &etfs, &ray, &rp);
-        assert!((r[0] - (mix[0] * (1.0 - t) + t * bg[0])).abs() < 1e-8, "reference {} vs {}", r[0], mix[0] * (1.0 - t) + t * bg[0]);
+        assert!(
+            (r[0] - (mix[0] * (1.0 - t) + t * bg[0])).abs() < 1e-8,
+            "reference {} vs {}",
+            r[0],
+            mix[0] * (1.0 - t) + t * bg[0]
+        );
     }
-    assert!(hits > 100, "the default camera should see the box in most pixels ({hits})");
+    assert!(
+        hits > 100,
+        "the default camera should see the box in most pixels ({hits})"
+    );
     // The image path (f32 output) agrees with the per-ray path.
-    let img = render(&vol, &etfs, &cam, &CpuParams { termination: 0.0, background: bg, ..CpuParams::default() }).unwrap();
-    let direct = render_ray(&vol, &etfs, &cam.ray(3, 4), &CpuParams { termination: 0.0, background: bg, ..CpuParams::default() });
-    for c in 0..4 {
-        assert!((f64::from(img.get(3, 4)[c]) - direct[c]).abs() < 1e-6);
+    let img = render(
+        &vol,
+        &etfs,
+        &cam,
+        &CpuParams {
+            termination: 0.0,
+            background: bg,
+            ..CpuParams::default()
+        },
+    )
+    .unwrap();
+    let direct = render_ray(
+        &vol,
+        &etfs,
+        &cam.ray(3, 4),
+        &CpuParams {
+            termination: 0.0,
+            background: bg,
+            ..CpuParams::default()
+        },
+    );
+    for (got, want) in img.get(3, 4).iter().zip(direct) {
+        assert!((f64::from(*got) - want).abs() < 1e-6);
     }
 }
 
@@ -105,7 +154,10 @@ fn smooth_etfs() -> Vec<Etf> {
 }
 
 fn max_err(a: &[[f64; 4]], b: &[[f64; 4]]) -> f64 {
-    a.iter().zip(b).flat_map(|(p, q)| (0..3).map(move |c| (p[c] - q[c]).abs())).fold(0.0, f64::max)
+    a.iter()
+        .zip(b)
+        .flat_map(|(p, q)| (0..3).map(move |c| (p[c] - q[c]).abs()))
+        .fold(0.0, f64::max)
 }
 
 #[test]
@@ -116,20 +168,49 @@ fn convergence_orders_and_analytic_beats_numeric() {
     let mut cam = Camera::default_for_box(vol.extent(), 10, 10);
     cam.view_up = [0.1, 1.0, 0.05]; // oblique rays cross cells at irregular places
     let cam = cam.validated("test").unwrap();
-    let rays: Vec<_> = (0..10).flat_map(|v| (0..10).map(move |u| (u, v))).map(|(u, v)| cam.ray(u, v)).collect();
-    let rp = ReferenceParams { max_substep: 1.0 / 32.0, ..ReferenceParams::default() };
-    let reference: Vec<[f64; 4]> = rays.iter().map(|r| reference_ray(&vol, &etfs, r, &rp)).collect();
-    let rp2 = ReferenceParams { max_substep: 1.0 / 64.0, ..rp };
-    let reference2: Vec<[f64; 4]> = rays.iter().map(|r| reference_ray(&vol, &etfs, r, &rp2)).collect();
+    let rays: Vec<_> = (0..10)
+        .flat_map(|v| (0..10).map(move |u| (u, v)))
+        .map(|(u, v)| cam.ray(u, v))
+        .collect();
+    let rp = ReferenceParams {
+        max_substep: 1.0 / 32.0,
+        ..ReferenceParams::default()
+    };
+    let reference: Vec<[f64; 4]> = rays
+        .iter()
+        .map(|r| reference_ray(&vol, &etfs, r, &rp))
+        .collect();
+    let rp2 = ReferenceParams {
+        max_substep: 1.0 / 64.0,
+        ..rp
+    };
+    let reference2: Vec<[f64; 4]> = rays
+        .iter()
+        .map(|r| reference_ray(&vol, &etfs, r, &rp2))
+        .collect();
     let ref_err = max_err(&reference, &reference2);
-    let brightest = reference.iter().map(|p| p[0].max(p[1]).max(p[2])).fold(0.0, f64::max);
+    let brightest = reference
+        .iter()
+        .map(|p| p[0].max(p[1]).max(p[2]))
+        .fold(0.0, f64::max);
     assert!(brightest > 0.1, "test field too faint ({brightest})");
     let steps = [1.0, 0.5, 0.25, 0.125];
     let mut errs = [[0.0f64; 4]; 2];
-    for (m, integration) in [Integration::Analytic, Integration::Numeric].into_iter().enumerate() {
+    for (m, integration) in [Integration::Analytic, Integration::Numeric]
+        .into_iter()
+        .enumerate()
+    {
         for (i, &step) in steps.iter().enumerate() {
-            let p = CpuParams { step, integration, termination: 0.0, ..CpuParams::default() };
-            let img: Vec<[f64; 4]> = rays.iter().map(|r| render_ray(&vol, &etfs, r, &p)).collect();
+            let p = CpuParams {
+                step,
+                integration,
+                termination: 0.0,
+                ..CpuParams::default()
+            };
+            let img: Vec<[f64; 4]> = rays
+                .iter()
+                .map(|r| render_ray(&vol, &etfs, r, &p))
+                .collect();
             errs[m][i] = max_err(&img, &reference);
         }
     }
@@ -142,12 +223,31 @@ fn convergence_orders_and_analytic_beats_numeric() {
     let oa: Vec<f64> = (0..3).map(|i| order(&errs[0], i)).collect();
     let on: Vec<f64> = (0..3).map(|i| order(&errs[1], i)).collect();
     println!("observed orders analytic {oa:.2?}, numeric {on:.2?}");
-    assert!(ref_err < 0.01 * errs[0][3], "reference not converged enough: {ref_err:e}");
-    assert!(oa[1] > 1.7 && oa[2] > 1.7, "analytic should be second order: {oa:?}");
-    assert!(on[1] > 0.8 && on[1] < 1.3 && on[2] > 0.8 && on[2] < 1.3, "numeric should be first order: {on:?}");
+    assert!(
+        ref_err < 0.01 * errs[0][3],
+        "reference not converged enough: {ref_err:e}"
+    );
+    assert!(
+        oa[1] > 1.7 && oa[2] > 1.7,
+        "analytic should be second order: {oa:?}"
+    );
+    assert!(
+        on[1] > 0.8 && on[1] < 1.3 && on[2] > 0.8 && on[2] < 1.3,
+        "numeric should be first order: {on:?}"
+    );
     // Analytic at step d beats numeric at d/4 (d = 0.5 and 1).
-    assert!(errs[0][1] < errs[1][3], "analytic 0.5: {} vs numeric 0.125: {}", errs[0][1], errs[1][3]);
-    assert!(errs[0][0] < errs[1][2], "analytic 1: {} vs numeric 0.25: {}", errs[0][0], errs[1][2]);
+    assert!(
+        errs[0][1] < errs[1][3],
+        "analytic 0.5: {} vs numeric 0.125: {}",
+        errs[0][1],
+        errs[1][3]
+    );
+    assert!(
+        errs[0][0] < errs[1][2],
+        "analytic 1: {} vs numeric 0.25: {}",
+        errs[0][0],
+        errs[1][2]
+    );
 }
 
 #[test]
@@ -161,9 +261,21 @@ fn early_termination_costs_at_most_a_thousandth() {
         }
     }
     let vol = FeatureVolume::new([n, n, n], [1.0; 3], &feats).unwrap();
-    let etfs = [etf([0.2, 0.1], [0.01, 0.0, 0.01], [0.1, 0.1, 0.1], 1.6), etf([0.8, 0.1], [0.01, 0.0, 0.01], [1.0, 1.0, 1.0], 2.0)];
+    let etfs = [
+        etf([0.2, 0.1], [0.01, 0.0, 0.01], [0.1, 0.1, 0.1], 1.6),
+        etf([0.8, 0.1], [0.01, 0.0, 0.01], [1.0, 1.0, 1.0], 2.0),
+    ];
     let cam = ortho_along_z(vol.extent(), 8, 8);
-    let full = render(&vol, &etfs, &cam, &CpuParams { termination: 0.0, ..CpuParams::default() }).unwrap();
+    let full = render(
+        &vol,
+        &etfs,
+        &cam,
+        &CpuParams {
+            termination: 0.0,
+            ..CpuParams::default()
+        },
+    )
+    .unwrap();
     let cut = render(&vol, &etfs, &cam, &CpuParams::default()).unwrap();
     let mut max_d = 0.0f32;
     let mut differs = false;
@@ -174,7 +286,10 @@ fn early_termination_costs_at_most_a_thousandth() {
         }
     }
     println!("early termination max difference {max_d:.2e}");
-    assert!(differs, "termination never triggered; make the front slab denser");
+    assert!(
+        differs,
+        "termination never triggered; make the front slab denser"
+    );
     assert!(max_d <= 1e-3, "{max_d}");
 }
 
@@ -204,9 +319,17 @@ fn image_orientation_follows_spec_conventions() {
         }
         s / (us.len() * vs.len()) as f32
     };
-    let (tl, tr, bl, br) = (quad(0..10, 0..10), quad(10..20, 0..10), quad(0..10, 10..20), quad(10..20, 10..20));
+    let (tl, tr, bl, br) = (
+        quad(0..10, 0..10),
+        quad(10..20, 0..10),
+        quad(0..10, 10..20),
+        quad(10..20, 10..20),
+    );
     println!("quadrant means tl {tl:.3} tr {tr:.3} bl {bl:.3} br {br:.3}");
-    assert!(tr > 0.15 && tr > 10.0 * tl.max(bl).max(br), "expected the block top-right");
+    assert!(
+        tr > 0.15 && tr > 10.0 * tl.max(bl).max(br),
+        "expected the block top-right"
+    );
     // Perspective from the default camera agrees.
     let cam = Camera::default_for_box(vol.extent(), 20, 20);
     let img = render(&vol, &etfs, &cam, &CpuParams::default()).unwrap();
@@ -222,7 +345,11 @@ fn trilinear_sampling_and_clamping() {
     for k in 0..2 {
         for j in 0..2 {
             for i in 0..3 {
-                let p = [(i as f64 + 0.5) * 2.0, j as f64 + 0.5, (k as f64 + 0.5) * 0.5];
+                let p = [
+                    (i as f64 + 0.5) * 2.0,
+                    j as f64 + 0.5,
+                    (k as f64 + 0.5) * 0.5,
+                ];
                 let f = vol.sample(p);
                 let idx = i + 3 * (j + 2 * k);
                 assert_eq!(f, [idx as f64, (idx * idx) as f64]);
@@ -238,7 +365,10 @@ fn trilinear_sampling_and_clamping() {
     // A singleton axis is constant along it.
     let one = [[0.3f32, 0.6f32]];
     let v1 = FeatureVolume::new([1, 1, 1], [1.0; 3], &one).unwrap();
-    assert_eq!(v1.sample([0.9, 0.1, 0.5]), [f64::from(0.3f32), f64::from(0.6f32)]);
+    assert_eq!(
+        v1.sample([0.9, 0.1, 0.5]),
+        [f64::from(0.3f32), f64::from(0.6f32)]
+    );
 }
 
 #[test]
@@ -250,11 +380,29 @@ fn missing_the_box_gives_background_and_bad_inputs_are_errors() {
     cam.focal_point = [1.0, 1.0, -100.0]; // looking away from the box
     let cam = cam.validated("test").unwrap();
     let bg = [0.25, 0.5, 0.75, 1.0];
-    let img = render(&vol, &etfs, &cam, &CpuParams { background: bg, ..CpuParams::default() }).unwrap();
+    let img = render(
+        &vol,
+        &etfs,
+        &cam,
+        &CpuParams {
+            background: bg,
+            ..CpuParams::default()
+        },
+    )
+    .unwrap();
     assert!(img.rgba.iter().all(|p| *p == [0.25, 0.5, 0.75, 1.0]));
     // A transparent background leaves alpha = 1 − T.
     let cam = Camera::default_for_box(vol.extent(), 4, 4);
-    let img = render(&vol, &etfs, &cam, &CpuParams { background: [0.0; 4], ..CpuParams::default() }).unwrap();
+    let img = render(
+        &vol,
+        &etfs,
+        &cam,
+        &CpuParams {
+            background: [0.0; 4],
+            ..CpuParams::default()
+        },
+    )
+    .unwrap();
     let centre = img.get(2, 2);
     assert!(centre[3] > 0.5 && centre[3] < 1.0 && (centre[0] - centre[3]).abs() < 1e-6);
 
@@ -262,17 +410,59 @@ fn missing_the_box_gives_background_and_bad_inputs_are_errors() {
         let e = render(&vol, &etfs, &cam, &p).unwrap_err().to_string();
         assert!(e.contains(field), "{e}");
     };
-    bad(CpuParams { step: 0.0, ..CpuParams::default() }, "step");
-    bad(CpuParams { step: f64::NAN, ..CpuParams::default() }, "step");
-    bad(CpuParams { termination: 1.0, ..CpuParams::default() }, "termination");
-    bad(CpuParams { background: [0.0, 0.0, f64::NAN, 1.0], ..CpuParams::default() }, "background");
-    let e = render_reference(&vol, &etfs, &cam, &ReferenceParams { max_substep: 0.0, ..ReferenceParams::default() }).unwrap_err();
+    bad(
+        CpuParams {
+            step: 0.0,
+            ..CpuParams::default()
+        },
+        "step",
+    );
+    bad(
+        CpuParams {
+            step: f64::NAN,
+            ..CpuParams::default()
+        },
+        "step",
+    );
+    bad(
+        CpuParams {
+            termination: 1.0,
+            ..CpuParams::default()
+        },
+        "termination",
+    );
+    bad(
+        CpuParams {
+            background: [0.0, 0.0, f64::NAN, 1.0],
+            ..CpuParams::default()
+        },
+        "background",
+    );
+    let e = render_reference(
+        &vol,
+        &etfs,
+        &cam,
+        &ReferenceParams {
+            max_substep: 0.0,
+            ..ReferenceParams::default()
+        },
+    )
+    .unwrap_err();
     assert!(e.to_string().contains("max_substep"));
-    assert!(FeatureVolume::new([2, 2, 2], [1.0; 3], &feats[..7]).unwrap_err().to_string().contains("7 feature vectors"));
+    assert!(FeatureVolume::new([2, 2, 2], [1.0; 3], &feats[..7])
+        .unwrap_err()
+        .to_string()
+        .contains("7 feature vectors"));
     assert!(FeatureVolume::new([2, 2, 0], [1.0; 3], &[]).is_err());
-    assert!(FeatureVolume::new([2, 2, 2], [1.0, 0.0, 1.0], &feats).unwrap_err().to_string().contains("spacing"));
+    assert!(FeatureVolume::new([2, 2, 2], [1.0, 0.0, 1.0], &feats)
+        .unwrap_err()
+        .to_string()
+        .contains("spacing"));
     let nan = vec![[f32::NAN, 0.0]; 8];
-    assert!(FeatureVolume::new([2, 2, 2], [1.0; 3], &nan).unwrap_err().to_string().contains("feature 0"));
+    assert!(FeatureVolume::new([2, 2, 2], [1.0; 3], &nan)
+        .unwrap_err()
+        .to_string()
+        .contains("feature 0"));
 }
 
 #[test]
@@ -283,7 +473,16 @@ fn invisible_etfs_do_not_render() {
     e.visible = false;
     let cam = Camera::default_for_box(vol.extent(), 4, 4);
     for integration in [Integration::Analytic, Integration::Numeric] {
-        let img = render(&vol, &[e.clone()], &cam, &CpuParams { integration, ..CpuParams::default() }).unwrap();
+        let img = render(
+            &vol,
+            &[e.clone()],
+            &cam,
+            &CpuParams {
+                integration,
+                ..CpuParams::default()
+            },
+        )
+        .unwrap();
         assert!(img.rgba.iter().all(|p| *p == [0.0, 0.0, 0.0, 1.0]));
     }
 }

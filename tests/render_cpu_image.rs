@@ -1,5 +1,6 @@
 //! Float image writers: PNG per SPEC §4 (linear, 8-bit, rounded, row 0 on top), PFM and
 //! `.npy`, all written atomically.
+#![allow(clippy::unwrap_used)] // tests may unwrap
 
 use voxmix::render::image::{to_u8, FloatImage};
 
@@ -58,7 +59,10 @@ fn png_is_linear_rgb8_row0_top() {
 fn failed_write_leaves_no_file_and_names_the_path() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("missing_dir").join("out.png");
-    let e = test_image().write_png(&path, false).unwrap_err().to_string();
+    let e = test_image()
+        .write_png(&path, false)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("missing_dir"), "{e}");
     assert!(!path.exists());
     assert!(test_image().write_npy(&path).is_err());
@@ -71,7 +75,10 @@ fn pfm_layout() {
     let b = img.pfm_bytes();
     let header = b"PF\n3 2\n-1.0\n";
     assert_eq!(&b[..header.len()], header);
-    let data: Vec<f32> = b[header.len()..].chunks(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    let data: Vec<f32> = b[header.len()..]
+        .chunks(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
     assert_eq!(data.len(), 3 * 2 * 3);
     // PFM stores the bottom row first: image row 1 comes first.
     assert_eq!(&data[..3], &[0.5, 0.25, 2.0]);
@@ -90,9 +97,17 @@ fn npy_layout() {
     let hlen = u16::from_le_bytes([b[8], b[9]]) as usize;
     assert_eq!((10 + hlen) % 64, 0, "data must start 64-byte aligned");
     let header = std::str::from_utf8(&b[10..10 + hlen]).unwrap();
-    assert!(header.contains("'descr': '<f4'") && header.contains("'fortran_order': False") && header.contains("'shape': (2, 3, 4)"), "{header}");
+    assert!(
+        header.contains("'descr': '<f4'")
+            && header.contains("'fortran_order': False")
+            && header.contains("'shape': (2, 3, 4)"),
+        "{header}"
+    );
     assert!(header.ends_with('\n'));
-    let data: Vec<f32> = b[10 + hlen..].chunks(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    let data: Vec<f32> = b[10 + hlen..]
+        .chunks(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
     assert_eq!(data.len(), 2 * 3 * 4);
     assert_eq!(&data[..4], &[1.0, 0.0, 0.0, 1.0]); // [0, 0] is the top-left pixel
     assert_eq!(&data[12..16], &[0.5, 0.25, 2.0, 1.0]); // [1, 0]

@@ -1,6 +1,7 @@
 //! erf/erfc/erfcx (f64 and the f32 shader emulation) against a double-double reference
 //! (`voxmix::tf::reference`: Maclaurin series and Laplace continued fraction, methods
 //! independent of Cody's rational approximations). Prints the measured maxima.
+#![allow(clippy::unwrap_used)] // tests may unwrap
 
 use voxmix::tf::erf::{erf, erfc, erfcx};
 use voxmix::tf::reference::{erf_dd, erfc_dd, erfcx_dd};
@@ -8,12 +9,18 @@ use voxmix::tf::shader::{erf_f32, erfc_f32, erfcx_f32};
 
 /// Dense deterministic grid on [lo, hi] plus the range boundaries ±0.46875, ±4.
 fn grid(lo: f64, hi: f64, n: usize) -> Vec<f64> {
-    let mut v: Vec<f64> = (0..=n).map(|i| lo + (hi - lo) * i as f64 / n as f64).collect();
+    let mut v: Vec<f64> = (0..=n)
+        .map(|i| lo + (hi - lo) * i as f64 / n as f64)
+        .collect();
     for b in [0.468_75, 4.0] {
         for s in [-1.0, 1.0] {
             let x = s * b;
             if x >= lo && x <= hi {
-                v.extend([x, f64::from_bits(x.to_bits() + 1), f64::from_bits(x.to_bits() - 1)]);
+                v.extend([
+                    x,
+                    f64::from_bits(x.to_bits() + 1),
+                    f64::from_bits(x.to_bits() - 1),
+                ]);
             }
         }
     }

@@ -7,6 +7,7 @@
 //! absolute below. Bounds are stated per regime as `rel ≤ base + slope·q_min`, q_min the
 //! smallest quadratic form on the segment: the exponent −½q is rounded to f64 (f32) like any
 //! input, so an error proportional to q is inherent, not a defect of the formula.
+#![allow(clippy::unwrap_used)] // tests may unwrap
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -40,7 +41,9 @@ fn reference_depth(etf: &Etf, xf: [f64; 2], xb: [f64; 2], d: f64) -> f64 {
     if s2 > 0.0 {
         let t0 = -(zf[0] * w[0] + zf[1] * w[1]) / s2;
         let width = 1.0 / s2.sqrt();
-        for k in [-32.0, -16.0, -8.0, -4.0, -2.0, -1.0, 0.0, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0] {
+        for k in [
+            -32.0, -16.0, -8.0, -4.0, -2.0, -1.0, 0.0, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0,
+        ] {
             breaks.push(t0 + k * width);
         }
     }
@@ -64,7 +67,10 @@ fn chol(c: [f64; 3]) -> [f64; 3] {
 /// x = μ + L z: a feature point with whitened coordinates z.
 fn from_whitened(etf: &Etf, z: [f64; 2]) -> [f64; 2] {
     let l = chol(etf.cov());
-    [etf.mean[0] + l[0] * z[0], etf.mean[1] + l[1] * z[0] + l[2] * z[1]]
+    [
+        etf.mean[0] + l[0] * z[0],
+        etf.mean[1] + l[1] * z[0] + l[2] * z[1],
+    ]
 }
 
 /// A random ETF with major standard deviation `sigma`, condition `cond`, random rotation.
@@ -73,7 +79,11 @@ fn random_etf(rng: &mut ChaCha8Rng, sigma: f64, cond: f64, opacity: f64) -> Etf 
     let (s, c) = th.sin_cos();
     let l1 = sigma * sigma;
     let l2 = l1 / cond;
-    let cov = [c * c * l1 + s * s * l2, c * s * (l1 - l2), s * s * l1 + c * c * l2];
+    let cov = [
+        c * c * l1 + s * s * l2,
+        c * s * (l1 - l2),
+        s * s * l1 + c * c * l2,
+    ];
     let mean = [rng.random_range(0.0..1.0), rng.random_range(0.0..1.0)];
     Etf::new(mean, cov, [1.0, 0.5, 0.25], opacity, true).expect("valid random ETF")
 }
@@ -97,7 +107,13 @@ struct Case {
 
 /// A segment given in whitened coordinates: along direction `dir` from u0 to u1 at
 /// perpendicular offset h.
-fn whitened_segment(rng: &mut ChaCha8Rng, etf: &Etf, u0: f64, u1: f64, h: f64) -> ([f64; 2], [f64; 2]) {
+fn whitened_segment(
+    rng: &mut ChaCha8Rng,
+    etf: &Etf,
+    u0: f64,
+    u1: f64,
+    h: f64,
+) -> ([f64; 2], [f64; 2]) {
     let e = unit_dir(rng);
     let n = [-e[1], e[0]];
     let zf = [u0 * e[0] + h * n[0], u0 * e[1] + h * n[1]];
@@ -111,84 +127,180 @@ type Gen = fn(&mut ChaCha8Rng) -> Case;
 fn regimes() -> Vec<(&'static str, Gen)> {
     vec![
         ("generic", |r| {
-            let etf = { let p = (log_uniform(r, -2.0, -0.5), log_uniform(r, 0.0, 2.0), log_uniform(r, -2.0, 2.0)); random_etf(r, p.0, p.1, p.2) };
+            let etf = {
+                let p = (
+                    log_uniform(r, -2.0, -0.5),
+                    log_uniform(r, 0.0, 2.0),
+                    log_uniform(r, -2.0, 2.0),
+                );
+                random_etf(r, p.0, p.1, p.2)
+            };
             let xf = [r.random_range(0.0..1.0), r.random_range(0.0..1.0)];
             let xb = [r.random_range(0.0..1.0), r.random_range(0.0..1.0)];
-            Case { etf, xf, xb, d: log_uniform(r, -2.0, 1.0) }
+            Case {
+                etf,
+                xf,
+                xb,
+                d: log_uniform(r, -2.0, 1.0),
+            }
         }),
         ("constant A=0", |r| {
-            let etf = { let p = (0.1, log_uniform(r, 0.0, 2.0), 1.0); random_etf(r, p.0, p.1, p.2) };
+            let etf = {
+                let p = (0.1, log_uniform(r, 0.0, 2.0), 1.0);
+                random_etf(r, p.0, p.1, p.2)
+            };
             let z = [r.random_range(-6.0..6.0), r.random_range(-6.0..6.0)];
             let x = from_whitened(&etf, z);
-            Case { etf, xf: x, xb: x, d: log_uniform(r, -2.0, 1.0) }
+            Case {
+                etf,
+                xf: x,
+                xb: x,
+                d: log_uniform(r, -2.0, 1.0),
+            }
         }),
         ("A->0 (s 1e-14..1e-2)", |r| {
-            let etf = { let p = (0.1, log_uniform(r, 0.0, 2.0), 1.0); random_etf(r, p.0, p.1, p.2) };
+            let etf = {
+                let p = (0.1, log_uniform(r, 0.0, 2.0), 1.0);
+                random_etf(r, p.0, p.1, p.2)
+            };
             let zf = [r.random_range(-6.0..6.0), r.random_range(-6.0..6.0)];
             let e = unit_dir(r);
             let s = log_uniform(r, -14.0, -2.0);
             let zb = [zf[0] + s * e[0], zf[1] + s * e[1]];
-            Case { xf: from_whitened(&etf, zf), xb: from_whitened(&etf, zb), etf, d: 1.0 }
+            Case {
+                xf: from_whitened(&etf, zf),
+                xb: from_whitened(&etf, zb),
+                etf,
+                d: 1.0,
+            }
         }),
         ("series switch band", |r| {
-            let etf = { let p = (0.1, log_uniform(r, 0.0, 2.0), 1.0); random_etf(r, p.0, p.1, p.2) };
+            let etf = {
+                let p = (0.1, log_uniform(r, 0.0, 2.0), 1.0);
+                random_etf(r, p.0, p.1, p.2)
+            };
             let um: f64 = r.random_range(-20.0..20.0);
             let s = SERIES_KAPPA * r.random_range(0.5..2.0) / (1.0 + um.abs());
             let h = r.random_range(0.0..3.0);
             let (xf, xb) = whitened_segment(r, &etf, um - 0.5 * s, um + 0.5 * s, h);
-            Case { etf, xf, xb, d: 1.0 }
+            Case {
+                etf,
+                xf,
+                xb,
+                d: 1.0,
+            }
         }),
         ("same far tail (u0 3..35)", |r| {
-            let etf = { let p = (0.05, log_uniform(r, 0.0, 2.0), 1.0); random_etf(r, p.0, p.1, p.2) };
+            let etf = {
+                let p = (0.05, log_uniform(r, 0.0, 2.0), 1.0);
+                random_etf(r, p.0, p.1, p.2)
+            };
             let u0 = r.random_range(3.0..35.0);
             let s = log_uniform(r, -1.0, 2.0);
             let h = r.random_range(0.0..3.0);
             let sign = if r.random_bool(0.5) { 1.0 } else { -1.0 };
-            let (a, b) = if sign > 0.0 { (u0, u0 + s) } else { (-u0 - s, -u0) };
+            let (a, b) = if sign > 0.0 {
+                (u0, u0 + s)
+            } else {
+                (-u0 - s, -u0)
+            };
             let (xf, xb) = whitened_segment(r, &etf, a, b, h);
-            Case { etf, xf, xb, d: 1.0 }
+            Case {
+                etf,
+                xf,
+                xb,
+                d: 1.0,
+            }
         }),
         ("grazing the centre", |r| {
-            let etf = { let p = (0.05, log_uniform(r, 0.0, 3.0), 1.0); random_etf(r, p.0, p.1, p.2) };
+            let etf = {
+                let p = (0.05, log_uniform(r, 0.0, 3.0), 1.0);
+                random_etf(r, p.0, p.1, p.2)
+            };
             let h = log_uniform(r, -12.0, -3.0);
             let (a, b) = (-r.random_range(0.1..50.0), r.random_range(0.1..50.0));
             let (xf, xb) = whitened_segment(r, &etf, a, b, h);
-            Case { etf, xf, xb, d: 1.0 }
+            Case {
+                etf,
+                xf,
+                xb,
+                d: 1.0,
+            }
         }),
         ("narrow sigma 1e-6..1e-4", |r| {
-            let etf = { let p = (log_uniform(r, -6.0, -4.0), log_uniform(r, 0.0, 1.0), 1.0); random_etf(r, p.0, p.1, p.2) };
+            let etf = {
+                let p = (log_uniform(r, -6.0, -4.0), log_uniform(r, 0.0, 1.0), 1.0);
+                random_etf(r, p.0, p.1, p.2)
+            };
             let zf = [r.random_range(-20.0..20.0), r.random_range(-20.0..20.0)];
             let zb = [r.random_range(-20.0..20.0), r.random_range(-20.0..20.0)];
             let d = log_uniform(r, -2.0, 1.0);
-            Case { xf: from_whitened(&etf, zf), xb: from_whitened(&etf, zb), etf, d }
+            Case {
+                xf: from_whitened(&etf, zf),
+                xb: from_whitened(&etf, zb),
+                etf,
+                d,
+            }
         }),
         ("wide sigma 1e2..1e3", |r| {
-            let etf = { let p = (log_uniform(r, 2.0, 3.0), log_uniform(r, 0.0, 2.0), 1.0); random_etf(r, p.0, p.1, p.2) };
+            let etf = {
+                let p = (log_uniform(r, 2.0, 3.0), log_uniform(r, 0.0, 2.0), 1.0);
+                random_etf(r, p.0, p.1, p.2)
+            };
             let xf = [r.random_range(0.0..1.0), r.random_range(0.0..1.0)];
             let xb = [r.random_range(0.0..1.0), r.random_range(0.0..1.0)];
-            Case { etf, xf, xb, d: log_uniform(r, -2.0, 1.0) }
+            Case {
+                etf,
+                xf,
+                xb,
+                d: log_uniform(r, -2.0, 1.0),
+            }
         }),
         ("long s 1e2..1e4", |r| {
-            let etf = { let p = (0.01, log_uniform(r, 0.0, 2.0), 1.0); random_etf(r, p.0, p.1, p.2) };
+            let etf = {
+                let p = (0.01, log_uniform(r, 0.0, 2.0), 1.0);
+                random_etf(r, p.0, p.1, p.2)
+            };
             let s = log_uniform(r, 2.0, 4.0);
             let a = -r.random_range(-0.2..1.2) * s;
             let h = r.random_range(0.0..4.0);
             let (xf, xb) = whitened_segment(r, &etf, a, a + s, h);
-            Case { etf, xf, xb, d: log_uniform(r, 0.0, 4.0) }
+            Case {
+                etf,
+                xf,
+                xb,
+                d: log_uniform(r, 0.0, 4.0),
+            }
         }),
         ("opacity 1e-12 / 1e6", |r| {
             let op = if r.random_bool(0.5) { 1e-12 } else { 1e6 };
-            let etf = { let p = (0.1, log_uniform(r, 0.0, 2.0), op); random_etf(r, p.0, p.1, p.2) };
+            let etf = {
+                let p = (0.1, log_uniform(r, 0.0, 2.0), op);
+                random_etf(r, p.0, p.1, p.2)
+            };
             let zf = [r.random_range(-8.0..8.0), r.random_range(-8.0..8.0)];
             let zb = [r.random_range(-8.0..8.0), r.random_range(-8.0..8.0)];
             let d = log_uniform(r, -3.0, 2.0);
-            Case { xf: from_whitened(&etf, zf), xb: from_whitened(&etf, zb), etf, d }
+            Case {
+                xf: from_whitened(&etf, zf),
+                xb: from_whitened(&etf, zb),
+                etf,
+                d,
+            }
         }),
         ("near singular cond 1e8", |r| {
-            let etf = { let p = (log_uniform(r, -2.0, -1.0), 1e8, 1.0); random_etf(r, p.0, p.1, p.2) };
+            let etf = {
+                let p = (log_uniform(r, -2.0, -1.0), 1e8, 1.0);
+                random_etf(r, p.0, p.1, p.2)
+            };
             let zf = [r.random_range(-8.0..8.0), r.random_range(-8.0..8.0)];
             let zb = [r.random_range(-8.0..8.0), r.random_range(-8.0..8.0)];
-            Case { xf: from_whitened(&etf, zf), xb: from_whitened(&etf, zb), etf, d: 1.0 }
+            Case {
+                xf: from_whitened(&etf, zf),
+                xb: from_whitened(&etf, zb),
+                etf,
+                d: 1.0,
+            }
         }),
     ]
 }
@@ -199,7 +311,11 @@ fn q_min(etf: &Etf, xf: [f64; 2], xb: [f64; 2]) -> f64 {
     let zb = etf.whiten(xb);
     let w = [zb[0] - zf[0], zb[1] - zf[1]];
     let s2 = w[0] * w[0] + w[1] * w[1];
-    let t = if s2 > 0.0 { (-(zf[0] * w[0] + zf[1] * w[1]) / s2).clamp(0.0, 1.0) } else { 0.0 };
+    let t = if s2 > 0.0 {
+        (-(zf[0] * w[0] + zf[1] * w[1]) / s2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
     let z = [zf[0] + t * w[0], zf[1] + t * w[1]];
     z[0] * z[0] + z[1] * z[1]
 }
@@ -207,7 +323,10 @@ fn q_min(etf: &Etf, xf: [f64; 2], xb: [f64; 2]) -> f64 {
 #[test]
 fn f64_segment_integral_sweep() {
     let mut rng = ChaCha8Rng::seed_from_u64(0x5e6);
-    println!("{:<28} {:>5} {:>10} {:>10} {:>9}", "f64 regime", "n", "max rel", "max abs*", "max q_min");
+    println!(
+        "{:<28} {:>5} {:>10} {:>10} {:>9}",
+        "f64 regime", "n", "max rel", "max abs*", "max q_min"
+    );
     let mut worst_norm = 0.0f64;
     for (name, gen) in regimes() {
         let n = 250;
@@ -231,10 +350,16 @@ fn f64_segment_integral_sweep() {
                 let norm = rel / (2e-14 + 1e-15 * qm + 4e-16 * z_max * (1.0 + qm.sqrt()));
                 if !name.starts_with("near singular") {
                     worst_norm = worst_norm.max(norm);
-                    assert!(norm <= 1.0, "{name}: rel {rel:e} at q_min {qm}, R {got:e} vs {want:e}");
+                    assert!(
+                        norm <= 1.0,
+                        "{name}: rel {rel:e} at q_min {qm}, R {got:e} vs {want:e}"
+                    );
                 } else {
                     // Σ's condition 1e8 amplifies rounding of x − μ in the minor direction.
-                    assert!(rel <= 1e-9 * (1.0 + qm), "{name}: rel {rel:e} at q_min {qm}");
+                    assert!(
+                        rel <= 1e-9 * (1.0 + qm),
+                        "{name}: rel {rel:e} at q_min {qm}"
+                    );
                 }
             } else {
                 max_abs = max_abs.max((got - want).abs());
@@ -251,7 +376,10 @@ fn f32_emulated_shader_sweep() {
     // Reference: the f64 formula (validated above) on exactly the f32 inputs the shader
     // sees, so parameter rounding is excluded and only the f32 arithmetic is measured.
     let mut rng = ChaCha8Rng::seed_from_u64(0xf32);
-    println!("{:<28} {:>5} {:>10} {:>10} {:>9}", "f32 regime", "n", "max rel", "max abs*", "max q_min");
+    println!(
+        "{:<28} {:>5} {:>10} {:>10} {:>9}",
+        "f32 regime", "n", "max rel", "max abs*", "max q_min"
+    );
     for (name, gen) in regimes() {
         let n = 2000;
         let (mut max_rel, mut max_abs, mut max_q) = (0.0f64, 0.0f64, 0.0f64);
@@ -266,18 +394,31 @@ fn f32_emulated_shader_sweep() {
             let wz = |x: [f32; 2]| {
                 let dx = f64::from(x[0]) - f64::from(g.mean[0]);
                 let dy = f64::from(x[1]) - f64::from(g.mean[1]);
-                [f64::from(g.whiten_xx) * dx, f64::from(g.whiten_yx) * dx + f64::from(g.whiten_yy) * dy]
+                [
+                    f64::from(g.whiten_xx) * dx,
+                    f64::from(g.whiten_yx) * dx + f64::from(g.whiten_yy) * dy,
+                ]
             };
             let (zf, zb) = (wz(xf), wz(xb));
             let want = f64::from(g.opacity) * f64::from(d) * gauss_segment_mean(zf, zb);
             let w = [zb[0] - zf[0], zb[1] - zf[1]];
             let s2 = w[0] * w[0] + w[1] * w[1];
-            let t = if s2 > 0.0 { (-(zf[0] * w[0] + zf[1] * w[1]) / s2).clamp(0.0, 1.0) } else { 0.0 };
+            let t = if s2 > 0.0 {
+                (-(zf[0] * w[0] + zf[1] * w[1]) / s2).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
             let qm = (zf[0] + t * w[0]).powi(2) + (zf[1] + t * w[1]).powi(2);
             // Rounding amplification of the whitening: |W|·|x − μ| over the whitened size.
             let raw = (f64::from(g.whiten_yx).abs() + f64::from(g.whiten_yy).abs())
-                * (f64::from(xf[0]) - f64::from(g.mean[0])).abs().max((f64::from(xf[1]) - f64::from(g.mean[1])).abs())
-                .max((f64::from(xb[0]) - f64::from(g.mean[0])).abs().max((f64::from(xb[1]) - f64::from(g.mean[1])).abs()));
+                * (f64::from(xf[0]) - f64::from(g.mean[0]))
+                    .abs()
+                    .max((f64::from(xf[1]) - f64::from(g.mean[1])).abs())
+                    .max(
+                        (f64::from(xb[0]) - f64::from(g.mean[0]))
+                            .abs()
+                            .max((f64::from(xb[1]) - f64::from(g.mean[1])).abs()),
+                    );
             if want >= 1e-30 {
                 let rel = ((got - want) / want).abs();
                 max_rel = max_rel.max(rel);
@@ -285,7 +426,10 @@ fn f32_emulated_shader_sweep() {
                 // Stated bound: rel ≤ 2e-6 + 3e-7·q_min + 1.2e-7·raw·√q_min (the last term is
                 // the f32 cancellation in z₁ = W₁₀dx + W₁₁dy, large only for ill-conditioned Σ).
                 let bound = 2e-6 + 3e-7 * qm + 1.2e-7 * raw * qm.sqrt().max(1.0);
-                assert!(rel <= bound, "{name}: rel {rel:e} > {bound:e} (q_min {qm}, raw {raw:e})");
+                assert!(
+                    rel <= bound,
+                    "{name}: rel {rel:e} > {bound:e} (q_min {qm}, raw {raw:e})"
+                );
             } else {
                 max_abs = max_abs.max((got - want).abs());
                 assert!((got - want).abs() <= 1e-30, "{name}: {got:e} vs {want:e}");
@@ -301,14 +445,18 @@ fn f32_and_f64_match_on_whitened_inputs_across_branches() {
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     let mut max_rel = 0.0f64;
     for _ in 0..20_000 {
-        let zf = [rng.random_range(-12.0f32..12.0), rng.random_range(-12.0f32..12.0)];
+        let zf = [
+            rng.random_range(-12.0f32..12.0),
+            rng.random_range(-12.0f32..12.0),
+        ];
         let e = unit_dir(&mut rng);
         let s = log_uniform(&mut rng, -8.0, 1.5) as f32;
         let zb = [zf[0] + s * e[0] as f32, zf[1] + s * e[1] as f32];
         let got = f64::from(gauss_segment_mean_f32(zf, zb));
         let want = gauss_segment_mean(zf.map(f64::from), zb.map(f64::from));
         if want > 1e-30 {
-            let qm = f64::from(zf[0] * zf[0] + zf[1] * zf[1]).min(f64::from(zb[0] * zb[0] + zb[1] * zb[1]));
+            let qm = f64::from(zf[0] * zf[0] + zf[1] * zf[1])
+                .min(f64::from(zb[0] * zb[0] + zb[1] * zb[1]));
             max_rel = max_rel.max(((got - want) / want).abs() / (1.0 + qm));
         }
     }
@@ -382,7 +530,9 @@ fn naive_minimum_can_go_negative_ours_cannot() {
         let xf = [etf.mean[0] - l * v[0], etf.mean[1] - l * v[1]];
         let xb = [etf.mean[0] + 0.7 * l * v[0], etf.mean[1] + 0.7 * l * v[1]];
         let p = etf.precision();
-        let qf = |a: [f64; 2], b: [f64; 2]| p[0] * a[0] * b[0] + p[1] * (a[0] * b[1] + a[1] * b[0]) + p[2] * a[1] * b[1];
+        let qf = |a: [f64; 2], b: [f64; 2]| {
+            p[0] * a[0] * b[0] + p[1] * (a[0] * b[1] + a[1] * b[0]) + p[2] * a[1] * b[1]
+        };
         let df = [xf[0] - etf.mean[0], xf[1] - etf.mean[1]];
         let e = [xb[0] - xf[0], xb[1] - xf[1]];
         let (aa, bb, cc) = (qf(e, e), 2.0 * qf(e, df), qf(df, df));
@@ -394,7 +544,10 @@ fn naive_minimum_can_go_negative_ours_cannot() {
         assert!(((got - want) / want).abs() < 1e-12, "{got} vs {want}");
     }
     println!("naive C − B²/4A < 0 in {negatives} of 2000 centre-crossing segments");
-    assert!(negatives > 0, "the hazard this guards against did not show up; widen the test");
+    assert!(
+        negatives > 0,
+        "the hazard this guards against did not show up; widen the test"
+    );
 }
 
 #[test]
@@ -417,7 +570,9 @@ fn segment_colour_approximation_error_order() {
         let ex = segment_exact(&both, xf, xb, d, 1e-14);
         let ap = segment(&both, xf, xb, d);
         assert_eq!(ex.optical_depth, ap.optical_depth);
-        let err = (0..3).map(|c| (ex.emission[c] - ap.emission[c]).abs()).fold(0.0, f64::max);
+        let err = (0..3)
+            .map(|c| (ex.emission[c] - ap.emission[c]).abs())
+            .fold(0.0, f64::max);
         errs.push(err);
     }
     let orders: Vec<f64> = errs.windows(2).map(|w| (w[0] / w[1]).log2()).collect();
@@ -444,6 +599,14 @@ fn invisible_etfs_are_skipped_and_inputs_validated() {
         let e = Etf::new([0.0; 2], cov, [1.0; 3], 1.0, true).unwrap_err();
         assert!(e.to_string().contains(field), "{e}");
     }
-    assert!(Etf::new([0.0; 2], [1.0, 0.0, 1.0], [1.0; 3], -1.0, true).unwrap_err().to_string().contains("opacity"));
-    assert!(Etf::new([f64::INFINITY, 0.0], [1.0, 0.0, 1.0], [1.0; 3], 1.0, true).unwrap_err().to_string().contains("mean"));
+    assert!(Etf::new([0.0; 2], [1.0, 0.0, 1.0], [1.0; 3], -1.0, true)
+        .unwrap_err()
+        .to_string()
+        .contains("opacity"));
+    assert!(
+        Etf::new([f64::INFINITY, 0.0], [1.0, 0.0, 1.0], [1.0; 3], 1.0, true)
+            .unwrap_err()
+            .to_string()
+            .contains("mean")
+    );
 }

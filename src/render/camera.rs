@@ -126,10 +126,18 @@ fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
 }
 fn norm(a: [f64; 3]) -> f64 {
     dot(a, a).sqrt()
+}
+/// x > 0 and finite (false for NaN).
+fn positive_finite(x: f64) -> bool {
+    x.is_finite() && x > 0.0
 }
 fn normalize(a: [f64; 3]) -> [f64; 3] {
     scale(a, 1.0 / norm(a))
@@ -141,8 +149,10 @@ impl Camera {
     /// # Errors
     /// [`CameraError::Parse`] or [`CameraError::Invalid`].
     pub fn from_json(text: &str, path: &str) -> Result<Self, CameraError> {
-        let cam: Self = serde_json::from_str(text)
-            .map_err(|e| CameraError::Parse { path: path.to_string(), message: e.to_string() })?;
+        let cam: Self = serde_json::from_str(text).map_err(|e| CameraError::Parse {
+            path: path.to_string(),
+            message: e.to_string(),
+        })?;
         cam.validated(path)
     }
 
@@ -152,7 +162,10 @@ impl Camera {
     /// [`CameraError`] naming the file (and the field).
     pub fn load(path: &Path) -> Result<Self, CameraError> {
         let p = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| CameraError::Io { path: p.clone(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| CameraError::Io {
+            path: p.clone(),
+            source,
+        })?;
         Self::from_json(&text, &p)
     }
 
@@ -161,24 +174,38 @@ impl Camera {
     /// # Errors
     /// [`CameraError::Invalid`] naming the first bad field.
     pub fn validated(self, path: &str) -> Result<Self, CameraError> {
-        let bad = |field: &'static str, message: String| CameraError::Invalid { path: path.to_string(), field, message };
-        for (field, v) in [("position", self.position), ("focal_point", self.focal_point), ("view_up", self.view_up)] {
+        let bad = |field: &'static str, message: String| CameraError::Invalid {
+            path: path.to_string(),
+            field,
+            message,
+        };
+        for (field, v) in [
+            ("position", self.position),
+            ("focal_point", self.focal_point),
+            ("view_up", self.view_up),
+        ] {
             if !v.iter().all(|c| c.is_finite()) {
                 return Err(bad(field, format!("{v:?} must be three finite numbers")));
             }
         }
         let f = sub(self.focal_point, self.position);
         let fl = norm(f);
-        if !(fl > 0.0) || !fl.is_finite() {
-            return Err(bad("focal_point", "equals `position`; the camera needs a viewing direction".into()));
+        if !positive_finite(fl) {
+            return Err(bad(
+                "focal_point",
+                "equals `position`; the camera needs a viewing direction".into(),
+            ));
         }
         let ul = norm(self.view_up);
-        if !(ul > 0.0) {
-            return Err(bad("view_up", "is the zero vector; give the image's up direction, e.g. [0, 1, 0]".into()));
+        if !positive_finite(ul) {
+            return Err(bad(
+                "view_up",
+                "is the zero vector; give the image's up direction, e.g. [0, 1, 0]".into(),
+            ));
         }
         // sin of the angle between view_up and forward.
         let sin = norm(cross(f, self.view_up)) / (fl * ul);
-        if !(sin > 1e-6) {
+        if sin.is_nan() || sin <= 1e-6 {
             return Err(bad(
                 "view_up",
                 format!("{:?} is parallel to the viewing direction (focal_point − position); choose an up vector across it", self.view_up),
@@ -243,13 +270,25 @@ impl Camera {
         match self.projection {
             Projection::Perspective => {
                 let t = (0.5 * self.view_angle_deg.to_radians()).tan();
-                let d = add(add(fr.forward, scale(fr.right, nx * t * aspect)), scale(fr.up, ny * t));
-                Ray { origin: self.position, direction: normalize(d) }
+                let d = add(
+                    add(fr.forward, scale(fr.right, nx * t * aspect)),
+                    scale(fr.up, ny * t),
+                );
+                Ray {
+                    origin: self.position,
+                    direction: normalize(d),
+                }
             }
             Projection::Orthographic => {
                 let ps = self.parallel_scale.unwrap_or(1.0);
-                let o = add(add(self.position, scale(fr.right, nx * ps * aspect)), scale(fr.up, ny * ps));
-                Ray { origin: o, direction: fr.forward }
+                let o = add(
+                    add(self.position, scale(fr.right, nx * ps * aspect)),
+                    scale(fr.up, ny * ps),
+                );
+                Ray {
+                    origin: o,
+                    direction: fr.forward,
+                }
             }
         }
     }
@@ -264,7 +303,9 @@ impl Camera {
         let c = scale(extent, 0.5);
         let aspect = f64::from(width.max(1)) / f64::from(height.max(1));
         let t = (0.5 * DEFAULT_VIEW_ANGLE_DEG.to_radians()).tan();
-        let half = (0.5 * extent[1]).max(0.5 * extent[0] / aspect).max(f64::MIN_POSITIVE);
+        let half = (0.5 * extent[1])
+            .max(0.5 * extent[0] / aspect)
+            .max(f64::MIN_POSITIVE);
         let front_distance = half / (DEFAULT_FILL * t);
         Self {
             projection: Projection::Perspective,
@@ -290,8 +331,14 @@ impl Camera {
                 let a = std::f64::consts::TAU * k as f64 / n as f64;
                 let (s, c) = a.sin_cos();
                 // Rodrigues: r cos a + (k × r) sin a + k (k·r)(1 − cos a)
-                let rot = add(add(scale(r, c), scale(cross(axis, r), s)), scale(axis, dot(axis, r) * (1.0 - c)));
-                Self { position: add(self.focal_point, rot), ..self.clone() }
+                let rot = add(
+                    add(scale(r, c), scale(cross(axis, r), s)),
+                    scale(axis, dot(axis, r) * (1.0 - c)),
+                );
+                Self {
+                    position: add(self.focal_point, rot),
+                    ..self.clone()
+                }
             })
             .collect()
     }
@@ -302,7 +349,12 @@ impl Camera {
 /// misses (or only touches in a zero-length interval). Robust to zero direction components:
 /// such an axis constrains nothing if the origin lies within its slab, and rejects the ray
 /// otherwise (no 0·∞ NaN).
-pub fn intersect_box(origin: [f64; 3], direction: [f64; 3], box_min: [f64; 3], box_max: [f64; 3]) -> Option<(f64, f64)> {
+pub fn intersect_box(
+    origin: [f64; 3],
+    direction: [f64; 3],
+    box_min: [f64; 3],
+    box_max: [f64; 3],
+) -> Option<(f64, f64)> {
     let mut t0 = 0.0f64;
     let mut t1 = f64::INFINITY;
     for i in 0..3 {
@@ -388,6 +440,7 @@ impl CameraGpu {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use std::mem::{offset_of, size_of};
 
@@ -411,12 +464,24 @@ mod tests {
     fn slab_handles_axis_parallel_rays() {
         let r = intersect_box([0.5, 0.5, -1.0], [0.0, 0.0, 1.0], [0.0; 3], [1.0; 3]);
         assert_eq!(r, Some((1.0, 2.0)));
-        assert_eq!(intersect_box([1.5, 0.5, -1.0], [0.0, 0.0, 1.0], [0.0; 3], [1.0; 3]), None);
+        assert_eq!(
+            intersect_box([1.5, 0.5, -1.0], [0.0, 0.0, 1.0], [0.0; 3], [1.0; 3]),
+            None
+        );
         // Origin inside: enters at 0.
-        assert_eq!(intersect_box([0.5; 3], [1.0, 0.0, 0.0], [0.0; 3], [1.0; 3]), Some((0.0, 0.5)));
+        assert_eq!(
+            intersect_box([0.5; 3], [1.0, 0.0, 0.0], [0.0; 3], [1.0; 3]),
+            Some((0.0, 0.5))
+        );
         // Pointing away.
-        assert_eq!(intersect_box([0.5, 0.5, 2.0], [0.0, 0.0, 1.0], [0.0; 3], [1.0; 3]), None);
+        assert_eq!(
+            intersect_box([0.5, 0.5, 2.0], [0.0, 0.0, 1.0], [0.0; 3], [1.0; 3]),
+            None
+        );
         // Negative zero behaves like zero.
-        assert_eq!(intersect_box([0.5, 0.5, -1.0], [-0.0, 0.0, 1.0], [0.0; 3], [1.0; 3]), Some((1.0, 2.0)));
+        assert_eq!(
+            intersect_box([0.5, 0.5, -1.0], [-0.0, 0.0, 1.0], [0.0; 3], [1.0; 3]),
+            Some((1.0, 2.0))
+        );
     }
 }

@@ -62,21 +62,44 @@ impl<'a> FeatureVolume<'a> {
     /// # Errors
     /// [`RenderError::Volume`] when a dimension is 0, the length is not nx·ny·nz, a spacing
     /// is not positive and finite, or a feature is not finite.
-    pub fn new(dims: [usize; 3], spacing: [f64; 3], features: &'a [[f32; 2]]) -> Result<Self, RenderError> {
+    pub fn new(
+        dims: [usize; 3],
+        spacing: [f64; 3],
+        features: &'a [[f32; 2]],
+    ) -> Result<Self, RenderError> {
         if dims.contains(&0) {
-            return Err(RenderError::Volume(format!("dims {dims:?} must all be ≥ 1")));
+            return Err(RenderError::Volume(format!(
+                "dims {dims:?} must all be ≥ 1"
+            )));
         }
-        let n = dims[0].checked_mul(dims[1]).and_then(|v| v.checked_mul(dims[2]));
+        let n = dims[0]
+            .checked_mul(dims[1])
+            .and_then(|v| v.checked_mul(dims[2]));
         if n != Some(features.len()) {
-            return Err(RenderError::Volume(format!("{} feature vectors for dims {dims:?}", features.len())));
+            return Err(RenderError::Volume(format!(
+                "{} feature vectors for dims {dims:?}",
+                features.len()
+            )));
         }
         if !spacing.iter().all(|s| s.is_finite() && *s > 0.0) {
-            return Err(RenderError::Volume(format!("spacing {spacing:?} must be positive and finite")));
+            return Err(RenderError::Volume(format!(
+                "spacing {spacing:?} must be positive and finite"
+            )));
         }
-        if let Some(i) = features.iter().position(|f| !(f[0].is_finite() && f[1].is_finite())) {
-            return Err(RenderError::Volume(format!("feature {i} is not finite: {:?}", features[i])));
+        if let Some(i) = features
+            .iter()
+            .position(|f| !(f[0].is_finite() && f[1].is_finite()))
+        {
+            return Err(RenderError::Volume(format!(
+                "feature {i} is not finite: {:?}",
+                features[i]
+            )));
         }
-        Ok(Self { dims, spacing, features })
+        Ok(Self {
+            dims,
+            spacing,
+            features,
+        })
     }
 
     /// Grid dimensions.
@@ -112,7 +135,11 @@ impl<'a> FeatureVolume<'a> {
             fr[a] = if n >= 2 { g - i as f64 } else { 0.0 };
         }
         let [nx, ny, _] = self.dims;
-        let step = [usize::from(self.dims[0] > 1), nx * usize::from(self.dims[1] > 1), nx * ny * usize::from(self.dims[2] > 1)];
+        let step = [
+            usize::from(self.dims[0] > 1),
+            nx * usize::from(self.dims[1] > 1),
+            nx * ny * usize::from(self.dims[2] > 1),
+        ];
         let base = i0[0] + nx * (i0[1] + ny * i0[2]);
         let mut out = [0.0f64; 2];
         for corner in 0..8 {
@@ -160,13 +187,21 @@ pub struct CpuParams {
 
 impl Default for CpuParams {
     fn default() -> Self {
-        Self { step: 0.5, integration: Integration::Analytic, termination: 1e-3, background: [0.0, 0.0, 0.0, 1.0] }
+        Self {
+            step: 0.5,
+            integration: Integration::Analytic,
+            termination: 1e-3,
+            background: [0.0, 0.0, 0.0, 1.0],
+        }
     }
 }
 
 fn check_background(bg: [f64; 4]) -> Result<(), RenderError> {
     if !bg.iter().all(|c| c.is_finite() && (0.0..=1.0).contains(c)) {
-        return Err(RenderError::Param { field: "background", message: format!("{bg:?} must be RGBA in [0, 1]") });
+        return Err(RenderError::Param {
+            field: "background",
+            message: format!("{bg:?} must be RGBA in [0, 1]"),
+        });
     }
     Ok(())
 }
@@ -174,10 +209,16 @@ fn check_background(bg: [f64; 4]) -> Result<(), RenderError> {
 impl CpuParams {
     fn check(&self) -> Result<(), RenderError> {
         if !(self.step.is_finite() && self.step > 0.0) {
-            return Err(RenderError::Param { field: "step", message: format!("{} must be a positive length in voxels", self.step) });
+            return Err(RenderError::Param {
+                field: "step",
+                message: format!("{} must be a positive length in voxels", self.step),
+            });
         }
         if !(self.termination >= 0.0 && self.termination < 1.0) {
-            return Err(RenderError::Param { field: "termination", message: format!("{} must lie in [0, 1)", self.termination) });
+            return Err(RenderError::Param {
+                field: "termination",
+                message: format!("{} must lie in [0, 1)", self.termination),
+            });
         }
         check_background(self.background)
     }
@@ -194,13 +235,21 @@ pub struct ReferenceParams {
 
 impl Default for ReferenceParams {
     fn default() -> Self {
-        Self { max_substep: 1.0 / 16.0, background: [0.0, 0.0, 0.0, 1.0] }
+        Self {
+            max_substep: 1.0 / 16.0,
+            background: [0.0, 0.0, 0.0, 1.0],
+        }
     }
 }
 
 /// Ray state shared by both integrators.
 fn finish(e: [f64; 3], t: f64, bg: [f64; 4]) -> [f64; 4] {
-    [e[0] + t * bg[3] * bg[0], e[1] + t * bg[3] * bg[1], e[2] + t * bg[3] * bg[2], 1.0 - t + t * bg[3]]
+    [
+        e[0] + t * bg[3] * bg[0],
+        e[1] + t * bg[3] * bg[1],
+        e[2] + t * bg[3] * bg[2],
+        1.0 - t + t * bg[3],
+    ]
 }
 
 fn point(ray: &Ray, t: f64) -> [f64; 3] {
@@ -224,11 +273,15 @@ pub fn render_ray(vol: &FeatureVolume<'_>, etfs: &[Etf], ray: &Ray, p: &CpuParam
             let mut xf = at(0.0);
             let mut s = 0.0;
             for k in 0..n {
-                let s_next = if k + 1 == n { len } else { (k + 1) as f64 * p.step };
+                let s_next = if k + 1 == n {
+                    len
+                } else {
+                    (k + 1) as f64 * p.step
+                };
                 let xb = at(s_next);
                 let seg = segment(&visible, xf, xb, s_next - s);
-                for c in 0..3 {
-                    e[c] += trans * seg.emission[c];
+                for (acc, em) in e.iter_mut().zip(seg.emission) {
+                    *acc += trans * em;
                 }
                 trans *= (-seg.optical_depth).exp();
                 if trans < p.termination {
@@ -242,7 +295,7 @@ pub fn render_ray(vol: &FeatureVolume<'_>, etfs: &[Etf], ray: &Ray, p: &CpuParam
             for k in 0..n {
                 let s = k as f64 * p.step;
                 let d = p.step.min(len - s);
-                if !(d > 0.0) {
+                if d.is_nan() || d <= 0.0 {
                     break;
                 }
                 let x = at(s);
@@ -251,14 +304,14 @@ pub fn render_ray(vol: &FeatureVolume<'_>, etfs: &[Etf], ray: &Ray, p: &CpuParam
                 for etf in &visible {
                     let tj = etf.extinction(x);
                     tau += tj;
-                    for c in 0..3 {
-                        tc[c] += tj * etf.color[c];
+                    for (acc, col) in tc.iter_mut().zip(etf.color) {
+                        *acc += tj * col;
                     }
                 }
                 if tau > 0.0 {
                     let a = -(-tau * d).exp_m1();
-                    for c in 0..3 {
-                        e[c] += trans * a * tc[c] / tau;
+                    for (acc, w) in e.iter_mut().zip(tc) {
+                        *acc += trans * a * w / tau;
                     }
                     trans *= 1.0 - a;
                 }
@@ -275,9 +328,16 @@ pub fn render_ray(vol: &FeatureVolume<'_>, etfs: &[Etf], ray: &Ray, p: &CpuParam
 ///
 /// # Errors
 /// [`RenderError::Param`] for an out-of-range parameter.
-pub fn render(vol: &FeatureVolume<'_>, etfs: &[Etf], camera: &Camera, p: &CpuParams) -> Result<FloatImage, RenderError> {
+pub fn render(
+    vol: &FeatureVolume<'_>,
+    etfs: &[Etf],
+    camera: &Camera,
+    p: &CpuParams,
+) -> Result<FloatImage, RenderError> {
     p.check()?;
-    Ok(par_image(camera.width, camera.height, |u, v| render_ray(vol, etfs, &camera.ray(u, v), p)))
+    Ok(par_image(camera.width, camera.height, |u, v| {
+        render_ray(vol, etfs, &camera.ray(u, v), p)
+    }))
 }
 
 /// The t values (world, along `ray`) in (t0, t1) where the ray crosses a plane of voxel
@@ -302,7 +362,12 @@ fn kink_points(vol: &FeatureVolume<'_>, ray: &Ray, t0: f64, t1: f64) -> Vec<f64>
 }
 
 /// Integrates one ray with the continuum reference (module docs); premultiplied RGBA.
-pub fn reference_ray(vol: &FeatureVolume<'_>, etfs: &[Etf], ray: &Ray, p: &ReferenceParams) -> [f64; 4] {
+pub fn reference_ray(
+    vol: &FeatureVolume<'_>,
+    etfs: &[Etf],
+    ray: &Ray,
+    p: &ReferenceParams,
+) -> [f64; 4] {
     let Some((t0, t1)) = intersect_box(ray.origin, ray.direction, [0.0; 3], vol.extent()) else {
         return finish([0.0; 3], 1.0, p.background);
     };
@@ -316,8 +381,8 @@ pub fn reference_ray(vol: &FeatureVolume<'_>, etfs: &[Etf], ray: &Ray, p: &Refer
         for etf in &visible {
             let tj = etf.extinction(x);
             tau += tj;
-            for c in 0..3 {
-                tc[c] += tj * etf.color[c];
+            for (acc, col) in tc.iter_mut().zip(etf.color) {
+                *acc += tj * col;
             }
         }
         let k = (-theta).exp();
@@ -332,7 +397,11 @@ pub fn reference_ray(vol: &FeatureVolume<'_>, etfs: &[Etf], ray: &Ray, p: &Refer
         for j in 0..m {
             let ta = w[0] + (w[1] - w[0]) * j as f64 / m as f64;
             let tm = ta + 0.5 * h * unit;
-            let tb = if j + 1 == m { w[1] } else { w[0] + (w[1] - w[0]) * (j + 1) as f64 / m as f64 };
+            let tb = if j + 1 == m {
+                w[1]
+            } else {
+                w[0] + (w[1] - w[0]) * (j + 1) as f64 / m as f64
+            };
             let k1 = f(ta, y[0]);
             let k2 = f(tm, y[0] + 0.5 * h * k1[0]);
             let k3 = f(tm, y[0] + 0.5 * h * k2[0]);
@@ -349,17 +418,29 @@ pub fn reference_ray(vol: &FeatureVolume<'_>, etfs: &[Etf], ray: &Ray, p: &Refer
 ///
 /// # Errors
 /// [`RenderError::Param`] for an out-of-range parameter.
-pub fn render_reference(vol: &FeatureVolume<'_>, etfs: &[Etf], camera: &Camera, p: &ReferenceParams) -> Result<FloatImage, RenderError> {
-    if !(p.max_substep.is_finite() && p.max_substep > 0.0) {
-        return Err(RenderError::Param { field: "max_substep", message: format!("{} must be a positive length in voxels", p.max_substep) });
+pub fn render_reference(
+    vol: &FeatureVolume<'_>,
+    etfs: &[Etf],
+    camera: &Camera,
+    p: &ReferenceParams,
+) -> Result<FloatImage, RenderError> {
+    if !p.max_substep.is_finite() || p.max_substep <= 0.0 {
+        return Err(RenderError::Param {
+            field: "max_substep",
+            message: format!("{} must be a positive length in voxels", p.max_substep),
+        });
     }
     check_background(p.background)?;
-    Ok(par_image(camera.width, camera.height, |u, v| reference_ray(vol, etfs, &camera.ray(u, v), p)))
+    Ok(par_image(camera.width, camera.height, |u, v| {
+        reference_ray(vol, etfs, &camera.ray(u, v), p)
+    }))
 }
 
 /// Evaluates `f(u, v)` for every pixel on scoped threads (rows interleaved).
 fn par_image<F: Fn(u32, u32) -> [f64; 4] + Sync>(width: u32, height: u32, f: F) -> FloatImage {
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(height.max(1) as usize);
+    let threads = std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .min(height.max(1) as usize);
     let w = width as usize;
     let mut rgba = vec![[0.0f32; 4]; w * height as usize];
     let mut rows: Vec<(usize, &mut [[f32; 4]])> = rgba.chunks_mut(w.max(1)).enumerate().collect();
@@ -376,5 +457,9 @@ fn par_image<F: Fn(u32, u32) -> [f64; 4] + Sync>(width: u32, height: u32, f: F) 
             });
         }
     });
-    FloatImage { width, height, rgba }
+    FloatImage {
+        width,
+        height,
+        rgba,
+    }
 }

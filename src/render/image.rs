@@ -43,7 +43,11 @@ pub fn to_u8(v: f32) -> u8 {
 impl FloatImage {
     /// A `width × height` image filled with `value`.
     pub fn new(width: u32, height: u32, value: [f32; 4]) -> Self {
-        Self { width, height, rgba: vec![value; width as usize * height as usize] }
+        Self {
+            width,
+            height,
+            rgba: vec![value; width as usize * height as usize],
+        }
     }
 
     /// The pixel at column `u`, row `v` (row 0 at the top).
@@ -53,7 +57,10 @@ impl FloatImage {
 
     /// Linear RGB8 bytes, row 0 first (SPEC §4).
     pub fn to_rgb8(&self) -> Vec<u8> {
-        self.rgba.iter().flat_map(|p| [to_u8(p[0]), to_u8(p[1]), to_u8(p[2])]).collect()
+        self.rgba
+            .iter()
+            .flat_map(|p| [to_u8(p[0]), to_u8(p[1]), to_u8(p[2])])
+            .collect()
     }
 
     /// Linear RGBA8 bytes, row 0 first.
@@ -75,7 +82,8 @@ impl FloatImage {
         } else {
             (self.to_rgb8(), image::ExtendedColorType::Rgb8)
         };
-        enc.write_image(&data, self.width, self.height, ty).map_err(|e| e.to_string())?;
+        enc.write_image(&data, self.width, self.height, ty)
+            .map_err(|e| e.to_string())?;
         Ok(out)
     }
 
@@ -84,7 +92,10 @@ impl FloatImage {
     /// # Errors
     /// [`ImageError::Write`] naming the file.
     pub fn write_png(&self, path: &Path, alpha: bool) -> Result<(), ImageError> {
-        let err = |message: String| ImageError::Write { path: path.display().to_string(), message };
+        let err = |message: String| ImageError::Write {
+            path: path.display().to_string(),
+            message,
+        };
         let bytes = self.png_bytes(alpha).map_err(err)?;
         write_atomic(path, &bytes).map_err(|e| err(e.to_string()))
     }
@@ -109,14 +120,19 @@ impl FloatImage {
     /// # Errors
     /// [`ImageError::Write`] naming the file.
     pub fn write_pfm(&self, path: &Path) -> Result<(), ImageError> {
-        write_atomic(path, &self.pfm_bytes())
-            .map_err(|e| ImageError::Write { path: path.display().to_string(), message: e.to_string() })
+        write_atomic(path, &self.pfm_bytes()).map_err(|e| ImageError::Write {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })
     }
 
     /// NumPy `.npy` (format 1.0) bytes: a C-order little-endian float32 array of shape
     /// (height, width, 4), row 0 at the top (so `np.load(f)[0, 0]` is the top-left pixel).
     pub fn npy_bytes(&self) -> Vec<u8> {
-        let dict = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': ({}, {}, 4), }}", self.height, self.width);
+        let dict = format!(
+            "{{'descr': '<f4', 'fortran_order': False, 'shape': ({}, {}, 4), }}",
+            self.height, self.width
+        );
         // Magic (6) + version (2) + header length (2) + dict + padding + '\n' ≡ 0 mod 64.
         let unpadded = 10 + dict.len() + 1;
         let pad = (64 - unpadded % 64) % 64;
@@ -138,7 +154,9 @@ impl FloatImage {
     /// # Errors
     /// [`ImageError::Write`] naming the file.
     pub fn write_npy(&self, path: &Path) -> Result<(), ImageError> {
-        write_atomic(path, &self.npy_bytes())
-            .map_err(|e| ImageError::Write { path: path.display().to_string(), message: e.to_string() })
+        write_atomic(path, &self.npy_bytes()).map_err(|e| ImageError::Write {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })
     }
 }

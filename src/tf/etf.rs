@@ -124,14 +124,16 @@ impl Etf {
             ));
         }
         let [sxx, sxy, syy] = cov;
-        if !cov.iter().all(|v| v.is_finite()) || !(sxx > 0.0 && syy > 0.0) {
+        if !cov.iter().all(|v| v.is_finite()) || sxx <= 0.0 || syy <= 0.0 {
             return Err(bad(
                 "covariance",
                 format!("{cov:?} (xx, xy, yy) needs finite entries and positive variances"),
             ));
         }
         let det = det_sym2(sxx, sxy, syy);
-        if !(det > 0.0) || !(det / (sxx * syy) > 1e-15) {
+        // Relative determinant below 1e-15: condition beyond ~1e15, not usable in f64.
+        let definite = det > 0.0 && det / (sxx * syy) > 1e-15;
+        if !definite {
             return Err(bad(
                 "covariance",
                 format!(
@@ -145,7 +147,15 @@ impl Etf {
         let l00 = sxx.sqrt();
         let l11 = (det / sxx).sqrt();
         let whiten = [1.0 / l00, -sxy / (sxx * l11), 1.0 / l11];
-        Ok(Self { mean, color, opacity, visible, cov, precision, whiten })
+        Ok(Self {
+            mean,
+            color,
+            opacity,
+            visible,
+            cov,
+            precision,
+            whiten,
+        })
     }
 
     /// The ETF of one model component (SPEC §3).
@@ -161,7 +171,13 @@ impl Etf {
                 why: format!("{m:?} is not symmetric"),
             });
         }
-        Self::new(c.mean, [m[0][0], m[0][1], m[1][1]], c.color, c.opacity, c.visible)
+        Self::new(
+            c.mean,
+            [m[0][0], m[0][1], m[1][1]],
+            c.color,
+            c.opacity,
+            c.visible,
+        )
     }
 
     /// Covariance `[xx, xy, yy]`.
@@ -184,7 +200,10 @@ impl Etf {
     pub fn whiten(&self, x: [f64; 2]) -> [f64; 2] {
         let dx = x[0] - self.mean[0];
         let dy = x[1] - self.mean[1];
-        [self.whiten[0] * dx, self.whiten[1] * dx + self.whiten[2] * dy]
+        [
+            self.whiten[0] * dx,
+            self.whiten[1] * dx + self.whiten[2] * dy,
+        ]
     }
 
     /// (x − μ)ᵀ Σ⁻¹ (x − μ), as a sum of squares (never negative).
@@ -294,7 +313,7 @@ fn closed_mean(zf: [f64; 2], zb: [f64; 2], dir: [f64; 2], s: f64) -> f64 {
 /// Optical depth R = ∫₀ᴰ τ(x(λ)) dλ of one ETF over a segment of length `d` (SPEC §1
 /// units) whose features move linearly from `xf` to `xb`. Ignores `visible`.
 pub fn segment_optical_depth(etf: &Etf, xf: [f64; 2], xb: [f64; 2], d: f64) -> f64 {
-    if !(d > 0.0) || etf.opacity == 0.0 {
+    if d.is_nan() || d <= 0.0 || etf.opacity == 0.0 {
         return 0.0;
     }
     etf.opacity * d * gauss_segment_mean(etf.whiten(xf), etf.whiten(xb))
@@ -338,7 +357,10 @@ fn depths(etfs: &[Etf], xf: [f64; 2], xb: [f64; 2], d: f64) -> (f64, [f64; 3]) {
 pub fn segment(etfs: &[Etf], xf: [f64; 2], xb: [f64; 2], d: f64) -> Segment {
     let (r, rc) = depths(etfs, xf, xb, d);
     let k = one_minus_exp_neg_over(r);
-    Segment { optical_depth: r, emission: rc.map(|v| v * k) }
+    Segment {
+        optical_depth: r,
+        emission: rc.map(|v| v * k),
+    }
 }
 
 /// The exact emission ∫₀ᴰ T(λ) Σⱼ τⱼ(x(λ)) cⱼ dλ by adaptive Gauss–Kronrod quadrature (one
@@ -386,5 +408,8 @@ pub fn segment_exact(etfs: &[Etf], xf: [f64; 2], xb: [f64; 2], d: f64, rel_tol: 
         };
         *out = quad::integrate(f, 0.0, d, &breaks, rel_tol, 0.0, 4000).value;
     }
-    Segment { optical_depth: r, emission }
+    Segment {
+        optical_depth: r,
+        emission,
+    }
 }

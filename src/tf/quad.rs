@@ -6,6 +6,8 @@
 //! put nodes where the integrand has structure (a narrow Gaussian peak) that a first
 //! 15-point rule could step over.
 
+// QUADPACK's 33-digit tables are kept verbatim for traceability.
+#[allow(clippy::excessive_precision)]
 /// Kronrod abscissae on [−1, 1] (non-negative half, descending; index 7 is the centre).
 const XGK: [f64; 8] = [
     0.991_455_371_120_812_639_206_854_697_526_329,
@@ -17,6 +19,7 @@ const XGK: [f64; 8] = [
     0.207_784_955_007_898_467_600_689_403_773_245,
     0.0,
 ];
+#[allow(clippy::excessive_precision)]
 /// Kronrod weights for `XGK`.
 const WGK: [f64; 8] = [
     0.022_935_322_010_529_224_963_732_008_058_970,
@@ -28,6 +31,7 @@ const WGK: [f64; 8] = [
     0.204_432_940_075_298_892_414_161_999_234_649,
     0.209_482_141_084_727_828_012_999_174_891_714,
 ];
+#[allow(clippy::excessive_precision)]
 /// Gauss weights for the odd-indexed Kronrod abscissae `XGK[1], XGK[3], XGK[5], XGK[7]`.
 const WG: [f64; 4] = [
     0.129_484_966_168_869_693_270_611_432_679_082,
@@ -94,7 +98,11 @@ pub fn integrate<F: FnMut(f64) -> f64>(
         let value: f64 = parts.iter().map(|p| p.2).sum();
         let error: f64 = parts.iter().map(|p| p.3).sum();
         if error <= abs_tol.max(rel_tol * value.abs()) || parts.len() >= max_intervals {
-            return Quadrature { value, error, intervals: parts.len() };
+            return Quadrature {
+                value,
+                error,
+                intervals: parts.len(),
+            };
         }
         let (imax, _) = parts
             .iter()
@@ -105,7 +113,11 @@ pub fn integrate<F: FnMut(f64) -> f64>(
         let m = 0.5 * (a0 + b0);
         if !(m > a0 && m < b0) {
             // The interval cannot be split further in f64: accept what we have.
-            return Quadrature { value, error, intervals: parts.len() };
+            return Quadrature {
+                value,
+                error,
+                intervals: parts.len(),
+            };
         }
         let (v1, e1) = gk15(&mut f, a0, m);
         let (v2, e2) = gk15(&mut f, m, b0);
@@ -144,6 +156,10 @@ mod tests {
             .collect();
         let q = integrate(f, 0.0, 1.0, &breaks, 1e-14, 0.0, 1000);
         let exact = s * (2.0 * std::f64::consts::PI).sqrt();
-        assert!((q.value / exact - 1.0).abs() < 1e-13, "{} vs {exact}", q.value);
+        assert!(
+            (q.value / exact - 1.0).abs() < 1e-13,
+            "{} vs {exact}",
+            q.value
+        );
     }
 }

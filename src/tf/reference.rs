@@ -48,9 +48,15 @@ impl Dd {
         self.hi + self.lo
     }
     /// π to double-double precision.
-    pub const PI: Self = Self { hi: std::f64::consts::PI, lo: 1.224_646_799_147_353_2e-16 };
+    pub const PI: Self = Self {
+        hi: std::f64::consts::PI,
+        lo: 1.224_646_799_147_353_2e-16,
+    };
     /// ln 2 to double-double precision.
-    pub const LN2: Self = Self { hi: std::f64::consts::LN_2, lo: 2.319_046_813_846_299_6e-17 };
+    pub const LN2: Self = Self {
+        hi: std::f64::consts::LN_2,
+        lo: 2.319_046_813_846_299_6e-17,
+    };
 
     /// Square root (one Newton correction of the f64 root).
     pub fn sqrt(self) -> Self {
@@ -90,7 +96,10 @@ impl Dd {
         let k2 = k - k1;
         let f1 = 2f64.powi(k1);
         let f2 = 2f64.powi(k2);
-        Self { hi: sum.hi * f1 * f2, lo: sum.lo * f1 * f2 }
+        Self {
+            hi: sum.hi * f1 * f2,
+            lo: sum.lo * f1 * f2,
+        }
     }
 }
 
@@ -108,7 +117,10 @@ impl Add for Dd {
 impl Neg for Dd {
     type Output = Self;
     fn neg(self) -> Self {
-        Self { hi: -self.hi, lo: -self.lo }
+        Self {
+            hi: -self.hi,
+            lo: -self.lo,
+        }
     }
 }
 

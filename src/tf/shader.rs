@@ -77,7 +77,10 @@ impl EtfGpu {
 
     /// The visible ETFs of a list, in order, as GPU records.
     pub fn visible(etfs: &[Etf]) -> Vec<Self> {
-        etfs.iter().filter(|e| e.visible).map(Self::from_etf).collect()
+        etfs.iter()
+            .filter(|e| e.visible)
+            .map(Self::from_etf)
+            .collect()
     }
 }
 
@@ -163,7 +166,11 @@ pub fn erf_f32(x: f32) -> f32 {
     if y <= THRESH {
         return x * small_ratio(y * y);
     }
-    let c = if y >= XBIG { 0.0 } else { erfcx_pos_large(y) * exp_neg_sq(y) };
+    let c = if y >= XBIG {
+        0.0
+    } else {
+        erfcx_pos_large(y) * exp_neg_sq(y)
+    };
     let r = (0.5 - c) + 0.5;
     if x < 0.0 {
         -r
@@ -178,7 +185,11 @@ pub fn erfc_f32(x: f32) -> f32 {
     if y <= THRESH {
         return 1.0 - x * small_ratio(y * y);
     }
-    let c = if y >= XBIG { 0.0 } else { erfcx_pos_large(y) * exp_neg_sq(y) };
+    let c = if y >= XBIG {
+        0.0
+    } else {
+        erfcx_pos_large(y) * exp_neg_sq(y)
+    };
     if x < 0.0 {
         2.0 - c
     } else {
@@ -269,7 +280,7 @@ pub fn whiten_f32(e: &EtfGpu, x: [f32; 2]) -> [f32; 2] {
 
 /// `etf_segment_optical_depth` of `etf.glsl`.
 pub fn segment_optical_depth_f32(e: &EtfGpu, xf: [f32; 2], xb: [f32; 2], d: f32) -> f32 {
-    if !(d > 0.0) || e.opacity == 0.0 {
+    if d.is_nan() || d <= 0.0 || e.opacity == 0.0 {
         return 0.0;
     }
     e.opacity * d * gauss_segment_mean_f32(whiten_f32(e, xf), whiten_f32(e, xb))
@@ -292,6 +303,7 @@ pub fn one_minus_exp_neg_over_f32(r: f32) -> f32 {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use std::mem::{align_of, offset_of, size_of};
@@ -314,10 +326,15 @@ mod tests {
     /// Parses `const float NAME[N] = float[](...)` from erf.glsl.
     fn glsl_table(src: &str, name: &str) -> Vec<f32> {
         let key = format!("const float {name}[");
-        let start = src.find(&key).unwrap_or_else(|| panic!("{name} missing in erf.glsl"));
+        let start = src
+            .find(&key)
+            .unwrap_or_else(|| panic!("{name} missing in erf.glsl"));
         let open = start + src[start..].find("float[](").unwrap() + "float[](".len();
         let close = open + src[open..].find(')').unwrap();
-        src[open..close].split(',').map(|t| t.trim().parse::<f32>().unwrap()).collect()
+        src[open..close]
+            .split(',')
+            .map(|t| t.trim().parse::<f32>().unwrap())
+            .collect()
     }
 
     #[test]
