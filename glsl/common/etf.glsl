@@ -114,10 +114,12 @@ float etf_segment_optical_depth(Etf e, vec2 xf, vec2 xb, float d) {
     return e.opacity * d * etf_gauss_segment_mean(etf_whiten(e, xf), etf_whiten(e, xb));
 }
 
-// (1 − e^{−r})/r, → 1 as r → 0 (GLSL has no expm1).
+// (1 − e^{−r})/r, → 1 as r → 0. GLSL has no expm1 and 1 − exp(−r) would lose log10(1/r)
+// digits to the device exp's rounding, so r < 0.5 uses the Taylor series to (−r)^8/9!.
 float vx_one_minus_exp_neg_over(float r) {
-    if (r < 1e-2) {
-        return 1.0 - r * (0.5 - r * (1.0 / 6.0 - r * (1.0 / 24.0)));
+    if (r < 0.5) {
+        return 1.0 - r * (1.0 / 2.0 - r * (1.0 / 6.0 - r * (1.0 / 24.0 - r * (1.0 / 120.0
+               - r * (1.0 / 720.0 - r * (1.0 / 5040.0 - r * (1.0 / 40320.0 - r * (1.0 / 362880.0))))))));
     }
     return (1.0 - exp(-r)) / r;
 }

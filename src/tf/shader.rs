@@ -11,6 +11,13 @@
 //! error (relative ≈ (3 + 2·½q)·6e-8 for an exponent −½q, i.e. ≤ 1.1e-5 at q = 174 where
 //! f32 underflows anyway).
 //!
+//! Measured once on lavapipe (llvmpipe 15.0.6, a throwaway ash harness running these
+//! includes on 200 000 random inputs, not part of the test suite): device vs emulation
+//! vx_erf 1.2e-7 absolute, vx_erfc 7.5e-6 relative (worst at x = 7.4, i.e. exp(−55)),
+//! vx_erfcx 8.0e-7, etf_gauss_segment_mean 4.1e-7·(1 + q), etf_segment_optical_depth
+//! 2.2e-5 relative (segments whose ends have q ≈ 600–15000), etf_extinction 3.5e-6,
+//! vx_one_minus_exp_neg_over 3.3e-7, camera_ray + intersect_box 4e-7 of the scene size.
+//!
 //! # Algorithm differences from f64
 //! Same three branches as [`super::etf`]; the series branch is taken while
 //! s·(1 + |u_m|) ≤ 1 ([`SERIES_KAPPA_F32`]) with a fixed 6 terms (the 7th is < 1e-9
@@ -293,10 +300,20 @@ pub fn extinction_f32(e: &EtfGpu, x: [f32; 2]) -> f32 {
 }
 
 /// `vx_one_minus_exp_neg_over` of `etf.glsl`: (1 − e^{−r})/r without cancellation for
-/// small r (GLSL has no expm1: a 4-term series below r = 1e-2, error < 1e-10 there).
+/// small r. GLSL has no expm1, and 1 − exp(−r) loses log10(1/r) digits to the rounding of a
+/// device `exp` (lavapipe showed 1.2e-5 relative at r = 0.01), so below r = 0.5 the Taylor
+/// series Σ (−r)ᵏ/(k+1)! to k = 8 is used (truncation < 6e-10 relative there); above, 1 −
+/// e^{−r} ≥ 0.39 and nothing cancels.
 pub fn one_minus_exp_neg_over_f32(r: f32) -> f32 {
-    if r < 1e-2 {
-        1.0 - r * (0.5 - r * (1.0 / 6.0 - r * (1.0 / 24.0)))
+    if r < 0.5 {
+        1.0 - r
+            * (1.0 / 2.0
+                - r * (1.0 / 6.0
+                    - r * (1.0 / 24.0
+                        - r * (1.0 / 120.0
+                            - r * (1.0 / 720.0
+                                - r * (1.0 / 5040.0
+                                    - r * (1.0 / 40320.0 - r * (1.0 / 362880.0))))))))
     } else {
         (1.0 - (-r).exp()) / r
     }
@@ -355,8 +372,18 @@ mod tests {
 
     #[test]
     fn series_one_minus_exp_continuous_at_switch() {
-        let below = one_minus_exp_neg_over_f32(0.009_999_999);
-        let above = one_minus_exp_neg_over_f32(0.01);
-        assert!((below - above).abs() < 1e-6);
+        let below = one_minus_exp_neg_over_f32(0.499_999_97);
+        let above = one_minus_exp_neg_over_f32(0.5);
+        assert!((below - above).abs() < 3e-7, "{below} vs {above}");
+        for k in 0..=1000 {
+            let r = k as f32 * 1e-3;
+            let exact = if r == 0.0 {
+                1.0
+            } else {
+                -(-f64::from(r)).exp_m1() / f64::from(r)
+            };
+            let got = f64::from(one_minus_exp_neg_over_f32(r));
+            assert!((got / exact - 1.0).abs() < 3e-7, "r={r}: {got} vs {exact}");
+        }
     }
 }
