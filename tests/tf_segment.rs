@@ -610,3 +610,52 @@ fn invisible_etfs_are_skipped_and_inputs_validated() {
             .contains("mean")
     );
 }
+
+#[test]
+fn model_components_become_etfs() {
+    use voxmix::gmm::model::Component;
+    let comp = |cov: [[f64; 2]; 2], visible: bool| Component {
+        name: "c".into(),
+        weight: 0.5,
+        mean: [0.4, 0.2],
+        covariance: cov,
+        color: [1.0, 0.5, 0.0],
+        opacity: 0.5,
+        visible,
+    };
+    let good = comp([[0.01, 0.002], [0.002, 0.02]], false);
+    let e = Etf::from_component(&good).unwrap();
+    assert_eq!(e.cov(), [0.01, 0.002, 0.02]);
+    assert!(!e.visible);
+    // Precision times covariance is the identity.
+    let (p, c) = (e.precision(), e.cov());
+    assert!(
+        (p[0] * c[0] + p[1] * c[1] - 1.0).abs() < 1e-14
+            && (p[0] * c[1] + p[1] * c[2]).abs() < 1e-14
+    );
+    let asym = comp([[0.01, 0.002], [0.003, 0.02]], true);
+    assert!(Etf::from_component(&asym)
+        .unwrap_err()
+        .to_string()
+        .contains("symmetric"));
+}
+
+#[test]
+fn etfs_from_model_names_the_bad_component() {
+    let json = r#"{"format": "voxmix-model", "version": 1,
+      "feature_space": {"axes": ["value", "gradient_magnitude"], "value_range": [0, 1], "gradient_max": 1},
+      "components": [
+        {"name": "c0", "weight": 0.5, "mean": [0.4, 0.1], "covariance": [[0.004, 0.0007], [0.0007, 0.002]], "color": [0.9, 0.3, 0.2], "opacity": 0.3, "visible": true},
+        {"name": "c1", "weight": 0.5, "mean": [0.6, 0.1], "covariance": [[0.004, 0.004], [0.004, 0.004]], "color": [0.9, 0.3, 0.2], "opacity": 0.3}
+      ]}"#;
+    let mut model: voxmix::gmm::model::Model = serde_json::from_str(json).unwrap();
+    let e = voxmix::tf::etfs_from_model(&model).unwrap_err().to_string();
+    assert!(
+        e.contains("component 1") && e.contains("c1") && e.contains("positive definite"),
+        "{e}"
+    );
+    model.components[1].covariance = [[0.004, 0.0], [0.0, 0.004]];
+    let etfs = voxmix::tf::etfs_from_model(&model).unwrap();
+    assert_eq!(etfs.len(), 2);
+    assert_eq!(etfs[0].mean, [0.4, 0.1]);
+}

@@ -48,6 +48,12 @@
 //! [`segment_exact`] computes E by adaptive quadrature (the partial optical depths inside
 //! it are the analytic ones) for tests.
 
+//!
+//! # Limitations
+//! Whitened end points beyond |z| = 1e150 (a Gaussian 1e150 standard deviations away) give
+//! M = 0 even if the segment between them passes the centre; with features in [0, 1] that
+//! needs σ < 1e-150. The colour of a segment is the approximation above, not exact.
+
 use super::erf::{erf, erfcx};
 use super::quad;
 use super::TfError;

@@ -32,6 +32,36 @@ pub enum TfError {
         /// What is wrong and what to do.
         why: String,
     },
+    /// A model component cannot be turned into an ETF.
+    #[error("model component {index} (`{name}`): {source}")]
+    Component {
+        /// Index in `components`.
+        index: usize,
+        /// The component's name (may be empty).
+        name: String,
+        /// What is wrong with it.
+        source: Box<TfError>,
+    },
+}
+
+/// The ETFs of all components of a model (SPEC §3), in order (invisible ones included,
+/// with `visible = false`).
+///
+/// # Errors
+/// [`TfError::Component`] naming the first unusable component.
+pub fn etfs_from_model(model: &crate::gmm::model::Model) -> Result<Vec<Etf>> {
+    model
+        .components
+        .iter()
+        .enumerate()
+        .map(|(index, c)| {
+            Etf::from_component(c).map_err(|e| TfError::Component {
+                index,
+                name: c.name.clone(),
+                source: Box::new(e),
+            })
+        })
+        .collect()
 }
 
 /// `Result` with [`TfError`].
