@@ -6,7 +6,7 @@
 //! * [`shader`]: the same algorithms in f32 arithmetic exactly as `glsl/common/erf.glsl` and
 //!   `glsl/common/etf.glsl` run them, plus [`EtfGpu`], the std430 record the shaders read.
 //! * [`quad`]: adaptive Gauss–Kronrod quadrature, the f64 reference integrator.
-//! * [`reference`]: double-double arithmetic and references computed with it.
+//! * [`mod@reference`]: double-double arithmetic and references computed with it.
 //!
 //! Data flow: a model component (`gmm::model::Component`) becomes an [`Etf`] via
 //! [`Etf::from_component`]; renderers evaluate [`etf::segment`] per ray segment (CPU) or
