@@ -264,7 +264,6 @@ pub fn render_ray(vol: &FeatureVolume<'_>, etfs: &[Etf], ray: &Ray, p: &CpuParam
     let unit = vol.unit();
     let len = (t1 - t0) / unit; // SPEC §1 units
     let at = |s: f64| vol.sample(point(ray, t0 + s * unit));
-    let visible: Vec<Etf> = etfs.iter().filter(|e| e.visible).cloned().collect();
     let mut e = [0.0f64; 3];
     let mut trans = 1.0f64;
     let n = (len / p.step).ceil().max(1.0) as usize;
@@ -279,7 +278,7 @@ pub fn render_ray(vol: &FeatureVolume<'_>, etfs: &[Etf], ray: &Ray, p: &CpuParam
                     (k + 1) as f64 * p.step
                 };
                 let xb = at(s_next);
-                let seg = segment(&visible, xf, xb, s_next - s);
+                let seg = segment(etfs, xf, xb, s_next - s); // skips invisible ETFs
                 for (acc, em) in e.iter_mut().zip(seg.emission) {
                     *acc += trans * em;
                 }
@@ -301,7 +300,7 @@ pub fn render_ray(vol: &FeatureVolume<'_>, etfs: &[Etf], ray: &Ray, p: &CpuParam
                 let x = at(s);
                 let mut tau = 0.0;
                 let mut tc = [0.0; 3];
-                for etf in &visible {
+                for etf in etfs.iter().filter(|e| e.visible) {
                     let tj = etf.extinction(x);
                     tau += tj;
                     for (acc, col) in tc.iter_mut().zip(etf.color) {
