@@ -510,13 +510,8 @@ impl<'c> Recorder<'c> {
 
     /// Records a copy of a whole image into `dst` (tightly packed texels).
     pub fn copy_image_to_buffer(&mut self, img: &Image, dst: &Buffer) {
-        let layout = if img.desc.usage == ImageUsage::Storage {
-            self.transition(img, vk::ImageLayout::GENERAL);
-            vk::ImageLayout::GENERAL
-        } else {
-            self.transition(img, vk::ImageLayout::TRANSFER_SRC_OPTIMAL);
-            vk::ImageLayout::TRANSFER_SRC_OPTIMAL
-        };
+        self.transition(img, vk::ImageLayout::TRANSFER_SRC_OPTIMAL);
+        let layout = vk::ImageLayout::TRANSFER_SRC_OPTIMAL;
         let [w, h, d] = img.desc.extent;
         let region = vk::BufferImageCopy {
             buffer_offset: 0,

@@ -13,3 +13,4 @@
 pub mod camera;
 pub mod cpu;
 pub mod image;
+pub mod gpu;

@@ -1,0 +1,431 @@
+//! The GPU ray caster (`glsl/render/raycast.comp`) and its empty-space skipping
+//! (`glsl/render/bricks.comp`).
+//!
+//! How it works: a [`GpuScene`] holds the sampled two-channel feature image of a volume
+//! (from `features::gpu`) and, per 8³ brick, the min/max of the features over the texels a
+//! trilinear sample inside the brick can touch. [`GpuRenderer::render`] uploads the visible
+//! ETFs and the camera, marks bricks whose feature box gives every ETF a small extinction as
+//! inactive, and dispatches one ray per invocation. The pipeline is specialized per scene:
+//! ETF count, integration mode, shading, skipping and jitter are specialization constants,
+//! so a scene pays for nothing it does not use; pipelines are cached per configuration.
+//!
+//! Empty-space skipping error: a brick is skipped only when the upper bound of
+//! Σ_j α_j exp(−½ q_j) over its feature box (exact minimum of each quadratic form over the
+//! box) is below ε per unit length. Every skipped segment lies inside a skipped brick, so the
+//! optical depth left out along a ray is ≤ ε·L (L: ray length in the box, SPEC units), and a
+//! pixel changes by at most 2ε·L (emission ≤ depth, transmittance factor ≥ 1 − ε·L). voxmix
+//! sets ε = tolerance / (2·L_diag) with the box diagonal L_diag, so the bound is
+//! `skip_tolerance` (default 1e-3, a quarter of an 8-bit level).
+//!
+//! # Limitations
+//! Hardware trilinear filtering: lavapipe filters in float, but some GPUs (NVIDIA) quantize
+//! the filter weights to 8 bits, which perturbs features by up to 1/512 of a texel-to-texel
+//! difference. Feature images are unorm16 (quantization 1.5e-5 in feature units).
+
+use std::collections::HashMap;
+
+use crate::features::gpu::GpuFeatures;
+use crate::gpu::{
+    shaders, Bind, BindingKind, Buffer, BufferDesc, ComputePipeline, Context, Format, GpuError, Image, ImageDesc,
+    ImageUsage, PipelineDesc, SpecValue, Timings,
+};
+use crate::render::camera::{Camera, CameraGpu};
+use crate::render::cpu::Integration;
+use crate::tf::{Etf, EtfGpu};
+
+/// Brick edge in voxels for empty-space skipping.
+pub const BRICK: u32 = 8;
+
+/// Everything that changes the picture besides volume and ETFs.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RenderSettings {
+    /// The camera (its width and height are the image size).
+    pub camera: Camera,
+    /// Step between samples in units of the smallest spacing.
+    pub step: f64,
+    /// Integration mode.
+    pub integration: Integration,
+    /// Gradient headlight shading (off for verification).
+    pub shading: bool,
+    /// Ambient share of the shading.
+    pub ambient: f64,
+    /// Per-pixel jitter of the first sample with this seed.
+    pub jitter: Option<u32>,
+    /// Early termination when transmittance drops below this (SPEC §4: ≤ 1e-3).
+    pub min_transmittance: f64,
+    /// Background RGBA (default opaque black).
+    pub background: [f64; 4],
+    /// Empty-space skipping with this maximum pixel error; `None` disables it.
+    pub skip_tolerance: Option<f64>,
+}
+
+impl RenderSettings {
+    /// Verification defaults of SPEC §4: analytic, step 0.5, no shading, no jitter, T < 1e-3,
+    /// black background, skipping with error ≤ 1e-3.
+    pub fn new(camera: Camera) -> Self {
+        Self {
+            camera,
+            step: 0.5,
+            integration: Integration::Analytic,
+            shading: false,
+            ambient: 0.3,
+            jitter: None,
+            min_transmittance: 1e-3,
+            background: [0.0, 0.0, 0.0, 1.0],
+            skip_tolerance: Some(1e-3),
+        }
+    }
+}
+
+/// A volume ready to be ray cast: its feature image and brick bounds.
+pub struct GpuScene {
+    /// The sampled feature image (RG16 unorm or RG32 float).
+    pub image: Image,
+    /// vec4(min.xy, max.xy) per brick.
+    pub bounds: Vec<[f32; 4]>,
+    bounds_buffer: Buffer,
+    /// Bricks per axis.
+    pub grid: [u32; 3],
+    /// Volume dims.
+    pub dims: [usize; 3],
+    /// Box extent in world units.
+    pub extent: [f64; 3],
+    /// Smallest spacing.
+    pub unit: f64,
+    /// GPU time of the brick pass.
+    pub timings: Timings,
+}
+
+impl GpuScene {
+    /// Takes the feature image out of `features` (which must have been computed with an
+    /// image) and computes the brick bounds.
+    ///
+    /// # Errors
+    /// Missing image, GPU failures.
+    pub fn from_features(ctx: &Context, mut features: GpuFeatures) -> Result<Self, GpuError> {
+        let image = match features.image.take() {
+            Some(i) => i,
+            None => {
+                features.destroy(ctx);
+                return Err(GpuError::Usage("ray casting needs the feature image (FeatureOptions::image)".into()));
+            }
+        };
+        let dims = features.dims;
+        let spacing = features.spacing;
+        features.destroy(ctx);
+        let grid = [
+            (dims[0] as u32).div_ceil(BRICK),
+            (dims[1] as u32).div_ceil(BRICK),
+            (dims[2] as u32).div_ceil(BRICK),
+        ];
+        let nb = grid.iter().map(|&g| g as u64).product::<u64>();
+        let bounds_buffer = match ctx.create_buffer(BufferDesc::gpu_only(16 * nb), "render: brick bounds") {
+            Ok(b) => b,
+            Err(e) => {
+                ctx.destroy_image(image);
+                return Err(e);
+            }
+        };
+        let mut scene = Self {
+            image,
+            bounds: Vec::new(),
+            bounds_buffer,
+            grid,
+            dims,
+            extent: [dims[0] as f64 * spacing[0], dims[1] as f64 * spacing[1], dims[2] as f64 * spacing[2]],
+            unit: spacing[0].min(spacing[1]).min(spacing[2]),
+            timings: Timings::default(),
+        };
+        if let Err(e) = scene.compute_bounds(ctx, nb) {
+            scene.destroy(ctx);
+            return Err(e);
+        }
+        Ok(scene)
+    }
+
+    fn compute_bounds(&mut self, ctx: &Context, nb: u64) -> Result<(), GpuError> {
+        let p = ctx.create_pipeline(&PipelineDesc {
+            name: "render: brick bounds",
+            spirv: shaders::RENDER_BRICKS_COMP,
+            bindings: &[BindingKind::SampledImage, BindingKind::StorageBuffer],
+            push_constant_bytes: 32,
+            spec: &[],
+        })?;
+        let push: [u32; 8] = [
+            self.grid[0],
+            self.grid[1],
+            self.grid[2],
+            BRICK,
+            self.dims[0] as u32,
+            self.dims[1] as u32,
+            self.dims[2] as u32,
+            0,
+        ];
+        let r = (|| {
+            let mut rec = ctx.begin()?;
+            rec.begin_pass("render: brick bounds");
+            rec.dispatch(
+                &p,
+                &[Bind::Sampled(&self.image), Bind::Buffer(&self.bounds_buffer)],
+                bytemuck::cast_slice(&push),
+                [crate::gpu::groups_for(nb, 64), 1, 1],
+            )?;
+            rec.end_pass();
+            self.timings = rec.submit()?;
+            let bytes = ctx.read_buffer(&self.bounds_buffer, 0, 16 * nb)?;
+            self.bounds = bytemuck::cast_slice::<u8, [f32; 4]>(&bytes).to_vec();
+            Ok(())
+        })();
+        ctx.destroy_pipeline(p);
+        r
+    }
+
+    /// Frees the GPU resources.
+    pub fn destroy(self, ctx: &Context) {
+        ctx.destroy_image(self.image);
+        ctx.destroy_buffer(self.bounds_buffer);
+    }
+
+    /// Box diagonal in SPEC length units.
+    pub fn diagonal_units(&self) -> f64 {
+        (self.extent.iter().map(|e| e * e).sum::<f64>()).sqrt() / self.unit
+    }
+}
+
+/// Minimum over the box [lo, hi] of the quadratic form (x − μ)ᵀP(x − μ) (P positive
+/// definite, [xx, xy, yy]). Exact: 0 inside; otherwise the convex form attains its minimum on
+/// the boundary, where each edge is a 1D quadratic minimized in closed form and clamped.
+pub fn quad_form_min_over_box(mean: [f64; 2], p: [f64; 3], lo: [f64; 2], hi: [f64; 2]) -> f64 {
+    if mean[0] >= lo[0] && mean[0] <= hi[0] && mean[1] >= lo[1] && mean[1] <= hi[1] {
+        return 0.0;
+    }
+    let q = |dx: f64, dy: f64| p[0] * dx * dx + 2.0 * p[1] * dx * dy + p[2] * dy * dy;
+    let mut best = f64::INFINITY;
+    for x in [lo[0], hi[0]] {
+        let dx = x - mean[0];
+        let dy = if p[2] > 0.0 { (-p[1] * dx / p[2]).clamp(lo[1] - mean[1], hi[1] - mean[1]) } else { 0.0 };
+        best = best.min(q(dx, dy));
+    }
+    for y in [lo[1], hi[1]] {
+        let dy = y - mean[1];
+        let dx = if p[0] > 0.0 { (-p[1] * dy / p[0]).clamp(lo[0] - mean[0], hi[0] - mean[0]) } else { 0.0 };
+        best = best.min(q(dx, dy));
+    }
+    best.max(0.0)
+}
+
+/// Brick activity flags: 1 where the summed ETF extinction may reach `eps` inside the brick.
+pub fn brick_activity(bounds: &[[f32; 4]], etfs: &[Etf], eps: f64) -> Vec<u32> {
+    let prepared: Vec<([f64; 2], [f64; 3], f64)> =
+        etfs.iter().filter(|e| e.visible && e.opacity > 0.0).map(|e| (e.mean, e.precision(), e.opacity)).collect();
+    bounds
+        .iter()
+        .map(|b| {
+            let lo = [b[0] as f64, b[1] as f64];
+            let hi = [b[2] as f64, b[3] as f64];
+            let mut bound = 0.0;
+            for (m, p, a) in &prepared {
+                bound += a * (-0.5 * quad_form_min_over_box(*m, *p, lo, hi)).exp();
+                if bound >= eps {
+                    return 1;
+                }
+            }
+            u32::from(bound >= eps)
+        })
+        .collect()
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+struct Key {
+    etfs: u32,
+    mode: u32,
+    shading: bool,
+    skip: bool,
+    jitter: bool,
+}
+
+/// Statistics of one rendered frame.
+#[derive(Clone, Debug, Default)]
+pub struct FrameStats {
+    /// GPU timings (pass "render: ray cast").
+    pub timings: Timings,
+    /// Bricks marked inactive (skipped) out of all bricks.
+    pub bricks_skipped: usize,
+    /// All bricks.
+    pub bricks: usize,
+    /// ETFs rendered (visible, positive opacity).
+    pub etfs: usize,
+}
+
+/// Renders [`GpuScene`]s; owns the target image and the cached pipelines.
+pub struct GpuRenderer {
+    pipelines: HashMap<Key, ComputePipeline>,
+    target: Option<Image>,
+    buffers: Vec<Buffer>,
+}
+
+impl Default for GpuRenderer {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl GpuRenderer {
+    /// An empty renderer (pipelines are built on first use).
+    pub fn new() -> Self {
+        Self { pipelines: HashMap::new(), target: None, buffers: Vec::new() }
+    }
+
+    /// Frees the GPU resources.
+    pub fn destroy(mut self, ctx: &Context) {
+        for (_, p) in self.pipelines.drain() {
+            ctx.destroy_pipeline(p);
+        }
+        if let Some(t) = self.target.take() {
+            ctx.destroy_image(t);
+        }
+        for b in self.buffers.drain(..) {
+            ctx.destroy_buffer(b);
+        }
+    }
+
+    fn pipeline(&mut self, ctx: &Context, key: Key) -> Result<&ComputePipeline, GpuError> {
+        if !self.pipelines.contains_key(&key) {
+            let p = ctx.create_pipeline(&PipelineDesc {
+                name: "render: ray cast",
+                spirv: shaders::RENDER_RAYCAST_COMP,
+                bindings: &[
+                    BindingKind::SampledImage,
+                    BindingKind::StorageBuffer,
+                    BindingKind::StorageImage,
+                    BindingKind::StorageBuffer,
+                    BindingKind::StorageBuffer,
+                ],
+                push_constant_bytes: 0,
+                spec: &[
+                    (0, SpecValue::U32(key.etfs)),
+                    (1, SpecValue::U32(key.mode)),
+                    (2, SpecValue::Bool(key.shading)),
+                    (3, SpecValue::Bool(key.skip)),
+                    (4, SpecValue::Bool(key.jitter)),
+                ],
+            })?;
+            self.pipelines.insert(key, p);
+        }
+        Ok(&self.pipelines[&key])
+    }
+
+    /// Renders one frame and returns linear RGBA floats (row 0 at the top).
+    ///
+    /// # Errors
+    /// Bad settings, GPU failures.
+    pub fn render(
+        &mut self,
+        ctx: &Context,
+        scene: &GpuScene,
+        etfs: &[Etf],
+        s: &RenderSettings,
+    ) -> Result<(Vec<[f32; 4]>, FrameStats), GpuError> {
+        let (width, height) = (s.camera.width, s.camera.height);
+        if width == 0 || height == 0 {
+            return Err(GpuError::Usage("image size must be positive".into()));
+        }
+        if !(s.step.is_finite() && s.step > 0.0) {
+            return Err(GpuError::Usage(format!("step must be a positive number of voxels, got {}", s.step)));
+        }
+        let visible: Vec<EtfGpu> = EtfGpu::visible(etfs);
+        let nb = scene.bounds.len();
+        let (active, skip) = match s.skip_tolerance {
+            Some(tol) if !visible.is_empty() => {
+                let eps = tol / (2.0 * scene.diagonal_units());
+                (brick_activity(&scene.bounds, etfs, eps), true)
+            }
+            _ => (vec![1u32; nb.max(1)], false),
+        };
+        let skipped = if skip { active.iter().filter(|&&a| a == 0).count() } else { 0 };
+        // Target image (reused while the size stays).
+        let need_new = self.target.as_ref().map(|t| t.extent() != [width, height, 1]).unwrap_or(true);
+        if need_new {
+            if let Some(t) = self.target.take() {
+                ctx.destroy_image(t);
+            }
+            self.target = Some(ctx.create_image(
+                ImageDesc { extent: [width, height, 1], format: Format::Rgba32Float, usage: ImageUsage::Storage },
+                "render: target",
+            )?);
+        }
+        for b in self.buffers.drain(..) {
+            ctx.destroy_buffer(b);
+        }
+        // With no visible ETF the image is the background: keep one dummy ETF record so the
+        // pipeline has a valid binding, and render with NUM_ETF = 0.
+        let etf_bytes: Vec<u8> = if visible.is_empty() {
+            vec![0u8; std::mem::size_of::<EtfGpu>()]
+        } else {
+            bytemuck::cast_slice(&visible).to_vec()
+        };
+        let cam = CameraGpu::from_camera(&s.camera);
+        let mut words: Vec<u32> = bytemuck::cast_slice::<CameraGpu, u32>(std::slice::from_ref(&cam)).to_vec();
+        let mut f32s: Vec<f32> = Vec::with_capacity(12);
+        f32s.extend(scene.extent.map(|x| x as f32));
+        f32s.push(scene.unit as f32);
+        f32s.extend(s.background.map(|x| x as f32));
+        f32s.extend([s.step as f32, s.min_transmittance as f32, s.jitter.unwrap_or(0) as f32, s.ambient as f32]);
+        words.extend(f32s.iter().map(|x| x.to_bits()));
+        words.extend([scene.grid[0], scene.grid[1], scene.grid[2], BRICK]);
+        words.extend(
+            [scene.dims[0] as f32, scene.dims[1] as f32, scene.dims[2] as f32, 0.0].map(|x: f32| x.to_bits()),
+        );
+        let mk = |ctx: &Context, bytes: &[u8], name: &str| -> Result<Buffer, GpuError> {
+            let mut b = ctx.create_buffer(BufferDesc::gpu_only(bytes.len() as u64), name)?;
+            if let Err(e) = ctx.write_buffer(&mut b, 0, bytes) {
+                ctx.destroy_buffer(b);
+                return Err(e);
+            }
+            Ok(b)
+        };
+        self.buffers.push(mk(ctx, &etf_bytes, "render: etfs")?);
+        self.buffers.push(mk(ctx, bytemuck::cast_slice(&active), "render: brick activity")?);
+        self.buffers.push(mk(ctx, bytemuck::cast_slice(&words), "render: frame")?);
+        let key = Key {
+            etfs: visible.len() as u32,
+            mode: match s.integration {
+                Integration::Analytic => 0,
+                Integration::Numeric => 1,
+            },
+            shading: s.shading,
+            skip,
+            jitter: s.jitter.is_some(),
+        };
+        self.pipeline(ctx, key)?;
+        let p = &self.pipelines[&key];
+        let target = self.target.as_ref().expect("created above");
+        let out = ctx.create_buffer(BufferDesc::readback(16 * width as u64 * height as u64), "render: readback")?;
+        let res = (|| {
+            let mut rec = ctx.begin()?;
+            rec.begin_pass("render: ray cast");
+            rec.dispatch(
+                p,
+                &[
+                    Bind::Sampled(&scene.image),
+                    Bind::Buffer(&self.buffers[0]),
+                    Bind::StorageImage(target),
+                    Bind::Buffer(&self.buffers[1]),
+                    Bind::Buffer(&self.buffers[2]),
+                ],
+                &[],
+                [width.div_ceil(8), height.div_ceil(8), 1],
+            )?;
+            rec.end_pass();
+            rec.copy_image_to_buffer(target, &out);
+            let t = rec.submit()?;
+            let px = out
+                .mapped()
+                .map(|m| bytemuck::cast_slice::<u8, [f32; 4]>(m).to_vec())
+                .ok_or_else(|| GpuError::Usage("readback buffer is not mapped".into()))?;
+            Ok((px, FrameStats { timings: t, bricks_skipped: skipped, bricks: nb, etfs: visible.len() }))
+        })();
+        ctx.destroy_buffer(out);
+        res
+    }
+}
