@@ -103,7 +103,9 @@ pub fn parse_bins(s: &str) -> Result<[usize; 2]> {
         .iter()
         .map(|p| p.trim().parse::<usize>())
         .collect::<Result<_, _>>()
-        .map_err(|_| anyhow::anyhow!("--bins: expected B or BXxBY (e.g. 256 or 128x64), got `{s}`"))?;
+        .map_err(|_| {
+            anyhow::anyhow!("--bins: expected B or BXxBY (e.g. 256 or 128x64), got `{s}`")
+        })?;
     let b = match v.as_slice() {
         [b] => [*b, *b],
         [x, y] => [*x, *y],
@@ -133,8 +135,9 @@ impl VolumeArgs {
         o.field.clone_from(&self.field);
         match (&self.dims, &self.voxel_type) {
             (Some(d), Some(t)) => {
-                let dims = volume::parse_dims_arg(d)
-                    .with_context(|| format!("--dims: expected three positive integers like 64,64,93, got `{d}`"))?;
+                let dims = volume::parse_dims_arg(d).with_context(|| {
+                    format!("--dims: expected three positive integers like 64,64,93, got `{d}`")
+                })?;
                 let ty = volume::parse_voxel_type(t).with_context(|| {
                     format!("--type: unknown voxel type `{t}`; use uint8, int8, uint16, int16, uint32, int32, float32 or float64")
                 })?;
@@ -142,7 +145,10 @@ impl VolumeArgs {
                     Some(e) => volume::parse_endian(e)
                         .with_context(|| format!("--endian: expected little or big, got `{e}`"))?,
                     None if ty.size() == 1 => Endian::Little,
-                    None => bail!("--endian: a {}-byte voxel type needs --endian little or big", ty.size()),
+                    None => bail!(
+                        "--endian: a {}-byte voxel type needs --endian little or big",
+                        ty.size()
+                    ),
                 };
                 let mut spec = RawSpec::new(dims, ty, endian);
                 spec.header_bytes = self.header_bytes;
@@ -152,7 +158,9 @@ impl VolumeArgs {
                 o.raw = Some(spec);
             }
             (None, None) => {}
-            _ => bail!("raw volumes need both --dims and --type (and --endian for multi-byte types)"),
+            _ => {
+                bail!("raw volumes need both --dims and --type (and --endian for multi-byte types)")
+            }
         }
         Ok(o)
     }
@@ -168,7 +176,10 @@ impl VolumeArgs {
 }
 
 fn gpu_context(cli: &Cli) -> Result<Context> {
-    let ctx = Context::new(&GpuOptions { validation: cli.validation, device_index: cli.device })?;
+    let ctx = Context::new(&GpuOptions {
+        validation: cli.validation,
+        device_index: cli.device,
+    })?;
     log::info!("GPU: {}", ctx.info().summary());
     Ok(ctx)
 }
@@ -179,7 +190,11 @@ fn finish_gpu(ctx: &Context) -> Result<()> {
         bail!(
             "{} Vulkan validation message(s) (run with -v to see them): {}",
             ctx.validation().total(),
-            ctx.validation().messages().first().cloned().unwrap_or_default()
+            ctx.validation()
+                .messages()
+                .first()
+                .cloned()
+                .unwrap_or_default()
         );
     }
     Ok(())
@@ -190,7 +205,10 @@ fn cmd_devices() -> Result<()> {
     if devs.is_empty() {
         bail!("the Vulkan loader reports no device; install Mesa's lavapipe: apt-get install mesa-vulkan-drivers");
     }
-    let chosen = devs.iter().max_by_key(|d| (d.kind, std::cmp::Reverse(d.index))).map(|d| d.index);
+    let chosen = devs
+        .iter()
+        .max_by_key(|d| (d.kind, std::cmp::Reverse(d.index)))
+        .map(|d| d.index);
     for d in &devs {
         let mark = if Some(d.index) == chosen { "*" } else { " " };
         println!("{mark} {}", d.summary());
@@ -241,7 +259,12 @@ fn cmd_info(a: &InfoArgs) -> Result<()> {
     Ok(())
 }
 
-pub fn volume_histogram(cli: &Cli, vol: &Volume, bins: [usize; 2], cpu: bool) -> Result<(Histogram2D, Normalization, f64)> {
+pub fn volume_histogram(
+    cli: &Cli,
+    vol: &Volume,
+    bins: [usize; 2],
+    cpu: bool,
+) -> Result<(Histogram2D, Normalization, f64)> {
     let t = Instant::now();
     if cpu {
         let f = features::compute_features_f64(vol, None, None)?;
@@ -249,11 +272,19 @@ pub fn volume_histogram(cli: &Cli, vol: &Volume, bins: [usize; 2], cpu: bool) ->
         return Ok((h, f.norm, t.elapsed().as_secs_f64()));
     }
     let ctx = gpu_context(cli)?;
-    let opts = features::gpu::FeatureOptions { bins: Some(bins), image: None, ..Default::default() };
+    let opts = features::gpu::FeatureOptions {
+        bins: Some(bins),
+        image: None,
+        ..Default::default()
+    };
     let g = features::gpu::compute_features_gpu(&ctx, vol, &opts)?;
     let norm = g.norm;
     let hist = g.histogram.clone();
-    log::info!("GPU feature passes: {:.2} ms over {} slab(s)", g.timings.total_ms(), g.slabs);
+    log::info!(
+        "GPU feature passes: {:.2} ms over {} slab(s)",
+        g.timings.total_ms(),
+        g.slabs
+    );
     g.destroy(&ctx);
     finish_gpu(&ctx)?;
     let h = hist.context("GPU histogram missing")?;
@@ -264,7 +295,12 @@ fn cmd_histogram(cli: &Cli, a: &HistogramArgs) -> Result<()> {
     let bins = parse_bins(&a.bins)?;
     let vol = a.vol.open()?;
     let (h, norm, secs) = volume_histogram(cli, &vol, bins, a.cpu)?;
-    let name = a.vol.volume.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = a
+        .vol
+        .volume
+        .file_name()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let pic = crate::plot::histogram_picture(&h, &norm, &name, &[]);
     write_png(&pic, &a.output)?;
     if let Some(j) = &a.json {
@@ -288,7 +324,8 @@ fn cmd_histogram(cli: &Cli, a: &HistogramArgs) -> Result<()> {
 }
 
 fn write_png(c: &crate::plot::Canvas, path: &Path) -> Result<()> {
-    c.save_png(path).with_context(|| format!("writing {}", path.display()))
+    c.save_png(path)
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 /// Runs the command line; returns the process exit code.

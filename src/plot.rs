@@ -20,7 +20,11 @@ pub struct Canvas {
 impl Canvas {
     /// A canvas filled with `bg`.
     pub fn new(width: usize, height: usize, bg: [u8; 3]) -> Self {
-        Self { width, height, px: vec![bg; width * height] }
+        Self {
+            width,
+            height,
+            px: vec![bg; width * height],
+        }
     }
     /// Sets one pixel (ignored outside).
     pub fn put(&mut self, x: i64, y: i64, c: [u8; 3]) {
@@ -78,7 +82,11 @@ impl Canvas {
     pub fn to_image(&self) -> image::RgbImage {
         let mut img = image::RgbImage::new(self.width as u32, self.height as u32);
         for (i, p) in self.px.iter().enumerate() {
-            img.put_pixel((i % self.width) as u32, (i / self.width) as u32, image::Rgb(*p));
+            img.put_pixel(
+                (i % self.width) as u32,
+                (i / self.width) as u32,
+                image::Rgb(*p),
+            );
         }
         img
     }
@@ -89,8 +97,13 @@ impl Canvas {
     pub fn save_png(&self, path: &std::path::Path) -> std::io::Result<()> {
         let mut bytes = Vec::new();
         self.to_image()
-            .write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)
-            .map_err(|e| std::io::Error::other(format!("{}: PNG encoding failed: {e}", path.display())))?;
+            .write_to(
+                &mut std::io::Cursor::new(&mut bytes),
+                image::ImageFormat::Png,
+            )
+            .map_err(|e| {
+                std::io::Error::other(format!("{}: PNG encoding failed: {e}", path.display()))
+            })?;
         crate::util::write_atomic(path, &bytes)
     }
 }
@@ -133,7 +146,12 @@ pub struct Ellipse {
 
 /// Renders a histogram as a picture: log10(1 + count) in viridis, axes with raw value and
 /// gradient ranges, a colour bar, and 1σ/2σ ellipses of fitted components.
-pub fn histogram_picture(h: &Histogram2D, norm: &Normalization, title: &str, ellipses: &[Ellipse]) -> Canvas {
+pub fn histogram_picture(
+    h: &Histogram2D,
+    norm: &Normalization,
+    title: &str,
+    ellipses: &[Ellipse],
+) -> Canvas {
     let [bx, by] = h.bins;
     // Each bin is at least 1 pixel; small histograms are magnified to ~512 px.
     let sx = (512 / bx).max(1);
@@ -146,15 +164,39 @@ pub fn histogram_picture(h: &Histogram2D, norm: &Normalization, title: &str, ell
     for yb in 0..by {
         for xb in 0..bx {
             let n = h.count[xb + bx * yb];
-            let col = if n > 0.0 { viridis((1.0 + n).log10() / lmax) } else { [20, 20, 20] };
+            let col = if n > 0.0 {
+                viridis((1.0 + n).log10() / lmax)
+            } else {
+                [20, 20, 20]
+            };
             // Gradient' grows upwards: bin row yb is drawn at the bottom for yb = 0.
             let py = top + ph - (yb + 1) * sy;
-            c.rect((left + xb * sx) as i64, py as i64, sx as i64, sy as i64, col);
+            c.rect(
+                (left + xb * sx) as i64,
+                py as i64,
+                sx as i64,
+                sy as i64,
+                col,
+            );
         }
     }
     let black = [0, 0, 0];
-    c.line(left as f64 - 1.0, top as f64, left as f64 - 1.0, (top + ph) as f64, black, 1);
-    c.line(left as f64 - 1.0, (top + ph) as f64, (left + pw) as f64, (top + ph) as f64, black, 1);
+    c.line(
+        left as f64 - 1.0,
+        top as f64,
+        left as f64 - 1.0,
+        (top + ph) as f64,
+        black,
+        1,
+    );
+    c.line(
+        left as f64 - 1.0,
+        (top + ph) as f64,
+        (left + pw) as f64,
+        (top + ph) as f64,
+        black,
+        1,
+    );
     // Ticks at quarters with normalized and raw values.
     for q in 0..=4 {
         let t = q as f64 / 4.0;
@@ -162,18 +204,47 @@ pub fn histogram_picture(h: &Histogram2D, norm: &Normalization, title: &str, ell
         c.line(x, (top + ph) as f64, x, (top + ph + 5) as f64, black, 1);
         let raw = norm.vmin + t * (norm.vmax - norm.vmin);
         let s = fmt_num(raw);
-        c.text(x as i64 - Canvas::text_width(&s, 1) / 2, (top + ph + 9) as i64, &s, black, 1);
+        c.text(
+            x as i64 - Canvas::text_width(&s, 1) / 2,
+            (top + ph + 9) as i64,
+            &s,
+            black,
+            1,
+        );
         let y = (top + ph) as f64 - t * ph as f64;
         c.line(left as f64 - 6.0, y, left as f64 - 1.0, y, black, 1);
         let g = fmt_num(t * norm.gmax);
-        c.text(left as i64 - 8 - Canvas::text_width(&g, 1), y as i64 - 4, &g, black, 1);
+        c.text(
+            left as i64 - 8 - Canvas::text_width(&g, 1),
+            y as i64 - 4,
+            &g,
+            black,
+            1,
+        );
     }
     let xl = "value (raw units)";
-    c.text((left + pw / 2) as i64 - Canvas::text_width(xl, 1) / 2, (top + ph + 26) as i64, xl, black, 1);
+    c.text(
+        (left + pw / 2) as i64 - Canvas::text_width(xl, 1) / 2,
+        (top + ph + 26) as i64,
+        xl,
+        black,
+        1,
+    );
     c.text(4, 8, "|grad value'|", black, 1);
     c.text(4, 20, "per unit length", black, 1);
-    c.text((left + pw / 2) as i64 - Canvas::text_width(title, 1) / 2, 14, title, black, 1);
-    let foot = format!("{} voxels, {}x{} bins, log10(1+count)", h.total() as u64, bx, by);
+    c.text(
+        (left + pw / 2) as i64 - Canvas::text_width(title, 1) / 2,
+        14,
+        title,
+        black,
+        1,
+    );
+    let foot = format!(
+        "{} voxels, {}x{} bins, log10(1+count)",
+        h.total() as u64,
+        bx,
+        by
+    );
     c.text(left as i64, (top + ph + 44) as i64, &foot, [80, 80, 80], 1);
     // Colour bar.
     let cbx = (left + pw + 20) as i64;
@@ -190,7 +261,12 @@ pub fn histogram_picture(h: &Histogram2D, norm: &Normalization, title: &str, ell
             (e.color[1].clamp(0.0, 1.0) * 255.0) as u8,
             (e.color[2].clamp(0.0, 1.0) * 255.0) as u8,
         ];
-        let to_px = |x: f64, y: f64| (left as f64 + x * pw as f64, (top + ph) as f64 - y * ph as f64);
+        let to_px = |x: f64, y: f64| {
+            (
+                left as f64 + x * pw as f64,
+                (top + ph) as f64 - y * ph as f64,
+            )
+        };
         let (a, b, d) = (e.cov[0], e.cov[1], e.cov[2]);
         // Principal axes of the covariance.
         let tr = 0.5 * (a + d);
@@ -214,7 +290,13 @@ pub fn histogram_picture(h: &Histogram2D, norm: &Normalization, title: &str, ell
             }
         }
         let p = to_px(e.mean[0], e.mean[1]);
-        c.text(p.0 as i64 + 3, p.1 as i64 - 10, &e.label, [255, 255, 255], 1);
+        c.text(
+            p.0 as i64 + 3,
+            p.1 as i64 - 10,
+            &e.label,
+            [255, 255, 255],
+            1,
+        );
     }
     c
 }

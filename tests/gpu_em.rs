@@ -12,7 +12,12 @@ use voxmix::volume::{Volume, VoxelData};
 /// f64 twin of one pass over weighted points with optional within-group covariance.
 fn pass_f64(pts: &[([f64; 2], f64, [f64; 3])], comps: &[PassComponent]) -> PassStats {
     let k = comps.len();
-    let mut out = PassStats { n: vec![0.0; k], s: vec![[0.0; 2]; k], m: vec![[0.0; 3]; k], loglik: 0.0 };
+    let mut out = PassStats {
+        n: vec![0.0; k],
+        s: vec![[0.0; 2]; k],
+        m: vec![[0.0; 3]; k],
+        loglik: 0.0,
+    };
     for (x, w, c) in pts {
         let mut l = vec![0.0; k];
         for (j, cp) in comps.iter().enumerate() {
@@ -20,8 +25,12 @@ fn pass_f64(pts: &[([f64; 2], f64, [f64; 3])], comps: &[PassComponent]) -> PassS
             let det = a * d - b * b;
             let p = [d / det, -b / det, a / det];
             let dx = [x[0] - cp.mean[0], x[1] - cp.mean[1]];
-            let q = p[0] * dx[0] * dx[0] + 2.0 * p[1] * dx[0] * dx[1] + p[2] * dx[1] * dx[1]
-                + p[0] * c[0] + 2.0 * p[1] * c[1] + p[2] * c[2];
+            let q = p[0] * dx[0] * dx[0]
+                + 2.0 * p[1] * dx[0] * dx[1]
+                + p[2] * dx[1] * dx[1]
+                + p[0] * c[0]
+                + 2.0 * p[1] * c[1]
+                + p[2] * c[2];
             l[j] = cp.weight.ln() - (2.0 * std::f64::consts::PI).ln() - 0.5 * det.ln() - 0.5 * q;
         }
         let m = l.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
@@ -88,22 +97,40 @@ fn gpu_em_pass_matches_f64_on_voxels() {
     let data: Vec<f32> = (0..dims.iter().product::<usize>())
         .map(|i| ((i % 97) as f32 * 0.37).sin() * 100.0 + rng.random::<f32>() * 20.0)
         .collect();
-    let vol = Volume { dims, spacing: [1.0, 1.0, 1.5], data: VoxelData::F32(data), source: "random".into() };
+    let vol = Volume {
+        dims,
+        spacing: [1.0, 1.0, 1.5],
+        data: VoxelData::F32(data),
+        source: "random".into(),
+    };
     let f = compute_features_gpu(
         &ctx,
         &vol,
-        &FeatureOptions { keep_features: true, image: None, bins: None, max_slab_bytes: Some(8 * 48 * 40 * 8), ..Default::default() },
+        &FeatureOptions {
+            keep_features: true,
+            image: None,
+            bins: None,
+            max_slab_bytes: Some(8 * 48 * 40 * 8),
+            ..Default::default()
+        },
     )
     .expect("features");
     assert!(f.chunks.len() > 1);
     let feats = f.read_features(&ctx).expect("read");
-    let pts: Vec<([f64; 2], f64, [f64; 3])> =
-        feats.iter().map(|p| ([p[0] as f64, p[1] as f64], 1.0, [0.0; 3])).collect();
+    let pts: Vec<([f64; 2], f64, [f64; 3])> = feats
+        .iter()
+        .map(|p| ([p[0] as f64, p[1] as f64], 1.0, [0.0; 3]))
+        .collect();
     let mut em = GpuEmData::from_features(&ctx, &f, 97).expect("em data");
     for k in [1usize, 3, 8, 16] {
         let c = comps(&mut rng, k);
         let g = em.pass(&c).expect("pass");
-        compare(&g, &pass_f64(&pts, &c), vol.len() as f64, &format!("voxels K={k}"));
+        compare(
+            &g,
+            &pass_f64(&pts, &c),
+            vol.len() as f64,
+            &format!("voxels K={k}"),
+        );
     }
     assert!(em.pass(&[]).is_err());
     em.destroy();
@@ -123,7 +150,11 @@ fn gpu_em_pass_matches_f64_on_groups() {
     }
     let mut pts = Vec::new();
     for b in h.occupied() {
-        pts.push((h.bin_mean(b).expect("occupied"), h.count[b], h.bin_cov(b).expect("occupied")));
+        pts.push((
+            h.bin_mean(b).expect("occupied"),
+            h.count[b],
+            h.bin_cov(b).expect("occupied"),
+        ));
     }
     let mut em = GpuEmData::from_histogram(&ctx, &h, 16).expect("groups");
     for k in [1usize, 4, 8] {

@@ -19,18 +19,30 @@ fn random_volume(dims: [usize; 3], spacing: [f64; 3], seed: u64) -> Volume {
     for k in 0..dims[2] {
         for j in 0..dims[1] {
             for i in 0..dims[0] {
-                let p = [i as f64 / dims[0] as f64, j as f64 / dims[1] as f64, k as f64 / dims[2] as f64];
+                let p = [
+                    i as f64 / dims[0] as f64,
+                    j as f64 / dims[1] as f64,
+                    k as f64 / dims[2] as f64,
+                ];
                 let r2: f64 = (0..3).map(|a| (p[a] - c[a]).powi(2)).sum();
                 let v = 30000.0 * (-4.0 * r2).exp() + 3000.0 * rng.random::<f64>();
                 data.push(v.round() as u16);
             }
         }
     }
-    Volume { dims, spacing, data: VoxelData::U16(data), source: format!("random volume seed {seed}") }
+    Volume {
+        dims,
+        spacing,
+        data: VoxelData::U16(data),
+        source: format!("random volume seed {seed}"),
+    }
 }
 
 fn max_abs_diff(gpu: &[[f32; 2]], cpu: &[[f64; 2]], axis: usize) -> f64 {
-    gpu.iter().zip(cpu).map(|(g, c)| (g[axis] as f64 - c[axis]).abs()).fold(0.0, f64::max)
+    gpu.iter()
+        .zip(cpu)
+        .map(|(g, c)| (g[axis] as f64 - c[axis]).abs())
+        .fold(0.0, f64::max)
 }
 
 /// Features (value', gradient') agree with the f64 reference within f32 rounding, also when
@@ -42,7 +54,7 @@ fn gpu_features_match_f64_reference_across_slabs() {
         (1u64, [37usize, 29, 23], [1.0, 1.0, 1.0], None),
         (2, [33, 40, 27], [0.7, 1.3, 2.1], Some(8 * 33 * 40 * 5)),
         (3, [16, 9, 31], [1.0, 0.5, 1.0], Some(12 * 16 * 9)), // one layer (+2 halo layers) per slab
-        (4, [20, 21, 1], [1.0, 1.0, 1.0], None),            // a single slice: ∂z = 0
+        (4, [20, 21, 1], [1.0, 1.0, 1.0], None),              // a single slice: ∂z = 0
     ] {
         let vol = random_volume(dims, spacing, seed);
         let cpu = compute_features_f64(&vol, None, None).expect("cpu features");
@@ -68,7 +80,12 @@ fn gpu_features_match_f64_reference_across_slabs() {
         // from f32 differences, ≤ 1e-5 absolute on [0, 1] (the acceptance bound is 1e-4).
         assert!(ev <= 1e-6, "value' differs by {ev}");
         assert!(eg <= 1e-5, "gradient' differs by {eg}");
-        assert!(rel_gmax <= 1e-5, "gmax differs: gpu {} cpu {}", g.norm.gmax, cpu.norm.gmax);
+        assert!(
+            rel_gmax <= 1e-5,
+            "gmax differs: gpu {} cpu {}",
+            g.norm.gmax,
+            cpu.norm.gmax
+        );
 
         // The histogram of the GPU's own features, binned in f64, must match the GPU histogram:
         // counts exactly, moments to fixed-point resolution.
@@ -100,12 +117,21 @@ fn gpu_features_match_f64_reference_across_slabs() {
         // i.e. ≤ 2^-25 in feature units, the same size as the f32 rounding of the features
         // themselves; the fixed-point sums add only 2^-31.
         let tol = 64.0 * 2f64.powi(-23);
-        assert!(worst < tol, "histogram moments differ by {worst} bin widths per voxel");
+        assert!(
+            worst < tol,
+            "histogram moments differ by {worst} bin widths per voxel"
+        );
         // Against the f64 features' histogram: same total, bins differ only by voxels that sit
         // within f32 rounding of a bin edge.
         let h64 = cpu.histogram([64, 48]);
-        let moved: f64 = (0..h.len()).map(|b| (h.count[b] - h64.count[b]).abs()).sum::<f64>() / 2.0;
-        assert!(moved <= 0.001 * vol.len() as f64 + 2.0, "{moved} voxels changed bins");
+        let moved: f64 = (0..h.len())
+            .map(|b| (h.count[b] - h64.count[b]).abs())
+            .sum::<f64>()
+            / 2.0;
+        assert!(
+            moved <= 0.001 * vol.len() as f64 + 2.0,
+            "{moved} voxels changed bins"
+        );
         g.destroy(&ctx);
     }
     common::assert_clean(&ctx);
@@ -115,10 +141,20 @@ fn gpu_features_match_f64_reference_across_slabs() {
 #[test]
 fn gpu_features_reject_constant_volume() {
     let ctx = common::gpu();
-    let vol = Volume { dims: [4, 4, 4], spacing: [1.0; 3], data: VoxelData::U8(vec![7; 64]), source: "flat.raw".into() };
-    let err = compute_features_gpu(&ctx, &vol, &FeatureOptions::default()).err().expect("must fail");
+    let vol = Volume {
+        dims: [4, 4, 4],
+        spacing: [1.0; 3],
+        data: VoxelData::U8(vec![7; 64]),
+        source: "flat.raw".into(),
+    };
+    let err = compute_features_gpu(&ctx, &vol, &FeatureOptions::default())
+        .err()
+        .expect("must fail");
     let msg = err.to_string();
-    assert!(msg.contains("flat.raw") && msg.contains("constant"), "{msg}");
+    assert!(
+        msg.contains("flat.raw") && msg.contains("constant"),
+        "{msg}"
+    );
     common::assert_clean(&ctx);
 }
 
@@ -128,16 +164,36 @@ fn gpu_histogram_edges_and_heavy_bins() {
     let ctx = common::gpu();
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     let dims = [64usize, 64, 32];
-    let data: Vec<u8> = (0..dims.iter().product::<usize>()).map(|_| if rng.random::<f64>() < 0.77 { 0 } else { 255 }).collect();
-    let vol = Volume { dims, spacing: [1.0; 3], data: VoxelData::U8(data), source: "binary".into() };
-    let g = compute_features_gpu(&ctx, &vol, &FeatureOptions { bins: Some([256, 256]), image: None, ..Default::default() })
-        .expect("gpu");
-    let cpu = compute_features_f64(&vol, None, None).expect("cpu").histogram([256, 256]);
+    let data: Vec<u8> = (0..dims.iter().product::<usize>())
+        .map(|_| if rng.random::<f64>() < 0.77 { 0 } else { 255 })
+        .collect();
+    let vol = Volume {
+        dims,
+        spacing: [1.0; 3],
+        data: VoxelData::U8(data),
+        source: "binary".into(),
+    };
+    let g = compute_features_gpu(
+        &ctx,
+        &vol,
+        &FeatureOptions {
+            bins: Some([256, 256]),
+            image: None,
+            ..Default::default()
+        },
+    )
+    .expect("gpu");
+    let cpu = compute_features_f64(&vol, None, None)
+        .expect("cpu")
+        .histogram([256, 256]);
     let h = g.histogram.as_ref().expect("hist");
     for b in 0..h.len() {
         assert_eq!(h.count[b], cpu.count[b], "bin {b}");
         if let (Some(m1), Some(m2)) = (h.bin_mean(b), cpu.bin_mean(b)) {
-            assert!((m1[0] - m2[0]).abs() < 1e-6 && (m1[1] - m2[1]).abs() < 1e-5, "bin {b}: {m1:?} vs {m2:?}");
+            assert!(
+                (m1[0] - m2[0]).abs() < 1e-6 && (m1[1] - m2[1]).abs() < 1e-5,
+                "bin {b}: {m1:?} vs {m2:?}"
+            );
         }
     }
     g.destroy(&ctx);

@@ -16,12 +16,18 @@ use voxmix::volume::{Volume, VoxelData};
 
 fn blob_volume(dims: [usize; 3], spacing: [f64; 3], seed: u64) -> Volume {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let centres: Vec<[f64; 3]> = (0..3).map(|_| [rng.random(), rng.random(), rng.random()]).collect();
+    let centres: Vec<[f64; 3]> = (0..3)
+        .map(|_| [rng.random(), rng.random(), rng.random()])
+        .collect();
     let mut data = Vec::new();
     for k in 0..dims[2] {
         for j in 0..dims[1] {
             for i in 0..dims[0] {
-                let p = [(i as f64 + 0.5) / dims[0] as f64, (j as f64 + 0.5) / dims[1] as f64, (k as f64 + 0.5) / dims[2] as f64];
+                let p = [
+                    (i as f64 + 0.5) / dims[0] as f64,
+                    (j as f64 + 0.5) / dims[1] as f64,
+                    (k as f64 + 0.5) / dims[2] as f64,
+                ];
                 let mut v = 0.0;
                 for (n, c) in centres.iter().enumerate() {
                     let r2: f64 = (0..3).map(|a| (p[a] - c[a]).powi(2)).sum();
@@ -31,13 +37,32 @@ fn blob_volume(dims: [usize; 3], spacing: [f64; 3], seed: u64) -> Volume {
             }
         }
     }
-    Volume { dims, spacing, data: VoxelData::F32(data), source: format!("blobs {seed}") }
+    Volume {
+        dims,
+        spacing,
+        data: VoxelData::F32(data),
+        source: format!("blobs {seed}"),
+    }
 }
 
 fn etfs() -> Vec<Etf> {
     vec![
-        Etf::new([0.25, 0.3], [0.004, 0.001, 0.01], [1.0, 0.4, 0.2], 0.08, true).expect("etf"),
-        Etf::new([0.55, 0.5], [0.003, -0.0015, 0.02], [0.2, 0.9, 0.3], 0.15, true).expect("etf"),
+        Etf::new(
+            [0.25, 0.3],
+            [0.004, 0.001, 0.01],
+            [1.0, 0.4, 0.2],
+            0.08,
+            true,
+        )
+        .expect("etf"),
+        Etf::new(
+            [0.55, 0.5],
+            [0.003, -0.0015, 0.02],
+            [0.2, 0.9, 0.3],
+            0.15,
+            true,
+        )
+        .expect("etf"),
         Etf::new([0.85, 0.2], [0.002, 0.0, 0.004], [0.3, 0.4, 1.0], 0.6, true).expect("etf"),
         Etf::new([0.5, 0.5], [0.01, 0.0, 0.01], [1.0, 1.0, 1.0], 5.0, false).expect("etf"), // invisible
     ]
@@ -54,16 +79,29 @@ fn setup(ctx: &Context, vol: &Volume, format: Format) -> Setup {
     let g = compute_features_gpu(
         ctx,
         vol,
-        &FeatureOptions { keep_features: true, image: Some(format), bins: None, ..Default::default() },
+        &FeatureOptions {
+            keep_features: true,
+            image: Some(format),
+            bins: None,
+            ..Default::default()
+        },
     )
     .expect("features");
     let feats = g.read_features(ctx).expect("read");
     let scene = GpuScene::from_features(ctx, g).expect("scene");
-    Setup { scene, feats, dims: vol.dims, spacing: vol.spacing }
+    Setup {
+        scene,
+        feats,
+        dims: vol.dims,
+        spacing: vol.spacing,
+    }
 }
 
 fn max_err(a: &[[f32; 4]], b: &voxmix::render::image::FloatImage) -> f64 {
-    assert!(a.iter().flatten().all(|v| v.is_finite()), "non-finite GPU pixel");
+    assert!(
+        a.iter().flatten().all(|v| v.is_finite()),
+        "non-finite GPU pixel"
+    );
     a.iter()
         .zip(&b.rgba)
         .flat_map(|(p, q)| (0..4).map(move |c| (p[c] as f64 - q[c] as f64).abs()))
@@ -89,17 +127,28 @@ fn gpu_render_matches_cpu_reference() {
         ortho.view_up = [0.0, 0.0, 1.0];
         cams.push(ortho);
         for cam in &cams {
-            for (integration, step) in [(Integration::Analytic, 0.5), (Integration::Numeric, 0.5), (Integration::Analytic, 1.7)] {
+            for (integration, step) in [
+                (Integration::Analytic, 0.5),
+                (Integration::Numeric, 0.5),
+                (Integration::Analytic, 1.7),
+            ] {
                 let mut st = RenderSettings::new(cam.clone());
                 st.step = step;
                 st.integration = integration;
                 st.skip_tolerance = None;
                 let (px, stats) = r.render(&ctx, &s.scene, &e, &st).expect("render");
                 assert_eq!(stats.etfs, 3);
-                let p = CpuParams { step, integration, ..CpuParams::default() };
+                let p = CpuParams {
+                    step,
+                    integration,
+                    ..CpuParams::default()
+                };
                 let reference = cpu::render(&fv, &e, cam, &p).expect("cpu");
                 let err = max_err(&px, &reference);
-                let maxv = px.iter().map(|p| p[0].max(p[1]).max(p[2])).fold(0.0f32, f32::max);
+                let maxv = px
+                    .iter()
+                    .map(|p| p[0].max(p[1]).max(p[2]))
+                    .fold(0.0f32, f32::max);
                 eprintln!("{format:?} {:?} {integration:?} step {step}: max |gpu−cpu| {err:.2e} (brightest {maxv:.3})", cam.projection);
                 assert!(maxv > 0.05, "the test scene must not be black");
                 assert!(err <= 2.0 / 255.0, "GPU vs CPU differ by {err}");
@@ -117,7 +166,8 @@ fn gpu_render_skipping_within_bound() {
     let ctx = common::gpu();
     let vol = blob_volume([48, 48, 48], [1.0; 3], 8);
     let s = setup(&ctx, &vol, Format::Rg16Unorm);
-    let e = vec![Etf::new([0.8, 0.3], [0.002, 0.0, 0.01], [1.0, 0.8, 0.3], 2.0, true).expect("etf")];
+    let e =
+        vec![Etf::new([0.8, 0.3], [0.002, 0.0, 0.01], [1.0, 0.8, 0.3], 2.0, true).expect("etf")];
     let mut r = GpuRenderer::new();
     let cam = Camera::default_for_box(s.scene.extent, 64, 64);
     let mut st = RenderSettings::new(cam);
@@ -131,9 +181,18 @@ fn gpu_render_skipping_within_bound() {
             .zip(&skipped)
             .flat_map(|(a, b)| (0..4).map(move |c| (a[c] - b[c]).abs() as f64))
             .fold(0.0, f64::max);
-        eprintln!("tolerance {tol}: skipped {}/{} bricks, max change {err:.2e}", stats.bricks_skipped, stats.bricks);
-        assert!(stats.bricks_skipped > stats.bricks / 4, "expected most bricks empty");
-        assert!(err <= tol + 1e-6, "skipping changed a pixel by {err} > {tol}");
+        eprintln!(
+            "tolerance {tol}: skipped {}/{} bricks, max change {err:.2e}",
+            stats.bricks_skipped, stats.bricks
+        );
+        assert!(
+            stats.bricks_skipped > stats.bricks / 4,
+            "expected most bricks empty"
+        );
+        assert!(
+            err <= tol + 1e-6,
+            "skipping changed a pixel by {err} > {tol}"
+        );
     }
     s.scene.destroy(&ctx);
     r.destroy(&ctx);
@@ -155,17 +214,41 @@ fn gpu_render_stiff_etfs_never_nan() {
     let fc = s.feats[12 + 24 * (12 + 24 * 12)];
     let f0 = [fc[0] as f64, fc[1] as f64];
     let cases: Vec<(&str, Vec<Etf>)> = vec![
-        ("narrow 1e-4", vec![Etf::new([f0[0], f0[1]], [1e-8, 0.0, 1e-8], c, 1.0, true).expect("etf")]),
-        ("narrow 1e-6", vec![Etf::new([f0[0], f0[1]], [1e-12, 0.0, 1e-12], c, 1e3, true).expect("etf")]),
-        ("wide 1e2", vec![Etf::new([0.5, 0.5], [1e4, 0.0, 1e4], c, 0.01, true).expect("etf")]),
-        ("huge opacity", vec![Etf::new([0.5, 0.3], [0.01, 0.0, 0.01], c, 1e6, true).expect("etf")]),
-        ("tiny opacity", vec![Etf::new([0.5, 0.3], [0.01, 0.0, 0.01], c, 1e-12, true).expect("etf")]),
+        (
+            "narrow 1e-4",
+            vec![Etf::new([f0[0], f0[1]], [1e-8, 0.0, 1e-8], c, 1.0, true).expect("etf")],
+        ),
+        (
+            "narrow 1e-6",
+            vec![Etf::new([f0[0], f0[1]], [1e-12, 0.0, 1e-12], c, 1e3, true).expect("etf")],
+        ),
+        (
+            "wide 1e2",
+            vec![Etf::new([0.5, 0.5], [1e4, 0.0, 1e4], c, 0.01, true).expect("etf")],
+        ),
+        (
+            "huge opacity",
+            vec![Etf::new([0.5, 0.3], [0.01, 0.0, 0.01], c, 1e6, true).expect("etf")],
+        ),
+        (
+            "tiny opacity",
+            vec![Etf::new([0.5, 0.3], [0.01, 0.0, 0.01], c, 1e-12, true).expect("etf")],
+        ),
         (
             "condition 1e8",
-            vec![Etf::new([0.5, 0.3], [0.5e-2 * (1.0 + 1e-8), 0.5e-2, 0.5e-2 * (1.0 + 1e-8)], c, 1.0, true)
-                .expect("etf")],
+            vec![Etf::new(
+                [0.5, 0.3],
+                [0.5e-2 * (1.0 + 1e-8), 0.5e-2, 0.5e-2 * (1.0 + 1e-8)],
+                c,
+                1.0,
+                true,
+            )
+            .expect("etf")],
         ),
-        ("none visible", vec![Etf::new([0.5, 0.3], [0.01, 0.0, 0.01], c, 1.0, false).expect("etf")]),
+        (
+            "none visible",
+            vec![Etf::new([0.5, 0.3], [0.01, 0.0, 0.01], c, 1.0, false).expect("etf")],
+        ),
     ];
     let mut r = GpuRenderer::new();
     for (name, e) in &cases {
@@ -173,7 +256,16 @@ fn gpu_render_stiff_etfs_never_nan() {
             let mut st = RenderSettings::new(cam.clone());
             st.integration = integration;
             let (px, _) = r.render(&ctx, &s.scene, e, &st).expect("render");
-            let reference = cpu::render(&fv, e, &cam, &CpuParams { integration, ..CpuParams::default() }).expect("cpu");
+            let reference = cpu::render(
+                &fv,
+                e,
+                &cam,
+                &CpuParams {
+                    integration,
+                    ..CpuParams::default()
+                },
+            )
+            .expect("cpu");
             let err = max_err(&px, &reference);
             eprintln!("{name} {integration:?}: max |gpu−cpu| {err:.2e}");
             // Narrow ETFs are sampled where the f32 feature lookup itself moves x by ~1e-7,
@@ -185,7 +277,10 @@ fn gpu_render_stiff_etfs_never_nan() {
             st.shading = true;
             st.jitter = Some(7);
             let (px, _) = r.render(&ctx, &s.scene, e, &st).expect("render");
-            assert!(px.iter().flatten().all(|v| v.is_finite()), "{name}: non-finite pixel with shading");
+            assert!(
+                px.iter().flatten().all(|v| v.is_finite()),
+                "{name}: non-finite pixel with shading"
+            );
         }
     }
     s.scene.destroy(&ctx);

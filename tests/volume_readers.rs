@@ -331,14 +331,17 @@ fn shared_4d_nifti_needs_open_4d() {
     assert_eq!(stats(&s[1]), (0.0, 1140.0, 50990959.0, 25727153621.0));
 }
 
-/// Guards `data/headsq.nrrd`, the shipped default dataset: identical to the original raw.
+/// Guards `tests/data/headsq.nrrd`, the shipped default dataset: identical to the original raw.
 #[test]
 fn shipped_default_dataset_matches_original() {
     let o = OpenOptions::default();
-    let shipped = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/data/headsq.nrrd"));
-    let h = volume::probe(shipped, &o).expect("probe data/headsq.nrrd");
+    let shipped = Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/data/headsq.nrrd"
+    ));
+    let h = volume::probe(shipped, &o).expect("probe tests/data/headsq.nrrd");
     assert_eq!((h.format, h.encoding), (FileFormat::Nrrd, Encoding::Gzip));
-    let v = volume::open(shipped, &o).expect("open data/headsq.nrrd");
+    let v = volume::open(shipped, &o).expect("open tests/data/headsq.nrrd");
     assert_eq!(v.dims, [64, 64, 93]);
     assert_eq!(v.spacing, [3.2, 3.2, 1.5]);
     let raw = std::fs::read(shared("vtk_headsq/headsq_64x64x93_int16le.raw")).expect("raw");

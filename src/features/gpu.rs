@@ -16,10 +16,12 @@
 //! which streams and needs O(slab) memory. Per-bin moment sums are exact up to 2^33 voxels
 //! in one bin.
 
-use super::{normalized_layers, unit_spacing, value_range, FeatureError, Histogram2D, Normalization};
+use super::{
+    normalized_layers, unit_spacing, value_range, FeatureError, Histogram2D, Normalization,
+};
 use crate::gpu::{
-    self, shaders, Bind, BindingKind, Buffer, BufferDesc, ComputePipeline, Context, Format, Image, ImageDesc,
-    ImageUsage, PipelineDesc, SpecValue, Timings,
+    self, shaders, Bind, BindingKind, Buffer, BufferDesc, ComputePipeline, Context, Format, Image,
+    ImageDesc, ImageUsage, PipelineDesc, SpecValue, Timings,
 };
 use crate::volume::Volume;
 
@@ -110,7 +112,11 @@ impl GpuFeatures {
         let mut out = Vec::with_capacity(self.chunks.iter().map(|c| c.voxels as usize).sum());
         for c in &self.chunks {
             let bytes = ctx.read_buffer(&c.buffer, 0, c.voxels * 8)?;
-            out.extend(bytemuck::cast_slice::<u8, f32>(&bytes).chunks_exact(2).map(|p| [p[0], p[1]]));
+            out.extend(
+                bytemuck::cast_slice::<u8, f32>(&bytes)
+                    .chunks_exact(2)
+                    .map(|p| [p[0], p[1]]),
+            );
         }
         Ok(out)
     }
@@ -162,7 +168,9 @@ struct Plan {
 fn plan(ctx: &Context, vol: &Volume, opts: &FeatureOptions) -> Result<Plan, FeatureError> {
     let info = ctx.info();
     let layer = (vol.dims[0] * vol.dims[1]) as u64;
-    let mut range = info.max_storage_buffer_range.min(info.max_memory_allocation_size);
+    let mut range = info
+        .max_storage_buffer_range
+        .min(info.max_memory_allocation_size);
     if let Some(m) = opts.max_slab_bytes {
         range = range.min(m);
     }
@@ -184,7 +192,11 @@ fn plan(ctx: &Context, vol: &Volume, opts: &FeatureOptions) -> Result<Plan, Feat
     // Memory: kept features (8 B/voxel) + image + one value slab + one feature slab + histogram.
     let n = vol.len() as u64;
     let image_bytes = opts.image.map(|f| f.texel_size() * n).unwrap_or(0);
-    let kept = if opts.keep_features { 8 * n } else { 8 * lps as u64 * layer };
+    let kept = if opts.keep_features {
+        8 * n
+    } else {
+        8 * lps as u64 * layer
+    };
     let need = kept + image_bytes + 4 * (lps as u64 + 2) * layer;
     let budget = info.device_local_heap / 10 * 8;
     if need > budget {
@@ -202,12 +214,24 @@ fn plan(ctx: &Context, vol: &Volume, opts: &FeatureOptions) -> Result<Plan, Feat
             }
         )));
     }
-    Ok(Plan { layers_per_slab: lps, slabs })
+    Ok(Plan {
+        layers_per_slab: lps,
+        slabs,
+    })
 }
 
-fn make_pipeline(ctx: &Context, mode: u32, packed: bool, hist: bool) -> gpu::Result<ComputePipeline> {
+fn make_pipeline(
+    ctx: &Context,
+    mode: u32,
+    packed: bool,
+    hist: bool,
+) -> gpu::Result<ComputePipeline> {
     ctx.create_pipeline(&PipelineDesc {
-        name: if mode == 0 { "features: gradient max" } else { "features: classify + histogram" },
+        name: if mode == 0 {
+            "features: gradient max"
+        } else {
+            "features: classify + histogram"
+        },
         spirv: shaders::FEATURES_FEATURES_COMP,
         bindings: &[BindingKind::StorageBuffer; 5],
         push_constant_bytes: std::mem::size_of::<Push>() as u32,
@@ -224,10 +248,18 @@ fn make_pipeline(ctx: &Context, mode: u32, packed: bool, hist: bool) -> gpu::Res
 ///
 /// # Errors
 /// Constant volumes, data too large for the device, GPU failures.
-pub fn compute_features_gpu(ctx: &Context, vol: &Volume, opts: &FeatureOptions) -> Result<GpuFeatures, FeatureError> {
+pub fn compute_features_gpu(
+    ctx: &Context,
+    vol: &Volume,
+    opts: &FeatureOptions,
+) -> Result<GpuFeatures, FeatureError> {
     let (lo, hi) = value_range(vol, opts.value_range)?;
     let p = plan(ctx, vol, opts)?;
-    let mut owned = Owned { buffers: Vec::new(), pipelines: Vec::new(), ctx };
+    let mut owned = Owned {
+        buffers: Vec::new(),
+        pipelines: Vec::new(),
+        ctx,
+    };
     let res = run(ctx, vol, opts, lo, hi, &p, &mut owned);
     owned.release();
     res
@@ -263,7 +295,9 @@ fn run(
     let [nx, ny, nz] = vol.dims;
     let layer = nx * ny;
     let h = unit_spacing(vol);
-    let groups = opts.workgroups.clamp(1, ctx.info().max_compute_workgroup_count[0]);
+    let groups = opts
+        .workgroups
+        .clamp(1, ctx.info().max_compute_workgroup_count[0]);
     let bins = opts.bins.unwrap_or([1, 1]);
     let mut timings = Timings::default();
 
@@ -271,8 +305,13 @@ fn run(
         BufferDesc::gpu_only(4 * (p.layers_per_slab as u64 + 2) * layer as u64),
         "features: value' slab",
     )?);
-    owned.buffers.push(ctx.create_buffer(BufferDesc::gpu_only(4 * groups as u64), "features: partial max")?);
-    owned.buffers.push(ctx.create_buffer(BufferDesc::gpu_only(16), "features: unused binding")?);
+    owned.buffers.push(ctx.create_buffer(
+        BufferDesc::gpu_only(4 * groups as u64),
+        "features: partial max",
+    )?);
+    owned
+        .buffers
+        .push(ctx.create_buffer(BufferDesc::gpu_only(16), "features: unused binding")?);
     let (i_values, i_partials, i_dummy) = (0, 1, 2);
 
     let push_for = |z0: usize, zc: usize, bz0: usize, g_scale: f64| Push {
@@ -310,10 +349,20 @@ fn run(
                 let push = push_for(z0, z1 - z0, bz0, 0.0);
                 let mut rec = ctx.begin()?;
                 rec.begin_pass("features: gradient max");
-                let (v, pm, d) = (&owned.buffers[i_values], &owned.buffers[i_partials], &owned.buffers[i_dummy]);
+                let (v, pm, d) = (
+                    &owned.buffers[i_values],
+                    &owned.buffers[i_partials],
+                    &owned.buffers[i_dummy],
+                );
                 rec.dispatch(
                     &owned.pipelines[0],
-                    &[Bind::Buffer(v), Bind::Buffer(d), Bind::Buffer(d), Bind::Buffer(d), Bind::Buffer(pm)],
+                    &[
+                        Bind::Buffer(v),
+                        Bind::Buffer(d),
+                        Bind::Buffer(d),
+                        Bind::Buffer(d),
+                        Bind::Buffer(pm),
+                    ],
                     bytemuck::bytes_of(&push),
                     [groups, 1, 1],
                 )?;
@@ -328,14 +377,22 @@ fn run(
             m
         }
     };
-    let norm = Normalization { vmin: lo, vmax: hi, gmax };
+    let norm = Normalization {
+        vmin: lo,
+        vmax: hi,
+        gmax,
+    };
     let g_scale = norm.gradient_scale();
 
     // Pass 2: classify, pack, histogram.
     let want_packed = opts.image == Some(Format::Rg16Unorm);
-    owned.pipelines.push(make_pipeline(ctx, 1, want_packed, opts.bins.is_some())?);
+    owned
+        .pipelines
+        .push(make_pipeline(ctx, 1, want_packed, opts.bins.is_some())?);
     let hist_words = (bins[0] * bins[1] * 12) as u64;
-    owned.buffers.push(ctx.create_buffer(BufferDesc::gpu_only(4 * hist_words), "features: histogram")?);
+    owned
+        .buffers
+        .push(ctx.create_buffer(BufferDesc::gpu_only(4 * hist_words), "features: histogram")?);
     let i_hist = owned.buffers.len() - 1;
     let i_packed = if want_packed {
         owned.buffers.push(ctx.create_buffer(
@@ -348,7 +405,11 @@ fn run(
     };
     let image = match opts.image {
         Some(f) => Some(ctx.create_image(
-            ImageDesc { extent: [nx as u32, ny as u32, nz as u32], format: f, usage: ImageUsage::Sampled },
+            ImageDesc {
+                extent: [nx as u32, ny as u32, nz as u32],
+                format: f,
+                usage: ImageUsage::Sampled,
+            },
             "features: 3D image",
         )?),
         None => None,
@@ -376,7 +437,10 @@ fn run(
             let vals = normalized_layers(vol, lo, hi, bz0, bz1);
             ctx.write_buffer(&mut owned.buffers[i_values], 0, bytemuck::cast_slice(&vals))?;
             let feat = if opts.keep_features {
-                ctx.create_buffer(BufferDesc::gpu_only(8 * nvox), &format!("features: slab {s}"))?
+                ctx.create_buffer(
+                    BufferDesc::gpu_only(8 * nvox),
+                    &format!("features: slab {s}"),
+                )?
             } else {
                 match scratch.take() {
                     Some(b) => b,
@@ -422,7 +486,11 @@ fn run(
                 return Err(e);
             }
             if opts.keep_features {
-                out.chunks.push(FeatureChunk { buffer: feat, first_voxel: (z0 * layer) as u64, voxels: nvox });
+                out.chunks.push(FeatureChunk {
+                    buffer: feat,
+                    first_voxel: (z0 * layer) as u64,
+                    voxels: nvox,
+                });
             } else {
                 scratch = Some(feat);
             }

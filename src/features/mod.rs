@@ -68,10 +68,17 @@ pub fn value_range(vol: &Volume, given: Option<(f64, f64)>) -> Result<(f64, f64)
         None => vol.value_range(),
     };
     if !(lo.is_finite() && hi.is_finite()) || hi < lo {
-        return Err(FeatureError::BadRange { file: vol.source.clone(), lo, hi });
+        return Err(FeatureError::BadRange {
+            file: vol.source.clone(),
+            lo,
+            hi,
+        });
     }
     if hi == lo {
-        return Err(FeatureError::Constant { file: vol.source.clone(), value: lo });
+        return Err(FeatureError::Constant {
+            file: vol.source.clone(),
+            value: lo,
+        });
     }
     Ok((lo, hi))
 }
@@ -86,7 +93,9 @@ pub fn unit_spacing(vol: &Volume) -> [f64; 3] {
 pub fn normalized_layers(vol: &Volume, lo: f64, hi: f64, z0: usize, z1: usize) -> Vec<f32> {
     let layer = vol.dims[0] * vol.dims[1];
     let inv = 1.0 / (hi - lo);
-    (z0 * layer..z1 * layer).map(|i| ((vol.value_f64(i) - lo) * inv) as f32).collect()
+    (z0 * layer..z1 * layer)
+        .map(|i| ((vol.value_f64(i) - lo) * inv) as f32)
+        .collect()
 }
 
 /// One axis of numpy.gradient at index `i` of `n` samples.
@@ -168,11 +177,23 @@ pub fn compute_features_f64(
         }
     }
     let gmax = gmax.unwrap_or(m);
-    let norm = Normalization { vmin: lo, vmax: hi, gmax };
+    let norm = Normalization {
+        vmin: lo,
+        vmax: hi,
+        gmax,
+    };
     let s = norm.gradient_scale();
     // Both axes are clamped to [0, 1]: only a user-given range can put value' outside it.
-    let data = vals.into_iter().zip(grad).map(|(a, g)| [a.clamp(0.0, 1.0), (g * s).min(1.0)]).collect();
-    Ok(Features64 { dims: vol.dims, norm, data })
+    let data = vals
+        .into_iter()
+        .zip(grad)
+        .map(|(a, g)| [a.clamp(0.0, 1.0), (g * s).min(1.0)])
+        .collect();
+    Ok(Features64 {
+        dims: vol.dims,
+        norm,
+        data,
+    })
 }
 
 impl Features64 {

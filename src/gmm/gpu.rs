@@ -20,8 +20,8 @@ use std::collections::HashMap;
 use crate::features::gpu::GpuFeatures;
 use crate::features::Histogram2D;
 use crate::gpu::{
-    shaders, Bind, BindingKind, Buffer, BufferDesc, ComputePipeline, Context, GpuError, PipelineDesc, SpecValue,
-    Timings,
+    shaders, Bind, BindingKind, Buffer, BufferDesc, ComputePipeline, Context, GpuError,
+    PipelineDesc, SpecValue, Timings,
 };
 
 /// Threads per workgroup of the EM pass.
@@ -84,13 +84,22 @@ impl<'a> GpuEmData<'a> {
     ///
     /// # Errors
     /// Missing per-voxel features, GPU failures.
-    pub fn from_features(ctx: &'a Context, features: &'a GpuFeatures, workgroups: u32) -> Result<Self, GpuError> {
+    pub fn from_features(
+        ctx: &'a Context,
+        features: &'a GpuFeatures,
+        workgroups: u32,
+    ) -> Result<Self, GpuError> {
         if features.chunks.is_empty() {
             return Err(GpuError::Usage(
-                "voxel EM needs per-voxel features on the GPU (compute them with keep_features)".into(),
+                "voxel EM needs per-voxel features on the GPU (compute them with keep_features)"
+                    .into(),
             ));
         }
-        let chunks: Vec<(&Buffer, u64)> = features.chunks.iter().map(|c| (&c.buffer, c.voxels)).collect();
+        let chunks: Vec<(&Buffer, u64)> = features
+            .chunks
+            .iter()
+            .map(|c| (&c.buffer, c.voxels))
+            .collect();
         let total = chunks.iter().map(|c| c.1).sum::<u64>() as f64;
         Self::new(ctx, chunks, Source::Points, total, workgroups)
     }
@@ -99,11 +108,17 @@ impl<'a> GpuEmData<'a> {
     ///
     /// # Errors
     /// An empty histogram, GPU failures.
-    pub fn from_histogram(ctx: &'a Context, h: &Histogram2D, workgroups: u32) -> Result<Self, GpuError> {
+    pub fn from_histogram(
+        ctx: &'a Context,
+        h: &Histogram2D,
+        workgroups: u32,
+    ) -> Result<Self, GpuError> {
         let mut data: Vec<f32> = Vec::new();
         let mut total = 0.0;
         for b in h.occupied() {
-            let (Some(m), Some(c)) = (h.bin_mean(b), h.bin_cov(b)) else { continue };
+            let (Some(m), Some(c)) = (h.bin_mean(b), h.bin_cov(b)) else {
+                continue;
+            };
             data.extend_from_slice(&[m[0] as f32, m[1] as f32, h.count[b] as f32, 0.0]);
             data.extend_from_slice(&[c[0] as f32, c[1] as f32, c[2] as f32, 0.0]);
             total += h.count[b];
@@ -112,12 +127,21 @@ impl<'a> GpuEmData<'a> {
             return Err(GpuError::Usage("the histogram is empty".into()));
         }
         let count = (data.len() / 8) as u64;
-        let mut buffer = ctx.create_buffer(BufferDesc::gpu_only(4 * data.len() as u64), "gmm: histogram groups")?;
+        let mut buffer = ctx.create_buffer(
+            BufferDesc::gpu_only(4 * data.len() as u64),
+            "gmm: histogram groups",
+        )?;
         if let Err(e) = ctx.write_buffer(&mut buffer, 0, bytemuck::cast_slice(&data)) {
             ctx.destroy_buffer(buffer);
             return Err(e);
         }
-        Self::new(ctx, Vec::new(), Source::Groups { buffer, count }, total, workgroups)
+        Self::new(
+            ctx,
+            Vec::new(),
+            Source::Groups { buffer, count },
+            total,
+            workgroups,
+        )
     }
 
     fn new(
@@ -130,7 +154,10 @@ impl<'a> GpuEmData<'a> {
         let workgroups = workgroups.clamp(1, ctx.info().max_compute_workgroup_count[0]);
         let n_dispatch = chunks.len().max(1) as u64;
         let stats = (6 * MAX_GPU_COMPONENTS + 1) as u64;
-        let params = ctx.create_buffer(BufferDesc::gpu_only(32 * MAX_GPU_COMPONENTS as u64), "gmm: component params");
+        let params = ctx.create_buffer(
+            BufferDesc::gpu_only(32 * MAX_GPU_COMPONENTS as u64),
+            "gmm: component params",
+        );
         let params = match params {
             Ok(p) => p,
             Err(e) => {
@@ -140,8 +167,10 @@ impl<'a> GpuEmData<'a> {
                 return Err(e);
             }
         };
-        let partials =
-            ctx.create_buffer(BufferDesc::gpu_only(4 * stats * workgroups as u64 * n_dispatch), "gmm: partials");
+        let partials = ctx.create_buffer(
+            BufferDesc::gpu_only(4 * stats * workgroups as u64 * n_dispatch),
+            "gmm: partials",
+        );
         let partials = match partials {
             Ok(p) => p,
             Err(e) => {
@@ -193,7 +222,11 @@ impl<'a> GpuEmData<'a> {
             let nsub = LOCAL.div_ceil(sg).max(LOCAL / 8);
             let input = matches!(self.source, Source::Groups { .. }) as u32;
             let p = self.ctx.create_pipeline(&PipelineDesc {
-                name: if input == 1 { "gmm: grouped E-step + statistics" } else { "gmm: E-step + statistics" },
+                name: if input == 1 {
+                    "gmm: grouped E-step + statistics"
+                } else {
+                    "gmm: E-step + statistics"
+                },
                 spirv: shaders::GMM_ESTEP_COMP,
                 bindings: &[BindingKind::StorageBuffer; 4],
                 push_constant_bytes: 8,
@@ -224,22 +257,37 @@ impl<'a> GpuEmData<'a> {
         for (j, c) in comps.iter().enumerate() {
             let [a, b, d] = c.cov;
             let det = a * d - b * b;
-            if !(det > 0.0 && a > 0.0 && c.weight > 0.0) || !det.is_finite() {
+            if !(det > 0.0 && a > 0.0 && c.weight > 0.0 && det.is_finite()) {
                 return Err(GpuError::Usage(format!(
                     "component {j}: covariance {:?} is not positive definite or weight {} ≤ 0",
                     c.cov, c.weight
                 )));
             }
             let log_norm = c.weight.ln() - (2.0 * std::f64::consts::PI).ln() - 0.5 * det.ln();
-            rec_params.extend_from_slice(&[log_norm as f32, c.mean[0] as f32, c.mean[1] as f32, 0.0]);
-            rec_params.extend_from_slice(&[(d / det) as f32, (-b / det) as f32, (a / det) as f32, 0.0]);
+            rec_params.extend_from_slice(&[
+                log_norm as f32,
+                c.mean[0] as f32,
+                c.mean[1] as f32,
+                0.0,
+            ]);
+            rec_params.extend_from_slice(&[
+                (d / det) as f32,
+                (-b / det) as f32,
+                (a / det) as f32,
+                0.0,
+            ]);
         }
         let ctx = self.ctx;
         ctx.write_buffer(&mut self.params, 0, bytemuck::cast_slice(&rec_params))?;
         let groups = self.workgroups;
         let stats = 6 * k + 1;
         let dispatches: Vec<(Option<usize>, u64)> = match &self.source {
-            Source::Points => self.chunks.iter().enumerate().map(|(i, c)| (Some(i), c.1)).collect(),
+            Source::Points => self
+                .chunks
+                .iter()
+                .enumerate()
+                .map(|(i, c)| (Some(i), c.1))
+                .collect(),
             Source::Groups { count, .. } => vec![(None, *count)],
         };
         self.pipeline(k)?;
@@ -255,7 +303,12 @@ impl<'a> GpuEmData<'a> {
             };
             rec.dispatch(
                 p,
-                &[Bind::Buffer(pts), Bind::Buffer(grp), Bind::Range(&self.params, 0, 32 * k as u64), Bind::Buffer(&self.partials)],
+                &[
+                    Bind::Buffer(pts),
+                    Bind::Buffer(grp),
+                    Bind::Range(&self.params, 0, 32 * k as u64),
+                    Bind::Buffer(&self.partials),
+                ],
                 bytemuck::cast_slice(&push),
                 [groups, 1, 1],
             )?;
@@ -273,7 +326,12 @@ impl<'a> GpuEmData<'a> {
                 *acc += *v as f64;
             }
         }
-        let mut out = PassStats { n: vec![0.0; k], s: vec![[0.0; 2]; k], m: vec![[0.0; 3]; k], loglik: sums[6 * k] };
+        let mut out = PassStats {
+            n: vec![0.0; k],
+            s: vec![[0.0; 2]; k],
+            m: vec![[0.0; 3]; k],
+            loglik: sums[6 * k],
+        };
         for j in 0..k {
             let o = 6 * j;
             out.n[j] = sums[o];

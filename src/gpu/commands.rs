@@ -43,7 +43,11 @@ impl Timings {
     }
     /// Sum of passes with this name, ms.
     pub fn ms(&self, name: &str) -> f64 {
-        self.passes.iter().filter(|p| p.0 == name).map(|p| p.1).sum()
+        self.passes
+            .iter()
+            .filter(|p| p.0 == name)
+            .map(|p| p.1)
+            .sum()
     }
 }
 
@@ -69,27 +73,37 @@ impl Context {
     /// # Errors
     /// Command buffer or query pool creation failures.
     pub fn begin(&self) -> Result<Recorder<'_>> {
-        let pool = *self.command_pool.lock().map_err(|_| GpuError::Usage("command pool mutex poisoned".into()))?;
+        let pool = *self
+            .command_pool
+            .lock()
+            .map_err(|_| GpuError::Usage("command pool mutex poisoned".into()))?;
         let info = vk::CommandBufferAllocateInfo::default()
             .command_pool(pool)
             .level(vk::CommandBufferLevel::PRIMARY)
             .command_buffer_count(1);
         // SAFETY: the pool belongs to this device; access is serialised by the mutex above
         // only for allocation, and voxmix records from one thread at a time.
-        let cmd = unsafe { self.device.allocate_command_buffers(&info) }.vk("vkAllocateCommandBuffers")?[0];
+        let cmd = unsafe { self.device.allocate_command_buffers(&info) }
+            .vk("vkAllocateCommandBuffers")?[0];
         let query_pool = if self.timestamps_supported {
-            let qi = vk::QueryPoolCreateInfo::default().query_type(vk::QueryType::TIMESTAMP).query_count(MAX_QUERIES);
+            let qi = vk::QueryPoolCreateInfo::default()
+                .query_type(vk::QueryType::TIMESTAMP)
+                .query_count(MAX_QUERIES);
             // SAFETY: valid device.
             unsafe { self.device.create_query_pool(&qi, None) }.vk("vkCreateQueryPool")?
         } else {
             vk::QueryPool::null()
         };
-        let bi = vk::CommandBufferBeginInfo::default().flags(vk::CommandBufferUsageFlags::ONE_TIME_SUBMIT);
+        let bi = vk::CommandBufferBeginInfo::default()
+            .flags(vk::CommandBufferUsageFlags::ONE_TIME_SUBMIT);
         // SAFETY: fresh command buffer.
         unsafe { self.device.begin_command_buffer(cmd, &bi) }.vk("vkBeginCommandBuffer")?;
         if query_pool != vk::QueryPool::null() {
             // SAFETY: recording state; the pool is fresh.
-            unsafe { self.device.cmd_reset_query_pool(cmd, query_pool, 0, MAX_QUERIES) };
+            unsafe {
+                self.device
+                    .cmd_reset_query_pool(cmd, query_pool, 0, MAX_QUERIES)
+            };
         }
         Ok(Recorder {
             ctx: self,
@@ -141,7 +155,10 @@ impl Context {
     /// Out-of-range reads and submission failures.
     pub fn read_buffer(&self, buf: &Buffer, offset: u64, len: u64) -> Result<Vec<u8>> {
         if offset + len > buf.size() {
-            return Err(GpuError::Usage(format!("read past the end of buffer `{}`", buf.name())));
+            return Err(GpuError::Usage(format!(
+                "read past the end of buffer `{}`",
+                buf.name()
+            )));
         }
         if len == 0 {
             return Ok(Vec::new());
@@ -149,7 +166,10 @@ impl Context {
         if let Some(m) = buf.mapped() {
             return Ok(m[offset as usize..(offset + len) as usize].to_vec());
         }
-        let rb = self.create_buffer(BufferDesc::readback(len), &format!("readback of {}", buf.name()))?;
+        let rb = self.create_buffer(
+            BufferDesc::readback(len),
+            &format!("readback of {}", buf.name()),
+        )?;
         let res = (|| {
             let mut rec = self.begin()?;
             rec.copy_buffer(buf, offset, &rb, 0, len);
@@ -177,7 +197,9 @@ impl<'c> Recorder<'c> {
             self.ctx.device.cmd_pipeline_barrier(
                 self.cmd,
                 vk::PipelineStageFlags::COMPUTE_SHADER | vk::PipelineStageFlags::TRANSFER,
-                vk::PipelineStageFlags::COMPUTE_SHADER | vk::PipelineStageFlags::TRANSFER | vk::PipelineStageFlags::HOST,
+                vk::PipelineStageFlags::COMPUTE_SHADER
+                    | vk::PipelineStageFlags::TRANSFER
+                    | vk::PipelineStageFlags::HOST,
                 vk::DependencyFlags::empty(),
                 &[mb],
                 &[],
@@ -210,7 +232,9 @@ impl<'c> Recorder<'c> {
         unsafe {
             self.ctx.device.cmd_pipeline_barrier(
                 self.cmd,
-                vk::PipelineStageFlags::TOP_OF_PIPE | vk::PipelineStageFlags::COMPUTE_SHADER | vk::PipelineStageFlags::TRANSFER,
+                vk::PipelineStageFlags::TOP_OF_PIPE
+                    | vk::PipelineStageFlags::COMPUTE_SHADER
+                    | vk::PipelineStageFlags::TRANSFER,
                 vk::PipelineStageFlags::COMPUTE_SHADER | vk::PipelineStageFlags::TRANSFER,
                 vk::DependencyFlags::empty(),
                 &[],
@@ -276,7 +300,13 @@ impl<'c> Recorder<'c> {
     /// # Errors
     /// Bindings that do not match the pipeline's layout, push constants of the wrong size,
     /// group counts beyond the device limit.
-    pub fn dispatch(&mut self, p: &ComputePipeline, binds: &[Bind<'_>], push: &[u8], groups: [u32; 3]) -> Result<()> {
+    pub fn dispatch(
+        &mut self,
+        p: &ComputePipeline,
+        binds: &[Bind<'_>],
+        push: &[u8],
+        groups: [u32; 3],
+    ) -> Result<()> {
         if binds.len() != p.bindings.len() {
             return Err(GpuError::Usage(format!(
                 "pipeline `{}` has {} bindings, {} given",
@@ -315,15 +345,21 @@ impl<'c> Recorder<'c> {
             };
             match sizes.iter_mut().find(|s| s.ty == ty) {
                 Some(s) => s.descriptor_count += 1,
-                None => sizes.push(vk::DescriptorPoolSize { ty, descriptor_count: 1 }),
+                None => sizes.push(vk::DescriptorPoolSize {
+                    ty,
+                    descriptor_count: 1,
+                }),
             }
         }
         let pool = if sizes.is_empty() {
             vk::DescriptorPool::null()
         } else {
-            let pi = vk::DescriptorPoolCreateInfo::default().max_sets(1).pool_sizes(&sizes);
+            let pi = vk::DescriptorPoolCreateInfo::default()
+                .max_sets(1)
+                .pool_sizes(&sizes);
             // SAFETY: valid device.
-            let pool = unsafe { self.ctx.device.create_descriptor_pool(&pi, None) }.vk("vkCreateDescriptorPool")?;
+            let pool = unsafe { self.ctx.device.create_descriptor_pool(&pi, None) }
+                .vk("vkCreateDescriptorPool")?;
             self.pools.push(pool);
             pool
         };
@@ -334,7 +370,8 @@ impl<'c> Recorder<'c> {
                 .descriptor_pool(pool)
                 .set_layouts(std::slice::from_ref(&p.set_layout));
             // SAFETY: the pool was sized for this layout.
-            unsafe { self.ctx.device.allocate_descriptor_sets(&ai) }.vk("vkAllocateDescriptorSets")?[0]
+            unsafe { self.ctx.device.allocate_descriptor_sets(&ai) }
+                .vk("vkAllocateDescriptorSets")?[0]
         };
         let mut buf_infos: Vec<vk::DescriptorBufferInfo> = Vec::new();
         let mut img_infos: Vec<vk::DescriptorImageInfo> = Vec::new();
@@ -342,13 +379,18 @@ impl<'c> Recorder<'c> {
         let mut slots: Vec<(usize, bool)> = Vec::new();
         for (i, (b, kind)) in binds.iter().zip(&p.bindings).enumerate() {
             match (b, kind) {
-                (Bind::Buffer(buf), BindingKind::StorageBuffer) | (Bind::Range(buf, _, _), BindingKind::StorageBuffer) => {
+                (Bind::Buffer(buf), BindingKind::StorageBuffer)
+                | (Bind::Range(buf, _, _), BindingKind::StorageBuffer) => {
                     let (off, size) = match b {
                         Bind::Range(_, o, s) => (*o, *s),
                         _ => (0, buf.size()),
                     };
                     if off + size > buf.size() {
-                        return Err(GpuError::Usage(format!("binding {i} of `{}` overruns `{}`", p.name, buf.name())));
+                        return Err(GpuError::Usage(format!(
+                            "binding {i} of `{}` overruns `{}`",
+                            p.name,
+                            buf.name()
+                        )));
                     }
                     if size > range_limit {
                         return Err(GpuError::Limit {
@@ -359,11 +401,18 @@ impl<'c> Recorder<'c> {
                         });
                     }
                     slots.push((buf_infos.len(), true));
-                    buf_infos.push(vk::DescriptorBufferInfo { buffer: buf.raw, offset: off, range: size });
+                    buf_infos.push(vk::DescriptorBufferInfo {
+                        buffer: buf.raw,
+                        offset: off,
+                        range: size,
+                    });
                 }
                 (Bind::StorageImage(img), BindingKind::StorageImage) => {
                     if img.desc.usage != ImageUsage::Storage {
-                        return Err(GpuError::Usage(format!("image `{}` is not a storage image", img.name)));
+                        return Err(GpuError::Usage(format!(
+                            "image `{}` is not a storage image",
+                            img.name
+                        )));
                     }
                     self.transition(img, vk::ImageLayout::GENERAL);
                     slots.push((img_infos.len(), false));
@@ -375,7 +424,10 @@ impl<'c> Recorder<'c> {
                 }
                 (Bind::Sampled(img), BindingKind::SampledImage) => {
                     if img.desc.usage != ImageUsage::Sampled {
-                        return Err(GpuError::Usage(format!("image `{}` is not a sampled image", img.name)));
+                        return Err(GpuError::Usage(format!(
+                            "image `{}` is not a sampled image",
+                            img.name
+                        )));
                     }
                     self.transition(img, vk::ImageLayout::SHADER_READ_ONLY_OPTIMAL);
                     slots.push((img_infos.len(), false));
@@ -418,7 +470,9 @@ impl<'c> Recorder<'c> {
             if !writes.is_empty() {
                 self.ctx.device.update_descriptor_sets(&writes, &[]);
             }
-            self.ctx.device.cmd_bind_pipeline(self.cmd, vk::PipelineBindPoint::COMPUTE, p.pipeline);
+            self.ctx
+                .device
+                .cmd_bind_pipeline(self.cmd, vk::PipelineBindPoint::COMPUTE, p.pipeline);
             if set != vk::DescriptorSet::null() {
                 self.ctx.device.cmd_bind_descriptor_sets(
                     self.cmd,
@@ -430,19 +484,42 @@ impl<'c> Recorder<'c> {
                 );
             }
             if !push.is_empty() {
-                self.ctx.device.cmd_push_constants(self.cmd, p.layout, vk::ShaderStageFlags::COMPUTE, 0, push);
+                self.ctx.device.cmd_push_constants(
+                    self.cmd,
+                    p.layout,
+                    vk::ShaderStageFlags::COMPUTE,
+                    0,
+                    push,
+                );
             }
-            self.ctx.device.cmd_dispatch(self.cmd, groups[0], groups[1], groups[2]);
+            self.ctx
+                .device
+                .cmd_dispatch(self.cmd, groups[0], groups[1], groups[2]);
         }
         self.barrier();
         Ok(())
     }
 
     /// Records a buffer-to-buffer copy.
-    pub fn copy_buffer(&mut self, src: &Buffer, src_offset: u64, dst: &Buffer, dst_offset: u64, size: u64) {
-        let region = vk::BufferCopy { src_offset, dst_offset, size };
+    pub fn copy_buffer(
+        &mut self,
+        src: &Buffer,
+        src_offset: u64,
+        dst: &Buffer,
+        dst_offset: u64,
+        size: u64,
+    ) {
+        let region = vk::BufferCopy {
+            src_offset,
+            dst_offset,
+            size,
+        };
         // SAFETY: recording state; callers pass in-range regions (checked by Vulkan validation).
-        unsafe { self.ctx.device.cmd_copy_buffer(self.cmd, src.raw, dst.raw, &[region]) };
+        unsafe {
+            self.ctx
+                .device
+                .cmd_copy_buffer(self.cmd, src.raw, dst.raw, &[region])
+        };
         self.barrier();
     }
 
@@ -450,7 +527,13 @@ impl<'c> Recorder<'c> {
     pub fn fill_buffer(&mut self, buf: &Buffer, offset: u64, size: Option<u64>, value: u32) {
         // SAFETY: recording state.
         unsafe {
-            self.ctx.device.cmd_fill_buffer(self.cmd, buf.raw, offset, size.unwrap_or(vk::WHOLE_SIZE), value)
+            self.ctx.device.cmd_fill_buffer(
+                self.cmd,
+                buf.raw,
+                offset,
+                size.unwrap_or(vk::WHOLE_SIZE),
+                value,
+            )
         };
         self.barrier();
     }
@@ -464,7 +547,10 @@ impl<'c> Recorder<'c> {
         if bytes.is_empty() {
             return Ok(());
         }
-        let mut st = self.ctx.create_buffer(BufferDesc::upload(bytes.len() as u64), &format!("staging for {}", dst.name()))?;
+        let mut st = self.ctx.create_buffer(
+            BufferDesc::upload(bytes.len() as u64),
+            &format!("staging for {}", dst.name()),
+        )?;
         match st.mapped_mut() {
             Some(m) => m.copy_from_slice(bytes),
             None => {
@@ -479,7 +565,14 @@ impl<'c> Recorder<'c> {
 
     /// Records a copy of tightly packed texels from `src` (at `src_offset`) into the z-slab
     /// `[z0, z0 + depth)` of a sampled 3D (or 2D, depth 1) image.
-    pub fn copy_buffer_to_image(&mut self, src: &Buffer, src_offset: u64, img: &Image, z0: u32, depth: u32) {
+    pub fn copy_buffer_to_image(
+        &mut self,
+        src: &Buffer,
+        src_offset: u64,
+        img: &Image,
+        z0: u32,
+        depth: u32,
+    ) {
         self.transition(img, vk::ImageLayout::TRANSFER_DST_OPTIMAL);
         let [w, h, _] = img.desc.extent;
         let region = vk::BufferImageCopy {
@@ -492,8 +585,16 @@ impl<'c> Recorder<'c> {
                 base_array_layer: 0,
                 layer_count: 1,
             },
-            image_offset: vk::Offset3D { x: 0, y: 0, z: z0 as i32 },
-            image_extent: vk::Extent3D { width: w, height: h, depth },
+            image_offset: vk::Offset3D {
+                x: 0,
+                y: 0,
+                z: z0 as i32,
+            },
+            image_extent: vk::Extent3D {
+                width: w,
+                height: h,
+                depth,
+            },
         };
         // SAFETY: recording state; image in TRANSFER_DST layout.
         unsafe {
@@ -524,10 +625,18 @@ impl<'c> Recorder<'c> {
                 layer_count: 1,
             },
             image_offset: vk::Offset3D { x: 0, y: 0, z: 0 },
-            image_extent: vk::Extent3D { width: w, height: h, depth: d },
+            image_extent: vk::Extent3D {
+                width: w,
+                height: h,
+                depth: d,
+            },
         };
         // SAFETY: recording state; layout matches the transition above.
-        unsafe { self.ctx.device.cmd_copy_image_to_buffer(self.cmd, img.raw, layout, dst.raw, &[region]) };
+        unsafe {
+            self.ctx
+                .device
+                .cmd_copy_image_to_buffer(self.cmd, img.raw, layout, dst.raw, &[region])
+        };
         self.barrier();
     }
 
@@ -554,9 +663,14 @@ impl<'c> Recorder<'c> {
         self.submitted = true;
         if let Err(e) = r {
             return Err(if e == vk::Result::ERROR_DEVICE_LOST {
-                GpuError::DeviceLost { pass: self.last_label.clone() }
+                GpuError::DeviceLost {
+                    pass: self.last_label.clone(),
+                }
             } else {
-                GpuError::Vk { call: "vkQueueSubmit/vkWaitForFences", result: e }
+                GpuError::Vk {
+                    call: "vkQueueSubmit/vkWaitForFences",
+                    result: e,
+                }
             });
         }
         let mut t = Timings::default();
@@ -564,7 +678,12 @@ impl<'c> Recorder<'c> {
             let mut data = vec![0u64; self.queries as usize];
             // SAFETY: all queries were written by the completed submission.
             unsafe {
-                d.get_query_pool_results(self.query_pool, 0, &mut data, vk::QueryResultFlags::TYPE_64 | vk::QueryResultFlags::WAIT)
+                d.get_query_pool_results(
+                    self.query_pool,
+                    0,
+                    &mut data,
+                    vk::QueryResultFlags::TYPE_64 | vk::QueryResultFlags::WAIT,
+                )
             }
             .vk("vkGetQueryPoolResults")?;
             let period = self.ctx.info().timestamp_period_ns;

@@ -33,7 +33,10 @@ pub struct GpuOptions {
 impl GpuOptions {
     /// Options for tests: validation on, device from `VOXMIX_DEVICE` if set.
     pub fn for_tests() -> Self {
-        Self { validation: true, device_index: None }
+        Self {
+            validation: true,
+            device_index: None,
+        }
     }
 }
 
@@ -176,7 +179,9 @@ unsafe extern "system" fn debug_callback(
         let id = if d.p_message_id_name.is_null() {
             String::new()
         } else {
-            CStr::from_ptr(d.p_message_id_name).to_string_lossy().into_owned()
+            CStr::from_ptr(d.p_message_id_name)
+                .to_string_lossy()
+                .into_owned()
         };
         (msg, id)
     };
@@ -185,7 +190,8 @@ unsafe extern "system" fn debug_callback(
     // The loader itself emits GENERAL-type warnings about unrelated layer manifests on some
     // systems; only validation and performance messages are counted against our code.
     let counted = types.intersects(
-        vk::DebugUtilsMessageTypeFlagsEXT::VALIDATION | vk::DebugUtilsMessageTypeFlagsEXT::PERFORMANCE,
+        vk::DebugUtilsMessageTypeFlagsEXT::VALIDATION
+            | vk::DebugUtilsMessageTypeFlagsEXT::PERFORMANCE,
     );
     if severity.contains(vk::DebugUtilsMessageSeverityFlagsEXT::ERROR) {
         log::error!("vulkan: {text}");
@@ -233,7 +239,12 @@ pub struct Context {
 }
 
 fn version_string(v: u32) -> String {
-    format!("{}.{}.{}", vk::api_version_major(v), vk::api_version_minor(v), vk::api_version_patch(v))
+    format!(
+        "{}.{}.{}",
+        vk::api_version_major(v),
+        vk::api_version_minor(v),
+        vk::api_version_patch(v)
+    )
 }
 
 fn load_entry() -> Result<ash::Entry> {
@@ -255,9 +266,11 @@ fn create_instance(entry: &ash::Entry, validation: bool) -> Result<ash::Instance
         // SAFETY: plain query of the loader.
         let available = unsafe { entry.enumerate_instance_layer_properties() }
             .vk("vkEnumerateInstanceLayerProperties")?;
-        let found = available
-            .iter()
-            .any(|l| l.layer_name_as_c_str().map(|n| n == VALIDATION_LAYER).unwrap_or(false));
+        let found = available.iter().any(|l| {
+            l.layer_name_as_c_str()
+                .map(|n| n == VALIDATION_LAYER)
+                .unwrap_or(false)
+        });
         if !found {
             return Err(GpuError::NoValidationLayer);
         }
@@ -275,7 +288,9 @@ fn create_instance(entry: &ash::Entry, validation: bool) -> Result<ash::Instance
 fn query_info(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) -> DeviceInfo {
     let mut subgroup = vk::PhysicalDeviceSubgroupProperties::default();
     let mut driver = vk::PhysicalDeviceDriverProperties::default();
-    let mut props2 = vk::PhysicalDeviceProperties2::default().push_next(&mut subgroup).push_next(&mut driver);
+    let mut props2 = vk::PhysicalDeviceProperties2::default()
+        .push_next(&mut subgroup)
+        .push_next(&mut driver);
     // SAFETY: `pd` came from this instance; the chained structs outlive the call.
     unsafe { instance.get_physical_device_properties2(pd, &mut props2) };
     let props = props2.properties;
@@ -290,15 +305,27 @@ fn query_info(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) ->
             device_local_heap = device_local_heap.max(h.size);
         }
     }
-    let unified = mem.memory_types[..mem.memory_type_count as usize].iter().any(|t| {
-        t.property_flags
-            .contains(vk::MemoryPropertyFlags::DEVICE_LOCAL | vk::MemoryPropertyFlags::HOST_VISIBLE)
-    });
-    let name = props.device_name_as_c_str().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    let unified = mem.memory_types[..mem.memory_type_count as usize]
+        .iter()
+        .any(|t| {
+            t.property_flags.contains(
+                vk::MemoryPropertyFlags::DEVICE_LOCAL | vk::MemoryPropertyFlags::HOST_VISIBLE,
+            )
+        });
+    let name = props
+        .device_name_as_c_str()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let drv = format!(
         "{} {}",
-        driver.driver_name_as_c_str().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(),
-        driver.driver_info_as_c_str().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
+        driver
+            .driver_name_as_c_str()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default(),
+        driver
+            .driver_info_as_c_str()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default()
     );
     let mut max_alloc = vk::PhysicalDeviceMaintenance3Properties::default();
     let mut p2b = vk::PhysicalDeviceProperties2::default().push_next(&mut max_alloc);
@@ -312,8 +339,12 @@ fn query_info(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) ->
         driver: drv.trim().to_string(),
         api_version: version_string(props.api_version),
         subgroup_size: subgroup.subgroup_size.max(1),
-        subgroup_arithmetic: subgroup.supported_stages.contains(vk::ShaderStageFlags::COMPUTE)
-            && subgroup.supported_operations.contains(vk::SubgroupFeatureFlags::ARITHMETIC),
+        subgroup_arithmetic: subgroup
+            .supported_stages
+            .contains(vk::ShaderStageFlags::COMPUTE)
+            && subgroup
+                .supported_operations
+                .contains(vk::SubgroupFeatureFlags::ARITHMETIC),
         max_storage_buffer_range: l.max_storage_buffer_range as u64,
         max_memory_allocation_size: max_alloc.max_memory_allocation_size,
         max_image_dimension_3d: l.max_image_dimension3_d,
@@ -338,7 +369,12 @@ pub fn list_devices() -> Result<Vec<DeviceInfo>> {
     let instance = create_instance(&entry, false)?;
     // SAFETY: the instance is valid until destroyed below.
     let pds = unsafe { instance.enumerate_physical_devices() }.vk("vkEnumeratePhysicalDevices");
-    let out = pds.map(|pds| pds.iter().enumerate().map(|(i, &pd)| query_info(&instance, pd, i)).collect());
+    let out = pds.map(|pds| {
+        pds.iter()
+            .enumerate()
+            .map(|(i, &pd)| query_info(&instance, pd, i))
+            .collect()
+    });
     // SAFETY: nothing created from this instance is alive any more.
     unsafe { instance.destroy_instance(None) };
     out
@@ -395,11 +431,18 @@ impl Context {
             None
         };
         let requested = opts.device_index.or_else(|| {
-            std::env::var("VOXMIX_DEVICE").ok().and_then(|s| s.trim().parse::<usize>().ok())
+            std::env::var("VOXMIX_DEVICE")
+                .ok()
+                .and_then(|s| s.trim().parse::<usize>().ok())
         });
         // SAFETY: valid instance.
-        let pds = unsafe { instance.enumerate_physical_devices() }.vk("vkEnumeratePhysicalDevices")?;
-        let infos: Vec<DeviceInfo> = pds.iter().enumerate().map(|(i, &pd)| query_info(&instance, pd, i)).collect();
+        let pds =
+            unsafe { instance.enumerate_physical_devices() }.vk("vkEnumeratePhysicalDevices")?;
+        let infos: Vec<DeviceInfo> = pds
+            .iter()
+            .enumerate()
+            .map(|(i, &pd)| query_info(&instance, pd, i))
+            .collect();
         let chosen = match pick_device(&infos, requested) {
             Ok(c) => c,
             Err(e) => {
@@ -418,7 +461,16 @@ impl Context {
         match Self::create_device(&entry, &instance, physical, &info, debug.is_some()) {
             Ok((device, queue_family, queue, debug_device)) => {
                 let ctx = Self::finish(
-                    entry, instance, debug, debug_device, physical, device, queue, queue_family, info, validation,
+                    entry,
+                    instance,
+                    debug,
+                    debug_device,
+                    physical,
+                    device,
+                    queue,
+                    queue_family,
+                    info,
+                    validation,
                 );
                 if let Ok(c) = &ctx {
                     log::info!("using Vulkan device {}", c.info.summary());
@@ -445,19 +497,28 @@ impl Context {
         physical: vk::PhysicalDevice,
         info: &DeviceInfo,
         debug: bool,
-    ) -> Result<(ash::Device, u32, vk::Queue, Option<ash::ext::debug_utils::Device>)> {
+    ) -> Result<(
+        ash::Device,
+        u32,
+        vk::Queue,
+        Option<ash::ext::debug_utils::Device>,
+    )> {
         // SAFETY: `physical` belongs to `instance`.
         let api = unsafe { instance.get_physical_device_properties(physical) }.api_version;
         if vk::api_version_major(api) == 1 && vk::api_version_minor(api) < 2 {
             return Err(GpuError::Unsupported {
                 device: info.name.clone(),
-                what: format!("Vulkan {} < 1.2 (SPIR-V 1.5 shaders need 1.2)", info.api_version),
+                what: format!(
+                    "Vulkan {} < 1.2 (SPIR-V 1.5 shaders need 1.2)",
+                    info.api_version
+                ),
             });
         }
         if !info.subgroup_arithmetic {
             return Err(GpuError::Unsupported {
                 device: info.name.clone(),
-                what: "no subgroup arithmetic in compute shaders (needed by the EM reductions)".into(),
+                what: "no subgroup arithmetic in compute shaders (needed by the EM reductions)"
+                    .into(),
             });
         }
         // SAFETY: as above.
@@ -465,12 +526,23 @@ impl Context {
         // Prefer a family with graphics+compute (the viewer presents from it), else any compute.
         let family = families
             .iter()
-            .position(|f| f.queue_flags.contains(vk::QueueFlags::COMPUTE | vk::QueueFlags::GRAPHICS))
-            .or_else(|| families.iter().position(|f| f.queue_flags.contains(vk::QueueFlags::COMPUTE)))
-            .ok_or_else(|| GpuError::Unsupported { device: info.name.clone(), what: "no compute queue".into() })?
-            as u32;
+            .position(|f| {
+                f.queue_flags
+                    .contains(vk::QueueFlags::COMPUTE | vk::QueueFlags::GRAPHICS)
+            })
+            .or_else(|| {
+                families
+                    .iter()
+                    .position(|f| f.queue_flags.contains(vk::QueueFlags::COMPUTE))
+            })
+            .ok_or_else(|| GpuError::Unsupported {
+                device: info.name.clone(),
+                what: "no compute queue".into(),
+            })? as u32;
         let prio = [1.0f32];
-        let qinfo = vk::DeviceQueueCreateInfo::default().queue_family_index(family).queue_priorities(&prio);
+        let qinfo = vk::DeviceQueueCreateInfo::default()
+            .queue_family_index(family)
+            .queue_priorities(&prio);
         // SAFETY: as above.
         let supported = unsafe { instance.get_physical_device_features(physical) };
         let features = vk::PhysicalDeviceFeatures::default()
@@ -480,7 +552,8 @@ impl Context {
             .queue_create_infos(std::slice::from_ref(&qinfo))
             .enabled_features(&features);
         // SAFETY: create-info chain outlives the call.
-        let device = unsafe { instance.create_device(physical, &dinfo, None) }.vk("vkCreateDevice")?;
+        let device =
+            unsafe { instance.create_device(physical, &dinfo, None) }.vk("vkCreateDevice")?;
         // SAFETY: family/index were requested above.
         let queue = unsafe { device.get_device_queue(family, 0) };
         let debug_device = debug.then(|| ash::ext::debug_utils::Device::new(instance, &device));
@@ -510,12 +583,20 @@ impl Context {
             buffer_device_address: false,
             allocation_sizes: gpu_allocator::AllocationSizes::default(),
         })
-        .map_err(|source| GpuError::Alloc { name: "allocator".into(), bytes: 0, source })?;
+        .map_err(|source| GpuError::Alloc {
+            name: "allocator".into(),
+            bytes: 0,
+            source,
+        })?;
         let pool_info = vk::CommandPoolCreateInfo::default()
             .queue_family_index(queue_family)
-            .flags(vk::CommandPoolCreateFlags::RESET_COMMAND_BUFFER | vk::CommandPoolCreateFlags::TRANSIENT);
+            .flags(
+                vk::CommandPoolCreateFlags::RESET_COMMAND_BUFFER
+                    | vk::CommandPoolCreateFlags::TRANSIENT,
+            );
         // SAFETY: valid device.
-        let command_pool = unsafe { device.create_command_pool(&pool_info, None) }.vk("vkCreateCommandPool")?;
+        let command_pool =
+            unsafe { device.create_command_pool(&pool_info, None) }.vk("vkCreateCommandPool")?;
         let sampler_info = vk::SamplerCreateInfo::default()
             .mag_filter(vk::Filter::LINEAR)
             .min_filter(vk::Filter::LINEAR)
@@ -525,7 +606,8 @@ impl Context {
             .address_mode_w(vk::SamplerAddressMode::CLAMP_TO_EDGE)
             .max_lod(0.0);
         // SAFETY: valid device.
-        let sampler_linear = unsafe { device.create_sampler(&sampler_info, None) }.vk("vkCreateSampler")?;
+        let sampler_linear =
+            unsafe { device.create_sampler(&sampler_info, None) }.vk("vkCreateSampler")?;
         // SAFETY: `physical` belongs to `instance`.
         let families = unsafe { instance.get_physical_device_queue_family_properties(physical) };
         let timestamps_supported = families[queue_family as usize].timestamp_valid_bits > 0
@@ -573,7 +655,10 @@ impl Context {
 
     /// Allocations the allocator still holds (0 after every resource was destroyed).
     pub fn live_allocations(&self) -> usize {
-        self.allocator.lock().map(|a| a.generate_report().allocations.len()).unwrap_or(usize::MAX)
+        self.allocator
+            .lock()
+            .map(|a| a.generate_report().allocations.len())
+            .unwrap_or(usize::MAX)
     }
 
     /// Queue family of the compute queue (the viewer presents from it).
@@ -590,7 +675,9 @@ impl Context {
     pub(crate) fn set_name<H: vk::Handle>(&self, handle: H, name: &str) {
         if let Some(d) = &self.debug_device {
             if let Ok(cname) = CString::new(name) {
-                let info = vk::DebugUtilsObjectNameInfoEXT::default().object_handle(handle).object_name(&cname);
+                let info = vk::DebugUtilsObjectNameInfoEXT::default()
+                    .object_handle(handle)
+                    .object_name(&cname);
                 // SAFETY: the handle belongs to this device; the name outlives the call.
                 let _ = unsafe { d.set_debug_utils_object_name(&info) };
             }

@@ -19,7 +19,10 @@ pub enum GpuError {
     Unsupported { device: String, what: String },
     /// A Vulkan call failed.
     #[error("Vulkan call `{call}` failed: {result:?}")]
-    Vk { call: &'static str, result: vk::Result },
+    Vk {
+        call: &'static str,
+        result: vk::Result,
+    },
     /// The device was lost; `pass` is the last pass label recorded before the loss.
     #[error("the Vulkan device was lost (last pass: {pass}); the driver crashed or a shader hung")]
     DeviceLost { pass: String },
@@ -33,7 +36,12 @@ pub enum GpuError {
     },
     /// A request exceeds a device limit.
     #[error("`{name}` needs {needed} but the device allows {limit} ({what})")]
-    Limit { name: String, what: &'static str, needed: u64, limit: u64 },
+    Limit {
+        name: String,
+        what: &'static str,
+        needed: u64,
+        limit: u64,
+    },
     /// Bad usage of the API (a bug in the caller).
     #[error("{0}")]
     Usage(String),

@@ -89,7 +89,10 @@ impl ComputePipeline {
 impl Drop for ComputePipeline {
     fn drop(&mut self) {
         if self.alive && cfg!(debug_assertions) {
-            log::error!("gpu: pipeline `{}` dropped without Context::destroy_pipeline (leak)", self.name);
+            log::error!(
+                "gpu: pipeline `{}` dropped without Context::destroy_pipeline (leak)",
+                self.name
+            );
         }
     }
 }
@@ -112,7 +115,8 @@ impl Context {
             .map_err(|e| GpuError::Usage(format!("SPIR-V of `{}` is malformed: {e}", desc.name)))?;
         let module_info = vk::ShaderModuleCreateInfo::default().code(&words);
         // SAFETY: valid device; SPIR-V words produced by shaderc at build time.
-        let module = unsafe { self.device.create_shader_module(&module_info, None) }.vk("vkCreateShaderModule")?;
+        let module = unsafe { self.device.create_shader_module(&module_info, None) }
+            .vk("vkCreateShaderModule")?;
         let binding_infos: Vec<vk::DescriptorSetLayoutBinding<'_>> = desc
             .bindings
             .iter()
@@ -136,24 +140,40 @@ impl Context {
         }];
         let pl_info = vk::PipelineLayoutCreateInfo::default()
             .set_layouts(std::slice::from_ref(&set_layout))
-            .push_constant_ranges(if desc.push_constant_bytes > 0 { &ranges[..] } else { &[] });
+            .push_constant_ranges(if desc.push_constant_bytes > 0 {
+                &ranges[..]
+            } else {
+                &[]
+            });
         // SAFETY: as above.
-        let layout = unsafe { self.device.create_pipeline_layout(&pl_info, None) }.vk("vkCreatePipelineLayout")?;
+        let layout = unsafe { self.device.create_pipeline_layout(&pl_info, None) }
+            .vk("vkCreatePipelineLayout")?;
         let mut data = Vec::with_capacity(desc.spec.len() * 4);
         let mut entries = Vec::with_capacity(desc.spec.len());
         for (i, (id, v)) in desc.spec.iter().enumerate() {
             data.extend_from_slice(&v.bytes());
-            entries.push(vk::SpecializationMapEntry { constant_id: *id, offset: (i * 4) as u32, size: 4 });
+            entries.push(vk::SpecializationMapEntry {
+                constant_id: *id,
+                offset: (i * 4) as u32,
+                size: 4,
+            });
         }
-        let spec_info = vk::SpecializationInfo::default().map_entries(&entries).data(&data);
+        let spec_info = vk::SpecializationInfo::default()
+            .map_entries(&entries)
+            .data(&data);
         let stage = vk::PipelineShaderStageCreateInfo::default()
             .stage(vk::ShaderStageFlags::COMPUTE)
             .module(module)
             .name(c"main")
             .specialization_info(&spec_info);
-        let cinfo = vk::ComputePipelineCreateInfo::default().stage(stage).layout(layout);
+        let cinfo = vk::ComputePipelineCreateInfo::default()
+            .stage(stage)
+            .layout(layout);
         // SAFETY: all referenced objects are alive for the call.
-        let res = unsafe { self.device.create_compute_pipelines(vk::PipelineCache::null(), &[cinfo], None) };
+        let res = unsafe {
+            self.device
+                .create_compute_pipelines(vk::PipelineCache::null(), &[cinfo], None)
+        };
         // SAFETY: the module is only needed during pipeline creation.
         unsafe { self.device.destroy_shader_module(module, None) };
         let pipeline = match res {
@@ -164,7 +184,10 @@ impl Context {
                     self.device.destroy_pipeline_layout(layout, None);
                     self.device.destroy_descriptor_set_layout(set_layout, None);
                 }
-                return Err(GpuError::Vk { call: "vkCreateComputePipelines", result: e });
+                return Err(GpuError::Vk {
+                    call: "vkCreateComputePipelines",
+                    result: e,
+                });
             }
         };
         self.set_name(pipeline, desc.name);
@@ -186,7 +209,8 @@ impl Context {
             unsafe {
                 self.device.destroy_pipeline(p.pipeline, None);
                 self.device.destroy_pipeline_layout(p.layout, None);
-                self.device.destroy_descriptor_set_layout(p.set_layout, None);
+                self.device
+                    .destroy_descriptor_set_layout(p.set_layout, None);
             }
             p.alive = false;
         }

@@ -35,15 +35,24 @@ pub struct BufferDesc {
 impl BufferDesc {
     /// A device-local storage buffer.
     pub fn gpu_only(size: u64) -> Self {
-        Self { size, loc: MemLoc::GpuOnly }
+        Self {
+            size,
+            loc: MemLoc::GpuOnly,
+        }
     }
     /// A host-visible upload buffer.
     pub fn upload(size: u64) -> Self {
-        Self { size, loc: MemLoc::Upload }
+        Self {
+            size,
+            loc: MemLoc::Upload,
+        }
     }
     /// A host-visible readback buffer.
     pub fn readback(size: u64) -> Self {
-        Self { size, loc: MemLoc::Readback }
+        Self {
+            size,
+            loc: MemLoc::Readback,
+        }
     }
 }
 
@@ -67,7 +76,10 @@ impl Buffer {
     /// Mapped bytes when the memory is host-visible (always for Upload/Readback; for GpuOnly
     /// on unified-memory devices such as lavapipe).
     pub fn mapped(&self) -> Option<&[u8]> {
-        self.allocation.as_ref().and_then(|a| a.mapped_slice()).map(|s| &s[..self.desc.size as usize])
+        self.allocation
+            .as_ref()
+            .and_then(|a| a.mapped_slice())
+            .map(|s| &s[..self.desc.size as usize])
     }
     /// Mutable mapped bytes, as [`Buffer::mapped`].
     ///
@@ -75,14 +87,20 @@ impl Buffer {
     /// mapped memory between submissions (every submission waits on its fence).
     pub fn mapped_mut(&mut self) -> Option<&mut [u8]> {
         let n = self.desc.size as usize;
-        self.allocation.as_mut().and_then(|a| a.mapped_slice_mut()).map(|s| &mut s[..n])
+        self.allocation
+            .as_mut()
+            .and_then(|a| a.mapped_slice_mut())
+            .map(|s| &mut s[..n])
     }
 }
 
 impl Drop for Buffer {
     fn drop(&mut self) {
         if self.allocation.is_some() && cfg!(debug_assertions) {
-            log::error!("gpu: buffer `{}` dropped without Context::destroy_buffer (leak)", self.name);
+            log::error!(
+                "gpu: buffer `{}` dropped without Context::destroy_buffer (leak)",
+                self.name
+            );
         }
     }
 }
@@ -168,7 +186,10 @@ impl Image {
 impl Drop for Image {
     fn drop(&mut self) {
         if self.allocation.is_some() && cfg!(debug_assertions) {
-            log::error!("gpu: image `{}` dropped without Context::destroy_image (leak)", self.name);
+            log::error!(
+                "gpu: image `{}` dropped without Context::destroy_image (leak)",
+                self.name
+            );
         }
     }
 }
@@ -193,7 +214,10 @@ impl Context {
         let usage = vk::BufferUsageFlags::STORAGE_BUFFER
             | vk::BufferUsageFlags::TRANSFER_SRC
             | vk::BufferUsageFlags::TRANSFER_DST;
-        let info = vk::BufferCreateInfo::default().size(desc.size).usage(usage).sharing_mode(vk::SharingMode::EXCLUSIVE);
+        let info = vk::BufferCreateInfo::default()
+            .size(desc.size)
+            .usage(usage)
+            .sharing_mode(vk::SharingMode::EXCLUSIVE);
         // SAFETY: valid device and create-info.
         let raw = unsafe { self.device.create_buffer(&info, None) }.vk("vkCreateBuffer")?;
         // SAFETY: `raw` was just created on this device.
@@ -219,14 +243,28 @@ impl Context {
             Err(source) => {
                 // SAFETY: the buffer has no memory bound and is not in use.
                 unsafe { self.device.destroy_buffer(raw, None) };
-                return Err(GpuError::Alloc { name: name.into(), bytes: desc.size, source });
+                return Err(GpuError::Alloc {
+                    name: name.into(),
+                    bytes: desc.size,
+                    source,
+                });
             }
         };
         // SAFETY: memory and offset come from an allocation satisfying `requirements`.
-        unsafe { self.device.bind_buffer_memory(raw, alloc.memory(), alloc.offset()) }.vk("vkBindBufferMemory")?;
+        unsafe {
+            self.device
+                .bind_buffer_memory(raw, alloc.memory(), alloc.offset())
+        }
+        .vk("vkBindBufferMemory")?;
         self.set_name(raw, name);
-        self.live_resources.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-        Ok(Buffer { raw, allocation: Some(alloc), desc, name: name.to_string() })
+        self.live_resources
+            .fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        Ok(Buffer {
+            raw,
+            allocation: Some(alloc),
+            desc,
+            name: name.to_string(),
+        })
     }
 
     /// Destroys a buffer. The caller guarantees the GPU no longer uses it (every submission
@@ -240,7 +278,8 @@ impl Context {
             }
             // SAFETY: the buffer is idle (see above) and destroyed once.
             unsafe { self.device.destroy_buffer(buf.raw, None) };
-            self.live_resources.fetch_sub(1, std::sync::atomic::Ordering::SeqCst);
+            self.live_resources
+                .fetch_sub(1, std::sync::atomic::Ordering::SeqCst);
         }
     }
 
@@ -251,15 +290,26 @@ impl Context {
     pub fn create_image(&self, desc: ImageDesc, name: &str) -> Result<Image> {
         let [w, h, d] = desc.extent;
         if w == 0 || h == 0 || d == 0 {
-            return Err(GpuError::Usage(format!("image `{name}` has a zero extent {:?}", desc.extent)));
+            return Err(GpuError::Usage(format!(
+                "image `{name}` has a zero extent {:?}",
+                desc.extent
+            )));
         }
         let is3d = d > 1;
-        let lim = if is3d { self.info().max_image_dimension_3d } else { self.info().max_image_dimension_2d };
+        let lim = if is3d {
+            self.info().max_image_dimension_3d
+        } else {
+            self.info().max_image_dimension_2d
+        };
         let biggest = w.max(h).max(d);
         if biggest > lim {
             return Err(GpuError::Limit {
                 name: name.into(),
-                what: if is3d { "maxImageDimension3D" } else { "maxImageDimension2D" },
+                what: if is3d {
+                    "maxImageDimension3D"
+                } else {
+                    "maxImageDimension2D"
+                },
                 needed: biggest as u64,
                 limit: lim as u64,
             });
@@ -267,15 +317,21 @@ impl Context {
         let usage = match desc.usage {
             ImageUsage::Sampled => vk::ImageUsageFlags::SAMPLED | vk::ImageUsageFlags::TRANSFER_DST,
             ImageUsage::Storage => {
-                vk::ImageUsageFlags::STORAGE | vk::ImageUsageFlags::TRANSFER_SRC | vk::ImageUsageFlags::TRANSFER_DST
+                vk::ImageUsageFlags::STORAGE
+                    | vk::ImageUsageFlags::TRANSFER_SRC
+                    | vk::ImageUsageFlags::TRANSFER_DST
             }
         };
         let fmt = desc.format.vk();
         // SAFETY: plain query.
-        let fprops = unsafe { self.instance.get_physical_device_format_properties(self.physical, fmt) };
+        let fprops = unsafe {
+            self.instance
+                .get_physical_device_format_properties(self.physical, fmt)
+        };
         let need = match desc.usage {
             ImageUsage::Sampled => {
-                vk::FormatFeatureFlags::SAMPLED_IMAGE | vk::FormatFeatureFlags::SAMPLED_IMAGE_FILTER_LINEAR
+                vk::FormatFeatureFlags::SAMPLED_IMAGE
+                    | vk::FormatFeatureFlags::SAMPLED_IMAGE_FILTER_LINEAR
             }
             ImageUsage::Storage => vk::FormatFeatureFlags::STORAGE_IMAGE,
         };
@@ -285,11 +341,19 @@ impl Context {
                 what: format!("format {fmt:?} lacks {need:?} for image `{name}`"),
             });
         }
-        let ty = if is3d { vk::ImageType::TYPE_3D } else { vk::ImageType::TYPE_2D };
+        let ty = if is3d {
+            vk::ImageType::TYPE_3D
+        } else {
+            vk::ImageType::TYPE_2D
+        };
         let info = vk::ImageCreateInfo::default()
             .image_type(ty)
             .format(fmt)
-            .extent(vk::Extent3D { width: w, height: h, depth: d })
+            .extent(vk::Extent3D {
+                width: w,
+                height: h,
+                depth: d,
+            })
             .mip_levels(1)
             .array_layers(1)
             .samples(vk::SampleCountFlags::TYPE_1)
@@ -317,22 +381,36 @@ impl Context {
             Err(source) => {
                 // SAFETY: unbound, unused image.
                 unsafe { self.device.destroy_image(raw, None) };
-                return Err(GpuError::Alloc { name: name.into(), bytes: requirements.size, source });
+                return Err(GpuError::Alloc {
+                    name: name.into(),
+                    bytes: requirements.size,
+                    source,
+                });
             }
         };
         // SAFETY: allocation satisfies the requirements.
-        unsafe { self.device.bind_image_memory(raw, alloc.memory(), alloc.offset()) }.vk("vkBindImageMemory")?;
-        let vty = if is3d { vk::ImageViewType::TYPE_3D } else { vk::ImageViewType::TYPE_2D };
+        unsafe {
+            self.device
+                .bind_image_memory(raw, alloc.memory(), alloc.offset())
+        }
+        .vk("vkBindImageMemory")?;
+        let vty = if is3d {
+            vk::ImageViewType::TYPE_3D
+        } else {
+            vk::ImageViewType::TYPE_2D
+        };
         let vinfo = vk::ImageViewCreateInfo::default()
             .image(raw)
             .view_type(vty)
             .format(fmt)
             .subresource_range(color_range());
         // SAFETY: valid image with bound memory.
-        let view = unsafe { self.device.create_image_view(&vinfo, None) }.vk("vkCreateImageView")?;
+        let view =
+            unsafe { self.device.create_image_view(&vinfo, None) }.vk("vkCreateImageView")?;
         self.set_name(raw, name);
         self.set_name(view, &format!("{name} (view)"));
-        self.live_resources.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        self.live_resources
+            .fetch_add(1, std::sync::atomic::Ordering::SeqCst);
         Ok(Image {
             raw,
             view,
@@ -356,7 +434,8 @@ impl Context {
                     log::error!("gpu: freeing `{}` failed: {e}", img.name);
                 }
             }
-            self.live_resources.fetch_sub(1, std::sync::atomic::Ordering::SeqCst);
+            self.live_resources
+                .fetch_sub(1, std::sync::atomic::Ordering::SeqCst);
         }
     }
 }

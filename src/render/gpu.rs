@@ -26,8 +26,8 @@ use std::collections::HashMap;
 
 use crate::features::gpu::GpuFeatures;
 use crate::gpu::{
-    shaders, Bind, BindingKind, Buffer, BufferDesc, ComputePipeline, Context, Format, GpuError, Image, ImageDesc,
-    ImageUsage, PipelineDesc, SpecValue, Timings,
+    shaders, Bind, BindingKind, Buffer, BufferDesc, ComputePipeline, Context, Format, GpuError,
+    Image, ImageDesc, ImageUsage, PipelineDesc, SpecValue, Timings,
 };
 use crate::render::camera::{Camera, CameraGpu};
 use crate::render::cpu::Integration;
@@ -107,7 +107,9 @@ impl GpuScene {
             Some(i) => i,
             None => {
                 features.destroy(ctx);
-                return Err(GpuError::Usage("ray casting needs the feature image (FeatureOptions::image)".into()));
+                return Err(GpuError::Usage(
+                    "ray casting needs the feature image (FeatureOptions::image)".into(),
+                ));
             }
         };
         let dims = features.dims;
@@ -119,20 +121,25 @@ impl GpuScene {
             (dims[2] as u32).div_ceil(BRICK),
         ];
         let nb = grid.iter().map(|&g| g as u64).product::<u64>();
-        let bounds_buffer = match ctx.create_buffer(BufferDesc::gpu_only(16 * nb), "render: brick bounds") {
-            Ok(b) => b,
-            Err(e) => {
-                ctx.destroy_image(image);
-                return Err(e);
-            }
-        };
+        let bounds_buffer =
+            match ctx.create_buffer(BufferDesc::gpu_only(16 * nb), "render: brick bounds") {
+                Ok(b) => b,
+                Err(e) => {
+                    ctx.destroy_image(image);
+                    return Err(e);
+                }
+            };
         let mut scene = Self {
             image,
             bounds: Vec::new(),
             bounds_buffer,
             grid,
             dims,
-            extent: [dims[0] as f64 * spacing[0], dims[1] as f64 * spacing[1], dims[2] as f64 * spacing[2]],
+            extent: [
+                dims[0] as f64 * spacing[0],
+                dims[1] as f64 * spacing[1],
+                dims[2] as f64 * spacing[2],
+            ],
             unit: spacing[0].min(spacing[1]).min(spacing[2]),
             timings: Timings::default(),
         };
@@ -166,7 +173,10 @@ impl GpuScene {
             rec.begin_pass("render: brick bounds");
             rec.dispatch(
                 &p,
-                &[Bind::Sampled(&self.image), Bind::Buffer(&self.bounds_buffer)],
+                &[
+                    Bind::Sampled(&self.image),
+                    Bind::Buffer(&self.bounds_buffer),
+                ],
                 bytemuck::cast_slice(&push),
                 [crate::gpu::groups_for(nb, 64), 1, 1],
             )?;
@@ -203,12 +213,20 @@ pub fn quad_form_min_over_box(mean: [f64; 2], p: [f64; 3], lo: [f64; 2], hi: [f6
     let mut best = f64::INFINITY;
     for x in [lo[0], hi[0]] {
         let dx = x - mean[0];
-        let dy = if p[2] > 0.0 { (-p[1] * dx / p[2]).clamp(lo[1] - mean[1], hi[1] - mean[1]) } else { 0.0 };
+        let dy = if p[2] > 0.0 {
+            (-p[1] * dx / p[2]).clamp(lo[1] - mean[1], hi[1] - mean[1])
+        } else {
+            0.0
+        };
         best = best.min(q(dx, dy));
     }
     for y in [lo[1], hi[1]] {
         let dy = y - mean[1];
-        let dx = if p[0] > 0.0 { (-p[1] * dy / p[0]).clamp(lo[0] - mean[0], hi[0] - mean[0]) } else { 0.0 };
+        let dx = if p[0] > 0.0 {
+            (-p[1] * dy / p[0]).clamp(lo[0] - mean[0], hi[0] - mean[0])
+        } else {
+            0.0
+        };
         best = best.min(q(dx, dy));
     }
     best.max(0.0)
@@ -216,8 +234,11 @@ pub fn quad_form_min_over_box(mean: [f64; 2], p: [f64; 3], lo: [f64; 2], hi: [f6
 
 /// Brick activity flags: 1 where the summed ETF extinction may reach `eps` inside the brick.
 pub fn brick_activity(bounds: &[[f32; 4]], etfs: &[Etf], eps: f64) -> Vec<u32> {
-    let prepared: Vec<([f64; 2], [f64; 3], f64)> =
-        etfs.iter().filter(|e| e.visible && e.opacity > 0.0).map(|e| (e.mean, e.precision(), e.opacity)).collect();
+    let prepared: Vec<([f64; 2], [f64; 3], f64)> = etfs
+        .iter()
+        .filter(|e| e.visible && e.opacity > 0.0)
+        .map(|e| (e.mean, e.precision(), e.opacity))
+        .collect();
     bounds
         .iter()
         .map(|b| {
@@ -273,7 +294,11 @@ impl Default for GpuRenderer {
 impl GpuRenderer {
     /// An empty renderer (pipelines are built on first use).
     pub fn new() -> Self {
-        Self { pipelines: HashMap::new(), target: None, buffers: Vec::new() }
+        Self {
+            pipelines: HashMap::new(),
+            target: None,
+            buffers: Vec::new(),
+        }
     }
 
     /// Frees the GPU resources.
@@ -290,7 +315,7 @@ impl GpuRenderer {
     }
 
     fn pipeline(&mut self, ctx: &Context, key: Key) -> Result<&ComputePipeline, GpuError> {
-        if !self.pipelines.contains_key(&key) {
+        if let std::collections::hash_map::Entry::Vacant(slot) = self.pipelines.entry(key) {
             let p = ctx.create_pipeline(&PipelineDesc {
                 name: "render: ray cast",
                 spirv: shaders::RENDER_RAYCAST_COMP,
@@ -310,7 +335,7 @@ impl GpuRenderer {
                     (4, SpecValue::Bool(key.jitter)),
                 ],
             })?;
-            self.pipelines.insert(key, p);
+            slot.insert(p);
         }
         Ok(&self.pipelines[&key])
     }
@@ -331,7 +356,10 @@ impl GpuRenderer {
             return Err(GpuError::Usage("image size must be positive".into()));
         }
         if !(s.step.is_finite() && s.step > 0.0) {
-            return Err(GpuError::Usage(format!("step must be a positive number of voxels, got {}", s.step)));
+            return Err(GpuError::Usage(format!(
+                "step must be a positive number of voxels, got {}",
+                s.step
+            )));
         }
         let visible: Vec<EtfGpu> = EtfGpu::visible(etfs);
         let nb = scene.bounds.len();
@@ -342,15 +370,27 @@ impl GpuRenderer {
             }
             _ => (vec![1u32; nb.max(1)], false),
         };
-        let skipped = if skip { active.iter().filter(|&&a| a == 0).count() } else { 0 };
+        let skipped = if skip {
+            active.iter().filter(|&&a| a == 0).count()
+        } else {
+            0
+        };
         // Target image (reused while the size stays).
-        let need_new = self.target.as_ref().map(|t| t.extent() != [width, height, 1]).unwrap_or(true);
+        let need_new = self
+            .target
+            .as_ref()
+            .map(|t| t.extent() != [width, height, 1])
+            .unwrap_or(true);
         if need_new {
             if let Some(t) = self.target.take() {
                 ctx.destroy_image(t);
             }
             self.target = Some(ctx.create_image(
-                ImageDesc { extent: [width, height, 1], format: Format::Rgba32Float, usage: ImageUsage::Storage },
+                ImageDesc {
+                    extent: [width, height, 1],
+                    format: Format::Rgba32Float,
+                    usage: ImageUsage::Storage,
+                },
                 "render: target",
             )?);
         }
@@ -365,16 +405,28 @@ impl GpuRenderer {
             bytemuck::cast_slice(&visible).to_vec()
         };
         let cam = CameraGpu::from_camera(&s.camera);
-        let mut words: Vec<u32> = bytemuck::cast_slice::<CameraGpu, u32>(std::slice::from_ref(&cam)).to_vec();
+        let mut words: Vec<u32> =
+            bytemuck::cast_slice::<CameraGpu, u32>(std::slice::from_ref(&cam)).to_vec();
         let mut f32s: Vec<f32> = Vec::with_capacity(12);
         f32s.extend(scene.extent.map(|x| x as f32));
         f32s.push(scene.unit as f32);
         f32s.extend(s.background.map(|x| x as f32));
-        f32s.extend([s.step as f32, s.min_transmittance as f32, s.jitter.unwrap_or(0) as f32, s.ambient as f32]);
+        f32s.extend([
+            s.step as f32,
+            s.min_transmittance as f32,
+            s.jitter.unwrap_or(0) as f32,
+            s.ambient as f32,
+        ]);
         words.extend(f32s.iter().map(|x| x.to_bits()));
         words.extend([scene.grid[0], scene.grid[1], scene.grid[2], BRICK]);
         words.extend(
-            [scene.dims[0] as f32, scene.dims[1] as f32, scene.dims[2] as f32, 0.0].map(|x: f32| x.to_bits()),
+            [
+                scene.dims[0] as f32,
+                scene.dims[1] as f32,
+                scene.dims[2] as f32,
+                0.0,
+            ]
+            .map(|x: f32| x.to_bits()),
         );
         let mk = |ctx: &Context, bytes: &[u8], name: &str| -> Result<Buffer, GpuError> {
             let mut b = ctx.create_buffer(BufferDesc::gpu_only(bytes.len() as u64), name)?;
@@ -385,8 +437,13 @@ impl GpuRenderer {
             Ok(b)
         };
         self.buffers.push(mk(ctx, &etf_bytes, "render: etfs")?);
-        self.buffers.push(mk(ctx, bytemuck::cast_slice(&active), "render: brick activity")?);
-        self.buffers.push(mk(ctx, bytemuck::cast_slice(&words), "render: frame")?);
+        self.buffers.push(mk(
+            ctx,
+            bytemuck::cast_slice(&active),
+            "render: brick activity",
+        )?);
+        self.buffers
+            .push(mk(ctx, bytemuck::cast_slice(&words), "render: frame")?);
         let key = Key {
             etfs: visible.len() as u32,
             mode: match s.integration {
@@ -400,7 +457,10 @@ impl GpuRenderer {
         self.pipeline(ctx, key)?;
         let p = &self.pipelines[&key];
         let target = self.target.as_ref().expect("created above");
-        let out = ctx.create_buffer(BufferDesc::readback(16 * width as u64 * height as u64), "render: readback")?;
+        let out = ctx.create_buffer(
+            BufferDesc::readback(16 * width as u64 * height as u64),
+            "render: readback",
+        )?;
         let res = (|| {
             let mut rec = ctx.begin()?;
             rec.begin_pass("render: ray cast");
@@ -423,7 +483,15 @@ impl GpuRenderer {
                 .mapped()
                 .map(|m| bytemuck::cast_slice::<u8, [f32; 4]>(m).to_vec())
                 .ok_or_else(|| GpuError::Usage("readback buffer is not mapped".into()))?;
-            Ok((px, FrameStats { timings: t, bricks_skipped: skipped, bricks: nb, etfs: visible.len() }))
+            Ok((
+                px,
+                FrameStats {
+                    timings: t,
+                    bricks_skipped: skipped,
+                    bricks: nb,
+                    etfs: visible.len(),
+                },
+            ))
         })();
         ctx.destroy_buffer(out);
         res

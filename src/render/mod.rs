@@ -12,5 +12,5 @@
 
 pub mod camera;
 pub mod cpu;
-pub mod image;
 pub mod gpu;
+pub mod image;

@@ -23,8 +23,15 @@ pub fn gpu() -> Context {
 /// Asserts zero validation messages and no live GPU resources.
 pub fn assert_clean(ctx: &Context) {
     let v = ctx.validation();
-    assert!(ctx.validation_enabled(), "validation must be on in GPU tests");
+    assert!(
+        ctx.validation_enabled(),
+        "validation must be on in GPU tests"
+    );
     assert_eq!(v.total(), 0, "validation messages: {:#?}", v.messages());
     assert_eq!(ctx.live_resources(), 0, "GPU buffers/images leaked");
-    assert_eq!(ctx.live_allocations(), 0, "allocator still holds allocations");
+    assert_eq!(
+        ctx.live_allocations(),
+        0,
+        "allocator still holds allocations"
+    );
 }
