@@ -1,5 +1,6 @@
 //! EM on points and histogram groups: parameters, exactness of the statistics, monotonicity,
 //! weights, grouped ≈ point EM, recovery of known mixtures, greedy EM.
+#![allow(clippy::unwrap_used, clippy::needless_range_loop)]
 
 use std::ops::ControlFlow;
 
@@ -83,13 +84,28 @@ fn assert_close(truth: &Mixture, fit: &Mixture, mtol: f64, ctol: f64, wtol: f64)
     for j in 0..truth.k() {
         let (t, f) = (&truth.comps[j], &fit.comps[p[j]]);
         for d in 0..2 {
-            assert!((t.mean[d] - f.mean[d]).abs() < mtol, "component {j} mean {:?} vs {:?}", f.mean, t.mean);
+            assert!(
+                (t.mean[d] - f.mean[d]).abs() < mtol,
+                "component {j} mean {:?} vs {:?}",
+                f.mean,
+                t.mean
+            );
         }
         let s = t.cov[0].max(t.cov[2]);
         for d in 0..3 {
-            assert!((t.cov[d] - f.cov[d]).abs() < ctol * s, "component {j} cov {:?} vs {:?}", f.cov, t.cov);
+            assert!(
+                (t.cov[d] - f.cov[d]).abs() < ctol * s,
+                "component {j} cov {:?} vs {:?}",
+                f.cov,
+                t.cov
+            );
         }
-        assert!((truth.weights[j] - fit.weights[p[j]]).abs() < wtol, "weights {:?} vs {:?}", fit.weights, truth.weights);
+        assert!(
+            (truth.weights[j] - fit.weights[p[j]]).abs() < wtol,
+            "weights {:?} vs {:?}",
+            fit.weights,
+            truth.weights
+        );
     }
 }
 
@@ -132,11 +148,17 @@ fn invalid_max_iter_zero() {
 }
 #[test]
 fn invalid_reg_covar_negative() {
-    bad_param(EmParams::new(2).reg_covar(RegCovar::Absolute(-1e-6)), "reg_covar");
+    bad_param(
+        EmParams::new(2).reg_covar(RegCovar::Absolute(-1e-6)),
+        "reg_covar",
+    );
 }
 #[test]
 fn invalid_reg_covar_infinite() {
-    bad_param(EmParams::new(2).reg_covar(RegCovar::Relative(f64::INFINITY)), "reg_covar");
+    bad_param(
+        EmParams::new(2).reg_covar(RegCovar::Relative(f64::INFINITY)),
+        "reg_covar",
+    );
 }
 #[test]
 fn invalid_n_init_zero() {
@@ -152,23 +174,41 @@ fn invalid_greedy_worst_too_many() {
 }
 #[test]
 fn invalid_greedy_target_k_zero() {
-    assert!(matches!(GreedyTarget::K(0).check(), Err(GmmError::InvalidParam { param: "k", .. })));
+    assert!(matches!(
+        GreedyTarget::K(0).check(),
+        Err(GmmError::InvalidParam { param: "k", .. })
+    ));
 }
 #[test]
 fn invalid_greedy_min_gain_negative() {
-    let t = GreedyTarget::Auto { max_k: 4, criterion: Criterion::MinGain(-0.1) };
-    assert!(matches!(t.check(), Err(GmmError::InvalidParam { param: "min_gain", .. })));
+    let t = GreedyTarget::Auto {
+        max_k: 4,
+        criterion: Criterion::MinGain(-0.1),
+    };
+    assert!(matches!(
+        t.check(),
+        Err(GmmError::InvalidParam {
+            param: "min_gain",
+            ..
+        })
+    ));
 }
 #[test]
 fn invalid_data_nan_point() {
     let pts = [[0.1f32, 0.2], [f32::NAN, 0.0]];
-    assert!(matches!(PointData::new(&pts, None), Err(GmmError::InvalidData(_))));
+    assert!(matches!(
+        PointData::new(&pts, None),
+        Err(GmmError::InvalidData(_))
+    ));
 }
 #[test]
 fn invalid_data_negative_weight() {
     let pts = [[0.1f32, 0.2], [0.3, 0.0]];
     let w = [1.0, -1.0];
-    assert!(matches!(PointData::new(&pts, Some(&w)), Err(GmmError::InvalidData(_))));
+    assert!(matches!(
+        PointData::new(&pts, Some(&w)),
+        Err(GmmError::InvalidData(_))
+    ));
 }
 #[test]
 fn invalid_data_zero_total_weight() {
@@ -202,7 +242,12 @@ fn point_stats_match_brute_force() {
         }
     }
     let rel = |a: f64, b: f64| (a - b).abs() / b.abs().max(1.0);
-    assert!(rel(st.loglik, want.loglik) < 1e-12, "{} vs {}", st.loglik, want.loglik);
+    assert!(
+        rel(st.loglik, want.loglik) < 1e-12,
+        "{} vs {}",
+        st.loglik,
+        want.loglik
+    );
     assert!(rel(st.weight, w.iter().sum()) < 1e-14);
     for j in 0..3 {
         assert!(rel(st.n[j], want.n[j]) < 1e-12);
@@ -228,8 +273,11 @@ fn grouped_stats_match_formula() {
     let st = d.accumulate(&mix, &shifts).unwrap();
     let mut want = SuffStats::zeros(3);
     for &(n, x, c) in &groups {
-        let f: Vec<f64> =
-            (0..3).map(|j| mix.weights[j].ln() + mix.comps[j].log_pdf(x) - 0.5 * mix.comps[j].trace_prec(c)).collect();
+        let f: Vec<f64> = (0..3)
+            .map(|j| {
+                mix.weights[j].ln() + mix.comps[j].log_pdf(x) - 0.5 * mix.comps[j].trace_prec(c)
+            })
+            .collect();
         let mx = f.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         let l = mx + f.iter().map(|v| (v - mx).exp()).sum::<f64>().ln();
         want.loglik += n * l;
@@ -282,18 +330,32 @@ fn grouped_bound_is_below_exact_and_tight_for_point_bins() {
     let mut h = Histogram2D::new([32, 32]);
     for p in &q {
         // Shift each level to its bin's interior so one level = one bin.
-        h.add([(p[0] * 31.0 + 0.5) / 32.0, (p[1] * 31.0 + 0.5) / 32.0], 1.0);
+        h.add(
+            [(p[0] * 31.0 + 0.5) / 32.0, (p[1] * 31.0 + 0.5) / 32.0],
+            1.0,
+        );
     }
-    let groups: Vec<_> = h.occupied().map(|b| {
-        let m = h.bin_mean(b).unwrap();
-        (h.count[b], [(m[0] * 32.0 - 0.5) / 31.0, (m[1] * 32.0 - 0.5) / 31.0], h.bin_cov(b).unwrap())
-    }).collect();
+    let groups: Vec<_> = h
+        .occupied()
+        .map(|b| {
+            let m = h.bin_mean(b).unwrap();
+            (
+                h.count[b],
+                [(m[0] * 32.0 - 0.5) / 31.0, (m[1] * 32.0 - 0.5) / 31.0],
+                h.bin_cov(b).unwrap(),
+            )
+        })
+        .collect();
     for gr in &groups {
         assert!(gr.2.iter().all(|v| v.abs() < 1e-12));
     }
     let mut gq = GroupedData::from_groups(&groups).unwrap();
     let st = gq.accumulate(&mix, &mix.means()).unwrap();
-    assert!((st.loglik / st.weight - exact_q).abs() < 1e-10, "{} vs {exact_q}", st.loglik / st.weight);
+    assert!(
+        (st.loglik / st.weight - exact_q).abs() < 1e-10,
+        "{} vs {exact_q}",
+        st.loglik / st.weight
+    );
 }
 
 // ---------------------------------------------------------------- EM properties
@@ -302,22 +364,38 @@ fn grouped_bound_is_below_exact_and_tight_for_point_bins() {
 fn moments_through_the_trait() {
     let (pts, _) = sample_mixture(&truth3(), 10_000, 4);
     let n = pts.len() as f64;
-    let mean = [pts.iter().map(|p| p[0]).sum::<f64>() / n, pts.iter().map(|p| p[1]).sum::<f64>() / n];
-    let cxy = pts.iter().map(|p| (p[0] - mean[0]) * (p[1] - mean[1])).sum::<f64>() / n;
+    let mean = [
+        pts.iter().map(|p| p[0]).sum::<f64>() / n,
+        pts.iter().map(|p| p[1]).sum::<f64>() / n,
+    ];
+    let cxy = pts
+        .iter()
+        .map(|p| (p[0] - mean[0]) * (p[1] - mean[1]))
+        .sum::<f64>()
+        / n;
     let m = data_moments(&mut PointData::new(&pts, None).unwrap()).unwrap();
     assert!((m.mean[0] - mean[0]).abs() < 1e-14 && (m.mean[1] - mean[1]).abs() < 1e-14);
     assert!((m.cov[1] - cxy).abs() < 1e-14);
     // Grouped moments include within-bin scatter, so they equal the point moments.
     let mg = data_moments(&mut GroupedData::from_histogram(&hist(&pts, 16)).unwrap()).unwrap();
     for e in 0..3 {
-        assert!((mg.cov[e] - m.cov[e]).abs() < 1e-12, "{:?} vs {:?}", mg.cov, m.cov);
+        assert!(
+            (mg.cov[e] - m.cov[e]).abs() < 1e-12,
+            "{:?} vs {:?}",
+            mg.cov,
+            m.cov
+        );
     }
 }
 
 fn rough_init() -> Mixture {
     Mixture::new(
         vec![1.0, 1.0, 1.0],
-        vec![g([0.3, 0.3], [0.01, 0.0, 0.01]), g([0.6, 0.3], [0.01, 0.0, 0.01]), g([0.5, 0.6], [0.01, 0.0, 0.01])],
+        vec![
+            g([0.3, 0.3], [0.01, 0.0, 0.01]),
+            g([0.6, 0.3], [0.01, 0.0, 0.01]),
+            g([0.5, 0.6], [0.01, 0.0, 0.01]),
+        ],
     )
     .unwrap()
 }
@@ -329,13 +407,27 @@ fn loglik_is_monotone_points_and_groups() {
     let r = run_em(&mut PointData::new(&pts, None).unwrap(), rough_init(), &p);
     assert_eq!(r.decrease_warnings, 0);
     for w in r.loglik_trace.windows(2) {
-        assert!(w[1] >= w[0] - 1e-12 * (1.0 + w[0].abs()), "{} -> {}", w[0], w[1]);
+        assert!(
+            w[1] >= w[0] - 1e-12 * (1.0 + w[0].abs()),
+            "{} -> {}",
+            w[0],
+            w[1]
+        );
     }
     assert!(r.loglik_trace.last().unwrap() > &(r.loglik_trace[0] + 0.1));
-    let rg = run_em(&mut GroupedData::from_histogram(&hist(&pts, 64)).unwrap(), rough_init(), &p);
+    let rg = run_em(
+        &mut GroupedData::from_histogram(&hist(&pts, 64)).unwrap(),
+        rough_init(),
+        &p,
+    );
     assert_eq!(rg.decrease_warnings, 0);
     for w in rg.loglik_trace.windows(2) {
-        assert!(w[1] >= w[0] - 1e-12 * (1.0 + w[0].abs()), "{} -> {}", w[0], w[1]);
+        assert!(
+            w[1] >= w[0] - 1e-12 * (1.0 + w[0].abs()),
+            "{} -> {}",
+            w[0],
+            w[1]
+        );
     }
 }
 
@@ -365,9 +457,18 @@ fn cancellation_is_an_error() {
     let mut n = 0;
     let mut stop = |_: &Progress| {
         n += 1;
-        if n > 3 { ControlFlow::Break(()) } else { ControlFlow::Continue(()) }
+        if n > 3 {
+            ControlFlow::Break(())
+        } else {
+            ControlFlow::Continue(())
+        }
     };
-    let r = em(&mut PointData::new(&pts, None).unwrap(), rough_init(), &params(3), &mut stop);
+    let r = em(
+        &mut PointData::new(&pts, None).unwrap(),
+        rough_init(),
+        &params(3),
+        &mut stop,
+    );
     assert!(matches!(r, Err(GmmError::Cancelled)));
 }
 
@@ -382,7 +483,11 @@ fn integer_weights_equal_duplicated_points() {
         }
     }
     let p = EmParams::new(3).tol(1e-10).check().unwrap();
-    let a = run_em(&mut PointData::new(&pts, Some(&w)).unwrap(), rough_init(), &p);
+    let a = run_em(
+        &mut PointData::new(&pts, Some(&w)).unwrap(),
+        rough_init(),
+        &p,
+    );
     let b = run_em(&mut PointData::new(&dup, None).unwrap(), rough_init(), &p);
     assert_eq!(a.iterations, b.iterations);
     assert!((a.mean_loglik - b.mean_loglik).abs() < 1e-10);
@@ -404,7 +509,11 @@ fn zero_weight_equals_absent() {
         w.push(0.0);
     }
     let p = EmParams::new(3).tol(1e-10).check().unwrap();
-    let a = run_em(&mut PointData::new(&with, Some(&w)).unwrap(), rough_init(), &p);
+    let a = run_em(
+        &mut PointData::new(&with, Some(&w)).unwrap(),
+        rough_init(),
+        &p,
+    );
     let b = run_em(&mut PointData::new(&pts, None).unwrap(), rough_init(), &p);
     assert!((a.mean_loglik - b.mean_loglik).abs() < 1e-12);
     for j in 0..3 {
@@ -413,8 +522,12 @@ fn zero_weight_equals_absent() {
         }
     }
     // Also in seeding: zero-weight items are never chosen.
-    let fa = fit(&mut PointData::new(&with, Some(&w)).unwrap(), &EmParams::new(3).n_init(3).check().unwrap(), &mut no_progress)
-        .unwrap();
+    let fa = fit(
+        &mut PointData::new(&with, Some(&w)).unwrap(),
+        &EmParams::new(3).n_init(3).check().unwrap(),
+        &mut no_progress,
+    )
+    .unwrap();
     assert!(fa.mixture.comps.iter().all(|c| c.mean[1] < 0.9));
 }
 
@@ -425,11 +538,22 @@ fn grouped_em_on_fine_histogram_matches_point_em() {
     let (pts, _) = sample_mixture(&truth3(), 50_000, 10);
     let p = EmParams::new(3).tol(1e-9).check().unwrap();
     let a = run_em(&mut PointData::new(&pts, None).unwrap(), rough_init(), &p);
-    let b = run_em(&mut GroupedData::from_histogram(&hist(&pts, 512)).unwrap(), rough_init(), &p);
+    let b = run_em(
+        &mut GroupedData::from_histogram(&hist(&pts, 512)).unwrap(),
+        rough_init(),
+        &p,
+    );
     assert_close(&a.mixture, &b.mixture, 2e-4, 1e-2, 1e-3);
     let exact_b = exact_loglik_per_voxel(&pts, &b.mixture).unwrap();
-    assert!((exact_b - a.mean_loglik).abs() < 2e-3, "{exact_b} vs {}", a.mean_loglik);
-    assert!(exact_b <= a.mean_loglik + 1e-9, "point EM optimum should be at least as good");
+    assert!(
+        (exact_b - a.mean_loglik).abs() < 2e-3,
+        "{exact_b} vs {}",
+        a.mean_loglik
+    );
+    assert!(
+        exact_b <= a.mean_loglik + 1e-9,
+        "point EM optimum should be at least as good"
+    );
 }
 
 #[test]
@@ -439,7 +563,12 @@ fn recovers_known_mixture_points() {
     let t = truth3();
     let (pts, _) = sample_mixture(&t, 30_000, 11);
     let p = EmParams::new(3).n_init(3).seed(5).check().unwrap();
-    let r = fit(&mut PointData::new(&pts, None).unwrap(), &p, &mut no_progress).unwrap();
+    let r = fit(
+        &mut PointData::new(&pts, None).unwrap(),
+        &p,
+        &mut no_progress,
+    )
+    .unwrap();
     assert!(r.converged);
     assert_close(&t, &r.mixture, 0.01, 0.15, 0.02);
     assert!(r.events.is_empty() && r.collapsed.is_empty());
@@ -450,7 +579,12 @@ fn recovers_known_mixture_groups() {
     let t = truth3();
     let (pts, _) = sample_mixture(&t, 30_000, 12);
     let p = EmParams::new(3).n_init(3).check().unwrap();
-    let r = fit(&mut GroupedData::from_histogram(&hist(&pts, 128)).unwrap(), &p, &mut no_progress).unwrap();
+    let r = fit(
+        &mut GroupedData::from_histogram(&hist(&pts, 128)).unwrap(),
+        &p,
+        &mut no_progress,
+    )
+    .unwrap();
     assert_close(&t, &r.mixture, 0.01, 0.15, 0.02);
 }
 
@@ -458,8 +592,18 @@ fn recovers_known_mixture_groups() {
 fn fit_is_deterministic_per_seed() {
     let (pts, _) = sample_mixture(&truth4(), 5000, 13);
     let p = EmParams::new(4).seed(42).check().unwrap();
-    let a = fit(&mut PointData::new(&pts, None).unwrap(), &p, &mut no_progress).unwrap();
-    let b = fit(&mut PointData::new(&pts, None).unwrap(), &p, &mut no_progress).unwrap();
+    let a = fit(
+        &mut PointData::new(&pts, None).unwrap(),
+        &p,
+        &mut no_progress,
+    )
+    .unwrap();
+    let b = fit(
+        &mut PointData::new(&pts, None).unwrap(),
+        &p,
+        &mut no_progress,
+    )
+    .unwrap();
     assert_eq!(a.mixture, b.mixture);
 }
 
@@ -469,11 +613,21 @@ fn fit_is_deterministic_per_seed() {
 fn greedy_recovers_four_components_points() {
     let t = truth4();
     let (pts, _) = sample_mixture(&t, 30_000, 14);
-    let r = greedy_em(&mut PointData::new(&pts, None).unwrap(), GreedyTarget::K(4), &params(4), &mut no_progress).unwrap();
+    let r = greedy_em(
+        &mut PointData::new(&pts, None).unwrap(),
+        GreedyTarget::K(4),
+        &params(4),
+        &mut no_progress,
+    )
+    .unwrap();
     assert_eq!(r.fit.mixture.k(), 4);
     assert_eq!(r.path.len(), 4);
     for w in r.path.windows(2) {
-        assert!(w[1].mean_loglik > w[0].mean_loglik, "greedy path must improve: {:?}", r.path);
+        assert!(
+            w[1].mean_loglik > w[0].mean_loglik,
+            "greedy path must improve: {:?}",
+            r.path
+        );
     }
     assert_close(&t, &r.fit.mixture, 0.01, 0.15, 0.02);
     assert_eq!(r.fit.decrease_warnings, 0);
@@ -493,9 +647,17 @@ fn greedy_bic_selects_true_k() {
     let t = truth4();
     let (pts, _) = sample_mixture(&t, 20_000, 16);
     let mut d = GroupedData::from_histogram(&hist(&pts, 128)).unwrap();
-    let target = GreedyTarget::Auto { max_k: 8, criterion: Criterion::Bic };
+    let target = GreedyTarget::Auto {
+        max_k: 8,
+        criterion: Criterion::Bic,
+    };
     let r = greedy_em(&mut d, target, &params(1), &mut no_progress).unwrap();
-    assert_eq!(r.fit.mixture.k(), 4, "path {:?}", r.path.iter().map(|s| (s.k, s.bic)).collect::<Vec<_>>());
+    assert_eq!(
+        r.fit.mixture.k(),
+        4,
+        "path {:?}",
+        r.path.iter().map(|s| (s.k, s.bic)).collect::<Vec<_>>()
+    );
 }
 
 #[test]
@@ -503,9 +665,20 @@ fn greedy_min_gain_stops() {
     let t = truth4();
     let (pts, _) = sample_mixture(&t, 20_000, 17);
     let mut d = PointData::new(&pts, None).unwrap();
-    let target = GreedyTarget::Auto { max_k: 8, criterion: Criterion::MinGain(0.02) };
+    let target = GreedyTarget::Auto {
+        max_k: 8,
+        criterion: Criterion::MinGain(0.02),
+    };
     let r = greedy_em(&mut d, target, &params(1), &mut no_progress).unwrap();
-    assert_eq!(r.fit.mixture.k(), 4, "path {:?}", r.path.iter().map(|s| (s.k, s.mean_loglik)).collect::<Vec<_>>());
+    assert_eq!(
+        r.fit.mixture.k(),
+        4,
+        "path {:?}",
+        r.path
+            .iter()
+            .map(|s| (s.k, s.mean_loglik))
+            .collect::<Vec<_>>()
+    );
     // Rejected step is recorded: path has one more step than the selected k.
     assert_eq!(r.path.len(), 5, "{:?} {:?}", r.stopped_early, r.path);
 }
@@ -516,8 +689,19 @@ fn add_components_extends_a_fit() {
     let (pts, _) = sample_mixture(&t, 20_000, 18);
     let mut d = PointData::new(&pts, None).unwrap();
     let two = greedy_em(&mut d, GreedyTarget::K(2), &params(2), &mut no_progress).unwrap();
-    let four = add_components(&mut d, two.fit.mixture.clone(), 2, &params(2), &mut no_progress).unwrap();
+    let four = add_components(
+        &mut d,
+        two.fit.mixture.clone(),
+        2,
+        &params(2),
+        &mut no_progress,
+    )
+    .unwrap();
     assert_eq!(four.fit.mixture.k(), 4);
     assert!(four.fit.mean_loglik > two.fit.mean_loglik);
     assert_close(&t, &four.fit.mixture, 0.01, 0.15, 0.02);
+}
+#[test]
+fn invalid_greedy_tol_nan() {
+    bad_param(EmParams::new(2).greedy_tol(f64::NAN), "greedy_tol");
 }

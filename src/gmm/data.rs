@@ -34,7 +34,13 @@ pub struct SuffStats {
 impl SuffStats {
     /// Zeroed statistics for `k` components.
     pub fn zeros(k: usize) -> Self {
-        Self { n: vec![0.0; k], s: vec![[0.0; 2]; k], m: vec![[0.0; 3]; k], loglik: 0.0, weight: 0.0 }
+        Self {
+            n: vec![0.0; k],
+            s: vec![[0.0; 2]; k],
+            m: vec![[0.0; 3]; k],
+            loglik: 0.0,
+            weight: 0.0,
+        }
     }
     /// Number of components.
     pub fn k(&self) -> usize {
@@ -76,7 +82,9 @@ pub trait EmData {
     fn kind(&self) -> &'static str;
     /// Σ_i w_i.
     fn total_weight(&self) -> f64;
-    /// E-step at `mix` and reductions about `shifts` (one per component).
+    /// E-step at `mix` and reductions about `shifts` (one per component). Every caller in
+    /// this crate passes `shifts == mix.means()`, so an implementation (e.g. the GPU pass,
+    /// whose shift is the mean) may reject other shifts with an error.
     ///
     /// # Errors
     /// Device failures (GPU implementations) or non-finite results.
@@ -160,7 +168,11 @@ impl Terms {
         }
     }
     fn of(mix: &Mixture) -> Vec<Self> {
-        mix.weights.iter().zip(&mix.comps).map(|(w, g)| Terms::new(g, w.ln())).collect()
+        mix.weights
+            .iter()
+            .zip(&mix.comps)
+            .map(|(w, g)| Terms::new(g, w.ln()))
+            .collect()
     }
 }
 
@@ -195,7 +207,9 @@ fn log_comp(t: &Terms, bl: &Block, out: &mut [f64]) {
                 let dy = y[i] - t.my;
                 let z1 = t.a * dx;
                 let z2 = t.b * dx + t.c * dy;
-                out[i] = t.c0 - 0.5 * (z1 * z1 + z2 * z2) - (t.hxx * cxx[i] + t.hxy2 * cxy[i] + t.hyy * cyy[i]);
+                out[i] = t.c0
+                    - 0.5 * (z1 * z1 + z2 * z2)
+                    - (t.hxx * cxx[i] + t.hxy2 * cxy[i] + t.hyy * cyy[i]);
             }
         }
     }
@@ -211,7 +225,12 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
     let (a, b) = (&a[..n], &b[..n]);
     let ca = a.chunks_exact(8);
     let cb = b.chunks_exact(8);
-    let tail: f64 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| x * y).sum();
+    let tail: f64 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
     let mut acc = [0.0f64; 8];
     for (x, y) in ca.zip(cb) {
         for t in 0..8 {
@@ -232,8 +251,15 @@ fn reduce(rw: &[f64], bl: &Block, shift: [f64; 2]) -> [f64; 6] {
     let lane = |v: &[f64]| -> [f64; L] { v.try_into().expect("chunks_exact yields L items") };
     match bl.c {
         None => {
-            for ((r, x), y) in rw[..ch].chunks_exact(L).zip(x[..ch].chunks_exact(L)).zip(y[..ch].chunks_exact(L)) {
+            for ((r, x), y) in rw[..ch]
+                .chunks_exact(L)
+                .zip(x[..ch].chunks_exact(L))
+                .zip(y[..ch].chunks_exact(L))
+            {
                 let (r, x, y) = (lane(r), lane(x), lane(y));
+                if r == [0.0; L] {
+                    continue;
+                }
                 for t in 0..L {
                     let dx = x[t] - shift[0];
                     let dy = y[t] - shift[1];
@@ -258,7 +284,11 @@ fn reduce(rw: &[f64], bl: &Block, shift: [f64; 2]) -> [f64; 6] {
                 .zip(cxy.chunks_exact(L))
                 .zip(cyy.chunks_exact(L))
             {
-                let (r, x, y, c0, c1, c2) = (lane(r), lane(x), lane(y), lane(c0), lane(c1), lane(c2));
+                let (r, x, y, c0, c1, c2) =
+                    (lane(r), lane(x), lane(y), lane(c0), lane(c1), lane(c2));
+                if r == [0.0; L] {
+                    continue;
+                }
                 for t in 0..L {
                     let dx = x[t] - shift[0];
                     let dy = y[t] - shift[1];
@@ -306,6 +336,38 @@ fn add_reduced(acc: &mut SuffStats, j: usize, v: [f64; 6]) {
     acc.m[j][2] += v[5];
 }
 
+/// f_i ← exp_rel(f_i − m_i), s_i += f_i; chunks of `L` items that are all below the cutoff
+/// (far from the component: most chunks, as items are ordered spatially) skip the exp.
+#[inline(always)]
+fn exp_rows(f: &mut [f64], s: &mut [f64], m: &[f64]) {
+    let n = f.len();
+    let ch = n / L * L;
+    for ((f, s), m) in f[..ch]
+        .chunks_exact_mut(L)
+        .zip(s[..ch].chunks_exact_mut(L))
+        .zip(m[..ch].chunks_exact(L))
+    {
+        let mut far = true;
+        for t in 0..L {
+            far &= f[t] - m[t] < fastmath::EXP_REL_CUTOFF;
+        }
+        if far {
+            f.fill(0.0);
+            continue;
+        }
+        for t in 0..L {
+            let e = fastmath::exp_rel(f[t] - m[t]);
+            f[t] = e;
+            s[t] += e;
+        }
+    }
+    for i in ch..n {
+        let e = fastmath::exp_rel(f[i] - m[i]);
+        f[i] = e;
+        s[i] += e;
+    }
+}
+
 /// Reusable scratch buffers.
 #[derive(Default, Debug, Clone)]
 struct Scratch {
@@ -343,7 +405,13 @@ dispatch!(candidate_block, candidate_block_g, (cand: &Candidate, bl: &Block, lol
 
 /// Full E-step over one block, adding into `acc`.
 #[inline(always)]
-fn estep_block_g(terms: &[Terms], shifts: &[[f64; 2]], bl: &Block, sc: &mut Scratch, acc: &mut SuffStats) {
+fn estep_block_g(
+    terms: &[Terms],
+    shifts: &[[f64; 2]],
+    bl: &Block,
+    sc: &mut Scratch,
+    acc: &mut SuffStats,
+) {
     let n = bl.x.len();
     let k = terms.len();
     sc.f.resize(k * n, 0.0);
@@ -362,11 +430,7 @@ fn estep_block_g(terms: &[Terms], shifts: &[[f64; 2]], bl: &Block, sc: &mut Scra
     let sum = &mut sc.sum[..n];
     sum.fill(0.0);
     for j in 0..k {
-        for ((f, s), &m) in sc.f[j * n..(j + 1) * n].iter_mut().zip(sum.iter_mut()).zip(mx.iter()) {
-            let e = fastmath::exp_rel(*f - m);
-            *f = e;
-            *s += e;
-        }
+        exp_rows(&mut sc.f[j * n..(j + 1) * n], sum, mx);
     }
     // ln p_i (into `mx`) and the per-item scale w_i / Σ_j e_ij (into `sum`).
     for ((s, m), &w) in sum.iter_mut().zip(mx.iter_mut()).zip(&bl.w[..n]) {
@@ -403,7 +467,11 @@ fn logp_block_g(terms: &[Terms], bl: &Block, sc: &mut Scratch, out: &mut [f64]) 
     let sum = &mut sc.sum[..n];
     sum.fill(0.0);
     for j in 0..k {
-        for ((f, s), &m) in sc.f[j * n..(j + 1) * n].iter().zip(sum.iter_mut()).zip(mx.iter()) {
+        for ((f, s), &m) in sc.f[j * n..(j + 1) * n]
+            .iter()
+            .zip(sum.iter_mut())
+            .zip(mx.iter())
+        {
             *s += fastmath::exp_rel(*f - m);
         }
     }
@@ -414,7 +482,13 @@ fn logp_block_g(terms: &[Terms], bl: &Block, sc: &mut Scratch, out: &mut [f64]) 
 
 /// Partial-EM statistics of one candidate over one block; `lold` holds ln p_old per item.
 #[inline(always)]
-fn candidate_block_g(cand: &Candidate, bl: &Block, lold: &[f64], sc: &mut Scratch, acc: &mut SuffStats) {
+fn candidate_block_g(
+    cand: &Candidate,
+    bl: &Block,
+    lold: &[f64],
+    sc: &mut Scratch,
+    acc: &mut SuffStats,
+) {
     let n = bl.x.len();
     let t = Terms::new(&cand.comp, cand.alpha.ln());
     let l1a = (-cand.alpha).ln_1p();
@@ -423,8 +497,9 @@ fn candidate_block_g(cand: &Candidate, bl: &Block, lold: &[f64], sc: &mut Scratc
     let f = &mut sc.f[..n];
     let lnew = &mut sc.mx[..n];
     log_comp(&t, bl, f);
-    // l = ln(e^u + e^v) = max + ln(1 + e^−|u−v|); r = e^(v−l), one exp and one ln per item.
-    for (((fi, li), &lo), &w) in f.iter_mut().zip(lnew.iter_mut()).zip(&lold[..n]).zip(&bl.w[..n]) {
+    // l = ln(e^u + e^v) = max + ln(1 + e^−|u−v|); r = e^(v−l), one exp and one ln per item;
+    // chunks where the candidate is negligible everywhere take the shortcut l = u, r = 0.
+    let item = |fi: &mut f64, li: &mut f64, lo: f64, w: f64| {
         let u = l1a + lo;
         let v = *fi;
         let d = v - u;
@@ -432,6 +507,31 @@ fn candidate_block_g(cand: &Candidate, bl: &Block, lold: &[f64], sc: &mut Scratc
         let inv = 1.0 / (1.0 + e);
         *li = (if d > 0.0 { v } else { u }) + fastmath::ln(1.0 + e);
         *fi = w * (if d > 0.0 { inv } else { e * inv });
+    };
+    let ch = n / L * L;
+    for (((f, li), lo), w) in f[..ch]
+        .chunks_exact_mut(L)
+        .zip(lnew[..ch].chunks_exact_mut(L))
+        .zip(lold[..ch].chunks_exact(L))
+        .zip(bl.w[..ch].chunks_exact(L))
+    {
+        let mut far = true;
+        for t in 0..L {
+            far &= f[t] - (l1a + lo[t]) < fastmath::EXP_REL_CUTOFF;
+        }
+        if far {
+            for t in 0..L {
+                li[t] = l1a + lo[t];
+                f[t] = 0.0;
+            }
+            continue;
+        }
+        for t in 0..L {
+            item(&mut f[t], &mut li[t], lo[t], w[t]);
+        }
+    }
+    for i in ch..n {
+        item(&mut f[i], &mut lnew[i], lold[i], bl.w[i]);
     }
     acc.loglik += dot(lnew, bl.w);
     add_reduced(acc, 0, reduce(f, bl, cand.comp.mean));
@@ -439,7 +539,11 @@ fn candidate_block_g(cand: &Candidate, bl: &Block, lold: &[f64], sc: &mut Scratc
 
 fn check_mix(mix: &Mixture, shifts: &[[f64; 2]]) -> Result<()> {
     if shifts.len() != mix.k() {
-        return Err(GmmError::InvalidData(format!("{} shifts for {} components", shifts.len(), mix.k())));
+        return Err(GmmError::InvalidData(format!(
+            "{} shifts for {} components",
+            shifts.len(),
+            mix.k()
+        )));
     }
     Ok(())
 }
@@ -452,7 +556,9 @@ fn check_stats(st: &SuffStats) -> Result<()> {
     if finite {
         Ok(())
     } else {
-        Err(GmmError::InvalidData("the E-step produced non-finite statistics".into()))
+        Err(GmmError::InvalidData(
+            "the E-step produced non-finite statistics".into(),
+        ))
     }
 }
 
@@ -473,7 +579,9 @@ fn pick_worst(
                 continue;
             }
             let p = pos(i);
-            if chosen.iter().any(|c| (p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2) < sep2.max(f64::MIN_POSITIVE)) {
+            if chosen.iter().any(|c| {
+                (p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2) < sep2.max(f64::MIN_POSITIVE)
+            }) {
                 continue;
             }
             best = Some((i, l));
@@ -509,25 +617,53 @@ impl<'a, P: FeaturePoint> PointData<'a, P> {
     /// [`GmmError::InvalidData`] for a non-finite coordinate, a negative or non-finite weight,
     /// a length mismatch, or zero total weight.
     pub fn new(points: &'a [P], weights: Option<&'a [f64]>) -> Result<Self> {
-        if let Some((i, p)) = points.iter().enumerate().find(|(_, p)| !(p.xy()[0].is_finite() && p.xy()[1].is_finite())) {
-            return Err(GmmError::InvalidData(format!("feature vector {i} is {:?}; features must be finite", p.xy())));
+        if let Some((i, p)) = points
+            .iter()
+            .enumerate()
+            .find(|(_, p)| !(p.xy()[0].is_finite() && p.xy()[1].is_finite()))
+        {
+            return Err(GmmError::InvalidData(format!(
+                "feature vector {i} is {:?}; features must be finite",
+                p.xy()
+            )));
         }
         let total = match weights {
             Some(w) => {
                 if w.len() != points.len() {
-                    return Err(GmmError::InvalidData(format!("{} weights for {} points", w.len(), points.len())));
+                    return Err(GmmError::InvalidData(format!(
+                        "{} weights for {} points",
+                        w.len(),
+                        points.len()
+                    )));
                 }
-                if let Some((i, v)) = w.iter().enumerate().find(|(_, v)| !(v.is_finite() && **v >= 0.0)) {
-                    return Err(GmmError::InvalidData(format!("weight {i} is {v}; weights must be finite and ≥ 0")));
+                if let Some((i, v)) = w
+                    .iter()
+                    .enumerate()
+                    .find(|(_, v)| !(v.is_finite() && **v >= 0.0))
+                {
+                    return Err(GmmError::InvalidData(format!(
+                        "weight {i} is {v}; weights must be finite and ≥ 0"
+                    )));
                 }
                 w.iter().sum()
             }
             None => points.len() as f64,
         };
         if !(total > 0.0 && total.is_finite()) {
-            return Err(GmmError::InvalidData(format!("total weight is {total}; need at least one point of positive weight")));
+            return Err(GmmError::InvalidData(format!(
+                "total weight is {total}; need at least one point of positive weight"
+            )));
         }
-        Ok(Self { points, weights, total, xs: Vec::new(), ys: Vec::new(), ws: Vec::new(), sc: Scratch::default(), lold: None })
+        Ok(Self {
+            points,
+            weights,
+            total,
+            xs: Vec::new(),
+            ys: Vec::new(),
+            ws: Vec::new(),
+            sc: Scratch::default(),
+            lold: None,
+        })
     }
 
     /// Number of points.
@@ -584,7 +720,12 @@ impl<P: FeaturePoint> EmData for PointData<'_, P> {
             part.s.fill([0.0; 2]);
             part.m.fill([0.0; 3]);
             part.loglik = 0.0;
-            let bl = Block { x: &self.xs, y: &self.ys, w: &self.ws, c: None };
+            let bl = Block {
+                x: &self.xs,
+                y: &self.ys,
+                w: &self.ws,
+                c: None,
+            };
             estep_block(&terms, shifts, &bl, &mut self.sc, &mut part);
             acc.add(&part);
         }
@@ -597,10 +738,15 @@ impl<P: FeaturePoint> EmData for PointData<'_, P> {
             if centres.is_empty() {
                 1.0
             } else {
-                centres.iter().map(|c| (p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2)).fold(f64::INFINITY, f64::min)
+                centres
+                    .iter()
+                    .map(|c| (p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2))
+                    .fold(f64::INFINITY, f64::min)
             }
         };
-        let total: f64 = (0..self.len()).map(|i| self.weight(i) * d(self.points[i].xy())).sum();
+        let total: f64 = (0..self.len())
+            .map(|i| self.weight(i) * d(self.points[i].xy()))
+            .sum();
         if !(total > 0.0) {
             return Ok(None);
         }
@@ -627,24 +773,49 @@ impl<P: FeaturePoint> EmData for PointData<'_, P> {
         let mut sum = 0.0;
         for (lo, hi) in blocks {
             self.load(lo, hi);
-            let bl = Block { x: &self.xs, y: &self.ys, w: &self.ws, c: None };
+            let bl = Block {
+                x: &self.xs,
+                y: &self.ys,
+                w: &self.ws,
+                c: None,
+            };
             logp_block(&terms, &bl, &mut self.sc, &mut lold[lo..hi]);
-            sum += lold[lo..hi].iter().zip(&self.ws).map(|(l, w)| l * w).sum::<f64>();
+            sum += lold[lo..hi]
+                .iter()
+                .zip(&self.ws)
+                .map(|(l, w)| l * w)
+                .sum::<f64>();
         }
         self.lold = Some(lold);
         Ok(sum / self.total)
     }
     fn worst_explained(&mut self, count: usize, min_sep: f64) -> Result<Vec<[f64; 2]>> {
-        let lold = self.lold.as_ref().ok_or_else(|| GmmError::InvalidData("worst_explained before set_fixed".into()))?;
-        Ok(pick_worst(count, min_sep, lold, |i| self.weight(i), |i| self.points[i].xy()))
+        let lold = self
+            .lold
+            .as_ref()
+            .ok_or_else(|| GmmError::InvalidData("worst_explained before set_fixed".into()))?;
+        Ok(pick_worst(
+            count,
+            min_sep,
+            lold,
+            |i| self.weight(i),
+            |i| self.points[i].xy(),
+        ))
     }
     fn accumulate_candidates(&mut self, cands: &[Candidate]) -> Result<Vec<SuffStats>> {
-        let lold = self.lold.take().ok_or_else(|| GmmError::InvalidData("accumulate_candidates before set_fixed".into()))?;
+        let lold = self.lold.take().ok_or_else(|| {
+            GmmError::InvalidData("accumulate_candidates before set_fixed".into())
+        })?;
         let mut out = vec![SuffStats::zeros(1); cands.len()];
         let blocks: Vec<_> = self.blocks().collect();
         for (lo, hi) in blocks {
             self.load(lo, hi);
-            let bl = Block { x: &self.xs, y: &self.ys, w: &self.ws, c: None };
+            let bl = Block {
+                x: &self.xs,
+                y: &self.ys,
+                w: &self.ws,
+                c: None,
+            };
             for (c, acc) in cands.iter().zip(out.iter_mut()) {
                 candidate_block(c, &bl, &lold[lo..hi], &mut self.sc, acc);
             }
@@ -685,7 +856,9 @@ impl GroupedData {
         let mut groups = Vec::new();
         for (b, &n) in h.count.iter().enumerate() {
             if !(n.is_finite() && n >= 0.0) {
-                return Err(GmmError::InvalidData(format!("histogram bin {b} has count {n}")));
+                return Err(GmmError::InvalidData(format!(
+                    "histogram bin {b} has count {n}"
+                )));
             }
             if n > 0.0 {
                 let mean = h.bin_mean(b).unwrap_or([f64::NAN; 2]);
@@ -714,9 +887,15 @@ impl GroupedData {
             lold: None,
         };
         for (g, &(n, m, c)) in groups.iter().enumerate() {
-            let ok = n.is_finite() && n >= 0.0 && m.iter().chain(&c).all(|v| v.is_finite()) && c[0] >= 0.0 && c[2] >= 0.0;
+            let ok = n.is_finite()
+                && n >= 0.0
+                && m.iter().chain(&c).all(|v| v.is_finite())
+                && c[0] >= 0.0
+                && c[2] >= 0.0;
             if !ok {
-                return Err(GmmError::InvalidData(format!("group {g}: weight {n}, mean {m:?}, covariance {c:?}")));
+                return Err(GmmError::InvalidData(format!(
+                    "group {g}: weight {n}, mean {m:?}, covariance {c:?}"
+                )));
             }
             if n > 0.0 {
                 d.x.push(m[0]);
@@ -729,7 +908,10 @@ impl GroupedData {
             }
         }
         if !(d.total > 0.0 && d.total.is_finite()) {
-            return Err(GmmError::InvalidData(format!("total weight is {}; the histogram is empty", d.total)));
+            return Err(GmmError::InvalidData(format!(
+                "total weight is {}; the histogram is empty",
+                d.total
+            )));
         }
         Ok(d)
     }
@@ -791,7 +973,10 @@ impl EmData for GroupedData {
             let d2 = if centres.is_empty() {
                 1.0
             } else {
-                centres.iter().map(|c| (p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2)).fold(f64::INFINITY, f64::min)
+                centres
+                    .iter()
+                    .map(|c| (p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2))
+                    .fold(f64::INFINITY, f64::min)
             };
             self.w[i] * d2
         };
@@ -828,11 +1013,22 @@ impl EmData for GroupedData {
         Ok(mean)
     }
     fn worst_explained(&mut self, count: usize, min_sep: f64) -> Result<Vec<[f64; 2]>> {
-        let lold = self.lold.as_ref().ok_or_else(|| GmmError::InvalidData("worst_explained before set_fixed".into()))?;
-        Ok(pick_worst(count, min_sep, lold, |i| self.w[i], |i| [self.x[i], self.y[i]]))
+        let lold = self
+            .lold
+            .as_ref()
+            .ok_or_else(|| GmmError::InvalidData("worst_explained before set_fixed".into()))?;
+        Ok(pick_worst(
+            count,
+            min_sep,
+            lold,
+            |i| self.w[i],
+            |i| [self.x[i], self.y[i]],
+        ))
     }
     fn accumulate_candidates(&mut self, cands: &[Candidate]) -> Result<Vec<SuffStats>> {
-        let lold = self.lold.take().ok_or_else(|| GmmError::InvalidData("accumulate_candidates before set_fixed".into()))?;
+        let lold = self.lold.take().ok_or_else(|| {
+            GmmError::InvalidData("accumulate_candidates before set_fixed".into())
+        })?;
         let mut sc = std::mem::take(&mut self.sc);
         let mut out = vec![SuffStats::zeros(1); cands.len()];
         for (lo, hi) in self.blocks() {

@@ -127,17 +127,17 @@ pub struct Moments {
 }
 
 /// Moments of the data through two passes of [`EmData::accumulate`] with a one-component
-/// mixture (responsibilities are exactly 1): first about 0 for the mean, then about the mean.
+/// mixture (responsibilities are exactly 1): first about (½, ½) for the mean, then about the
+/// mean (shifts always equal the component means, as in every call this crate makes).
 ///
 /// # Errors
 /// As [`EmData::accumulate`].
 pub fn data_moments(data: &mut dyn EmData) -> Result<Moments> {
-    let g = Gaussian2::isotropic([0.5, 0.5], 1.0)?;
-    let mix = Mixture::single(g);
-    let st = data.accumulate(&mix, &[[0.0, 0.0]])?;
+    let c = [0.5, 0.5];
+    let st = data.accumulate(&Mixture::single(Gaussian2::isotropic(c, 1.0)?), &[c])?;
     let n = st.n[0];
-    let mean = [st.s[0][0] / n, st.s[0][1] / n];
-    let st = data.accumulate(&mix, &[mean])?;
+    let mean = [c[0] + st.s[0][0] / n, c[1] + st.s[0][1] / n];
+    let st = data.accumulate(&Mixture::single(Gaussian2::isotropic(mean, 1.0)?), &[mean])?;
     let n = st.n[0];
     let d = [st.s[0][0] / n, st.s[0][1] / n];
     let cov = [
@@ -145,7 +145,11 @@ pub fn data_moments(data: &mut dyn EmData) -> Result<Moments> {
         st.m[0][1] / n - d[0] * d[1],
         (st.m[0][2] / n - d[1] * d[1]).max(0.0),
     ];
-    Ok(Moments { weight: n, mean: [mean[0] + d[0], mean[1] + d[1]], cov })
+    Ok(Moments {
+        weight: n,
+        mean: [mean[0] + d[0], mean[1] + d[1]],
+        cov,
+    })
 }
 
 /// The M-step for component j: mean = shift + s/n, cov = m/n − d dᵀ + reg·I (d = s/n).
@@ -155,13 +159,24 @@ pub fn data_moments(data: &mut dyn EmData) -> Result<Moments> {
 /// # Errors
 /// [`GmmError::Covariance`] if the result is not positive definite (only possible with
 /// reg = 0).
-pub fn m_step_component(n: f64, s: [f64; 2], m: [f64; 3], shift: [f64; 2], reg: f64, j: usize) -> Result<Gaussian2> {
+pub fn m_step_component(
+    n: f64,
+    s: [f64; 2],
+    m: [f64; 3],
+    shift: [f64; 2],
+    reg: f64,
+    j: usize,
+) -> Result<Gaussian2> {
     let d = [s[0] / n, s[1] / n];
     let xx = (m[0] / n - d[0] * d[0]).max(0.0);
     let yy = (m[2] / n - d[1] * d[1]).max(0.0);
     let lim = (xx * yy).sqrt();
     let xy = (m[1] / n - d[0] * d[1]).clamp(-lim, lim);
-    Gaussian2::with_index([shift[0] + d[0], shift[1] + d[1]], [xx + reg, xy, yy + reg], j)
+    Gaussian2::with_index(
+        [shift[0] + d[0], shift[1] + d[1]],
+        [xx + reg, xy, yy + reg],
+        j,
+    )
 }
 
 /// Everything an EM run needs besides the data.
@@ -178,16 +193,29 @@ impl Ctx {
     pub(crate) fn new(data: &mut dyn EmData, params: &EmValidParams) -> Result<Self> {
         let moments = data_moments(data)?;
         let reg = params.reg_covar().resolve(moments.cov[0] + moments.cov[2]);
-        Ok(Self { tol: params.tol(), max_iter: params.max_iter(), reg, policy: params.empty_policy(), moments })
+        Ok(Self {
+            tol: params.tol(),
+            max_iter: params.max_iter(),
+            reg,
+            policy: params.empty_policy(),
+            moments,
+        })
     }
     /// Mean variance of the data (≥ a tiny floor).
     pub(crate) fn data_var(&self) -> f64 {
-        (0.5 * (self.moments.cov[0] + self.moments.cov[2])).max(1e-12).max(self.reg)
+        (0.5 * (self.moments.cov[0] + self.moments.cov[2]))
+            .max(1e-12)
+            .max(self.reg)
     }
 }
 
 fn collapsed(mix: &Mixture, reg: f64) -> Vec<usize> {
-    mix.comps.iter().enumerate().filter(|(_, g)| sym_eigen(g.cov).1 < 2.0 * reg).map(|(j, _)| j).collect()
+    mix.comps
+        .iter()
+        .enumerate()
+        .filter(|(_, g)| sym_eigen(g.cov).1 < 2.0 * reg)
+        .map(|(j, _)| j)
+        .collect()
 }
 
 /// EM from `init` until |Δ mean log-likelihood| < tol or max_iter M-steps.
@@ -195,12 +223,22 @@ fn collapsed(mix: &Mixture, reg: f64) -> Vec<usize> {
 /// # Errors
 /// [`GmmError::Cancelled`] from the callback, [`GmmError::Covariance`] when a covariance
 /// becomes singular (only with `reg_covar` 0), errors of the data.
-pub fn em(data: &mut dyn EmData, init: Mixture, params: &EmValidParams, progress: &mut ProgressFn) -> Result<FitResult> {
+pub fn em(
+    data: &mut dyn EmData,
+    init: Mixture,
+    params: &EmValidParams,
+    progress: &mut ProgressFn,
+) -> Result<FitResult> {
     let ctx = Ctx::new(data, params)?;
     em_run(data, init, &ctx, progress)
 }
 
-pub(crate) fn em_run(data: &mut dyn EmData, init: Mixture, ctx: &Ctx, progress: &mut ProgressFn) -> Result<FitResult> {
+pub(crate) fn em_run(
+    data: &mut dyn EmData,
+    init: Mixture,
+    ctx: &Ctx,
+    progress: &mut ProgressFn,
+) -> Result<FitResult> {
     let mut mix = init;
     let mut trace: Vec<f64> = Vec::new();
     let mut warnings = 0;
@@ -219,9 +257,15 @@ pub(crate) fn em_run(data: &mut dyn EmData, init: Mixture, ctx: &Ctx, progress: 
             let scale = 1.0 + ll.abs();
             if drop > DECREASE_TOL * scale {
                 warnings += 1;
-                log::warn!("EM log-likelihood decreased by {drop:e} at iteration {iterations} (k = {})", mix.k());
+                log::warn!(
+                    "EM log-likelihood decreased by {drop:e} at iteration {iterations} (k = {})",
+                    mix.k()
+                );
             }
-            debug_assert!(drop <= DECREASE_ASSERT * scale, "EM log-likelihood decreased by {drop:e} at iteration {iterations}");
+            debug_assert!(
+                drop <= DECREASE_ASSERT * scale,
+                "EM log-likelihood decreased by {drop:e} at iteration {iterations}"
+            );
             if (ll - prev).abs() < ctx.tol {
                 trace.push(ll);
                 converged = true;
@@ -229,13 +273,29 @@ pub(crate) fn em_run(data: &mut dyn EmData, init: Mixture, ctx: &Ctx, progress: 
             }
         }
         trace.push(ll);
-        if progress(&Progress { stage: Stage::Em, k: mix.k(), iteration: iterations, mean_loglik: ll }).is_break() {
+        if progress(&Progress {
+            stage: Stage::Em,
+            k: mix.k(),
+            iteration: iterations,
+            mean_loglik: ll,
+        })
+        .is_break()
+        {
             return Err(GmmError::Cancelled);
         }
         if iterations >= ctx.max_iter {
             break;
         }
-        let (next, changed) = m_step(data, &st, &shifts, &mix, ctx, iterations, &mut deaths, &mut events)?;
+        let (next, changed) = m_step(
+            data,
+            &st,
+            &shifts,
+            &mix,
+            ctx,
+            iterations,
+            &mut deaths,
+            &mut events,
+        )?;
         mix = next;
         fresh = changed;
         iterations += 1;
@@ -281,7 +341,9 @@ fn m_step(
             continue;
         }
         weights.push(st.n[j] / st.weight);
-        comps.push(m_step_component(st.n[j], st.s[j], st.m[j], shifts[j], ctx.reg, j)?);
+        comps.push(m_step_component(
+            st.n[j], st.s[j], st.m[j], shifts[j], ctx.reg, j,
+        )?);
     }
     if dead.is_empty() {
         return Ok((Mixture::new(weights, comps)?, false));
@@ -300,7 +362,10 @@ fn m_step(
     if !reseed.is_empty() {
         // Worst-explained data under the mixture of the surviving components.
         let live: Vec<usize> = (0..k).filter(|&j| !dead.contains(&j)).collect();
-        let sub = Mixture::new(live.iter().map(|&j| weights[j]).collect(), live.iter().map(|&j| comps[j]).collect())?;
+        let sub = Mixture::new(
+            live.iter().map(|&j| weights[j]).collect(),
+            live.iter().map(|&j| comps[j]).collect(),
+        )?;
         data.set_fixed(&sub)?;
         let var = ctx.data_var() / (k as f64 + 1.0);
         let at = data.worst_explained(reseed.len(), 3.0 * var.sqrt())?;
@@ -309,7 +374,11 @@ fn m_step(
                 Some(&p) => {
                     comps[j] = Gaussian2::with_index(p, [var + ctx.reg, 0.0, var + ctx.reg], j)?;
                     weights[j] = 1.0 / k as f64;
-                    events.push(ComponentEvent::Reseeded { iteration, component: j, at: p });
+                    events.push(ComponentEvent::Reseeded {
+                        iteration,
+                        component: j,
+                        at: p,
+                    });
                 }
                 None => keep[j] = false,
             }
@@ -325,12 +394,17 @@ fn m_step(
             c2.push(comps[j]);
             d2.push(deaths[j]);
         } else {
-            events.push(ComponentEvent::Dropped { iteration, component: j - removed });
+            events.push(ComponentEvent::Dropped {
+                iteration,
+                component: j - removed,
+            });
             removed += 1;
         }
     }
     if c2.is_empty() {
-        return Err(GmmError::InvalidData("every component lost its weight".into()));
+        return Err(GmmError::InvalidData(
+            "every component lost its weight".into(),
+        ));
     }
     *deaths = d2;
     Ok((Mixture::new(w2, c2)?, true))
@@ -356,17 +430,33 @@ pub(crate) fn kmeanspp(
             None => break,
         }
     }
-    let event = (centres.len() < k).then_some(ComponentEvent::TooFewDistinct { requested: k, found: centres.len() });
+    let event = (centres.len() < k).then_some(ComponentEvent::TooFewDistinct {
+        requested: k,
+        found: centres.len(),
+    });
     // Isotropic, equal-weight components with a tiny common variance: responsibilities are
     // the hard nearest-centre assignment (ties split evenly), computed in the log domain.
     let var = ctx.data_var() * 1e-8;
+    // Lloyd until the largest centre move is below 1e-4 data standard deviations (k-means is
+    // only the starting point of EM) or 10 iterations.
+    let settle = 1e-4 * ctx.data_var().sqrt();
     let mut st = SuffStats::zeros(0);
-    for it in 0..20 {
+    for it in 0..10 {
         let kk = centres.len();
-        let comps = centres.iter().map(|&c| Gaussian2::isotropic(c, var)).collect::<Result<Vec<_>>>()?;
+        let comps = centres
+            .iter()
+            .map(|&c| Gaussian2::isotropic(c, var))
+            .collect::<Result<Vec<_>>>()?;
         let mix = Mixture::new(vec![1.0; kk], comps)?;
         st = data.accumulate(&mix, &centres)?;
-        if progress(&Progress { stage: Stage::Init, k: kk, iteration: it, mean_loglik: f64::NAN }).is_break() {
+        if progress(&Progress {
+            stage: Stage::Init,
+            k: kk,
+            iteration: it,
+            mean_loglik: f64::NAN,
+        })
+        .is_break()
+        {
             return Err(GmmError::Cancelled);
         }
         let mut moved = 0.0f64;
@@ -376,12 +466,15 @@ pub(crate) fn kmeanspp(
                 moved = moved.max(d[0].abs().max(d[1].abs()));
             }
         }
-        if moved < 1e-12 {
+        if moved < settle {
             break;
         }
         for j in 0..kk {
             if st.n[j] > DEAD_FRACTION * st.weight {
-                centres[j] = [centres[j][0] + st.s[j][0] / st.n[j], centres[j][1] + st.s[j][1] / st.n[j]];
+                centres[j] = [
+                    centres[j][0] + st.s[j][0] / st.n[j],
+                    centres[j][1] + st.s[j][1] / st.n[j],
+                ];
             }
         }
         // Statistics must be about the centres they were computed with: recompute next loop.
@@ -389,7 +482,10 @@ pub(crate) fn kmeanspp(
     }
     if st.k() != centres.len() {
         let kk = centres.len();
-        let comps = centres.iter().map(|&c| Gaussian2::isotropic(c, var)).collect::<Result<Vec<_>>>()?;
+        let comps = centres
+            .iter()
+            .map(|&c| Gaussian2::isotropic(c, var))
+            .collect::<Result<Vec<_>>>()?;
         st = data.accumulate(&Mixture::new(vec![1.0; kk], comps)?, &centres)?;
     }
     let mut weights = Vec::new();
@@ -397,13 +493,26 @@ pub(crate) fn kmeanspp(
     for j in 0..centres.len() {
         if st.n[j] > DEAD_FRACTION * st.weight {
             weights.push(st.n[j] / st.weight);
-            comps.push(m_step_component(st.n[j], st.s[j], st.m[j], centres[j], ctx.reg, comps.len())?);
+            comps.push(m_step_component(
+                st.n[j],
+                st.s[j],
+                st.m[j],
+                centres[j],
+                ctx.reg,
+                comps.len(),
+            )?);
         }
     }
     let event = match event {
-        None if comps.len() < k => Some(ComponentEvent::TooFewDistinct { requested: k, found: comps.len() }),
+        None if comps.len() < k => Some(ComponentEvent::TooFewDistinct {
+            requested: k,
+            found: comps.len(),
+        }),
         Some(ComponentEvent::TooFewDistinct { requested, .. }) => {
-            Some(ComponentEvent::TooFewDistinct { requested, found: comps.len() })
+            Some(ComponentEvent::TooFewDistinct {
+                requested,
+                found: comps.len(),
+            })
         }
         e => e,
     };
@@ -416,7 +525,11 @@ pub(crate) fn kmeanspp(
 ///
 /// # Errors
 /// As [`em`].
-pub fn fit(data: &mut dyn EmData, params: &EmValidParams, progress: &mut ProgressFn) -> Result<FitResult> {
+pub fn fit(
+    data: &mut dyn EmData,
+    params: &EmValidParams,
+    progress: &mut ProgressFn,
+) -> Result<FitResult> {
     let ctx = Ctx::new(data, params)?;
     let mut best: Option<FitResult> = None;
     let mut total = 0;
@@ -429,7 +542,10 @@ pub fn fit(data: &mut dyn EmData, params: &EmValidParams, progress: &mut Progres
             res.events.insert(0, e);
         }
         total += res.iterations;
-        if best.as_ref().map_or(true, |b| res.mean_loglik > b.mean_loglik) {
+        if best
+            .as_ref()
+            .map_or(true, |b| res.mean_loglik > b.mean_loglik)
+        {
             best = Some(res);
         }
     }

@@ -8,8 +8,8 @@
 
 const LOG2E: f64 = std::f64::consts::LOG2_E;
 // fdlibm's split of ln 2: the high part has trailing zero bits, so k·LN2_HI is exact.
-const LN2_HI: f64 = 6.931_471_803_691_238_164_90e-1;
-const LN2_LO: f64 = 1.908_214_929_270_587_700_02e-10;
+const LN2_HI: f64 = 6.931_471_803_691_238e-1;
+const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
 // 1.5·2^52: adding it rounds to an integer held in the low mantissa bits.
 const SHIFTER: f64 = 6_755_399_441_055_744.0;
 
@@ -37,12 +37,17 @@ pub fn exp(x: f64) -> f64 {
     p = p * r + 1.0;
     p = p * r + 1.0;
     // 2^k from the integer in t's low bits (k ∈ [−1021, 1023], a normal exponent).
-    let bits = (t.to_bits().wrapping_sub(SHIFTER.to_bits()).wrapping_add(1023)) << 52;
+    let bits = (t
+        .to_bits()
+        .wrapping_sub(SHIFTER.to_bits())
+        .wrapping_add(1023))
+        << 52;
     p * f64::from_bits(bits)
 }
 
-/// Below this argument [`exp_rel`] returns 0 (e^−80 ≈ 1.8e−35).
-pub const EXP_REL_CUTOFF: f64 = -80.0;
+/// Below this argument [`exp_rel`] returns 0 (e^−40 ≈ 4.2e−18: negligible against the
+/// maximum term 1 of a log-sum-exp, and far below the dead-component threshold 1e−12).
+pub const EXP_REL_CUTOFF: f64 = -40.0;
 
 /// e^x for x ≤ 0 relative to a maximum (log-sum-exp terms): exactly 0 below
 /// [`EXP_REL_CUTOFF`]. Such terms are negligible against the maximum's 1, and flushing them
@@ -62,7 +67,8 @@ pub fn exp_rel(x: f64) -> f64 {
 pub fn ln(x: f64) -> f64 {
     let bits = x.to_bits();
     // Biased exponent as f64 without an int→float conversion (none vectorizes on SSE2).
-    let e = f64::from_bits(0x4330_0000_0000_0000 | (bits >> 52)) - (4_503_599_627_370_496.0 + 1023.0);
+    let e =
+        f64::from_bits(0x4330_0000_0000_0000 | (bits >> 52)) - (4_503_599_627_370_496.0 + 1023.0);
     let m = f64::from_bits((bits & 0x000f_ffff_ffff_ffff) | 0x3ff0_0000_0000_0000);
     let big = m > std::f64::consts::SQRT_2;
     let m = if big { m * 0.5 } else { m };
@@ -84,6 +90,7 @@ pub fn ln(x: f64) -> f64 {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
@@ -93,15 +100,29 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
         let mut worst = 0.0f64;
         for i in 0..200_000 {
-            let x: f64 = if i % 2 == 0 { rng.random_range(-708.0..709.0) } else { rng.random_range(-2.0..2.0) };
+            let x: f64 = if i % 2 == 0 {
+                rng.random_range(-708.0..709.0)
+            } else {
+                rng.random_range(-2.0..2.0)
+            };
             let (a, b) = (exp(x), x.exp());
             worst = worst.max(((a - b) / b).abs());
         }
-        for x in [0.0, -0.0, 1.0, -1.0, 0.5 * std::f64::consts::LN_2, -708.0, 709.0] {
+        for x in [
+            0.0,
+            -0.0,
+            1.0,
+            -1.0,
+            0.5 * std::f64::consts::LN_2,
+            -708.0,
+            709.0,
+        ] {
             worst = worst.max(((exp(x) - x.exp()) / x.exp()).abs());
         }
         assert!(worst < 4e-16, "exp relative error {worst:e}");
-        assert_eq!(exp(f64::NEG_INFINITY), (-708.0f64).exp());
+        assert_eq!(exp(f64::NEG_INFINITY), exp(-708.0));
+        assert_eq!(exp_rel(-40.5), 0.0);
+        assert_eq!(exp_rel(-1.0), exp(-1.0));
         assert_eq!(exp(-1e300), exp(-708.0));
     }
 
@@ -118,7 +139,15 @@ mod tests {
             let (a, b) = (ln(x), x.ln());
             worst = worst.max((a - b).abs() / b.abs().max(1.0));
         }
-        for x in [1.0, 2.0, 0.5, std::f64::consts::SQRT_2, f64::MIN_POSITIVE, f64::MAX, 1.0 + 1e-15] {
+        for x in [
+            1.0,
+            2.0,
+            0.5,
+            std::f64::consts::SQRT_2,
+            f64::MIN_POSITIVE,
+            f64::MAX,
+            1.0 + 1e-15,
+        ] {
             worst = worst.max((ln(x) - x.ln()).abs() / x.ln().abs().max(1.0));
         }
         assert!(worst < 4e-16, "ln error {worst:e}");

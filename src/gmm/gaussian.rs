@@ -28,7 +28,10 @@ impl Gaussian2 {
     /// [`GmmError::Covariance`] (with `component = usize::MAX`; see [`Gaussian2::with_index`])
     /// if the mean is not finite or the covariance is not positive definite.
     pub fn new(mean: [f64; 2], cov: [f64; 3]) -> Result<Self> {
-        let bad = |what: String| GmmError::Covariance { component: usize::MAX, what };
+        let bad = |what: String| GmmError::Covariance {
+            component: usize::MAX,
+            what,
+        };
         if !(mean[0].is_finite() && mean[1].is_finite()) {
             return Err(bad(format!("mean {mean:?} is not finite")));
         }
@@ -37,20 +40,30 @@ impl Gaussian2 {
             return Err(bad(format!("covariance {cov:?} is not finite")));
         }
         if xx <= 0.0 || yy <= 0.0 {
-            return Err(bad(format!("covariance {cov:?} has a non-positive variance")));
+            return Err(bad(format!(
+                "covariance {cov:?} has a non-positive variance"
+            )));
         }
         let l11 = xx.sqrt();
         let l21 = xy / l11;
         let r = yy - l21 * l21;
         // Relative test: a Schur complement below ~eps·yy is rounding, i.e. singular.
         if !(r > yy * 1e-14) {
-            return Err(bad(format!("covariance {cov:?} is not positive definite (correlation ≥ 1)")));
+            return Err(bad(format!(
+                "covariance {cov:?} is not positive definite (correlation ≥ 1)"
+            )));
         }
         let l22 = r.sqrt();
         let a = 1.0 / l11;
         let c = 1.0 / l22;
         let b = -l21 * a * c;
-        Ok(Self { mean, cov, chol: [l11, l21, l22], prec_chol: [a, b, c], log_det: 2.0 * (l11.ln() + l22.ln()) })
+        Ok(Self {
+            mean,
+            cov,
+            chol: [l11, l21, l22],
+            prec_chol: [a, b, c],
+            log_det: 2.0 * (l11.ln() + l22.ln()),
+        })
     }
 
     /// Like [`Gaussian2::new`], naming component `j` in the error.
@@ -156,13 +169,25 @@ impl Mixture {
     /// negative or not finite, or all are zero.
     pub fn new(weights: Vec<f64>, comps: Vec<Gaussian2>) -> Result<Self> {
         if weights.len() != comps.len() {
-            return Err(GmmError::Weights(format!("{} weights for {} components", weights.len(), comps.len())));
+            return Err(GmmError::Weights(format!(
+                "{} weights for {} components",
+                weights.len(),
+                comps.len()
+            )));
         }
         if comps.is_empty() {
-            return Err(GmmError::Weights("a mixture needs at least one component".into()));
+            return Err(GmmError::Weights(
+                "a mixture needs at least one component".into(),
+            ));
         }
-        if let Some((j, w)) = weights.iter().enumerate().find(|(_, w)| !(w.is_finite() && **w >= 0.0)) {
-            return Err(GmmError::Weights(format!("weight {j} is {w}; weights must be finite and ≥ 0")));
+        if let Some((j, w)) = weights
+            .iter()
+            .enumerate()
+            .find(|(_, w)| !(w.is_finite() && **w >= 0.0))
+        {
+            return Err(GmmError::Weights(format!(
+                "weight {j} is {w}; weights must be finite and ≥ 0"
+            )));
         }
         let sum: f64 = weights.iter().sum();
         if !(sum > 0.0 && sum.is_finite()) {
@@ -173,7 +198,10 @@ impl Mixture {
     }
     /// A single component with weight 1.
     pub fn single(g: Gaussian2) -> Self {
-        Self { weights: vec![1.0], comps: vec![g] }
+        Self {
+            weights: vec![1.0],
+            comps: vec![g],
+        }
     }
     /// Number of components.
     pub fn k(&self) -> usize {
@@ -206,7 +234,11 @@ impl Mixture {
     /// Posterior responsibilities p(j | x).
     pub fn responsibilities(&self, x: [f64; 2]) -> Vec<f64> {
         let l = self.log_pdf(x);
-        self.weights.iter().zip(&self.comps).map(|(w, g)| (w.ln() + g.log_pdf(x) - l).exp()).collect()
+        self.weights
+            .iter()
+            .zip(&self.comps)
+            .map(|(w, g)| (w.ln() + g.log_pdf(x) - l).exp())
+            .collect()
     }
     /// Number of free parameters (6k − 1), for BIC.
     pub fn n_params(&self) -> usize {
@@ -215,6 +247,7 @@ impl Mixture {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 
@@ -244,7 +277,12 @@ mod tests {
 
     #[test]
     fn eigen_reconstructs() {
-        for c in [[2.0, 0.5, 1.0], [1.0, 0.0, 3.0], [1.0, -0.9, 1.0], [1.0, 0.0, 1.0]] {
+        for c in [
+            [2.0, 0.5, 1.0],
+            [1.0, 0.0, 3.0],
+            [1.0, -0.9, 1.0],
+            [1.0, 0.0, 1.0],
+        ] {
             let (l1, l2, v) = sym_eigen(c);
             assert!(l1 >= l2);
             let w = [-v[1], v[0]];
@@ -262,7 +300,11 @@ mod tests {
     #[test]
     fn mixture_log_pdf_far_away_is_finite() {
         let g = Gaussian2::isotropic([0.0, 0.0], 1e-12).unwrap();
-        let m = Mixture::new(vec![0.5, 0.5], vec![g, Gaussian2::isotropic([1.0, 1.0], 1e-12).unwrap()]).unwrap();
+        let m = Mixture::new(
+            vec![0.5, 0.5],
+            vec![g, Gaussian2::isotropic([1.0, 1.0], 1e-12).unwrap()],
+        )
+        .unwrap();
         let l = m.log_pdf([0.5, 0.5]);
         assert!(l.is_finite() && l < -1e10);
     }

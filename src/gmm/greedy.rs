@@ -79,7 +79,11 @@ pub fn greedy_em(
     let target = target.check()?;
     let ctx = Ctx::new(data, params)?;
     let m = ctx.moments;
-    let one = Gaussian2::with_index(m.mean, [m.cov[0] + ctx.reg, m.cov[1], m.cov[2] + ctx.reg], 0)?;
+    let one = Gaussian2::with_index(
+        m.mean,
+        [m.cov[0] + ctx.reg, m.cov[1], m.cov[2] + ctx.reg],
+        0,
+    )?;
     let fit = em_run(data, Mixture::single(one), &ctx, progress)?;
     let step = GreedyStep {
         k: 1,
@@ -127,7 +131,10 @@ fn grow(
     progress: &mut ProgressFn,
 ) -> Result<GreedyResult> {
     let w = ctx.moments.weight;
-    let mid = Ctx { tol: params.greedy_tol(), ..*ctx };
+    let mid = Ctx {
+        tol: params.greedy_tol(),
+        ..*ctx
+    };
     let mut total = fit.iterations;
     let mut warnings = fit.decrease_warnings;
     let mut events = std::mem::take(&mut fit.events);
@@ -167,8 +174,14 @@ fn grow(
         path.push(step.clone());
         let accept = match target {
             GreedyTarget::K(_) => true,
-            GreedyTarget::Auto { criterion: Criterion::Bic, .. } => step.bic < prev.bic,
-            GreedyTarget::Auto { criterion: Criterion::MinGain(g), .. } => step.mean_loglik - prev.mean_loglik >= g,
+            GreedyTarget::Auto {
+                criterion: Criterion::Bic,
+                ..
+            } => step.bic < prev.bic,
+            GreedyTarget::Auto {
+                criterion: Criterion::MinGain(g),
+                ..
+            } => step.mean_loglik - prev.mean_loglik >= g,
         };
         if !accept {
             break;
@@ -198,18 +211,31 @@ fn grow(
     fit.total_iterations = total;
     fit.decrease_warnings = warnings;
     fit.events = events;
-    Ok(GreedyResult { fit, path, stopped_early })
+    Ok(GreedyResult {
+        fit,
+        path,
+        stopped_early,
+    })
 }
 
 /// Builds the candidates for inserting into `mix`.
-fn candidates(data: &mut dyn EmData, mix: &Mixture, params: &EmValidParams, ctx: &Ctx) -> Result<Vec<(Candidate, CandidateKind)>> {
+fn candidates(
+    data: &mut dyn EmData,
+    mix: &Mixture,
+    params: &EmValidParams,
+    ctx: &Ctx,
+) -> Result<Vec<(Candidate, CandidateKind)>> {
     let k = mix.k();
     let mut out = Vec::new();
     for (j, (g, &pi)) in mix.comps.iter().zip(&mix.weights).enumerate() {
         let (l1, _, v) = g.eigen();
         let h = 0.5 * l1.sqrt();
         // Σ − ¾ λ₁ v vᵀ: the major variance becomes λ₁/4, the minor one is unchanged.
-        let c = [g.cov[0] - 0.75 * l1 * v[0] * v[0], g.cov[1] - 0.75 * l1 * v[0] * v[1], g.cov[2] - 0.75 * l1 * v[1] * v[1]];
+        let c = [
+            g.cov[0] - 0.75 * l1 * v[0] * v[0],
+            g.cov[1] - 0.75 * l1 * v[0] * v[1],
+            g.cov[2] - 0.75 * l1 * v[1] * v[1],
+        ];
         let alpha = (0.5 * pi).clamp(1e-6, 0.5);
         for sgn in [1.0, -1.0] {
             let mean = [g.mean[0] + sgn * h * v[0], g.mean[1] + sgn * h * v[1]];
@@ -221,7 +247,13 @@ fn candidates(data: &mut dyn EmData, mix: &Mixture, params: &EmValidParams, ctx:
     let var = ctx.data_var() / (k as f64 + 1.0);
     for at in data.worst_explained(params.greedy_worst(), 2.0 * var.sqrt())? {
         if let Ok(comp) = Gaussian2::isotropic(at, var + ctx.reg) {
-            out.push((Candidate { alpha: 1.0 / (k as f64 + 1.0), comp }, CandidateKind::Worst { at }));
+            out.push((
+                Candidate {
+                    alpha: 1.0 / (k as f64 + 1.0),
+                    comp,
+                },
+                CandidateKind::Worst { at },
+            ));
         }
     }
     Ok(out)
@@ -276,7 +308,14 @@ fn insert_one(
             }
         }
         let best = score.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-        if progress(&Progress { stage: Stage::Partial, k: mix.k() + 1, iteration: it, mean_loglik: best }).is_break() {
+        if progress(&Progress {
+            stage: Stage::Partial,
+            k: mix.k() + 1,
+            iteration: it,
+            mean_loglik: best,
+        })
+        .is_break()
+        {
             return Err(GmmError::Cancelled);
         }
     }

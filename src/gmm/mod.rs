@@ -16,6 +16,11 @@
 //! stays a legitimate component, its (large) density enters the log-likelihood as is, and
 //! [`FitResult::collapsed`] lists it so the CLI can warn.
 
+// `!(x > 0.0)` is deliberate throughout: NaN must fail every validity check.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+// Index loops over parallel per-component arrays (n, s, m, shifts) read better than zips.
+#![allow(clippy::needless_range_loop)]
+
 pub mod data;
 pub mod em;
 pub mod error;
@@ -29,8 +34,8 @@ pub mod synth;
 
 pub use data::{Candidate, EmData, FeaturePoint, GroupedData, PointData, SuffStats};
 pub use em::{
-    data_moments, em, exact_loglik_per_voxel, fit, no_progress, ComponentEvent, FitResult, Moments, Progress, ProgressFn,
-    Stage,
+    data_moments, em, exact_loglik_per_voxel, fit, no_progress, ComponentEvent, FitResult, Moments,
+    Progress, ProgressFn, Stage,
 };
 pub use error::GmmError;
 pub use gaussian::{Gaussian2, Mixture};

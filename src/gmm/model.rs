@@ -131,7 +131,11 @@ pub fn default_color(j: usize) -> [f64; 3] {
 impl FeatureSpace {
     /// The default axes (value, gradient magnitude) with the given normalization.
     pub fn value_gradient(value_range: [f64; 2], gradient_max: f64) -> Self {
-        Self { axes: ["value".into(), "gradient_magnitude".into()], value_range, gradient_max }
+        Self {
+            axes: ["value".into(), "gradient_magnitude".into()],
+            value_range,
+            gradient_max,
+        }
     }
 }
 
@@ -154,7 +158,13 @@ impl Model {
                 visible: true,
             })
             .collect();
-        Self { format: MODEL_FORMAT.into(), version: MODEL_VERSION, feature_space, components, fit }
+        Self {
+            format: MODEL_FORMAT.into(),
+            version: MODEL_VERSION,
+            feature_space,
+            components,
+            fit,
+        }
     }
 
     /// The mixture of all components (visible or not).
@@ -166,7 +176,13 @@ impl Model {
             .components
             .iter()
             .enumerate()
-            .map(|(j, c)| Gaussian2::with_index(c.mean, [c.covariance[0][0], c.covariance[0][1], c.covariance[1][1]], j))
+            .map(|(j, c)| {
+                Gaussian2::with_index(
+                    c.mean,
+                    [c.covariance[0][0], c.covariance[0][1], c.covariance[1][1]],
+                    j,
+                )
+            })
             .collect::<Result<Vec<_>, _>>()?;
         Mixture::new(self.components.iter().map(|c| c.weight).collect(), comps)
     }
@@ -178,7 +194,10 @@ impl Model {
     /// malformed JSON or an invalid value.
     pub fn load(path: &Path) -> Result<Model, GmmError> {
         let p = path.display().to_string();
-        let bytes = std::fs::read(path).map_err(|source| GmmError::Io { path: p.clone(), source })?;
+        let bytes = std::fs::read(path).map_err(|source| GmmError::Io {
+            path: p.clone(),
+            source,
+        })?;
         let mut m: Model = serde_json::from_slice(&bytes).map_err(|e| GmmError::Model {
             path: p.clone(),
             field: "(document)".into(),
@@ -194,38 +213,69 @@ impl Model {
     /// # Errors
     /// [`GmmError::Model`] naming the first invalid field.
     pub fn validate(&mut self, path: &str) -> Result<(), GmmError> {
-        let err = |field: String, what: String| Err(GmmError::Model { path: path.into(), field, what });
+        let err = |field: String, what: String| {
+            Err(GmmError::Model {
+                path: path.into(),
+                field,
+                what,
+            })
+        };
         if self.format != MODEL_FORMAT {
-            return err("format".into(), format!("is {:?}; a model file has format {MODEL_FORMAT:?}", self.format));
+            return err(
+                "format".into(),
+                format!(
+                    "is {:?}; a model file has format {MODEL_FORMAT:?}",
+                    self.format
+                ),
+            );
         }
         if self.version != MODEL_VERSION {
             return err(
                 "version".into(),
-                format!("is {}; this build reads version {MODEL_VERSION} (upgrade voxmix)", self.version),
+                format!(
+                    "is {}; this build reads version {MODEL_VERSION} (upgrade voxmix)",
+                    self.version
+                ),
             );
         }
         let fs = &self.feature_space;
-        if !(fs.value_range.iter().all(|v| v.is_finite()) && fs.value_range[0] < fs.value_range[1]) {
+        if !(fs.value_range.iter().all(|v| v.is_finite()) && fs.value_range[0] < fs.value_range[1])
+        {
             return err(
                 "feature_space.value_range".into(),
-                format!("is {:?}; need finite [vmin, vmax] with vmin < vmax", fs.value_range),
+                format!(
+                    "is {:?}; need finite [vmin, vmax] with vmin < vmax",
+                    fs.value_range
+                ),
             );
         }
         if !(fs.gradient_max.is_finite() && fs.gradient_max >= 0.0) {
-            return err("feature_space.gradient_max".into(), format!("is {}; need a finite value ≥ 0", fs.gradient_max));
+            return err(
+                "feature_space.gradient_max".into(),
+                format!("is {}; need a finite value ≥ 0", fs.gradient_max),
+            );
         }
         if self.components.is_empty() {
-            return err("components".into(), "is empty; a model needs at least one component".into());
+            return err(
+                "components".into(),
+                "is empty; a model needs at least one component".into(),
+            );
         }
         let mut sum = 0.0;
         for (j, c) in self.components.iter_mut().enumerate() {
             let f = |name: &str| format!("components[{j}].{name}");
             if !(c.weight.is_finite() && c.weight >= 0.0) {
-                return err(f("weight"), format!("is {}; need a finite value ≥ 0", c.weight));
+                return err(
+                    f("weight"),
+                    format!("is {}; need a finite value ≥ 0", c.weight),
+                );
             }
             sum += c.weight;
             if !c.mean.iter().all(|v| v.is_finite()) {
-                return err(f("mean"), format!("is {:?}; need finite coordinates", c.mean));
+                return err(
+                    f("mean"),
+                    format!("is {:?}; need finite coordinates", c.mean),
+                );
             }
             let cv = c.covariance;
             if !cv.iter().flatten().all(|v| v.is_finite()) {
@@ -237,29 +287,48 @@ impl Model {
             }
             let sym = 0.5 * (cv[0][1] + cv[1][0]);
             if Gaussian2::new(c.mean, [cv[0][0], sym, cv[1][1]]).is_err() {
-                return err(f("covariance"), format!("is {cv:?}; it must be positive definite"));
+                return err(
+                    f("covariance"),
+                    format!("is {cv:?}; it must be positive definite"),
+                );
             }
             c.covariance[0][1] = sym;
             c.covariance[1][0] = sym;
-            if !c.color.iter().all(|v| v.is_finite() && (0.0..=1.0).contains(v)) {
-                return err(f("color"), format!("is {:?}; need linear RGB in [0, 1]", c.color));
+            if !c
+                .color
+                .iter()
+                .all(|v| v.is_finite() && (0.0..=1.0).contains(v))
+            {
+                return err(
+                    f("color"),
+                    format!("is {:?}; need linear RGB in [0, 1]", c.color),
+                );
             }
             if !(c.opacity.is_finite() && c.opacity >= 0.0) {
-                return err(f("opacity"), format!("is {}; need a finite extinction ≥ 0", c.opacity));
+                return err(
+                    f("opacity"),
+                    format!("is {}; need a finite extinction ≥ 0", c.opacity),
+                );
             }
             if c.name.is_empty() {
                 c.name = format!("c{j}");
             }
         }
         if (sum - 1.0).abs() > WEIGHT_SUM_TOL {
-            return err("components[].weight".into(), format!("weights sum to {sum}; they must sum to 1 (±{WEIGHT_SUM_TOL})"));
+            return err(
+                "components[].weight".into(),
+                format!("weights sum to {sum}; they must sum to 1 (±{WEIGHT_SUM_TOL})"),
+            );
         }
         for c in &mut self.components {
             c.weight /= sum;
         }
         for (j, c) in self.components.iter().enumerate() {
             if self.components[..j].iter().any(|o| o.name == c.name) {
-                return err(format!("components[{j}].name"), format!("{:?} is used twice; names must be unique", c.name));
+                return err(
+                    format!("components[{j}].name"),
+                    format!("{:?} is used twice; names must be unique", c.name),
+                );
             }
         }
         Ok(())

@@ -148,7 +148,10 @@ impl EmParams {
             return bad("k", format!("{} components; use 1 to {MAX_K}", self.k));
         }
         if !(self.tol.is_finite() && self.tol >= 0.0) {
-            return bad("tol", format!("{}; use a finite value ≥ 0 (nats per voxel)", self.tol));
+            return bad(
+                "tol",
+                format!("{}; use a finite value ≥ 0 (nats per voxel)", self.tol),
+            );
         }
         if self.max_iter == 0 {
             return bad("max_iter", "0; use at least 1".into());
@@ -166,10 +169,19 @@ impl EmParams {
             return bad("partial_iter", "0; use at least 1".into());
         }
         if !(self.greedy_tol.is_finite() && self.greedy_tol >= 0.0) {
-            return bad("greedy_tol", format!("{}; use a finite value ≥ 0 (nats per voxel)", self.greedy_tol));
+            return bad(
+                "greedy_tol",
+                format!(
+                    "{}; use a finite value ≥ 0 (nats per voxel)",
+                    self.greedy_tol
+                ),
+            );
         }
         if self.greedy_worst > 64 {
-            return bad("greedy_worst", format!("{}; use 0 to 64", self.greedy_worst));
+            return bad(
+                "greedy_worst",
+                format!("{}; use 0 to 64", self.greedy_worst),
+            );
         }
         Ok(EmValidParams(self))
     }
@@ -277,7 +289,10 @@ impl GreedyTarget {
             }
         };
         if k == 0 || k > MAX_K {
-            return Err(GmmError::InvalidParam { param: "k", what: format!("{k} components; use 1 to {MAX_K}") });
+            return Err(GmmError::InvalidParam {
+                param: "k",
+                what: format!("{k} components; use 1 to {MAX_K}"),
+            });
         }
         Ok(self)
     }
