@@ -240,25 +240,32 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
     ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7])) + tail
 }
 
-/// Accumulates Σ rw, Σ rw·d, Σ rw·d dᵀ (+ Σ rw·C for groups) with d = x − shift, in `L`
-/// lanes; returns [n, sx, sy, mxx, mxy, myy].
+/// Accumulates Σ rw, Σ rw·d, Σ rw·d dᵀ (+ Σ rw·C for groups) with rw_i = e_i·scale_i and
+/// d = x − shift, in `L` lanes; returns [n, sx, sy, mxx, mxy, myy]. Chunks with all e_i = 0
+/// are skipped.
 #[inline(always)]
-fn reduce(rw: &[f64], bl: &Block, shift: [f64; 2]) -> [f64; 6] {
-    let n = rw.len();
+fn reduce(e: &[f64], scale: &[f64], bl: &Block, shift: [f64; 2]) -> [f64; 6] {
+    let n = e.len();
     let ch = n / L * L;
     let mut a = [[0.0f64; L]; 6];
+    let scale = &scale[..n];
     let (x, y) = (&bl.x[..n], &bl.y[..n]);
     let lane = |v: &[f64]| -> [f64; L] { v.try_into().expect("chunks_exact yields L items") };
     match bl.c {
         None => {
-            for ((r, x), y) in rw[..ch]
+            for (((e, sc), x), y) in e[..ch]
                 .chunks_exact(L)
+                .zip(scale[..ch].chunks_exact(L))
                 .zip(x[..ch].chunks_exact(L))
                 .zip(y[..ch].chunks_exact(L))
             {
-                let (r, x, y) = (lane(r), lane(x), lane(y));
-                if r == [0.0; L] {
+                let (e, sc, x, y) = (lane(e), lane(sc), lane(x), lane(y));
+                if e == [0.0; L] {
                     continue;
+                }
+                let mut r = [0.0f64; L];
+                for t in 0..L {
+                    r[t] = e[t] * sc[t];
                 }
                 for t in 0..L {
                     let dx = x[t] - shift[0];
@@ -276,18 +283,23 @@ fn reduce(rw: &[f64], bl: &Block, shift: [f64; 2]) -> [f64; 6] {
         }
         Some([cxx, cxy, cyy]) => {
             let (cxx, cxy, cyy) = (&cxx[..ch], &cxy[..ch], &cyy[..ch]);
-            for (((((r, x), y), c0), c1), c2) in rw[..ch]
+            for ((((((e, sc), x), y), c0), c1), c2) in e[..ch]
                 .chunks_exact(L)
+                .zip(scale[..ch].chunks_exact(L))
                 .zip(x[..ch].chunks_exact(L))
                 .zip(y[..ch].chunks_exact(L))
                 .zip(cxx.chunks_exact(L))
                 .zip(cxy.chunks_exact(L))
                 .zip(cyy.chunks_exact(L))
             {
-                let (r, x, y, c0, c1, c2) =
-                    (lane(r), lane(x), lane(y), lane(c0), lane(c1), lane(c2));
-                if r == [0.0; L] {
+                let (e, sc, x, y) = (lane(e), lane(sc), lane(x), lane(y));
+                let (c0, c1, c2) = (lane(c0), lane(c1), lane(c2));
+                if e == [0.0; L] {
                     continue;
+                }
+                let mut r = [0.0f64; L];
+                for t in 0..L {
+                    r[t] = e[t] * sc[t];
                 }
                 for t in 0..L {
                     let dx = x[t] - shift[0];
@@ -309,7 +321,7 @@ fn reduce(rw: &[f64], bl: &Block, shift: [f64; 2]) -> [f64; 6] {
         *o = (v[0] + v[1]) + (v[2] + v[3]);
     }
     for i in ch..n {
-        let r = rw[i];
+        let r = e[i] * scale[i];
         let dx = x[i] - shift[0];
         let dy = y[i] - shift[1];
         out[0] += r;
@@ -439,11 +451,11 @@ fn estep_block_g(
     }
     acc.loglik += dot(mx, bl.w);
     for j in 0..k {
-        let row = &mut sc.f[j * n..(j + 1) * n];
-        for (r, &s) in row.iter_mut().zip(sum.iter()) {
-            *r *= s;
-        }
-        add_reduced(acc, j, reduce(row, bl, shifts[j]));
+        add_reduced(
+            acc,
+            j,
+            reduce(&sc.f[j * n..(j + 1) * n], sum, bl, shifts[j]),
+        );
     }
 }
 
@@ -499,42 +511,48 @@ fn candidate_block_g(
     log_comp(&t, bl, f);
     // l = ln(e^u + e^v) = max + ln(1 + e^−|u−v|); r = e^(v−l), one exp and one ln per item;
     // chunks where the candidate is negligible everywhere take the shortcut l = u, r = 0.
-    let item = |fi: &mut f64, li: &mut f64, lo: f64, w: f64| {
-        let u = l1a + lo;
-        let v = *fi;
-        let d = v - u;
-        let e = fastmath::exp_rel(-d.abs());
-        let inv = 1.0 / (1.0 + e);
-        *li = (if d > 0.0 { v } else { u }) + fastmath::ln(1.0 + e);
-        *fi = w * (if d > 0.0 { inv } else { e * inv });
-    };
+    // The per-chunk math runs on local arrays so that it vectorizes.
     let ch = n / L * L;
-    for (((f, li), lo), w) in f[..ch]
+    for ((f, li), lo) in f[..ch]
         .chunks_exact_mut(L)
         .zip(lnew[..ch].chunks_exact_mut(L))
         .zip(lold[..ch].chunks_exact(L))
-        .zip(bl.w[..ch].chunks_exact(L))
     {
+        let mut u = [0.0f64; L];
+        let mut d = [0.0f64; L];
         let mut far = true;
         for t in 0..L {
-            far &= f[t] - (l1a + lo[t]) < fastmath::EXP_REL_CUTOFF;
+            u[t] = l1a + lo[t];
+            d[t] = f[t] - u[t];
+            far &= d[t] < fastmath::EXP_REL_CUTOFF;
         }
         if far {
-            for t in 0..L {
-                li[t] = l1a + lo[t];
-                f[t] = 0.0;
-            }
+            li.copy_from_slice(&u);
+            f.fill(0.0);
             continue;
         }
+        let mut lo_out = [0.0f64; L];
+        let mut r_out = [0.0f64; L];
         for t in 0..L {
-            item(&mut f[t], &mut li[t], lo[t], w[t]);
+            let e = fastmath::exp_rel(-d[t].abs());
+            let inv = 1.0 / (1.0 + e);
+            let pos = d[t] > 0.0;
+            lo_out[t] = (if pos { u[t] + d[t] } else { u[t] }) + fastmath::ln(1.0 + e);
+            r_out[t] = if pos { inv } else { e * inv };
         }
+        li.copy_from_slice(&lo_out);
+        f.copy_from_slice(&r_out);
     }
     for i in ch..n {
-        item(&mut f[i], &mut lnew[i], lold[i], bl.w[i]);
+        let u = l1a + lold[i];
+        let d = f[i] - u;
+        let e = fastmath::exp_rel(-d.abs());
+        let inv = 1.0 / (1.0 + e);
+        lnew[i] = (if d > 0.0 { f[i] } else { u }) + fastmath::ln(1.0 + e);
+        f[i] = if d > 0.0 { inv } else { e * inv };
     }
     acc.loglik += dot(lnew, bl.w);
-    add_reduced(acc, 0, reduce(f, bl, cand.comp.mean));
+    add_reduced(acc, 0, reduce(f, bl.w, bl, cand.comp.mean));
 }
 
 fn check_mix(mix: &Mixture, shifts: &[[f64; 2]]) -> Result<()> {

@@ -6,8 +6,10 @@
 //! (lowest ln p), isotropic with variance mean-data-variance/(k+1), weight 1/(k+1) — run
 //! partial EM on each (mixture (1−α)·p_old + α·φ with p_old fixed, only α and φ updated,
 //! all candidates batched in one pass per iteration through
-//! [`EmData::accumulate_candidates`]), insert the one with the largest log-likelihood gain,
-//! then run full EM. Everything goes through [`EmData`], so points, histogram groups and
+//! [`EmData::accumulate_candidates`]; pruning weak candidates early was tried and picks
+//! worse insertions on real volumes),
+//! insert the one with the largest log-likelihood, then run full EM (at the looser
+//! `greedy_tol`; the final mixture is refined at `tol`). Everything goes through [`EmData`], so points, histogram groups and
 //! the GPU all work.
 
 use super::data::{Candidate, EmData};
