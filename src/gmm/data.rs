@@ -9,7 +9,7 @@
 //! items vectorize.
 
 use super::error::{GmmError, Result};
-use super::fastmath;
+use super::fastmath::{self, madd};
 use super::gaussian::{Gaussian2, Mixture, LN_2PI};
 use crate::features::Histogram2D;
 
@@ -187,7 +187,7 @@ struct Block<'a> {
 
 /// out_i = ln π + ln N(x_i) [− ½ tr(Σ⁻¹ C_i)].
 #[inline(always)]
-fn log_comp(t: &Terms, bl: &Block, out: &mut [f64]) {
+fn log_comp<const F: bool>(t: &Terms, bl: &Block, out: &mut [f64]) {
     let n = out.len();
     let (x, y) = (&bl.x[..n], &bl.y[..n]);
     match bl.c {
@@ -196,8 +196,8 @@ fn log_comp(t: &Terms, bl: &Block, out: &mut [f64]) {
                 let dx = xi - t.mx;
                 let dy = yi - t.my;
                 let z1 = t.a * dx;
-                let z2 = t.b * dx + t.c * dy;
-                *o = t.c0 - 0.5 * (z1 * z1 + z2 * z2);
+                let z2 = madd::<F>(t.b, dx, t.c * dy);
+                *o = madd::<F>(-0.5, madd::<F>(z1, z1, z2 * z2), t.c0);
             }
         }
         Some([cxx, cxy, cyy]) => {
@@ -206,10 +206,9 @@ fn log_comp(t: &Terms, bl: &Block, out: &mut [f64]) {
                 let dx = x[i] - t.mx;
                 let dy = y[i] - t.my;
                 let z1 = t.a * dx;
-                let z2 = t.b * dx + t.c * dy;
-                out[i] = t.c0
-                    - 0.5 * (z1 * z1 + z2 * z2)
-                    - (t.hxx * cxx[i] + t.hxy2 * cxy[i] + t.hyy * cyy[i]);
+                let z2 = madd::<F>(t.b, dx, t.c * dy);
+                let tr = madd::<F>(t.hxx, cxx[i], madd::<F>(t.hxy2, cxy[i], t.hyy * cyy[i]));
+                out[i] = madd::<F>(-0.5, madd::<F>(z1, z1, z2 * z2), t.c0) - tr;
             }
         }
     }
@@ -244,7 +243,7 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
 /// d = x − shift, in `L` lanes; returns [n, sx, sy, mxx, mxy, myy]. Chunks with all e_i = 0
 /// are skipped.
 #[inline(always)]
-fn reduce(e: &[f64], scale: &[f64], bl: &Block, shift: [f64; 2]) -> [f64; 6] {
+fn reduce<const F: bool>(e: &[f64], scale: &[f64], bl: &Block, shift: [f64; 2]) -> [f64; 6] {
     let n = e.len();
     let ch = n / L * L;
     let mut a = [[0.0f64; L]; 6];
@@ -275,9 +274,9 @@ fn reduce(e: &[f64], scale: &[f64], bl: &Block, shift: [f64; 2]) -> [f64; 6] {
                     a[0][t] += r[t];
                     a[1][t] += rx;
                     a[2][t] += ry;
-                    a[3][t] += rx * dx;
-                    a[4][t] += rx * dy;
-                    a[5][t] += ry * dy;
+                    a[3][t] = madd::<F>(rx, dx, a[3][t]);
+                    a[4][t] = madd::<F>(rx, dy, a[4][t]);
+                    a[5][t] = madd::<F>(ry, dy, a[5][t]);
                 }
             }
         }
@@ -309,9 +308,9 @@ fn reduce(e: &[f64], scale: &[f64], bl: &Block, shift: [f64; 2]) -> [f64; 6] {
                     a[0][t] += r[t];
                     a[1][t] += rx;
                     a[2][t] += ry;
-                    a[3][t] += rx * dx + r[t] * c0[t];
-                    a[4][t] += rx * dy + r[t] * c1[t];
-                    a[5][t] += ry * dy + r[t] * c2[t];
+                    a[3][t] = madd::<F>(rx, dx, madd::<F>(r[t], c0[t], a[3][t]));
+                    a[4][t] = madd::<F>(rx, dy, madd::<F>(r[t], c1[t], a[4][t]));
+                    a[5][t] = madd::<F>(ry, dy, madd::<F>(r[t], c2[t], a[5][t]));
                 }
             }
         }
@@ -351,7 +350,7 @@ fn add_reduced(acc: &mut SuffStats, j: usize, v: [f64; 6]) {
 /// f_i ← exp_rel(f_i − m_i), s_i += f_i; chunks of `L` items that are all below the cutoff
 /// (far from the component: most chunks, as items are ordered spatially) skip the exp.
 #[inline(always)]
-fn exp_rows(f: &mut [f64], s: &mut [f64], m: &[f64]) {
+fn exp_rows<const F: bool>(f: &mut [f64], s: &mut [f64], m: &[f64]) {
     let n = f.len();
     let ch = n / L * L;
     for ((f, s), m) in f[..ch]
@@ -368,13 +367,13 @@ fn exp_rows(f: &mut [f64], s: &mut [f64], m: &[f64]) {
             continue;
         }
         for t in 0..L {
-            let e = fastmath::exp_rel(f[t] - m[t]);
+            let e = fastmath::exp_rel::<F>(f[t] - m[t]);
             f[t] = e;
             s[t] += e;
         }
     }
     for i in ch..n {
-        let e = fastmath::exp_rel(f[i] - m[i]);
+        let e = fastmath::exp_rel::<F>(f[i] - m[i]);
         f[i] = e;
         s[i] += e;
     }
@@ -398,7 +397,7 @@ macro_rules! dispatch {
             {
                 #[target_feature(enable = "avx2,fma")]
                 unsafe fn avx2($($arg: $ty),*) $(-> $ret)? {
-                    $generic($($arg),*)
+                    $generic::<true>($($arg),*)
                 }
                 if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
                     // SAFETY: the CPU supports the features `avx2` was compiled for (checked
@@ -406,7 +405,7 @@ macro_rules! dispatch {
                     return unsafe { avx2($($arg),*) };
                 }
             }
-            $generic($($arg),*)
+            $generic::<false>($($arg),*)
         }
     };
 }
@@ -417,7 +416,7 @@ dispatch!(candidate_block, candidate_block_g, (cand: &Candidate, bl: &Block, lol
 
 /// Full E-step over one block, adding into `acc`.
 #[inline(always)]
-fn estep_block_g(
+fn estep_block_g<const F: bool>(
     terms: &[Terms],
     shifts: &[[f64; 2]],
     bl: &Block,
@@ -430,7 +429,7 @@ fn estep_block_g(
     sc.mx.resize(n, 0.0);
     sc.sum.resize(n, 0.0);
     for (j, t) in terms.iter().enumerate() {
-        log_comp(t, bl, &mut sc.f[j * n..(j + 1) * n]);
+        log_comp::<F>(t, bl, &mut sc.f[j * n..(j + 1) * n]);
     }
     let mx = &mut sc.mx[..n];
     mx.copy_from_slice(&sc.f[..n]);
@@ -442,11 +441,11 @@ fn estep_block_g(
     let sum = &mut sc.sum[..n];
     sum.fill(0.0);
     for j in 0..k {
-        exp_rows(&mut sc.f[j * n..(j + 1) * n], sum, mx);
+        exp_rows::<F>(&mut sc.f[j * n..(j + 1) * n], sum, mx);
     }
     // ln p_i (into `mx`) and the per-item scale w_i / Σ_j e_ij (into `sum`).
     for ((s, m), &w) in sum.iter_mut().zip(mx.iter_mut()).zip(&bl.w[..n]) {
-        *m += fastmath::ln(*s);
+        *m += fastmath::ln::<F>(*s);
         *s = w / *s;
     }
     acc.loglik += dot(mx, bl.w);
@@ -454,19 +453,19 @@ fn estep_block_g(
         add_reduced(
             acc,
             j,
-            reduce(&sc.f[j * n..(j + 1) * n], sum, bl, shifts[j]),
+            reduce::<F>(&sc.f[j * n..(j + 1) * n], sum, bl, shifts[j]),
         );
     }
 }
 
 /// ln p_i per item of a block into `out`.
 #[inline(always)]
-fn logp_block_g(terms: &[Terms], bl: &Block, sc: &mut Scratch, out: &mut [f64]) {
+fn logp_block_g<const F: bool>(terms: &[Terms], bl: &Block, sc: &mut Scratch, out: &mut [f64]) {
     let n = bl.x.len();
     let k = terms.len();
     sc.f.resize(k * n, 0.0);
     for (j, t) in terms.iter().enumerate() {
-        log_comp(t, bl, &mut sc.f[j * n..(j + 1) * n]);
+        log_comp::<F>(t, bl, &mut sc.f[j * n..(j + 1) * n]);
     }
     let mx = &mut out[..n];
     mx.copy_from_slice(&sc.f[..n]);
@@ -484,17 +483,17 @@ fn logp_block_g(terms: &[Terms], bl: &Block, sc: &mut Scratch, out: &mut [f64]) 
             .zip(sum.iter_mut())
             .zip(mx.iter())
         {
-            *s += fastmath::exp_rel(*f - m);
+            *s += fastmath::exp_rel::<F>(*f - m);
         }
     }
     for (m, s) in mx.iter_mut().zip(sum.iter()) {
-        *m += fastmath::ln(*s);
+        *m += fastmath::ln::<F>(*s);
     }
 }
 
 /// Partial-EM statistics of one candidate over one block; `lold` holds ln p_old per item.
 #[inline(always)]
-fn candidate_block_g(
+fn candidate_block_g<const F: bool>(
     cand: &Candidate,
     bl: &Block,
     lold: &[f64],
@@ -508,7 +507,7 @@ fn candidate_block_g(
     sc.mx.resize(n, 0.0);
     let f = &mut sc.f[..n];
     let lnew = &mut sc.mx[..n];
-    log_comp(&t, bl, f);
+    log_comp::<F>(&t, bl, f);
     // l = ln(e^u + e^v) = max + ln(1 + e^−|u−v|); r = e^(v−l), one exp and one ln per item;
     // chunks where the candidate is negligible everywhere take the shortcut l = u, r = 0.
     // The per-chunk math runs on local arrays so that it vectorizes.
@@ -534,10 +533,10 @@ fn candidate_block_g(
         let mut lo_out = [0.0f64; L];
         let mut r_out = [0.0f64; L];
         for t in 0..L {
-            let e = fastmath::exp_rel(-d[t].abs());
+            let e = fastmath::exp_rel::<F>(-d[t].abs());
             let inv = 1.0 / (1.0 + e);
             let pos = d[t] > 0.0;
-            lo_out[t] = (if pos { u[t] + d[t] } else { u[t] }) + fastmath::ln(1.0 + e);
+            lo_out[t] = (if pos { u[t] + d[t] } else { u[t] }) + fastmath::ln::<F>(1.0 + e);
             r_out[t] = if pos { inv } else { e * inv };
         }
         li.copy_from_slice(&lo_out);
@@ -546,13 +545,13 @@ fn candidate_block_g(
     for i in ch..n {
         let u = l1a + lold[i];
         let d = f[i] - u;
-        let e = fastmath::exp_rel(-d.abs());
+        let e = fastmath::exp_rel::<F>(-d.abs());
         let inv = 1.0 / (1.0 + e);
-        lnew[i] = (if d > 0.0 { f[i] } else { u }) + fastmath::ln(1.0 + e);
+        lnew[i] = (if d > 0.0 { f[i] } else { u }) + fastmath::ln::<F>(1.0 + e);
         f[i] = if d > 0.0 { inv } else { e * inv };
     }
     acc.loglik += dot(lnew, bl.w);
-    add_reduced(acc, 0, reduce(f, bl.w, bl, cand.comp.mean));
+    add_reduced(acc, 0, reduce::<F>(f, bl.w, bl, cand.comp.mean));
 }
 
 fn check_mix(mix: &Mixture, shifts: &[[f64; 2]]) -> Result<()> {
@@ -1063,5 +1062,74 @@ impl EmData for GroupedData {
             check_stats(o)?;
         }
         Ok(out)
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use crate::gmm::synth::sample_mixture;
+
+    /// The dispatched kernels (AVX2+FMA where available) agree with the baseline build of
+    /// the same code to 1e-13 relative, so CI machines without AVX2 compute the same fits.
+    #[test]
+    fn dispatched_kernels_match_baseline() {
+        let mix = Mixture::new(
+            vec![0.6, 0.4],
+            vec![
+                Gaussian2::new([0.3, 0.3], [0.004, 0.001, 0.003]).unwrap(),
+                Gaussian2::new([0.7, 0.6], [0.003, -0.001, 0.004]).unwrap(),
+            ],
+        )
+        .unwrap();
+        let (pts, _) = sample_mixture(&mix, 3001, 3);
+        let x: Vec<f64> = pts.iter().map(|p| p[0]).collect();
+        let y: Vec<f64> = pts.iter().map(|p| p[1]).collect();
+        let w: Vec<f64> = (0..pts.len()).map(|i| 1.0 + (i % 3) as f64).collect();
+        let c: Vec<f64> = (0..pts.len()).map(|i| 1e-5 * (i % 5) as f64).collect();
+        let z = vec![0.0; pts.len()];
+        let terms = Terms::of(&mix);
+        let shifts = mix.means();
+        let close = |a: f64, b: f64| (a - b).abs() <= 1e-13 * a.abs().max(b.abs()).max(1e-300);
+        for grouped in [false, true] {
+            let bl = Block {
+                x: &x,
+                y: &y,
+                w: &w,
+                c: grouped.then_some([&c[..], &z[..], &c[..]]),
+            };
+            let (mut a, mut b) = (SuffStats::zeros(2), SuffStats::zeros(2));
+            estep_block(&terms, &shifts, &bl, &mut Scratch::default(), &mut a);
+            estep_block_g::<false>(&terms, &shifts, &bl, &mut Scratch::default(), &mut b);
+            assert!(close(a.loglik, b.loglik), "{} vs {}", a.loglik, b.loglik);
+            for j in 0..2 {
+                assert!(
+                    close(a.n[j], b.n[j])
+                        && close(a.m[j][0], b.m[j][0])
+                        && close(a.m[j][2], b.m[j][2])
+                );
+                assert!((a.s[j][0] - b.s[j][0]).abs() < 1e-12 * a.n[j]);
+            }
+            let (mut la, mut lb) = (vec![0.0; x.len()], vec![0.0; x.len()]);
+            logp_block(&terms, &bl, &mut Scratch::default(), &mut la);
+            logp_block_g::<false>(&terms, &bl, &mut Scratch::default(), &mut lb);
+            assert!(la
+                .iter()
+                .zip(&lb)
+                .all(|(p, q)| (p - q).abs() < 1e-13 * p.abs().max(1.0)));
+            let cand = Candidate {
+                alpha: 0.2,
+                comp: Gaussian2::isotropic([0.5, 0.5], 0.002).unwrap(),
+            };
+            let (mut ca, mut cb) = (SuffStats::zeros(1), SuffStats::zeros(1));
+            candidate_block(&cand, &bl, &la, &mut Scratch::default(), &mut ca);
+            candidate_block_g::<false>(&cand, &bl, &la, &mut Scratch::default(), &mut cb);
+            assert!(
+                close(ca.loglik, cb.loglik)
+                    && close(ca.n[0], cb.n[0])
+                    && close(ca.m[0][1], cb.m[0][1])
+            );
+        }
     }
 }

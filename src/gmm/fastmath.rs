@@ -13,14 +13,25 @@ const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
 // 1.5·2^52: adding it rounds to an integer held in the low mantissa bits.
 const SHIFTER: f64 = 6_755_399_441_055_744.0;
 
-/// e^x, vectorizable; clamps x to [−708, 709].
+/// a·b + c, fused (one rounding) when `F` — only instantiate `F = true` inside functions
+/// compiled with the `fma` target feature, elsewhere it is a slow library call.
 #[inline(always)]
-pub fn exp(x: f64) -> f64 {
+pub fn madd<const F: bool>(a: f64, b: f64, c: f64) -> f64 {
+    if F {
+        a.mul_add(b, c)
+    } else {
+        a * b + c
+    }
+}
+
+/// e^x, vectorizable; clamps x to [−708, 709]. `F`: use fused multiply-adds ([`madd`]).
+#[inline(always)]
+pub fn exp<const F: bool>(x: f64) -> f64 {
     let x = if x < -708.0 { -708.0 } else { x };
     let x = if x > 709.0 { 709.0 } else { x };
-    let t = x * LOG2E + SHIFTER;
+    let t = madd::<F>(x, LOG2E, SHIFTER);
     let kf = t - SHIFTER;
-    let r = (x - kf * LN2_HI) - kf * LN2_LO;
+    let r = madd::<F>(-kf, LN2_LO, madd::<F>(-kf, LN2_HI, x));
     // Taylor series to degree 13 on |r| ≤ ln2/2 (truncation error < 5e-18), evaluated by
     // Estrin's scheme: a dependency depth of ~8 operations instead of Horner's 26, so the
     // loop is throughput- rather than latency-bound.
@@ -28,18 +39,18 @@ pub fn exp(x: f64) -> f64 {
     let r4 = r2 * r2;
     let r8 = r4 * r4;
     let q0 = 1.0 + r;
-    let q1 = 0.5 + r * (1.0 / 6.0);
-    let q2 = 1.0 / 24.0 + r * (1.0 / 120.0);
-    let q3 = 1.0 / 720.0 + r * (1.0 / 5_040.0);
-    let q4 = 1.0 / 40_320.0 + r * (1.0 / 362_880.0);
-    let q5 = 1.0 / 3_628_800.0 + r * (1.0 / 39_916_800.0);
-    let q6 = 1.0 / 479_001_600.0 + r * (1.0 / 6_227_020_800.0);
-    let s0 = q0 + r2 * q1;
-    let s1 = q2 + r2 * q3;
-    let s2 = q4 + r2 * q5;
-    let t0 = s0 + r4 * s1;
-    let t1 = s2 + r4 * q6;
-    let p = t0 + r8 * t1;
+    let q1 = madd::<F>(r, 1.0 / 6.0, 0.5);
+    let q2 = madd::<F>(r, 1.0 / 120.0, 1.0 / 24.0);
+    let q3 = madd::<F>(r, 1.0 / 5_040.0, 1.0 / 720.0);
+    let q4 = madd::<F>(r, 1.0 / 362_880.0, 1.0 / 40_320.0);
+    let q5 = madd::<F>(r, 1.0 / 39_916_800.0, 1.0 / 3_628_800.0);
+    let q6 = madd::<F>(r, 1.0 / 6_227_020_800.0, 1.0 / 479_001_600.0);
+    let s0 = madd::<F>(r2, q1, q0);
+    let s1 = madd::<F>(r2, q3, q2);
+    let s2 = madd::<F>(r2, q5, q4);
+    let t0 = madd::<F>(r4, s1, s0);
+    let t1 = madd::<F>(r4, q6, s2);
+    let p = madd::<F>(r8, t1, t0);
     // 2^k from the integer in t's low bits (k ∈ [−1021, 1023], a normal exponent).
     let bits = (t
         .to_bits()
@@ -57,8 +68,8 @@ pub const EXP_REL_CUTOFF: f64 = -40.0;
 /// [`EXP_REL_CUTOFF`]. Such terms are negligible against the maximum's 1, and flushing them
 /// keeps responsibilities from underflowing into subnormals, whose arithmetic is ~100× slower.
 #[inline(always)]
-pub fn exp_rel(x: f64) -> f64 {
-    let e = exp(x);
+pub fn exp_rel<const F: bool>(x: f64) -> f64 {
+    let e = exp::<F>(x);
     if x < EXP_REL_CUTOFF {
         0.0
     } else {
@@ -68,7 +79,7 @@ pub fn exp_rel(x: f64) -> f64 {
 
 /// ln x for positive, normal, finite x; vectorizable.
 #[inline(always)]
-pub fn ln(x: f64) -> f64 {
+pub fn ln<const F: bool>(x: f64) -> f64 {
     let bits = x.to_bits();
     // Biased exponent as f64 without an int→float conversion (none vectorizes on SSE2).
     let e =
@@ -83,11 +94,15 @@ pub fn ln(x: f64) -> f64 {
     // p = Σ_{i=0..8} s2^i / (2i+3), by Estrin's scheme (see `exp`).
     let s4 = s2 * s2;
     let s8 = s4 * s4;
-    let a0 = 1.0 / 3.0 + s2 * (1.0 / 5.0);
-    let a1 = 1.0 / 7.0 + s2 * (1.0 / 9.0);
-    let a2 = 1.0 / 11.0 + s2 * (1.0 / 13.0);
-    let a3 = 1.0 / 15.0 + s2 * (1.0 / 17.0);
-    let p = (a0 + s4 * a1) + s8 * ((a2 + s4 * a3) + s8 * (1.0 / 19.0));
+    let a0 = madd::<F>(s2, 1.0 / 5.0, 1.0 / 3.0);
+    let a1 = madd::<F>(s2, 1.0 / 9.0, 1.0 / 7.0);
+    let a2 = madd::<F>(s2, 1.0 / 13.0, 1.0 / 11.0);
+    let a3 = madd::<F>(s2, 1.0 / 17.0, 1.0 / 15.0);
+    let p = madd::<F>(
+        s8,
+        madd::<F>(s8, 1.0 / 19.0, madd::<F>(s4, a3, a2)),
+        madd::<F>(s4, a1, a0),
+    );
     let lnm = 2.0 * s + 2.0 * s * s2 * p;
     e * LN2_HI + (e * LN2_LO + lnm)
 }
@@ -100,6 +115,19 @@ mod tests {
 
     #[test]
     fn exp_matches_std() {
+        exp_case::<false>();
+        exp_case::<true>();
+    }
+
+    #[test]
+    fn ln_matches_std() {
+        ln_case::<false>();
+        ln_case::<true>();
+    }
+
+    fn exp_case<const F: bool>() {
+        let exp = exp::<F>;
+        let exp_rel = exp_rel::<F>;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
         let mut worst = 0.0f64;
         for i in 0..200_000 {
@@ -129,8 +157,8 @@ mod tests {
         assert_eq!(exp(-1e300), exp(-708.0));
     }
 
-    #[test]
-    fn ln_matches_std() {
+    fn ln_case<const F: bool>() {
+        let ln = ln::<F>;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
         let mut worst = 0.0f64;
         for i in 0..200_000 {
