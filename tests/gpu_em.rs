@@ -165,3 +165,100 @@ fn gpu_em_pass_matches_f64_on_groups() {
     em.destroy();
     common::assert_clean(&ctx);
 }
+
+/// Full EM on the GPU against the f64 CPU EM from the same start on a real volume (the
+/// shipped CT head): parameters after one iteration within 1e-5, and the converged exact
+/// log-likelihood per voxel within 1e-5 nats (the acceptance bound).
+#[test]
+fn gpu_em_matches_cpu_em_on_real_volume() {
+    use voxmix::gmm::{self, EmData, EmParams, GreedyTarget, GroupedData, PointData};
+    let ctx = common::gpu();
+    let path = std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/data/headsq.nrrd"
+    ));
+    let vol = voxmix::volume::open(path, &voxmix::volume::OpenOptions::default())
+        .expect("shipped volume");
+    let f = compute_features_gpu(
+        &ctx,
+        &vol,
+        &FeatureOptions {
+            keep_features: true,
+            image: None,
+            bins: Some([128, 128]),
+            ..Default::default()
+        },
+    )
+    .expect("features");
+    let feats = f.read_features(&ctx).expect("read");
+    let params = EmParams::new(4)
+        .tol(1e-7)
+        .max_iter(300)
+        .check()
+        .expect("params");
+    // A common start: greedy grouped EM on the histogram.
+    let mut groups =
+        GroupedData::from_histogram(f.histogram.as_ref().expect("hist")).expect("groups");
+    let start = gmm::greedy_em(
+        &mut groups,
+        GreedyTarget::K(4),
+        &params,
+        &mut gmm::no_progress,
+    )
+    .expect("greedy");
+    let init = start.fit.mixture.clone();
+
+    let mut cpu = PointData::new(&feats, None).expect("cpu data");
+    let mut gpu = gmm::gpu::GpuEm::new(
+        GpuEmData::from_features(&ctx, &f, 256).expect("gpu data"),
+        PointData::new(&feats, None).expect("twin"),
+    );
+    // One E-step: statistics agree.
+    let means = init.means();
+    let a = cpu.accumulate(&init, &means).expect("cpu pass");
+    let b = gpu.accumulate(&init, &means).expect("gpu pass");
+    let w = a.weight;
+    for j in 0..4 {
+        let mc = [
+            means[j][0] + a.s[j][0] / a.n[j],
+            means[j][1] + a.s[j][1] / a.n[j],
+        ];
+        let mg = [
+            means[j][0] + b.s[j][0] / b.n[j],
+            means[j][1] + b.s[j][1] / b.n[j],
+        ];
+        assert!((a.n[j] - b.n[j]).abs() / w < 1e-5, "n_{j}");
+        assert!(
+            (mc[0] - mg[0]).abs() < 1e-5 && (mc[1] - mg[1]).abs() < 1e-5,
+            "mean {j}: {mc:?} vs {mg:?}"
+        );
+        for c in 0..3 {
+            let (vc, vg) = (a.m[j][c] / a.n[j], b.m[j][c] / b.n[j]);
+            assert!(
+                (vc - vg).abs() < 1e-5 * vc.abs().max(1e-3),
+                "second moment {j}/{c}: {vc} vs {vg}"
+            );
+        }
+    }
+    let rc = gmm::em(&mut cpu, init.clone(), &params, &mut gmm::no_progress).expect("cpu em");
+    let rg = gmm::em(&mut gpu, init, &params, &mut gmm::no_progress).expect("gpu em");
+    let lc = gmm::exact_loglik_per_voxel(&feats, &rc.mixture).expect("ll");
+    let lg = gmm::exact_loglik_per_voxel(&feats, &rg.mixture).expect("ll");
+    eprintln!(
+        "headsq k=4: CPU {} iterations ll {lc:.7}, GPU {} iterations ll {lg:.7}, |Δ| {:.2e} nats/voxel, GPU passes {} ({:.1} ms GPU)",
+        rc.iterations,
+        rg.iterations,
+        (lc - lg).abs(),
+        gpu.gpu.passes,
+        gpu.gpu.timings.total_ms()
+    );
+    assert_eq!(rg.decrease_warnings, 0, "GPU EM log-likelihood decreased");
+    assert!(
+        (lc - lg).abs() < 1e-5,
+        "converged log-likelihoods differ by {}",
+        (lc - lg).abs()
+    );
+    gpu.destroy();
+    f.destroy(&ctx);
+    common::assert_clean(&ctx);
+}

@@ -37,6 +37,10 @@ shared float s_red[NSUB * STATS];
 void main() {
     float acc[STATS];
     for (uint s = 0u; s < STATS; ++s) acc[s] = 0.0;
+    // The log-likelihood drives convergence and the monotonicity check, so each invocation
+    // sums it with Kahan compensation; `precise` keeps the compiler from folding it away.
+    precise float ll_sum = 0.0;
+    precise float ll_comp = 0.0;
 
     uint stride = gl_NumWorkGroups.x * gl_WorkGroupSize.x;
     for (uint t = gl_GlobalInvocationID.x; t < pc.count; t += stride) {
@@ -69,7 +73,10 @@ void main() {
             sum += l[j];
         }
         float inv = w / sum;
-        acc[6u * K] += w * (lmax + log(sum));
+        precise float term = w * (lmax + log(sum)) - ll_comp;
+        precise float next = ll_sum + term;
+        ll_comp = (next - ll_sum) - term;
+        ll_sum = next;
         for (uint j = 0u; j < K; ++j) {
             float r = l[j] * inv;
             vec2 d = x - params[2u * j].yz;
@@ -82,6 +89,7 @@ void main() {
         }
     }
 
+    acc[6u * K] = ll_sum;
     for (uint s = 0u; s < STATS; ++s) {
         float v = subgroupAdd(acc[s]);
         if (subgroupElect()) s_red[gl_SubgroupID * STATS + s] = v;

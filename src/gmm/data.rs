@@ -82,6 +82,12 @@ pub trait EmData {
     fn kind(&self) -> &'static str;
     /// Σ_i w_i.
     fn total_weight(&self) -> f64;
+    /// Relative rounding noise of the mean log-likelihood this implementation computes: a
+    /// decrease between EM iterations larger than this · (1 + |ℓ|) is reported as a warning.
+    /// f64 sums stay far below the default; f32 device reductions need more.
+    fn loglik_rounding(&self) -> f64 {
+        super::em::DECREASE_TOL
+    }
     /// E-step at `mix` and reductions about `shifts` (one per component). Every caller in
     /// this crate passes `shifts == mix.means()`, so an implementation (e.g. the GPU pass,
     /// whose shift is the mean) may reject other shifts with an error.

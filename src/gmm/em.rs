@@ -255,7 +255,7 @@ pub(crate) fn em_run(
         if let (Some(&prev), false) = (trace.last(), fresh) {
             let drop = prev - ll;
             let scale = 1.0 + ll.abs();
-            if drop > DECREASE_TOL * scale {
+            if drop > data.loglik_rounding().max(DECREASE_TOL) * scale {
                 warnings += 1;
                 log::warn!(
                     "EM log-likelihood decreased by {drop:e} at iteration {iterations} (k = {})",

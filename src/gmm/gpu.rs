@@ -354,3 +354,105 @@ impl<'a> GpuEmData<'a> {
         }
     }
 }
+
+/// [`crate::gmm::EmData`] whose E-step and sufficient statistics (every EM iteration) run on
+/// the GPU, while the rarely called, selection-type operations of k-means++ and greedy EM
+/// (D² sampling, worst-explained items, candidate partial EM) use the f64 CPU twin over the
+/// same data. The two agree to the tolerances stated in `tests/gpu_em.rs`.
+pub struct GpuEm<'a, C: super::EmData> {
+    /// The GPU data.
+    pub gpu: GpuEmData<'a>,
+    /// The CPU twin over the same points or groups.
+    pub cpu: C,
+}
+
+impl<'a, C: super::EmData> GpuEm<'a, C> {
+    /// Pairs GPU data with its CPU twin.
+    pub fn new(gpu: GpuEmData<'a>, cpu: C) -> Self {
+        Self { gpu, cpu }
+    }
+    /// Frees the GPU side.
+    pub fn destroy(self) {
+        self.gpu.destroy();
+    }
+}
+
+fn device(e: GpuError) -> super::GmmError {
+    super::GmmError::Device(e.to_string())
+}
+
+impl<C: super::EmData> super::EmData for GpuEm<'_, C> {
+    fn kind(&self) -> &'static str {
+        self.cpu.kind()
+    }
+    fn total_weight(&self) -> f64 {
+        self.gpu.total_weight()
+    }
+    fn loglik_rounding(&self) -> f64 {
+        // f32 per-workgroup partials (compensated within each invocation, plain across the
+        // subgroup and workgroup steps): measured ≲ 3e-8 relative, bounded here with margin.
+        1e-6
+    }
+    fn accumulate(
+        &mut self,
+        mix: &super::Mixture,
+        shifts: &[[f64; 2]],
+    ) -> super::error::Result<super::SuffStats> {
+        let means = mix.means();
+        if shifts.len() != means.len() || shifts.iter().zip(&means).any(|(a, b)| a != b) {
+            return Err(super::GmmError::InvalidData(
+                "the GPU E-step accumulates about the component means only".into(),
+            ));
+        }
+        if mix.k() > MAX_GPU_COMPONENTS {
+            // Beyond the register budget of the GPU pass: the CPU twin takes over.
+            return self.cpu.accumulate(mix, shifts);
+        }
+        let comps: Vec<PassComponent> = mix
+            .weights
+            .iter()
+            .zip(&mix.comps)
+            .map(|(&w, g)| PassComponent {
+                weight: w,
+                mean: g.mean,
+                cov: g.cov,
+            })
+            .collect();
+        let st = self.gpu.pass(&comps).map_err(device)?;
+        if !st.loglik.is_finite() || st.n.iter().any(|x| !x.is_finite()) {
+            return Err(super::GmmError::InvalidData(
+                "GPU E-step produced non-finite statistics".into(),
+            ));
+        }
+        Ok(super::SuffStats {
+            n: st.n,
+            s: st.s,
+            m: st.m,
+            loglik: st.loglik,
+            weight: self.gpu.total_weight(),
+        })
+    }
+    fn d2_sample(
+        &mut self,
+        centres: &[[f64; 2]],
+        u: f64,
+    ) -> super::error::Result<Option<[f64; 2]>> {
+        self.cpu.d2_sample(centres, u)
+    }
+    fn set_fixed(&mut self, mix: &super::Mixture) -> super::error::Result<f64> {
+        self.cpu.set_fixed(mix)
+    }
+    fn worst_explained(
+        &mut self,
+        count: usize,
+        min_sep: f64,
+    ) -> super::error::Result<Vec<[f64; 2]>> {
+        self.cpu.worst_explained(count, min_sep)
+    }
+    fn accumulate_candidates(
+        &mut self,
+        cands: &[super::Candidate],
+    ) -> super::error::Result<Vec<super::SuffStats>> {
+        self.cpu.accumulate_candidates(cands)
+    }
+}
