@@ -1,0 +1,325 @@
+//! Orchestration shared by the CLI, the benchmarks and the time-series code: compute a
+//! volume's features and histogram on the chosen device, fit a model by greedy EM on the
+//! voxels or on the histogram, and report the exact per-voxel log-likelihood.
+//!
+//! How it works: [`prepare`] runs the feature kernels (GPU) or their f64 twin (CPU) and keeps
+//! the per-voxel features on the host (and on the GPU for voxel EM). [`fit`] wraps the data in
+//! the matching [`EmData`] — `PointData`/`GroupedData` on the CPU, [`GpuEm`] on the GPU, where
+//! every EM iteration's E-step and reductions run in `glsl/gmm/estep.comp` — runs greedy EM (or
+//! adds components to a given model), then evaluates the exact mean log p(x) over all voxels
+//! (on the GPU when there is one), which is what the model file records (SPEC §3).
+
+use std::ops::ControlFlow;
+use std::time::Instant;
+
+use crate::features::gpu::{compute_features_gpu, FeatureOptions, GpuFeatures};
+use crate::features::{compute_features_f64, FeatureError, Histogram2D, Normalization};
+use crate::gmm::gpu::{GpuEm, GpuEmData, PassComponent};
+use crate::gmm::model::{FeatureSpace, FitInfo, Model};
+use crate::gmm::{
+    add_components, greedy_em, EmData, EmValidParams, GmmError, GreedyResult, GreedyTarget, GroupedData, Mixture,
+    PointData, Progress,
+};
+use crate::gpu::{Context, Format};
+use crate::volume::Volume;
+
+/// Errors of the pipeline.
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    /// Feature computation failed.
+    #[error(transparent)]
+    Features(#[from] FeatureError),
+    /// Fitting failed.
+    #[error(transparent)]
+    Gmm(#[from] GmmError),
+    /// GPU failure.
+    #[error(transparent)]
+    Gpu(#[from] crate::gpu::GpuError),
+}
+
+/// Result alias.
+pub type Result<T, E = PipelineError> = std::result::Result<T, E>;
+
+/// Which data EM runs on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    /// Every voxel's feature vector.
+    Voxels,
+    /// Histogram bins as groups with exact within-bin moments (grouped EM).
+    Histogram,
+}
+
+impl Method {
+    /// Name in model files.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Voxels => "voxels",
+            Self::Histogram => "histogram",
+        }
+    }
+}
+
+/// Features of one volume, ready for fitting and rendering.
+pub struct Prepared<'c> {
+    /// The normalization.
+    pub norm: Normalization,
+    /// The histogram.
+    pub hist: Histogram2D,
+    /// Per-voxel features on the host (value', gradient').
+    pub host: Vec<[f32; 2]>,
+    /// GPU-resident features (GPU path only).
+    pub gpu: Option<GpuFeatures>,
+    /// The context the GPU features live on.
+    pub ctx: Option<&'c Context>,
+    /// Seconds spent.
+    pub seconds: f64,
+    /// GPU milliseconds of the feature passes.
+    pub gpu_ms: f64,
+}
+
+impl Prepared<'_> {
+    /// Frees GPU resources.
+    pub fn destroy(self) {
+        if let (Some(g), Some(ctx)) = (self.gpu, self.ctx) {
+            g.destroy(ctx);
+        }
+    }
+    /// Takes the GPU features out (e.g. to build a render scene); `None` on the CPU path.
+    pub fn take_gpu(&mut self) -> Option<GpuFeatures> {
+        self.gpu.take()
+    }
+}
+
+/// What [`prepare`] should produce.
+#[derive(Clone, Debug)]
+pub struct PrepareOptions {
+    /// Histogram bins.
+    pub bins: [usize; 2],
+    /// Keep per-voxel features on the GPU (voxel EM, exact log-likelihood on the GPU).
+    pub keep_on_gpu: bool,
+    /// Also build the sampled feature image (rendering).
+    pub image: Option<Format>,
+    /// Shared normalization (time series): value range and gradient max.
+    pub value_range: Option<(f64, f64)>,
+    /// Shared gradient normalization.
+    pub gradient_max: Option<f64>,
+}
+
+impl Default for PrepareOptions {
+    fn default() -> Self {
+        Self { bins: [256, 256], keep_on_gpu: true, image: None, value_range: None, gradient_max: None }
+    }
+}
+
+/// Computes features and histogram on the GPU (`ctx`) or with the f64 reference (`None`).
+///
+/// # Errors
+/// Feature and GPU errors.
+pub fn prepare<'c>(ctx: Option<&'c Context>, vol: &Volume, o: &PrepareOptions) -> Result<Prepared<'c>> {
+    let t = Instant::now();
+    match ctx {
+        Some(c) => {
+            let g = compute_features_gpu(
+                c,
+                vol,
+                &FeatureOptions {
+                    bins: Some(o.bins),
+                    image: o.image,
+                    keep_features: true,
+                    value_range: o.value_range,
+                    gradient_max: o.gradient_max,
+                    ..Default::default()
+                },
+            )?;
+            let host = match g.read_features(c) {
+                Ok(h) => h,
+                Err(e) => {
+                    g.destroy(c);
+                    return Err(e.into());
+                }
+            };
+            let hist = g.histogram.clone().unwrap_or_else(|| Histogram2D::new(o.bins));
+            let gpu_ms = g.timings.total_ms();
+            Ok(Prepared { norm: g.norm, hist, host, gpu: Some(g), ctx: Some(c), seconds: t.elapsed().as_secs_f64(), gpu_ms })
+        }
+        None => {
+            let f = compute_features_f64(vol, o.value_range, o.gradient_max)?;
+            let hist = f.histogram(o.bins);
+            let host = f.data.iter().map(|x| [x[0] as f32, x[1] as f32]).collect();
+            Ok(Prepared { norm: f.norm, hist, host, gpu: None, ctx: None, seconds: t.elapsed().as_secs_f64(), gpu_ms: 0.0 })
+        }
+    }
+}
+
+/// How to fit.
+#[derive(Clone, Debug)]
+pub struct FitSpec {
+    /// Data EM runs on.
+    pub method: Method,
+    /// How many components.
+    pub target: GreedyTarget,
+    /// EM parameters.
+    pub params: EmValidParams,
+    /// Start from this model and add this many components (multi-round greedy EM).
+    pub add_to: Option<(Model, usize)>,
+    /// Workgroups of the GPU EM pass.
+    pub workgroups: u32,
+}
+
+/// A fitted model and how it went.
+pub struct FitOutcome {
+    /// The model file contents.
+    pub model: Model,
+    /// The greedy run.
+    pub greedy: GreedyResult,
+    /// Exact mean log p(x) over all voxels.
+    pub exact_loglik: f64,
+    /// Wall seconds of the fit (features excluded).
+    pub seconds: f64,
+    /// GPU milliseconds of the EM passes (0 on the CPU).
+    pub gpu_ms: f64,
+    /// EM passes on the GPU.
+    pub gpu_passes: u64,
+}
+
+/// Exact mean log p(x) over all voxels: one GPU pass when there are GPU features, else the
+/// f64 CPU sum.
+///
+/// # Errors
+/// GPU and data errors.
+pub fn exact_loglik(prep: &Prepared<'_>, mix: &Mixture) -> Result<(f64, f64)> {
+    if let (Some(ctx), Some(g)) = (prep.ctx, prep.gpu.as_ref()) {
+        if mix.k() <= crate::gmm::gpu::MAX_GPU_COMPONENTS {
+            let mut d = GpuEmData::from_features(ctx, g, 256)?;
+            let comps: Vec<PassComponent> = mix
+                .weights
+                .iter()
+                .zip(&mix.comps)
+                .map(|(&w, c)| PassComponent { weight: w, mean: c.mean, cov: c.cov })
+                .collect();
+            let r = d.pass(&comps);
+            let ms = d.timings.total_ms();
+            let total = d.total_weight();
+            d.destroy();
+            let st = r?;
+            return Ok((st.loglik / total, ms));
+        }
+    }
+    Ok((crate::gmm::exact_loglik_per_voxel(&prep.host, mix)?, 0.0))
+}
+
+fn run_greedy(data: &mut dyn EmData, spec: &FitSpec, progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>) -> Result<GreedyResult> {
+    Ok(match &spec.add_to {
+        Some((m, n)) => add_components(data, m.mixture()?, *n, &spec.params, progress)?,
+        None => greedy_em(data, spec.target, &spec.params, progress)?,
+    })
+}
+
+/// Fits a model to prepared features (see the module docs).
+///
+/// # Errors
+/// Fitting and GPU errors.
+pub fn fit(
+    prep: &Prepared<'_>,
+    spec: &FitSpec,
+    axes: [&str; 2],
+    progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>,
+) -> Result<FitOutcome> {
+    let t = Instant::now();
+    let (greedy, gpu_ms, gpu_passes) = match (spec.method, prep.ctx, prep.gpu.as_ref()) {
+        (Method::Voxels, Some(ctx), Some(g)) => {
+            let gd = GpuEmData::from_features(ctx, g, spec.workgroups)?;
+            let mut d = GpuEm::new(gd, PointData::new(&prep.host, None)?);
+            let r = run_greedy(&mut d, spec, progress);
+            let (ms, n) = (d.gpu.timings.total_ms(), d.gpu.passes);
+            d.destroy();
+            (r?, ms, n)
+        }
+        (Method::Histogram, Some(ctx), _) => {
+            let gd = GpuEmData::from_histogram(ctx, &prep.hist, spec.workgroups)?;
+            let mut d = GpuEm::new(gd, GroupedData::from_histogram(&prep.hist)?);
+            let r = run_greedy(&mut d, spec, progress);
+            let (ms, n) = (d.gpu.timings.total_ms(), d.gpu.passes);
+            d.destroy();
+            (r?, ms, n)
+        }
+        (Method::Voxels, _, _) => (run_greedy(&mut PointData::new(&prep.host, None)?, spec, progress)?, 0.0, 0),
+        (Method::Histogram, _, _) => {
+            (run_greedy(&mut GroupedData::from_histogram(&prep.hist)?, spec, progress)?, 0.0, 0)
+        }
+    };
+    let fit_seconds = t.elapsed().as_secs_f64();
+    let mix = &greedy.fit.mixture;
+    let (exact, ll_ms) = exact_loglik(prep, mix)?;
+    let mut extra = serde_json::Map::new();
+    extra.insert("bins".into(), serde_json::json!(prep.hist.bins));
+    extra.insert("reg_covar".into(), serde_json::json!(greedy.fit.reg_covar));
+    extra.insert("tol".into(), serde_json::json!(spec.params.tol()));
+    extra.insert("max_iter".into(), serde_json::json!(spec.params.max_iter()));
+    extra.insert(
+        "device".into(),
+        serde_json::json!(prep.ctx.map(|c| c.info().name.clone()).unwrap_or_else(|| "cpu (f64)".into())),
+    );
+    extra.insert("objective_per_voxel".into(), serde_json::json!(greedy.fit.mean_loglik));
+    if spec.method == Method::Histogram {
+        extra.insert("lower_bound_per_voxel".into(), serde_json::json!(greedy.fit.mean_loglik));
+    }
+    extra.insert(
+        "greedy_path".into(),
+        serde_json::json!(greedy
+            .path
+            .iter()
+            .map(|s| serde_json::json!({"k": s.k, "mean_loglik": s.mean_loglik, "bic": s.bic, "iterations": s.iterations,
+                "converged": s.converged, "inserted": format!("{:?}", s.inserted)}))
+            .collect::<Vec<_>>()),
+    );
+    if !greedy.fit.events.is_empty() {
+        extra.insert(
+            "events".into(),
+            serde_json::json!(greedy.fit.events.iter().map(|e| format!("{e:?}")).collect::<Vec<_>>()),
+        );
+    }
+    if !greedy.fit.collapsed.is_empty() {
+        extra.insert("collapsed_components".into(), serde_json::json!(greedy.fit.collapsed));
+    }
+    if let Some(s) = &greedy.stopped_early {
+        extra.insert("stopped_early".into(), serde_json::json!(s));
+    }
+    extra.insert("gpu_ms".into(), serde_json::json!(gpu_ms + ll_ms));
+    let info = FitInfo {
+        method: if spec.add_to.is_some() { "greedy-em (multi-round)".into() } else { "greedy-em".into() },
+        data: spec.method.name().into(),
+        iterations: greedy.fit.total_iterations as u64,
+        converged: greedy.fit.converged,
+        log_likelihood_per_voxel: exact,
+        seconds: fit_seconds,
+        extra,
+    };
+    let fs = FeatureSpace {
+        axes: [axes[0].to_string(), axes[1].to_string()],
+        value_range: [prep.norm.vmin, prep.norm.vmax],
+        gradient_max: prep.norm.gmax,
+    };
+    let mut model = Model::from_mixture(mix, fs, Some(info));
+    // Keep the user's colours, opacities, names and visibility of the components a
+    // multi-round fit started from.
+    if let Some((m0, _)) = &spec.add_to {
+        for (c, c0) in model.components.iter_mut().zip(&m0.components) {
+            c.name.clone_from(&c0.name);
+            c.color = c0.color;
+            c.opacity = c0.opacity;
+            c.visible = c0.visible;
+        }
+        let mut used: std::collections::HashSet<String> = model.components.iter().take(m0.components.len()).map(|c| c.name.clone()).collect();
+        let mut next = 0usize;
+        for c in model.components.iter_mut().skip(m0.components.len()) {
+            while used.contains(&format!("c{next}")) {
+                next += 1;
+            }
+            c.name = format!("c{next}");
+            used.insert(c.name.clone());
+        }
+    }
+    Ok(FitOutcome { model, greedy, exact_loglik: exact, seconds: fit_seconds, gpu_ms: gpu_ms + ll_ms, gpu_passes })
+}
