@@ -149,6 +149,8 @@ struct Terms {
     hxx: f64,
     hxy2: f64,
     hyy: f64,
+    /// Smallest eigenvalue of Σ⁻¹ (1 / largest of Σ), for distance bounds.
+    pmin: f64,
 }
 
 impl Terms {
@@ -165,6 +167,7 @@ impl Terms {
             hxx: 0.5 * p[0],
             hxy2: p[1],
             hyy: 0.5 * p[2],
+            pmin: 1.0 / g.eigen().0,
         }
     }
     fn of(mix: &Mixture) -> Vec<Self> {
@@ -183,6 +186,50 @@ struct Block<'a> {
     w: &'a [f64],
     /// Within-group covariances (grouped data only).
     c: Option<[&'a [f64]; 3]>,
+}
+
+impl Block<'_> {
+    /// Items `[lo, hi)`.
+    fn sub(&self, lo: usize, hi: usize) -> Block<'_> {
+        Block {
+            x: &self.x[lo..hi],
+            y: &self.y[lo..hi],
+            w: &self.w[lo..hi],
+            c: self.c.map(|[a, b, c]| [&a[lo..hi], &b[lo..hi], &c[lo..hi]]),
+        }
+    }
+}
+
+/// Items per sub-block of grouped data: the unit of the bounding-box skip.
+const SUB: usize = 32;
+/// Groups per block of [`GroupedData`]'s kernels: 64 sub-blocks.
+const GBLOCK: usize = 64 * SUB;
+
+/// Runs of consecutive set bits of `mask` as item ranges `[lo, hi)` clipped to `n`
+/// (bit b = items `[b·SUB, (b+1)·SUB)`, so a mask covers at most 64·SUB items);
+/// `None` = the single range `[0, n)`.
+fn runs(mask: Option<u64>, n: usize) -> impl Iterator<Item = (usize, usize)> {
+    let (mut m, mut whole) = match mask {
+        Some(m) => {
+            debug_assert!(n <= 64 * SUB, "a mask covers at most 64 sub-blocks");
+            let nsb = n.div_ceil(SUB).min(64);
+            (if nsb < 64 { m & ((1u64 << nsb) - 1) } else { m }, false)
+        }
+        None => (0, n > 0),
+    };
+    std::iter::from_fn(move || {
+        if whole {
+            whole = false;
+            return Some((0, n));
+        }
+        if m == 0 {
+            return None;
+        }
+        let lo = m.trailing_zeros() as usize;
+        let len = (m >> lo).trailing_ones() as usize;
+        m &= !(((1u128 << (lo + len)) - 1) as u64);
+        Some((lo * SUB, ((lo + len) * SUB).min(n)))
+    })
 }
 
 /// out_i = ln π + ln N(x_i) [− ½ tr(Σ⁻¹ C_i)].
@@ -410,38 +457,46 @@ macro_rules! dispatch {
     };
 }
 
-dispatch!(estep_block, estep_block_g, (terms: &[Terms], shifts: &[[f64; 2]], bl: &Block, sc: &mut Scratch, acc: &mut SuffStats));
-dispatch!(logp_block, logp_block_g, (terms: &[Terms], bl: &Block, sc: &mut Scratch, out: &mut [f64]));
-dispatch!(candidate_block, candidate_block_g, (cand: &Candidate, bl: &Block, lold: &[f64], sc: &mut Scratch, acc: &mut SuffStats));
+dispatch!(estep_block, estep_block_g, (terms: &[Terms], shifts: &[[f64; 2]], bl: &Block, masks: Option<&[u64]>, sc: &mut Scratch, acc: &mut SuffStats));
+dispatch!(logp_block, logp_block_g, (terms: &[Terms], bl: &Block, masks: Option<&[u64]>, sc: &mut Scratch, out: &mut [f64]));
+dispatch!(candidate_block, candidate_block_g, (cand: &Candidate, bl: &Block, lold: &[f64], mask: Option<u64>, sc: &mut Scratch, acc: &mut SuffStats));
 
-/// Full E-step over one block, adding into `acc`.
+/// Full E-step over one block, adding into `acc`. `masks[j]` (if given) marks the
+/// sub-blocks where component j can matter; elsewhere its responsibilities are exactly 0
+/// under the [`fastmath::EXP_REL_CUTOFF`] (see [`GroupedData`]), so it is skipped.
 #[inline(always)]
 fn estep_block_g<const F: bool>(
     terms: &[Terms],
     shifts: &[[f64; 2]],
     bl: &Block,
+    masks: Option<&[u64]>,
     sc: &mut Scratch,
     acc: &mut SuffStats,
 ) {
     let n = bl.x.len();
     let k = terms.len();
+    let mask = |j: usize| masks.map(|m| m[j]);
     sc.f.resize(k * n, 0.0);
     sc.mx.resize(n, 0.0);
     sc.sum.resize(n, 0.0);
-    for (j, t) in terms.iter().enumerate() {
-        log_comp::<F>(t, bl, &mut sc.f[j * n..(j + 1) * n]);
-    }
     let mx = &mut sc.mx[..n];
-    mx.copy_from_slice(&sc.f[..n]);
-    for j in 1..k {
-        for (m, &f) in mx.iter_mut().zip(&sc.f[j * n..(j + 1) * n]) {
-            *m = if f > *m { f } else { *m };
+    mx.fill(f64::NEG_INFINITY);
+    for (j, t) in terms.iter().enumerate() {
+        let row = &mut sc.f[j * n..(j + 1) * n];
+        for (lo, hi) in runs(mask(j), n) {
+            log_comp::<F>(t, &bl.sub(lo, hi), &mut row[lo..hi]);
+            for (m, &f) in mx[lo..hi].iter_mut().zip(&row[lo..hi]) {
+                *m = if f > *m { f } else { *m };
+            }
         }
     }
     let sum = &mut sc.sum[..n];
     sum.fill(0.0);
     for j in 0..k {
-        exp_rows::<F>(&mut sc.f[j * n..(j + 1) * n], sum, mx);
+        let row = &mut sc.f[j * n..(j + 1) * n];
+        for (lo, hi) in runs(mask(j), n) {
+            exp_rows::<F>(&mut row[lo..hi], &mut sum[lo..hi], &mx[lo..hi]);
+        }
     }
     // ln p_i (into `mx`) and the per-item scale w_i / Σ_j e_ij (into `sum`).
     for ((s, m), &w) in sum.iter_mut().zip(mx.iter_mut()).zip(&bl.w[..n]) {
@@ -450,40 +505,45 @@ fn estep_block_g<const F: bool>(
     }
     acc.loglik += dot(mx, bl.w);
     for j in 0..k {
-        add_reduced(
-            acc,
-            j,
-            reduce::<F>(&sc.f[j * n..(j + 1) * n], sum, bl, shifts[j]),
-        );
+        let row = &sc.f[j * n..(j + 1) * n];
+        for (lo, hi) in runs(mask(j), n) {
+            let v = reduce::<F>(&row[lo..hi], &sum[lo..hi], &bl.sub(lo, hi), shifts[j]);
+            add_reduced(acc, j, v);
+        }
     }
 }
 
-/// ln p_i per item of a block into `out`.
+/// ln p_i per item of a block into `out` (`masks` as in [`estep_block_g`]).
 #[inline(always)]
-fn logp_block_g<const F: bool>(terms: &[Terms], bl: &Block, sc: &mut Scratch, out: &mut [f64]) {
+fn logp_block_g<const F: bool>(
+    terms: &[Terms],
+    bl: &Block,
+    masks: Option<&[u64]>,
+    sc: &mut Scratch,
+    out: &mut [f64],
+) {
     let n = bl.x.len();
     let k = terms.len();
+    let mask = |j: usize| masks.map(|m| m[j]);
     sc.f.resize(k * n, 0.0);
-    for (j, t) in terms.iter().enumerate() {
-        log_comp::<F>(t, bl, &mut sc.f[j * n..(j + 1) * n]);
-    }
     let mx = &mut out[..n];
-    mx.copy_from_slice(&sc.f[..n]);
-    for j in 1..k {
-        for (m, &f) in mx.iter_mut().zip(&sc.f[j * n..(j + 1) * n]) {
-            *m = if f > *m { f } else { *m };
+    mx.fill(f64::NEG_INFINITY);
+    for (j, t) in terms.iter().enumerate() {
+        let row = &mut sc.f[j * n..(j + 1) * n];
+        for (lo, hi) in runs(mask(j), n) {
+            log_comp::<F>(t, &bl.sub(lo, hi), &mut row[lo..hi]);
+            for (m, &f) in mx[lo..hi].iter_mut().zip(&row[lo..hi]) {
+                *m = if f > *m { f } else { *m };
+            }
         }
     }
     sc.sum.resize(n, 0.0);
     let sum = &mut sc.sum[..n];
     sum.fill(0.0);
     for j in 0..k {
-        for ((f, s), &m) in sc.f[j * n..(j + 1) * n]
-            .iter()
-            .zip(sum.iter_mut())
-            .zip(mx.iter())
-        {
-            *s += fastmath::exp_rel::<F>(*f - m);
+        let row = &mut sc.f[j * n..(j + 1) * n];
+        for (lo, hi) in runs(mask(j), n) {
+            exp_rows::<F>(&mut row[lo..hi], &mut sum[lo..hi], &mx[lo..hi]);
         }
     }
     for (m, s) in mx.iter_mut().zip(sum.iter()) {
@@ -492,11 +552,14 @@ fn logp_block_g<const F: bool>(terms: &[Terms], bl: &Block, sc: &mut Scratch, ou
 }
 
 /// Partial-EM statistics of one candidate over one block; `lold` holds ln p_old per item.
+/// Only the sub-blocks in `mask` are visited: the caller adds the others' exact
+/// contribution (r = 0, l = ln(1−α) + ln p_old) from per-sub-block sums.
 #[inline(always)]
 fn candidate_block_g<const F: bool>(
     cand: &Candidate,
     bl: &Block,
     lold: &[f64],
+    mask: Option<u64>,
     sc: &mut Scratch,
     acc: &mut SuffStats,
 ) {
@@ -505,9 +568,29 @@ fn candidate_block_g<const F: bool>(
     let l1a = (-cand.alpha).ln_1p();
     sc.f.resize(n, 0.0);
     sc.mx.resize(n, 0.0);
-    let f = &mut sc.f[..n];
-    let lnew = &mut sc.mx[..n];
-    log_comp::<F>(&t, bl, f);
+    for (lo, hi) in runs(mask, n) {
+        let sub = bl.sub(lo, hi);
+        let f = &mut sc.f[lo..hi];
+        let lnew = &mut sc.mx[lo..hi];
+        candidate_range::<F>(&t, l1a, &sub, &lold[lo..hi], f, lnew);
+        acc.loglik += dot(lnew, sub.w);
+        add_reduced(acc, 0, reduce::<F>(f, sub.w, &sub, cand.comp.mean));
+    }
+}
+
+/// The per-item partial-EM math of [`candidate_block_g`] on one range: `f` holds the
+/// candidate's log-density in, its responsibility out; `lnew` the new ln p.
+#[inline(always)]
+fn candidate_range<const F: bool>(
+    t: &Terms,
+    l1a: f64,
+    bl: &Block,
+    lold: &[f64],
+    f: &mut [f64],
+    lnew: &mut [f64],
+) {
+    let n = f.len();
+    log_comp::<F>(t, bl, f);
     // l = ln(e^u + e^v) = max + ln(1 + e^−|u−v|); r = e^(v−l), one exp and one ln per item;
     // chunks where the candidate is negligible everywhere take the shortcut l = u, r = 0.
     // The per-chunk math runs on local arrays so that it vectorizes.
@@ -550,8 +633,6 @@ fn candidate_block_g<const F: bool>(
         lnew[i] = (if d > 0.0 { f[i] } else { u }) + fastmath::ln::<F>(1.0 + e);
         f[i] = if d > 0.0 { inv } else { e * inv };
     }
-    acc.loglik += dot(lnew, bl.w);
-    add_reduced(acc, 0, reduce::<F>(f, bl.w, bl, cand.comp.mean));
 }
 
 fn check_mix(mix: &Mixture, shifts: &[[f64; 2]]) -> Result<()> {
@@ -743,7 +824,7 @@ impl<P: FeaturePoint> EmData for PointData<'_, P> {
                 w: &self.ws,
                 c: None,
             };
-            estep_block(&terms, shifts, &bl, &mut self.sc, &mut part);
+            estep_block(&terms, shifts, &bl, None, &mut self.sc, &mut part);
             acc.add(&part);
         }
         acc.weight = self.total;
@@ -796,7 +877,7 @@ impl<P: FeaturePoint> EmData for PointData<'_, P> {
                 w: &self.ws,
                 c: None,
             };
-            logp_block(&terms, &bl, &mut self.sc, &mut lold[lo..hi]);
+            logp_block(&terms, &bl, None, &mut self.sc, &mut lold[lo..hi]);
             sum += lold[lo..hi]
                 .iter()
                 .zip(&self.ws)
@@ -834,7 +915,7 @@ impl<P: FeaturePoint> EmData for PointData<'_, P> {
                 c: None,
             };
             for (c, acc) in cands.iter().zip(out.iter_mut()) {
-                candidate_block(c, &bl, &lold[lo..hi], &mut self.sc, acc);
+                candidate_block(c, &bl, &lold[lo..hi], None, &mut self.sc, acc);
             }
         }
         self.lold = Some(lold);
@@ -861,7 +942,55 @@ pub struct GroupedData {
     total: f64,
     sc: Scratch,
     lold: Option<Vec<f64>>,
+    /// Bounds per sub-block of [`SUB`] groups (groups are stored in Z-order, so sub-blocks
+    /// are compact in feature space).
+    boxes: Vec<SubBox>,
+    /// Per sub-block (min ln p_old, Σ w ln p_old), set by [`EmData::set_fixed`].
+    fixed_sb: Vec<(f64, f64)>,
+    masks: Vec<u64>,
 }
+
+/// Bounds of one sub-block of groups: bounding box of the means, largest within-group
+/// (co)variances, total weight.
+#[derive(Clone, Copy, Debug)]
+struct SubBox {
+    lo: [f64; 2],
+    hi: [f64; 2],
+    /// max cxx, max |cxy|, max cyy.
+    cmax: [f64; 3],
+    w: f64,
+}
+
+impl SubBox {
+    /// Upper bound over the sub-block of ln π + ln N(x̄_g) − ½ tr(Σ⁻¹ C_g) (the trace is ≥ 0
+    /// and dropped; q ≥ λ_min(Σ⁻¹)·dist²(μ, box)).
+    #[inline]
+    fn upper(&self, t: &Terms) -> f64 {
+        let dx = (self.lo[0] - t.mx).max(t.mx - self.hi[0]).max(0.0);
+        let dy = (self.lo[1] - t.my).max(t.my - self.hi[1]).max(0.0);
+        t.c0 - 0.5 * t.pmin * (dx * dx + dy * dy)
+    }
+    /// Lower bound over the sub-block of the same quantity.
+    #[inline]
+    fn lower(&self, t: &Terms) -> f64 {
+        // A convex quadratic's maximum over a box is at a corner.
+        let mut qmax = 0.0f64;
+        for cx in [self.lo[0], self.hi[0]] {
+            for cy in [self.lo[1], self.hi[1]] {
+                let (ex, ey) = (cx - t.mx, cy - t.my);
+                let z1 = t.a * ex;
+                let z2 = t.b * ex + t.c * ey;
+                qmax = qmax.max(z1 * z1 + z2 * z2);
+            }
+        }
+        let tr = t.hxx * self.cmax[0] + t.hxy2.abs() * self.cmax[1] + t.hyy * self.cmax[2];
+        t.c0 - 0.5 * qmax - tr
+    }
+}
+
+/// Margin (nats) between the skip test and [`fastmath::EXP_REL_CUTOFF`], covering rounding
+/// differences between the bounds and the kernels, so skipping is exact.
+const SKIP_MARGIN: f64 = 1.0;
 
 impl GroupedData {
     /// The non-empty bins of `h` as groups.
@@ -902,8 +1031,34 @@ impl GroupedData {
             total: 0.0,
             sc: Scratch::default(),
             lold: None,
+            boxes: Vec::new(),
+            fixed_sb: Vec::new(),
+            masks: Vec::new(),
         };
-        for (g, &(n, m, c)) in groups.iter().enumerate() {
+        // Store groups in Z-order (Morton order of the means quantized to 16 bits) so that
+        // consecutive groups, hence sub-blocks, are compact in feature space at every density
+        // and far components can be skipped wholesale.
+        let q = |v: f64| -> u64 {
+            if v.is_finite() {
+                (v.clamp(0.0, 1.0) * 65535.0) as u64
+            } else {
+                0
+            }
+        };
+        let spread = |mut v: u64| {
+            v &= 0xffff;
+            v = (v | (v << 8)) & 0x00ff_00ff;
+            v = (v | (v << 4)) & 0x0f0f_0f0f;
+            v = (v | (v << 2)) & 0x3333_3333;
+            (v | (v << 1)) & 0x5555_5555
+        };
+        let mut order: Vec<usize> = (0..groups.len()).collect();
+        order.sort_by_key(|&g| {
+            let m = groups[g].1;
+            spread(q(m[0])) | (spread(q(m[1])) << 1)
+        });
+        for g in order {
+            let (n, m, c) = groups[g];
             let ok = n.is_finite()
                 && n >= 0.0
                 && m.iter().chain(&c).all(|v| v.is_finite())
@@ -930,7 +1085,49 @@ impl GroupedData {
                 d.total
             )));
         }
+        let n = d.len();
+        d.boxes = (0..n.div_ceil(SUB))
+            .map(|b| {
+                let r = b * SUB..((b + 1) * SUB).min(n);
+                let mut bx = SubBox {
+                    lo: [f64::INFINITY; 2],
+                    hi: [f64::NEG_INFINITY; 2],
+                    cmax: [0.0; 3],
+                    w: 0.0,
+                };
+                for i in r {
+                    bx.lo = [bx.lo[0].min(d.x[i]), bx.lo[1].min(d.y[i])];
+                    bx.hi = [bx.hi[0].max(d.x[i]), bx.hi[1].max(d.y[i])];
+                    bx.cmax[0] = bx.cmax[0].max(d.cxx[i]);
+                    bx.cmax[1] = bx.cmax[1].max(d.cxy[i].abs());
+                    bx.cmax[2] = bx.cmax[2].max(d.cyy[i]);
+                    bx.w += d.w[i];
+                }
+                bx
+            })
+            .collect();
         Ok(d)
+    }
+
+    /// Per component, the sub-blocks of block `b` where it can have a responsibility above
+    /// the cutoff (bit s = sub-block s of the block), into `masks`.
+    fn component_masks(&self, terms: &[Terms], b: usize, masks: &mut Vec<u64>) {
+        masks.clear();
+        masks.resize(terms.len(), 0);
+        let per = GBLOCK / SUB;
+        for (s, bx) in self.boxes.iter().skip(b * per).take(per).enumerate() {
+            // Every item's largest log-term is at least `lower`; component j's terms are at
+            // most its upper bound, so if that is ≥ 40 nats below, all its e_ij are 0.
+            let lower = terms
+                .iter()
+                .map(|t| bx.lower(t))
+                .fold(f64::NEG_INFINITY, f64::max);
+            for (j, t) in terms.iter().enumerate() {
+                if bx.upper(t) - lower >= fastmath::EXP_REL_CUTOFF - SKIP_MARGIN {
+                    masks[j] |= 1 << s;
+                }
+            }
+        }
     }
 
     /// Number of groups (non-empty bins).
@@ -950,10 +1147,10 @@ impl GroupedData {
             c: Some([&self.cxx[lo..hi], &self.cxy[lo..hi], &self.cyy[lo..hi]]),
         }
     }
-    /// Block ranges: the kernels' scratch (k × BLOCK values) stays in cache.
+    /// Block ranges of [`GBLOCK`] groups (64 sub-blocks: one `u64` mask per component).
     fn blocks(&self) -> impl Iterator<Item = (usize, usize)> {
         let n = self.len();
-        (0..n.div_ceil(BLOCK)).map(move |b| (b * BLOCK, ((b + 1) * BLOCK).min(n)))
+        (0..n.div_ceil(GBLOCK)).map(move |b| (b * GBLOCK, ((b + 1) * GBLOCK).min(n)))
     }
 }
 
@@ -969,16 +1166,20 @@ impl EmData for GroupedData {
         let terms = Terms::of(mix);
         let mut acc = SuffStats::zeros(mix.k());
         let mut sc = std::mem::take(&mut self.sc);
+        let mut masks = std::mem::take(&mut self.masks);
         let mut part = SuffStats::zeros(mix.k());
-        for (lo, hi) in self.blocks() {
+        for (b, (lo, hi)) in self.blocks().enumerate() {
             part.n.fill(0.0);
             part.s.fill([0.0; 2]);
             part.m.fill([0.0; 3]);
             part.loglik = 0.0;
-            estep_block(&terms, shifts, &self.block(lo, hi), &mut sc, &mut part);
+            self.component_masks(&terms, b, &mut masks);
+            let bl = self.block(lo, hi);
+            estep_block(&terms, shifts, &bl, Some(&masks), &mut sc, &mut part);
             acc.add(&part);
         }
         self.sc = sc;
+        self.masks = masks;
         acc.weight = self.total;
         check_stats(&acc)?;
         Ok(acc)
@@ -1021,11 +1222,29 @@ impl EmData for GroupedData {
         let mut lold = self.lold.take().unwrap_or_default();
         lold.resize(self.len(), 0.0);
         let mut sc = std::mem::take(&mut self.sc);
-        for (lo, hi) in self.blocks() {
-            logp_block(&terms, &self.block(lo, hi), &mut sc, &mut lold[lo..hi]);
+        let mut masks = std::mem::take(&mut self.masks);
+        for (b, (lo, hi)) in self.blocks().enumerate() {
+            self.component_masks(&terms, b, &mut masks);
+            let bl = self.block(lo, hi);
+            logp_block(&terms, &bl, Some(&masks), &mut sc, &mut lold[lo..hi]);
         }
         self.sc = sc;
-        let mean = lold.iter().zip(&self.w).map(|(l, w)| l * w).sum::<f64>() / self.total;
+        self.masks = masks;
+        let n = self.len();
+        self.fixed_sb = (0..self.boxes.len())
+            .map(|b| {
+                let r = b * SUB..((b + 1) * SUB).min(n);
+                let min = lold[r.clone()]
+                    .iter()
+                    .copied()
+                    .fold(f64::INFINITY, f64::min);
+                (min, dot(&lold[r.clone()], &self.w[r]))
+            })
+            .collect();
+        let mean = self.fixed_sb.iter().map(|f| f.1).sum::<f64>() / self.total;
+        if !mean.is_finite() {
+            return Err(GmmError::InvalidData("ln p is not finite".into()));
+        }
         self.lold = Some(lold);
         Ok(mean)
     }
@@ -1048,9 +1267,31 @@ impl EmData for GroupedData {
         })?;
         let mut sc = std::mem::take(&mut self.sc);
         let mut out = vec![SuffStats::zeros(1); cands.len()];
-        for (lo, hi) in self.blocks() {
-            for (c, acc) in cands.iter().zip(out.iter_mut()) {
-                candidate_block(c, &self.block(lo, hi), &lold[lo..hi], &mut sc, acc);
+        let per = GBLOCK / SUB;
+        let terms: Vec<(Terms, f64)> = cands
+            .iter()
+            .map(|c| (Terms::new(&c.comp, c.alpha.ln()), (-c.alpha).ln_1p()))
+            .collect();
+        for (b, (lo, hi)) in self.blocks().enumerate() {
+            let bl = self.block(lo, hi);
+            for ((c, acc), (t, l1a)) in cands.iter().zip(out.iter_mut()).zip(&terms) {
+                // Sub-blocks where the candidate is ≥ 40 nats below the fixed mixture
+                // everywhere contribute r = 0 and ln p = ln(1−α) + ln p_old exactly.
+                let mut mask = 0u64;
+                let subs = self
+                    .boxes
+                    .iter()
+                    .zip(&self.fixed_sb)
+                    .skip(b * per)
+                    .take(per);
+                for (s, (bx, &(lmin, wl))) in subs.enumerate() {
+                    if bx.upper(t) - (l1a + lmin) >= fastmath::EXP_REL_CUTOFF - SKIP_MARGIN {
+                        mask |= 1 << s;
+                    } else {
+                        acc.loglik += l1a * bx.w + wl;
+                    }
+                }
+                candidate_block(c, &bl, &lold[lo..hi], Some(mask), &mut sc, acc);
             }
         }
         for acc in &mut out {
@@ -1100,8 +1341,8 @@ mod tests {
                 c: grouped.then_some([&c[..], &z[..], &c[..]]),
             };
             let (mut a, mut b) = (SuffStats::zeros(2), SuffStats::zeros(2));
-            estep_block(&terms, &shifts, &bl, &mut Scratch::default(), &mut a);
-            estep_block_g::<false>(&terms, &shifts, &bl, &mut Scratch::default(), &mut b);
+            estep_block(&terms, &shifts, &bl, None, &mut Scratch::default(), &mut a);
+            estep_block_g::<false>(&terms, &shifts, &bl, None, &mut Scratch::default(), &mut b);
             assert!(close(a.loglik, b.loglik), "{} vs {}", a.loglik, b.loglik);
             for j in 0..2 {
                 assert!(
@@ -1112,8 +1353,8 @@ mod tests {
                 assert!((a.s[j][0] - b.s[j][0]).abs() < 1e-12 * a.n[j]);
             }
             let (mut la, mut lb) = (vec![0.0; x.len()], vec![0.0; x.len()]);
-            logp_block(&terms, &bl, &mut Scratch::default(), &mut la);
-            logp_block_g::<false>(&terms, &bl, &mut Scratch::default(), &mut lb);
+            logp_block(&terms, &bl, None, &mut Scratch::default(), &mut la);
+            logp_block_g::<false>(&terms, &bl, None, &mut Scratch::default(), &mut lb);
             assert!(la
                 .iter()
                 .zip(&lb)
@@ -1123,13 +1364,103 @@ mod tests {
                 comp: Gaussian2::isotropic([0.5, 0.5], 0.002).unwrap(),
             };
             let (mut ca, mut cb) = (SuffStats::zeros(1), SuffStats::zeros(1));
-            candidate_block(&cand, &bl, &la, &mut Scratch::default(), &mut ca);
-            candidate_block_g::<false>(&cand, &bl, &la, &mut Scratch::default(), &mut cb);
+            candidate_block(&cand, &bl, &la, None, &mut Scratch::default(), &mut ca);
+            candidate_block_g::<false>(&cand, &bl, &la, None, &mut Scratch::default(), &mut cb);
             assert!(
                 close(ca.loglik, cb.loglik)
                     && close(ca.n[0], cb.n[0])
                     && close(ca.m[0][1], cb.m[0][1])
             );
+        }
+    }
+
+    /// Skipping sub-blocks by bounds gives the same statistics as evaluating everything.
+    #[test]
+    fn grouped_skipping_is_exact() {
+        let narrow = |m: [f64; 2]| Gaussian2::new(m, [1e-4, 2e-5, 5e-5]).unwrap();
+        let mix = Mixture::new(
+            vec![0.5, 0.3, 0.2],
+            vec![narrow([0.2, 0.2]), narrow([0.8, 0.3]), narrow([0.5, 0.8])],
+        )
+        .unwrap();
+        let (pts, _) = sample_mixture(&mix, 60_000, 4);
+        let mut h = Histogram2D::new([256, 256]);
+        for p in &pts {
+            h.add(*p, 1.0);
+        }
+        let mut gd = GroupedData::from_histogram(&h).unwrap();
+        let terms = Terms::of(&mix);
+        let shifts = mix.means();
+        let mut masks = Vec::new();
+        let mut skipped = 0;
+        for b in 0..gd.len().div_ceil(GBLOCK) {
+            gd.component_masks(&terms, b, &mut masks);
+            skipped += masks.iter().map(|m| m.count_zeros()).sum::<u32>();
+        }
+        assert!(skipped > 64, "the test must exercise skipping");
+        let got = gd.accumulate(&mix, &shifts).unwrap();
+        let g2 = gd.clone();
+        let all = Block {
+            x: &g2.x,
+            y: &g2.y,
+            w: &g2.w,
+            c: Some([&g2.cxx[..], &g2.cxy[..], &g2.cyy[..]]),
+        };
+        let mut want = SuffStats::zeros(3);
+        estep_block_g::<false>(
+            &terms,
+            &shifts,
+            &all,
+            None,
+            &mut Scratch::default(),
+            &mut want,
+        );
+        let close = |a: f64, b: f64, s: f64| (a - b).abs() <= 1e-12 * s;
+        assert!(close(got.loglik, want.loglik, want.loglik.abs()));
+        for j in 0..3 {
+            assert!(close(got.n[j], want.n[j], want.n[j]));
+            for e in 0..2 {
+                assert!(close(got.s[j][e], want.s[j][e], want.n[j]));
+            }
+            for e in 0..3 {
+                assert!(close(
+                    got.m[j][e],
+                    want.m[j][e],
+                    want.m[j][0] + want.m[j][2]
+                ));
+            }
+        }
+        let mean = gd.set_fixed(&mix).unwrap();
+        let mut lold = vec![0.0; gd.len()];
+        logp_block_g::<false>(&terms, &all, None, &mut Scratch::default(), &mut lold);
+        let lold_got = gd.lold.clone().unwrap();
+        assert!(lold
+            .iter()
+            .zip(&lold_got)
+            .all(|(a, b)| (a - b).abs() < 1e-12 * a.abs().max(1.0)));
+        assert!(close(mean, dot(&lold, &g2.w) / g2.total, mean.abs()));
+        let cands = [
+            Candidate {
+                alpha: 0.1,
+                comp: narrow([0.21, 0.2]),
+            },
+            Candidate {
+                alpha: 0.01,
+                comp: Gaussian2::isotropic([0.9, 0.9], 1e-4).unwrap(),
+            },
+        ];
+        let got = gd.accumulate_candidates(&cands).unwrap();
+        for (c, g) in cands.iter().zip(&got) {
+            let mut want = SuffStats::zeros(1);
+            candidate_block_g::<false>(c, &all, &lold, None, &mut Scratch::default(), &mut want);
+            assert!(
+                close(g.loglik, want.loglik, want.loglik.abs()),
+                "{} vs {}",
+                g.loglik,
+                want.loglik
+            );
+            assert!(close(g.n[0], want.n[0], want.n[0].max(1e-300)));
+            assert!(close(g.m[0][0], want.m[0][0], want.m[0][0].max(1e-300)));
         }
     }
 }
