@@ -217,3 +217,25 @@ fn default_colors_are_distinct_and_valid() {
         }
     }
 }
+
+#[test]
+fn fit_info_round_trips_through_a_model_file() {
+    use voxmix::gmm::synth::sample_mixture;
+    use voxmix::gmm::{exact_loglik_per_voxel, fit, no_progress, EmData, EmParams, PointData};
+    let m = model();
+    let truth = m.mixture().unwrap();
+    let (pts, _) = sample_mixture(&truth, 2000, 1);
+    let mut d = PointData::new(&pts, None).unwrap();
+    let r = fit(&mut d, &EmParams::new(2).check().unwrap(), &mut no_progress).unwrap();
+    let ll = exact_loglik_per_voxel(&pts, &r.mixture).unwrap();
+    let info = voxmix::gmm::model::FitInfo::from_fit("em", d.kind(), &r, ll, 0.01);
+    let out = Model::from_mixture(&r.mixture, m.feature_space.clone(), Some(info));
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("fit.json");
+    out.save(&p).unwrap();
+    let back = Model::load(&p).unwrap();
+    let f = back.fit.unwrap();
+    assert_eq!(f.data, "voxels");
+    assert_eq!(f.log_likelihood_per_voxel, ll);
+    assert_eq!(f.extra["reg_covar"].as_f64().unwrap(), r.reg_covar);
+}

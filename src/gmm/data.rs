@@ -74,6 +74,12 @@ pub struct Candidate {
 
 /// Data that EM can fit: E-step plus reductions, and what k-means++ and greedy EM need.
 ///
+/// Which driver uses what: [`crate::gmm::em`] only `accumulate` (plus `set_fixed` and
+/// `worst_explained` when a component dies under [`crate::gmm::EmptyPolicy::Reseed`]);
+/// [`crate::gmm::fit`] adds `d2_sample`; [`crate::gmm::greedy_em`] and
+/// [`crate::gmm::add_components`] use everything. An implementation that cannot offer a
+/// method (yet) may return [`GmmError::Device`] saying so.
+///
 /// All per-item quantities are per unit weight; items of zero weight count as absent.
 /// For grouped data "ln p(x_i)" reads as the group's bound term
 /// ln Σ_j π_j exp(ln N(x̄_g | μ_j, Σ_j) − ½ tr(Σ_j⁻¹ C_g)).

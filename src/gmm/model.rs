@@ -128,6 +128,41 @@ pub fn default_color(j: usize) -> [f64; 3] {
     [r + m, g + m, b + m]
 }
 
+impl FitInfo {
+    /// The fit summary of an EM or greedy-EM result. `method`: "em", "greedy-em", …;
+    /// `data`: [`crate::gmm::EmData::kind`]; `log_likelihood_per_voxel`: the exact mean over
+    /// all voxels ([`crate::gmm::exact_loglik_per_voxel`]), also for histogram fits. Extra
+    /// fields record `reg_covar`, the fit's own mean log-likelihood (the lower bound for
+    /// histograms), decrease warnings, collapsed components and component events.
+    pub fn from_fit(
+        method: &str,
+        data: &str,
+        fit: &crate::gmm::FitResult,
+        log_likelihood_per_voxel: f64,
+        seconds: f64,
+    ) -> Self {
+        let mut extra = serde_json::Map::new();
+        extra.insert("reg_covar".into(), fit.reg_covar.into());
+        extra.insert("fit_mean_log_likelihood".into(), fit.mean_loglik.into());
+        extra.insert("decrease_warnings".into(), fit.decrease_warnings.into());
+        extra.insert("collapsed_components".into(), fit.collapsed.clone().into());
+        if !fit.events.is_empty() {
+            let ev: Vec<serde_json::Value> =
+                fit.events.iter().map(|e| format!("{e:?}").into()).collect();
+            extra.insert("component_events".into(), ev.into());
+        }
+        Self {
+            method: method.into(),
+            data: data.into(),
+            iterations: fit.total_iterations as u64,
+            converged: fit.converged,
+            log_likelihood_per_voxel,
+            seconds,
+            extra,
+        }
+    }
+}
+
 impl FeatureSpace {
     /// The default axes (value, gradient magnitude) with the given normalization.
     pub fn value_gradient(value_range: [f64; 2], gradient_max: f64) -> Self {
