@@ -9,6 +9,7 @@ use std::time::Instant;
 use anyhow::{bail, Context as _, Result};
 use clap::{Args, Parser, Subcommand};
 
+use crate::cli_fit::{FitArgs, RenderArgs};
 use crate::features::{self, Histogram2D, Normalization};
 use crate::gpu::{self, Context, GpuOptions};
 use crate::volume::{self, Endian, OpenOptions, RawSpec, Volume};
@@ -17,9 +18,10 @@ use crate::volume::{self, Endian, OpenOptions, RawSpec, Volume};
 #[derive(Parser, Debug)]
 #[command(name = "voxmix", version, about, long_about = None)]
 pub struct Cli {
-    /// Physical device index (see `voxmix devices`); default: the best scored device.
-    #[arg(long, global = true, value_name = "N")]
-    pub device: Option<usize>,
+    /// Where to compute: `gpu` (the best scored Vulkan device, default), `cpu` (the f64
+    /// reference code, no Vulkan), or a device index N from `voxmix devices`.
+    #[arg(long, global = true, value_name = "gpu|cpu|N")]
+    pub device: Option<String>,
     /// Enable the Khronos validation layer and report its messages.
     #[arg(long, global = true)]
     pub validation: bool,
@@ -39,6 +41,36 @@ pub enum Command {
     Info(InfoArgs),
     /// The 2D feature histogram (value × gradient magnitude) as a PNG.
     Histogram(HistogramArgs),
+    /// Fit a Gaussian mixture (greedy EM) and write a model file (SPEC §3).
+    Fit(FitArgs),
+    /// Ray-cast a volume with the ETFs of a model (SPEC §4) to a PNG.
+    Render(RenderArgs),
+}
+
+/// Where to compute.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DeviceChoice {
+    /// The GPU, optionally a given physical device.
+    Gpu(Option<usize>),
+    /// The f64 CPU reference.
+    Cpu,
+}
+
+impl Cli {
+    /// The `--device` choice.
+    ///
+    /// # Errors
+    /// An unknown value.
+    pub fn device_choice(&self) -> Result<DeviceChoice> {
+        match self.device.as_deref().map(str::trim) {
+            None | Some("gpu") => Ok(DeviceChoice::Gpu(None)),
+            Some("cpu") => Ok(DeviceChoice::Cpu),
+            Some(n) => n
+                .parse::<usize>()
+                .map(|i| DeviceChoice::Gpu(Some(i)))
+                .map_err(|_| anyhow::anyhow!("--device: expected gpu, cpu or a device index (see `voxmix devices`), got `{n}`")),
+        }
+    }
 }
 
 /// How to read a volume; raw layouts for headerless files.
@@ -89,9 +121,12 @@ pub struct HistogramArgs {
     /// Bins: B or BXxBY.
     #[arg(long, default_value = "256")]
     pub bins: String,
-    /// Compute on the CPU (the f64 reference) instead of the GPU.
+    /// Compute on the CPU (the f64 reference) instead of the GPU (same as --device cpu).
     #[arg(long)]
     pub cpu: bool,
+    /// Draw the 1σ and 2σ ellipses of this model's components over the histogram.
+    #[arg(long, value_name = "MODEL.json")]
+    pub model: Option<PathBuf>,
     /// Also write the histogram (counts and moments) as JSON.
     #[arg(long, value_name = "FILE")]
     pub json: Option<PathBuf>,
@@ -175,17 +210,20 @@ impl VolumeArgs {
     }
 }
 
-fn gpu_context(cli: &Cli) -> Result<Context> {
+pub(crate) fn gpu_context(cli: &Cli) -> Result<Context> {
     let ctx = Context::new(&GpuOptions {
         validation: cli.validation,
-        device_index: cli.device,
+        device_index: match cli.device_choice()? {
+            DeviceChoice::Gpu(i) => i,
+            DeviceChoice::Cpu => None,
+        },
     })?;
     log::info!("GPU: {}", ctx.info().summary());
     Ok(ctx)
 }
 
 /// Reports validation messages at the end of a GPU command.
-fn finish_gpu(ctx: &Context) -> Result<()> {
+pub(crate) fn finish_gpu(ctx: &Context) -> Result<()> {
     if ctx.validation_enabled() && ctx.validation().total() > 0 {
         bail!(
             "{} Vulkan validation message(s) (run with -v to see them): {}",
@@ -323,7 +361,36 @@ fn cmd_histogram(cli: &Cli, a: &HistogramArgs) -> Result<()> {
     Ok(())
 }
 
-fn write_png(c: &crate::plot::Canvas, path: &Path) -> Result<()> {
+/// Ellipses of a model's components, for the histogram picture. Warns when the model's
+/// normalization differs from the histogram's (the ellipses would then be misplaced).
+pub fn model_ellipses(
+    m: &crate::gmm::model::Model,
+    norm: &Normalization,
+) -> Vec<crate::plot::Ellipse> {
+    let fs = &m.feature_space;
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-6 * a.abs().max(b.abs()).max(1e-12);
+    if !(close(fs.value_range[0], norm.vmin)
+        && close(fs.value_range[1], norm.vmax)
+        && close(fs.gradient_max, norm.gmax))
+    {
+        log::warn!(
+            "the model's feature space (value range {:?}, gradient max {}) differs from this volume's ([{}, {}], {}): ellipses are drawn in the model's normalized coordinates",
+            fs.value_range, fs.gradient_max, norm.vmin, norm.vmax, norm.gmax
+        );
+    }
+    m.components
+        .iter()
+        .filter(|c| c.visible)
+        .map(|c| crate::plot::Ellipse {
+            mean: c.mean,
+            cov: [c.covariance[0][0], c.covariance[0][1], c.covariance[1][1]],
+            color: c.color,
+            label: c.name.clone(),
+        })
+        .collect()
+}
+
+pub(crate) fn write_png(c: &crate::plot::Canvas, path: &Path) -> Result<()> {
     c.save_png(path)
         .with_context(|| format!("writing {}", path.display()))
 }
@@ -343,6 +410,8 @@ pub fn main() -> i32 {
         Command::Devices => cmd_devices(),
         Command::Info(a) => cmd_info(a),
         Command::Histogram(a) => cmd_histogram(&cli, a),
+        Command::Fit(a) => crate::cli_fit::cmd_fit(&cli, a),
+        Command::Render(a) => crate::cli_fit::cmd_render(&cli, a),
     };
     match r {
         Ok(()) => 0,

@@ -17,9 +17,11 @@
 //! (`features::gpu`, `gmm::gpu`, `render::gpu`) and reach the device only through [`gpu`].
 
 pub mod cli;
+pub mod cli_fit;
 pub mod features;
 pub mod gmm;
 pub mod gpu;
+pub mod pipeline;
 pub mod plot;
 pub mod render;
 pub mod tf;

@@ -17,8 +17,8 @@ use crate::features::{compute_features_f64, FeatureError, Histogram2D, Normaliza
 use crate::gmm::gpu::{GpuEm, GpuEmData, PassComponent};
 use crate::gmm::model::{FeatureSpace, FitInfo, Model};
 use crate::gmm::{
-    add_components, greedy_em, EmData, EmValidParams, GmmError, GreedyResult, GreedyTarget, GroupedData, Mixture,
-    PointData, Progress,
+    add_components, greedy_em, EmData, EmValidParams, GmmError, GreedyResult, GreedyTarget,
+    GroupedData, Mixture, PointData, Progress,
 };
 use crate::gpu::{Context, Format};
 use crate::volume::Volume;
@@ -108,7 +108,13 @@ pub struct PrepareOptions {
 
 impl Default for PrepareOptions {
     fn default() -> Self {
-        Self { bins: [256, 256], keep_on_gpu: true, image: None, value_range: None, gradient_max: None }
+        Self {
+            bins: [256, 256],
+            keep_on_gpu: true,
+            image: None,
+            value_range: None,
+            gradient_max: None,
+        }
     }
 }
 
@@ -116,7 +122,11 @@ impl Default for PrepareOptions {
 ///
 /// # Errors
 /// Feature and GPU errors.
-pub fn prepare<'c>(ctx: Option<&'c Context>, vol: &Volume, o: &PrepareOptions) -> Result<Prepared<'c>> {
+pub fn prepare<'c>(
+    ctx: Option<&'c Context>,
+    vol: &Volume,
+    o: &PrepareOptions,
+) -> Result<Prepared<'c>> {
     let t = Instant::now();
     match ctx {
         Some(c) => {
@@ -139,15 +149,34 @@ pub fn prepare<'c>(ctx: Option<&'c Context>, vol: &Volume, o: &PrepareOptions) -
                     return Err(e.into());
                 }
             };
-            let hist = g.histogram.clone().unwrap_or_else(|| Histogram2D::new(o.bins));
+            let hist = g
+                .histogram
+                .clone()
+                .unwrap_or_else(|| Histogram2D::new(o.bins));
             let gpu_ms = g.timings.total_ms();
-            Ok(Prepared { norm: g.norm, hist, host, gpu: Some(g), ctx: Some(c), seconds: t.elapsed().as_secs_f64(), gpu_ms })
+            Ok(Prepared {
+                norm: g.norm,
+                hist,
+                host,
+                gpu: Some(g),
+                ctx: Some(c),
+                seconds: t.elapsed().as_secs_f64(),
+                gpu_ms,
+            })
         }
         None => {
             let f = compute_features_f64(vol, o.value_range, o.gradient_max)?;
             let hist = f.histogram(o.bins);
             let host = f.data.iter().map(|x| [x[0] as f32, x[1] as f32]).collect();
-            Ok(Prepared { norm: f.norm, hist, host, gpu: None, ctx: None, seconds: t.elapsed().as_secs_f64(), gpu_ms: 0.0 })
+            Ok(Prepared {
+                norm: f.norm,
+                hist,
+                host,
+                gpu: None,
+                ctx: None,
+                seconds: t.elapsed().as_secs_f64(),
+                gpu_ms: 0.0,
+            })
         }
     }
 }
@@ -196,7 +225,11 @@ pub fn exact_loglik(prep: &Prepared<'_>, mix: &Mixture) -> Result<(f64, f64)> {
                 .weights
                 .iter()
                 .zip(&mix.comps)
-                .map(|(&w, c)| PassComponent { weight: w, mean: c.mean, cov: c.cov })
+                .map(|(&w, c)| PassComponent {
+                    weight: w,
+                    mean: c.mean,
+                    cov: c.cov,
+                })
                 .collect();
             let r = d.pass(&comps);
             let ms = d.timings.total_ms();
@@ -209,7 +242,11 @@ pub fn exact_loglik(prep: &Prepared<'_>, mix: &Mixture) -> Result<(f64, f64)> {
     Ok((crate::gmm::exact_loglik_per_voxel(&prep.host, mix)?, 0.0))
 }
 
-fn run_greedy(data: &mut dyn EmData, spec: &FitSpec, progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>) -> Result<GreedyResult> {
+fn run_greedy(
+    data: &mut dyn EmData,
+    spec: &FitSpec,
+    progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>,
+) -> Result<GreedyResult> {
     Ok(match &spec.add_to {
         Some((m, n)) => add_components(data, m.mixture()?, *n, &spec.params, progress)?,
         None => greedy_em(data, spec.target, &spec.params, progress)?,
@@ -244,10 +281,20 @@ pub fn fit(
             d.destroy();
             (r?, ms, n)
         }
-        (Method::Voxels, _, _) => (run_greedy(&mut PointData::new(&prep.host, None)?, spec, progress)?, 0.0, 0),
-        (Method::Histogram, _, _) => {
-            (run_greedy(&mut GroupedData::from_histogram(&prep.hist)?, spec, progress)?, 0.0, 0)
-        }
+        (Method::Voxels, _, _) => (
+            run_greedy(&mut PointData::new(&prep.host, None)?, spec, progress)?,
+            0.0,
+            0,
+        ),
+        (Method::Histogram, _, _) => (
+            run_greedy(
+                &mut GroupedData::from_histogram(&prep.hist)?,
+                spec,
+                progress,
+            )?,
+            0.0,
+            0,
+        ),
     };
     let fit_seconds = t.elapsed().as_secs_f64();
     let mix = &greedy.fit.mixture;
@@ -259,11 +306,20 @@ pub fn fit(
     extra.insert("max_iter".into(), serde_json::json!(spec.params.max_iter()));
     extra.insert(
         "device".into(),
-        serde_json::json!(prep.ctx.map(|c| c.info().name.clone()).unwrap_or_else(|| "cpu (f64)".into())),
+        serde_json::json!(prep
+            .ctx
+            .map(|c| c.info().name.clone())
+            .unwrap_or_else(|| "cpu (f64)".into())),
     );
-    extra.insert("objective_per_voxel".into(), serde_json::json!(greedy.fit.mean_loglik));
+    extra.insert(
+        "objective_per_voxel".into(),
+        serde_json::json!(greedy.fit.mean_loglik),
+    );
     if spec.method == Method::Histogram {
-        extra.insert("lower_bound_per_voxel".into(), serde_json::json!(greedy.fit.mean_loglik));
+        extra.insert(
+            "lower_bound_per_voxel".into(),
+            serde_json::json!(greedy.fit.mean_loglik),
+        );
     }
     extra.insert(
         "greedy_path".into(),
@@ -277,18 +333,30 @@ pub fn fit(
     if !greedy.fit.events.is_empty() {
         extra.insert(
             "events".into(),
-            serde_json::json!(greedy.fit.events.iter().map(|e| format!("{e:?}")).collect::<Vec<_>>()),
+            serde_json::json!(greedy
+                .fit
+                .events
+                .iter()
+                .map(|e| format!("{e:?}"))
+                .collect::<Vec<_>>()),
         );
     }
     if !greedy.fit.collapsed.is_empty() {
-        extra.insert("collapsed_components".into(), serde_json::json!(greedy.fit.collapsed));
+        extra.insert(
+            "collapsed_components".into(),
+            serde_json::json!(greedy.fit.collapsed),
+        );
     }
     if let Some(s) = &greedy.stopped_early {
         extra.insert("stopped_early".into(), serde_json::json!(s));
     }
     extra.insert("gpu_ms".into(), serde_json::json!(gpu_ms + ll_ms));
     let info = FitInfo {
-        method: if spec.add_to.is_some() { "greedy-em (multi-round)".into() } else { "greedy-em".into() },
+        method: if spec.add_to.is_some() {
+            "greedy-em (multi-round)".into()
+        } else {
+            "greedy-em".into()
+        },
         data: spec.method.name().into(),
         iterations: greedy.fit.total_iterations as u64,
         converged: greedy.fit.converged,
@@ -311,7 +379,12 @@ pub fn fit(
             c.opacity = c0.opacity;
             c.visible = c0.visible;
         }
-        let mut used: std::collections::HashSet<String> = model.components.iter().take(m0.components.len()).map(|c| c.name.clone()).collect();
+        let mut used: std::collections::HashSet<String> = model
+            .components
+            .iter()
+            .take(m0.components.len())
+            .map(|c| c.name.clone())
+            .collect();
         let mut next = 0usize;
         for c in model.components.iter_mut().skip(m0.components.len()) {
             while used.contains(&format!("c{next}")) {
@@ -321,5 +394,12 @@ pub fn fit(
             used.insert(c.name.clone());
         }
     }
-    Ok(FitOutcome { model, greedy, exact_loglik: exact, seconds: fit_seconds, gpu_ms: gpu_ms + ll_ms, gpu_passes })
+    Ok(FitOutcome {
+        model,
+        greedy,
+        exact_loglik: exact,
+        seconds: fit_seconds,
+        gpu_ms: gpu_ms + ll_ms,
+        gpu_passes,
+    })
 }
