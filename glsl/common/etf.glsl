@@ -32,7 +32,11 @@ struct Etf {
 };
 
 const float VX_ETF_SERIES_KAPPA = 1.0; // series branch while s·(1 + |u_m|) ≤ this
-const float VX_ETF_Z_HUGE = 1e18;      // whitened radius treated as "Gaussian is 0"
+// Series terms in float: the 5th term is below 2.3e-8 of the first inside the branch, so four
+// reach f32 accuracy (the f64 code in tf::etf keeps more).
+const int VX_ETF_SERIES_TERMS = 4;
+const float VX_ETF_Z_HUGE = 1e18;
+const float VX_ETF_Q_CUTOFF = 175.0;  // e^{-87.5}: below the smallest normal float      // whitened radius treated as "Gaussian is 0"
 
 // z = W (x − μ).
 vec2 etf_whiten(Etf e, vec2 x) {
@@ -61,6 +65,16 @@ float etf_gauss_segment_mean(vec2 zf, vec2 zb) {
     }
     vec2 dir = w / s;
     float um = zm.x * dir.x + zm.y * dir.y;
+    // Far from the ETF along the whole segment (|z|² > cutoff at its closest point, the
+    // perpendicular foot or an end): the integrand underflows f32 everywhere, so skip the
+    // erf/series work. Most (ETF, segment) pairs of a scene are of this kind.
+    float c0 = zf.x * dir.x + zf.y * dir.y;
+    float c1 = zb.x * dir.x + zb.y * dir.y;
+    float cp = zm.x * dir.y - zm.y * dir.x;
+    float cu = c0 > 0.0 ? c0 : (c1 < 0.0 ? c1 : 0.0);
+    if (cp * cp + cu * cu > VX_ETF_Q_CUTOFF) {
+        return 0.0;
+    }
     if (s * (1.0 + abs(um)) <= VX_ETF_SERIES_KAPPA) {
         // Midpoint Taylor series: exp(−½|z_m|²)·Σ He_2k(u_m)(s/2)^2k/(2k+1)!, with
         // g_n = He_n(u_m)(s/2)^n from g_{n+1} = a g_n − n b g_{n−1}.
@@ -71,7 +85,7 @@ float etf_gauss_segment_mean(vec2 zf, vec2 zb) {
         float g = a;
         float sum = 1.0;
         float inv_fact = 1.0;
-        for (int k = 1; k <= 6; ++k) {
+        for (int k = 1; k <= VX_ETF_SERIES_TERMS; ++k) {
             float n = float(2 * k - 1);
             float g_even = a * g - n * b * g_prev;
             float g_odd = a * g_even - (n + 1.0) * b * g;
@@ -112,6 +126,15 @@ float etf_segment_optical_depth(Etf e, vec2 xf, vec2 xb, float d) {
         return 0.0;
     }
     return e.opacity * d * etf_gauss_segment_mean(etf_whiten(e, xf), etf_whiten(e, xb));
+}
+
+// The same from whitened end points (z = W(x − μ)), so a ray caster whitens each sample
+// once per ETF and reuses it as the next segment's front.
+float etf_segment_optical_depth_whitened(Etf e, vec2 zf, vec2 zb, float d) {
+    if (!(d > 0.0) || e.opacity == 0.0) {
+        return 0.0;
+    }
+    return e.opacity * d * etf_gauss_segment_mean(zf, zb);
 }
 
 // (1 − e^{−r})/r, → 1 as r → 0. GLSL has no expm1 and 1 − exp(−r) would lose log10(1/r)

@@ -95,6 +95,10 @@ void main() {
         float t_next = span.x + (JITTER ? hash(pix, frame.march.z) * dt : dt);
         vec3 p = o + t * dir;
         vec2 xf = sample_features(p);
+        // Whitened features per ETF at the current sample: each sample is whitened once and
+        // serves as the back of one segment and the front of the next.
+        vec2 zf[NUM_ETF > 0u ? NUM_ETF : 1u];
+        for (uint j = 0u; j < NUM_ETF; ++j) zf[j] = etf_whiten(etfs[j], xf);
         // ---- march
         while (t < t_end) {
             float tb = min(t_next, t_end);
@@ -109,6 +113,7 @@ void main() {
                     t = min(t_next + k * dt, t_end);
                     t_next = t + dt;
                     xf = sample_features(o + t * dir);
+                    for (uint j = 0u; j < NUM_ETF; ++j) zf[j] = etf_whiten(etfs[j], xf);
                     continue;
                 }
             }
@@ -122,7 +127,9 @@ void main() {
             for (uint j = 0u; j < NUM_ETF; ++j) {
                 float r;
                 if (MODE == 0u) {
-                    r = etf_segment_optical_depth(etfs[j], xf, xb, d);
+                    vec2 zb = etf_whiten(etfs[j], xb);
+                    r = etf_segment_optical_depth_whitened(etfs[j], zf[j], zb, d);
+                    zf[j] = zb;
                 } else {
                     r = etf_extinction(etfs[j], xf) * d;
                 }

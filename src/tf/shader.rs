@@ -223,6 +223,12 @@ pub fn erfcx_f32(x: f32) -> f32 {
     }
 }
 
+/// Series terms of the float series branch (etf.glsl `VX_ETF_SERIES_TERMS`).
+pub const SERIES_TERMS_F32: i32 = 4;
+
+/// Squared whitened distance beyond which a segment contributes 0 (etf.glsl `VX_ETF_Q_CUTOFF`).
+pub const Q_CUTOFF_F32: f32 = 175.0;
+
 /// `etf_gauss_segment_mean` of `etf.glsl`: M(z_f, z_b) in f32.
 pub fn gauss_segment_mean_f32(zf: [f32; 2], zb: [f32; 2]) -> f32 {
     let all = [zf[0], zf[1], zb[0], zb[1]];
@@ -239,6 +245,20 @@ pub fn gauss_segment_mean_f32(zf: [f32; 2], zb: [f32; 2]) -> f32 {
     }
     let dir = [w[0] / s, w[1] / s];
     let um = zm[0] * dir[0] + zm[1] * dir[1];
+    // Mirrors etf.glsl's far-segment cut-off (integrand underflows f32 on the whole segment).
+    let c0 = zf[0] * dir[0] + zf[1] * dir[1];
+    let c1 = zb[0] * dir[0] + zb[1] * dir[1];
+    let cp = zm[0] * dir[1] - zm[1] * dir[0];
+    let cu = if c0 > 0.0 {
+        c0
+    } else if c1 < 0.0 {
+        c1
+    } else {
+        0.0
+    };
+    if cp * cp + cu * cu > Q_CUTOFF_F32 {
+        return 0.0;
+    }
     if s * (1.0 + um.abs()) <= SERIES_KAPPA_F32 {
         let h = 0.5 * s;
         let a = h * um;
@@ -247,7 +267,7 @@ pub fn gauss_segment_mean_f32(zf: [f32; 2], zb: [f32; 2]) -> f32 {
         let mut g = a;
         let mut sum = 1.0f32;
         let mut inv_fact = 1.0f32;
-        for k in 1..=6 {
+        for k in 1..=SERIES_TERMS_F32 {
             let n = (2 * k - 1) as f32;
             let g_even = a * g - n * b * g_prev;
             let g_odd = a * g_even - (n + 1.0) * b * g;
