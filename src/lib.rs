@@ -17,6 +17,7 @@
 //! (`features::gpu`, `gmm::gpu`, `render::gpu`) and reach the device only through [`gpu`].
 
 pub mod cli;
+pub mod explore;
 pub mod features;
 pub mod gmm;
 pub mod gpu;
