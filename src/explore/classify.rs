@@ -408,7 +408,10 @@ mod tests {
             }
             assert_eq!(a.iter().filter(|x| x.is_some()).count(), rows.min(cols));
             let best = brute(&w, rows, cols);
-            assert!((sum - best).abs() <= 1e-12, "{sum} vs {best} on {rows}×{cols}");
+            assert!(
+                (sum - best).abs() <= 1e-12,
+                "{sum} vs {best} on {rows}×{cols}"
+            );
         }
     }
 

@@ -11,10 +11,11 @@
 //! condition 1e12 the small eigenvalue keeps nearly full relative accuracy, where m − ρ would
 //! lose every digit. θ = ½·atan2(b, h) ∈ (−π/2, π/2].
 //!
-//! **Nearly circular ellipses.** When ρ ≤ [`CIRCLE_GAP`]·λ₁ the axis direction is decided by
-//! rounding noise in the entries; θ is then set to exactly 0 (major axis along x). Nothing
-//! blows up in between either: atan2 is bounded, and the reconstruction error of a wrong θ is
-//! (λ₁ − λ₂)·|δθ| ≤ 2ρ, i.e. at rounding level.
+//! **Nearly circular ellipses.** When ρ ≤ [`CIRCLE_GAP`]·λ₁ (4ε) the axis direction is
+//! decided by rounding noise in the entries; θ is then set to exactly 0 (major axis along
+//! x), so exact and noisy circles decompose alike. Nothing blows up above that gap either:
+//! atan2 is bounded, and the reconstruction error of a wrong θ is (λ₁ − λ₂)·|δθ| ≤ 2ρ, i.e.
+//! at rounding level wherever θ itself is ill-determined.
 //!
 //! **Back to Σ** ([`Ellipse::covariance`]): xx = λ₁cos²θ + λ₂sin²θ, yy = λ₁sin²θ + λ₂cos²θ,
 //! xy = (λ₁ − λ₂) sinθ cosθ. The matrix is exactly symmetric by construction (one xy value
@@ -39,8 +40,10 @@ pub const MAX_CONDITION: f64 = 1e12;
 pub const RADIUS_MIN: f64 = 1e-60;
 /// Largest radius a rebuilt covariance may have (variances ≤ 1e120, determinants ≤ 1e240).
 pub const RADIUS_MAX: f64 = 1e60;
-/// Relative eigenvalue gap ρ/λ₁ below which an ellipse counts as a circle and θ = 0.
-pub const CIRCLE_GAP: f64 = 1e-14;
+/// Relative eigenvalue half-gap ρ/λ₁ at or below which an ellipse counts as a circle and
+/// θ = 0 (4ε: the rounding level of the entries, where the axis is noise). Snapping moves
+/// the rebuilt Σ by at most 2ρ ≤ 8ε·λ₁.
+pub const CIRCLE_GAP: f64 = 4.0 * f64::EPSILON;
 
 /// Why a matrix has no ellipse.
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]

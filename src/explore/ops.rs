@@ -25,8 +25,9 @@
 //!   stays a mixture; a weight-0 component would never win a posterior and breaks
 //!   log-likelihoods. Opacity defaults to the weight (SPEC §3's initial opacity). The default
 //!   name is `{N}u{n}`: N the component nearest to the new mean in Mahalanobis distance
-//!   (under N's covariance), n the smallest number not taken, so that the name records which
-//!   component the new one is closest to; propagation uses this lineage (see
+//!   (under N's covariance, trailing `u<digits>` of N's name dropped, so next to `c1u0` comes
+//!   `c1u1`), n the smallest number not taken, so that the name records which component the
+//!   new one is closest to; propagation uses this lineage (see
 //!   [`propagate`](super::propagate)).
 //! * **subdivide** with spread a ∈ (0, 1) (default [`DEFAULT_SPREAD`] = 0.5) replaces
 //!   component P (weight w, mean μ, covariance Σ = λ₁v₁v₁ᵀ + λ₂v₂v₂ᵀ) by two children at P's
@@ -199,7 +200,10 @@ pub fn translate(model: &Model, name: &str, delta: [f64; 2]) -> Result<(Model, U
         if !finite_all(&mean) {
             return Err(invalid(
                 "delta",
-                format!("moving {:?} by {delta:?} overflows; use a smaller delta", c.mean),
+                format!(
+                    "moving {:?} by {delta:?} overflows; use a smaller delta",
+                    c.mean
+                ),
             ));
         }
         Ok(Component { mean, ..c.clone() })
@@ -360,6 +364,18 @@ fn fresh_name(m: &Model, base: &str, numbered: bool) -> String {
         .expect("finitely many names are taken")
 }
 
+/// `name` without trailing `u<digits>` suffixes (the mark of an inserted component), so that a
+/// component inserted next to `c1u0` is `c1u1`, not `c1u0u0`.
+fn strip_inserted(mut name: &str) -> &str {
+    loop {
+        let digits = name.trim_end_matches(|ch: char| ch.is_ascii_digit());
+        match digits.strip_suffix('u') {
+            Some(base) if digits.len() < name.len() && !base.is_empty() => name = base,
+            _ => return name,
+        }
+    }
+}
+
 /// Appends a user ETF; see the module docs for the weight, opacity and name rules.
 ///
 /// # Errors
@@ -379,7 +395,9 @@ pub fn insert(model: &Model, new: &NewComponent) -> Result<(Model, Undo), OpErro
     Ellipse::from_covariance(new.covariance).map_err(|e| invalid("covariance", e.to_string()))?;
     let k = m.components.len();
     let weight = new.weight.unwrap_or(1.0 / (k as f64 + 1.0));
-    if !(weight.is_finite() && weight > 0.0 && weight < 1.0) && !(k == 0 && weight == 1.0) {
+    // An empty model may take the whole weight (the default 1/(0+1)).
+    let usable = (weight.is_finite() && weight > 0.0 && weight < 1.0) || (k == 0 && weight == 1.0);
+    if !usable {
         return Err(invalid(
             "weight",
             format!("{weight} must lie in (0, 1); leave it out for 1/(K+1)"),
@@ -412,7 +430,7 @@ pub fn insert(model: &Model, new: &NewComponent) -> Result<(Model, Undo), OpErro
             let nearest = (0..k)
                 .filter_map(|i| mahalanobis2(&m.components[i], new.mean).map(|d| (d, i)))
                 .min_by(|a, b| a.0.total_cmp(&b.0))
-                .map(|(_, i)| component_name(&m, i))
+                .map(|(_, i)| strip_inserted(&component_name(&m, i)).to_string())
                 .unwrap_or_default();
             fresh_name(&m, &format!("{nearest}u"), true)
         }
@@ -440,12 +458,22 @@ pub fn insert(model: &Model, new: &NewComponent) -> Result<(Model, Undo), OpErro
     ))
 }
 
-/// The two children of a subdivision (module docs), before naming: (μ₊, μ₋, Σ±).
-pub fn split_moments(
-    mean: [f64; 2],
-    cov: [[f64; 2]; 2],
-    spread: f64,
-) -> Result<([f64; 2], [f64; 2], [[f64; 2]; 2]), OpError> {
+/// The geometry of a subdivision's children (module docs).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Split {
+    /// μ₊ = μ + a√λ₁ v₁ (child `a`).
+    pub plus: [f64; 2],
+    /// μ₋ = μ − a√λ₁ v₁ (child `b`).
+    pub minus: [f64; 2],
+    /// Σ± = Σ − a²λ₁ v₁v₁ᵀ, shared by both children.
+    pub covariance: [[f64; 2]; 2],
+}
+
+/// The children of splitting (mean, cov) with spread a (module docs).
+///
+/// # Errors
+/// [`OpError::Invalid`] for a spread outside (0, 1) or a covariance that is not SPD.
+pub fn split_moments(mean: [f64; 2], cov: [[f64; 2]; 2], spread: f64) -> Result<Split, OpError> {
     if !(spread.is_finite() && spread > 0.0 && spread < 1.0) {
         return Err(invalid(
             "spread",
@@ -459,8 +487,11 @@ pub fn split_moments(
     let minus = [mean[0] - off * v[0], mean[1] - off * v[1]];
     // (1 − a²) as (1 − a)(1 + a): no cancellation for a near 1.
     let major = e.radii[0] * ((1.0 - spread) * (1.0 + spread)).sqrt();
-    let child = compose([major, e.radii[1]], e.angle);
-    Ok((plus, minus, child))
+    Ok(Split {
+        plus,
+        minus,
+        covariance: compose([major, e.radii[1]], e.angle),
+    })
 }
 
 /// Subdivides component `name` along its major axis into `{name}a` (the + side, along
@@ -472,30 +503,31 @@ pub fn subdivide(model: &Model, name: &str, spread: f64) -> Result<(Model, Undo)
     let mut m = with_names(model);
     let index = locate(&m, name)?;
     let parent = m.components[index].clone();
-    let (plus, minus, cov) = split_moments(parent.mean, parent.covariance, spread).map_err(
-        |e| match e {
-            OpError::Invalid { field, why } if field == "covariance" => invalid(
-                "covariance",
-                format!("component {name:?} has an unusable covariance: {why}"),
-            ),
-            other => other,
-        },
-    )?;
+    let split = split_moments(parent.mean, parent.covariance, spread).map_err(|e| match e {
+        OpError::Invalid {
+            field: "covariance",
+            why,
+        } => invalid(
+            "covariance",
+            format!("component {name:?} has an unusable covariance: {why}"),
+        ),
+        other => other,
+    })?;
     let mut rest = m.clone();
     rest.components.remove(index);
     let a = fresh_name(&rest, &format!("{name}a"), false);
     let child_a = Component {
         name: a.clone(),
         weight: 0.5 * parent.weight,
-        mean: plus,
-        covariance: cov,
+        mean: split.plus,
+        covariance: split.covariance,
         ..parent.clone()
     };
     rest.components.push(child_a.clone());
     let b = fresh_name(&rest, &format!("{name}b"), false);
     let child_b = Component {
         name: b.clone(),
-        mean: minus,
+        mean: split.minus,
         ..child_a.clone()
     };
     m.components[index] = child_a;

@@ -142,7 +142,10 @@ pub fn transfer(
             .covariance();
         }
     }
-    let finite = mean.iter().chain(cov.iter().flatten()).all(|v| v.is_finite());
+    let finite = mean
+        .iter()
+        .chain(cov.iter().flatten())
+        .all(|v| v.is_finite());
     finite.then_some((mean, cov))
 }
 
@@ -165,7 +168,9 @@ fn anchor_among(suggestive: &Model, candidates: &[usize], component: &Component)
     lineage.or_else(|| {
         candidates
             .iter()
-            .filter_map(|&j| mahalanobis2(&suggestive.components[j], component.mean).map(|d| (d, j)))
+            .filter_map(|&j| {
+                mahalanobis2(&suggestive.components[j], component.mean).map(|d| (d, j))
+            })
             .min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)))
             .map(|(_, j)| j)
     })
@@ -285,7 +290,11 @@ pub fn propagate_step(
         to,
         adjusted,
         mode,
-        ("suggestive `from` model", "suggestive `to` model", "adjusted model"),
+        (
+            "suggestive `from` model",
+            "suggestive `to` model",
+            "adjusted model",
+        ),
     )
 }
 
