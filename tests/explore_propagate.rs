@@ -513,7 +513,7 @@ fn propagation_errors_name_step_and_component() {
         msg.starts_with("suggestive model of step 1, component \"c0\""),
         "{msg}"
     );
-    let e = propagate_edits(&[good.clone()], 1, &good, Transfer::Coherent).unwrap_err();
+    let e = propagate_edits(std::slice::from_ref(&good), 1, &good, Transfer::Coherent).unwrap_err();
     assert_eq!(
         e,
         PropagateError::StepOutOfRange {
