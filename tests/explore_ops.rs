@@ -448,7 +448,7 @@ fn remove_renormalizes_and_refuses_the_last() {
     let e = ops::remove(&m, "c7").unwrap_err();
     assert_eq!(
         e.to_string(),
-        "no component named \"c7\"; the model has c0, c1, c2"
+        "`component`: no component is named \"c7\"; use one of c0, c1, c2"
     );
 }
 
@@ -721,7 +721,7 @@ fn edit_errors_name_index_op_and_field() {
     let msg = edits::apply(&m, &list).unwrap_err().to_string();
     assert_eq!(
         msg,
-        "edit 0 (`remove`): no component named \"c9\"; the model has c0, c1, c2"
+        "edit 0 (`remove`): `component`: no component is named \"c9\"; use one of c0, c1, c2"
     );
     for (text, needle) in [
         (
@@ -772,4 +772,46 @@ fn edit_list_save_load_atomic() {
     assert!(matches!(e, EditError::Io { .. }) && e.to_string().contains("s.json"));
     // Only the saved file is in the folder (no stray temporary).
     assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+}
+
+/// Geometric operations on a component whose stored covariance is broken name it and the
+/// field; non-geometric ones still work (they never touch Σ).
+#[test]
+fn broken_component_covariance_is_reported() {
+    let mut m = three();
+    m.components[1].covariance = [[1.0, 2.0], [2.0, 1.0]];
+    for r in [
+        ops::scale(&m, "c1", [2.0, 2.0]),
+        ops::rotate(&m, "c1", 0.1),
+        ops::subdivide(&m, "c1", 0.5),
+    ] {
+        let e = r.unwrap_err();
+        assert!(
+            matches!(
+                e,
+                OpError::Invalid {
+                    field: "covariance",
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        assert!(
+            e.to_string().contains("\"c1\"") && e.to_string().contains("regularize"),
+            "{e}"
+        );
+    }
+    assert!(ops::translate(&m, "c1", [0.1, 0.0]).is_ok());
+    assert!(ops::recolor(&m, "c1", [0.1, 0.0, 0.0]).is_ok());
+}
+
+/// Undo records survive JSON (a viewer may keep its undo stack in the session).
+#[test]
+fn undo_records_serialize() {
+    let list = EditList::from_json(EXAMPLE, "e".as_ref()).unwrap();
+    let (out, undos) = edits::apply(&three(), &list).unwrap();
+    let text = serde_json::to_string(&undos).unwrap();
+    let back: Vec<ops::Undo> = serde_json::from_str(&text).unwrap();
+    assert_eq!(back, undos);
+    assert_eq!(edits::undo(&out, &back).unwrap(), with_names(&three()));
 }

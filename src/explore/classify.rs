@@ -17,7 +17,7 @@
 //! lower index. Labels are component indices in the model.
 //!
 //! # Balanced accuracy
-//! Mean over the true classes present (at least one voxel) of their recall C[i][m(i)]/n_i,
+//! Mean over the true classes present (at least one voxel) of their recall C\[i\]\[m(i)\]/n_i,
 //! with m the one-to-one map from true to predicted classes that maximizes exactly that
 //! mean: a maximum-weight assignment on the recall matrix, solved by the Hungarian algorithm
 //! ([`assign_max`], O(n³)). Voxels predicted [`NONE`] or whose class is unmatched count as

@@ -15,7 +15,7 @@
 //! ]}
 //! ```
 //!
-//! Each `op` means the function of the same name in [`ops`](super::ops) (the rules are there).
+//! Each `op` means the function of the same name in [`ops`] (the rules are there).
 //! Optional fields: `subdivide.spread` (default 0.5); `insert.opacity` (default: the weight),
 //! `insert.weight` (default 1/(K+1)), `insert.name` (default `{nearest}u{n}`),
 //! `insert.visible` (default true). `step` (optional) is the time step the edits were made

@@ -7,7 +7,7 @@
 //! # How it works
 //! For Σ = [[a, b], [b, c]], with m = (a + c)/2, h = (a − c)/2 and ρ = hypot(h, b):
 //! λ₁ = m + ρ (a sum of non-negative terms: no cancellation), λ₂ = det Σ / λ₁ with the
-//! determinant from [`det_sym2`](crate::tf::etf::det_sym2) (Kahan's fma trick), so even at
+//! determinant from [`det_sym2`] (Kahan's fma trick), so even at
 //! condition 1e12 the small eigenvalue keeps nearly full relative accuracy, where m − ρ would
 //! lose every digit. θ = ½·atan2(b, h) ∈ (−π/2, π/2].
 //!

@@ -1,7 +1,7 @@
 //! The GPU-free exploration core (the paper's §3.4 ETF operations and §4 propagation; SPEC §6).
 //!
 //! Everything here is a pure function of models: the interactive widgets and the time-series
-//! CLI call it, the renderers only ever see the resulting [`Model`](crate::gmm::model::Model).
+//! CLI call it, the renderers only ever see the resulting `Model`.
 //!
 //! ```text
 //! Model ──ops (translate, scale, rotate, recolor, opacity, visibility, remove, insert,

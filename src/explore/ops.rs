@@ -57,7 +57,7 @@ pub const DEFAULT_SPREAD: f64 = 0.5;
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]
 pub enum OpError {
     /// No component has this name.
-    #[error("no component named {name:?}; the model has {available}")]
+    #[error("`component`: no component is named {name:?}; use one of {available}")]
     UnknownComponent {
         /// The name asked for.
         name: String,

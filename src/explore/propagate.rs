@@ -21,7 +21,7 @@
 //! factor of Σ̃_t and L_t⁻¹ applied by forward substitution; B is lower triangular with a
 //! positive diagonal, so B Bᵀ is symmetric positive definite by construction (its
 //! determinant is (b₀₀ b₁₁)²), also for stiff covariances; only if its condition exceeds
-//! [`MAX_CONDITION`](super::ellipse::MAX_CONDITION) is it rebuilt with the radius floor.
+//! [`MAX_CONDITION`] is it rebuilt with the radius floor.
 //!
 //! # Which suggestive component a user-made component follows
 //! Every adjusted component is *anchored* to one suggestive component j of step t, chosen
