@@ -13,7 +13,8 @@
 //! * **translate** μ ← μ + δ.
 //! * **scale** r₁ ← s₁·r₁, r₂ ← s₂·r₂ along the current major and minor axes (of the
 //!   [`Ellipse`] decomposition; a circle's major axis is x), the angle kept. Factors must be
-//!   finite and > 0. The result is re-sorted (major first) and clamped ([`clamp_radii`]).
+//!   finite and > 0. The new radii are clamped ([`clamp_radii`]); if the minor one becomes
+//!   the larger, the axes swap roles (the next decomposition reports it as the major axis).
 //! * **rotate** θ ← θ + δθ (radians, counter-clockwise from value towards gradient).
 //! * **recolor** / **set_opacity** / **set_visibility** set the field (colour finite ≥ 0,
 //!   opacity finite ≥ 0).
