@@ -18,6 +18,7 @@
 
 pub mod cli;
 pub mod cli_fit;
+pub mod explore;
 pub mod features;
 pub mod gmm;
 pub mod gpu;
