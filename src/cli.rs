@@ -45,6 +45,37 @@ pub enum Command {
     Fit(FitArgs),
     /// Ray-cast a volume with the ETFs of a model (SPEC §4) to a PNG.
     Render(RenderArgs),
+    /// Apply an edit list (ETF operations) to a model file.
+    Edit(EditArgs),
+}
+
+/// `voxmix edit`.
+#[derive(Args, Debug)]
+pub struct EditArgs {
+    /// The model to edit.
+    pub model: PathBuf,
+    /// The edit list (format "voxmix-edits").
+    pub edits: PathBuf,
+    /// Output model.
+    #[arg(short, long)]
+    pub output: PathBuf,
+}
+
+fn cmd_edit(a: &EditArgs) -> Result<()> {
+    let m = crate::gmm::model::Model::load(&a.model)?;
+    let list = crate::explore::edits::EditList::load(&a.edits)?;
+    let (out, _undo) = crate::explore::edits::apply(&m, &list)
+        .with_context(|| format!("applying {} to {}", a.edits.display(), a.model.display()))?;
+    out.save(&a.output)?;
+    println!(
+        "{}: {} edit(s) applied, {} -> {} components -> {}",
+        a.model.display(),
+        list.edits.len(),
+        m.components.len(),
+        out.components.len(),
+        a.output.display()
+    );
+    Ok(())
 }
 
 /// Where to compute.
@@ -412,6 +443,7 @@ pub fn main() -> i32 {
         Command::Histogram(a) => cmd_histogram(&cli, a),
         Command::Fit(a) => crate::cli_fit::cmd_fit(&cli, a),
         Command::Render(a) => crate::cli_fit::cmd_render(&cli, a),
+        Command::Edit(a) => cmd_edit(a),
     };
     match r {
         Ok(()) => 0,
