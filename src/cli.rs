@@ -47,6 +47,9 @@ pub enum Command {
     Render(RenderArgs),
     /// Apply an edit list (ETF operations) to a model file.
     Edit(EditArgs),
+    /// Benchmarks: error against run time, with peers measured in the same run.
+    #[command(subcommand)]
+    Bench(crate::bench::BenchCommand),
 }
 
 /// `voxmix edit`.
@@ -444,6 +447,10 @@ pub fn main() -> i32 {
         Command::Fit(a) => crate::cli_fit::cmd_fit(&cli, a),
         Command::Render(a) => crate::cli_fit::cmd_render(&cli, a),
         Command::Edit(a) => cmd_edit(a),
+        Command::Bench(crate::bench::BenchCommand::Em(a)) => crate::bench::bench_em(&cli, a),
+        Command::Bench(crate::bench::BenchCommand::Render(a)) => {
+            crate::bench::bench_render(&cli, a)
+        }
     };
     match r {
         Ok(()) => 0,

@@ -16,6 +16,7 @@
 //! Every module but [`gpu`] is free of Vulkan; GPU kernels live next to their f64 CPU twins
 //! (`features::gpu`, `gmm::gpu`, `render::gpu`) and reach the device only through [`gpu`].
 
+pub mod bench;
 pub mod cli;
 pub mod cli_fit;
 pub mod explore;

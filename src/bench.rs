@@ -1,0 +1,1100 @@
+//! `voxmix bench em` and `voxmix bench render`: error against run time, measured in one run on
+//! one machine, with the peers (scikit-learn, VTK) called as subprocesses in the same run.
+//!
+//! Every row records the device that produced it. GPU times come from Vulkan timestamp
+//! queries; wall times from `Instant`. On lavapipe, GPU time is CPU time: compare ratios
+//! measured in the same run, never absolute numbers across machines.
+
+use std::path::{Path, PathBuf};
+use std::process::Command as Proc;
+use std::time::Instant;
+
+use anyhow::{bail, Context as _, Result};
+use clap::{Args, Subcommand};
+use plotters::prelude::*;
+use serde::Serialize;
+
+use crate::cli::{gpu_context, Cli};
+use crate::gmm::gpu::{GpuEm, GpuEmData};
+use crate::gmm::model::{FeatureSpace, Model};
+use crate::gmm::{self, EmParams, GreedyTarget, GroupedData, Mixture, PointData};
+use crate::gpu::{Context, Format};
+use crate::pipeline::{self, PrepareOptions};
+use crate::render::camera::Camera;
+use crate::render::cpu::Integration;
+use crate::render::gpu::{GpuRenderer, GpuScene, RenderSettings};
+use crate::volume::{self, OpenOptions, Volume, VoxelData};
+
+/// `voxmix bench …`.
+#[derive(Subcommand, Debug)]
+pub enum BenchCommand {
+    /// EM methods: error (exact log-likelihood gap) against run time, scikit-learn as peer.
+    Em(BenchEmArgs),
+    /// Ray casting: error against run time, frame time vs ETF count and volume size, VTK as peer.
+    Render(BenchRenderArgs),
+}
+
+/// `voxmix bench em`.
+#[derive(Args, Debug)]
+pub struct BenchEmArgs {
+    /// Volumes (default: engine, tooth, heptane from ../shared/data).
+    pub volumes: Vec<PathBuf>,
+    /// Component counts.
+    #[arg(long, default_value = "2,4,8")]
+    pub ks: String,
+    /// Histogram bins for grouped EM.
+    #[arg(long, default_value = "64,128,256,512")]
+    pub bins: String,
+    /// Also a copy of the first volume resampled to N³ (0: none).
+    #[arg(long, default_value_t = 512)]
+    pub big: usize,
+    /// Skip CPU voxel EM above this many voxels (it is the slow f64 reference).
+    #[arg(long, default_value_t = 40_000_000)]
+    pub cpu_voxels_max: usize,
+    /// Run scikit-learn (tools/peers/sklearn_gmm.py) on volumes up to this many voxels (0: never).
+    #[arg(long, default_value_t = 20_000_000)]
+    pub sklearn_max: usize,
+    /// EM tolerance (nats per voxel) for every method, the peer included.
+    #[arg(long, default_value_t = 1e-5)]
+    pub tol: f64,
+    /// Output folder (em.json, em.md, em_*.svg).
+    #[arg(short, long, default_value = "bench-out")]
+    pub output: PathBuf,
+}
+
+/// `voxmix bench render`.
+#[derive(Args, Debug)]
+pub struct BenchRenderArgs {
+    /// Volumes (default: engine, tooth, bonsai from ../shared/data).
+    pub volumes: Vec<PathBuf>,
+    /// Image size of the frame-time tables.
+    #[arg(long, default_value = "1024x768")]
+    pub size: String,
+    /// Image size of the error-vs-time study (the reference is rendered at step 1/32).
+    #[arg(long, default_value = "256x192")]
+    pub error_size: String,
+    /// Run VTK (tools/peers/vtk_raycast.py) for the side-by-side frame rate.
+    #[arg(long)]
+    pub vtk: bool,
+    /// Largest cube edge of the volume-size table.
+    #[arg(long, default_value_t = 512)]
+    pub max_size: usize,
+    /// Output folder (render.json, render.md, render_*.svg).
+    #[arg(short, long, default_value = "bench-out")]
+    pub output: PathBuf,
+}
+
+fn shared_data() -> PathBuf {
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data"))
+}
+
+fn parse_list<T: std::str::FromStr>(s: &str, what: &str) -> Result<Vec<T>> {
+    s.split(',')
+        .map(|x| {
+            x.trim()
+                .parse::<T>()
+                .map_err(|_| anyhow::anyhow!("{what}: `{x}` is not a number"))
+        })
+        .collect()
+}
+
+fn parse_size(s: &str) -> Result<(u32, u32)> {
+    let v: Vec<u32> = s
+        .split(['x', 'X'])
+        .map(|x| x.trim().parse::<u32>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| anyhow::anyhow!("size `{s}`: expected WxH"))?;
+    match v.as_slice() {
+        [w, h] if *w > 0 && *h > 0 => Ok((*w, *h)),
+        _ => bail!("size `{s}`: expected WxH"),
+    }
+}
+
+fn open(p: &Path) -> Result<Volume> {
+    Ok(volume::open(p, &OpenOptions::default())?)
+}
+
+/// Trilinear resampling to `dims` (a benchmark helper; SPEC §1 voxel centres, clamped).
+pub fn resample(v: &Volume, dims: [usize; 3]) -> Volume {
+    let [nx, ny, nz] = v.dims;
+    let mut out = Vec::with_capacity(dims.iter().product());
+    let at = |i: usize, j: usize, k: usize| v.value_f64(i + nx * (j + ny * k));
+    let coord = |o: usize, n_out: usize, n_in: usize| {
+        let c = ((o as f64 + 0.5) * n_in as f64 / n_out as f64 - 0.5).clamp(0.0, (n_in - 1) as f64);
+        let i0 = c.floor() as usize;
+        let i1 = (i0 + 1).min(n_in - 1);
+        (i0, i1, c - i0 as f64)
+    };
+    for k in 0..dims[2] {
+        let (k0, k1, fz) = coord(k, dims[2], nz);
+        for j in 0..dims[1] {
+            let (j0, j1, fy) = coord(j, dims[1], ny);
+            for i in 0..dims[0] {
+                let (i0, i1, fx) = coord(i, dims[0], nx);
+                let l = |a: f64, b: f64, t: f64| a + (b - a) * t;
+                let c00 = l(at(i0, j0, k0), at(i1, j0, k0), fx);
+                let c10 = l(at(i0, j1, k0), at(i1, j1, k0), fx);
+                let c01 = l(at(i0, j0, k1), at(i1, j0, k1), fx);
+                let c11 = l(at(i0, j1, k1), at(i1, j1, k1), fx);
+                out.push(l(l(c00, c10, fy), l(c01, c11, fy), fz) as f32);
+            }
+        }
+    }
+    let ext = v.extent();
+    Volume {
+        dims,
+        spacing: [
+            ext[0] / dims[0] as f64,
+            ext[1] / dims[1] as f64,
+            ext[2] / dims[2] as f64,
+        ],
+        data: VoxelData::F32(out),
+        source: format!(
+            "{} resampled to {}x{}x{}",
+            v.source, dims[0], dims[1], dims[2]
+        ),
+    }
+}
+
+/// One row of the EM table.
+#[derive(Clone, Debug, Serialize)]
+pub struct EmRow {
+    pub volume: String,
+    pub voxels: usize,
+    pub k: usize,
+    pub method: String,
+    pub device: String,
+    pub bins: Option<usize>,
+    pub wall_s: f64,
+    pub gpu_ms: Option<f64>,
+    pub iterations: usize,
+    pub s_per_iteration: f64,
+    pub exact_loglik: f64,
+    pub gap_to_best: f64,
+    pub throughput: Option<f64>,
+    pub note: String,
+}
+
+fn exact_ll(ctx: &Context, prep: &pipeline::Prepared<'_>, mix: &Mixture) -> Result<f64> {
+    let _ = ctx;
+    Ok(pipeline::exact_loglik(prep, mix)?.0)
+}
+
+fn sklearn(features: &[[f32; 2]], k: usize, tol: f64, dir: &Path) -> Result<serde_json::Value> {
+    let npy = dir.join("features.npy");
+    write_npy_f32_n2(&npy, features)?;
+    let script = Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tools/peers/sklearn_gmm.py"
+    ));
+    let out = Proc::new("python3")
+        .arg(script)
+        .args([
+            "--features",
+            &npy.display().to_string(),
+            "--k",
+            &k.to_string(),
+            "--tol",
+            &tol.to_string(),
+        ])
+        .output()
+        .context("running python3 tools/peers/sklearn_gmm.py (run tools/peers/setup.sh first)")?;
+    if !out.status.success() {
+        bail!(
+            "scikit-learn peer failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    serde_json::from_slice(&out.stdout).context("parsing the scikit-learn peer's JSON")
+}
+
+fn write_npy_f32_n2(path: &Path, data: &[[f32; 2]]) -> Result<()> {
+    let mut header = format!(
+        "{{'descr': '<f4', 'fortran_order': False, 'shape': ({}, 2), }}",
+        data.len()
+    );
+    while (10 + header.len() + 1) % 64 != 0 {
+        header.push(' ');
+    }
+    header.push('\n');
+    let mut bytes = Vec::with_capacity(10 + header.len() + data.len() * 8);
+    bytes.extend_from_slice(b"\x93NUMPY\x01\x00");
+    bytes.extend_from_slice(&(header.len() as u16).to_le_bytes());
+    bytes.extend_from_slice(header.as_bytes());
+    for p in data {
+        bytes.extend_from_slice(&p[0].to_le_bytes());
+        bytes.extend_from_slice(&p[1].to_le_bytes());
+    }
+    crate::util::write_atomic(path, &bytes)?;
+    Ok(())
+}
+
+fn default_em_volumes() -> Vec<PathBuf> {
+    let d = shared_data();
+    vec![
+        d.join("engine_volvis/engine_256x256x128_uint8.raw.gz"),
+        d.join("tooth_seg3d/tooth.nhdr"),
+        d.join("vrd_opensciviz_processed/heptane.nii.gz"),
+    ]
+}
+
+/// Runs `voxmix bench em`.
+///
+/// # Errors
+/// Any failure.
+pub fn bench_em(cli: &Cli, a: &BenchEmArgs) -> Result<()> {
+    let ks: Vec<usize> = parse_list(&a.ks, "--ks")?;
+    let bins: Vec<usize> = parse_list(&a.bins, "--bins")?;
+    std::fs::create_dir_all(&a.output)?;
+    let ctx = gpu_context(cli)?;
+    let device = ctx.info().name.clone();
+    let paths = if a.volumes.is_empty() {
+        default_em_volumes()
+    } else {
+        a.volumes.clone()
+    };
+    let mut vols: Vec<(String, Volume)> = Vec::new();
+    for p in &paths {
+        let v = open(p)?;
+        vols.push((
+            p.file_name()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+            v,
+        ));
+    }
+    if a.big > 0 {
+        let (name, v) = &vols[0];
+        let big = resample(v, [a.big; 3]);
+        vols.push((format!("{name} → {}³", a.big), big));
+    }
+    let mut rows: Vec<EmRow> = Vec::new();
+    let pb = indicatif::ProgressBar::new((vols.len() * ks.len()) as u64);
+    for (name, vol) in &vols {
+        let prep = pipeline::prepare(
+            Some(&ctx),
+            vol,
+            &PrepareOptions {
+                bins: [256, 256],
+                ..Default::default()
+            },
+        )?;
+        let n = vol.len();
+        let res = (|| -> Result<()> {
+            for &k in &ks {
+                pb.set_message(format!("{name} k={k}"));
+                let params = EmParams::new(k).tol(a.tol).max_iter(1000).check()?;
+                let mut vrows: Vec<EmRow> = Vec::new();
+                let row = |method: &str,
+                           dev: &str,
+                           b: Option<usize>,
+                           wall: f64,
+                           gpu: Option<f64>,
+                           it: usize,
+                           ll: f64,
+                           note: String| EmRow {
+                    volume: name.clone(),
+                    voxels: n,
+                    k,
+                    method: method.into(),
+                    device: dev.into(),
+                    bins: b,
+                    wall_s: wall,
+                    gpu_ms: gpu,
+                    iterations: it,
+                    s_per_iteration: if it > 0 { wall / it as f64 } else { 0.0 },
+                    exact_loglik: ll,
+                    gap_to_best: 0.0,
+                    throughput: None,
+                    note,
+                };
+                // Grouped greedy EM at each bin count, CPU and GPU.
+                let mut start: Option<Mixture> = None;
+                for &b in &bins {
+                    let mut h = crate::features::Histogram2D::new([b, b]);
+                    for p in &prep.host {
+                        h.add([p[0] as f64, p[1] as f64], 1.0);
+                    }
+                    let t = Instant::now();
+                    let mut gd = GroupedData::from_histogram(&h)?;
+                    let r = gmm::greedy_em(
+                        &mut gd,
+                        GreedyTarget::K(k),
+                        &params,
+                        &mut gmm::no_progress,
+                    )?;
+                    let wall = t.elapsed().as_secs_f64();
+                    let ll = exact_ll(&ctx, &prep, &r.fit.mixture)?;
+                    vrows.push(row(
+                        "grouped greedy EM",
+                        "cpu (f64)",
+                        Some(b),
+                        wall,
+                        None,
+                        r.fit.total_iterations,
+                        ll,
+                        format!("bound {:.5}", r.fit.mean_loglik),
+                    ));
+                    if b == 256 {
+                        start = Some(r.fit.mixture.clone());
+                    }
+                    let t = Instant::now();
+                    let g = GpuEmData::from_histogram(&ctx, &h, 256)?;
+                    let mut d = GpuEm::new(g, GroupedData::from_histogram(&h)?);
+                    let r =
+                        gmm::greedy_em(&mut d, GreedyTarget::K(k), &params, &mut gmm::no_progress);
+                    let wall = t.elapsed().as_secs_f64();
+                    let gms = d.gpu.timings.total_ms();
+                    d.destroy();
+                    let r = r?;
+                    let ll = exact_ll(&ctx, &prep, &r.fit.mixture)?;
+                    vrows.push(row(
+                        "grouped greedy EM",
+                        &device,
+                        Some(b),
+                        wall,
+                        Some(gms),
+                        r.fit.total_iterations,
+                        ll,
+                        format!("bound {:.5}", r.fit.mean_loglik),
+                    ));
+                }
+                let start =
+                    start.context("bins must include 256 (the common start of voxel EM)")?;
+                // k-means++, best of 10, on the 256² groups (the greedy-vs-restarts target).
+                {
+                    let t = Instant::now();
+                    let mut gd = GroupedData::from_histogram(&prep.hist)?;
+                    let p10 = EmParams::new(k)
+                        .tol(a.tol)
+                        .max_iter(1000)
+                        .n_init(10)
+                        .seed(1)
+                        .check()?;
+                    let r = gmm::fit(&mut gd, &p10, &mut gmm::no_progress)?;
+                    let ll = exact_ll(&ctx, &prep, &r.mixture)?;
+                    vrows.push(row(
+                        "k-means++ EM, best of 10",
+                        "cpu (f64)",
+                        Some(256),
+                        t.elapsed().as_secs_f64(),
+                        None,
+                        r.total_iterations,
+                        ll,
+                        "grouped".into(),
+                    ));
+                }
+                // Voxel EM from the greedy B=256 result: GPU, then CPU.
+                {
+                    let t = Instant::now();
+                    let g = GpuEmData::from_features(
+                        &ctx,
+                        prep.gpu.as_ref().context("gpu features")?,
+                        256,
+                    )?;
+                    let mut d = GpuEm::new(g, PointData::new(&prep.host, None)?);
+                    let r = gmm::em(&mut d, start.clone(), &params, &mut gmm::no_progress);
+                    let wall = t.elapsed().as_secs_f64();
+                    let (gms, passes) = (d.gpu.timings.total_ms(), d.gpu.passes);
+                    d.destroy();
+                    let r = r?;
+                    let ll = exact_ll(&ctx, &prep, &r.mixture)?;
+                    let mut rw = row(
+                        "voxel EM from greedy B=256",
+                        &device,
+                        None,
+                        wall,
+                        Some(gms),
+                        r.iterations,
+                        ll,
+                        format!(
+                            "{passes} GPU passes, {:.2} ms GPU/pass",
+                            gms / passes.max(1) as f64
+                        ),
+                    );
+                    rw.throughput =
+                        Some(n as f64 * k as f64 * passes as f64 / (gms * 1e-3).max(1e-12));
+                    vrows.push(rw);
+                }
+                if n <= a.cpu_voxels_max {
+                    let t = Instant::now();
+                    let mut d = PointData::new(&prep.host, None)?;
+                    let r = gmm::em(&mut d, start.clone(), &params, &mut gmm::no_progress)?;
+                    let wall = t.elapsed().as_secs_f64();
+                    let ll = crate::gmm::exact_loglik_per_voxel(&prep.host, &r.mixture)?;
+                    let mut rw = row(
+                        "voxel EM from greedy B=256",
+                        "cpu (f64)",
+                        None,
+                        wall,
+                        None,
+                        r.iterations,
+                        ll,
+                        String::new(),
+                    );
+                    rw.throughput = Some(n as f64 * k as f64 * (r.iterations + 1) as f64 / wall);
+                    vrows.push(rw);
+                }
+                if a.sklearn_max > 0 && n <= a.sklearn_max {
+                    match sklearn(&prep.host, k, a.tol, &a.output) {
+                        Ok(j) => {
+                            let it = j["iterations"].as_u64().unwrap_or(0) as usize;
+                            let mut rw = row(
+                                "scikit-learn GaussianMixture (k-means init)",
+                                "cpu (scikit-learn)",
+                                None,
+                                j["seconds"].as_f64().unwrap_or(f64::NAN),
+                                None,
+                                it,
+                                j["mean_loglik"].as_f64().unwrap_or(f64::NAN),
+                                format!(
+                                    "{} s per E+M pass, sklearn {}",
+                                    j["pass_seconds"]
+                                        .as_f64()
+                                        .map(|x| format!("{x:.3}"))
+                                        .unwrap_or_default(),
+                                    j["version"].as_str().unwrap_or("?")
+                                ),
+                            );
+                            if let Some(ps) = j["pass_seconds"].as_f64() {
+                                rw.throughput = Some(n as f64 * k as f64 / ps);
+                            }
+                            vrows.push(rw);
+                        }
+                        Err(e) => log::warn!("{e:#}"),
+                    }
+                }
+                let best = vrows
+                    .iter()
+                    .map(|r| r.exact_loglik)
+                    .filter(|x| x.is_finite())
+                    .fold(f64::NEG_INFINITY, f64::max);
+                for r in &mut vrows {
+                    r.gap_to_best = best - r.exact_loglik;
+                }
+                rows.extend(vrows);
+                pb.inc(1);
+                write_em_outputs(&rows, &a.output, &device)?;
+            }
+            Ok(())
+        })();
+        prep.destroy();
+        res?;
+    }
+    pb.finish_and_clear();
+    write_em_outputs(&rows, &a.output, &device)?;
+    println!("bench em: {} rows -> {}", rows.len(), a.output.display());
+    Ok(())
+}
+
+fn write_em_outputs(rows: &[EmRow], dir: &Path, device: &str) -> Result<()> {
+    crate::util::write_atomic(
+        &dir.join("em.json"),
+        serde_json::to_string_pretty(rows)?.as_bytes(),
+    )?;
+    let mut md = format!(
+        "# voxmix bench em\n\nGPU: {device}. Exact log-likelihood per voxel of the final model, gap to the best method of the same volume and k.\n\n| volume | voxels | k | method | device | bins | wall s | GPU ms | iterations | s/iteration | exact ll | gap | voxel·comp·it/s | note |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+    );
+    for r in rows {
+        md.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} | {:.3} | {} | {} | {:.4} | {:.5} | {:.2e} | {} | {} |\n",
+            r.volume,
+            r.voxels,
+            r.k,
+            r.method,
+            r.device,
+            r.bins.map(|b| b.to_string()).unwrap_or_default(),
+            r.wall_s,
+            r.gpu_ms.map(|g| format!("{g:.1}")).unwrap_or_default(),
+            r.iterations,
+            r.s_per_iteration,
+            r.exact_loglik,
+            r.gap_to_best,
+            r.throughput.map(|t| format!("{t:.3e}")).unwrap_or_default(),
+            r.note
+        ));
+    }
+    crate::util::write_atomic(&dir.join("em.md"), md.as_bytes())?;
+    // One plot per volume: gap to best (log) against wall time (log), a series per method.
+    let vols: Vec<String> = {
+        let mut v: Vec<String> = rows.iter().map(|r| r.volume.clone()).collect();
+        v.dedup();
+        v
+    };
+    for (vi, vname) in vols.iter().enumerate() {
+        let pts: Vec<&EmRow> = rows.iter().filter(|r| &r.volume == vname).collect();
+        let series = |r: &EmRow| {
+            format!(
+                "{} · {}{}",
+                r.method,
+                if r.device.starts_with("cpu") {
+                    "CPU"
+                } else {
+                    "GPU"
+                },
+                r.bins.map(|b| format!(" B={b}")).unwrap_or_default()
+            )
+        };
+        let names: Vec<String> = {
+            let mut v: Vec<String> = pts.iter().map(|r| series(r)).collect();
+            v.sort();
+            v.dedup();
+            v
+        };
+        let path = dir.join(format!("em_error_vs_time_{vi}.svg"));
+        plot_xy(
+            &path,
+            &format!(
+                "{vname}: exact log-likelihood gap vs wall time (k = {:?})",
+                {
+                    let mut ks: Vec<usize> = pts.iter().map(|r| r.k).collect();
+                    ks.dedup();
+                    ks
+                }
+            ),
+            "wall time [s]",
+            "gap to best [nats/voxel] (floored at 1e-6)",
+            &names
+                .iter()
+                .map(|nm| {
+                    (
+                        nm.clone(),
+                        pts.iter()
+                            .filter(|r| &series(r) == nm)
+                            .map(|r| (r.wall_s.max(1e-4), r.gap_to_best.max(1e-6)))
+                            .collect(),
+                    )
+                })
+                .collect::<Vec<_>>(),
+        )?;
+    }
+    Ok(())
+}
+
+/// A log-log scatter/line plot as SVG.
+pub fn plot_xy(
+    path: &Path,
+    title: &str,
+    xl: &str,
+    yl: &str,
+    series: &[(String, Vec<(f64, f64)>)],
+) -> Result<()> {
+    let all: Vec<(f64, f64)> = series
+        .iter()
+        .flat_map(|s| s.1.iter().cloned())
+        .filter(|p| p.0 > 0.0 && p.1 > 0.0)
+        .collect();
+    if all.is_empty() {
+        return Ok(());
+    }
+    let (x0, x1) = all
+        .iter()
+        .fold((f64::MAX, f64::MIN), |a, p| (a.0.min(p.0), a.1.max(p.0)));
+    let (y0, y1) = all
+        .iter()
+        .fold((f64::MAX, f64::MIN), |a, p| (a.0.min(p.1), a.1.max(p.1)));
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, (900, 600)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let mut c = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 16))
+            .margin(12)
+            .x_label_area_size(45)
+            .y_label_area_size(70)
+            .build_cartesian_2d(
+                (x0 / 1.5..x1 * 1.5).log_scale(),
+                (y0 / 2.0..y1 * 2.0).log_scale(),
+            )
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        c.configure_mesh()
+            .x_desc(xl)
+            .y_desc(yl)
+            .draw()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        for (i, (name, pts)) in series.iter().enumerate() {
+            let col = Palette99::pick(i).to_rgba();
+            let mut p = pts.clone();
+            p.sort_by(|a, b| a.0.total_cmp(&b.0));
+            c.draw_series(LineSeries::new(p.clone(), col.stroke_width(2)))
+                .map_err(|e| anyhow::anyhow!("{e:?}"))?
+                .label(name.clone())
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2))
+                });
+            c.draw_series(p.iter().map(|&q| Circle::new(q, 4, col.filled())))
+                .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        }
+        c.configure_series_labels()
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .position(SeriesLabelPosition::UpperRight)
+            .draw()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        root.present().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    }
+    crate::util::write_atomic(path, svg.as_bytes())?;
+    Ok(())
+}
+
+/// One row of the render tables.
+#[derive(Clone, Debug, Serialize)]
+pub struct RenderRow {
+    pub table: String,
+    pub volume: String,
+    pub dims: [usize; 3],
+    pub width: u32,
+    pub height: u32,
+    pub integration: String,
+    pub step: f64,
+    pub etfs: usize,
+    pub renderer: String,
+    pub device: String,
+    pub ms_per_frame: f64,
+    pub fps: f64,
+    pub rmse: Option<f64>,
+    pub max_err: Option<f64>,
+}
+
+fn default_render_volumes() -> Vec<PathBuf> {
+    let d = shared_data();
+    vec![
+        d.join("engine_volvis/engine_256x256x128_uint8.raw.gz"),
+        d.join("tooth_seg3d/tooth.nhdr"),
+        d.join("vrd_opensciviz_processed/bonsai.nii.gz"),
+    ]
+}
+
+fn quick_model(ctx: &Context, vol: &Volume, k: usize) -> Result<Model> {
+    let prep = pipeline::prepare(
+        Some(ctx),
+        vol,
+        &PrepareOptions {
+            keep_on_gpu: true,
+            ..Default::default()
+        },
+    )?;
+    let spec = pipeline::FitSpec {
+        method: pipeline::Method::Histogram,
+        target: GreedyTarget::K(k),
+        params: EmParams::new(k).check()?,
+        add_to: None,
+        workgroups: 256,
+    };
+    let out = pipeline::fit(
+        &prep,
+        &spec,
+        ["value", "gradient_magnitude"],
+        &mut gmm::no_progress,
+    );
+    prep.destroy();
+    let mut m = out?.model;
+    // The paper's opacity = weight makes the dominant (background) component opaque; a
+    // benchmark scene hides the heaviest component so rays see the structures.
+    if let Some((i, _)) = m
+        .components
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.weight.total_cmp(&b.1.weight))
+    {
+        m.components[i].visible = false;
+    }
+    Ok(m)
+}
+
+struct Scene<'c> {
+    ctx: &'c Context,
+    scene: GpuScene,
+    r: GpuRenderer,
+}
+
+impl<'c> Scene<'c> {
+    fn new(ctx: &'c Context, vol: &Volume, fs: &FeatureSpace) -> Result<Self> {
+        let job = crate::cli_fit::RenderJob::new(
+            ctx,
+            vol,
+            Format::Rg16Unorm,
+            Some((fs.value_range[0], fs.value_range[1], fs.gradient_max)),
+        )?;
+        Ok(Self {
+            ctx,
+            scene: job.scene,
+            r: job.renderer,
+        })
+    }
+    /// Median GPU ms of `n` frames (after one warm-up) and the last image.
+    fn time(
+        &mut self,
+        etfs: &[crate::tf::Etf],
+        st: &RenderSettings,
+        n: usize,
+    ) -> Result<(f64, Vec<[f32; 4]>)> {
+        let (mut px, _) = self.r.render(self.ctx, &self.scene, etfs, st)?;
+        let mut ms = Vec::new();
+        for _ in 0..n {
+            let (p, s) = self.r.render(self.ctx, &self.scene, etfs, st)?;
+            ms.push(s.timings.ms("render: ray cast"));
+            px = p;
+        }
+        ms.sort_by(f64::total_cmp);
+        Ok((ms[ms.len() / 2], px))
+    }
+    fn destroy(self) {
+        self.r.destroy(self.ctx);
+        self.scene.destroy(self.ctx);
+    }
+}
+
+fn errors(a: &[[f32; 4]], b: &[[f32; 4]]) -> (f64, f64) {
+    let mut se = 0.0;
+    let mut mx = 0.0f64;
+    for (p, q) in a.iter().zip(b) {
+        for c in 0..3 {
+            let d = (p[c] - q[c]) as f64;
+            se += d * d;
+            mx = mx.max(d.abs());
+        }
+    }
+    ((se / (3.0 * a.len() as f64)).sqrt(), mx)
+}
+
+fn write_raw_u8_or_f32(vol: &Volume, dir: &Path, name: &str) -> Result<(PathBuf, &'static str)> {
+    let (bytes, ty): (Vec<u8>, &str) = match &vol.data {
+        VoxelData::U8(v) => (v.clone(), "uint8"),
+        VoxelData::U16(v) => (v.iter().flat_map(|x| x.to_le_bytes()).collect(), "uint16"),
+        VoxelData::I16(v) => (v.iter().flat_map(|x| x.to_le_bytes()).collect(), "int16"),
+        _ => (
+            (0..vol.len())
+                .flat_map(|i| (vol.value_f64(i) as f32).to_le_bytes())
+                .collect(),
+            "float32",
+        ),
+    };
+    let p = dir.join(format!("{name}.raw"));
+    crate::util::write_atomic(&p, &bytes)?;
+    Ok((p, ty))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn vtk_peer(
+    vol: &Volume,
+    model: &Model,
+    dir: &Path,
+    name: &str,
+    w: u32,
+    h: u32,
+    step: f64,
+    cam: &Camera,
+) -> Result<serde_json::Value> {
+    let (raw, ty) = write_raw_u8_or_f32(vol, dir, name)?;
+    let mp = dir.join(format!("{name}.model.json"));
+    model.save(&mp)?;
+    let cp = dir.join(format!("{name}.camera.json"));
+    crate::util::write_atomic(&cp, cam.to_json().as_bytes())?;
+    let script = Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tools/peers/vtk_raycast.py"
+    ));
+    let out = Proc::new("python3")
+        .arg(script)
+        .args([
+            "--raw",
+            &raw.display().to_string(),
+            "--dims",
+            &format!("{},{},{}", vol.dims[0], vol.dims[1], vol.dims[2]),
+            "--type",
+            ty,
+            "--spacing",
+            &format!("{},{},{}", vol.spacing[0], vol.spacing[1], vol.spacing[2]),
+            "--model",
+            &mp.display().to_string(),
+            "--camera",
+            &cp.display().to_string(),
+            "--width",
+            &w.to_string(),
+            "--height",
+            &h.to_string(),
+            "--step",
+            &step.to_string(),
+            "--frames",
+            "4",
+            "--out",
+            &dir.join(format!("{name}.vtk.png")).display().to_string(),
+        ])
+        .output()
+        .context("running python3 tools/peers/vtk_raycast.py (run tools/peers/setup.sh first)")?;
+    if !out.status.success() {
+        bail!("VTK peer failed: {}", String::from_utf8_lossy(&out.stderr));
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    let line = text
+        .lines()
+        .rev()
+        .find(|l| l.trim_start().starts_with('{'))
+        .unwrap_or("{}");
+    serde_json::from_str(line).context("parsing the VTK peer's JSON")
+}
+
+/// Runs `voxmix bench render`.
+///
+/// # Errors
+/// Any failure.
+pub fn bench_render(cli: &Cli, a: &BenchRenderArgs) -> Result<()> {
+    let (w, h) = parse_size(&a.size)?;
+    let (ew, eh) = parse_size(&a.error_size)?;
+    std::fs::create_dir_all(&a.output)?;
+    let ctx = gpu_context(cli)?;
+    let device = ctx.info().name.clone();
+    let paths = if a.volumes.is_empty() {
+        default_render_volumes()
+    } else {
+        a.volumes.clone()
+    };
+    let mut rows: Vec<RenderRow> = Vec::new();
+    let steps = [2.0, 1.0, 0.5, 0.25, 0.125];
+    for p in &paths {
+        let vol = open(p)?;
+        let name = p
+            .file_name()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let model = quick_model(&ctx, &vol, 3)?;
+        let etfs = crate::tf::etfs_from_model(&model)?;
+        let mut sc = Scene::new(&ctx, &vol, &model.feature_space)?;
+        let res = (|| -> Result<()> {
+            // (a) error against run time.
+            let cam = Camera::default_for_box(sc.scene.extent, ew, eh);
+            let mut st = RenderSettings::new(cam.clone());
+            st.step = 1.0 / 32.0;
+            st.skip_tolerance = None;
+            st.min_transmittance = 0.0;
+            let (_, reference) = sc.time(&etfs, &st, 1)?;
+            for integ in [Integration::Analytic, Integration::Numeric] {
+                for &s in &steps {
+                    // Discretization error only: early termination and skipping (each bounded
+                    // by 1e-3 on its own) are off here as in the reference.
+                    let mut st = RenderSettings::new(cam.clone());
+                    st.step = s;
+                    st.integration = integ;
+                    st.skip_tolerance = None;
+                    st.min_transmittance = 0.0;
+                    let (ms, px) = sc.time(&etfs, &st, 3)?;
+                    let (rmse, mx) = errors(&px, &reference);
+                    rows.push(RenderRow {
+                        table: "error_vs_time".into(),
+                        volume: name.clone(),
+                        dims: vol.dims,
+                        width: ew,
+                        height: eh,
+                        integration: format!("{integ:?}").to_lowercase(),
+                        step: s,
+                        etfs: etfs.iter().filter(|e| e.visible).count(),
+                        renderer: "voxmix".into(),
+                        device: device.clone(),
+                        ms_per_frame: ms,
+                        fps: 1e3 / ms,
+                        rmse: Some(rmse),
+                        max_err: Some(mx),
+                    });
+                }
+            }
+            // Full-size frame, step 1, this scene; VTK beside it.
+            let cam = Camera::default_for_box(sc.scene.extent, w, h);
+            let mut st = RenderSettings::new(cam.clone());
+            st.step = 1.0;
+            let (ms, px) = sc.time(&etfs, &st, 3)?;
+            let mut img = crate::render::image::FloatImage::new(w, h, [0.0; 4]);
+            img.rgba = px;
+            img.write_png(&a.output.join(format!("{name}.voxmix.png")), false)?;
+            let ne = etfs.iter().filter(|e| e.visible).count();
+            rows.push(RenderRow {
+                table: "peer".into(),
+                volume: name.clone(),
+                dims: vol.dims,
+                width: w,
+                height: h,
+                integration: "analytic".into(),
+                step: 1.0,
+                etfs: ne,
+                renderer: "voxmix".into(),
+                device: device.clone(),
+                ms_per_frame: ms,
+                fps: 1e3 / ms,
+                rmse: None,
+                max_err: None,
+            });
+            if a.vtk {
+                match vtk_peer(&vol, &model, &a.output, &name, w, h, 1.0, &cam) {
+                    Ok(j) => rows.push(RenderRow {
+                        table: "peer".into(),
+                        volume: name.clone(),
+                        dims: vol.dims,
+                        width: w,
+                        height: h,
+                        integration: "vtk 2D TF".into(),
+                        step: 1.0,
+                        etfs: ne,
+                        renderer: format!("VTK {}", j["version"].as_str().unwrap_or("?")),
+                        device: j["renderer"].as_str().unwrap_or("?").to_string(),
+                        ms_per_frame: j["seconds_per_frame"].as_f64().unwrap_or(f64::NAN) * 1e3,
+                        fps: j["fps"].as_f64().unwrap_or(f64::NAN),
+                        rmse: None,
+                        max_err: None,
+                    }),
+                    Err(e) => log::warn!("{e:#}"),
+                }
+            }
+            Ok(())
+        })();
+        sc.destroy();
+        res?;
+        write_render_outputs(&rows, &a.output, &device)?;
+    }
+    // (b) frame time vs ETF count (first volume) and vs volume size.
+    let vol = open(&paths[0])?;
+    let name = paths[0]
+        .file_name()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    for k in [1usize, 2, 4, 8, 16] {
+        let mut model = quick_model(&ctx, &vol, (k + 1).max(2))?;
+        // quick_model hides the heaviest; keep exactly k visible.
+        let mut visible = 0;
+        for c in &mut model.components {
+            if c.visible {
+                visible += 1;
+                c.visible = visible <= k;
+            }
+        }
+        let etfs = crate::tf::etfs_from_model(&model)?;
+        let mut sc = Scene::new(&ctx, &vol, &model.feature_space)?;
+        let cam = Camera::default_for_box(sc.scene.extent, w, h);
+        let mut st = RenderSettings::new(cam);
+        st.step = 1.0;
+        let r = sc.time(&etfs, &st, 3);
+        sc.destroy();
+        let (ms, _) = r?;
+        rows.push(RenderRow {
+            table: "vs_etfs".into(),
+            volume: name.clone(),
+            dims: vol.dims,
+            width: w,
+            height: h,
+            integration: "analytic".into(),
+            step: 1.0,
+            etfs: etfs.iter().filter(|e| e.visible).count(),
+            renderer: "voxmix".into(),
+            device: device.clone(),
+            ms_per_frame: ms,
+            fps: 1e3 / ms,
+            rmse: None,
+            max_err: None,
+        });
+        write_render_outputs(&rows, &a.output, &device)?;
+    }
+    let mut edge = 128;
+    while edge <= a.max_size {
+        let v = resample(&vol, [edge; 3]);
+        let model = quick_model(&ctx, &v, 4)?;
+        let etfs = crate::tf::etfs_from_model(&model)?;
+        let mut sc = Scene::new(&ctx, &v, &model.feature_space)?;
+        let cam = Camera::default_for_box(sc.scene.extent, w, h);
+        let mut st = RenderSettings::new(cam);
+        st.step = 1.0;
+        let r = sc.time(&etfs, &st, 3);
+        sc.destroy();
+        let (ms, _) = r?;
+        rows.push(RenderRow {
+            table: "vs_size".into(),
+            volume: format!("{name} → {edge}³"),
+            dims: [edge; 3],
+            width: w,
+            height: h,
+            integration: "analytic".into(),
+            step: 1.0,
+            etfs: etfs.iter().filter(|e| e.visible).count(),
+            renderer: "voxmix".into(),
+            device: device.clone(),
+            ms_per_frame: ms,
+            fps: 1e3 / ms,
+            rmse: None,
+            max_err: None,
+        });
+        write_render_outputs(&rows, &a.output, &device)?;
+        edge *= 2;
+    }
+    write_render_outputs(&rows, &a.output, &device)?;
+    println!(
+        "bench render: {} rows -> {}",
+        rows.len(),
+        a.output.display()
+    );
+    Ok(())
+}
+
+fn write_render_outputs(rows: &[RenderRow], dir: &Path, device: &str) -> Result<()> {
+    crate::util::write_atomic(
+        &dir.join("render.json"),
+        serde_json::to_string_pretty(rows)?.as_bytes(),
+    )?;
+    let mut md = format!("# voxmix bench render\n\nvoxmix device: {device}. GPU ms per frame from timestamp queries (median of 3 after a warm-up); VTK: wall seconds per frame.\n\n");
+    for table in ["error_vs_time", "peer", "vs_etfs", "vs_size"] {
+        let t: Vec<&RenderRow> = rows.iter().filter(|r| r.table == table).collect();
+        if t.is_empty() {
+            continue;
+        }
+        md.push_str(&format!("## {table}\n\n| volume | dims | image | integration | step | ETFs | renderer | device | ms/frame | fps | RMSE | max err |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n"));
+        for r in t {
+            md.push_str(&format!(
+                "| {} | {}x{}x{} | {}x{} | {} | {} | {} | {} | {} | {:.1} | {:.2} | {} | {} |\n",
+                r.volume,
+                r.dims[0],
+                r.dims[1],
+                r.dims[2],
+                r.width,
+                r.height,
+                r.integration,
+                r.step,
+                r.etfs,
+                r.renderer,
+                r.device,
+                r.ms_per_frame,
+                r.fps,
+                r.rmse.map(|x| format!("{x:.2e}")).unwrap_or_default(),
+                r.max_err.map(|x| format!("{x:.2e}")).unwrap_or_default()
+            ));
+        }
+        md.push('\n');
+    }
+    crate::util::write_atomic(&dir.join("render.md"), md.as_bytes())?;
+    let mut vols: Vec<String> = rows
+        .iter()
+        .filter(|r| r.table == "error_vs_time")
+        .map(|r| r.volume.clone())
+        .collect();
+    vols.dedup();
+    for (i, v) in vols.iter().enumerate() {
+        let series: Vec<(String, Vec<(f64, f64)>)> = ["analytic", "numeric"]
+            .iter()
+            .map(|m| {
+                (
+                    m.to_string(),
+                    rows.iter()
+                        .filter(|r| {
+                            r.table == "error_vs_time" && &r.volume == v && r.integration == *m
+                        })
+                        .map(|r| (r.ms_per_frame, r.rmse.unwrap_or(0.0).max(1e-7)))
+                        .collect(),
+                )
+            })
+            .collect();
+        plot_xy(
+            &dir.join(format!("render_error_vs_time_{i}.svg")),
+            &format!("{v}: RMSE vs GPU ms per frame (steps 2 … 1/8)"),
+            "GPU ms per frame",
+            "RMSE vs step-1/32 reference",
+            &series,
+        )?;
+    }
+    Ok(())
+}
