@@ -1,8 +1,10 @@
 // SPDX-License-Identifier: MIT OR Apache-2.0
-// Per-brick feature bounds for empty-space skipping: the min and max of (value', gradient')
-// over the texels a trilinear sample inside the brick can touch (the brick's voxels dilated
-// by one on every side), read from the sampled feature image with texelFetch so the bounds
-// hold exactly for what the ray caster samples. Output: vec4(min.xy, max.xy) per brick.
+// Per-brick feature bounds for empty-space skipping and per-ETF culling: the min and max of
+// (value', gradient') over the texels that a trilinear sample within `dilation − 1` voxels of
+// the brick can touch (the brick's voxels dilated by `dilation` on every side), read from the
+// sampled feature image with texelFetch so the bounds hold exactly for what the ray caster
+// samples. With dilation ≥ step + 1, both ends of a segment that starts in the brick, and so
+// the whole linearly interpolated segment, lie inside the bounds. Output: vec4(min, max).
 // Spaces: texel (voxel) indices; brick b covers voxels [b·BRICK, (b+1)·BRICK).
 #version 460
 #include "version.glsl"
@@ -13,7 +15,7 @@ layout(std430, binding = 1) writeonly buffer Bounds { vec4 bounds[]; };
 
 layout(push_constant) uniform Push {
     uvec4 grid;   // bricks along x, y, z; brick edge in voxels
-    uvec4 dims;   // volume dims
+    uvec4 dims;   // volume dims; w: dilation in voxels
 } pc;
 
 void main() {
@@ -21,8 +23,9 @@ void main() {
     uint nb = pc.grid.x * pc.grid.y * pc.grid.z;
     if (b >= nb) return;
     uvec3 bi = uvec3(b % pc.grid.x, (b / pc.grid.x) % pc.grid.y, b / (pc.grid.x * pc.grid.y));
-    ivec3 lo = ivec3(bi * pc.grid.w) - 1;
-    ivec3 hi = ivec3(min((bi + 1u) * pc.grid.w, pc.dims.xyz)); // inclusive: +1 dilation
+    int dil = int(pc.dims.w);
+    ivec3 lo = ivec3(bi * pc.grid.w) - dil;
+    ivec3 hi = ivec3(min((bi + 1u) * pc.grid.w, pc.dims.xyz)) - 1 + dil; // inclusive
     ivec3 maxi = ivec3(pc.dims.xyz) - 1;
     vec2 mn = vec2(1e30), mx = vec2(-1e30);
     for (int z = lo.z; z <= hi.z; ++z)

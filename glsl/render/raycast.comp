@@ -19,10 +19,13 @@ layout(constant_id = 1) const uint MODE = 0;         // 0 analytic, 1 numeric
 layout(constant_id = 2) const bool SHADING = false;  // gradient-based headlight shading
 layout(constant_id = 3) const bool SKIP = false;     // empty-space skipping through brick flags
 layout(constant_id = 4) const bool JITTER = false;   // per-pixel start offset in [0, step)
+layout(constant_id = 5) const bool CULL = false;     // per-brick ETF masks: skip ETFs a brick cannot see
 
 layout(binding = 0) uniform sampler3D features;
 layout(std430, binding = 1) readonly buffer Etfs { Etf etfs[]; };
 layout(binding = 2, rgba32f) uniform writeonly image2D target;
+// Per brick: bit j set when ETF j may reach its share of the skip bound inside the brick;
+// 0 marks a brick every ETF leaves below it (skipped whole when SKIP).
 layout(std430, binding = 3) readonly buffer Bricks { uint brick_active[]; };
 layout(std430, binding = 4) readonly buffer FrameBlock {
     Camera camera;     // SPEC §5, packed by render::camera::CameraGpu
@@ -121,16 +124,20 @@ void main() {
             vec3 pb = o + tb * dir;
             // sample
             vec2 xb = sample_features(pb);
-            // classify
+            // classify (ETFs culled for this brick add nothing: their bound is part of the
+            // skip tolerance; see render::gpu)
+            uint mask = CULL ? brick_active[brick_index(o + t * dir)] : 0xFFFFFFFFu;
             float depth = 0.0;
             vec3 wc = vec3(0.0);
             for (uint j = 0u; j < NUM_ETF; ++j) {
-                float r;
+                float r = 0.0;
                 if (MODE == 0u) {
                     vec2 zb = etf_whiten(etfs[j], xb);
-                    r = etf_segment_optical_depth_whitened(etfs[j], zf[j], zb, d);
+                    if ((mask & (1u << j)) != 0u) {
+                        r = etf_segment_optical_depth_whitened(etfs[j], zf[j], zb, d);
+                    }
                     zf[j] = zb;
-                } else {
+                } else if ((mask & (1u << j)) != 0u) {
                     r = etf_extinction(etfs[j], xf) * d;
                 }
                 depth += r;

@@ -9,13 +9,16 @@
 //! ETF count, integration mode, shading, skipping and jitter are specialization constants,
 //! so a scene pays for nothing it does not use; pipelines are cached per configuration.
 //!
-//! Empty-space skipping error: a brick is skipped only when the upper bound of
-//! Σ_j α_j exp(−½ q_j) over its feature box (exact minimum of each quadratic form over the
-//! box) is below ε per unit length. Every skipped segment lies inside a skipped brick, so the
-//! optical depth left out along a ray is ≤ ε·L (L: ray length in the box, SPEC units), and a
-//! pixel changes by at most 2ε·L (emission ≤ depth, transmittance factor ≥ 1 − ε·L). voxmix
-//! sets ε = tolerance / (2·L_diag) with the box diagonal L_diag, so the bound is
-//! `skip_tolerance` (default 1e-3, a quarter of an 8-bit level).
+//! Empty-space skipping and per-ETF culling error: with n visible ETFs, ETF j is culled in a
+//! brick when the upper bound α_j exp(−½ q_j,min) over the brick's feature box (the exact
+//! minimum of the quadratic form over the box) is below ε/n per unit length; a brick where all
+//! are culled is skipped whole. The bounds are taken over the brick dilated by 3 voxels, so a
+//! segment that starts in the brick stays inside them for steps ≤ 2 (culling is off for longer
+//! steps; whole-brick skips only ever drop segments lying inside the brick). So the optical
+//! depth left out along a ray is ≤ ε·L (L: ray length in the box, SPEC units), and a pixel
+//! changes by at most 2ε·L (emission ≤ depth, transmittance factor ≥ 1 − ε·L). voxmix sets
+//! ε = tolerance / (2·L_diag) with the box diagonal L_diag, so the bound is `skip_tolerance`
+//! (default 1e-3, a quarter of an 8-bit level).
 //!
 //! # Limitations
 //! Hardware trilinear filtering: lavapipe filters in float, but some GPUs (NVIDIA) quantize
@@ -166,7 +169,7 @@ impl GpuScene {
             self.dims[0] as u32,
             self.dims[1] as u32,
             self.dims[2] as u32,
-            0,
+            DILATION,
         ];
         let r = (|| {
             let mut rec = ctx.begin()?;
@@ -232,29 +235,41 @@ pub fn quad_form_min_over_box(mean: [f64; 2], p: [f64; 3], lo: [f64; 2], hi: [f6
     best.max(0.0)
 }
 
-/// Brick activity flags: 1 where the summed ETF extinction may reach `eps` inside the brick.
-pub fn brick_activity(bounds: &[[f32; 4]], etfs: &[Etf], eps: f64) -> Vec<u32> {
+/// Per-brick ETF masks: bit j is set where visible ETF j (in the order of
+/// [`EtfGpu::visible`]) may reach `eps / n` inside the brick's feature bounds, n being the
+/// number of visible ETFs, so that all culled ETFs together stay below `eps`. A mask of 0 marks
+/// a brick that may be skipped whole. With more than 32 visible ETFs, masks are all-ones or 0.
+pub fn brick_masks(bounds: &[[f32; 4]], etfs: &[Etf], eps: f64) -> Vec<u32> {
     let prepared: Vec<([f64; 2], [f64; 3], f64)> = etfs
         .iter()
-        .filter(|e| e.visible && e.opacity > 0.0)
+        .filter(|e| e.visible)
         .map(|e| (e.mean, e.precision(), e.opacity))
         .collect();
+    let n = prepared.len().max(1) as f64;
+    let share = eps / n;
     bounds
         .iter()
         .map(|b| {
             let lo = [b[0] as f64, b[1] as f64];
             let hi = [b[2] as f64, b[3] as f64];
-            let mut bound = 0.0;
-            for (m, p, a) in &prepared {
-                bound += a * (-0.5 * quad_form_min_over_box(*m, *p, lo, hi)).exp();
-                if bound >= eps {
-                    return 1;
+            let mut mask = 0u32;
+            for (j, (m, p, a)) in prepared.iter().enumerate() {
+                if *a > 0.0 && a * (-0.5 * quad_form_min_over_box(*m, *p, lo, hi)).exp() >= share {
+                    mask |= if j < 32 { 1 << j } else { u32::MAX };
                 }
             }
-            u32::from(bound >= eps)
+            if prepared.len() > 32 && mask != 0 {
+                u32::MAX
+            } else {
+                mask
+            }
         })
         .collect()
 }
+
+/// Brick edge dilation (voxels) of the feature bounds: per-ETF culling is exact for steps up to
+/// `DILATION − 1` voxels (see [`brick_masks`] and `glsl/render/bricks.comp`).
+pub const DILATION: u32 = 3;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 struct Key {
@@ -263,6 +278,7 @@ struct Key {
     shading: bool,
     skip: bool,
     jitter: bool,
+    cull: bool,
 }
 
 /// Statistics of one rendered frame.
@@ -333,6 +349,7 @@ impl GpuRenderer {
                     (2, SpecValue::Bool(key.shading)),
                     (3, SpecValue::Bool(key.skip)),
                     (4, SpecValue::Bool(key.jitter)),
+                    (5, SpecValue::Bool(key.cull)),
                 ],
             })?;
             slot.insert(p);
@@ -366,10 +383,12 @@ impl GpuRenderer {
         let (active, skip) = match s.skip_tolerance {
             Some(tol) if !visible.is_empty() => {
                 let eps = tol / (2.0 * scene.diagonal_units());
-                (brick_activity(&scene.bounds, etfs, eps), true)
+                (brick_masks(&scene.bounds, etfs, eps), true)
             }
-            _ => (vec![1u32; nb.max(1)], false),
+            _ => (vec![u32::MAX; nb.max(1)], false),
         };
+        // Culling per ETF is exact while a segment's end stays inside the dilated bounds.
+        let cull = skip && visible.len() <= 32 && s.step <= f64::from(DILATION - 1);
         let skipped = if skip {
             active.iter().filter(|&&a| a == 0).count()
         } else {
@@ -453,6 +472,7 @@ impl GpuRenderer {
             shading: s.shading,
             skip,
             jitter: s.jitter.is_some(),
+            cull,
         };
         self.pipeline(ctx, key)?;
         let p = &self.pipelines[&key];
