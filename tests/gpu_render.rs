@@ -287,3 +287,98 @@ fn gpu_render_stiff_etfs_never_nan() {
     r.destroy(&ctx);
     common::assert_clean(&ctx);
 }
+
+/// Per-ETF culling with several narrow ETFs: skipping/culling on vs off differ by at most the
+/// tolerance, and culling actually removes ETF evaluations (bricks with partial masks).
+#[test]
+fn gpu_render_culling_within_bound() {
+    let ctx = common::gpu();
+    let vol = blob_volume([48, 40, 44], [1.0, 1.1, 0.9], 21);
+    let s = setup(&ctx, &vol, Format::Rg16Unorm);
+    let e: Vec<Etf> = [(0.2, 0.3), (0.45, 0.5), (0.7, 0.25), (0.9, 0.1)]
+        .iter()
+        .enumerate()
+        .map(|(i, &(m0, m1))| {
+            Etf::new(
+                [m0, m1],
+                [0.001, 0.0, 0.004],
+                [1.0 - 0.2 * i as f64, 0.3 + 0.2 * i as f64, 0.5],
+                0.8,
+                true,
+            )
+            .expect("etf")
+        })
+        .collect();
+    let masks = voxmix::render::gpu::brick_masks(
+        &s.scene.bounds,
+        &e,
+        1e-3 / (2.0 * s.scene.diagonal_units()),
+    );
+    let partial = masks.iter().filter(|&&m| m != 0 && m != 0b1111).count();
+    assert!(partial > 0, "expected bricks that see only some ETFs");
+    let mut r = GpuRenderer::new();
+    for step in [0.5, 1.0, 2.0, 3.0] {
+        let mut st = RenderSettings::new(Camera::default_for_box(s.scene.extent, 64, 56));
+        st.step = step;
+        st.skip_tolerance = None;
+        let (full, _) = r.render(&ctx, &s.scene, &e, &st).expect("render");
+        st.skip_tolerance = Some(1e-3);
+        let (culled, stats) = r.render(&ctx, &s.scene, &e, &st).expect("render");
+        let err = full
+            .iter()
+            .zip(&culled)
+            .flat_map(|(a, b)| (0..4).map(move |c| (a[c] - b[c]).abs() as f64))
+            .fold(0.0, f64::max);
+        eprintln!(
+            "step {step}: {partial} partial-mask bricks, {} skipped, max change {err:.2e}",
+            stats.bricks_skipped
+        );
+        assert!(
+            err <= 1e-3 + 1e-6,
+            "culling changed a pixel by {err} at step {step}"
+        );
+    }
+    s.scene.destroy(&ctx);
+    r.destroy(&ctx);
+    common::assert_clean(&ctx);
+}
+
+/// The exact box minimum of a quadratic form against a dense grid search.
+#[test]
+fn quad_form_box_minimum_matches_brute_force() {
+    use voxmix::render::gpu::quad_form_min_over_box;
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    for _ in 0..200 {
+        let a: f64 = rng.random_range(1.0..1e4);
+        let c: f64 = rng.random_range(1.0..1e4);
+        let b: f64 = rng.random_range(-0.99..0.99) * (a * c).sqrt();
+        let mean = [rng.random_range(-0.5..1.5), rng.random_range(-0.5..1.5)];
+        let lo = [rng.random_range(0.0..0.8), rng.random_range(0.0..0.8)];
+        let hi = [
+            lo[0] + rng.random_range(0.0..0.2),
+            lo[1] + rng.random_range(0.0..0.2),
+        ];
+        let q = |x: f64, y: f64| {
+            let (dx, dy) = (x - mean[0], y - mean[1]);
+            a * dx * dx + 2.0 * b * dx * dy + c * dy * dy
+        };
+        let mut brute = f64::INFINITY;
+        for i in 0..=200 {
+            for j in 0..=200 {
+                let x = lo[0] + (hi[0] - lo[0]) * i as f64 / 200.0;
+                let y = lo[1] + (hi[1] - lo[1]) * j as f64 / 200.0;
+                brute = brute.min(q(x, y));
+            }
+        }
+        let exact = quad_form_min_over_box(mean, [a, b, c], lo, hi);
+        assert!(
+            exact <= brute * (1.0 + 1e-12) + 1e-12,
+            "exact {exact} above grid {brute}"
+        );
+        // The grid is within (spacing · gradient) of the true minimum.
+        assert!(
+            brute - exact <= 1e-2 * (1.0 + brute),
+            "exact {exact} far below grid {brute}"
+        );
+    }
+}
