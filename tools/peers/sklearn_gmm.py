@@ -51,6 +51,9 @@ def fail(msg):
 
 def load_array(path, what, ndim=None, shape_tail=None):
     try:
+        with open(path, "rb") as f:
+            if f.read(6) != b"\x93NUMPY":
+                fail(f"{what} file {path} is not a .npy file (numpy.save format)")
         a = np.load(path, allow_pickle=False)
     except Exception as e:  # noqa: BLE001 - report any read failure with the file name
         fail(f"cannot read {what} file {path}: {e}")

@@ -5,6 +5,7 @@ scene of a voxmix model file (SPEC §3–§5). Prints ONE JSON object on stdout;
     python3 tools/peers/vtk_raycast.py --raw VOL.raw --dims X,Y,Z --type uint8|uint16|int16|float32
         [--spacing sx,sy,sz] --model MODEL.json --width W --height H --step S --frames N
         [--camera CAMERA.json] [--out OUT.png] [--y-axis vtk-gradient|feature] [--tf-size 512]
+        [--geometry cells|points]
 
 Offscreen OpenGL: unless VTK_DEFAULT_OPENGL_WINDOW is already set, this script asks VTK for its
 EGL render window (vtkEGLRenderWindow), which on a machine without a GPU is Mesa's llvmpipe (the
@@ -14,10 +15,13 @@ setup.sh). The JSON's "renderer" is the GL_RENDERER string VTK reports.
 How the voxmix scene maps onto VTK (read from VTK's source, Rendering/VolumeOpenGL2:
 vtkVolumeShaderComposer.h, vtkVolumeTexture.cxx, vtkOpenGLVolumeTransferFunction2D.cxx):
 
-* Geometry. VTK places point (i, j, k) of an image at origin + (i, j, k)·spacing; we set
-  origin = spacing/2, so voxel centres sit where SPEC §1 puts them. VTK's volume box is then the
-  region of voxel centres, [s/2, (n − ½)s], half a voxel smaller on every side than voxmix's box
-  [0, n·s] (whose outer half-voxel shell holds clamped edge features).
+* Geometry ("--geometry cells", the default). The voxels are given to VTK as CELL data of an
+  image of (nx+1)·(ny+1)·(nz+1) points with origin 0: VTK's volume box is then SPEC §1's box
+  [0, n·s], its 3D texture has texel centres at the voxel centres (i + ½)·s, and clamp-to-edge
+  reproduces SPEC §4's clamped features in the outer half-voxel shell. "--geometry points"
+  (VTK's usual point data, origin s/2) puts the samples at the same places but VTK's box is
+  then the region of voxel centres, half a voxel smaller on every side — visible where an ETF
+  covers the air at the box faces (headsq: 27 dB against voxmix, cells: 54 dB).
 * TF axes. With a 2D TF VTK looks up texture2D(tf, (s, t)) with
   s = the scalar mapped to [0, 1] over the data's range (exactly value' for float data; for
   integer data VTK's scale/bias assumes 2^bits rather than 2^bits − 1 steps, so
@@ -189,6 +193,8 @@ def main():
     p.add_argument("--out", help="PNG of the last frame")
     p.add_argument("--y-axis", default="vtk-gradient", choices=["vtk-gradient", "feature"])
     p.add_argument("--tf-size", type=int, default=512, help="2D TF texture is tf-size squared")
+    p.add_argument("--geometry", default="cells", choices=["points", "cells"],
+                   help="voxels as VTK point data (box = voxel centres) or cell data")
     a = p.parse_args()
 
     try:
@@ -245,14 +251,20 @@ def main():
                                              vtkVolumeProperty, vtkWindowToImageFilter)
     from vtkmodules.vtkRenderingVolume import vtkGPUVolumeRayCastMapper
 
-    # --- The volume: point data, voxel centres at (i + ½)·s (SPEC §1).
+    # --- The volume: voxel centres at (i + ½)·s (SPEC §1); cell data gives SPEC's box too.
     img = vtkImageData()
-    img.SetDimensions(*dims)
     img.SetSpacing(*spacing)
-    img.SetOrigin(*[0.5 * s for s in spacing])
+    if a.geometry == "points":
+        img.SetDimensions(*dims)
+        img.SetOrigin(*[0.5 * s for s in spacing])
+        data = img.GetPointData()
+    else:
+        img.SetDimensions(*[d + 1 for d in dims])
+        img.SetOrigin(0.0, 0.0, 0.0)
+        data = img.GetCellData()
     scal = numpy_to_vtk(np.ascontiguousarray(vol).ravel(), deep=1)
     scal.SetName("scalars")
-    img.GetPointData().SetScalars(scal)
+    data.SetScalars(scal)
 
     # --- The 2D TF over VTK's axes, evaluated at texel centres in voxmix's coordinates.
     n = a.tf_size
@@ -274,11 +286,17 @@ def main():
         g_model = grad_f * info["gradient_max"] * (vmax - vmin) / ((vr_m[1] - vr_m[0]) * gmax_m)
         g_arr = numpy_to_vtk(g_model.astype(np.float32).ravel(), deep=1)
         g_arr.SetName("gradient_feature")
-        img.GetPointData().AddArray(g_arr)
+        data.AddArray(g_arr)
         mapper.SetTransfer2DYAxisArray("gradient_feature")
         glo, ghi = float(g_model.min()), float(g_model.max())
         grad = glo + s * (ghi - glo)
         y_top = ghi
+    dv, dg = abs(value[1] - value[0]), abs(grad[1] - grad[0])
+    for j, (_, icov, _, _) in enumerate(etfs):
+        cov = np.linalg.inv(icov)
+        if math.sqrt(cov[0, 0]) < 2 * dv or math.sqrt(cov[1, 1]) < 2 * dg:
+            note(f"ETF {j} (σ = {math.sqrt(cov[0, 0]):.2g}, {math.sqrt(cov[1, 1]):.2g}) is narrower "
+                 f"than 2 TF texels ({dv:.2g}, {dg:.2g}); raise --tf-size")
     gv, vv = np.meshgrid(grad, value, indexing="ij")  # rows: t (y axis), columns: s
     rgba = etf_table(etfs, vv, gv, a.step).astype(np.float32)
     tf = vtkImageData()
@@ -372,6 +390,7 @@ def main():
         "sample_distance": a.step * min_sp,
         "etfs": len(etfs),
         "y_axis": a.y_axis,
+        "geometry": a.geometry,
         "gradient_axis_top": y_top,
         "tf_size": n,
         "frames": a.frames,
