@@ -818,8 +818,10 @@ fn vtk_peer(
             &step.to_string(),
             "--frames",
             "4",
+            "--y-axis",
+            y_axis,
             "--out",
-            &dir.join(format!("{name}.vtk.png")).display().to_string(),
+            &dir.join(format!("{name}.vtk-{y_axis}.png")).display().to_string(),
         ])
         .output()
         .context("running python3 tools/peers/vtk_raycast.py (run tools/peers/setup.sh first)")?;
@@ -924,24 +926,28 @@ pub fn bench_render(cli: &Cli, a: &BenchRenderArgs) -> Result<()> {
                 max_err: None,
             });
             if a.vtk {
-                match vtk_peer(&vol, &model, &a.output, &name, w, h, 1.0, &cam) {
-                    Ok(j) => rows.push(RenderRow {
-                        table: "peer".into(),
-                        volume: name.clone(),
-                        dims: vol.dims,
-                        width: w,
-                        height: h,
-                        integration: "vtk 2D TF".into(),
-                        step: 1.0,
-                        etfs: ne,
-                        renderer: format!("VTK {}", j["version"].as_str().unwrap_or("?")),
-                        device: j["renderer"].as_str().unwrap_or("?").to_string(),
-                        ms_per_frame: j["seconds_per_frame"].as_f64().unwrap_or(f64::NAN) * 1e3,
-                        fps: j["fps"].as_f64().unwrap_or(f64::NAN),
-                        rmse: None,
-                        max_err: None,
-                    }),
-                    Err(e) => log::warn!("{e:#}"),
+                // `feature`: VTK samples voxmix's own gradient' (the like-for-like scene);
+                // `vtk-gradient`: VTK computes its gradient as a VTK user would set it up.
+                for y_axis in ["feature", "vtk-gradient"] {
+                    match vtk_peer(&vol, &model, &a.output, &name, w, h, 1.0, &cam, y_axis) {
+                        Ok(j) => rows.push(RenderRow {
+                            table: "peer".into(),
+                            volume: name.clone(),
+                            dims: vol.dims,
+                            width: w,
+                            height: h,
+                            integration: format!("vtk 2D TF ({y_axis})"),
+                            step: 1.0,
+                            etfs: ne,
+                            renderer: format!("VTK {}", j["version"].as_str().unwrap_or("?")),
+                            device: j["renderer"].as_str().unwrap_or("?").to_string(),
+                            ms_per_frame: j["seconds_per_frame"].as_f64().unwrap_or(f64::NAN) * 1e3,
+                            fps: j["fps"].as_f64().unwrap_or(f64::NAN),
+                            rmse: None,
+                            max_err: None,
+                        }),
+                        Err(e) => log::warn!("{e:#}"),
+                    }
                 }
             }
             Ok(())
