@@ -785,6 +785,7 @@ fn vtk_peer(
     h: u32,
     step: f64,
     cam: &Camera,
+    y_axis: &str,
 ) -> Result<serde_json::Value> {
     let (raw, ty) = write_raw_u8_or_f32(vol, dir, name)?;
     let mp = dir.join(format!("{name}.model.json"));
@@ -821,7 +822,9 @@ fn vtk_peer(
             "--y-axis",
             y_axis,
             "--out",
-            &dir.join(format!("{name}.vtk-{y_axis}.png")).display().to_string(),
+            &dir.join(format!("{name}.vtk-{y_axis}.png"))
+                .display()
+                .to_string(),
         ])
         .output()
         .context("running python3 tools/peers/vtk_raycast.py (run tools/peers/setup.sh first)")?;
