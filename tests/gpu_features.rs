@@ -199,3 +199,49 @@ fn gpu_histogram_edges_and_heavy_bins() {
     g.destroy(&ctx);
     common::assert_clean(&ctx);
 }
+
+/// GPU features of a real volume (the shipped CT head, anisotropic spacing 3.2×3.2×1.5)
+/// against the f64 reference: stated bounds 1e-5 on value' and 1e-4 on gradient'.
+#[test]
+fn gpu_features_match_f64_on_real_volume() {
+    let ctx = common::gpu();
+    let p = std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/data/headsq.nrrd"
+    ));
+    let vol =
+        voxmix::volume::open(p, &voxmix::volume::OpenOptions::default()).expect("shipped volume");
+    let cpu = compute_features_f64(&vol, None, None).expect("cpu");
+    let g = compute_features_gpu(
+        &ctx,
+        &vol,
+        &FeatureOptions {
+            keep_features: true,
+            image: None,
+            bins: Some([256, 256]),
+            ..Default::default()
+        },
+    )
+    .expect("gpu");
+    let f = g.read_features(&ctx).expect("read");
+    let ev = max_abs_diff(&f, &cpu.data, 0);
+    let eg = max_abs_diff(&f, &cpu.data, 1);
+    eprintln!(
+        "headsq: max|Δvalue'| {ev:.2e}, max|Δgradient'| {eg:.2e}, gmax gpu {} cpu {}",
+        g.norm.gmax, cpu.norm.gmax
+    );
+    assert!(ev <= 1e-5 && eg <= 1e-4, "value' {ev}, gradient' {eg}");
+    let h = g.histogram.as_ref().expect("hist");
+    let h64 = cpu.histogram([256, 256]);
+    let moved: f64 = (0..h.len())
+        .map(|b| (h.count[b] - h64.count[b]).abs())
+        .sum::<f64>()
+        / 2.0;
+    eprintln!(
+        "headsq: {moved} of {} voxels in a different bin than the f64 histogram",
+        vol.len()
+    );
+    assert!(moved <= 1e-3 * vol.len() as f64);
+    g.destroy(&ctx);
+    common::assert_clean(&ctx);
+}
