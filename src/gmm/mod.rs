@@ -28,6 +28,7 @@ mod fastmath;
 pub mod gaussian;
 pub mod gpu;
 pub mod greedy;
+pub mod incremental;
 pub mod model;
 pub mod params;
 pub mod synth;
