@@ -45,6 +45,8 @@ pub enum Command {
     Fit(FitArgs),
     /// Ray-cast a volume with the ETFs of a model (SPEC §4) to a PNG.
     Render(RenderArgs),
+    /// Fit every step of a time series, individually or incrementally (SPEC §6).
+    Series(crate::cli_series::SeriesArgs),
 }
 
 /// Where to compute.
@@ -412,6 +414,7 @@ pub fn main() -> i32 {
         Command::Histogram(a) => cmd_histogram(&cli, a),
         Command::Fit(a) => crate::cli_fit::cmd_fit(&cli, a),
         Command::Render(a) => crate::cli_fit::cmd_render(&cli, a),
+        Command::Series(a) => crate::cli_series::cmd_series(&cli, a),
     };
     match r {
         Ok(()) => 0,

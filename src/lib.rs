@@ -18,12 +18,14 @@
 
 pub mod cli;
 pub mod cli_fit;
+pub mod cli_series;
 pub mod features;
 pub mod gmm;
 pub mod gpu;
 pub mod pipeline;
 pub mod plot;
 pub mod render;
+pub mod series;
 pub mod tf;
 pub mod util;
 pub mod volume;

@@ -1,0 +1,334 @@
+//! `voxmix series fit`: individual or incremental classification of a time series
+//! (SPEC §6), one model file per step plus an `index.json`.
+//!
+//! Output folder: `step_NNN.json` (SPEC §3 model files, NNN = index in the whole series,
+//! zero-padded to 3 digits or more) and `index.json`:
+//! `{"format": "voxmix-series-fit", "version": 1, "method": "incremental"|"individual",
+//! "memory", "interval": [a, b], "start", "normalization": {vmin, vmax, gmax},
+//! "sources": [every step's file], "steps": [{"step", "source", "model", "log_likelihood_per_voxel",
+//! "iterations", "converged", "from_step", "dying_components", "seconds",
+//! "individual": {"loglik", "iterations", "converged"} (with --compare), "gap"}],
+//! "gap_threshold", "suggested_boundaries"}`. All files are written atomically after every
+//! step has been fitted, so a failed run leaves no index.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context as _, Result};
+use clap::{Args, Subcommand};
+
+use crate::cli::{parse_bins, Cli, VolumeArgs};
+use crate::cli_fit::{maybe_gpu, MethodArg};
+use crate::gmm::model::Model;
+use crate::gmm::{EmParams, RegCovar};
+use crate::pipeline::Method;
+use crate::series::{self, Init, Series, SeriesFitOptions, DEFAULT_GAP_THRESHOLD};
+
+/// `voxmix series …`.
+#[derive(Args, Debug)]
+pub struct SeriesArgs {
+    #[command(subcommand)]
+    pub command: SeriesCommand,
+}
+
+/// Series subcommands.
+#[derive(Subcommand, Debug)]
+pub enum SeriesCommand {
+    /// Fit every step of a series (incremental by default, or --individual).
+    Fit(SeriesFitArgs),
+}
+
+/// `voxmix series fit`.
+#[derive(Args, Debug)]
+pub struct SeriesFitArgs {
+    /// The series: a folder of volumes (natural file-name order), a glob pattern such as
+    /// 'data/gs_v_t*.raw' (quote it), or a 4D NIfTI/NRRD/MetaImage file.
+    pub series: PathBuf,
+    /// Raw layout of every step: dims as X,Y,Z.
+    #[arg(long, value_name = "X,Y,Z")]
+    pub dims: Option<String>,
+    /// Raw voxel type: uint8 int8 uint16 int16 uint32 int32 float32 float64.
+    #[arg(long = "type", value_name = "TYPE")]
+    pub voxel_type: Option<String>,
+    /// Raw byte order: little or big.
+    #[arg(long, value_name = "little|big")]
+    pub endian: Option<String>,
+    /// Raw header bytes to skip.
+    #[arg(long, default_value_t = 0)]
+    pub header_bytes: u64,
+    /// Override the spacing: X,Y,Z (or one number).
+    #[arg(long, value_name = "X,Y,Z")]
+    pub spacing: Option<String>,
+    /// Steps to fit: A..B (half-open), A..=B, A.. or ..B (default: all).
+    #[arg(long, value_name = "A..B")]
+    pub interval: Option<String>,
+    /// Start step of incremental classification (default: the interval's first).
+    #[arg(long)]
+    pub start: Option<usize>,
+    /// Components (greedy EM on the start step, or on every step with --individual).
+    #[arg(
+        short = 'k',
+        long = "components",
+        value_name = "K",
+        conflicts_with = "init"
+    )]
+    pub k: Option<usize>,
+    /// Start from this model (refined by EM on the start step).
+    #[arg(long, value_name = "MODEL.json")]
+    pub init: Option<PathBuf>,
+    /// Independent greedy fit per step instead of incremental classification.
+    #[arg(long)]
+    pub individual: bool,
+    /// Incremental runs: also fit each step individually, record the log-likelihood gap
+    /// and suggest interval boundaries.
+    #[arg(long, conflicts_with = "individual")]
+    pub compare: bool,
+    /// Memory λ ∈ [0, 1] of incremental EM (1: the paper; 0: EM warm-started from t−1).
+    #[arg(long, default_value_t = 1.0)]
+    pub memory: f64,
+    /// Data EM runs on.
+    #[arg(long, value_enum, default_value = "histogram")]
+    pub method: MethodArg,
+    /// Histogram bins: B or BXxBY.
+    #[arg(long, default_value = "256")]
+    pub bins: String,
+    /// Random seed of the greedy fits.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Absolute covariance regularization (normalized units²).
+    #[arg(long, value_name = "R")]
+    pub reg_covar: Option<f64>,
+    /// Convergence tolerance (nats per voxel).
+    #[arg(long, default_value_t = 1e-5)]
+    pub tol: f64,
+    /// Maximum EM iterations per EM run.
+    #[arg(long, default_value_t = 500)]
+    pub max_iter: usize,
+    /// Workgroups of the GPU EM pass.
+    #[arg(long, default_value_t = 256)]
+    pub workgroups: u32,
+    /// Gap (individual − incremental log-likelihood, nats/voxel) above which a step is a
+    /// suggested interval boundary.
+    #[arg(long, default_value_t = DEFAULT_GAP_THRESHOLD)]
+    pub gap_threshold: f64,
+    /// Output folder (created): step_NNN.json and index.json.
+    #[arg(short, long, value_name = "MODELS_DIR")]
+    pub output: PathBuf,
+}
+
+/// Parses `A..B`, `A..=B`, `A..`, `..B` against a series of `n` steps (half-open result).
+///
+/// # Errors
+/// Malformed text.
+pub fn parse_interval(s: &str, n: usize) -> Result<std::ops::Range<usize>> {
+    let bad = || {
+        anyhow::anyhow!(
+            "--interval: expected A..B (half-open), A..=B, A.. or ..B with step indices, got `{s}`"
+        )
+    };
+    let (a, b, incl) = if let Some((a, b)) = s.split_once("..=") {
+        (a, b, true)
+    } else if let Some((a, b)) = s.split_once("..") {
+        (a, b, false)
+    } else {
+        return Err(bad());
+    };
+    let num = |x: &str| -> Result<Option<usize>> {
+        let x = x.trim();
+        if x.is_empty() {
+            Ok(None)
+        } else {
+            x.parse().map(Some).map_err(|_| bad())
+        }
+    };
+    let a = num(a)?.unwrap_or(0);
+    let b = match (num(b)?, incl) {
+        (Some(b), true) => b + 1,
+        (Some(b), false) => b,
+        (None, true) => return Err(bad()),
+        (None, false) => n,
+    };
+    Ok(a..b)
+}
+
+/// `voxmix series …`.
+///
+/// # Errors
+/// Any failure, naming the file or flag.
+pub fn cmd_series(cli: &Cli, a: &SeriesArgs) -> Result<()> {
+    match &a.command {
+        SeriesCommand::Fit(f) => cmd_series_fit(cli, f),
+    }
+}
+
+fn bar(len: usize, prefix: &str) -> indicatif::ProgressBar {
+    let pb = indicatif::ProgressBar::new(len as u64);
+    pb.set_style(
+        indicatif::ProgressStyle::with_template("{prefix} [{elapsed}] {bar:30} {pos}/{len} {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    pb.set_prefix(prefix.to_string());
+    pb
+}
+
+fn cmd_series_fit(cli: &Cli, a: &SeriesFitArgs) -> Result<()> {
+    let vargs = VolumeArgs {
+        volume: a.series.clone(),
+        dims: a.dims.clone(),
+        voxel_type: a.voxel_type.clone(),
+        endian: a.endian.clone(),
+        header_bytes: a.header_bytes,
+        spacing: a.spacing.clone(),
+        ..Default::default()
+    };
+    let opts = vargs.options()?;
+    let s = Series::open(&a.series, &opts)?;
+    let n = s.len();
+    let interval = match &a.interval {
+        Some(t) => parse_interval(t, n)?,
+        None => 0..n,
+    };
+    let start = a.start.unwrap_or(interval.start);
+    let init = match (&a.k, &a.init) {
+        (Some(k), None) => Init::K(*k),
+        (None, Some(p)) => Init::Model(Box::new(Model::load(p)?)),
+        (None, None) => bail!("give the component count -k K or a start model --init MODEL.json"),
+        (Some(_), Some(_)) => bail!("-k and --init exclude each other"),
+    };
+    let mut p = EmParams::new(init_k(&init).max(1))
+        .tol(a.tol)
+        .max_iter(a.max_iter)
+        .seed(a.seed);
+    if let Some(r) = a.reg_covar {
+        p = p.reg_covar(RegCovar::Absolute(r));
+    }
+    let o = SeriesFitOptions {
+        interval: interval.clone(),
+        start,
+        init,
+        individual: a.individual,
+        compare: a.compare,
+        memory: a.memory,
+        method: match a.method {
+            MethodArg::Voxels => Method::Voxels,
+            MethodArg::Histogram => Method::Histogram,
+        },
+        bins: parse_bins(&a.bins)?,
+        params: p.check()?,
+        workgroups: a.workgroups,
+        gap_threshold: a.gap_threshold,
+    };
+    let ctx = maybe_gpu(cli)?;
+    std::fs::create_dir_all(&a.output)
+        .with_context(|| format!("{}: cannot create the output folder", a.output.display()))?;
+    let pb = bar(2 * n, "normalization");
+    let norm = series::shared_normalization(&s, ctx.as_ref(), &mut |_, _| pb.inc(1))?;
+    pb.finish_and_clear();
+    let pb = bar(interval.len(), "fit");
+    let mut on_step = |sf: &series::StepFit| {
+        pb.inc(1);
+        pb.set_message(format!(
+            "step {}: {:.4} nats/voxel, {} iterations",
+            sf.step, sf.loglik, sf.iterations
+        ));
+    };
+    let mut progress = |_: &crate::gmm::Progress| std::ops::ControlFlow::Continue(());
+    let fit = series::fit_series(
+        &s,
+        ctx.as_ref(),
+        &o,
+        Some(norm),
+        &mut on_step,
+        &mut progress,
+    );
+    pb.finish_and_clear();
+    let fit = fit?;
+    if let Some(c) = &ctx {
+        crate::cli::finish_gpu(c)?;
+    }
+    let width = format!("{}", n.saturating_sub(1)).len().max(3);
+    let mut steps = Vec::new();
+    for sf in &fit.steps {
+        let name = format!("step_{:0width$}.json", sf.step);
+        sf.model.save(&a.output.join(&name))?;
+        let mut e = serde_json::json!({
+            "step": sf.step, "source": sf.source, "model": name,
+            "log_likelihood_per_voxel": sf.loglik, "iterations": sf.iterations,
+            "converged": sf.converged, "from_step": sf.from, "seconds": sf.seconds,
+        });
+        if !sf.dying.is_empty() {
+            e["dying_components"] = serde_json::json!(sf.dying);
+        }
+        if let Some(i) = &sf.individual {
+            e["individual"] = serde_json::json!(i);
+            e["gap"] = serde_json::json!(sf.gap());
+        }
+        steps.push(e);
+    }
+    let index = serde_json::json!({
+        "format": "voxmix-series-fit", "version": 1,
+        "method": if a.individual { "individual" } else { "incremental" },
+        "memory": if a.individual { serde_json::Value::Null } else { a.memory.into() },
+        "data": o.method.name(),
+        "interval": [interval.start, interval.end], "start": start,
+        "normalization": {"vmin": fit.norm.vmin, "vmax": fit.norm.vmax, "gmax": fit.norm.gmax},
+        "sources": (0..n).map(|t| s.step_name(t)).collect::<Vec<_>>(),
+        "device": ctx.as_ref().map(|c| c.info().name.clone()).unwrap_or_else(|| "cpu (f64)".into()),
+        "steps": steps,
+        "gap_threshold": a.gap_threshold,
+        "suggested_boundaries": fit.boundaries,
+    });
+    let idx = a.output.join("index.json");
+    crate::util::write_atomic(&idx, &serde_json::to_vec_pretty(&index)?)
+        .with_context(|| format!("{}: cannot write", idx.display()))?;
+    for sf in &fit.steps {
+        let extra = match sf.individual.as_ref() {
+            Some(i) => format!(
+                "  individual {:.5} ({} it.)  gap {:+.5}",
+                i.loglik,
+                i.iterations,
+                i.loglik - sf.loglik
+            ),
+            None => String::new(),
+        };
+        println!(
+            "step {:>3}: {:.5} nats/voxel, {:>4} iterations{}{}",
+            sf.step,
+            sf.loglik,
+            sf.iterations,
+            if sf.converged { "" } else { " (NOT converged)" },
+            extra
+        );
+    }
+    if !fit.boundaries.is_empty() {
+        println!(
+            "suggested interval boundaries (gap > {} nats/voxel): {:?}",
+            a.gap_threshold, fit.boundaries
+        );
+    }
+    println!("-> {}", a.output.display());
+    Ok(())
+}
+
+fn init_k(i: &Init) -> usize {
+    match i {
+        Init::K(k) => *k,
+        Init::Model(m) => m.components.len(),
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn intervals() {
+        assert_eq!(parse_interval("2..5", 9).unwrap(), 2..5);
+        assert_eq!(parse_interval("2..=5", 9).unwrap(), 2..6);
+        assert_eq!(parse_interval("3..", 9).unwrap(), 3..9);
+        assert_eq!(parse_interval("..4", 9).unwrap(), 0..4);
+        assert!(parse_interval("3", 9).is_err());
+        assert!(parse_interval("a..4", 9).is_err());
+        assert!(parse_interval("1..=", 9).is_err());
+    }
+}
