@@ -398,7 +398,7 @@ pub fn shared_normalization(
         hi = hi.max(b);
         on_step(0, t);
     }
-    if !(hi > lo) {
+    if hi.partial_cmp(&lo) != Some(Ordering::Greater) {
         return Err(SeriesError::Invalid(format!(
             "{}: every voxel of every step has the value {lo}; a constant series has no feature space (SPEC §2)",
             series.step_name(0)

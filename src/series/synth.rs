@@ -215,7 +215,7 @@ mod tests {
         assert!((val[c] as f64 - 0.9).abs() < 0.06);
         assert_eq!(lab[0], 0);
         assert!((val[0] as f64).abs() < 0.06);
-        assert!(lab.iter().any(|&x| x == 2) && lab.iter().any(|&x| x == 3));
+        assert!(lab.contains(&2) && lab.contains(&3));
         // Seeded: the same step twice is identical, another step differs.
         assert_eq!(shells_step(&spec, 2).0, v);
         assert_ne!(shells_step(&spec, 1).0.data, v.data);
