@@ -192,7 +192,8 @@ mod tests {
 
     #[test]
     fn shells_roundtrip_through_nrrd() {
-        let spec = ShellsSpec::new(12, 3, 4);
+        let mut spec = ShellsSpec::new(24, 3, 4);
+        spec.width = 0.5;
         let (v, l, truth) = shells_step(&spec, 2);
         assert_eq!(truth.values[2], 0.53);
         let dir = tempfile::tempdir().unwrap();
@@ -210,7 +211,8 @@ mod tests {
         let VoxelData::F32(val) = &v.data else {
             panic!()
         };
-        let c = v.index(6, 6, 6);
+        // Step 2's centre is (13.2, 12.6, 11.4).
+        let c = v.index(13, 12, 11);
         assert_eq!(lab[c], 1);
         assert!((val[c] as f64 - 0.9).abs() < 0.06);
         assert_eq!(lab[0], 0);
@@ -220,7 +222,7 @@ mod tests {
         assert_eq!(shells_step(&spec, 2).0, v);
         assert_ne!(shells_step(&spec, 1).0.data, v.data);
         let bad = Volume {
-            data: VoxelData::I16(vec![0; 12 * 12 * 12]),
+            data: VoxelData::I16(vec![0; 24 * 24 * 24]),
             ..v.clone()
         };
         assert!(nrrd_bytes(&bad, true).is_err());
