@@ -44,6 +44,11 @@
 //! Stationary data: if Θ* is a converged EM fixed point on X and step t+1 is X again, then
 //! E = n, x̄_j = μ*_j and W/n = Σ*_j − reg, so the blend returns Θ* exactly.
 //!
+//! Behaviour: with λ = 1 a component whose data move by v per step lags behind by about v
+//! (the lag L obeys L' ≈ (L + v)/2, tested), and after an abrupt change of the feature space
+//! the model needs several steps to catch up; λ < 1 shortens the memory. `voxmix series fit
+//! --compare` measures the resulting log-likelihood gap per step.
+//!
 //! Everything goes through `&mut dyn EmData` ([`EmData::accumulate`] only), so the GPU
 //! implementation (`gmm::gpu::GpuEm`) works unchanged.
 
@@ -735,5 +740,46 @@ mod tests {
             mass: vec![1.0, f64::NAN, 1.0],
         };
         assert!(step(&mut d, &bad, &params(1e-8, 1.0), &mut no_progress).is_err());
+    }
+
+    #[test]
+    fn grouped_data_tracks_and_stays_monotone() {
+        // The same driver on histogram groups (what the GPU and CPU histogram paths use).
+        let hist = |t: usize, seed: u64| {
+            let (x, _) = sample_mixture(&drifting(t), 20000, seed);
+            let mut h = crate::features::Histogram2D::new([64, 64]);
+            for p in &x {
+                h.add([p[0].clamp(0.0, 1.0), p[1].clamp(0.0, 1.0)], 1.0);
+            }
+            crate::gmm::GroupedData::from_histogram(&h).unwrap()
+        };
+        let p = params(1e-10, 1.0);
+        let mut g0 = hist(0, 21);
+        let m0 = em(&mut g0, drifting(0), &p.em, &mut no_progress).unwrap();
+        let mut prior = Prior {
+            mass: cumulative_posteriors(&mut g0, &m0.mixture).unwrap(),
+            mixture: m0.mixture,
+        };
+        for t in 1..5 {
+            let mut g = hist(t, 21 + t as u64);
+            let r = step(&mut g, &prior, &p, &mut no_progress).unwrap();
+            for w in r.objective_trace.windows(2) {
+                assert!(
+                    w[1] >= w[0] - 1e-9 * (1.0 + w[0].abs()),
+                    "step {t}: {} → {}",
+                    w[0],
+                    w[1]
+                );
+            }
+            for j in 0..3 {
+                let m = r.mixture.comps[j].mean;
+                let tm = drifting(t).comps[j].mean;
+                let err = ((m[0] - tm[0]).powi(2) + (m[1] - tm[1]).powi(2)).sqrt();
+                assert!(err < 0.07, "step {t}, component {j}: off by {err}");
+            }
+            let e: f64 = r.mass.iter().sum();
+            assert!((e - 20000.0).abs() < 1e-6 * 20000.0);
+            prior = r.prior();
+        }
     }
 }
