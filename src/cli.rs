@@ -50,6 +50,8 @@ pub enum Command {
     /// Benchmarks: error against run time, with peers measured in the same run.
     #[command(subcommand)]
     Bench(crate::bench::BenchCommand),
+    /// Fit every step of a time series, individually or incrementally (SPEC §6).
+    Series(crate::cli_series::SeriesArgs),
 }
 
 /// `voxmix edit`.
@@ -451,6 +453,7 @@ pub fn main() -> i32 {
         Command::Bench(crate::bench::BenchCommand::Render(a)) => {
             crate::bench::bench_render(&cli, a)
         }
+        Command::Series(a) => crate::cli_series::cmd_series(&cli, a),
     };
     match r {
         Ok(()) => 0,

@@ -19,6 +19,7 @@
 pub mod bench;
 pub mod cli;
 pub mod cli_fit;
+pub mod cli_series;
 pub mod explore;
 pub mod features;
 pub mod gmm;
@@ -26,6 +27,7 @@ pub mod gpu;
 pub mod pipeline;
 pub mod plot;
 pub mod render;
+pub mod series;
 pub mod tf;
 pub mod util;
 pub mod volume;
