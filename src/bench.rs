@@ -54,6 +54,10 @@ pub struct BenchEmArgs {
     /// Run scikit-learn (tools/peers/sklearn_gmm.py) on volumes up to this many voxels (0: never).
     #[arg(long, default_value_t = 20_000_000)]
     pub sklearn_max: usize,
+    /// Iteration cap of the scikit-learn peer (its per-iteration time is the comparison; a
+    /// capped run is reported as not converged).
+    #[arg(long, default_value_t = 20)]
+    pub sklearn_max_iter: usize,
     /// EM tolerance (nats per voxel) for every method, the peer included.
     #[arg(long, default_value_t = 1e-5)]
     pub tol: f64,
@@ -180,7 +184,13 @@ fn exact_ll(ctx: &Context, prep: &pipeline::Prepared<'_>, mix: &Mixture) -> Resu
     Ok(pipeline::exact_loglik(prep, mix)?.0)
 }
 
-fn sklearn(features: &[[f32; 2]], k: usize, tol: f64, dir: &Path) -> Result<serde_json::Value> {
+fn sklearn(
+    features: &[[f32; 2]],
+    k: usize,
+    tol: f64,
+    max_iter: usize,
+    dir: &Path,
+) -> Result<serde_json::Value> {
     let npy = dir.join("features.npy");
     write_npy_f32_n2(&npy, features)?;
     let script = Path::new(concat!(
@@ -196,6 +206,8 @@ fn sklearn(features: &[[f32; 2]], k: usize, tol: f64, dir: &Path) -> Result<serd
             &k.to_string(),
             "--tol",
             &tol.to_string(),
+            "--max-iter",
+            &max_iter.to_string(),
         ])
         .output()
         .context("running python3 tools/peers/sklearn_gmm.py (run tools/peers/setup.sh first)")?;
@@ -436,7 +448,7 @@ pub fn bench_em(cli: &Cli, a: &BenchEmArgs) -> Result<()> {
                     vrows.push(rw);
                 }
                 if a.sklearn_max > 0 && n <= a.sklearn_max {
-                    match sklearn(&prep.host, k, a.tol, &a.output) {
+                    match sklearn(&prep.host, k, a.tol, a.sklearn_max_iter, &a.output) {
                         Ok(j) => {
                             let it = j["iterations"].as_u64().unwrap_or(0) as usize;
                             let mut rw = row(
@@ -448,12 +460,17 @@ pub fn bench_em(cli: &Cli, a: &BenchEmArgs) -> Result<()> {
                                 it,
                                 j["mean_loglik"].as_f64().unwrap_or(f64::NAN),
                                 format!(
-                                    "{} s per E+M pass, sklearn {}",
+                                    "{} s per E+M pass, sklearn {}, {}",
                                     j["pass_seconds"]
                                         .as_f64()
                                         .map(|x| format!("{x:.3}"))
                                         .unwrap_or_default(),
-                                    j["version"].as_str().unwrap_or("?")
+                                    j["version"].as_str().unwrap_or("?"),
+                                    if j["converged"].as_bool().unwrap_or(false) {
+                                        "converged"
+                                    } else {
+                                        "not converged (iteration cap)"
+                                    }
                                 ),
                             );
                             if let Some(ps) = j["pass_seconds"].as_f64() {
@@ -1001,12 +1018,19 @@ pub fn bench_render(cli: &Cli, a: &BenchRenderArgs) -> Result<()> {
         });
         write_render_outputs(&rows, &a.output, &device)?;
     }
+    // Volume size: one model (fitted on the original) for every resampled copy; each copy is
+    // normalized on its own, so the ETFs select the same materials.
+    let model = quick_model(&ctx, &vol, 4)?;
+    let etfs = crate::tf::etfs_from_model(&model)?;
     let mut edge = 128;
     while edge <= a.max_size {
         let v = resample(&vol, [edge; 3]);
-        let model = quick_model(&ctx, &v, 4)?;
-        let etfs = crate::tf::etfs_from_model(&model)?;
-        let mut sc = Scene::new(&ctx, &v, &model.feature_space)?;
+        let job = crate::cli_fit::RenderJob::new(&ctx, &v, Format::Rg16Unorm, None)?;
+        let mut sc = Scene {
+            ctx: &ctx,
+            scene: job.scene,
+            r: job.renderer,
+        };
         let cam = Camera::default_for_box(sc.scene.extent, w, h);
         let mut st = RenderSettings::new(cam);
         st.step = 1.0;

@@ -355,19 +355,19 @@ impl<'c> RenderJob<'c> {
         format: Format,
         norm: Option<(f64, f64, f64)>,
     ) -> Result<Self> {
-        let mut prep = pipeline::prepare(
-            Some(ctx),
+        // Only the sampled feature image: per-voxel features are not kept (memory).
+        let g = crate::features::gpu::compute_features_gpu(
+            ctx,
             vol,
-            &PrepareOptions {
-                bins: [1, 1],
-                keep_on_gpu: true,
+            &crate::features::gpu::FeatureOptions {
+                bins: None,
                 image: Some(format),
+                keep_features: false,
                 value_range: norm.map(|n| (n.0, n.1)),
                 gradient_max: norm.map(|n| n.2),
+                ..Default::default()
             },
         )?;
-        let g = prep.take_gpu().context("GPU features")?;
-        prep.destroy();
         let scene = GpuScene::from_features(ctx, g)?;
         Ok(Self {
             ctx,
