@@ -35,6 +35,8 @@ pub struct SeriesArgs {
 pub enum SeriesCommand {
     /// Fit every step of a series (incremental by default, or --individual).
     Fit(SeriesFitArgs),
+    /// Render every step with its model, optionally with an edit propagated from one step.
+    Render(crate::cli_series_render::SeriesRenderArgs),
 }
 
 /// `voxmix series fit`.
@@ -157,6 +159,7 @@ pub fn parse_interval(s: &str, n: usize) -> Result<std::ops::Range<usize>> {
 pub fn cmd_series(cli: &Cli, a: &SeriesArgs) -> Result<()> {
     match &a.command {
         SeriesCommand::Fit(f) => cmd_series_fit(cli, f),
+        SeriesCommand::Render(r) => crate::cli_series_render::cmd_series_render(cli, r),
     }
 }
 

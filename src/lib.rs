@@ -20,6 +20,7 @@ pub mod bench;
 pub mod cli;
 pub mod cli_fit;
 pub mod cli_series;
+pub mod cli_series_render;
 pub mod explore;
 pub mod features;
 pub mod gmm;

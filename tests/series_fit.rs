@@ -337,6 +337,48 @@ fn cli_end_to_end() {
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("--interval"));
     assert!(!d.join("bad/index.json").exists());
+    // Rendering every step (lavapipe, validation on) with an edit propagated from step 1,
+    // coherently and directly: frames, contact sheet, and the propagated models differ.
+    std::fs::write(
+        d.join("edits.json"),
+        r#"{"format":"voxmix-edits","version":1,"edits":[{"op":"translate","component":"c1","delta":[0.02,0.01]},{"op":"scale","component":"c1","factors":[1.5,0.8]}]}"#,
+    )
+    .unwrap();
+    for mode in ["coherent", "direct"] {
+        let r = std::process::Command::new(env!("CARGO_BIN_EXE_voxmix"))
+            .args(["--validation", "series", "render"])
+            .arg(d.join("shells/shells_t*.nrrd"))
+            .arg("--models")
+            .arg(d.join("models"))
+            .arg("--edits")
+            .arg(d.join("edits.json"))
+            .args([
+                "--at",
+                "1",
+                "--propagate",
+                mode,
+                "--width",
+                "32",
+                "--height",
+                "24",
+                "--write-models",
+                "-o",
+            ])
+            .arg(d.join(mode))
+            .output()
+            .unwrap();
+        assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+        assert!(d.join(mode).join("contact_sheet.png").is_file());
+        assert!(d.join(mode).join("frame_002.png").is_file());
+    }
+    let c = Model::load(&d.join("coherent/models/step_002.json")).unwrap();
+    let e = Model::load(&d.join("direct/models/step_002.json")).unwrap();
+    let at1 = Model::load(&d.join("coherent/models/step_001.json")).unwrap();
+    let d1 = Model::load(&d.join("direct/models/step_001.json")).unwrap();
+    // At the edited step both modes hold the same edit; elsewhere they may differ.
+    assert_eq!(at1.components[1].mean, d1.components[1].mean);
+    assert!(c.components.iter().all(|x| x.covariance[0][0] > 0.0));
+    assert!(e.components.iter().all(|x| x.covariance[0][0] > 0.0));
 }
 
 /// Measurement helper (run by hand): balanced accuracy per step of the models in
