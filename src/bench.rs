@@ -1000,22 +1000,17 @@ pub fn bench_render(cli: &Cli, a: &BenchRenderArgs) -> Result<()> {
         let r = sc.time(&etfs, &st, 3);
         sc.destroy();
         let (ms, _) = r?;
-        rows.push(RenderRow {
-            table: "vs_etfs".into(),
-            volume: name.clone(),
-            dims: vol.dims,
-            width: w,
-            height: h,
-            integration: "analytic".into(),
-            step: 1.0,
-            etfs: etfs.iter().filter(|e| e.visible).count(),
-            renderer: "voxmix".into(),
-            device: device.clone(),
-            ms_per_frame: ms,
-            fps: 1e3 / ms,
-            rmse: None,
-            max_err: None,
-        });
+        let ne = etfs.iter().filter(|e| e.visible).count();
+        rows.push(frame_row(
+            "vs_etfs",
+            name.clone(),
+            vol.dims,
+            w,
+            h,
+            ne,
+            &device,
+            ms,
+        ));
         write_render_outputs(&rows, &a.output, &device)?;
     }
     // Volume size: one model (fitted on the original) for every resampled copy; each copy is
@@ -1037,22 +1032,17 @@ pub fn bench_render(cli: &Cli, a: &BenchRenderArgs) -> Result<()> {
         let r = sc.time(&etfs, &st, 3);
         sc.destroy();
         let (ms, _) = r?;
-        rows.push(RenderRow {
-            table: "vs_size".into(),
-            volume: format!("{name} → {edge}³"),
-            dims: [edge; 3],
-            width: w,
-            height: h,
-            integration: "analytic".into(),
-            step: 1.0,
-            etfs: etfs.iter().filter(|e| e.visible).count(),
-            renderer: "voxmix".into(),
-            device: device.clone(),
-            ms_per_frame: ms,
-            fps: 1e3 / ms,
-            rmse: None,
-            max_err: None,
-        });
+        let ne = etfs.iter().filter(|e| e.visible).count();
+        rows.push(frame_row(
+            "vs_size",
+            format!("{name} → {edge}³"),
+            [edge; 3],
+            w,
+            h,
+            ne,
+            &device,
+            ms,
+        ));
         write_render_outputs(&rows, &a.output, &device)?;
         edge *= 2;
     }
@@ -1063,6 +1053,36 @@ pub fn bench_render(cli: &Cli, a: &BenchRenderArgs) -> Result<()> {
         a.output.display()
     );
     Ok(())
+}
+
+/// A voxmix frame-time row (analytic, step 1) of the ETF-count and volume-size tables.
+#[allow(clippy::too_many_arguments)]
+fn frame_row(
+    table: &str,
+    volume: String,
+    dims: [usize; 3],
+    w: u32,
+    h: u32,
+    etfs: usize,
+    device: &str,
+    ms: f64,
+) -> RenderRow {
+    RenderRow {
+        table: table.into(),
+        volume,
+        dims,
+        width: w,
+        height: h,
+        integration: "analytic".into(),
+        step: 1.0,
+        etfs,
+        renderer: "voxmix".into(),
+        device: device.into(),
+        ms_per_frame: ms,
+        fps: 1e3 / ms,
+        rmse: None,
+        max_err: None,
+    }
 }
 
 fn write_render_outputs(rows: &[RenderRow], dir: &Path, device: &str) -> Result<()> {

@@ -33,20 +33,9 @@ pub enum PropagateArg {
 /// `voxmix series render`.
 #[derive(Args, Debug)]
 pub struct SeriesRenderArgs {
-    /// The series (as for `series fit`).
-    pub series: PathBuf,
-    /// Raw layout of every step: dims as X,Y,Z.
-    #[arg(long, value_name = "X,Y,Z")]
-    pub dims: Option<String>,
-    /// Raw voxel type.
-    #[arg(long = "type", value_name = "TYPE")]
-    pub voxel_type: Option<String>,
-    /// Raw byte order.
-    #[arg(long, value_name = "little|big")]
-    pub endian: Option<String>,
-    /// Override the spacing.
-    #[arg(long, value_name = "X,Y,Z")]
-    pub spacing: Option<String>,
+    /// The series (as for `series fit`) and how to read raw steps.
+    #[command(flatten)]
+    pub vol: VolumeArgs,
     /// The folder `voxmix series fit` wrote (index.json + step_NNN.json).
     #[arg(long, value_name = "MODELS_DIR")]
     pub models: PathBuf,
@@ -179,15 +168,7 @@ pub fn contact_sheet(thumbs: &[(String, Canvas)], title: &str) -> Canvas {
 /// # Errors
 /// Any failure, with the file named.
 pub fn cmd_series_render(cli: &Cli, a: &SeriesRenderArgs) -> Result<()> {
-    let vargs = VolumeArgs {
-        volume: a.series.clone(),
-        dims: a.dims.clone(),
-        voxel_type: a.voxel_type.clone(),
-        endian: a.endian.clone(),
-        spacing: a.spacing.clone(),
-        ..Default::default()
-    };
-    let series = Series::open(&a.series, &vargs.options()?)?;
+    let series = Series::open(&a.vol.volume, &a.vol.options()?)?;
     let (norm, steps) = read_models(&a.models)?;
     let suggestive: Vec<Model> = steps.iter().map(|s| s.1.clone()).collect();
     let models = match (&a.edits, a.at) {
@@ -252,13 +233,13 @@ pub fn cmd_series_render(cli: &Cli, a: &SeriesRenderArgs) -> Result<()> {
     let title = match (&a.edits, a.at) {
         (Some(e), Some(at)) => format!(
             "{}: edits {} at step {at}, {:?} propagation",
-            a.series.display(),
+            a.vol.volume.display(),
             e.file_name()
                 .map(|s| s.to_string_lossy().into_owned())
                 .unwrap_or_default(),
             a.propagate
         ),
-        _ => format!("{}: suggestive ETFs", a.series.display()),
+        _ => format!("{}: suggestive ETFs", a.vol.volume.display()),
     };
     let sheet = contact_sheet(&thumbs, &title);
     let sp = a.output.join("contact_sheet.png");
