@@ -113,3 +113,24 @@ fn f32_erf_family_error_bounds() {
     assert!(max_erfc < 1e-6, "erfc {max_erfc:e}");
     assert!(max_erfcx < 1e-6, "erfcx {max_erfcx:e}");
 }
+
+/// The shader's single-formula erfcx (Numerical Recipes' erfcc fit, `vx_erfcx2`), evaluated in
+/// f32 as the shader does, against the f64 Cody erfcx: relative error below 4e-7 on [0, 1e4]
+/// (fit error 1.2e-7 plus f32 rounding of the polynomial and the exponential).
+#[test]
+fn shader_erfcx2_matches_f64() {
+    let mut worst = 0.0f64;
+    let mut x = 0.0f64;
+    while x < 1e4 {
+        let got = voxmix::tf::shader::erfcx2_f32(x as f32) as f64;
+        let want = voxmix::tf::erf::erfcx((x as f32) as f64);
+        let rel = (got - want).abs() / want;
+        assert!(
+            got.is_finite() && rel < 4e-7,
+            "x = {x}: {got} vs {want} (rel {rel:.2e})"
+        );
+        worst = worst.max(rel);
+        x = if x < 10.0 { x + 1e-3 } else { x * 1.01 };
+    }
+    eprintln!("vx_erfcx2 (f32) max relative error {worst:.2e}");
+}

@@ -111,4 +111,15 @@ float vx_erfcx(float x) {
     return r;
 }
 
+// erfcx(x) = exp(x²)·erfc(x) for x ≥ 0 (componentwise), one formula on all of [0, ∞):
+// the Chebyshev fit of Numerical Recipes' erfcc, erfc(x) = t·exp(−x² + P(t)) with
+// t = 1/(1 + x/2), whose relative error is below 1.2e-7 everywhere; here the e^{−x²} is
+// left out. Mirrored by `voxmix::tf::shader::erfcx2_f32`.
+vec2 vx_erfcx2(vec2 x) {
+    vec2 t = 1.0 / (1.0 + 0.5 * x);
+    vec2 p = -1.26551223 + t * (1.00002368 + t * (0.37409196 + t * (0.09678418 + t * (-0.18628806
+             + t * (0.27886807 + t * (-1.13520398 + t * (1.48851587 + t * (-0.82215223 + t * 0.17087277))))))));
+    return t * exp(p);
+}
+
 #endif // VX_ERF_GLSL

@@ -101,19 +101,25 @@ float etf_gauss_segment_mean(vec2 zf, vec2 zb) {
     float hp = 0.5 * ((zf.x * dir.y - zf.y * dir.x) + (zb.x * dir.y - zb.y * dir.x));
     float h2 = hp * hp;
     const float FRAC_1_SQRT_2 = 0.707106769;
+    // Both branches need erfcx at two non-negative arguments: one vectorized, branch-free
+    // evaluation (vx_erfcx2) keeps the shader small, which on llvmpipe halves the cost of
+    // the whole march loop compared with four inlined piecewise erf/erfcx calls.
+    bool same_tail = (u0 >= 0.0 || u1 <= 0.0);
+    float near_u = (u0 >= 0.0) ? u0 : -u1;
+    vec2 ab = same_tail ? vec2(near_u, (u0 >= 0.0) ? u1 : -u0) * FRAC_1_SQRT_2
+                        : vec2(u1, -u0) * FRAC_1_SQRT_2;
+    vec2 ex = vx_erfcx2(ab);
     float integral;
-    if (u0 >= 0.0 || u1 <= 0.0) {
+    if (same_tail) {
         // Same tail: erfc difference through erfcx, common exponential merged.
-        float near_u = (u0 >= 0.0) ? u0 : -u1;
-        float far_u = (u0 >= 0.0) ? u1 : -u0;
-        float a = near_u * FRAC_1_SQRT_2;
-        float b = far_u * FRAC_1_SQRT_2;
-        float delta = (b - a) * (b + a);
-        float bracket = max(vx_erfcx(a) - exp(-delta) * vx_erfcx(b), 0.0);
+        float delta = (ab.y - ab.x) * (ab.y + ab.x);
+        float bracket = max(ex.x - exp(-delta) * ex.y, 0.0);
         integral = exp(-0.5 * (h2 + near_u * near_u)) * bracket;
     } else {
-        // Straddle: a sum of two positive erf values.
-        integral = exp(-0.5 * h2) * (vx_erf(u1 * FRAC_1_SQRT_2) + vx_erf(-u0 * FRAC_1_SQRT_2));
+        // Straddle: a sum of two positive erf values, erf = 1 − erfcx·e^{−x²}; the sum is
+        // ≥ erf(κ/(2√2)) here (long segments only), so the subtractions lose nothing.
+        vec2 erfs = 1.0 - ex * exp(-ab * ab);
+        integral = exp(-0.5 * h2) * (erfs.x + erfs.y);
     }
     const float SQRT_FRAC_PI_2 = 1.25331414;
     return min(SQRT_FRAC_PI_2 * integral / s, 1.0);

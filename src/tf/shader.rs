@@ -283,19 +283,43 @@ pub fn gauss_segment_mean_f32(zf: [f32; 2], zb: [f32; 2]) -> f32 {
     let h = 0.5 * ((zf[0] * dir[1] - zf[1] * dir[0]) + (zb[0] * dir[1] - zb[1] * dir[0]));
     let h2 = h * h;
     const FRAC_1_SQRT_2: f32 = std::f32::consts::FRAC_1_SQRT_2;
-    let integral = if u0 >= 0.0 || u1 <= 0.0 {
-        let near = if u0 >= 0.0 { u0 } else { -u1 };
-        let far = if u0 >= 0.0 { u1 } else { -u0 };
-        let a = near * FRAC_1_SQRT_2;
-        let b = far * FRAC_1_SQRT_2;
-        let delta = (b - a) * (b + a);
-        let bracket = (erfcx_f32(a) - (-delta).exp() * erfcx_f32(b)).max(0.0);
+    let same_tail = u0 >= 0.0 || u1 <= 0.0;
+    let near = if u0 >= 0.0 { u0 } else { -u1 };
+    let ab = if same_tail {
+        [
+            near * FRAC_1_SQRT_2,
+            (if u0 >= 0.0 { u1 } else { -u0 }) * FRAC_1_SQRT_2,
+        ]
+    } else {
+        [u1 * FRAC_1_SQRT_2, -u0 * FRAC_1_SQRT_2]
+    };
+    let ex = [erfcx2_f32(ab[0]), erfcx2_f32(ab[1])];
+    let integral = if same_tail {
+        let delta = (ab[1] - ab[0]) * (ab[1] + ab[0]);
+        let bracket = (ex[0] - (-delta).exp() * ex[1]).max(0.0);
         (-0.5 * (h2 + near * near)).exp() * bracket
     } else {
-        (-0.5 * h2).exp() * (erf_f32(u1 * FRAC_1_SQRT_2) + erf_f32(-u0 * FRAC_1_SQRT_2))
+        let e0 = 1.0 - ex[0] * (-ab[0] * ab[0]).exp();
+        let e1 = 1.0 - ex[1] * (-ab[1] * ab[1]).exp();
+        (-0.5 * h2).exp() * (e0 + e1)
     };
     const SQRT_FRAC_PI_2: f32 = 1.253_314_1;
     (SQRT_FRAC_PI_2 * integral / s).min(1.0)
+}
+
+/// One component of `vx_erfcx2` of `erf.glsl`: erfcx(x) for x ≥ 0 from Numerical Recipes'
+/// erfcc Chebyshev fit (relative error < 1.2e-7), evaluated in f32 as the shader does.
+pub fn erfcx2_f32(x: f32) -> f32 {
+    let t = 1.0 / (1.0 + 0.5 * x);
+    let p = -1.265_512_2
+        + t * (1.000_023_7
+            + t * (0.374_091_96
+                + t * (0.096_784_18
+                    + t * (-0.186_288_06
+                        + t * (0.278_868_07
+                            + t * (-1.135_203_98
+                                + t * (1.488_515_87 + t * (-0.822_152_23 + t * 0.170_872_77))))))));
+    t * p.exp()
 }
 
 /// `etf_whiten` of `etf.glsl`.
