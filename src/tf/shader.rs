@@ -309,6 +309,8 @@ pub fn gauss_segment_mean_f32(zf: [f32; 2], zb: [f32; 2]) -> f32 {
 
 /// One component of `vx_erfcx2` of `erf.glsl`: erfcx(x) for x ≥ 0 from Numerical Recipes'
 /// erfcc Chebyshev fit (relative error < 1.2e-7), evaluated in f32 as the shader does.
+// The coefficients are quoted as published (and as in erf.glsl); f32 rounds them identically.
+#[allow(clippy::excessive_precision)]
 pub fn erfcx2_f32(x: f32) -> f32 {
     let t = 1.0 / (1.0 + 0.5 * x);
     let p = -1.265_512_2
