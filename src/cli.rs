@@ -442,6 +442,11 @@ pub fn main() -> i32 {
     let _ = env_logger::Builder::from_env(env_logger::Env::default().default_filter_or(level))
         .format_timestamp(None)
         .try_init();
+    // Reject a malformed --device before any work, whatever the subcommand.
+    if let Err(e) = cli.device_choice() {
+        eprintln!("voxmix: error: {}", one_line(&e));
+        return 1;
+    }
     let r = match &cli.command {
         Command::Devices => cmd_devices(),
         Command::Info(a) => cmd_info(a),

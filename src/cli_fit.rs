@@ -67,7 +67,7 @@ pub struct FitArgs {
     #[arg(long, default_value_t = 500)]
     pub max_iter: usize,
     /// Multi-round greedy EM: add N components to --model.
-    #[arg(long, value_name = "N", requires = "model")]
+    #[arg(long, value_name = "N", requires = "model", conflicts_with_all = ["k", "max_components"])]
     pub add: Option<usize>,
     /// Model to add components to (with --add).
     #[arg(long, value_name = "IN.json")]
