@@ -350,6 +350,41 @@ pub fn bench_em(cli: &Cli, a: &BenchEmArgs) -> Result<()> {
                     if b == 256 {
                         start = Some(r.fit.mixture.clone());
                     }
+                    // Coarse-to-fine: greedy EM on the 2×2-merged histogram (exact moments),
+                    // then plain grouped EM at full resolution from its result.
+                    if let Some(hc) = h.coarsen() {
+                        let t = Instant::now();
+                        let mut gc = GroupedData::from_histogram(&hc)?;
+                        let rc = gmm::greedy_em(
+                            &mut gc,
+                            GreedyTarget::K(k),
+                            &params,
+                            &mut gmm::no_progress,
+                        )?;
+                        let mut gf = GroupedData::from_histogram(&h)?;
+                        let rf = gmm::em(
+                            &mut gf,
+                            rc.fit.mixture.clone(),
+                            &params,
+                            &mut gmm::no_progress,
+                        )?;
+                        let wall = t.elapsed().as_secs_f64();
+                        let ll = exact_ll(&ctx, &prep, &rf.mixture)?;
+                        vrows.push(row(
+                            "coarse-to-fine greedy EM",
+                            "cpu (f64)",
+                            Some(b),
+                            wall,
+                            None,
+                            rc.fit.total_iterations + rf.iterations,
+                            ll,
+                            format!(
+                                "greedy at B={} then EM at B={b}; bound {:.5}",
+                                b / 2,
+                                rf.mean_loglik
+                            ),
+                        ));
+                    }
                     let t = Instant::now();
                     let g = GpuEmData::from_histogram(&ctx, &h, 256)?;
                     let mut d = GpuEm::new(g, GroupedData::from_histogram(&h)?);
@@ -697,6 +732,7 @@ fn quick_model(ctx: &Context, vol: &Volume, k: usize) -> Result<Model> {
         params: EmParams::new(k).check()?,
         add_to: None,
         workgroups: 256,
+        coarse_to_fine: false,
     };
     let out = pipeline::fit(
         &prep,

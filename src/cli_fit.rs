@@ -75,6 +75,10 @@ pub struct FitArgs {
     /// Workgroups of the GPU EM pass.
     #[arg(long, default_value_t = 256)]
     pub workgroups: u32,
+    /// Histogram fits: insert components greedily on the 2×2-merged histogram, then run EM
+    /// at full resolution (1.2–2× faster at equal quality in benches/results).
+    #[arg(long)]
+    pub coarse_to_fine: bool,
     /// Output model file.
     #[arg(short, long, value_name = "MODEL.json")]
     pub output: PathBuf,
@@ -122,6 +126,7 @@ impl FitArgs {
             params,
             add_to,
             workgroups: self.workgroups,
+            coarse_to_fine: self.coarse_to_fine,
         })
     }
 }
@@ -435,6 +440,7 @@ pub fn cmd_render(cli: &Cli, a: &RenderArgs) -> Result<()> {
                 params: EmParams::new(k.unwrap_or(8).max(1)).check()?,
                 add_to: None,
                 workgroups: 256,
+                coarse_to_fine: false,
             };
             let out = fit_prepared(&prep, &spec);
             prep.destroy();

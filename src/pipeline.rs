@@ -194,6 +194,9 @@ pub struct FitSpec {
     pub add_to: Option<(Model, usize)>,
     /// Workgroups of the GPU EM pass.
     pub workgroups: u32,
+    /// Histogram fits only: greedy EM on the 2×2-merged histogram, then EM at full
+    /// resolution from its result (faster at equal quality in `benches/results`).
+    pub coarse_to_fine: bool,
 }
 
 /// A fitted model and how it went.
@@ -245,11 +248,21 @@ pub fn exact_loglik(prep: &Prepared<'_>, mix: &Mixture) -> Result<(f64, f64)> {
 fn run_greedy(
     data: &mut dyn EmData,
     spec: &FitSpec,
+    coarse: Option<&Histogram2D>,
     progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>,
 ) -> Result<GreedyResult> {
-    Ok(match &spec.add_to {
-        Some((m, n)) => add_components(data, m.mixture()?, *n, &spec.params, progress)?,
-        None => greedy_em(data, spec.target, &spec.params, progress)?,
+    Ok(match (&spec.add_to, coarse) {
+        (Some((m, n)), _) => add_components(data, m.mixture()?, *n, &spec.params, progress)?,
+        (None, Some(hc)) => {
+            // Greedy insertions on the coarse groups, then full-resolution EM from there.
+            let mut gc = GroupedData::from_histogram(hc)?;
+            let mut g = greedy_em(&mut gc, spec.target, &spec.params, progress)?;
+            let mut fine = crate::gmm::em(data, g.fit.mixture.clone(), &spec.params, progress)?;
+            fine.total_iterations += g.fit.total_iterations;
+            g.fit = fine;
+            g
+        }
+        (None, None) => greedy_em(data, spec.target, &spec.params, progress)?,
     })
 }
 
@@ -264,11 +277,17 @@ pub fn fit(
     progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>,
 ) -> Result<FitOutcome> {
     let t = Instant::now();
+    let coarse = if spec.coarse_to_fine && spec.method == Method::Histogram {
+        prep.hist.coarsen()
+    } else {
+        None
+    };
+    let coarse = coarse.as_ref();
     let (greedy, gpu_ms, gpu_passes) = match (spec.method, prep.ctx, prep.gpu.as_ref()) {
         (Method::Voxels, Some(ctx), Some(g)) => {
             let gd = GpuEmData::from_features(ctx, g, spec.workgroups)?;
             let mut d = GpuEm::new(gd, PointData::new(&prep.host, None)?);
-            let r = run_greedy(&mut d, spec, progress);
+            let r = run_greedy(&mut d, spec, coarse, progress);
             let (ms, n) = (d.gpu.timings.total_ms(), d.gpu.passes);
             d.destroy();
             (r?, ms, n)
@@ -276,13 +295,13 @@ pub fn fit(
         (Method::Histogram, Some(ctx), _) => {
             let gd = GpuEmData::from_histogram(ctx, &prep.hist, spec.workgroups)?;
             let mut d = GpuEm::new(gd, GroupedData::from_histogram(&prep.hist)?);
-            let r = run_greedy(&mut d, spec, progress);
+            let r = run_greedy(&mut d, spec, coarse, progress);
             let (ms, n) = (d.gpu.timings.total_ms(), d.gpu.passes);
             d.destroy();
             (r?, ms, n)
         }
         (Method::Voxels, _, _) => (
-            run_greedy(&mut PointData::new(&prep.host, None)?, spec, progress)?,
+            run_greedy(&mut PointData::new(&prep.host, None)?, spec, None, progress)?,
             0.0,
             0,
         ),
@@ -290,6 +309,7 @@ pub fn fit(
             run_greedy(
                 &mut GroupedData::from_histogram(&prep.hist)?,
                 spec,
+                coarse,
                 progress,
             )?,
             0.0,

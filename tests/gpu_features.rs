@@ -245,3 +245,33 @@ fn gpu_features_match_f64_on_real_volume() {
     g.destroy(&ctx);
     common::assert_clean(&ctx);
 }
+
+/// Merging 2×2 bins of a histogram equals binning the same points at half the resolution.
+#[test]
+fn histogram_coarsen_is_exact() {
+    let mut rng = ChaCha8Rng::seed_from_u64(12);
+    let mut fine = Histogram2D::new([64, 32]);
+    let mut coarse = Histogram2D::new([32, 16]);
+    for _ in 0..50_000 {
+        let x = [rng.random::<f64>(), rng.random::<f64>().powi(2)];
+        let w = rng.random_range(0.5..2.0);
+        fine.add(x, w);
+        coarse.add(x, w);
+    }
+    let merged = fine.coarsen().expect("even bins");
+    assert!(Histogram2D::new([3, 4]).coarsen().is_none());
+    for b in 0..coarse.len() {
+        let n = coarse.count[b];
+        assert!((merged.count[b] - n).abs() <= 1e-9 * n.max(1.0));
+        for a in 0..2 {
+            assert!((merged.sum[b][a] - coarse.sum[b][a]).abs() <= 1e-9 * n.max(1.0));
+        }
+        for a in 0..3 {
+            // Second moments in units of (coarse bin width)² per unit weight.
+            assert!(
+                (merged.m2[b][a] - coarse.m2[b][a]).abs() <= 1e-9 * n.max(1.0),
+                "bin {b} m2[{a}]"
+            );
+        }
+    }
+}

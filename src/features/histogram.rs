@@ -103,4 +103,35 @@ impl Histogram2D {
     pub fn occupied(&self) -> impl Iterator<Item = usize> + '_ {
         (0..self.len()).filter(|&b| self.count[b] > 0.0)
     }
+
+    /// The histogram with 2×2 bins merged (both bin counts must be even). Exact: counts and
+    /// sums add, and second moments are moved to the coarse centre C by
+    /// Σ(x−C)(x−C)ᵀ = Σ(x−c)(x−c)ᵀ + d·Σ(x−c)ᵀ + Σ(x−c)·dᵀ + n·d·dᵀ with d = c − C.
+    /// `None` unless both bin counts are even.
+    pub fn coarsen(&self) -> Option<Histogram2D> {
+        let [bx, by] = self.bins;
+        if bx % 2 != 0 || by % 2 != 0 || bx < 2 || by < 2 {
+            return None;
+        }
+        let mut out = Histogram2D::new([bx / 2, by / 2]);
+        for b in 0..self.len() {
+            let n = self.count[b];
+            if n == 0.0 {
+                continue;
+            }
+            let (ix, iy) = (b % bx, b / bx);
+            let cb = ix / 2 + (bx / 2) * (iy / 2);
+            let c = self.centre(b);
+            let cc = out.centre(cb);
+            let d = [c[0] - cc[0], c[1] - cc[1]];
+            let s = [self.sum[b][0] - n * c[0], self.sum[b][1] - n * c[1]];
+            out.count[cb] += n;
+            out.sum[cb][0] += self.sum[b][0];
+            out.sum[cb][1] += self.sum[b][1];
+            out.m2[cb][0] += self.m2[b][0] + 2.0 * d[0] * s[0] + n * d[0] * d[0];
+            out.m2[cb][1] += self.m2[b][1] + d[0] * s[1] + s[0] * d[1] + n * d[0] * d[1];
+            out.m2[cb][2] += self.m2[b][2] + 2.0 * d[1] * s[1] + n * d[1] * d[1];
+        }
+        Some(out)
+    }
 }

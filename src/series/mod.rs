@@ -594,6 +594,7 @@ fn individual_fit(
         params: o.params.clone(),
         add_to: None,
         workgroups: o.workgroups,
+        coarse_to_fine: false,
     };
     let out = pipeline::fit(prep, &spec, ["value", "gradient_magnitude"], progress)?;
     let ind = IndividualFit {
