@@ -368,14 +368,19 @@ pub fn volume_histogram(
 fn cmd_histogram(cli: &Cli, a: &HistogramArgs) -> Result<()> {
     let bins = parse_bins(&a.bins)?;
     let vol = a.vol.open()?;
-    let (h, norm, secs) = volume_histogram(cli, &vol, bins, a.cpu)?;
+    let cpu = a.cpu || cli.device_choice()? == DeviceChoice::Cpu;
+    let (h, norm, secs) = volume_histogram(cli, &vol, bins, cpu)?;
     let name = a
         .vol
         .volume
         .file_name()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_default();
-    let pic = crate::plot::histogram_picture(&h, &norm, &name, &[]);
+    let ellipses = match &a.model {
+        Some(m) => model_ellipses(&crate::gmm::model::Model::load(m)?, &norm),
+        None => Vec::new(),
+    };
+    let pic = crate::plot::histogram_picture(&h, &norm, &name, &ellipses);
     write_png(&pic, &a.output)?;
     if let Some(j) = &a.json {
         let doc = serde_json::json!({"normalization": norm, "histogram": h});

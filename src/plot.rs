@@ -283,7 +283,8 @@ pub fn histogram_picture(
                 let y = e.mean[1] + u * ang.sin() + v * ang.cos();
                 let p = to_px(x, y);
                 if let Some(q) = prev {
-                    c.line(q.0, q.1, p.0, p.1, [255, 255, 255], thick + 2);
+                    // A thin dark outline keeps the colour readable on bright and dark bins.
+                    c.line(q.0, q.1, p.0, p.1, [0, 0, 0], thick + 1);
                     c.line(q.0, q.1, p.0, p.1, col, thick);
                 }
                 prev = Some(p);
