@@ -179,11 +179,6 @@ pub struct EmRow {
     pub note: String,
 }
 
-fn exact_ll(ctx: &Context, prep: &pipeline::Prepared<'_>, mix: &Mixture) -> Result<f64> {
-    let _ = ctx;
-    Ok(pipeline::exact_loglik(prep, mix)?.0)
-}
-
 fn sklearn(
     features: &[[f32; 2]],
     k: usize,
@@ -193,31 +188,44 @@ fn sklearn(
 ) -> Result<serde_json::Value> {
     let npy = dir.join("features.npy");
     write_npy_f32_n2(&npy, features)?;
-    let script = Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tools/peers/sklearn_gmm.py"
-    ));
+    let args = [
+        "--features".to_string(),
+        npy.display().to_string(),
+        "--k".into(),
+        k.to_string(),
+        "--tol".into(),
+        tol.to_string(),
+        "--max-iter".into(),
+        max_iter.to_string(),
+    ];
+    run_peer("sklearn_gmm.py", &args)
+}
+
+/// Runs a peer script of `tools/peers/` with `args` and parses the last JSON object it prints.
+fn run_peer(script: &str, args: &[String]) -> Result<serde_json::Value> {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tools/peers")
+        .join(script);
     let out = Proc::new("python3")
-        .arg(script)
-        .args([
-            "--features",
-            &npy.display().to_string(),
-            "--k",
-            &k.to_string(),
-            "--tol",
-            &tol.to_string(),
-            "--max-iter",
-            &max_iter.to_string(),
-        ])
+        .arg(&path)
+        .args(args)
         .output()
-        .context("running python3 tools/peers/sklearn_gmm.py (run tools/peers/setup.sh first)")?;
+        .with_context(|| {
+            format!("running python3 tools/peers/{script} (run tools/peers/setup.sh first)")
+        })?;
     if !out.status.success() {
         bail!(
-            "scikit-learn peer failed: {}",
+            "peer {script} failed: {}",
             String::from_utf8_lossy(&out.stderr)
         );
     }
-    serde_json::from_slice(&out.stdout).context("parsing the scikit-learn peer's JSON")
+    let text = String::from_utf8_lossy(&out.stdout);
+    let line = text
+        .lines()
+        .rev()
+        .find(|l| l.trim_start().starts_with('{'))
+        .unwrap_or("{}");
+    serde_json::from_str(line).with_context(|| format!("parsing the JSON of peer {script}"))
 }
 
 fn write_npy_f32_n2(path: &Path, data: &[[f32; 2]]) -> Result<()> {
@@ -336,7 +344,7 @@ pub fn bench_em(cli: &Cli, a: &BenchEmArgs) -> Result<()> {
                         &mut gmm::no_progress,
                     )?;
                     let wall = t.elapsed().as_secs_f64();
-                    let ll = exact_ll(&ctx, &prep, &r.fit.mixture)?;
+                    let ll = pipeline::exact_loglik(&prep, &r.fit.mixture)?.0;
                     vrows.push(row(
                         "grouped greedy EM",
                         "cpu (f64)",
@@ -369,7 +377,7 @@ pub fn bench_em(cli: &Cli, a: &BenchEmArgs) -> Result<()> {
                             &mut gmm::no_progress,
                         )?;
                         let wall = t.elapsed().as_secs_f64();
-                        let ll = exact_ll(&ctx, &prep, &rf.mixture)?;
+                        let ll = pipeline::exact_loglik(&prep, &rf.mixture)?.0;
                         vrows.push(row(
                             "coarse-to-fine greedy EM",
                             "cpu (f64)",
@@ -394,7 +402,7 @@ pub fn bench_em(cli: &Cli, a: &BenchEmArgs) -> Result<()> {
                     let gms = d.gpu.timings.total_ms();
                     d.destroy();
                     let r = r?;
-                    let ll = exact_ll(&ctx, &prep, &r.fit.mixture)?;
+                    let ll = pipeline::exact_loglik(&prep, &r.fit.mixture)?.0;
                     vrows.push(row(
                         "grouped greedy EM",
                         &device,
@@ -419,7 +427,7 @@ pub fn bench_em(cli: &Cli, a: &BenchEmArgs) -> Result<()> {
                         .seed(1)
                         .check()?;
                     let r = gmm::fit(&mut gd, &p10, &mut gmm::no_progress)?;
-                    let ll = exact_ll(&ctx, &prep, &r.mixture)?;
+                    let ll = pipeline::exact_loglik(&prep, &r.mixture)?.0;
                     vrows.push(row(
                         "k-means++ EM, best of 10",
                         "cpu (f64)",
@@ -445,7 +453,7 @@ pub fn bench_em(cli: &Cli, a: &BenchEmArgs) -> Result<()> {
                     let (gms, passes) = (d.gpu.timings.total_ms(), d.gpu.passes);
                     d.destroy();
                     let r = r?;
-                    let ll = exact_ll(&ctx, &prep, &r.mixture)?;
+                    let ll = pipeline::exact_loglik(&prep, &r.mixture)?.0;
                     let mut rw = row(
                         "voxel EM from greedy B=256",
                         &device,
@@ -722,7 +730,6 @@ fn quick_model(ctx: &Context, vol: &Volume, k: usize) -> Result<Model> {
         Some(ctx),
         vol,
         &PrepareOptions {
-            keep_on_gpu: true,
             ..Default::default()
         },
     )?;
@@ -845,52 +852,38 @@ fn vtk_peer(
     model.save(&mp)?;
     let cp = dir.join(format!("{name}.camera.json"));
     crate::util::write_atomic(&cp, cam.to_json().as_bytes())?;
-    let script = Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tools/peers/vtk_raycast.py"
-    ));
-    let out = Proc::new("python3")
-        .arg(script)
-        .args([
-            "--raw",
-            &raw.display().to_string(),
-            "--dims",
-            &format!("{},{},{}", vol.dims[0], vol.dims[1], vol.dims[2]),
-            "--type",
-            ty,
-            "--spacing",
-            &format!("{},{},{}", vol.spacing[0], vol.spacing[1], vol.spacing[2]),
-            "--model",
-            &mp.display().to_string(),
-            "--camera",
-            &cp.display().to_string(),
-            "--width",
-            &w.to_string(),
-            "--height",
-            &h.to_string(),
-            "--step",
-            &step.to_string(),
-            "--frames",
-            "4",
-            "--y-axis",
-            y_axis,
-            "--out",
-            &dir.join(format!("{name}.vtk-{y_axis}.png"))
-                .display()
-                .to_string(),
-        ])
-        .output()
-        .context("running python3 tools/peers/vtk_raycast.py (run tools/peers/setup.sh first)")?;
-    if !out.status.success() {
-        bail!("VTK peer failed: {}", String::from_utf8_lossy(&out.stderr));
-    }
-    let text = String::from_utf8_lossy(&out.stdout);
-    let line = text
-        .lines()
-        .rev()
-        .find(|l| l.trim_start().starts_with('{'))
-        .unwrap_or("{}");
-    serde_json::from_str(line).context("parsing the VTK peer's JSON")
+    let args: Vec<String> = [
+        "--raw",
+        &raw.display().to_string(),
+        "--dims",
+        &format!("{},{},{}", vol.dims[0], vol.dims[1], vol.dims[2]),
+        "--type",
+        ty,
+        "--spacing",
+        &format!("{},{},{}", vol.spacing[0], vol.spacing[1], vol.spacing[2]),
+        "--model",
+        &mp.display().to_string(),
+        "--camera",
+        &cp.display().to_string(),
+        "--width",
+        &w.to_string(),
+        "--height",
+        &h.to_string(),
+        "--step",
+        &step.to_string(),
+        "--frames",
+        "4",
+        "--y-axis",
+        y_axis,
+        "--out",
+        &dir.join(format!("{name}.vtk-{y_axis}.png"))
+            .display()
+            .to_string(),
+    ]
+    .iter()
+    .map(|x| x.to_string())
+    .collect();
+    run_peer("vtk_raycast.py", &args)
 }
 
 /// Runs `voxmix bench render`.

@@ -200,13 +200,11 @@ pub fn cmd_fit(cli: &Cli, a: &FitArgs) -> Result<()> {
     let bins = parse_bins(&a.bins)?;
     let vol = a.vol.open()?;
     let ctx = maybe_gpu(cli)?;
-    let keep = ctx.is_some();
     let prep = pipeline::prepare(
         ctx.as_ref(),
         &vol,
         &PrepareOptions {
             bins,
-            keep_on_gpu: keep,
             ..Default::default()
         },
     )?;

@@ -96,8 +96,6 @@ impl Prepared<'_> {
 pub struct PrepareOptions {
     /// Histogram bins.
     pub bins: [usize; 2],
-    /// Keep per-voxel features on the GPU (voxel EM, exact log-likelihood on the GPU).
-    pub keep_on_gpu: bool,
     /// Also build the sampled feature image (rendering).
     pub image: Option<Format>,
     /// Shared normalization (time series): value range and gradient max.
@@ -110,7 +108,6 @@ impl Default for PrepareOptions {
     fn default() -> Self {
         Self {
             bins: [256, 256],
-            keep_on_gpu: true,
             image: None,
             value_range: None,
             gradient_max: None,

@@ -373,7 +373,9 @@ fn run(
                     m = m.max(x as f64);
                 }
             }
-            owned.pipelines.clear_into(ctx);
+            for p in owned.pipelines.drain(..) {
+                ctx.destroy_pipeline(p);
+            }
             m
         }
     };
@@ -512,18 +514,6 @@ fn run(
         Err(e) => {
             out.destroy(ctx);
             Err(e)
-        }
-    }
-}
-
-trait ClearInto {
-    fn clear_into(&mut self, ctx: &Context);
-}
-
-impl ClearInto for Vec<ComputePipeline> {
-    fn clear_into(&mut self, ctx: &Context) {
-        for p in self.drain(..) {
-            ctx.destroy_pipeline(p);
         }
     }
 }

@@ -227,35 +227,25 @@ impl Context {
             MemLoc::Upload => MemoryLocation::CpuToGpu,
             MemLoc::Readback => MemoryLocation::GpuToCpu,
         };
-        let alloc = self
-            .allocator
-            .lock()
-            .map_err(|_| GpuError::Usage("allocator mutex poisoned".into()))?
-            .allocate(&AllocationCreateDesc {
-                name,
-                requirements,
-                location,
-                linear: true,
-                allocation_scheme: AllocationScheme::GpuAllocatorManaged,
-            });
-        let alloc = match alloc {
+        let alloc = match self.allocate(name, requirements, location, true) {
             Ok(a) => a,
-            Err(source) => {
+            Err(e) => {
                 // SAFETY: the buffer has no memory bound and is not in use.
                 unsafe { self.device.destroy_buffer(raw, None) };
-                return Err(GpuError::Alloc {
-                    name: name.into(),
-                    bytes: desc.size,
-                    source,
-                });
+                return Err(e);
             }
         };
         // SAFETY: memory and offset come from an allocation satisfying `requirements`.
-        unsafe {
+        let bound = unsafe {
             self.device
                 .bind_buffer_memory(raw, alloc.memory(), alloc.offset())
+        };
+        if let Err(e) = bound.vk("vkBindBufferMemory") {
+            self.free_allocation(alloc, name);
+            // SAFETY: unbound, unused buffer.
+            unsafe { self.device.destroy_buffer(raw, None) };
+            return Err(e);
         }
-        .vk("vkBindBufferMemory")?;
         self.set_name(raw, name);
         self.live_resources
             .fetch_add(1, std::sync::atomic::Ordering::SeqCst);
@@ -271,11 +261,7 @@ impl Context {
     /// in voxmix is waited for before its results are read).
     pub fn destroy_buffer(&self, mut buf: Buffer) {
         if let Some(a) = buf.allocation.take() {
-            if let Ok(mut al) = self.allocator.lock() {
-                if let Err(e) = al.free(a) {
-                    log::error!("gpu: freeing `{}` failed: {e}", buf.name);
-                }
-            }
+            self.free_allocation(a, &buf.name);
             // SAFETY: the buffer is idle (see above) and destroyed once.
             unsafe { self.device.destroy_buffer(buf.raw, None) };
             self.live_resources
@@ -365,35 +351,25 @@ impl Context {
         let raw = unsafe { self.device.create_image(&info, None) }.vk("vkCreateImage")?;
         // SAFETY: `raw` was just created.
         let requirements = unsafe { self.device.get_image_memory_requirements(raw) };
-        let alloc = self
-            .allocator
-            .lock()
-            .map_err(|_| GpuError::Usage("allocator mutex poisoned".into()))?
-            .allocate(&AllocationCreateDesc {
-                name,
-                requirements,
-                location: MemoryLocation::GpuOnly,
-                linear: false,
-                allocation_scheme: AllocationScheme::GpuAllocatorManaged,
-            });
-        let alloc = match alloc {
+        let alloc = match self.allocate(name, requirements, MemoryLocation::GpuOnly, false) {
             Ok(a) => a,
-            Err(source) => {
+            Err(e) => {
                 // SAFETY: unbound, unused image.
                 unsafe { self.device.destroy_image(raw, None) };
-                return Err(GpuError::Alloc {
-                    name: name.into(),
-                    bytes: requirements.size,
-                    source,
-                });
+                return Err(e);
             }
         };
         // SAFETY: allocation satisfies the requirements.
-        unsafe {
+        let bound = unsafe {
             self.device
                 .bind_image_memory(raw, alloc.memory(), alloc.offset())
+        };
+        if let Err(e) = bound.vk("vkBindImageMemory") {
+            self.free_allocation(alloc, name);
+            // SAFETY: unused image.
+            unsafe { self.device.destroy_image(raw, None) };
+            return Err(e);
         }
-        .vk("vkBindImageMemory")?;
         let vty = if is3d {
             vk::ImageViewType::TYPE_3D
         } else {
@@ -406,7 +382,15 @@ impl Context {
             .subresource_range(color_range());
         // SAFETY: valid image with bound memory.
         let view =
-            unsafe { self.device.create_image_view(&vinfo, None) }.vk("vkCreateImageView")?;
+            match unsafe { self.device.create_image_view(&vinfo, None) }.vk("vkCreateImageView") {
+                Ok(v) => v,
+                Err(e) => {
+                    self.free_allocation(alloc, name);
+                    // SAFETY: unused image.
+                    unsafe { self.device.destroy_image(raw, None) };
+                    return Err(e);
+                }
+            };
         self.set_name(raw, name);
         self.set_name(view, &format!("{name} (view)"));
         self.live_resources
@@ -429,13 +413,45 @@ impl Context {
                 self.device.destroy_image_view(img.view, None);
                 self.device.destroy_image(img.raw, None);
             }
-            if let Ok(mut al) = self.allocator.lock() {
-                if let Err(e) = al.free(a) {
-                    log::error!("gpu: freeing `{}` failed: {e}", img.name);
-                }
-            }
+            self.free_allocation(a, &img.name);
             self.live_resources
                 .fetch_sub(1, std::sync::atomic::Ordering::SeqCst);
+        }
+    }
+}
+
+impl Context {
+    /// Allocates memory for a resource, naming it for leak reports.
+    fn allocate(
+        &self,
+        name: &str,
+        requirements: vk::MemoryRequirements,
+        location: MemoryLocation,
+        linear: bool,
+    ) -> Result<Allocation> {
+        self.allocator
+            .lock()
+            .map_err(|_| GpuError::Usage("allocator mutex poisoned".into()))?
+            .allocate(&AllocationCreateDesc {
+                name,
+                requirements,
+                location,
+                linear,
+                allocation_scheme: AllocationScheme::GpuAllocatorManaged,
+            })
+            .map_err(|source| GpuError::Alloc {
+                name: name.into(),
+                bytes: requirements.size,
+                source,
+            })
+    }
+
+    /// Returns an allocation to the allocator (logs, never fails: used on teardown paths).
+    fn free_allocation(&self, a: Allocation, name: &str) {
+        if let Ok(mut al) = self.allocator.lock() {
+            if let Err(e) = al.free(a) {
+                log::error!("gpu: freeing `{name}` failed: {e}");
+            }
         }
     }
 }

@@ -652,7 +652,6 @@ pub fn fit_series(
     };
     let popts = PrepareOptions {
         bins: o.bins,
-        keep_on_gpu: ctx.is_some(),
         image: None,
         value_range: Some((norm.vmin, norm.vmax)),
         gradient_max: Some(norm.gmax),
