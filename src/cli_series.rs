@@ -6,7 +6,8 @@
 //! `{"format": "voxmix-series-fit", "version": 1, "method": "incremental"|"individual",
 //! "memory", "interval": [a, b], "start", "normalization": {vmin, vmax, gmax},
 //! "sources": [every step's file], "steps": [{"step", "source", "model", "log_likelihood_per_voxel",
-//! "iterations", "converged", "from_step", "dying_components", "seconds",
+//! "iterations", "converged", "from_step", "dying_components", "seconds", "peak_rss_bytes" (the
+//! process's peak RSS after that step),
 //! "individual": {"loglik", "iterations", "converged"} (with --compare), "gap"}],
 //! "gap_threshold", "suggested_boundaries"}`. All files are written atomically after every
 //! step has been fitted, so a failed run leaves no index.
@@ -227,7 +228,10 @@ fn cmd_series_fit(cli: &Cli, a: &SeriesFitArgs) -> Result<()> {
     let norm = series::shared_normalization(&s, ctx.as_ref(), &mut |_, _| pb.inc(1))?;
     pb.finish_and_clear();
     let pb = bar(interval.len(), "fit");
+    // Peak RSS after each step: flat after the first steps when memory is O(one step).
+    let mut rss: Vec<(usize, Option<u64>)> = Vec::new();
     let mut on_step = |sf: &series::StepFit| {
+        rss.push((sf.step, crate::util::peak_rss_bytes()));
         pb.inc(1);
         pb.set_message(format!(
             "step {}: {:.4} nats/voxel, {} iterations",
@@ -258,6 +262,9 @@ fn cmd_series_fit(cli: &Cli, a: &SeriesFitArgs) -> Result<()> {
             "log_likelihood_per_voxel": sf.loglik, "iterations": sf.iterations,
             "converged": sf.converged, "from_step": sf.from, "seconds": sf.seconds,
         });
+        if let Some((_, Some(r))) = rss.iter().find(|(t, _)| *t == sf.step) {
+            e["peak_rss_bytes"] = serde_json::json!(r);
+        }
         if !sf.dying.is_empty() {
             e["dying_components"] = serde_json::json!(sf.dying);
         }
@@ -306,6 +313,12 @@ fn cmd_series_fit(cli: &Cli, a: &SeriesFitArgs) -> Result<()> {
         println!(
             "suggested interval boundaries (gap > {} nats/voxel): {:?}",
             a.gap_threshold, fit.boundaries
+        );
+    }
+    if let Some(r) = crate::util::peak_rss_bytes() {
+        println!(
+            "peak resident memory: {:.1} MiB",
+            r as f64 / (1024.0 * 1024.0)
         );
     }
     println!("-> {}", a.output.display());

@@ -132,6 +132,26 @@ fn gpu_em_pass_matches_f64_on_voxels() {
             &format!("voxels K={k}"),
         );
     }
+    // A component whose weight died (incremental EM) takes no responsibility and the others
+    // see exactly the mixture without it; all weights 0 is refused.
+    let mut c = comps(&mut rng, 3);
+    c[1].weight = 0.0;
+    let g = em.pass(&c).expect("pass with a dead component");
+    assert_eq!(g.n[1], 0.0, "a weight-0 component took responsibility");
+    compare(
+        &g,
+        &pass_f64(&pts, &c),
+        vol.len() as f64,
+        "voxels K=3, one dead",
+    );
+    let alive = [c[0], c[2]];
+    let g2 = em.pass(&alive).expect("pass without it");
+    assert!((g.loglik - g2.loglik).abs() / (vol.len() as f64) < 2e-6);
+    assert!((g.n[0] - g2.n[0]).abs() / vol.len() as f64 <= 1e-6);
+    for x in c.iter_mut() {
+        x.weight = 0.0;
+    }
+    assert!(em.pass(&c).is_err());
     assert!(em.pass(&[]).is_err());
     em.destroy();
     f.destroy(&ctx);

@@ -253,17 +253,29 @@ impl<'a> GpuEmData<'a> {
                 "GPU EM supports 1..={MAX_GPU_COMPONENTS} components, {k} requested"
             )));
         }
+        if !comps.iter().any(|c| c.weight > 0.0) {
+            return Err(GpuError::Usage(
+                "every component has weight 0: nothing can take responsibility".into(),
+            ));
+        }
         let mut rec_params: Vec<f32> = Vec::with_capacity(8 * k);
         for (j, c) in comps.iter().enumerate() {
             let [a, b, d] = c.cov;
             let det = a * d - b * b;
-            if !(det > 0.0 && a > 0.0 && c.weight > 0.0 && det.is_finite()) {
+            if !(det > 0.0 && a > 0.0 && c.weight >= 0.0 && det.is_finite()) {
                 return Err(GpuError::Usage(format!(
-                    "component {j}: covariance {:?} is not positive definite or weight {} ≤ 0",
+                    "component {j}: covariance {:?} is not positive definite or weight {} < 0",
                     c.cov, c.weight
                 )));
             }
-            let log_norm = c.weight.ln() - (2.0 * std::f64::consts::PI).ln() - 0.5 * det.ln();
+            // A component whose weight died (incremental EM can drive π_j to exactly 0) takes
+            // no responsibility: ln 0 = −∞ becomes a finite −1e30 so that f32 arithmetic in the
+            // shader never meets an infinity (exp(l − lmax) underflows to exactly 0).
+            let log_norm = if c.weight > 0.0 {
+                c.weight.ln() - (2.0 * std::f64::consts::PI).ln() - 0.5 * det.ln()
+            } else {
+                -1e30
+            };
             rec_params.extend_from_slice(&[
                 log_norm as f32,
                 c.mean[0] as f32,
