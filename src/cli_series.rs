@@ -38,6 +38,8 @@ pub enum SeriesCommand {
     Fit(SeriesFitArgs),
     /// Render every step with its model, optionally with an edit propagated from one step.
     Render(crate::cli_series_render::SeriesRenderArgs),
+    /// Balanced accuracy per step of model folders against a ground-truth label series.
+    Score(crate::cli_series_score::SeriesScoreArgs),
 }
 
 /// `voxmix series fit`.
@@ -161,6 +163,7 @@ pub fn cmd_series(cli: &Cli, a: &SeriesArgs) -> Result<()> {
     match &a.command {
         SeriesCommand::Fit(f) => cmd_series_fit(cli, f),
         SeriesCommand::Render(r) => crate::cli_series_render::cmd_series_render(cli, r),
+        SeriesCommand::Score(r) => crate::cli_series_score::cmd_series_score(cli, r),
     }
 }
 

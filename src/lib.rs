@@ -21,6 +21,7 @@ pub mod cli;
 pub mod cli_fit;
 pub mod cli_series;
 pub mod cli_series_render;
+pub mod cli_series_score;
 pub mod explore;
 pub mod features;
 pub mod gmm;

@@ -28,6 +28,10 @@ struct Args {
     /// Noise standard deviation (value units; shell values lie in [0, 0.9]).
     #[arg(long, default_value_t = 0.01)]
     noise: f64,
+    /// Noise standard deviation at the last step (linear in between; default: --noise).
+    /// Growing noise widens every class over time: the case for coherent propagation.
+    #[arg(long)]
+    noise_end: Option<f64>,
     /// Boundary half-width of the tanh profile, in voxels.
     #[arg(long, default_value_t = 1.5)]
     width: f64,
@@ -47,6 +51,12 @@ fn run(a: &Args) -> Result<()> {
         .with_context(|| format!("{}: cannot create the folder", a.output.display()))?;
     let mut spec = ShellsSpec::new(a.size, a.steps, a.seed);
     spec.noise = a.noise;
+    if let Some(e) = a.noise_end {
+        if !(e >= 0.0 && e.is_finite()) {
+            bail!("--noise-end must be ≥ 0");
+        }
+        spec.noise_end = Some(e);
+    }
     spec.width = a.width;
     let mut truths = Vec::new();
     for t in 0..a.steps {

@@ -356,9 +356,115 @@ pub fn balanced_accuracy(
     })
 }
 
+/// Balanced accuracy under the best *many-to-one* map of predicted to true classes: every
+/// predicted class is credited to one true class and several may share one — the score for a
+/// model with more components than classes (e.g. a component for the boundaries between
+/// classes), which the one-to-one score counts entirely as wrong. The mean recall is separable
+/// over predicted classes, so the optimum maps each predicted class c to the true class i that
+/// maximizes C\[i\]\[c\]/n_i (ties to the lower i). Always ≥ [`balanced_accuracy`].
+/// `true_to_pred` gives, per true class, the predicted class contributing most to it.
+///
+/// # Errors
+/// As [`balanced_accuracy`].
+pub fn balanced_accuracy_many_to_one(
+    labels_true: &[u8],
+    labels_pred: &[u32],
+    n_true: usize,
+    n_pred: usize,
+) -> Result<BalancedAccuracy, ClassifyError> {
+    // Validation and the confusion counts are shared with the one-to-one score.
+    balanced_accuracy(labels_true, labels_pred, n_true, n_pred)?;
+    let mut counts = vec![0u64; n_true * n_pred];
+    let mut support = vec![0u64; n_true];
+    for (&t, &p) in labels_true.iter().zip(labels_pred) {
+        support[usize::from(t)] += 1;
+        if p != NONE {
+            counts[usize::from(t) * n_pred + p as usize] += 1;
+        }
+    }
+    let rec = |i: usize, c: usize| counts[i * n_pred + c] as f64 / support[i] as f64;
+    let present: Vec<usize> = (0..n_true).filter(|&i| support[i] > 0).collect();
+    let mut recall: Vec<Option<f64>> = (0..n_true)
+        .map(|i| (support[i] > 0).then_some(0.0))
+        .collect();
+    let mut best_part = vec![(0.0f64, None); n_true];
+    for c in 0..n_pred {
+        let mut best: Option<(usize, f64)> = None;
+        for &i in &present {
+            let r = rec(i, c);
+            if r > 0.0 && best.is_none_or(|(_, b)| r > b) {
+                best = Some((i, r));
+            }
+        }
+        if let Some((i, r)) = best {
+            if let Some(x) = recall[i].as_mut() {
+                *x += r;
+            }
+            if r > best_part[i].0 {
+                best_part[i] = (r, Some(c));
+            }
+        }
+    }
+    let value = present
+        .iter()
+        .map(|&i| recall[i].unwrap_or(0.0))
+        .sum::<f64>()
+        / present.len() as f64;
+    Ok(BalancedAccuracy {
+        value,
+        recall,
+        true_to_pred: best_part.into_iter().map(|b| b.1).collect(),
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn many_to_one_is_the_best_of_all_maps() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        for case in 0..200 {
+            let n_true = rng.random_range(1..5usize);
+            let n_pred = rng.random_range(1..5usize);
+            let n = rng.random_range(1..60usize);
+            let t: Vec<u8> = (0..n).map(|_| rng.random_range(0..n_true) as u8).collect();
+            let p: Vec<u32> = (0..n)
+                .map(|_| {
+                    if rng.random_bool(0.1) {
+                        NONE
+                    } else {
+                        rng.random_range(0..n_pred) as u32
+                    }
+                })
+                .collect();
+            let got = balanced_accuracy_many_to_one(&t, &p, n_true, n_pred).unwrap();
+            let one = balanced_accuracy(&t, &p, n_true, n_pred).unwrap();
+            // Brute force over every map predicted → true.
+            let mut support = vec![0f64; n_true];
+            t.iter().for_each(|&x| support[x as usize] += 1.0);
+            let present = support.iter().filter(|&&x| x > 0.0).count() as f64;
+            let mut best = 0.0f64;
+            for code in 0..n_true.pow(n_pred as u32) {
+                let map: Vec<usize> = (0..n_pred).map(|c| code / n_true.pow(c as u32) % n_true).collect();
+                let hit = t
+                    .iter()
+                    .zip(&p)
+                    .filter(|(&x, &y)| y != NONE && map[y as usize] == x as usize)
+                    .map(|(&x, _)| 1.0 / support[x as usize])
+                    .sum::<f64>();
+                best = best.max(hit / present);
+            }
+            assert!((got.value - best).abs() < 1e-12, "case {case}: {} vs {best}", got.value);
+            assert!(got.value >= one.value - 1e-12, "case {case}");
+        }
+        // Two components splitting one class both count for it.
+        let t = [0u8, 0, 1, 1];
+        let p = [0u32, 1, 2, 2];
+        assert_eq!(balanced_accuracy_many_to_one(&t, &p, 2, 3).unwrap().value, 1.0);
+        assert_eq!(balanced_accuracy(&t, &p, 2, 3).unwrap().value, 0.75);
+        assert!(balanced_accuracy_many_to_one(&t, &p[..3], 2, 3).is_err());
+    }
     use rand::{Rng, SeedableRng};
 
     fn brute(w: &[f64], rows: usize, cols: usize) -> f64 {

@@ -6,7 +6,7 @@
 //! inside a shell up to R₂ (label 2, value s₂) inside a shell up to R₃ (label 3, value s₃) in
 //! a background of value 0 (label 0). Boundaries are smooth: with H(x) = ½(1 + tanh(x/w)),
 //! v(r) = s₃ H(R₃ − r) + (s₂ − s₃) H(R₂ − r) + (s₁ − s₂) H(R₁ − r), plus Gaussian noise of
-//! standard deviation `noise` (seeded per step). Over the steps (τ = t/(steps−1) ∈ [0, 1])
+//! standard deviation `noise` (seeded per step; optionally growing linearly to `noise_end`). Over the steps (τ = t/(steps−1) ∈ [0, 1])
 //! the centre moves along a straight line through the box centre, and s₂ and s₃ converge
 //! (s₂: 0.65 → 0.53, s₃: 0.35 → 0.47, s₁ = 0.9), so the histogram arc between shells 2 and
 //! 3 shrinks from 0.3 to 0.06 in value. Labels are by the voxel centre's radius (SPEC §1
@@ -29,8 +29,13 @@ pub struct ShellsSpec {
     pub steps: usize,
     /// Noise seed.
     pub seed: u64,
-    /// Noise standard deviation (value units).
+    /// Noise standard deviation (value units) at the first step.
     pub noise: f64,
+    /// Noise standard deviation at the last step (linear in τ between): a series whose class
+    /// shapes change over time, the case that coherent propagation is for. `None`: `noise`
+    /// throughout.
+    #[serde(default)]
+    pub noise_end: Option<f64>,
     /// Boundary half-width w of the tanh profile, in voxels.
     pub width: f64,
 }
@@ -43,6 +48,7 @@ impl ShellsSpec {
             steps,
             seed,
             noise: 0.01,
+            noise_end: None,
             width: 1.5,
         }
     }
@@ -87,6 +93,12 @@ pub fn shells_step(spec: &ShellsSpec, t: usize) -> (Volume, Volume, ShellsTruth)
     let h = |x: f64| 0.5 * (1.0 + (x / spec.width).tanh());
     let [_, s1, s2, s3] = truth.values;
     let [r1, r2, r3] = truth.radii;
+    let tau = if spec.steps > 1 {
+        t as f64 / (spec.steps - 1) as f64
+    } else {
+        0.0
+    };
+    let noise = spec.noise + (spec.noise_end.unwrap_or(spec.noise) - spec.noise) * tau;
     let mut vals = Vec::with_capacity(n * n * n);
     let mut labels = Vec::with_capacity(n * n * n);
     let mut spare: Option<f64> = None;
@@ -108,7 +120,7 @@ pub fn shells_step(spec: &ShellsSpec, t: usize) -> (Volume, Volume, ShellsTruth)
                         a
                     }
                 };
-                vals.push((v + spec.noise * z) as f32);
+                vals.push((v + noise * z) as f32);
                 labels.push(if r < r1 {
                     1u8
                 } else if r < r2 {
@@ -189,6 +201,45 @@ pub fn write_nrrd(path: &Path, vol: &Volume, gzip: bool) -> std::io::Result<()> 
 mod tests {
     use super::*;
     use crate::volume::{open, OpenOptions};
+
+    #[test]
+    fn noise_grows_from_noise_to_noise_end() {
+        let mut spec = ShellsSpec::new(32, 3, 7);
+        spec.width = 0.5;
+        spec.noise = 0.01;
+        spec.noise_end = Some(0.05);
+        // Background voxels far from the shells: the sample std is the noise of the step.
+        let std_at = |t: usize| {
+            let (v, l, truth) = shells_step(&spec, t);
+            let (VoxelData::F32(val), VoxelData::U8(lab)) = (&v.data, &l.data) else {
+                panic!()
+            };
+            let far = truth.radii[2] + 3.0;
+            let mut xs = Vec::new();
+            for k in 0..32 {
+                for j in 0..32 {
+                    for i in 0..32 {
+                        let d = [
+                            i as f64 + 0.5 - truth.centre[0],
+                            j as f64 + 0.5 - truth.centre[1],
+                            k as f64 + 0.5 - truth.centre[2],
+                        ];
+                        let idx = v.index(i, j, k);
+                        if lab[idx] == 0 && (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt() > far {
+                            xs.push(val[idx] as f64);
+                        }
+                    }
+                }
+            }
+            let n = xs.len() as f64;
+            let m = xs.iter().sum::<f64>() / n;
+            (xs.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / n).sqrt()
+        };
+        let (s0, s1, s2) = (std_at(0), std_at(1), std_at(2));
+        assert!((s0 / 0.01 - 1.0).abs() < 0.1, "step 0 std {s0}");
+        assert!((s1 / 0.03 - 1.0).abs() < 0.1, "step 1 std {s1}");
+        assert!((s2 / 0.05 - 1.0).abs() < 0.1, "step 2 std {s2}");
+    }
 
     #[test]
     fn shells_roundtrip_through_nrrd() {
