@@ -167,7 +167,9 @@ fn score(v: &Volume, labels: &[u8], model: &Model, a: &SeriesScoreArgs, what: &s
         MatchingArg::OneToOne => balanced_accuracy(labels, &pred, n_true, n_pred),
         MatchingArg::ManyToOne => balanced_accuracy_many_to_one(labels, &pred, n_true, n_pred),
     };
-    Ok(ba.with_context(|| format!("{what}: balanced accuracy"))?.value)
+    Ok(ba
+        .with_context(|| format!("{what}: balanced accuracy"))?
+        .value)
 }
 
 /// `voxmix series score`.
@@ -187,8 +189,11 @@ pub fn cmd_series_score(_cli: &Cli, a: &SeriesScoreArgs) -> Result<()> {
             series.len()
         );
     }
-    let folders: Vec<BTreeMap<usize, PathBuf>> =
-        a.models.iter().map(|d| step_files(d)).collect::<Result<_>>()?;
+    let folders: Vec<BTreeMap<usize, PathBuf>> = a
+        .models
+        .iter()
+        .map(|d| step_files(d))
+        .collect::<Result<_>>()?;
     let pb = indicatif::ProgressBar::new((series.len() - a.from.min(series.len())) as u64);
     let mut rows: Vec<(usize, Vec<Option<f64>>)> = Vec::new();
     for t in a.from..series.len() {

@@ -379,6 +379,78 @@ fn cli_end_to_end() {
     assert_eq!(at1.components[1].mean, d1.components[1].mean);
     assert!(c.components.iter().all(|x| x.covariance[0][0] > 0.0));
     assert!(e.components.iter().all(|x| x.covariance[0][0] > 0.0));
+    // `series score` reproduces the library's balanced accuracy of every step's model.
+    let score = std::process::Command::new(env!("CARGO_BIN_EXE_voxmix"))
+        .args(["series", "score"])
+        .arg(d.join("shells/shells_t*.nrrd"))
+        .arg("--labels")
+        .arg(d.join("shells/labels_t*.nrrd"))
+        .arg("--models")
+        .arg(d.join("models"))
+        .arg(d.join("coherent/models"))
+        .args(["--include-hidden", "--matching", "many-to-one", "--json"])
+        .arg(d.join("score.json"))
+        .output()
+        .unwrap();
+    assert!(
+        score.status.success(),
+        "{}",
+        String::from_utf8_lossy(&score.stderr)
+    );
+    assert!(String::from_utf8_lossy(&score.stdout).contains("| mean |"));
+    let sj: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(d.join("score.json")).unwrap()).unwrap();
+    for t in 0..3 {
+        let o = voxmix::volume::OpenOptions::default();
+        let v = voxmix::volume::open(&d.join(format!("shells/shells_t{t:03}.nrrd")), &o).unwrap();
+        let l = voxmix::volume::open(&d.join(format!("shells/labels_t{t:03}.nrrd")), &o).unwrap();
+        let VoxelData::U8(lab) = &l.data else {
+            panic!()
+        };
+        let mut m = Model::load(&d.join(format!("models/step_{t:03}.json"))).unwrap();
+        m.components.iter_mut().for_each(|c| c.visible = true);
+        let fs = &m.feature_space;
+        let f: Vec<[f32; 2]> = compute_features_f64(
+            &v,
+            Some((fs.value_range[0], fs.value_range[1])),
+            Some(fs.gradient_max),
+        )
+        .unwrap()
+        .data
+        .iter()
+        .map(|x| [x[0] as f32, x[1] as f32])
+        .collect();
+        let params = voxmix::explore::classify::ClassifyParams {
+            rule: voxmix::explore::classify::Dominance::Posterior,
+            min_extinction: 0.0,
+        };
+        let pred = voxmix::explore::classify::classify(&f, &m, &params).unwrap();
+        let n_true = *lab.iter().max().unwrap() as usize + 1;
+        let want = voxmix::explore::classify::balanced_accuracy_many_to_one(lab, &pred, n_true, 4)
+            .unwrap()
+            .value;
+        let got = sj["steps"][t]["balanced_accuracy"][0].as_f64().unwrap();
+        assert!((got - want).abs() < 1e-12, "step {t}: {got} vs {want}");
+        assert!(sj["steps"][t]["balanced_accuracy"][1].as_f64().unwrap() > 0.0);
+    }
+    // Labels that do not match the series: a clear error naming --labels.
+    std::fs::create_dir(d.join("lab2")).unwrap();
+    for t in 0..2 {
+        let name = format!("labels_t{t:03}.nrrd");
+        std::fs::copy(d.join("shells").join(&name), d.join("lab2").join(&name)).unwrap();
+    }
+    let bad = std::process::Command::new(env!("CARGO_BIN_EXE_voxmix"))
+        .args(["series", "score"])
+        .arg(d.join("shells/shells_t*.nrrd"))
+        .arg("--labels")
+        .arg(d.join("lab2"))
+        .arg("--models")
+        .arg(d.join("models"))
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    let msg = String::from_utf8_lossy(&bad.stderr);
+    assert!(msg.contains("--labels") && msg.contains("2 steps"), "{msg}");
 }
 
 /// Measurement helper (run by hand): balanced accuracy per step of the models in

@@ -446,7 +446,9 @@ mod tests {
             let present = support.iter().filter(|&&x| x > 0.0).count() as f64;
             let mut best = 0.0f64;
             for code in 0..n_true.pow(n_pred as u32) {
-                let map: Vec<usize> = (0..n_pred).map(|c| code / n_true.pow(c as u32) % n_true).collect();
+                let map: Vec<usize> = (0..n_pred)
+                    .map(|c| code / n_true.pow(c as u32) % n_true)
+                    .collect();
                 let hit = t
                     .iter()
                     .zip(&p)
@@ -455,13 +457,20 @@ mod tests {
                     .sum::<f64>();
                 best = best.max(hit / present);
             }
-            assert!((got.value - best).abs() < 1e-12, "case {case}: {} vs {best}", got.value);
+            assert!(
+                (got.value - best).abs() < 1e-12,
+                "case {case}: {} vs {best}",
+                got.value
+            );
             assert!(got.value >= one.value - 1e-12, "case {case}");
         }
         // Two components splitting one class both count for it.
         let t = [0u8, 0, 1, 1];
         let p = [0u32, 1, 2, 2];
-        assert_eq!(balanced_accuracy_many_to_one(&t, &p, 2, 3).unwrap().value, 1.0);
+        assert_eq!(
+            balanced_accuracy_many_to_one(&t, &p, 2, 3).unwrap().value,
+            1.0
+        );
         assert_eq!(balanced_accuracy(&t, &p, 2, 3).unwrap().value, 0.75);
         assert!(balanced_accuracy_many_to_one(&t, &p[..3], 2, 3).is_err());
     }
