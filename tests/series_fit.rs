@@ -1,9 +1,8 @@
 //! Time series: opening (folder, glob, natural order, mismatches, 4D), the shared
 //! normalization, incremental vs individual fits on a tiny shells series, the CLI end to end,
-//! and (ignored) the balanced-accuracy measurement on a generated series.
+//! and `series score` (the measurement itself: `tools/series-shells`).
 #![allow(clippy::unwrap_used)]
 
-use std::path::Path;
 
 use voxmix::features::compute_features_f64;
 use voxmix::gmm::model::Model;
@@ -451,60 +450,4 @@ fn cli_end_to_end() {
     assert!(!bad.status.success());
     let msg = String::from_utf8_lossy(&bad.stderr);
     assert!(msg.contains("--labels") && msg.contains("2 steps"), "{msg}");
-}
-
-/// Measurement helper (run by hand): balanced accuracy per step of the models in
-/// `VOXMIX_MODELS` (one folder or several separated by `:`) against the labels in
-/// `VOXMIX_SHELLS`.
-#[test]
-#[ignore]
-fn measure_balanced_accuracy() {
-    let shells = std::env::var("VOXMIX_SHELLS").unwrap();
-    let models = std::env::var("VOXMIX_MODELS").unwrap();
-    let o = OpenOptions::default();
-    let folders: Vec<&str> = models.split(':').collect();
-    println!("step | {}", folders.join(" | "));
-    let n = std::fs::read_dir(&shells)
-        .unwrap()
-        .filter(|e| {
-            e.as_ref()
-                .unwrap()
-                .file_name()
-                .to_string_lossy()
-                .starts_with("labels_t")
-        })
-        .count();
-    let mut sums = vec![0.0; folders.len()];
-    for t in 0..n {
-        let v = voxmix::volume::open(&Path::new(&shells).join(format!("shells_t{t:03}.nrrd")), &o)
-            .unwrap();
-        let l = voxmix::volume::open(&Path::new(&shells).join(format!("labels_t{t:03}.nrrd")), &o)
-            .unwrap();
-        let VoxelData::U8(lab) = &l.data else {
-            panic!()
-        };
-        let mut row = Vec::new();
-        for (q, f) in folders.iter().enumerate() {
-            let m = Model::load(&Path::new(f).join(format!("step_{t:03}.json"))).unwrap();
-            let fs = &m.feature_space;
-            let feats = compute_features_f64(
-                &v,
-                Some((fs.value_range[0], fs.value_range[1])),
-                Some(fs.gradient_max),
-            )
-            .unwrap()
-            .data;
-            let ba = balanced_accuracy(&feats, lab, &m.mixture().unwrap());
-            sums[q] += ba;
-            row.push(format!("{ba:.4}"));
-        }
-        println!("{t} | {}", row.join(" | "));
-    }
-    println!(
-        "mean | {}",
-        sums.iter()
-            .map(|s| format!("{:.4}", s / n as f64))
-            .collect::<Vec<_>>()
-            .join(" | ")
-    );
 }
