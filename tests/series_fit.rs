@@ -3,6 +3,7 @@
 //! and `series score` (the measurement itself: `tools/series-shells`).
 #![allow(clippy::unwrap_used)]
 
+mod common;
 
 use voxmix::features::compute_features_f64;
 use voxmix::gmm::model::Model;
@@ -186,6 +187,49 @@ fn opts(k: usize, individual: bool, compare: bool, n: usize) -> SeriesFitOptions
         workgroups: 64,
         gap_threshold: 0.1,
     }
+}
+
+/// The GPU path of a series fit (features, histograms and EM passes on Vulkan, validation on)
+/// agrees with the f64 CPU path step by step: the same log-likelihood per voxel within 1e-4
+/// nats, the same component identities (means within 1e-3 in normalized units), for
+/// histogram and voxel EM.
+#[test]
+fn gpu_series_fit_matches_cpu() {
+    let ctx = common::gpu();
+    let mut spec = ShellsSpec::new(24, 4, 3);
+    spec.width = 0.8;
+    let s = Series::from_volumes((0..4).map(|t| shells_step(&spec, t).0).collect()).unwrap();
+    for method in [Method::Histogram, Method::Voxels] {
+        let mut o = opts(4, false, false, 4);
+        o.method = method;
+        let run = |c| {
+            fit_series(&s, c, &o, None, &mut |_| {}, &mut |_| {
+                std::ops::ControlFlow::Continue(())
+            })
+            .unwrap()
+        };
+        let (g, c) = (run(Some(&ctx)), run(None));
+        assert!((g.norm.gmax - c.norm.gmax).abs() <= 1e-6 * c.norm.gmax);
+        for (a, b) in g.steps.iter().zip(&c.steps) {
+            let d = (a.loglik - b.loglik).abs();
+            eprintln!(
+                "{method:?} step {}: GPU {:.6} CPU {:.6} |Δ| {d:.2e}",
+                a.step, a.loglik, b.loglik
+            );
+            assert!(d < 1e-4, "{method:?} step {}: {d}", a.step);
+            for (x, y) in a.model.components.iter().zip(&b.model.components) {
+                assert_eq!(x.name, y.name);
+                for i in 0..2 {
+                    assert!(
+                        (x.mean[i] - y.mean[i]).abs() < 1e-3,
+                        "{method:?} {}: {x:?} vs {y:?}",
+                        x.name
+                    );
+                }
+            }
+        }
+    }
+    common::assert_clean(&ctx);
 }
 
 #[test]
