@@ -392,7 +392,7 @@ pub fn balanced_accuracy_many_to_one(
         let mut best: Option<(usize, f64)> = None;
         for &i in &present {
             let r = rec(i, c);
-            if r > 0.0 && best.is_none_or(|(_, b)| r > b) {
+            if r > 0.0 && best.map_or(true, |(_, b)| r > b) {
                 best = Some((i, r));
             }
         }
@@ -418,6 +418,7 @@ pub fn balanced_accuracy_many_to_one(
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 
