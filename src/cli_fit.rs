@@ -79,6 +79,11 @@ pub struct FitArgs {
     /// at full resolution (1.2–2× faster at equal quality in benches/results).
     #[arg(long)]
     pub coarse_to_fine: bool,
+    /// Hide the components that cover the background (the mean feature vector of the
+    /// histogram's fullest bin lies within 3 standard deviations of them): what a user hides
+    /// first. The mixture itself and its log-likelihood are unchanged.
+    #[arg(long)]
+    pub hide_background: bool,
     /// Output model file.
     #[arg(short, long, value_name = "MODEL.json")]
     pub output: PathBuf,
@@ -211,9 +216,30 @@ pub fn cmd_fit(cli: &Cli, a: &FitArgs) -> Result<()> {
     let out = fit_prepared(&prep, &spec);
     let picture_data = (prep.hist.clone(), prep.norm);
     prep.destroy();
-    let out = out?;
+    let mut out = out?;
     if let Some(c) = &ctx {
         finish_gpu(c)?;
+    }
+    if a.hide_background {
+        let hist = &picture_data.0;
+        let fullest = (0..hist.len())
+            .max_by(|&i, &j| hist.count[i].total_cmp(&hist.count[j]))
+            .filter(|&i| hist.count[i] > 0.0);
+        if let Some(i) = fullest {
+            let n = hist.count[i];
+            let mode = [hist.sum[i][0] / n, hist.sum[i][1] / n];
+            let hide = crate::explore::ops::background_components(&out.model, mode, 3.0);
+            let names = crate::explore::component_names(&out.model);
+            for (c, name) in out.model.components.iter_mut().zip(&names) {
+                if hide.contains(name) {
+                    c.visible = false;
+                }
+            }
+            eprintln!(
+                "voxmix: hidden as background (they cover the fullest histogram bin, value' {:.4}, gradient' {:.4}): {hide:?}",
+                mode[0], mode[1]
+            );
+        }
     }
     out.model.save(&a.output)?;
     let f = out.model.fit.as_ref().context("fit info")?;

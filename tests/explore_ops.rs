@@ -815,3 +815,34 @@ fn undo_records_serialize() {
     assert_eq!(back, undos);
     assert_eq!(edits::undo(&out, &back).unwrap(), with_names(&three()));
 }
+
+/// `--hide-background`: the core at the fullest bin, an exact-zero spike below it and the
+/// noise around it are hidden; materials across the value axis (also a broad boundary
+/// component that reaches the mode) stay; a background at the high end mirrors the rule.
+#[test]
+fn background_components_are_the_modes_side() {
+    let m = model(vec![
+        comp("air", 0.4, [0.03, 0.002], [[2.5e-5, 0.0], [0.0, 1e-6]]),
+        comp("zeros", 0.1, [0.0, 0.0], [[1e-8, 0.0], [0.0, 1e-8]]),
+        comp("noise", 0.1, [0.04, 0.01], [[2e-4, 0.0], [0.0, 6e-5]]),
+        comp("tissue", 0.2, [0.27, 0.02], [[1.7e-4, 0.0], [0.0, 1.6e-4]]),
+        comp("edges", 0.2, [0.27, 0.12], [[0.027, 0.0], [0.0, 0.005]]),
+    ]);
+    let hide = ops::background_components(&m, [0.031, 0.0015], 3.0);
+    assert_eq!(hide, vec!["air", "zeros", "noise"]);
+    // Mirrored: background at value' 1.
+    let mut r = m.clone();
+    for c in r.components.iter_mut() {
+        c.mean[0] = 1.0 - c.mean[0];
+    }
+    assert_eq!(
+        ops::background_components(&r, [0.969, 0.0015], 3.0),
+        vec!["air", "zeros", "noise"]
+    );
+    // When every component qualifies, nothing is hidden (the volume has no background).
+    let all = model(vec![
+        comp("a", 0.5, [0.03, 0.002], [[2.5e-5, 0.0], [0.0, 1e-6]]),
+        comp("b", 0.5, [0.031, 0.002], [[2.5e-5, 0.0], [0.0, 1e-6]]),
+    ]);
+    assert!(ops::background_components(&all, [0.03, 0.002], 3.0).is_empty());
+}

@@ -339,6 +339,52 @@ pub fn remove(model: &Model, name: &str) -> Result<(Model, Undo), OpError> {
     ))
 }
 
+/// The names of the components that explain the background. `mode` is the mean feature
+/// vector of the histogram's fullest bin (air in CT, the void of a simulation, the zeros
+/// outside a brain mask: whatever most voxels are). The component with the largest posterior
+/// there is the background's core; its value' standard deviation σ sets the margin. Hidden:
+/// every component whose mean value' lies on the mode's side of the value axis (the nearer
+/// end of [0, 1]) up to 3σ past the mode — the core, exact-zero spikes below it, the noise
+/// around it — while the materials across the axis stay. What `voxmix fit
+/// --hide-background` does; nothing is hidden when every component qualifies.
+pub fn background_components(model: &Model, mode: [f64; 2], sigmas: f64) -> Vec<String> {
+    let names = component_names(model);
+    // ln w_j N(mode; μ_j, Σ_j) up to the common −ln 2π, with |Σ|^½ = l00·l11.
+    let core = model
+        .components
+        .iter()
+        .enumerate()
+        .filter_map(|(j, c)| {
+            let [l00, _, l11] = super::chol2(c.covariance)?;
+            let d2 = mahalanobis2(c, mode)?;
+            (c.weight > 0.0).then(|| (j, c.weight.ln() - (l00 * l11).ln() - 0.5 * d2))
+        })
+        .max_by(|a, b| a.1.total_cmp(&b.1));
+    let Some((core, _)) = core else {
+        return Vec::new();
+    };
+    let sd = model.components[core].covariance[0][0].max(0.0).sqrt();
+    let low_side = mode[0] <= 0.5;
+    let hits: Vec<String> = model
+        .components
+        .iter()
+        .zip(&names)
+        .filter(|(c, _)| {
+            if low_side {
+                c.mean[0] <= mode[0] + sigmas * sd
+            } else {
+                c.mean[0] >= mode[0] - sigmas * sd
+            }
+        })
+        .map(|(_, n)| n.clone())
+        .collect();
+    if hits.len() == model.components.len() {
+        Vec::new()
+    } else {
+        hits
+    }
+}
+
 /// Squared Mahalanobis distance of `x` from component `c`, or `None` if Σ is not SPD.
 pub(crate) fn mahalanobis2(c: &Component, x: [f64; 2]) -> Option<f64> {
     let [l00, l10, l11] = super::chol2(c.covariance)?;
