@@ -61,6 +61,10 @@ pub struct BenchEmArgs {
     /// EM tolerance (nats per voxel) for every method, the peer included.
     #[arg(long, default_value_t = 1e-5)]
     pub tol: f64,
+    /// Only the CPU grouped rows (grouped greedy, coarse-to-fine, k-means++ best of 10) and
+    /// CPU voxel EM from the greedy result (under `--cpu-voxels-max`): no GPU EM rows.
+    #[arg(long)]
+    pub grouped_only: bool,
     /// Output folder (em.json, em.md, em_*.svg).
     #[arg(short, long, default_value = "bench-out")]
     pub output: PathBuf,
@@ -335,8 +339,17 @@ pub fn bench_em(cli: &Cli, a: &BenchEmArgs) -> Result<()> {
                     for p in &prep.host {
                         h.add([p[0] as f64, p[1] as f64], 1.0);
                     }
+                    // Atoms belong to building the histogram (a pass over the voxels), so
+                    // they are timed apart from the fit.
+                    let ta = Instant::now();
+                    let atoms = crate::features::find_atoms(
+                        &prep.host,
+                        [b, b],
+                        pipeline::ATOM_MIN_SHARE * n as f64,
+                    );
+                    let atoms_ms = ta.elapsed().as_secs_f64() * 1e3;
                     let t = Instant::now();
-                    let mut gd = GroupedData::from_histogram(&h)?;
+                    let mut gd = GroupedData::from_histogram_atoms(&h, &atoms)?;
                     let r = gmm::greedy_em(
                         &mut gd,
                         GreedyTarget::K(k),
@@ -353,7 +366,11 @@ pub fn bench_em(cli: &Cli, a: &BenchEmArgs) -> Result<()> {
                         None,
                         r.fit.total_iterations,
                         ll,
-                        format!("bound {:.5}", r.fit.mean_loglik),
+                        format!(
+                            "bound {:.5}; {} atoms ({atoms_ms:.0} ms, not in wall)",
+                            r.fit.mean_loglik,
+                            atoms.len()
+                        ),
                     ));
                     if b == 256 {
                         start = Some(r.fit.mixture.clone());
@@ -362,14 +379,14 @@ pub fn bench_em(cli: &Cli, a: &BenchEmArgs) -> Result<()> {
                     // then plain grouped EM at full resolution from its result.
                     if let Some(hc) = h.coarsen() {
                         let t = Instant::now();
-                        let mut gc = GroupedData::from_histogram(&hc)?;
+                        let mut gc = GroupedData::from_histogram_atoms(&hc, &atoms)?;
                         let rc = gmm::greedy_em(
                             &mut gc,
                             GreedyTarget::K(k),
                             &params,
                             &mut gmm::no_progress,
                         )?;
-                        let mut gf = GroupedData::from_histogram(&h)?;
+                        let mut gf = GroupedData::from_histogram_atoms(&h, &atoms)?;
                         let rf = gmm::em(
                             &mut gf,
                             rc.fit.mixture.clone(),
@@ -392,6 +409,9 @@ pub fn bench_em(cli: &Cli, a: &BenchEmArgs) -> Result<()> {
                                 rf.mean_loglik
                             ),
                         ));
+                    }
+                    if a.grouped_only {
+                        continue;
                     }
                     let t = Instant::now();
                     let g = GpuEmData::from_histogram(&ctx, &h, 256)?;
@@ -419,7 +439,7 @@ pub fn bench_em(cli: &Cli, a: &BenchEmArgs) -> Result<()> {
                 // k-means++, best of 10, on the 256² groups (the greedy-vs-restarts target).
                 {
                     let t = Instant::now();
-                    let mut gd = GroupedData::from_histogram(&prep.hist)?;
+                    let mut gd = GroupedData::from_histogram_atoms(&prep.hist, &prep.atoms)?;
                     let p10 = EmParams::new(k)
                         .tol(a.tol)
                         .max_iter(1000)
@@ -440,7 +460,7 @@ pub fn bench_em(cli: &Cli, a: &BenchEmArgs) -> Result<()> {
                     ));
                 }
                 // Voxel EM from the greedy B=256 result: GPU, then CPU.
-                {
+                if !a.grouped_only {
                     let t = Instant::now();
                     let g = GpuEmData::from_features(
                         &ctx,
@@ -470,6 +490,37 @@ pub fn bench_em(cli: &Cli, a: &BenchEmArgs) -> Result<()> {
                     rw.throughput =
                         Some(n as f64 * k as f64 * passes as f64 / (gms * 1e-3).max(1e-12));
                     vrows.push(rw);
+                }
+                if a.grouped_only {
+                    // Voxel EM on the distinct feature vectors weighted by their multiplicity:
+                    // the same objective and iterates as EM over every voxel, far cheaper on
+                    // quantized data.
+                    let t = Instant::now();
+                    let mut m: std::collections::HashMap<(u32, u32), f64> = Default::default();
+                    for p in &prep.host {
+                        *m.entry((p[0].to_bits(), p[1].to_bits())).or_default() += 1.0;
+                    }
+                    let mut u: Vec<((u32, u32), f64)> = m.into_iter().collect();
+                    u.sort_unstable_by_key(|e| e.0);
+                    let pts: Vec<[f32; 2]> = u
+                        .iter()
+                        .map(|e| [f32::from_bits(e.0 .0), f32::from_bits(e.0 .1)])
+                        .collect();
+                    let ws: Vec<f64> = u.iter().map(|e| e.1).collect();
+                    let mut d = PointData::new(&pts, Some(&ws))?;
+                    let r = gmm::em(&mut d, start.clone(), &params, &mut gmm::no_progress)?;
+                    let wall = t.elapsed().as_secs_f64();
+                    let ll = crate::gmm::exact_loglik_per_voxel(&prep.host, &r.mixture)?;
+                    vrows.push(row(
+                        "voxel EM from greedy B=256",
+                        "cpu (f64)",
+                        None,
+                        wall,
+                        None,
+                        r.iterations,
+                        ll,
+                        format!("on {} distinct vectors with multiplicities", pts.len()),
+                    ));
                 }
                 if n <= a.cpu_voxels_max {
                     let t = Instant::now();

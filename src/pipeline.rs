@@ -13,7 +13,9 @@ use std::ops::ControlFlow;
 use std::time::Instant;
 
 use crate::features::gpu::{compute_features_gpu, FeatureOptions, GpuFeatures};
-use crate::features::{compute_features_f64, FeatureError, Histogram2D, Normalization};
+use crate::features::{
+    compute_features_f64, find_atoms, Atom, FeatureError, Histogram2D, Normalization,
+};
 use crate::gmm::gpu::{GpuEm, GpuEmData, PassComponent};
 use crate::gmm::model::{FeatureSpace, FitInfo, Model};
 use crate::gmm::{
@@ -66,6 +68,9 @@ pub struct Prepared<'c> {
     pub norm: Normalization,
     /// The histogram.
     pub hist: Histogram2D,
+    /// Exact feature vectors many voxels share ([`find_atoms`] at the histogram's bins, at
+    /// least [`ATOM_MIN_SHARE`] of the voxels each): grouped EM keeps them as groups of their own.
+    pub atoms: Vec<Atom>,
     /// Per-voxel features on the host (value', gradient').
     pub host: Vec<[f32; 2]>,
     /// GPU-resident features (GPU path only).
@@ -151,9 +156,11 @@ pub fn prepare<'c>(
                 .clone()
                 .unwrap_or_else(|| Histogram2D::new(o.bins));
             let gpu_ms = g.timings.total_ms();
+            let atoms = atoms_of(&host, hist.bins);
             Ok(Prepared {
                 norm: g.norm,
                 hist,
+                atoms,
                 host,
                 gpu: Some(g),
                 ctx: Some(c),
@@ -164,10 +171,12 @@ pub fn prepare<'c>(
         None => {
             let f = compute_features_f64(vol, o.value_range, o.gradient_max)?;
             let hist = f.histogram(o.bins);
-            let host = f.data.iter().map(|x| [x[0] as f32, x[1] as f32]).collect();
+            let host: Vec<[f32; 2]> = f.data.iter().map(|x| [x[0] as f32, x[1] as f32]).collect();
+            let atoms = atoms_of(&host, hist.bins);
             Ok(Prepared {
                 norm: f.norm,
                 hist,
+                atoms,
                 host,
                 gpu: None,
                 ctx: None,
@@ -176,6 +185,16 @@ pub fn prepare<'c>(
             })
         }
     }
+}
+
+/// Share of the voxels an exact feature vector must hold to become an [`Atom`] of grouped EM.
+/// On uint8 volumes the background (0, 0) holds 32% (engine) to 77% (heptane); smaller
+/// spikes matter less (a component collapsing onto a share f gains about
+/// f·½ ln(bin variance / reg_covar) nats per voxel).
+pub const ATOM_MIN_SHARE: f64 = 1e-3;
+
+fn atoms_of(host: &[[f32; 2]], bins: [usize; 2]) -> Vec<Atom> {
+    find_atoms(host, bins, ATOM_MIN_SHARE * host.len() as f64)
 }
 
 /// How to fit.
@@ -245,14 +264,14 @@ pub fn exact_loglik(prep: &Prepared<'_>, mix: &Mixture) -> Result<(f64, f64)> {
 fn run_greedy(
     data: &mut dyn EmData,
     spec: &FitSpec,
-    coarse: Option<&Histogram2D>,
+    coarse: Option<(&Histogram2D, &[Atom])>,
     progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>,
 ) -> Result<GreedyResult> {
     Ok(match (&spec.add_to, coarse) {
         (Some((m, n)), _) => add_components(data, m.mixture()?, *n, &spec.params, progress)?,
-        (None, Some(hc)) => {
+        (None, Some((hc, atoms))) => {
             // Greedy insertions on the coarse groups, then full-resolution EM from there.
-            let mut gc = GroupedData::from_histogram(hc)?;
+            let mut gc = GroupedData::from_histogram_atoms(hc, atoms)?;
             let mut g = greedy_em(&mut gc, spec.target, &spec.params, progress)?;
             let mut fine = crate::gmm::em(data, g.fit.mixture.clone(), &spec.params, progress)?;
             fine.total_iterations += g.fit.total_iterations;
@@ -279,7 +298,9 @@ pub fn fit(
     } else {
         None
     };
-    let coarse = coarse.as_ref();
+    // The GPU grouped pass reads the plain histogram (no atoms), so its CPU twin must too.
+    let atoms: &[Atom] = if prep.ctx.is_some() { &[] } else { &prep.atoms };
+    let coarse = coarse.as_ref().map(|h| (h, atoms));
     let (greedy, gpu_ms, gpu_passes) = match (spec.method, prep.ctx, prep.gpu.as_ref()) {
         (Method::Voxels, Some(ctx), Some(g)) => {
             let gd = GpuEmData::from_features(ctx, g, spec.workgroups)?;
@@ -304,7 +325,7 @@ pub fn fit(
         ),
         (Method::Histogram, _, _) => (
             run_greedy(
-                &mut GroupedData::from_histogram(&prep.hist)?,
+                &mut GroupedData::from_histogram_atoms(&prep.hist, atoms)?,
                 spec,
                 coarse,
                 progress,

@@ -1,5 +1,11 @@
 //! 2D histograms of feature vectors that keep, per bin, the count, the sum of the vectors and
 //! their second moments about the bin centre, so grouped EM loses nothing to binning.
+//!
+//! [`find_atoms`] finds the exact feature vectors that many voxels share (uint8 data: a level
+//! with gradient exactly 0, background zeros). Grouped EM keeps them as zero-variance groups of
+//! their own beside their bin's remainder ([`crate::gmm::GroupedData::from_histogram_atoms`]):
+//! voxel EM can collapse a component onto such a spike, and grouped EM only sees it when the
+//! bin's within-bin scatter does not hide it.
 
 use serde::{Deserialize, Serialize};
 
@@ -134,4 +140,85 @@ impl Histogram2D {
         }
         Some(out)
     }
+}
+
+/// An exact feature vector shared by `count` voxels.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Atom {
+    /// The feature vector.
+    pub at: [f64; 2],
+    /// How many voxels have exactly this vector.
+    pub count: f64,
+}
+
+/// Feature vectors that at least `min_count` of `points` share exactly (bit for bit), and that
+/// are not alone in their bin of a `bins` histogram (a bin holding one distinct vector already
+/// has zero within-bin scatter), sorted by bin.
+///
+/// Two passes: a Misra–Gries summary with two slots per bin (it keeps every vector holding more
+/// than a third of its bin), then exact counts of the kept vectors. A vector with a smaller share
+/// of its bin is missed, which only costs grouped EM tightness, never correctness.
+pub fn find_atoms(points: &[[f32; 2]], bins: [usize; 2], min_count: f64) -> Vec<Atom> {
+    const SLOTS: usize = 2;
+    let nb = bins[0] * bins[1];
+    if nb == 0 || points.is_empty() {
+        return Vec::new();
+    }
+    let key = |p: &[f32; 2]| (u64::from(p[0].to_bits()) << 32) | u64::from(p[1].to_bits());
+    let bin = |p: &[f32; 2]| {
+        Histogram2D::axis_bin(f64::from(p[0]), bins[0])
+            + bins[0] * Histogram2D::axis_bin(f64::from(p[1]), bins[1])
+    };
+    // Slot keys and Misra–Gries counters per bin (counter 0 = free slot).
+    let mut keys = vec![0u64; SLOTS * nb];
+    let mut cnt = vec![0u32; SLOTS * nb];
+    for p in points {
+        if !(p[0].is_finite() && p[1].is_finite()) {
+            continue;
+        }
+        let (k, b) = (key(p), SLOTS * bin(p));
+        let (ks, cs) = (&mut keys[b..b + SLOTS], &mut cnt[b..b + SLOTS]);
+        if let Some(s) = (0..SLOTS).find(|&s| cs[s] > 0 && ks[s] == k) {
+            cs[s] += 1;
+        } else if let Some(s) = (0..SLOTS).find(|&s| cs[s] == 0) {
+            ks[s] = k;
+            cs[s] = 1;
+        } else {
+            for c in cs.iter_mut() {
+                *c -= 1;
+            }
+        }
+    }
+    // Exact counts of the surviving candidates, and the bin totals.
+    let mut exact = vec![0u64; SLOTS * nb];
+    let mut total = vec![0u64; nb];
+    for p in points {
+        if !(p[0].is_finite() && p[1].is_finite()) {
+            continue;
+        }
+        let (k, b) = (key(p), bin(p));
+        total[b] += 1;
+        for s in 0..SLOTS {
+            if cnt[SLOTS * b + s] > 0 && keys[SLOTS * b + s] == k {
+                exact[SLOTS * b + s] += 1;
+            }
+        }
+    }
+    let mut out = Vec::new();
+    for b in 0..nb {
+        for s in 0..SLOTS {
+            let (i, c) = (SLOTS * b + s, exact[SLOTS * b + s]);
+            if cnt[i] > 0 && c as f64 >= min_count.max(2.0) && c < total[b] {
+                let k = keys[i];
+                out.push(Atom {
+                    at: [
+                        f64::from(f32::from_bits((k >> 32) as u32)),
+                        f64::from(f32::from_bits(k as u32)),
+                    ],
+                    count: c as f64,
+                });
+            }
+        }
+    }
+    out
 }

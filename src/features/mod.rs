@@ -15,7 +15,7 @@
 pub mod gpu;
 pub mod histogram;
 
-pub use histogram::Histogram2D;
+pub use histogram::{find_atoms, Atom, Histogram2D};
 
 use crate::volume::Volume;
 

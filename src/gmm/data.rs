@@ -11,7 +11,7 @@
 use super::error::{GmmError, Result};
 use super::fastmath::{self, madd};
 use super::gaussian::{Gaussian2, Mixture, LN_2PI};
-use crate::features::Histogram2D;
+use crate::features::{Atom, Histogram2D};
 
 /// Sufficient statistics of one E-step, accumulated about a shift per component
 /// (the component's current mean), so that covariances never come from E[x²] − E[x]².
@@ -1023,6 +1023,90 @@ impl GroupedData {
                 let cov = h.bin_cov(b).unwrap_or([f64::NAN; 3]);
                 groups.push((n, mean, cov));
             }
+        }
+        Self::from_groups(&groups)
+    }
+
+    /// The non-empty bins of `h` as groups, with each [`Atom`] (an exact feature vector many
+    /// voxels share, from [`crate::features::find_atoms`] on the voxels `h` was built from) as a
+    /// zero-covariance group of its own and its bin's remainder as another group. Splitting a
+    /// group only tightens the bound (Jensen per group), and a component collapsing onto an atom
+    /// — what voxel EM does on uint8 data — is then visible to grouped EM.
+    ///
+    /// The remainder's moments are taken about the bin's first atom, about which that atom
+    /// contributes exactly nothing. An atom that does not fit its bin (more voxels than the bin
+    /// holds: built from other data) is ignored with a warning.
+    ///
+    /// # Errors
+    /// As [`GroupedData::from_histogram`].
+    pub fn from_histogram_atoms(h: &Histogram2D, atoms: &[Atom]) -> Result<Self> {
+        if atoms.is_empty() {
+            return Self::from_histogram(h);
+        }
+        let mut by_bin: std::collections::HashMap<usize, Vec<Atom>> = Default::default();
+        for a in atoms {
+            if a.count > 0.0 && a.at.iter().all(|v| v.is_finite()) {
+                by_bin.entry(h.bin_of(a.at)).or_default().push(*a);
+            }
+        }
+        let mut groups = Vec::new();
+        for (b, &n) in h.count.iter().enumerate() {
+            if !(n.is_finite() && n >= 0.0) {
+                return Err(GmmError::InvalidData(format!(
+                    "histogram bin {b} has count {n}"
+                )));
+            }
+            if !(n > 0.0) {
+                continue;
+            }
+            let mean = h.bin_mean(b).unwrap_or([f64::NAN; 2]);
+            let cov = h.bin_cov(b).unwrap_or([f64::NAN; 3]);
+            let Some(at) = by_bin.get(&b) else {
+                groups.push((n, mean, cov));
+                continue;
+            };
+            let na: f64 = at.iter().map(|a| a.count).sum();
+            let nr = n - na;
+            if nr < -1e-9 * n {
+                log::warn!(
+                    "histogram bin {b}: its atoms hold {na} voxels, the bin {n}; atoms ignored"
+                );
+                groups.push((n, mean, cov));
+                continue;
+            }
+            for a in at {
+                groups.push((a.count, a.at, [0.0; 3]));
+            }
+            if nr <= 1e-12 * n {
+                continue;
+            }
+            // Σ (x − a) and Σ (x − a)(x − a)ᵀ of the whole bin about a = the first atom, from
+            // the moments about the centre c (d = c − a), then the other atoms taken out.
+            let a0 = at[0].at;
+            let c = h.centre(b);
+            let d = [c[0] - a0[0], c[1] - a0[1]];
+            let sc = [h.sum[b][0] - n * c[0], h.sum[b][1] - n * c[1]];
+            let m2 = h.m2[b];
+            let mut s = [sc[0] + n * d[0], sc[1] + n * d[1]];
+            let mut m = [
+                m2[0] + 2.0 * d[0] * sc[0] + n * d[0] * d[0],
+                m2[1] + d[0] * sc[1] + sc[0] * d[1] + n * d[0] * d[1],
+                m2[2] + 2.0 * d[1] * sc[1] + n * d[1] * d[1],
+            ];
+            for a in &at[1..] {
+                let e = [a.at[0] - a0[0], a.at[1] - a0[1]];
+                s[0] -= a.count * e[0];
+                s[1] -= a.count * e[1];
+                m[0] -= a.count * e[0] * e[0];
+                m[1] -= a.count * e[0] * e[1];
+                m[2] -= a.count * e[1] * e[1];
+            }
+            let dm = [s[0] / nr, s[1] / nr];
+            let xx = (m[0] / nr - dm[0] * dm[0]).max(0.0);
+            let yy = (m[2] / nr - dm[1] * dm[1]).max(0.0);
+            let lim = (xx * yy).sqrt();
+            let xy = (m[1] / nr - dm[0] * dm[1]).clamp(-lim, lim);
+            groups.push((nr, [a0[0] + dm[0], a0[1] + dm[1]], [xx, xy, yy]));
         }
         Self::from_groups(&groups)
     }
