@@ -387,7 +387,7 @@ pub fn bench_em(cli: &Cli, a: &BenchEmArgs) -> Result<()> {
                             &mut gmm::no_progress,
                         )?;
                         let mut gf = GroupedData::from_histogram_atoms(&h, &atoms)?;
-                        let rf = gmm::em(
+                        let rf = gmm::em_overrelaxed(
                             &mut gf,
                             rc.fit.mixture.clone(),
                             &params,

@@ -273,7 +273,7 @@ fn run_greedy(
             // Greedy insertions on the coarse groups, then full-resolution EM from there.
             let mut gc = GroupedData::from_histogram_atoms(hc, atoms)?;
             let mut g = greedy_em(&mut gc, spec.target, &spec.params, progress)?;
-            let mut fine = crate::gmm::em(data, g.fit.mixture.clone(), &spec.params, progress)?;
+            let mut fine = crate::gmm::em_overrelaxed(data, g.fit.mixture.clone(), &spec.params, progress)?;
             fine.total_iterations += g.fit.total_iterations;
             g.fit = fine;
             g

@@ -187,6 +187,8 @@ pub(crate) struct Ctx {
     pub reg: f64,
     pub policy: EmptyPolicy,
     pub moments: Moments,
+    /// Adaptive over-relaxation (see [`em_run`]); plain EM when false.
+    pub accel: bool,
 }
 
 impl Ctx {
@@ -199,6 +201,7 @@ impl Ctx {
             reg,
             policy: params.empty_policy(),
             moments,
+            accel: false,
         })
     }
     /// Mean variance of the data (≥ a tiny floor).
@@ -233,6 +236,70 @@ pub fn em(
     em_run(data, init, &ctx, progress)
 }
 
+/// Growth of the over-relaxation factor η per accepted step, and its cap.
+const ETA_GROWTH: f64 = 1.5;
+const ETA_MAX: f64 = 16.0;
+
+/// θ + η (θ_em − θ) per component (Salakhutdinov & Roweis 2003, adaptive over-relaxed EM):
+/// weights and means linearly, covariances linearly but only where the result keeps its
+/// smallest eigenvalue ≥ reg (else that component takes the plain EM value), weights
+/// renormalized. `None` when nothing valid comes out.
+fn overrelax(old: &Mixture, em: &Mixture, eta: f64, reg: f64) -> Option<Mixture> {
+    if old.k() != em.k() {
+        return None;
+    }
+    let lin = |a: f64, b: f64| a + eta * (b - a);
+    let mut w = Vec::with_capacity(em.k());
+    let mut comps = Vec::with_capacity(em.k());
+    for j in 0..em.k() {
+        let (go, ge) = (&old.comps[j], &em.comps[j]);
+        let wj = lin(old.weights[j], em.weights[j]);
+        w.push(if wj > 0.5 * em.weights[j] {
+            wj
+        } else {
+            em.weights[j]
+        });
+        let mean = [lin(go.mean[0], ge.mean[0]), lin(go.mean[1], ge.mean[1])];
+        let cov = [
+            lin(go.cov[0], ge.cov[0]),
+            lin(go.cov[1], ge.cov[1]),
+            lin(go.cov[2], ge.cov[2]),
+        ];
+        let c = if sym_eigen(cov).1 >= reg { cov } else { ge.cov };
+        comps.push(Gaussian2::with_index(mean, c, j).ok()?);
+    }
+    let t: f64 = w.iter().sum();
+    if !(t > 0.0 && t.is_finite()) {
+        return None;
+    }
+    w.iter_mut().for_each(|v| *v /= t);
+    Mixture::new(w, comps).ok()
+}
+
+/// EM from `init`. With `ctx.accel`, adaptive over-relaxation: after each accepted step the
+/// next mixture is θ + η (θ_em − θ) with η growing by [`ETA_GROWTH`]; a step whose
+/// log-likelihood falls below the last accepted one is rejected (it enters neither the trace
+/// nor the iteration count, its E-step is wasted), EM falls back to the plain update θ_em and
+/// η to 1. The trace is therefore monotone either way.
+/// [`em`] with adaptive over-relaxation (Salakhutdinov & Roweis 2003): the same fixed points
+/// and a monotone trace, typically 2–4× fewer iterations on slowly converging fits; rejected
+/// over-relaxed steps cost an E-step each and are not counted as iterations.
+///
+/// # Errors
+/// As [`em`].
+pub fn em_overrelaxed(
+    data: &mut dyn EmData,
+    init: Mixture,
+    params: &EmValidParams,
+    progress: &mut ProgressFn,
+) -> Result<FitResult> {
+    let ctx = Ctx {
+        accel: true,
+        ..Ctx::new(data, params)?
+    };
+    em_run(data, init, &ctx, progress)
+}
+
 pub(crate) fn em_run(
     data: &mut dyn EmData,
     init: Mixture,
@@ -240,6 +307,10 @@ pub(crate) fn em_run(
     progress: &mut ProgressFn,
 ) -> Result<FitResult> {
     let mut mix = init;
+    let mut eta = 1.0f64;
+    // The plain EM update from the last accepted step, while `mix` is an over-relaxed one.
+    let mut plain: Option<Mixture> = None;
+    let mut rejections = 0usize;
     let mut trace: Vec<f64> = Vec::new();
     let mut warnings = 0;
     let mut events = Vec::new();
@@ -252,6 +323,14 @@ pub(crate) fn em_run(
         let shifts = mix.means();
         let st = data.accumulate(&mix, &shifts)?;
         let ll = st.loglik / st.weight;
+        if let (Some(p), Some(&prev)) = (plain.take(), trace.last()) {
+            if !(ll >= prev) {
+                mix = p;
+                eta = 1.0;
+                rejections += 1;
+                continue;
+            }
+        }
         if let (Some(&prev), false) = (trace.last(), fresh) {
             let drop = prev - ll;
             let scale = 1.0 + ll.abs();
@@ -296,7 +375,21 @@ pub(crate) fn em_run(
             &mut deaths,
             &mut events,
         )?;
-        mix = next;
+        if ctx.accel && !changed && !fresh && rejections < ctx.max_iter {
+            eta = (eta * ETA_GROWTH).min(ETA_MAX);
+            match overrelax(&mix, &next, eta, ctx.reg) {
+                Some(over) => {
+                    mix = over;
+                    plain = Some(next);
+                }
+                None => {
+                    eta = 1.0;
+                    mix = next;
+                }
+            }
+        } else {
+            mix = next;
+        }
         fresh = changed;
         iterations += 1;
     }

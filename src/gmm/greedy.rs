@@ -9,8 +9,9 @@
 //! [`EmData::accumulate_candidates`]; pruning weak candidates early was tried and picks
 //! worse insertions on real volumes),
 //! insert the one with the largest log-likelihood, then run full EM (at the looser
-//! `greedy_tol`; the final mixture is refined at `tol`). Everything goes through [`EmData`], so points, histogram groups and
-//! the GPU all work.
+//! `greedy_tol`; the final mixture is refined at `tol`). Every EM run here is adaptively
+//! over-relaxed (see [`crate::gmm::em_overrelaxed`]). Everything goes through [`EmData`], so
+//! points, histogram groups and the GPU all work.
 
 use super::data::{Candidate, EmData};
 use super::em::{em_run, Ctx, FitResult, Progress, ProgressFn, Stage};
@@ -79,7 +80,10 @@ pub fn greedy_em(
     progress: &mut ProgressFn,
 ) -> Result<GreedyResult> {
     let target = target.check()?;
-    let ctx = Ctx::new(data, params)?;
+    let ctx = Ctx {
+        accel: true,
+        ..Ctx::new(data, params)?
+    };
     let m = ctx.moments;
     let one = Gaussian2::with_index(
         m.mean,
@@ -110,7 +114,10 @@ pub fn add_components(
     progress: &mut ProgressFn,
 ) -> Result<GreedyResult> {
     let target = GreedyTarget::K(existing.k() + n).check()?;
-    let ctx = Ctx::new(data, params)?;
+    let ctx = Ctx {
+        accel: true,
+        ..Ctx::new(data, params)?
+    };
     let fit = em_run(data, existing, &ctx, progress)?;
     let step = GreedyStep {
         k: fit.mixture.k(),
