@@ -375,38 +375,33 @@ pub fn bench_em(cli: &Cli, a: &BenchEmArgs) -> Result<()> {
                     if b == 256 {
                         start = Some(r.fit.mixture.clone());
                     }
-                    // Coarse-to-fine: greedy EM on the 2×2-merged histogram (exact moments),
-                    // then plain grouped EM at full resolution from its result.
-                    if let Some(hc) = h.coarsen() {
+                    // Coarse-to-fine: greedy EM on the histogram merged 2×2 (exact moments)
+                    // down to 64 bins a side, then EM at each finer level up to B.
+                    let levels = pipeline::coarse_levels(&h);
+                    if let Some(hc) = levels.last() {
                         let t = Instant::now();
-                        let mut gc = GroupedData::from_histogram_atoms(&hc, &atoms)?;
-                        let rc = gmm::greedy_em(
-                            &mut gc,
+                        let mut gf = GroupedData::from_histogram_atoms(&h, &atoms)?;
+                        let rc = pipeline::coarse_to_fine_greedy(
+                            &mut gf,
+                            &levels,
+                            &atoms,
                             GreedyTarget::K(k),
                             &params,
                             &mut gmm::no_progress,
                         )?;
-                        let mut gf = GroupedData::from_histogram_atoms(&h, &atoms)?;
-                        let rf = gmm::em_overrelaxed(
-                            &mut gf,
-                            rc.fit.mixture.clone(),
-                            &params,
-                            &mut gmm::no_progress,
-                        )?;
                         let wall = t.elapsed().as_secs_f64();
-                        let ll = pipeline::exact_loglik(&prep, &rf.mixture)?.0;
+                        let ll = pipeline::exact_loglik(&prep, &rc.fit.mixture)?.0;
                         vrows.push(row(
                             "coarse-to-fine greedy EM",
                             "cpu (f64)",
                             Some(b),
                             wall,
                             None,
-                            rc.fit.total_iterations + rf.iterations,
+                            rc.fit.total_iterations,
                             ll,
                             format!(
-                                "greedy at B={} then EM at B={b}; bound {:.5}",
-                                b / 2,
-                                rf.mean_loglik
+                                "greedy at B={} then EM up to B={b}; bound {:.5}",
+                                hc.bins[0], rc.fit.mean_loglik
                             ),
                         ));
                     }

@@ -210,8 +210,9 @@ pub struct FitSpec {
     pub add_to: Option<(Model, usize)>,
     /// Workgroups of the GPU EM pass.
     pub workgroups: u32,
-    /// Histogram fits only: greedy EM on the 2×2-merged histogram, then EM at full
-    /// resolution from its result (faster at equal quality in `benches/results`).
+    /// Histogram fits only: greedy EM on the histogram merged 2×2 down to
+    /// [`COARSE_MIN_BINS`] bins a side, then EM at each finer level up to full resolution
+    /// ([`coarse_to_fine_greedy`]; faster at equal quality in `voxmix bench em`).
     pub coarse_to_fine: bool,
 }
 
@@ -261,22 +262,73 @@ pub fn exact_loglik(prep: &Prepared<'_>, mix: &Mixture) -> Result<(f64, f64)> {
     Ok((crate::gmm::exact_loglik_per_voxel(&prep.host, mix)?, 0.0))
 }
 
+/// Coarse-to-fine greedy EM merges 2×2 bins while both sides stay at least this large.
+pub const COARSE_MIN_BINS: usize = 64;
+
+/// The coarser levels of coarse-to-fine greedy EM, finest first: `h` merged 2×2 (exactly,
+/// [`Histogram2D::coarsen`]) again and again while both sides stay ≥ [`COARSE_MIN_BINS`].
+/// Empty when `h` is already that coarse or has an odd side.
+pub fn coarse_levels(h: &Histogram2D) -> Vec<Histogram2D> {
+    let mut out: Vec<Histogram2D> = Vec::new();
+    loop {
+        let last = out.last().unwrap_or(h);
+        if last.bins.iter().any(|&b| b < 2 * COARSE_MIN_BINS) {
+            break;
+        }
+        match last.coarsen() {
+            Some(c) => out.push(c),
+            None => break,
+        }
+    }
+    out
+}
+
+/// Coarse-to-fine greedy EM: the greedy insertions (candidates, partial and intermediate EM)
+/// on the coarsest of `levels` (see [`coarse_levels`]), then over-relaxed EM at each finer
+/// level and finally on `data` itself. `atoms` are split out at every level. The returned
+/// path holds the coarse greedy steps (their log-likelihoods are coarse-level bounds); the fit
+/// is the one on `data`, its `total_iterations` counting every level.
+///
+/// # Errors
+/// As [`greedy_em`].
+pub fn coarse_to_fine_greedy(
+    data: &mut dyn EmData,
+    levels: &[Histogram2D],
+    atoms: &[Atom],
+    target: GreedyTarget,
+    params: &EmValidParams,
+    progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>,
+) -> Result<GreedyResult> {
+    let Some(coarsest) = levels.last() else {
+        return Ok(greedy_em(data, target, params, progress)?);
+    };
+    let mut gc = GroupedData::from_histogram_atoms(coarsest, atoms)?;
+    let mut g = greedy_em(&mut gc, target, params, progress)?;
+    let mut total = g.fit.total_iterations;
+    let mut mix = g.fit.mixture.clone();
+    for h in levels.iter().rev().skip(1) {
+        let mut d = GroupedData::from_histogram_atoms(h, atoms)?;
+        let f = crate::gmm::em_overrelaxed(&mut d, mix, params, progress)?;
+        total += f.iterations;
+        mix = f.mixture;
+    }
+    let mut fine = crate::gmm::em_overrelaxed(data, mix, params, progress)?;
+    fine.total_iterations = total + fine.iterations;
+    fine.events.splice(0..0, g.fit.events.iter().copied());
+    g.fit = fine;
+    Ok(g)
+}
+
 fn run_greedy(
     data: &mut dyn EmData,
     spec: &FitSpec,
-    coarse: Option<(&Histogram2D, &[Atom])>,
+    coarse: Option<(&[Histogram2D], &[Atom])>,
     progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>,
 ) -> Result<GreedyResult> {
     Ok(match (&spec.add_to, coarse) {
         (Some((m, n)), _) => add_components(data, m.mixture()?, *n, &spec.params, progress)?,
-        (None, Some((hc, atoms))) => {
-            // Greedy insertions on the coarse groups, then full-resolution EM from there.
-            let mut gc = GroupedData::from_histogram_atoms(hc, atoms)?;
-            let mut g = greedy_em(&mut gc, spec.target, &spec.params, progress)?;
-            let mut fine = crate::gmm::em_overrelaxed(data, g.fit.mixture.clone(), &spec.params, progress)?;
-            fine.total_iterations += g.fit.total_iterations;
-            g.fit = fine;
-            g
+        (None, Some((levels, atoms))) => {
+            coarse_to_fine_greedy(data, levels, atoms, spec.target, &spec.params, progress)?
         }
         (None, None) => greedy_em(data, spec.target, &spec.params, progress)?,
     })
@@ -293,14 +345,14 @@ pub fn fit(
     progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>,
 ) -> Result<FitOutcome> {
     let t = Instant::now();
-    let coarse = if spec.coarse_to_fine && spec.method == Method::Histogram {
-        prep.hist.coarsen()
+    let levels = if spec.coarse_to_fine && spec.method == Method::Histogram {
+        coarse_levels(&prep.hist)
     } else {
-        None
+        Vec::new()
     };
     // The GPU grouped pass reads the plain histogram (no atoms), so its CPU twin must too.
     let atoms: &[Atom] = if prep.ctx.is_some() { &[] } else { &prep.atoms };
-    let coarse = coarse.as_ref().map(|h| (h, atoms));
+    let coarse = (!levels.is_empty()).then_some((&levels[..], atoms));
     let (greedy, gpu_ms, gpu_passes) = match (spec.method, prep.ctx, prep.gpu.as_ref()) {
         (Method::Voxels, Some(ctx), Some(g)) => {
             let gd = GpuEmData::from_features(ctx, g, spec.workgroups)?;

@@ -155,7 +155,7 @@ pub struct Atom {
 /// are not alone in their bin of a `bins` histogram (a bin holding one distinct vector already
 /// has zero within-bin scatter), sorted by bin.
 ///
-/// Two passes: a Misra–Gries summary with two slots per bin (it keeps every vector holding more
+/// Two passes over runs of identical consecutive vectors: a weighted Misra–Gries summary with two slots per bin (it keeps every vector holding more
 /// than a third of its bin), then exact counts of the kept vectors. A vector with a smaller share
 /// of its bin is missed, which only costs grouped EM tightness, never correctness.
 pub fn find_atoms(points: &[[f32; 2]], bins: [usize; 2], min_count: f64) -> Vec<Atom> {
@@ -169,38 +169,55 @@ pub fn find_atoms(points: &[[f32; 2]], bins: [usize; 2], min_count: f64) -> Vec<
         Histogram2D::axis_bin(f64::from(p[0]), bins[0])
             + bins[0] * Histogram2D::axis_bin(f64::from(p[1]), bins[1])
     };
-    // Slot keys and Misra–Gries counters per bin (counter 0 = free slot).
+    // Runs of bit-identical consecutive vectors (flat regions of a volume), processed at once.
+    let runs = || {
+        let mut i = 0;
+        std::iter::from_fn(move || {
+            while i < points.len() && !(points[i][0].is_finite() && points[i][1].is_finite()) {
+                i += 1;
+            }
+            let p = points.get(i)?;
+            let k = key(p);
+            let start = i;
+            i += 1;
+            while i < points.len() && key(&points[i]) == k {
+                i += 1;
+            }
+            Some((k, bin(p), (i - start) as u64))
+        })
+    };
+    // Slot keys and weighted Misra–Gries counters per bin (counter 0 = free slot).
     let mut keys = vec![0u64; SLOTS * nb];
-    let mut cnt = vec![0u32; SLOTS * nb];
-    for p in points {
-        if !(p[0].is_finite() && p[1].is_finite()) {
+    let mut cnt = vec![0u64; SLOTS * nb];
+    for (k, b, mut r) in runs() {
+        let (ks, cs) = (
+            &mut keys[SLOTS * b..SLOTS * (b + 1)],
+            &mut cnt[SLOTS * b..SLOTS * (b + 1)],
+        );
+        if let Some(s) = (0..SLOTS).find(|&s| cs[s] > 0 && ks[s] == k) {
+            cs[s] += r;
             continue;
         }
-        let (k, b) = (key(p), SLOTS * bin(p));
-        let (ks, cs) = (&mut keys[b..b + SLOTS], &mut cnt[b..b + SLOTS]);
-        if let Some(s) = (0..SLOTS).find(|&s| cs[s] > 0 && ks[s] == k) {
-            cs[s] += 1;
-        } else if let Some(s) = (0..SLOTS).find(|&s| cs[s] == 0) {
-            ks[s] = k;
-            cs[s] = 1;
-        } else {
-            for c in cs.iter_mut() {
-                *c -= 1;
+        if !cs.iter().any(|&c| c == 0) {
+            let d = r.min(cs.iter().copied().min().unwrap_or(0));
+            cs.iter_mut().for_each(|c| *c -= d);
+            r -= d;
+        }
+        if r > 0 {
+            if let Some(s) = (0..SLOTS).find(|&s| cs[s] == 0) {
+                ks[s] = k;
+                cs[s] = r;
             }
         }
     }
     // Exact counts of the surviving candidates, and the bin totals.
     let mut exact = vec![0u64; SLOTS * nb];
     let mut total = vec![0u64; nb];
-    for p in points {
-        if !(p[0].is_finite() && p[1].is_finite()) {
-            continue;
-        }
-        let (k, b) = (key(p), bin(p));
-        total[b] += 1;
+    for (k, b, r) in runs() {
+        total[b] += r;
         for s in 0..SLOTS {
             if cnt[SLOTS * b + s] > 0 && keys[SLOTS * b + s] == k {
-                exact[SLOTS * b + s] += 1;
+                exact[SLOTS * b + s] += r;
             }
         }
     }

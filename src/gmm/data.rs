@@ -960,6 +960,8 @@ pub struct GroupedData {
     /// Per sub-block (min ln p_old, Σ w ln p_old), set by [`EmData::set_fixed`].
     fixed_sb: Vec<(f64, f64)>,
     masks: Vec<u64>,
+    /// Per-worker scratch of the threaded kernels.
+    pool: Pool,
 }
 
 /// Bounds of one sub-block of groups: bounding box of the means, largest within-group
@@ -1130,6 +1132,7 @@ impl GroupedData {
             boxes: Vec::new(),
             fixed_sb: Vec::new(),
             masks: Vec::new(),
+            pool: Vec::new(),
         };
         // Store groups in Z-order (Morton order of the means quantized to 16 bits) so that
         // consecutive groups, hence sub-blocks, are compact in feature space at every density
@@ -1260,22 +1263,22 @@ impl EmData for GroupedData {
     fn accumulate(&mut self, mix: &Mixture, shifts: &[[f64; 2]]) -> Result<SuffStats> {
         check_mix(mix, shifts)?;
         let terms = Terms::of(mix);
-        let mut acc = SuffStats::zeros(mix.k());
-        let mut sc = std::mem::take(&mut self.sc);
-        let mut masks = std::mem::take(&mut self.masks);
-        let mut part = SuffStats::zeros(mix.k());
-        for (b, (lo, hi)) in self.blocks().enumerate() {
-            part.n.fill(0.0);
-            part.s.fill([0.0; 2]);
-            part.m.fill([0.0; 3]);
-            part.loglik = 0.0;
-            self.component_masks(&terms, b, &mut masks);
-            let bl = self.block(lo, hi);
-            estep_block(&terms, shifts, &bl, Some(&masks), &mut sc, &mut part);
-            acc.add(&part);
+        let k = mix.k();
+        let mut parts = vec![SuffStats::zeros(k); self.len().div_ceil(GBLOCK)];
+        let mut pool = std::mem::take(&mut self.pool);
+        {
+            let this = &*self;
+            par_blocks(&mut parts, &mut pool, |b, sc, masks, part| {
+                let (lo, hi) = (b * GBLOCK, ((b + 1) * GBLOCK).min(this.len()));
+                this.component_masks(&terms, b, masks);
+                estep_block(&terms, shifts, &this.block(lo, hi), Some(masks), sc, part);
+            });
         }
-        self.sc = sc;
-        self.masks = masks;
+        self.pool = pool;
+        let mut acc = SuffStats::zeros(k);
+        for p in &parts {
+            acc.add(p);
+        }
         acc.weight = self.total;
         check_stats(&acc)?;
         Ok(acc)
@@ -1361,45 +1364,120 @@ impl EmData for GroupedData {
         let lold = self.lold.take().ok_or_else(|| {
             GmmError::InvalidData("accumulate_candidates before set_fixed".into())
         })?;
-        let mut sc = std::mem::take(&mut self.sc);
-        let mut out = vec![SuffStats::zeros(1); cands.len()];
         let per = GBLOCK / SUB;
         let terms: Vec<(Terms, f64)> = cands
             .iter()
             .map(|c| (Terms::new(&c.comp, c.alpha.ln()), (-c.alpha).ln_1p()))
             .collect();
-        for (b, (lo, hi)) in self.blocks().enumerate() {
-            let bl = self.block(lo, hi);
-            for ((c, acc), (t, l1a)) in cands.iter().zip(out.iter_mut()).zip(&terms) {
-                // Sub-blocks where the candidate is ≥ 40 nats below the fixed mixture
-                // everywhere contribute r = 0 and ln p = ln(1−α) + ln p_old exactly.
-                let mut mask = 0u64;
-                let subs = self
-                    .boxes
-                    .iter()
-                    .zip(&self.fixed_sb)
-                    .skip(b * per)
-                    .take(per);
-                for (s, (bx, &(lmin, wl))) in subs.enumerate() {
-                    if bx.upper(t) - (l1a + lmin) >= fastmath::EXP_REL_CUTOFF - SKIP_MARGIN {
-                        mask |= 1 << s;
-                    } else {
-                        acc.loglik += l1a * bx.w + wl;
+        let nblk = self.len().div_ceil(GBLOCK);
+        let mut parts = vec![vec![SuffStats::zeros(1); cands.len()]; nblk];
+        let mut pool = std::mem::take(&mut self.pool);
+        {
+            let (this, lold) = (&*self, &lold);
+            par_blocks(&mut parts, &mut pool, |b, sc, _, out| {
+                let (lo, hi) = (b * GBLOCK, ((b + 1) * GBLOCK).min(this.len()));
+                let bl = this.block(lo, hi);
+                for ((c, acc), (t, l1a)) in cands.iter().zip(out.iter_mut()).zip(&terms) {
+                    // Sub-blocks where the candidate is ≥ 40 nats below the fixed mixture
+                    // everywhere contribute r = 0 and ln p = ln(1−α) + ln p_old exactly.
+                    let mut mask = 0u64;
+                    let subs = this
+                        .boxes
+                        .iter()
+                        .zip(&this.fixed_sb)
+                        .skip(b * per)
+                        .take(per);
+                    for (s, (bx, &(lmin, wl))) in subs.enumerate() {
+                        if bx.upper(t) - (l1a + lmin) >= fastmath::EXP_REL_CUTOFF - SKIP_MARGIN {
+                            mask |= 1 << s;
+                        } else {
+                            acc.loglik += l1a * bx.w + wl;
+                        }
                     }
+                    candidate_block(c, &bl, &lold[lo..hi], Some(mask), sc, acc);
                 }
-                candidate_block(c, &bl, &lold[lo..hi], Some(mask), &mut sc, acc);
+            });
+        }
+        self.pool = pool;
+        let mut out = vec![SuffStats::zeros(1); cands.len()];
+        for p in &parts {
+            for (o, q) in out.iter_mut().zip(p) {
+                o.add(q);
             }
         }
         for acc in &mut out {
             acc.weight = self.total;
         }
-        self.sc = sc;
         self.lold = Some(lold);
         for o in &out {
             check_stats(o)?;
         }
         Ok(out)
     }
+}
+
+/// Worker threads of the grouped kernels: `VOXMIX_THREADS` if set to a positive integer,
+/// else the machine's parallelism; at most 8. Results do not depend on it (see
+/// [`par_blocks`]).
+fn workers() -> usize {
+    static N: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *N.get_or_init(|| {
+        std::env::var("VOXMIX_THREADS")
+            .ok()
+            .and_then(|s| s.parse::<usize>().ok())
+            .filter(|&n| n > 0)
+            .unwrap_or_else(|| {
+                std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
+            })
+            .min(8)
+    })
+}
+
+/// Per-worker scratch of the threaded grouped kernels.
+type Pool = Vec<(Scratch, Vec<u64>)>;
+
+/// Calls `f(b, scratch, masks, &mut outs[b])` for every block `b`, the blocks dealt out
+/// round-robin to the workers (dense and sparse blocks of the Z-order mix, so the load
+/// balances; the caller's thread is worker 0), each with its own scratch. Each block writes
+/// only its own output, so a reduction over `outs` in block order gives bit-identical results
+/// for any number of workers.
+fn par_blocks<T: Send>(
+    outs: &mut [T],
+    pool: &mut Pool,
+    f: impl Fn(usize, &mut Scratch, &mut Vec<u64>, &mut T) + Sync,
+) {
+    let nt = workers().min(outs.len()).max(1);
+    if pool.len() < nt {
+        pool.resize_with(nt, Default::default);
+    }
+    if nt == 1 {
+        let (sc, m) = &mut pool[0];
+        for (b, o) in outs.iter_mut().enumerate() {
+            f(b, sc, m, o);
+        }
+        return;
+    }
+    let mut deal: Vec<Vec<(usize, &mut T)>> = (0..nt).map(|_| Vec::new()).collect();
+    for (b, o) in outs.iter_mut().enumerate() {
+        deal[b % nt].push((b, o));
+    }
+    let f = &f;
+    std::thread::scope(|s| {
+        let mut jobs = deal.into_iter().zip(pool.iter_mut());
+        let first = jobs.next();
+        for (job, (sc, m)) in jobs {
+            s.spawn(move || {
+                for (b, o) in job {
+                    f(b, sc, m, o);
+                }
+            });
+        }
+        if let Some((job, (sc, m))) = first {
+            for (b, o) in job {
+                f(b, sc, m, o);
+            }
+        }
+    });
 }
 
 #[cfg(test)]
