@@ -198,7 +198,7 @@ pub fn find_atoms(points: &[[f32; 2]], bins: [usize; 2], min_count: f64) -> Vec<
             cs[s] += r;
             continue;
         }
-        if !cs.iter().any(|&c| c == 0) {
+        if !cs.contains(&0) {
             let d = r.min(cs.iter().copied().min().unwrap_or(0));
             cs.iter_mut().for_each(|c| *c -= d);
             r -= d;

@@ -1446,7 +1446,17 @@ fn par_blocks<T: Send>(
     pool: &mut Pool,
     f: impl Fn(usize, &mut Scratch, &mut Vec<u64>, &mut T) + Sync,
 ) {
-    let nt = workers().min(outs.len()).max(1);
+    par_blocks_with(workers(), outs, pool, f);
+}
+
+/// [`par_blocks`] with `workers` workers.
+fn par_blocks_with<T: Send>(
+    workers: usize,
+    outs: &mut [T],
+    pool: &mut Pool,
+    f: impl Fn(usize, &mut Scratch, &mut Vec<u64>, &mut T) + Sync,
+) {
+    let nt = workers.min(outs.len()).max(1);
     if pool.len() < nt {
         pool.resize_with(nt, Default::default);
     }
@@ -1546,6 +1556,65 @@ mod tests {
                     && close(ca.m[0][1], cb.m[0][1])
             );
         }
+    }
+
+    /// The threaded kernels give bit-identical statistics for 1, 2 and 3 workers, equal to
+    /// the serial block loop.
+    #[test]
+    fn threaded_blocks_are_deterministic() {
+        let mix = Mixture::new(
+            vec![0.5, 0.3, 0.2],
+            vec![
+                Gaussian2::new([0.3, 0.3], [0.02, 0.004, 0.02]).unwrap(),
+                Gaussian2::new([0.7, 0.6], [0.01, -0.002, 0.02]).unwrap(),
+                Gaussian2::new([0.5, 0.8], [0.001, 0.0, 0.001]).unwrap(),
+            ],
+        )
+        .unwrap();
+        let (pts, _) = sample_mixture(&mix, 200_000, 9);
+        let mut h = Histogram2D::new([256, 256]);
+        for p in &pts {
+            h.add(*p, 1.0);
+        }
+        let gd = GroupedData::from_histogram(&h).unwrap();
+        let nblk = gd.len().div_ceil(GBLOCK);
+        assert!(nblk >= 4, "the test needs several blocks, has {nblk}");
+        let terms = Terms::of(&mix);
+        let shifts = mix.means();
+        // Serial reference: the block loop in order.
+        let mut want = SuffStats::zeros(3);
+        let (mut sc, mut masks) = (Scratch::default(), Vec::new());
+        for (b, (lo, hi)) in gd.blocks().enumerate() {
+            let mut part = SuffStats::zeros(3);
+            gd.component_masks(&terms, b, &mut masks);
+            estep_block(
+                &terms,
+                &shifts,
+                &gd.block(lo, hi),
+                Some(&masks),
+                &mut sc,
+                &mut part,
+            );
+            want.add(&part);
+        }
+        for nt in 1..=3 {
+            let mut parts = vec![SuffStats::zeros(3); nblk];
+            let mut pool = Pool::new();
+            par_blocks_with(nt, &mut parts, &mut pool, |b, sc, masks, part| {
+                let (lo, hi) = (b * GBLOCK, ((b + 1) * GBLOCK).min(gd.len()));
+                gd.component_masks(&terms, b, masks);
+                estep_block(&terms, &shifts, &gd.block(lo, hi), Some(masks), sc, part);
+            });
+            let mut got = SuffStats::zeros(3);
+            for p in &parts {
+                got.add(p);
+            }
+            assert_eq!(got, want, "{nt} workers");
+        }
+        let mut g2 = gd.clone();
+        let mut got = g2.accumulate(&mix, &shifts).unwrap();
+        got.weight = 0.0;
+        assert_eq!(got, want);
     }
 
     /// Skipping sub-blocks by bounds gives the same statistics as evaluating everything.

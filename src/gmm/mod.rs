@@ -35,8 +35,8 @@ pub mod synth;
 
 pub use data::{Candidate, EmData, FeaturePoint, GroupedData, PointData, SuffStats};
 pub use em::{
-    data_moments, em, em_overrelaxed, exact_loglik_per_voxel, fit, no_progress, ComponentEvent, FitResult, Moments,
-    Progress, ProgressFn, Stage,
+    data_moments, em, em_overrelaxed, exact_loglik_per_voxel, fit, no_progress, ComponentEvent,
+    FitResult, Moments, Progress, ProgressFn, Stage,
 };
 pub use error::GmmError;
 pub use gaussian::{Gaussian2, Mixture};
