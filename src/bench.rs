@@ -434,7 +434,8 @@ pub fn bench_em(cli: &Cli, a: &BenchEmArgs) -> Result<()> {
                 // k-means++, best of 10, on the 256² groups (the greedy-vs-restarts target).
                 {
                     let t = Instant::now();
-                    let mut gd = GroupedData::from_histogram_atoms(&prep.hist, &prep.atoms)?;
+                    let atoms = pipeline::atoms(&prep);
+                    let mut gd = GroupedData::from_histogram_atoms(&prep.hist, &atoms)?;
                     let p10 = EmParams::new(k)
                         .tol(a.tol)
                         .max_iter(1000)

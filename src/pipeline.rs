@@ -68,9 +68,6 @@ pub struct Prepared<'c> {
     pub norm: Normalization,
     /// The histogram.
     pub hist: Histogram2D,
-    /// Exact feature vectors many voxels share ([`find_atoms`] at the histogram's bins, at
-    /// least [`ATOM_MIN_SHARE`] of the voxels each): grouped EM keeps them as groups of their own.
-    pub atoms: Vec<Atom>,
     /// Per-voxel features on the host (value', gradient').
     pub host: Vec<[f32; 2]>,
     /// GPU-resident features (GPU path only).
@@ -156,11 +153,9 @@ pub fn prepare<'c>(
                 .clone()
                 .unwrap_or_else(|| Histogram2D::new(o.bins));
             let gpu_ms = g.timings.total_ms();
-            let atoms = atoms_of(&host, hist.bins);
             Ok(Prepared {
                 norm: g.norm,
                 hist,
-                atoms,
                 host,
                 gpu: Some(g),
                 ctx: Some(c),
@@ -172,11 +167,9 @@ pub fn prepare<'c>(
             let f = compute_features_f64(vol, o.value_range, o.gradient_max)?;
             let hist = f.histogram(o.bins);
             let host: Vec<[f32; 2]> = f.data.iter().map(|x| [x[0] as f32, x[1] as f32]).collect();
-            let atoms = atoms_of(&host, hist.bins);
             Ok(Prepared {
                 norm: f.norm,
                 hist,
-                atoms,
                 host,
                 gpu: None,
                 ctx: None,
@@ -193,8 +186,15 @@ pub fn prepare<'c>(
 /// f·½ ln(bin variance / reg_covar) nats per voxel).
 pub const ATOM_MIN_SHARE: f64 = 1e-3;
 
-fn atoms_of(host: &[[f32; 2]], bins: [usize; 2]) -> Vec<Atom> {
-    find_atoms(host, bins, ATOM_MIN_SHARE * host.len() as f64)
+/// The atoms of grouped EM on `prep`'s histogram: [`find_atoms`] over the host features at the
+/// histogram's bins, each holding at least [`ATOM_MIN_SHARE`] of the voxels. Two passes over
+/// the voxels (about as long as building the histogram twice on the CPU).
+pub fn atoms(prep: &Prepared<'_>) -> Vec<Atom> {
+    find_atoms(
+        &prep.host,
+        prep.hist.bins,
+        ATOM_MIN_SHARE * prep.host.len() as f64,
+    )
 }
 
 /// How to fit.
@@ -285,7 +285,8 @@ pub fn coarse_levels(h: &Histogram2D) -> Vec<Histogram2D> {
 
 /// Coarse-to-fine greedy EM: the greedy insertions (candidates, partial and intermediate EM)
 /// on the coarsest of `levels` (see [`coarse_levels`]), then over-relaxed EM at each finer
-/// level and finally on `data` itself. `atoms` are split out at every level. The returned
+/// level and finally on `data` itself (plain EM if `params.greedy_overrelax()` is off).
+/// `atoms` are split out at every level. The returned
 /// path holds the coarse greedy steps (their log-likelihoods are coarse-level bounds); the fit
 /// is the one on `data`, its `total_iterations` counting every level.
 ///
@@ -306,13 +307,18 @@ pub fn coarse_to_fine_greedy(
     let mut g = greedy_em(&mut gc, target, params, progress)?;
     let mut total = g.fit.total_iterations;
     let mut mix = g.fit.mixture.clone();
+    let run = if params.greedy_overrelax() {
+        crate::gmm::em_overrelaxed
+    } else {
+        crate::gmm::em
+    };
     for h in levels.iter().rev().skip(1) {
         let mut d = GroupedData::from_histogram_atoms(h, atoms)?;
-        let f = crate::gmm::em_overrelaxed(&mut d, mix, params, progress)?;
+        let f = run(&mut d, mix, params, progress)?;
         total += f.iterations;
         mix = f.mixture;
     }
-    let mut fine = crate::gmm::em_overrelaxed(data, mix, params, progress)?;
+    let mut fine = run(data, mix, params, progress)?;
     fine.total_iterations = total + fine.iterations;
     fine.events.splice(0..0, g.fit.events.iter().copied());
     g.fit = fine;
@@ -351,7 +357,12 @@ pub fn fit(
         Vec::new()
     };
     // The GPU grouped pass reads the plain histogram (no atoms), so its CPU twin must too.
-    let atoms: &[Atom] = if prep.ctx.is_some() { &[] } else { &prep.atoms };
+    let split = if prep.ctx.is_none() && spec.method == Method::Histogram {
+        atoms(prep)
+    } else {
+        Vec::new()
+    };
+    let atoms = &split[..];
     let coarse = (!levels.is_empty()).then_some((&levels[..], atoms));
     let (greedy, gpu_ms, gpu_passes) = match (spec.method, prep.ctx, prep.gpu.as_ref()) {
         (Method::Voxels, Some(ctx), Some(g)) => {
@@ -391,6 +402,9 @@ pub fn fit(
     let (exact, ll_ms) = exact_loglik(prep, mix)?;
     let mut extra = serde_json::Map::new();
     extra.insert("bins".into(), serde_json::json!(prep.hist.bins));
+    if spec.method == Method::Histogram {
+        extra.insert("atoms".into(), serde_json::json!(split.len()));
+    }
     extra.insert("reg_covar".into(), serde_json::json!(greedy.fit.reg_covar));
     extra.insert("tol".into(), serde_json::json!(spec.params.tol()));
     extra.insert("max_iter".into(), serde_json::json!(spec.params.max_iter()));

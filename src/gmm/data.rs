@@ -6,7 +6,9 @@
 //! implementation (`gmm::gpu`) implements the same trait.
 //!
 //! Kernels work on structure-of-arrays blocks with [`super::fastmath`], so the loops over
-//! items vectorize.
+//! items vectorize. [`GroupedData`]'s E-step and candidate passes run their blocks on up to
+//! `VOXMIX_THREADS` (default: all cores) threads and reduce the per-block partial sums in block
+//! order, so results are bit-identical for any thread count.
 
 use super::error::{GmmError, Result};
 use super::fastmath::{self, madd};

@@ -81,7 +81,7 @@ pub fn greedy_em(
 ) -> Result<GreedyResult> {
     let target = target.check()?;
     let ctx = Ctx {
-        accel: true,
+        accel: params.greedy_overrelax(),
         ..Ctx::new(data, params)?
     };
     let m = ctx.moments;
@@ -115,7 +115,7 @@ pub fn add_components(
 ) -> Result<GreedyResult> {
     let target = GreedyTarget::K(existing.k() + n).check()?;
     let ctx = Ctx {
-        accel: true,
+        accel: params.greedy_overrelax(),
         ..Ctx::new(data, params)?
     };
     let fit = em_run(data, existing, &ctx, progress)?;

@@ -14,7 +14,10 @@
 //! Degenerate data: a component may collapse onto a point or line of the data (a background
 //! value shared by most voxels, a quantization level). It then sits at the `reg_covar` floor,
 //! stays a legitimate component, its (large) density enters the log-likelihood as is, and
-//! [`FitResult::collapsed`] lists it so the CLI can warn.
+//! [`FitResult::collapsed`] lists it so the CLI can warn. Grouped EM sees such a spike only
+//! when it is a group of its own: [`GroupedData::from_histogram_atoms`] splits exact feature
+//! vectors shared by many voxels ([`crate::features::find_atoms`]) out of their bins, which on
+//! uint8 volumes closes a 0.45–0.76 nats/voxel gap to voxel EM at 256 bins.
 
 // `!(x > 0.0)` is deliberate throughout: NaN must fail every validity check.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]

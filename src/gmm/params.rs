@@ -16,7 +16,8 @@
 //! - greedy EM: `greedy_worst = 4` candidates at the worst-explained data besides the two
 //!   split candidates per component, `partial_iter = 4` partial-EM updates per candidate,
 //!   `greedy_tol = 1e-4`: EM after an intermediate insertion stops at this (looser)
-//!   tolerance; the mixture greedy EM returns is refined with `tol`.
+//!   tolerance; the mixture greedy EM returns is refined with `tol`; `greedy_overrelax = true`:
+//!   those EM runs are adaptively over-relaxed (same fixed points, 1.5–3× fewer iterations).
 
 use super::error::{GmmError, Result};
 
@@ -65,6 +66,7 @@ pub struct EmParams {
     greedy_worst: usize,
     partial_iter: usize,
     greedy_tol: f64,
+    greedy_overrelax: bool,
 }
 
 /// Checked EM parameters.
@@ -85,6 +87,7 @@ impl EmParams {
             greedy_worst: 4,
             partial_iter: 4,
             greedy_tol: 1e-4,
+            greedy_overrelax: true,
         }
     }
     /// Number of components for [`crate::gmm::fit`] (greedy EM takes its own target).
@@ -136,6 +139,12 @@ impl EmParams {
     /// is then refined with `tol`); the effective value is max(tol, greedy_tol).
     pub fn greedy_tol(mut self, t: f64) -> Self {
         self.greedy_tol = t;
+        self
+    }
+    /// Greedy EM: run its EM steps adaptively over-relaxed ([`crate::gmm::em_overrelaxed`];
+    /// default on). Off gives plain EM throughout.
+    pub fn greedy_overrelax(mut self, on: bool) -> Self {
+        self.greedy_overrelax = on;
         self
     }
     /// Validates.
@@ -230,6 +239,10 @@ impl EmValidParams {
     /// Greedy intermediate tolerance (effective: max(tol, greedy_tol)).
     pub fn greedy_tol(&self) -> f64 {
         self.0.greedy_tol.max(self.0.tol)
+    }
+    /// Whether greedy EM over-relaxes its EM steps.
+    pub fn greedy_overrelax(&self) -> bool {
+        self.0.greedy_overrelax
     }
     /// Back to a builder (to change a field and re-check).
     pub fn into_params(self) -> EmParams {
