@@ -81,6 +81,31 @@ fn find_atoms_counts_exactly_and_skips_lonely_vectors() {
     assert!(find_atoms(&[], [256, 256], 1.0).is_empty());
 }
 
+/// Over a million points the passes run on several threads; the merged summaries still give
+/// exact counts and find every vector holding more than a third of its bin.
+#[test]
+fn find_atoms_threaded_counts_are_exact() {
+    let (pts, spike) = spiky(20_000, 6);
+    let mut big: Vec<[f32; 2]> = Vec::new();
+    for _ in 0..60 {
+        big.extend(f32s(&pts));
+    }
+    assert!(big.len() > 1 << 20, "two chunks at least");
+    let atoms = find_atoms(&big, [256, 256], 1000.0);
+    let mut count: std::collections::HashMap<(u32, u32), f64> = Default::default();
+    for p in &big {
+        *count.entry((p[0].to_bits(), p[1].to_bits())).or_default() += 1.0;
+    }
+    for a in &atoms {
+        let k = ((a.at[0] as f32).to_bits(), (a.at[1] as f32).to_bits());
+        assert_eq!(a.count, count[&k], "{a:?}");
+    }
+    assert!(
+        atoms.iter().any(|a| a.at == spike),
+        "the spike holds most of its bin"
+    );
+}
+
 /// The remainder group equals the moments of the non-atom members computed directly.
 #[test]
 fn atom_groups_are_exact() {

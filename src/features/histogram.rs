@@ -155,78 +155,77 @@ pub struct Atom {
 /// are not alone in their bin of a `bins` histogram (a bin holding one distinct vector already
 /// has zero within-bin scatter), sorted by bin.
 ///
-/// Two passes over runs of identical consecutive vectors: a weighted Misra–Gries summary with two slots per bin (it keeps every vector holding more
-/// than a third of its bin), then exact counts of the kept vectors. A vector with a smaller share
-/// of its bin is missed, which only costs grouped EM tightness, never correctness.
+/// Two passes over runs of identical consecutive vectors, each split over the cores: weighted
+/// Misra–Gries summaries with [`ATOM_SLOTS`] slots per bin (merged across threads as mergeable
+/// summaries; they keep every vector holding more than a third of its bin), then exact counts
+/// of the kept vectors. A vector with a smaller share of its bin may be missed, which only
+/// costs grouped EM tightness, never correctness. The number of threads can change which
+/// vectors under a third of their bin are found, never any count.
 pub fn find_atoms(points: &[[f32; 2]], bins: [usize; 2], min_count: f64) -> Vec<Atom> {
-    const SLOTS: usize = 2;
     let nb = bins[0] * bins[1];
     if nb == 0 || points.is_empty() {
         return Vec::new();
     }
-    let key = |p: &[f32; 2]| (u64::from(p[0].to_bits()) << 32) | u64::from(p[1].to_bits());
     let bin = |p: &[f32; 2]| {
         Histogram2D::axis_bin(f64::from(p[0]), bins[0])
             + bins[0] * Histogram2D::axis_bin(f64::from(p[1]), bins[1])
     };
-    // Runs of bit-identical consecutive vectors (flat regions of a volume), processed at once.
-    let runs = || {
-        let mut i = 0;
-        std::iter::from_fn(move || {
-            while i < points.len() && !(points[i][0].is_finite() && points[i][1].is_finite()) {
-                i += 1;
-            }
-            let p = points.get(i)?;
-            let k = key(p);
-            let start = i;
-            i += 1;
-            while i < points.len() && key(&points[i]) == k {
-                i += 1;
-            }
-            Some((k, bin(p), (i - start) as u64))
-        })
-    };
-    // Slot keys and weighted Misra–Gries counters per bin (counter 0 = free slot).
-    let mut keys = vec![0u64; SLOTS * nb];
-    let mut cnt = vec![0u64; SLOTS * nb];
-    for (k, b, mut r) in runs() {
-        let (ks, cs) = (
-            &mut keys[SLOTS * b..SLOTS * (b + 1)],
-            &mut cnt[SLOTS * b..SLOTS * (b + 1)],
-        );
-        if let Some(s) = (0..SLOTS).find(|&s| cs[s] > 0 && ks[s] == k) {
-            cs[s] += r;
-            continue;
-        }
-        if !cs.contains(&0) {
-            let d = r.min(cs.iter().copied().min().unwrap_or(0));
-            cs.iter_mut().for_each(|c| *c -= d);
-            r -= d;
-        }
-        if r > 0 {
-            if let Some(s) = (0..SLOTS).find(|&s| cs[s] == 0) {
-                ks[s] = k;
-                cs[s] = r;
-            }
-        }
+    let nt = std::thread::available_parallelism()
+        .map_or(1, std::num::NonZeroUsize::get)
+        .clamp(1, 8)
+        .min(points.len().div_ceil(1 << 20));
+    let chunks: Vec<&[[f32; 2]]> = points.chunks(points.len().div_ceil(nt)).collect();
+    // Pass 1: a summary per chunk, merged.
+    let summaries: Vec<Summary> = std::thread::scope(|s| {
+        let hs: Vec<_> = chunks
+            .iter()
+            .map(|c| s.spawn(move || summarize(c, nb, &bin)))
+            .collect();
+        hs.into_iter()
+            .map(|h| h.join().expect("atom summary thread panicked"))
+            .collect()
+    });
+    let mut sum = Summary::new(nb);
+    for t in &summaries {
+        sum.merge(t);
     }
-    // Exact counts of the surviving candidates, and the bin totals.
-    let mut exact = vec![0u64; SLOTS * nb];
+    // Pass 2: exact counts of the kept vectors and bin totals, per chunk, added.
+    let counts: Vec<(Vec<u64>, Vec<u64>)> = std::thread::scope(|s| {
+        let sum = &sum;
+        let hs: Vec<_> = chunks
+            .iter()
+            .map(|c| {
+                s.spawn(move || {
+                    let mut exact = vec![0u64; ATOM_SLOTS * nb];
+                    let mut total = vec![0u64; nb];
+                    for (k, b, r) in runs(c, &bin) {
+                        total[b] += r;
+                        for i in ATOM_SLOTS * b..ATOM_SLOTS * (b + 1) {
+                            if sum.cnt[i] > 0 && sum.keys[i] == k {
+                                exact[i] += r;
+                            }
+                        }
+                    }
+                    (exact, total)
+                })
+            })
+            .collect();
+        hs.into_iter()
+            .map(|h| h.join().expect("atom count thread panicked"))
+            .collect()
+    });
+    let mut exact = vec![0u64; ATOM_SLOTS * nb];
     let mut total = vec![0u64; nb];
-    for (k, b, r) in runs() {
-        total[b] += r;
-        for s in 0..SLOTS {
-            if cnt[SLOTS * b + s] > 0 && keys[SLOTS * b + s] == k {
-                exact[SLOTS * b + s] += r;
-            }
-        }
+    for (e, t) in &counts {
+        exact.iter_mut().zip(e).for_each(|(a, b)| *a += b);
+        total.iter_mut().zip(t).for_each(|(a, b)| *a += b);
     }
     let mut out = Vec::new();
     for b in 0..nb {
-        for s in 0..SLOTS {
-            let (i, c) = (SLOTS * b + s, exact[SLOTS * b + s]);
-            if cnt[i] > 0 && c as f64 >= min_count.max(2.0) && c < total[b] {
-                let k = keys[i];
+        for i in ATOM_SLOTS * b..ATOM_SLOTS * (b + 1) {
+            let c = exact[i];
+            if sum.cnt[i] > 0 && c as f64 >= min_count.max(2.0) && c < total[b] {
+                let k = sum.keys[i];
                 out.push(Atom {
                     at: [
                         f64::from(f32::from_bits((k >> 32) as u32)),
@@ -238,4 +237,119 @@ pub fn find_atoms(points: &[[f32; 2]], bins: [usize; 2], min_count: f64) -> Vec<
         }
     }
     out
+}
+
+/// Misra–Gries slots per bin of [`find_atoms`].
+pub const ATOM_SLOTS: usize = 2;
+
+#[inline]
+fn atom_key(p: &[f32; 2]) -> u64 {
+    (u64::from(p[0].to_bits()) << 32) | u64::from(p[1].to_bits())
+}
+
+/// Runs of bit-identical consecutive finite vectors (flat regions of a volume) as
+/// (key, bin, length).
+fn runs<'a>(
+    points: &'a [[f32; 2]],
+    bin: &'a (impl Fn(&[f32; 2]) -> usize + Sync),
+) -> impl Iterator<Item = (u64, usize, u64)> + 'a {
+    let mut i = 0;
+    std::iter::from_fn(move || {
+        while i < points.len() && !(points[i][0].is_finite() && points[i][1].is_finite()) {
+            i += 1;
+        }
+        let p = points.get(i)?;
+        let k = atom_key(p);
+        let start = i;
+        i += 1;
+        while i < points.len() && atom_key(&points[i]) == k {
+            i += 1;
+        }
+        Some((k, bin(p), (i - start) as u64))
+    })
+}
+
+/// Weighted Misra–Gries summaries, [`ATOM_SLOTS`] (key, counter) slots per bin (counter 0 =
+/// free slot).
+struct Summary {
+    keys: Vec<u64>,
+    cnt: Vec<u64>,
+}
+
+impl Summary {
+    fn new(nb: usize) -> Self {
+        Self {
+            keys: vec![0; ATOM_SLOTS * nb],
+            cnt: vec![0; ATOM_SLOTS * nb],
+        }
+    }
+    /// Adds `r` occurrences of `k` to bin `b`.
+    #[inline]
+    fn add(&mut self, b: usize, k: u64, mut r: u64) {
+        let ks = &mut self.keys[ATOM_SLOTS * b..ATOM_SLOTS * (b + 1)];
+        let cs = &mut self.cnt[ATOM_SLOTS * b..ATOM_SLOTS * (b + 1)];
+        if let Some(s) = (0..ATOM_SLOTS).find(|&s| cs[s] > 0 && ks[s] == k) {
+            cs[s] += r;
+            return;
+        }
+        if !cs.contains(&0) {
+            let d = r.min(cs.iter().copied().min().unwrap_or(0));
+            cs.iter_mut().for_each(|c| *c -= d);
+            r -= d;
+        }
+        if r > 0 {
+            if let Some(s) = (0..ATOM_SLOTS).find(|&s| cs[s] == 0) {
+                ks[s] = k;
+                cs[s] = r;
+            }
+        }
+    }
+    /// Merges another summary (Agarwal et al. 2012): counters of equal keys add, then all are
+    /// lowered by the (SLOTS+1)-th largest and the top SLOTS kept.
+    fn merge(&mut self, o: &Summary) {
+        for b in 0..self.cnt.len() / ATOM_SLOTS {
+            let r = ATOM_SLOTS * b..ATOM_SLOTS * (b + 1);
+            let mut all: Vec<(u64, u64)> = Vec::with_capacity(2 * ATOM_SLOTS);
+            for (&k, &c) in self.keys[r.clone()]
+                .iter()
+                .zip(&self.cnt[r.clone()])
+                .chain(o.keys[r.clone()].iter().zip(&o.cnt[r.clone()]))
+            {
+                if c == 0 {
+                    continue;
+                }
+                match all.iter_mut().find(|e| e.0 == k) {
+                    Some(e) => e.1 += c,
+                    None => all.push((k, c)),
+                }
+            }
+            all.sort_unstable_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
+            let cut = all.get(ATOM_SLOTS).map_or(0, |e| e.1);
+            for (s, i) in r.enumerate() {
+                match all.get(s) {
+                    Some(&(k, c)) if c > cut => {
+                        self.keys[i] = k;
+                        self.cnt[i] = c - cut;
+                    }
+                    _ => {
+                        self.keys[i] = 0;
+                        self.cnt[i] = 0;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// One chunk's summary.
+fn summarize(
+    points: &[[f32; 2]],
+    nb: usize,
+    bin: &(impl Fn(&[f32; 2]) -> usize + Sync),
+) -> Summary {
+    let mut s = Summary::new(nb);
+    for (k, b, r) in runs(points, bin) {
+        s.add(b, k, r);
+    }
+    s
 }
