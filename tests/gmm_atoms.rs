@@ -132,6 +132,15 @@ fn atom_groups_are_exact() {
     let gd = GroupedData::from_histogram_atoms(&h2, &atoms2).unwrap();
     let plain = GroupedData::from_histogram(&h2).unwrap();
     assert_eq!(gd.len(), plain.len() + atoms2.len());
+    // Round trip through the group list.
+    let again = GroupedData::from_groups(&gd.groups().collect::<Vec<_>>()).unwrap();
+    assert_eq!(
+        again.groups().collect::<Vec<_>>(),
+        gd.groups().collect::<Vec<_>>()
+    );
+    assert!(atoms2.iter().all(|a| gd
+        .groups()
+        .any(|g| g.1 == a.at && g.0 == a.count && g.2 == [0.0; 3])));
     assert_eq!(gd.total_weight(), plain.total_weight());
     // Compare moments of the whole data through the grouped moments (means and covariances
     // of the groups must reproduce the data's).

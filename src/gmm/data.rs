@@ -1231,6 +1231,17 @@ impl GroupedData {
         }
     }
 
+    /// The groups as (weight, mean, covariance `[xx, xy, yy]`), in storage (Z-) order: what a
+    /// device implementation needs to run the same grouped E-step (atoms included).
+    pub fn groups(&self) -> impl Iterator<Item = (f64, [f64; 2], [f64; 3])> + '_ {
+        (0..self.len()).map(|i| {
+            (
+                self.w[i],
+                [self.x[i], self.y[i]],
+                [self.cxx[i], self.cxy[i], self.cyy[i]],
+            )
+        })
+    }
     /// Number of groups (non-empty bins).
     pub fn len(&self) -> usize {
         self.w.len()
