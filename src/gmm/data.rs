@@ -6,12 +6,14 @@
 //! implementation (`gmm::gpu`) implements the same trait.
 //!
 //! Kernels work on structure-of-arrays blocks with [`super::fastmath`], so the loops over
-//! items vectorize.
+//! items vectorize. [`GroupedData`]'s E-step and candidate passes run their blocks on up to
+//! `VOXMIX_THREADS` (default: all cores) threads and reduce the per-block partial sums in block
+//! order, so results are bit-identical for any thread count.
 
 use super::error::{GmmError, Result};
 use super::fastmath::{self, madd};
 use super::gaussian::{Gaussian2, Mixture, LN_2PI};
-use crate::features::Histogram2D;
+use crate::features::{Atom, Histogram2D};
 
 /// Sufficient statistics of one E-step, accumulated about a shift per component
 /// (the component's current mean), so that covariances never come from E[x²] − E[x]².
@@ -960,6 +962,8 @@ pub struct GroupedData {
     /// Per sub-block (min ln p_old, Σ w ln p_old), set by [`EmData::set_fixed`].
     fixed_sb: Vec<(f64, f64)>,
     masks: Vec<u64>,
+    /// Per-worker scratch of the threaded kernels.
+    pool: Pool,
 }
 
 /// Bounds of one sub-block of groups: bounding box of the means, largest within-group
@@ -1027,6 +1031,90 @@ impl GroupedData {
         Self::from_groups(&groups)
     }
 
+    /// The non-empty bins of `h` as groups, with each [`Atom`] (an exact feature vector many
+    /// voxels share, from [`crate::features::find_atoms`] on the voxels `h` was built from) as a
+    /// zero-covariance group of its own and its bin's remainder as another group. Splitting a
+    /// group only tightens the bound (Jensen per group), and a component collapsing onto an atom
+    /// — what voxel EM does on uint8 data — is then visible to grouped EM.
+    ///
+    /// The remainder's moments are taken about the bin's first atom, about which that atom
+    /// contributes exactly nothing. An atom that does not fit its bin (more voxels than the bin
+    /// holds: built from other data) is ignored with a warning.
+    ///
+    /// # Errors
+    /// As [`GroupedData::from_histogram`].
+    pub fn from_histogram_atoms(h: &Histogram2D, atoms: &[Atom]) -> Result<Self> {
+        if atoms.is_empty() {
+            return Self::from_histogram(h);
+        }
+        let mut by_bin: std::collections::HashMap<usize, Vec<Atom>> = Default::default();
+        for a in atoms {
+            if a.count > 0.0 && a.at.iter().all(|v| v.is_finite()) {
+                by_bin.entry(h.bin_of(a.at)).or_default().push(*a);
+            }
+        }
+        let mut groups = Vec::new();
+        for (b, &n) in h.count.iter().enumerate() {
+            if !(n.is_finite() && n >= 0.0) {
+                return Err(GmmError::InvalidData(format!(
+                    "histogram bin {b} has count {n}"
+                )));
+            }
+            if !(n > 0.0) {
+                continue;
+            }
+            let mean = h.bin_mean(b).unwrap_or([f64::NAN; 2]);
+            let cov = h.bin_cov(b).unwrap_or([f64::NAN; 3]);
+            let Some(at) = by_bin.get(&b) else {
+                groups.push((n, mean, cov));
+                continue;
+            };
+            let na: f64 = at.iter().map(|a| a.count).sum();
+            let nr = n - na;
+            if nr < -1e-9 * n {
+                log::warn!(
+                    "histogram bin {b}: its atoms hold {na} voxels, the bin {n}; atoms ignored"
+                );
+                groups.push((n, mean, cov));
+                continue;
+            }
+            for a in at {
+                groups.push((a.count, a.at, [0.0; 3]));
+            }
+            if nr <= 1e-12 * n {
+                continue;
+            }
+            // Σ (x − a) and Σ (x − a)(x − a)ᵀ of the whole bin about a = the first atom, from
+            // the moments about the centre c (d = c − a), then the other atoms taken out.
+            let a0 = at[0].at;
+            let c = h.centre(b);
+            let d = [c[0] - a0[0], c[1] - a0[1]];
+            let sc = [h.sum[b][0] - n * c[0], h.sum[b][1] - n * c[1]];
+            let m2 = h.m2[b];
+            let mut s = [sc[0] + n * d[0], sc[1] + n * d[1]];
+            let mut m = [
+                m2[0] + 2.0 * d[0] * sc[0] + n * d[0] * d[0],
+                m2[1] + d[0] * sc[1] + sc[0] * d[1] + n * d[0] * d[1],
+                m2[2] + 2.0 * d[1] * sc[1] + n * d[1] * d[1],
+            ];
+            for a in &at[1..] {
+                let e = [a.at[0] - a0[0], a.at[1] - a0[1]];
+                s[0] -= a.count * e[0];
+                s[1] -= a.count * e[1];
+                m[0] -= a.count * e[0] * e[0];
+                m[1] -= a.count * e[0] * e[1];
+                m[2] -= a.count * e[1] * e[1];
+            }
+            let dm = [s[0] / nr, s[1] / nr];
+            let xx = (m[0] / nr - dm[0] * dm[0]).max(0.0);
+            let yy = (m[2] / nr - dm[1] * dm[1]).max(0.0);
+            let lim = (xx * yy).sqrt();
+            let xy = (m[1] / nr - dm[0] * dm[1]).clamp(-lim, lim);
+            groups.push((nr, [a0[0] + dm[0], a0[1] + dm[1]], [xx, xy, yy]));
+        }
+        Self::from_groups(&groups)
+    }
+
     /// Groups given as (weight, mean, covariance `[xx, xy, yy]`); zero-weight groups are skipped.
     ///
     /// # Errors
@@ -1046,6 +1134,7 @@ impl GroupedData {
             boxes: Vec::new(),
             fixed_sb: Vec::new(),
             masks: Vec::new(),
+            pool: Vec::new(),
         };
         // Store groups in Z-order (Morton order of the means quantized to 16 bits) so that
         // consecutive groups, hence sub-blocks, are compact in feature space at every density
@@ -1142,6 +1231,17 @@ impl GroupedData {
         }
     }
 
+    /// The groups as (weight, mean, covariance `[xx, xy, yy]`), in storage (Z-) order: what a
+    /// device implementation needs to run the same grouped E-step (atoms included).
+    pub fn groups(&self) -> impl Iterator<Item = (f64, [f64; 2], [f64; 3])> + '_ {
+        (0..self.len()).map(|i| {
+            (
+                self.w[i],
+                [self.x[i], self.y[i]],
+                [self.cxx[i], self.cxy[i], self.cyy[i]],
+            )
+        })
+    }
     /// Number of groups (non-empty bins).
     pub fn len(&self) -> usize {
         self.w.len()
@@ -1176,22 +1276,22 @@ impl EmData for GroupedData {
     fn accumulate(&mut self, mix: &Mixture, shifts: &[[f64; 2]]) -> Result<SuffStats> {
         check_mix(mix, shifts)?;
         let terms = Terms::of(mix);
-        let mut acc = SuffStats::zeros(mix.k());
-        let mut sc = std::mem::take(&mut self.sc);
-        let mut masks = std::mem::take(&mut self.masks);
-        let mut part = SuffStats::zeros(mix.k());
-        for (b, (lo, hi)) in self.blocks().enumerate() {
-            part.n.fill(0.0);
-            part.s.fill([0.0; 2]);
-            part.m.fill([0.0; 3]);
-            part.loglik = 0.0;
-            self.component_masks(&terms, b, &mut masks);
-            let bl = self.block(lo, hi);
-            estep_block(&terms, shifts, &bl, Some(&masks), &mut sc, &mut part);
-            acc.add(&part);
+        let k = mix.k();
+        let mut parts = vec![SuffStats::zeros(k); self.len().div_ceil(GBLOCK)];
+        let mut pool = std::mem::take(&mut self.pool);
+        {
+            let this = &*self;
+            par_blocks(&mut parts, &mut pool, |b, sc, masks, part| {
+                let (lo, hi) = (b * GBLOCK, ((b + 1) * GBLOCK).min(this.len()));
+                this.component_masks(&terms, b, masks);
+                estep_block(&terms, shifts, &this.block(lo, hi), Some(masks), sc, part);
+            });
         }
-        self.sc = sc;
-        self.masks = masks;
+        self.pool = pool;
+        let mut acc = SuffStats::zeros(k);
+        for p in &parts {
+            acc.add(p);
+        }
         acc.weight = self.total;
         check_stats(&acc)?;
         Ok(acc)
@@ -1277,45 +1377,130 @@ impl EmData for GroupedData {
         let lold = self.lold.take().ok_or_else(|| {
             GmmError::InvalidData("accumulate_candidates before set_fixed".into())
         })?;
-        let mut sc = std::mem::take(&mut self.sc);
-        let mut out = vec![SuffStats::zeros(1); cands.len()];
         let per = GBLOCK / SUB;
         let terms: Vec<(Terms, f64)> = cands
             .iter()
             .map(|c| (Terms::new(&c.comp, c.alpha.ln()), (-c.alpha).ln_1p()))
             .collect();
-        for (b, (lo, hi)) in self.blocks().enumerate() {
-            let bl = self.block(lo, hi);
-            for ((c, acc), (t, l1a)) in cands.iter().zip(out.iter_mut()).zip(&terms) {
-                // Sub-blocks where the candidate is ≥ 40 nats below the fixed mixture
-                // everywhere contribute r = 0 and ln p = ln(1−α) + ln p_old exactly.
-                let mut mask = 0u64;
-                let subs = self
-                    .boxes
-                    .iter()
-                    .zip(&self.fixed_sb)
-                    .skip(b * per)
-                    .take(per);
-                for (s, (bx, &(lmin, wl))) in subs.enumerate() {
-                    if bx.upper(t) - (l1a + lmin) >= fastmath::EXP_REL_CUTOFF - SKIP_MARGIN {
-                        mask |= 1 << s;
-                    } else {
-                        acc.loglik += l1a * bx.w + wl;
+        let nblk = self.len().div_ceil(GBLOCK);
+        let mut parts = vec![vec![SuffStats::zeros(1); cands.len()]; nblk];
+        let mut pool = std::mem::take(&mut self.pool);
+        {
+            let (this, lold) = (&*self, &lold);
+            par_blocks(&mut parts, &mut pool, |b, sc, _, out| {
+                let (lo, hi) = (b * GBLOCK, ((b + 1) * GBLOCK).min(this.len()));
+                let bl = this.block(lo, hi);
+                for ((c, acc), (t, l1a)) in cands.iter().zip(out.iter_mut()).zip(&terms) {
+                    // Sub-blocks where the candidate is ≥ 40 nats below the fixed mixture
+                    // everywhere contribute r = 0 and ln p = ln(1−α) + ln p_old exactly.
+                    let mut mask = 0u64;
+                    let subs = this
+                        .boxes
+                        .iter()
+                        .zip(&this.fixed_sb)
+                        .skip(b * per)
+                        .take(per);
+                    for (s, (bx, &(lmin, wl))) in subs.enumerate() {
+                        if bx.upper(t) - (l1a + lmin) >= fastmath::EXP_REL_CUTOFF - SKIP_MARGIN {
+                            mask |= 1 << s;
+                        } else {
+                            acc.loglik += l1a * bx.w + wl;
+                        }
                     }
+                    candidate_block(c, &bl, &lold[lo..hi], Some(mask), sc, acc);
                 }
-                candidate_block(c, &bl, &lold[lo..hi], Some(mask), &mut sc, acc);
+            });
+        }
+        self.pool = pool;
+        let mut out = vec![SuffStats::zeros(1); cands.len()];
+        for p in &parts {
+            for (o, q) in out.iter_mut().zip(p) {
+                o.add(q);
             }
         }
         for acc in &mut out {
             acc.weight = self.total;
         }
-        self.sc = sc;
         self.lold = Some(lold);
         for o in &out {
             check_stats(o)?;
         }
         Ok(out)
     }
+}
+
+/// Worker threads of the grouped kernels: `VOXMIX_THREADS` if set to a positive integer,
+/// else the machine's parallelism; at most 8. Results do not depend on it (see
+/// [`par_blocks`]).
+fn workers() -> usize {
+    static N: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *N.get_or_init(|| {
+        std::env::var("VOXMIX_THREADS")
+            .ok()
+            .and_then(|s| s.parse::<usize>().ok())
+            .filter(|&n| n > 0)
+            .unwrap_or_else(|| {
+                std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
+            })
+            .min(8)
+    })
+}
+
+/// Per-worker scratch of the threaded grouped kernels.
+type Pool = Vec<(Scratch, Vec<u64>)>;
+
+/// Calls `f(b, scratch, masks, &mut outs[b])` for every block `b`, the blocks dealt out
+/// round-robin to the workers (dense and sparse blocks of the Z-order mix, so the load
+/// balances; the caller's thread is worker 0), each with its own scratch. Each block writes
+/// only its own output, so a reduction over `outs` in block order gives bit-identical results
+/// for any number of workers.
+fn par_blocks<T: Send>(
+    outs: &mut [T],
+    pool: &mut Pool,
+    f: impl Fn(usize, &mut Scratch, &mut Vec<u64>, &mut T) + Sync,
+) {
+    par_blocks_with(workers(), outs, pool, f);
+}
+
+/// [`par_blocks`] with `workers` workers.
+fn par_blocks_with<T: Send>(
+    workers: usize,
+    outs: &mut [T],
+    pool: &mut Pool,
+    f: impl Fn(usize, &mut Scratch, &mut Vec<u64>, &mut T) + Sync,
+) {
+    let nt = workers.min(outs.len()).max(1);
+    if pool.len() < nt {
+        pool.resize_with(nt, Default::default);
+    }
+    if nt == 1 {
+        let (sc, m) = &mut pool[0];
+        for (b, o) in outs.iter_mut().enumerate() {
+            f(b, sc, m, o);
+        }
+        return;
+    }
+    let mut deal: Vec<Vec<(usize, &mut T)>> = (0..nt).map(|_| Vec::new()).collect();
+    for (b, o) in outs.iter_mut().enumerate() {
+        deal[b % nt].push((b, o));
+    }
+    let f = &f;
+    std::thread::scope(|s| {
+        let mut jobs = deal.into_iter().zip(pool.iter_mut());
+        let first = jobs.next();
+        for (job, (sc, m)) in jobs {
+            s.spawn(move || {
+                for (b, o) in job {
+                    f(b, sc, m, o);
+                }
+            });
+        }
+        if let Some((job, (sc, m))) = first {
+            for (b, o) in job {
+                f(b, sc, m, o);
+            }
+        }
+    });
 }
 
 #[cfg(test)]
@@ -1384,6 +1569,65 @@ mod tests {
                     && close(ca.m[0][1], cb.m[0][1])
             );
         }
+    }
+
+    /// The threaded kernels give bit-identical statistics for 1, 2 and 3 workers, equal to
+    /// the serial block loop.
+    #[test]
+    fn threaded_blocks_are_deterministic() {
+        let mix = Mixture::new(
+            vec![0.5, 0.3, 0.2],
+            vec![
+                Gaussian2::new([0.3, 0.3], [0.02, 0.004, 0.02]).unwrap(),
+                Gaussian2::new([0.7, 0.6], [0.01, -0.002, 0.02]).unwrap(),
+                Gaussian2::new([0.5, 0.8], [0.001, 0.0, 0.001]).unwrap(),
+            ],
+        )
+        .unwrap();
+        let (pts, _) = sample_mixture(&mix, 200_000, 9);
+        let mut h = Histogram2D::new([256, 256]);
+        for p in &pts {
+            h.add(*p, 1.0);
+        }
+        let gd = GroupedData::from_histogram(&h).unwrap();
+        let nblk = gd.len().div_ceil(GBLOCK);
+        assert!(nblk >= 4, "the test needs several blocks, has {nblk}");
+        let terms = Terms::of(&mix);
+        let shifts = mix.means();
+        // Serial reference: the block loop in order.
+        let mut want = SuffStats::zeros(3);
+        let (mut sc, mut masks) = (Scratch::default(), Vec::new());
+        for (b, (lo, hi)) in gd.blocks().enumerate() {
+            let mut part = SuffStats::zeros(3);
+            gd.component_masks(&terms, b, &mut masks);
+            estep_block(
+                &terms,
+                &shifts,
+                &gd.block(lo, hi),
+                Some(&masks),
+                &mut sc,
+                &mut part,
+            );
+            want.add(&part);
+        }
+        for nt in 1..=3 {
+            let mut parts = vec![SuffStats::zeros(3); nblk];
+            let mut pool = Pool::new();
+            par_blocks_with(nt, &mut parts, &mut pool, |b, sc, masks, part| {
+                let (lo, hi) = (b * GBLOCK, ((b + 1) * GBLOCK).min(gd.len()));
+                gd.component_masks(&terms, b, masks);
+                estep_block(&terms, &shifts, &gd.block(lo, hi), Some(masks), sc, part);
+            });
+            let mut got = SuffStats::zeros(3);
+            for p in &parts {
+                got.add(p);
+            }
+            assert_eq!(got, want, "{nt} workers");
+        }
+        let mut g2 = gd.clone();
+        let mut got = g2.accumulate(&mix, &shifts).unwrap();
+        got.weight = 0.0;
+        assert_eq!(got, want);
     }
 
     /// Skipping sub-blocks by bounds gives the same statistics as evaluating everything.
