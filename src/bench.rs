@@ -83,6 +83,12 @@ pub struct BenchRenderArgs {
     /// Largest cube edge of the volume-size table.
     #[arg(long, default_value_t = 512)]
     pub max_size: usize,
+    /// Run only these tables (comma list of error, peer, etfs, size; default all).
+    #[arg(long, default_value = "error,peer,etfs,size")]
+    pub only: String,
+    /// Print where the peer frame's work goes (samples, skipped steps, ETF evaluations per ray).
+    #[arg(long)]
+    pub counters: bool,
     /// Output folder (render.json, render.md, render_*.svg).
     #[arg(short, long, default_value = "bench-out")]
     pub output: PathBuf,
@@ -701,6 +707,9 @@ pub fn plot_xy(
 #[derive(Clone, Debug, Serialize)]
 pub struct RenderRow {
     pub table: String,
+    /// `fitted` (the model as fitted, heaviest component hidden) or `narrow` (its visible
+    /// ETFs' radii scaled by [`NARROW`], as a user narrows an ETF onto a boundary).
+    pub scene: String,
     pub volume: String,
     pub dims: [usize; 3],
     pub width: u32,
@@ -723,6 +732,34 @@ fn default_render_volumes() -> Vec<PathBuf> {
         d.join("tooth_seg3d/tooth.nhdr"),
         d.join("vrd_opensciviz_processed/bonsai.nii.gz"),
     ]
+}
+
+/// Radius factor of the `narrow` bench scene.
+pub const NARROW: f64 = 0.25;
+
+/// Components centred below this normalized value are air (hidden in the `narrow` scene).
+pub const AIR_VALUE: f64 = 0.02;
+
+/// The `narrow` bench scene, a user's exploration of the fitted model: components centred in
+/// the air (mean value' < [`AIR_VALUE`]; e.g. the engine's exact-zero voxels, which greedy EM
+/// on 8-bit data fits with a σ of 2e-4) hidden, and every other visible component's
+/// covariance scaled by `radius²` (the ETF radii by `radius`), narrowing each selected class
+/// onto its centre. The scene where pre-integration and empty-space skipping matter.
+pub fn narrowed(m: &Model, radius: f64) -> Model {
+    let mut m = m.clone();
+    for c in &mut m.components {
+        if c.mean[0] < AIR_VALUE {
+            c.visible = false;
+        }
+    }
+    for c in m.components.iter_mut().filter(|c| c.visible) {
+        for row in &mut c.covariance {
+            for v in row.iter_mut() {
+                *v *= radius * radius;
+            }
+        }
+    }
+    m
 }
 
 fn quick_model(ctx: &Context, vol: &Volume, k: usize) -> Result<Model> {
@@ -901,6 +938,13 @@ pub fn bench_render(cli: &Cli, a: &BenchRenderArgs) -> Result<()> {
     } else {
         a.volumes.clone()
     };
+    let only: Vec<String> = a.only.split(',').map(|x| x.trim().to_string()).collect();
+    for o in &only {
+        if !["error", "peer", "etfs", "size"].contains(&o.as_str()) {
+            bail!("--only: unknown table {o:?} (use a comma list of error, peer, etfs, size)");
+        }
+    }
+    let want = |t: &str| only.iter().any(|o| o == t);
     let mut rows: Vec<RenderRow> = Vec::new();
     let steps = [2.0, 1.0, 0.5, 0.25, 0.125];
     for p in &paths {
@@ -910,92 +954,119 @@ pub fn bench_render(cli: &Cli, a: &BenchRenderArgs) -> Result<()> {
             .map(|s| s.to_string_lossy().into_owned())
             .unwrap_or_default();
         let model = quick_model(&ctx, &vol, 3)?;
-        let etfs = crate::tf::etfs_from_model(&model)?;
         let mut sc = Scene::new(&ctx, &vol, &model.feature_space)?;
+        let scenes = [
+            ("fitted", model.clone()),
+            ("narrow", narrowed(&model, NARROW)),
+        ];
         let res = (|| -> Result<()> {
-            // (a) error against run time.
-            let cam = Camera::default_for_box(sc.scene.extent, ew, eh);
-            let mut st = RenderSettings::new(cam.clone());
-            st.step = 1.0 / 32.0;
-            st.skip_tolerance = None;
-            st.min_transmittance = 0.0;
-            let (_, reference) = sc.time(&etfs, &st, 1)?;
-            for integ in [Integration::Analytic, Integration::Numeric] {
-                for &s in &steps {
-                    // Discretization error only: early termination and skipping (each bounded
-                    // by 1e-3 on its own) are off here as in the reference.
+            for (scene, model) in &scenes {
+                let scene = scene.to_string();
+                let etfs = crate::tf::etfs_from_model(model)?;
+                let tag = format!("{name}.{scene}");
+                // (a) error against run time.
+                if want("error") {
+                    let cam = Camera::default_for_box(sc.scene.extent, ew, eh);
                     let mut st = RenderSettings::new(cam.clone());
-                    st.step = s;
-                    st.integration = integ;
+                    st.step = 1.0 / 32.0;
                     st.skip_tolerance = None;
                     st.min_transmittance = 0.0;
-                    let (ms, px) = sc.time(&etfs, &st, 3)?;
-                    let (rmse, mx) = errors(&px, &reference);
-                    rows.push(RenderRow {
-                        table: "error_vs_time".into(),
-                        volume: name.clone(),
-                        dims: vol.dims,
-                        width: ew,
-                        height: eh,
-                        integration: format!("{integ:?}").to_lowercase(),
-                        step: s,
-                        etfs: etfs.iter().filter(|e| e.visible).count(),
-                        renderer: "voxmix".into(),
-                        device: device.clone(),
-                        ms_per_frame: ms,
-                        fps: 1e3 / ms,
-                        rmse: Some(rmse),
-                        max_err: Some(mx),
-                    });
+                    let (_, reference) = sc.time(&etfs, &st, 1)?;
+                    for integ in [Integration::Analytic, Integration::Numeric] {
+                        for &s in &steps {
+                            // Discretization error only: early termination and skipping (each bounded
+                            // by 1e-3 on its own) are off here as in the reference.
+                            let mut st = RenderSettings::new(cam.clone());
+                            st.step = s;
+                            st.integration = integ;
+                            st.skip_tolerance = None;
+                            st.min_transmittance = 0.0;
+                            let (ms, px) = sc.time(&etfs, &st, 3)?;
+                            let (rmse, mx) = errors(&px, &reference);
+                            rows.push(RenderRow {
+                                table: "error_vs_time".into(),
+                                scene: scene.clone(),
+                                volume: name.clone(),
+                                dims: vol.dims,
+                                width: ew,
+                                height: eh,
+                                integration: format!("{integ:?}").to_lowercase(),
+                                step: s,
+                                etfs: etfs.iter().filter(|e| e.visible).count(),
+                                renderer: "voxmix".into(),
+                                device: device.clone(),
+                                ms_per_frame: ms,
+                                fps: 1e3 / ms,
+                                rmse: Some(rmse),
+                                max_err: Some(mx),
+                            });
+                        }
+                    }
                 }
-            }
-            // Full-size frame, step 1, this scene; VTK beside it.
-            let cam = Camera::default_for_box(sc.scene.extent, w, h);
-            let mut st = RenderSettings::new(cam.clone());
-            st.step = 1.0;
-            let (ms, px) = sc.time(&etfs, &st, 3)?;
-            let mut img = crate::render::image::FloatImage::new(w, h, [0.0; 4]);
-            img.rgba = px;
-            img.write_png(&a.output.join(format!("{name}.voxmix.png")), false)?;
-            let ne = etfs.iter().filter(|e| e.visible).count();
-            rows.push(RenderRow {
-                table: "peer".into(),
-                volume: name.clone(),
-                dims: vol.dims,
-                width: w,
-                height: h,
-                integration: "analytic".into(),
-                step: 1.0,
-                etfs: ne,
-                renderer: "voxmix".into(),
-                device: device.clone(),
-                ms_per_frame: ms,
-                fps: 1e3 / ms,
-                rmse: None,
-                max_err: None,
-            });
-            if a.vtk {
-                // `feature`: VTK samples voxmix's own gradient' (the like-for-like scene);
-                // `vtk-gradient`: VTK computes its gradient as a VTK user would set it up.
-                for y_axis in ["feature", "vtk-gradient"] {
-                    match vtk_peer(&vol, &model, &a.output, &name, w, h, 1.0, &cam, y_axis) {
-                        Ok(j) => rows.push(RenderRow {
-                            table: "peer".into(),
-                            volume: name.clone(),
-                            dims: vol.dims,
-                            width: w,
-                            height: h,
-                            integration: format!("vtk 2D TF ({y_axis})"),
-                            step: 1.0,
-                            etfs: ne,
-                            renderer: format!("VTK {}", j["version"].as_str().unwrap_or("?")),
-                            device: j["renderer"].as_str().unwrap_or("?").to_string(),
-                            ms_per_frame: j["seconds_per_frame"].as_f64().unwrap_or(f64::NAN) * 1e3,
-                            fps: j["fps"].as_f64().unwrap_or(f64::NAN),
-                            rmse: None,
-                            max_err: None,
-                        }),
-                        Err(e) => log::warn!("{e:#}"),
+                if !want("peer") {
+                    return Ok(());
+                }
+                // Full-size frame, step 1, this scene; VTK beside it.
+                let cam = Camera::default_for_box(sc.scene.extent, w, h);
+                let mut st = RenderSettings::new(cam.clone());
+                st.step = 1.0;
+                let (ms, px) = sc.time(&etfs, &st, 3)?;
+                if a.counters {
+                    let mut sc_st = st.clone();
+                    sc_st.counters = true;
+                    let (cpx, _) = sc.r.render(sc.ctx, &sc.scene, &etfs, &sc_st)?;
+                    print_counters(
+                        &name,
+                        &crate::render::gpu::RayCounters::from_pixels(&cpx),
+                        ms,
+                    );
+                }
+                let mut img = crate::render::image::FloatImage::new(w, h, [0.0; 4]);
+                img.rgba = px;
+                img.write_png(&a.output.join(format!("{tag}.voxmix.png")), false)?;
+                let ne = etfs.iter().filter(|e| e.visible).count();
+                rows.push(RenderRow {
+                    table: "peer".into(),
+                    scene: scene.clone(),
+                    volume: name.clone(),
+                    dims: vol.dims,
+                    width: w,
+                    height: h,
+                    integration: "analytic".into(),
+                    step: 1.0,
+                    etfs: ne,
+                    renderer: "voxmix".into(),
+                    device: device.clone(),
+                    ms_per_frame: ms,
+                    fps: 1e3 / ms,
+                    rmse: None,
+                    max_err: None,
+                });
+                if a.vtk {
+                    // `feature`: VTK samples voxmix's own gradient' (the like-for-like scene);
+                    // `vtk-gradient`: VTK computes its gradient as a VTK user would set it up.
+                    for y_axis in ["feature", "vtk-gradient"] {
+                        match vtk_peer(&vol, model, &a.output, &tag, w, h, 1.0, &cam, y_axis) {
+                            Ok(j) => rows.push(RenderRow {
+                                table: "peer".into(),
+                                scene: scene.clone(),
+                                volume: name.clone(),
+                                dims: vol.dims,
+                                width: w,
+                                height: h,
+                                integration: format!("vtk 2D TF ({y_axis})"),
+                                step: 1.0,
+                                etfs: ne,
+                                renderer: format!("VTK {}", j["version"].as_str().unwrap_or("?")),
+                                device: j["renderer"].as_str().unwrap_or("?").to_string(),
+                                ms_per_frame: j["seconds_per_frame"].as_f64().unwrap_or(f64::NAN)
+                                    * 1e3,
+                                fps: j["fps"].as_f64().unwrap_or(f64::NAN),
+                                rmse: None,
+                                max_err: None,
+                            }),
+                            Err(e) => log::warn!("{e:#}"),
+                        }
                     }
                 }
             }
@@ -1006,12 +1077,21 @@ pub fn bench_render(cli: &Cli, a: &BenchRenderArgs) -> Result<()> {
         write_render_outputs(&rows, &a.output, &device)?;
     }
     // (b) frame time vs ETF count (first volume) and vs volume size.
+    if !(want("etfs") || want("size")) {
+        println!(
+            "bench render: {} rows -> {}",
+            rows.len(),
+            a.output.display()
+        );
+        return Ok(());
+    }
     let vol = open(&paths[0])?;
     let name = paths[0]
         .file_name()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_default();
-    for k in [1usize, 2, 4, 8, 16] {
+    let ks: &[usize] = if want("etfs") { &[1, 2, 4, 8, 16] } else { &[] };
+    for &k in ks {
         let mut model = quick_model(&ctx, &vol, (k + 1).max(2))?;
         // quick_model hides the heaviest; keep exactly k visible.
         let mut visible = 0;
@@ -1047,7 +1127,7 @@ pub fn bench_render(cli: &Cli, a: &BenchRenderArgs) -> Result<()> {
     let model = quick_model(&ctx, &vol, 4)?;
     let etfs = crate::tf::etfs_from_model(&model)?;
     let mut edge = 128;
-    while edge <= a.max_size {
+    while want("size") && edge <= a.max_size {
         let v = resample(&vol, [edge; 3]);
         let job = crate::cli_fit::RenderJob::new(&ctx, &v, Format::Rg16Unorm, None)?;
         let mut sc = Scene {
@@ -1084,6 +1164,21 @@ pub fn bench_render(cli: &Cli, a: &BenchRenderArgs) -> Result<()> {
     Ok(())
 }
 
+fn print_counters(name: &str, c: &crate::render::gpu::RayCounters, ms: f64) {
+    let rays = c.rays.max(1) as f64;
+    let steps = c.segments + c.skipped_steps;
+    println!(
+        "{name}: {:.1} ms, {} rays; per ray: {:.1} segments integrated, {:.1} steps skipped ({:.1}% of steps), {:.2} ETF evaluations per segment; {:.1}% of rays terminated early",
+        ms,
+        c.rays,
+        c.segments / rays,
+        c.skipped_steps / rays,
+        100.0 * c.skipped_steps / steps.max(1.0),
+        c.etf_evaluations / c.segments.max(1.0),
+        100.0 * c.terminated as f64 / rays
+    );
+}
+
 /// A voxmix frame-time row (analytic, step 1) of the ETF-count and volume-size tables.
 #[allow(clippy::too_many_arguments)]
 fn frame_row(
@@ -1098,6 +1193,7 @@ fn frame_row(
 ) -> RenderRow {
     RenderRow {
         table: table.into(),
+        scene: "fitted".into(),
         volume,
         dims,
         width: w,
@@ -1114,6 +1210,47 @@ fn frame_row(
     }
 }
 
+/// The accuracy target from the error table: analytic at step d against numeric at
+/// d/4 (RMSE), and analytic's cost at d against numeric's at d.
+fn t2_summary(rows: &[RenderRow]) -> String {
+    let find = |v: &str, sc: &str, m: &str, step: f64| {
+        rows.iter().find(|r| {
+            r.table == "error_vs_time"
+                && r.volume == v
+                && r.scene == sc
+                && r.integration == m
+                && (r.step - step).abs() < 1e-9
+        })
+    };
+    let mut keys: Vec<(String, String)> = rows
+        .iter()
+        .filter(|r| r.table == "error_vs_time")
+        .map(|r| (r.volume.clone(), r.scene.clone()))
+        .collect();
+    keys.dedup();
+    let mut out = String::from("## accuracy target: analytic at d vs numeric at d/4\n\nMet when RMSE(analytic, d) < RMSE(numeric, d/4) and ms(analytic, d) ≤ 1.5 × ms(numeric, d).\n\n| volume | scene | d | RMSE analytic d | RMSE numeric d/4 | ms analytic d / ms numeric d | met |\n|---|---|---|---|---|---|---|\n");
+    for (v, sc) in &keys {
+        for d in [2.0, 1.0, 0.5] {
+            let (Some(a), Some(n4), Some(n)) = (
+                find(v, sc, "analytic", d),
+                find(v, sc, "numeric", d / 4.0),
+                find(v, sc, "numeric", d),
+            ) else {
+                continue;
+            };
+            let (ra, rn) = (a.rmse.unwrap_or(f64::NAN), n4.rmse.unwrap_or(f64::NAN));
+            let cost = a.ms_per_frame / n.ms_per_frame;
+            let met = ra < rn && cost <= 1.5;
+            out.push_str(&format!(
+                "| {v} | {sc} | {d} | {ra:.2e} | {rn:.2e} | {cost:.2} | {} |\n",
+                if met { "yes" } else { "no" }
+            ));
+        }
+    }
+    out.push('\n');
+    out
+}
+
 fn write_render_outputs(rows: &[RenderRow], dir: &Path, device: &str) -> Result<()> {
     crate::util::write_atomic(
         &dir.join("render.json"),
@@ -1125,11 +1262,12 @@ fn write_render_outputs(rows: &[RenderRow], dir: &Path, device: &str) -> Result<
         if t.is_empty() {
             continue;
         }
-        md.push_str(&format!("## {table}\n\n| volume | dims | image | integration | step | ETFs | renderer | device | ms/frame | fps | RMSE | max err |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n"));
+        md.push_str(&format!("## {table}\n\n| volume | scene | dims | image | integration | step | ETFs | renderer | device | ms/frame | fps | RMSE | max err |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"));
         for r in t {
             md.push_str(&format!(
-                "| {} | {}x{}x{} | {}x{} | {} | {} | {} | {} | {} | {:.1} | {:.2} | {} | {} |\n",
+                "| {} | {} | {}x{}x{} | {}x{} | {} | {} | {} | {} | {} | {:.1} | {:.2} | {} | {} |\n",
                 r.volume,
+                r.scene,
                 r.dims[0],
                 r.dims[1],
                 r.dims[2],
@@ -1148,6 +1286,7 @@ fn write_render_outputs(rows: &[RenderRow], dir: &Path, device: &str) -> Result<
         }
         md.push('\n');
     }
+    md.push_str(&t2_summary(rows));
     crate::util::write_atomic(&dir.join("render.md"), md.as_bytes())?;
     let mut vols: Vec<String> = rows
         .iter()
@@ -1156,20 +1295,24 @@ fn write_render_outputs(rows: &[RenderRow], dir: &Path, device: &str) -> Result<
         .collect();
     vols.dedup();
     for (i, v) in vols.iter().enumerate() {
-        let series: Vec<(String, Vec<(f64, f64)>)> = ["analytic", "numeric"]
-            .iter()
-            .map(|m| {
-                (
-                    m.to_string(),
-                    rows.iter()
-                        .filter(|r| {
-                            r.table == "error_vs_time" && &r.volume == v && r.integration == *m
-                        })
-                        .map(|r| (r.ms_per_frame, r.rmse.unwrap_or(0.0).max(1e-7)))
-                        .collect(),
-                )
-            })
-            .collect();
+        let mut series: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
+        for scene in ["fitted", "narrow"] {
+            for m in ["analytic", "numeric"] {
+                let pts: Vec<(f64, f64)> = rows
+                    .iter()
+                    .filter(|r| {
+                        r.table == "error_vs_time"
+                            && &r.volume == v
+                            && r.scene == scene
+                            && r.integration == m
+                    })
+                    .map(|r| (r.ms_per_frame, r.rmse.unwrap_or(0.0).max(1e-7)))
+                    .collect();
+                if !pts.is_empty() {
+                    series.push((format!("{m} ({scene})"), pts));
+                }
+            }
+        }
         plot_xy(
             &dir.join(format!("render_error_vs_time_{i}.svg")),
             &format!("{v}: RMSE vs GPU ms per frame (steps 2 … 1/8)"),

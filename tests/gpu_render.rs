@@ -312,7 +312,7 @@ fn gpu_render_culling_within_bound() {
     let masks = voxmix::render::gpu::brick_masks(
         &s.scene.bounds,
         &e,
-        1e-3 / (2.0 * s.scene.diagonal_units()),
+        voxmix::render::gpu::skip_epsilon(1e-3, &s.scene),
     );
     let partial = masks.iter().filter(|&&m| m != 0 && m != 0b1111).count();
     assert!(partial > 0, "expected bricks that see only some ETFs");

@@ -15,17 +15,18 @@
 #include "erf.glsl"
 
 // std430 layout, 48 bytes, alignment 16, array stride 48; mirror: voxmix::tf::EtfGpu.
-//   0 vec2 mean | 8 whiten_xx | 12 whiten_yx | 16 whiten_yy | 20 opacity | 24 pad0 |
+//   0 vec2 mean | 8 whiten_xx | 12 whiten_yx | 16 whiten_yy | 20 opacity | 24 cull_q |
 //   28 pad1 | 32 vec3 color | 44 pad2
 // W = L⁻¹ with Σ = L Lᵀ (lower triangular); opacity = peak extinction per unit length,
-// 0 for an invisible ETF.
+// 0 for an invisible ETF. cull_q: squared whitened distance beyond which a segment counts as
+// 0 — VX_ETF_Q_CUTOFF (f32 underflow), or less where a renderer's skip bound allows it.
 struct Etf {
     vec2 mean;
     float whiten_xx;
     float whiten_yx;
     float whiten_yy;
     float opacity;
-    float pad0;
+    float cull_q;
     float pad1;
     vec3 color;
     float pad2;
@@ -50,8 +51,9 @@ float etf_extinction(Etf e, vec2 x) {
     return e.opacity * exp(-0.5 * (z.x * z.x + z.y * z.y));
 }
 
-// M = ∫₀¹ exp(−½|z_f + t(z_b − z_f)|²) dt, in [0, 1].
-float etf_gauss_segment_mean(vec2 zf, vec2 zb) {
+// M = ∫₀¹ exp(−½|z_f + t(z_b − z_f)|²) dt, in [0, 1]; 0 where |z|² > q_cut on the whole
+// segment.
+float etf_gauss_segment_mean_cut(vec2 zf, vec2 zb, float q_cut) {
     if (!(abs(zf.x) < VX_ETF_Z_HUGE && abs(zf.y) < VX_ETF_Z_HUGE
           && abs(zb.x) < VX_ETF_Z_HUGE && abs(zb.y) < VX_ETF_Z_HUGE)) {
         return 0.0;
@@ -65,14 +67,15 @@ float etf_gauss_segment_mean(vec2 zf, vec2 zb) {
     }
     vec2 dir = w / s;
     float um = zm.x * dir.x + zm.y * dir.y;
-    // Far from the ETF along the whole segment (|z|² > cutoff at its closest point, the
-    // perpendicular foot or an end): the integrand underflows f32 everywhere, so skip the
-    // erf/series work. Most (ETF, segment) pairs of a scene are of this kind.
+    // Far from the ETF along the whole segment (|z|² > q_cut at its closest point, the
+    // perpendicular foot or an end): with q_cut = VX_ETF_Q_CUTOFF the integrand underflows
+    // f32 everywhere, so skip the erf/series work. Most (ETF, segment) pairs of a scene are of
+    // this kind.
     float c0 = zf.x * dir.x + zf.y * dir.y;
     float c1 = zb.x * dir.x + zb.y * dir.y;
     float cp = zm.x * dir.y - zm.y * dir.x;
     float cu = c0 > 0.0 ? c0 : (c1 < 0.0 ? c1 : 0.0);
-    if (cp * cp + cu * cu > VX_ETF_Q_CUTOFF) {
+    if (cp * cp + cu * cu > q_cut) {
         return 0.0;
     }
     if (s * (1.0 + abs(um)) <= VX_ETF_SERIES_KAPPA) {
@@ -125,6 +128,11 @@ float etf_gauss_segment_mean(vec2 zf, vec2 zb) {
     return min(SQRT_FRAC_PI_2 * integral / s, 1.0);
 }
 
+// M with the f32 underflow cut-off only.
+float etf_gauss_segment_mean(vec2 zf, vec2 zb) {
+    return etf_gauss_segment_mean_cut(zf, zb, VX_ETF_Q_CUTOFF);
+}
+
 // Optical depth of one ETF over a segment of length d whose features move linearly
 // from xf to xb.
 float etf_segment_optical_depth(Etf e, vec2 xf, vec2 xb, float d) {
@@ -135,12 +143,12 @@ float etf_segment_optical_depth(Etf e, vec2 xf, vec2 xb, float d) {
 }
 
 // The same from whitened end points (z = W(x − μ)), so a ray caster whitens each sample
-// once per ETF and reuses it as the next segment's front.
+// once per ETF and reuses it as the next segment's front; segments beyond e.cull_q count 0.
 float etf_segment_optical_depth_whitened(Etf e, vec2 zf, vec2 zb, float d) {
     if (!(d > 0.0) || e.opacity == 0.0) {
         return 0.0;
     }
-    return e.opacity * d * etf_gauss_segment_mean(zf, zb);
+    return e.opacity * d * etf_gauss_segment_mean_cut(zf, zb, min(e.cull_q, VX_ETF_Q_CUTOFF));
 }
 
 // (1 − e^{−r})/r, → 1 as r → 0. GLSL has no expm1 and 1 − exp(−r) would lose log10(1/r)

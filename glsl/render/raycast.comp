@@ -13,13 +13,16 @@
 #include "etf.glsl"
 #include "camera.glsl"
 
-layout(local_size_x = 8, local_size_y = 8) in;
+layout(local_size_x_id = 7, local_size_y_id = 8) in; // render::gpu::WORKGROUP
 layout(constant_id = 0) const uint NUM_ETF = 1;      // visible ETFs only: a scene pays for what it shows
 layout(constant_id = 1) const uint MODE = 0;         // 0 analytic, 1 numeric
 layout(constant_id = 2) const bool SHADING = false;  // gradient-based headlight shading
 layout(constant_id = 3) const bool SKIP = false;     // empty-space skipping through brick flags
 layout(constant_id = 4) const bool JITTER = false;   // per-pixel start offset in [0, step)
 layout(constant_id = 5) const bool CULL = false;     // per-brick ETF masks: skip ETFs a brick cannot see
+// Diagnostics: write per-ray counters instead of the colour, vec4(segments integrated, steps
+// skipped, ETF segment evaluations, terminated early ? 1 : 0); w = −1 for rays missing the box.
+layout(constant_id = 6) const bool COUNTERS = false;
 
 layout(binding = 0) uniform sampler3D features;
 layout(std430, binding = 1) readonly buffer Etfs { Etf etfs[]; };
@@ -36,8 +39,10 @@ layout(std430, binding = 4) readonly buffer FrameBlock {
     vec4 dims;         // volume dims (float), w unused
 } frame;
 
+// Texture coordinates of a world point (the box maps onto [0, 1]³).
+vec3 g_inv_box;
 vec2 sample_features(vec3 p) {
-    return texture(features, p / frame.box.xyz).xy;
+    return textureLod(features, p * g_inv_box, 0.0).xy;
 }
 
 float hash(uvec2 p, float seed) {
@@ -46,23 +51,18 @@ float hash(uvec2 p, float seed) {
     return float(h >> 8) * (1.0 / 16777216.0);
 }
 
-uint brick_index(vec3 p) {
-    vec3 v = clamp(floor(p / frame.box.xyz * frame.dims.xyz), vec3(0.0), frame.dims.xyz - 1.0);
-    uvec3 b = uvec3(v) / frame.grid.w;
-    return b.x + frame.grid.x * (b.y + frame.grid.y * b.z);
-}
-
-// Far end (ray parameter) of the brick containing p.
-float brick_exit(vec3 o, vec3 d, vec3 p) {
-    vec3 vox = frame.box.xyz / frame.dims.xyz;
-    vec3 v = clamp(floor(p / vox), vec3(0.0), frame.dims.xyz - 1.0);
-    vec3 b = floor(v / float(frame.grid.w));
-    vec3 lo = b * float(frame.grid.w) * vox;
-    vec3 hi = min((b + 1.0) * float(frame.grid.w) * vox, frame.box.xyz);
-    vec3 inv = 1.0 / d;
-    vec3 t0 = (lo - o) * inv, t1 = (hi - o) * inv;
-    vec3 tf = max(t0, t1);
-    return min(min(tf.x, tf.y), tf.z);
+// The brick holding voxel-space point v (voxel i spans [i, i + 1)), and the ray parameter at
+// which the ray ov + t·dv leaves it (inv_dv = 1/dv, 0 components mapped to a huge value).
+// Float arithmetic only: the brick edge is a power of two, so v / edge is exact.
+uint brick_at(vec3 v, vec3 ov, vec3 inv_dv, bvec3 pos, out float t_exit) {
+    float edge = float(frame.grid.w);
+    vec3 b = floor(clamp(floor(v), vec3(0.0), frame.dims.xyz - 1.0) / edge);
+    vec3 lo = b * edge;
+    vec3 hi = min(lo + edge, frame.dims.xyz);
+    vec3 tf = (mix(lo, hi, pos) - ov) * inv_dv;
+    t_exit = min(min(tf.x, tf.y), tf.z);
+    uvec3 u = uvec3(b);
+    return u.x + frame.grid.x * (u.y + frame.grid.y * u.z);
 }
 
 vec3 shade(vec3 p, vec3 dir, vec3 c) {
@@ -90,58 +90,91 @@ void main() {
     vec2 span = hit ? vec2(t_in, t_out) : vec2(0.0);
     vec3 color = vec3(0.0);
     float T = 1.0;
+    vec4 counters = vec4(0.0, 0.0, 0.0, -1.0);
     if (span.x < span.y) {
+        if (COUNTERS) counters.w = 0.0;
+        g_inv_box = 1.0 / frame.box.xyz;
         float unit = frame.box.w;
         float dt = frame.march.x * unit;          // world length of one step
         float t_end = span.y;
         float t = span.x;
         float t_next = span.x + (JITTER ? hash(pix, frame.march.z) * dt : dt);
-        vec3 p = o + t * dir;
-        vec2 xf = sample_features(p);
-        // Whitened features per ETF at the current sample: each sample is whitened once and
-        // serves as the back of one segment and the front of the next.
+        // The ETFs in registers: llvmpipe would otherwise reload them from the buffer at
+        // every sample.
+        Etf E[NUM_ETF > 0u ? NUM_ETF : 1u];
+        for (uint j = 0u; j < NUM_ETF; ++j) E[j] = etfs[j];
+        // The ray in voxel space (for the brick lookup).
+        vec3 to_vox = frame.dims.xyz * g_inv_box;
+        vec3 ov = o * to_vox, dv = dir * to_vox;
+        bvec3 pos = greaterThan(dv, vec3(0.0));
+        vec3 inv_dv = vec3(dv.x != 0.0 ? 1.0 / dv.x : 3.0e38,
+                           dv.y != 0.0 ? 1.0 / dv.y : 3.0e38,
+                           dv.z != 0.0 ? 1.0 / dv.z : 3.0e38);
+        float t_brick = -3.0e38;                  // exit of the brick of `mask` (none yet)
+        uint mask = 0xFFFFFFFFu;
+        // Features and whitened features per ETF at the segment start t, valid when `fresh`:
+        // each sample is fetched and whitened once and serves as the back of one segment and
+        // the front of the next; segments that contribute nothing fetch nothing.
+        bool fresh = false;
+        vec2 xf = vec2(0.0);
         vec2 zf[NUM_ETF > 0u ? NUM_ETF : 1u];
-        for (uint j = 0u; j < NUM_ETF; ++j) zf[j] = etf_whiten(etfs[j], xf);
         // ---- march
         while (t < t_end) {
-            float tb = min(t_next, t_end);
-            if (SKIP && brick_active[brick_index(o + t * dir)] == 0u) {
-                // The brick holding the segment start gives every ETF an extinction below the
-                // skip bound: jump to the last step-grid sample inside it, so every skipped
-                // segment lies in the brick and the segment leaving it is integrated normally
-                // (the error bound is derived in render::gpu's docs).
-                float te = brick_exit(o, dir, o + t * dir);
-                if (t_next <= te) {
-                    float k = floor((te - t_next) / dt);
+            if ((SKIP || CULL) && t >= t_brick) {
+                // Entering a brick: its ETF mask, and where the ray leaves it.
+                mask = brick_active[brick_at(ov + t * dv, ov, inv_dv, pos, t_brick)];
+                if (SKIP && mask == 0u && t_next <= t_brick) {
+                    // Every ETF is below the skip bound in this brick: jump to the last
+                    // step-grid sample inside it (every skipped segment lies in the brick;
+                    // the error bound is derived in render::gpu's docs).
+                    float k = floor((t_brick - t_next) / dt);
+                    if (COUNTERS) counters.y += k + 1.0;
                     t = min(t_next + k * dt, t_end);
                     t_next = t + dt;
-                    xf = sample_features(o + t * dir);
-                    for (uint j = 0u; j < NUM_ETF; ++j) zf[j] = etf_whiten(etfs[j], xf);
+                    fresh = false;
                     continue;
                 }
             }
+            float tb = min(t_next, t_end);
+            if (CULL && mask == 0u) {
+                // A segment starting in an empty brick (within the dilated bounds, step ≤ 2):
+                // every ETF is culled, nothing to sample.
+                if (COUNTERS) counters.y += 1.0;
+                t = tb;
+                t_next = t + dt;
+                fresh = false;
+                continue;
+            }
+            if (!fresh) {
+                xf = sample_features(o + t * dir);
+                if (MODE == 0u) {
+                    for (uint j = 0u; j < NUM_ETF; ++j) zf[j] = etf_whiten(E[j], xf);
+                }
+            }
             float d = (tb - t) / unit;                // segment length in SPEC units
-            vec3 pb = o + tb * dir;
             // sample
-            vec2 xb = sample_features(pb);
+            vec2 xb = sample_features(o + tb * dir);
             // classify (ETFs culled for this brick add nothing: their bound is part of the
             // skip tolerance; see render::gpu)
-            uint mask = CULL ? brick_active[brick_index(o + t * dir)] : 0xFFFFFFFFu;
             float depth = 0.0;
             vec3 wc = vec3(0.0);
+            if (COUNTERS) {
+                counters.x += 1.0;
+                counters.z += float(bitCount(mask & ((NUM_ETF >= 32u) ? 0xFFFFFFFFu : ((1u << NUM_ETF) - 1u))));
+            }
             for (uint j = 0u; j < NUM_ETF; ++j) {
                 float r = 0.0;
                 if (MODE == 0u) {
-                    vec2 zb = etf_whiten(etfs[j], xb);
-                    if ((mask & (1u << j)) != 0u) {
-                        r = etf_segment_optical_depth_whitened(etfs[j], zf[j], zb, d);
+                    vec2 zb = etf_whiten(E[j], xb);
+                    if (!CULL || (mask & (1u << j)) != 0u) {
+                        r = etf_segment_optical_depth_whitened(E[j], zf[j], zb, d);
                     }
                     zf[j] = zb;
-                } else if ((mask & (1u << j)) != 0u) {
-                    r = etf_extinction(etfs[j], xf) * d;
+                } else if (!CULL || (mask & (1u << j)) != 0u) {
+                    r = etf_extinction(E[j], xf) * d;
                 }
                 depth += r;
-                wc += r * etfs[j].color;
+                wc += r * E[j].color;
             }
             // composite
             if (depth > 0.0) {
@@ -151,14 +184,18 @@ void main() {
                 T *= exp(-depth);
             }
             // terminate
-            if (T < frame.march.y) break;
+            if (T < frame.march.y) {
+                if (COUNTERS) counters.w = 1.0;
+                break;
+            }
             t = tb;
             t_next = t + dt;
             xf = xb;
+            fresh = true;
         }
     }
     // ---- finalize
     vec3 rgb = color + T * frame.background.a * frame.background.rgb;
     float alpha = 1.0 - T * (1.0 - frame.background.a);
-    imageStore(target, ivec2(pix), vec4(rgb, alpha));
+    imageStore(target, ivec2(pix), COUNTERS ? counters : vec4(rgb, alpha));
 }

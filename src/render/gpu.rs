@@ -9,16 +9,28 @@
 //! ETF count, integration mode, shading, skipping and jitter are specialization constants,
 //! so a scene pays for nothing it does not use; pipelines are cached per configuration.
 //!
-//! Empty-space skipping and per-ETF culling error: with n visible ETFs, ETF j is culled in a
-//! brick when the upper bound α_j exp(−½ q_j,min) over the brick's feature box (the exact
-//! minimum of the quadratic form over the box) is below ε/n per unit length; a brick where all
-//! are culled is skipped whole. The bounds are taken over the brick dilated by 3 voxels, so a
-//! segment that starts in the brick stays inside them for steps ≤ 2 (culling is off for longer
-//! steps; whole-brick skips only ever drop segments lying inside the brick). So the optical
-//! depth left out along a ray is ≤ ε·L (L: ray length in the box, SPEC units), and a pixel
-//! changes by at most 2ε·L (emission ≤ depth, transmittance factor ≥ 1 − ε·L). voxmix sets
-//! ε = tolerance / (2·L_diag) with the box diagonal L_diag, so the bound is `skip_tolerance`
-//! (default 1e-3, a quarter of an 8-bit level).
+//! Empty-space skipping and per-ETF culling error. With n visible ETFs and a per-unit-length
+//! budget ε, ETF j may be dropped wherever its extinction is below ε/n, at three levels:
+//! * per brick: the upper bound α_j exp(−½ q_j,min) over the brick's feature box (the exact
+//!   minimum of the quadratic form over the box, [`quad_form_min_over_box`]) is below ε/n.
+//!   The bounds are taken over the brick dilated by [`DILATION`] voxels, so a segment that
+//!   starts in the brick stays inside them for steps ≤ 2 (per-brick culling is off for longer
+//!   steps); a brick where all are culled is skipped whole (whole-brick skips only ever drop
+//!   segments lying inside the brick, or starting in it while culling is on);
+//! * per segment (analytic mode): the exact minimum of q_j along the segment's linear
+//!   feature path exceeds q_cut,j = 2 ln(α_j n/ε), i.e. τ_j < ε/n on the whole segment
+//!   (`EtfGpu::cull_q`, the shader's existing far-segment test with a lower threshold).
+//!
+//! Each (ETF, segment) pair is dropped at most once and only where τ_j < ε/n, so the optical
+//! depth left out along a ray is Δ ≤ ε·L (L: ray length in the box, SPEC units). Front-to-back
+//! compositing is the colour of a ray's first interaction, with competing exponential clocks
+//! per ETF (a pre-integrated segment interacts with probability 1 − e^{−R} and takes colour
+//! c_j with probability R_j/R), so dropping clocks of total depth Δ changes the first
+//! interaction with probability ≤ 1 − e^{−Δ}: with colours and background in [0, 1] every
+//! channel (alpha included) changes by at most 1 − e^{−Δ} ≤ ε·L. voxmix sets ε = tolerance /
+//! L_diag with the box diagonal L_diag ≥ L, so the pixel error is at most `skip_tolerance`,
+//! by default [`DEFAULT_SKIP_TOLERANCE`] = half an 8-bit level (an 8-bit pixel moves by at
+//! most one level). `tests/gpu_render.rs` checks skipped against unskipped images.
 //!
 //! # Limitations
 //! Hardware trilinear filtering: lavapipe filters in float, but some GPUs (NVIDIA) quantize
@@ -35,6 +47,13 @@ use crate::gpu::{
 use crate::render::camera::{Camera, CameraGpu};
 use crate::render::cpu::Integration;
 use crate::tf::{Etf, EtfGpu};
+
+/// Default largest pixel error of empty-space skipping and culling: half an 8-bit level.
+pub const DEFAULT_SKIP_TOLERANCE: f64 = 0.5 / 255.0;
+
+/// Ray-cast workgroup shape (pixels along x, y). llvmpipe runs 8 invocations per SIMD vector
+/// in local-index order, so 8×8 puts a row of 8 pixels in one vector.
+pub const WORKGROUP: [u32; 2] = [8, 8];
 
 /// Brick edge in voxels for empty-space skipping.
 pub const BRICK: u32 = 8;
@@ -60,11 +79,15 @@ pub struct RenderSettings {
     pub background: [f64; 4],
     /// Empty-space skipping with this maximum pixel error; `None` disables it.
     pub skip_tolerance: Option<f64>,
+    /// Diagnostics: instead of the colour, each pixel gets the ray's counters
+    /// `[segments integrated, steps skipped, ETF segment evaluations, terminated early]`
+    /// (the last is −1 for a ray that misses the box). See [`RayCounters`].
+    pub counters: bool,
 }
 
 impl RenderSettings {
     /// Verification defaults of SPEC §4: analytic, step 0.5, no shading, no jitter, T < 1e-3,
-    /// black background, skipping with error ≤ 1e-3.
+    /// black background, skipping with error ≤ [`DEFAULT_SKIP_TOLERANCE`].
     pub fn new(camera: Camera) -> Self {
         Self {
             camera,
@@ -75,7 +98,8 @@ impl RenderSettings {
             jitter: None,
             min_transmittance: 1e-3,
             background: [0.0, 0.0, 0.0, 1.0],
-            skip_tolerance: Some(1e-3),
+            skip_tolerance: Some(DEFAULT_SKIP_TOLERANCE),
+            counters: false,
         }
     }
 }
@@ -267,6 +291,28 @@ pub fn brick_masks(bounds: &[[f32; 4]], etfs: &[Etf], eps: f64) -> Vec<u32> {
         .collect()
 }
 
+fn visible_len(etfs: &[Etf]) -> usize {
+    etfs.iter().filter(|e| e.visible).count()
+}
+
+/// Per-unit-length extinction budget ε of a skip tolerance (see the module docs): the pixel
+/// error is at most ε times the longest ray, the box diagonal.
+pub fn skip_epsilon(tolerance: f64, scene: &GpuScene) -> f64 {
+    tolerance / scene.diagonal_units()
+}
+
+/// Squared whitened distance beyond which an ETF of peak extinction `opacity`, one of `n`
+/// sharing the budget `eps`, stays below eps/n: 2 ln(opacity·n/eps), capped at the f32
+/// underflow cut-off (negative when the ETF never reaches eps/n: always culled).
+pub fn cull_q(opacity: f64, n: usize, eps: f64) -> f32 {
+    let q = 2.0 * (opacity * n.max(1) as f64 / eps).ln();
+    if q.is_nan() {
+        crate::tf::shader::Q_CUTOFF_F32
+    } else {
+        (q as f32).min(crate::tf::shader::Q_CUTOFF_F32)
+    }
+}
+
 /// Brick edge dilation (voxels) of the feature bounds: per-ETF culling is exact for steps up to
 /// `DILATION − 1` voxels (see [`brick_masks`] and `glsl/render/bricks.comp`).
 pub const DILATION: u32 = 3;
@@ -279,6 +325,8 @@ struct Key {
     skip: bool,
     jitter: bool,
     cull: bool,
+    counters: bool,
+    workgroup: [u32; 2],
 }
 
 /// Statistics of one rendered frame.
@@ -292,6 +340,36 @@ pub struct FrameStats {
     pub bricks: usize,
     /// ETFs rendered (visible, positive opacity).
     pub etfs: usize,
+}
+
+/// Where a frame's work goes, summed from a [`RenderSettings::counters`] image.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct RayCounters {
+    /// Pixels whose ray crosses the box.
+    pub rays: u64,
+    /// Segments integrated (samples taken) over all rays.
+    pub segments: f64,
+    /// Steps jumped over by whole-brick skipping.
+    pub skipped_steps: f64,
+    /// (ETF, segment) evaluations after per-brick culling.
+    pub etf_evaluations: f64,
+    /// Rays stopped by early termination.
+    pub terminated: u64,
+}
+
+impl RayCounters {
+    /// Sums a counters image.
+    pub fn from_pixels(px: &[[f32; 4]]) -> Self {
+        let mut c = Self::default();
+        for p in px.iter().filter(|p| p[3] >= 0.0) {
+            c.rays += 1;
+            c.segments += f64::from(p[0]);
+            c.skipped_steps += f64::from(p[1]);
+            c.etf_evaluations += f64::from(p[2]);
+            c.terminated += u64::from(p[3] > 0.5);
+        }
+        c
+    }
 }
 
 /// Renders [`GpuScene`]s; owns the target image and the cached pipelines.
@@ -350,6 +428,9 @@ impl GpuRenderer {
                     (3, SpecValue::Bool(key.skip)),
                     (4, SpecValue::Bool(key.jitter)),
                     (5, SpecValue::Bool(key.cull)),
+                    (6, SpecValue::Bool(key.counters)),
+                    (7, SpecValue::U32(key.workgroup[0])),
+                    (8, SpecValue::U32(key.workgroup[1])),
                 ],
             })?;
             slot.insert(p);
@@ -378,11 +459,14 @@ impl GpuRenderer {
                 s.step
             )));
         }
-        let visible: Vec<EtfGpu> = EtfGpu::visible(etfs);
+        let mut visible: Vec<EtfGpu> = EtfGpu::visible(etfs);
         let nb = scene.bounds.len();
         let (active, skip) = match s.skip_tolerance {
             Some(tol) if !visible.is_empty() => {
-                let eps = tol / (2.0 * scene.diagonal_units());
+                let eps = skip_epsilon(tol, scene);
+                for (g, e) in visible.iter_mut().zip(etfs.iter().filter(|e| e.visible)) {
+                    g.cull_q = cull_q(e.opacity, visible_len(etfs), eps);
+                }
                 (brick_masks(&scene.bounds, etfs, eps), true)
             }
             _ => (vec![u32::MAX; nb.max(1)], false),
@@ -473,6 +557,8 @@ impl GpuRenderer {
             skip,
             jitter: s.jitter.is_some(),
             cull,
+            counters: s.counters,
+            workgroup: WORKGROUP,
         };
         self.pipeline(ctx, key)?;
         let p = &self.pipelines[&key];
@@ -494,7 +580,11 @@ impl GpuRenderer {
                     Bind::Buffer(&self.buffers[2]),
                 ],
                 &[],
-                [width.div_ceil(8), height.div_ceil(8), 1],
+                [
+                    width.div_ceil(key.workgroup[0]),
+                    height.div_ceil(key.workgroup[1]),
+                    1,
+                ],
             )?;
             rec.end_pass();
             rec.copy_image_to_buffer(target, &out);

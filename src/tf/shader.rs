@@ -37,7 +37,7 @@ use super::etf::Etf;
 /// | 12     | `float whiten_yx` | W₁₀ (z₁ = W₁₀·dx + W₁₁·dy)                       |
 /// | 16     | `float whiten_yy` | W₁₁                                             |
 /// | 20     | `float opacity`   | peak extinction per unit length; 0 if invisible |
-/// | 24     | `float pad0`      | 0                                               |
+/// | 24     | `float cull_q`    | segments with \|z\|² > cull_q everywhere count 0 |
 /// | 28     | `float pad1`      | 0                                               |
 /// | 32     | `vec3 color`      | linear RGB                                      |
 /// | 44     | `float pad2`      | 0                                               |
@@ -54,8 +54,10 @@ pub struct EtfGpu {
     pub whiten_yy: f32,
     /// Peak extinction per unit length (0 for an invisible ETF).
     pub opacity: f32,
-    /// Padding (0).
-    pub pad0: f32,
+    /// Squared whitened distance beyond which a segment counts as 0: [`Q_CUTOFF_F32`] (f32
+    /// underflow) from [`EtfGpu::from_etf`]; a renderer may lower it within its skip bound
+    /// (`render::gpu`). The shader uses min(cull_q, [`Q_CUTOFF_F32`]).
+    pub cull_q: f32,
     /// Padding (0).
     pub pad1: f32,
     /// Linear RGB.
@@ -75,7 +77,7 @@ impl EtfGpu {
             whiten_yx: w[1] as f32,
             whiten_yy: w[2] as f32,
             opacity: if etf.visible { etf.opacity as f32 } else { 0.0 },
-            pad0: 0.0,
+            cull_q: Q_CUTOFF_F32,
             pad1: 0.0,
             color: etf.color.map(|c| c as f32),
             pad2: 0.0,
@@ -231,6 +233,12 @@ pub const Q_CUTOFF_F32: f32 = 175.0;
 
 /// `etf_gauss_segment_mean` of `etf.glsl`: M(z_f, z_b) in f32.
 pub fn gauss_segment_mean_f32(zf: [f32; 2], zb: [f32; 2]) -> f32 {
+    gauss_segment_mean_cut_f32(zf, zb, Q_CUTOFF_F32)
+}
+
+/// `etf_gauss_segment_mean_cut` of `etf.glsl`: M(z_f, z_b) in f32, 0 where |z|² > `q_cut` on
+/// the whole segment.
+pub fn gauss_segment_mean_cut_f32(zf: [f32; 2], zb: [f32; 2], q_cut: f32) -> f32 {
     let all = [zf[0], zf[1], zb[0], zb[1]];
     if !all.iter().all(|v| v.abs() < Z_HUGE) {
         // Also catches NaN (comparison false).
@@ -256,7 +264,7 @@ pub fn gauss_segment_mean_f32(zf: [f32; 2], zb: [f32; 2]) -> f32 {
     } else {
         0.0
     };
-    if cp * cp + cu * cu > Q_CUTOFF_F32 {
+    if cp * cp + cu * cu > q_cut {
         return 0.0;
     }
     if s * (1.0 + um.abs()) <= SERIES_KAPPA_F32 {
@@ -380,7 +388,7 @@ mod tests {
         assert_eq!(offset_of!(EtfGpu, whiten_yx), 12);
         assert_eq!(offset_of!(EtfGpu, whiten_yy), 16);
         assert_eq!(offset_of!(EtfGpu, opacity), 20);
-        assert_eq!(offset_of!(EtfGpu, pad0), 24);
+        assert_eq!(offset_of!(EtfGpu, cull_q), 24);
         assert_eq!(offset_of!(EtfGpu, pad1), 28);
         assert_eq!(offset_of!(EtfGpu, color), 32);
         assert_eq!(offset_of!(EtfGpu, pad2), 44);
