@@ -1045,7 +1045,14 @@ pub fn bench_render(cli: &Cli, a: &BenchRenderArgs) -> Result<()> {
                 if a.vtk {
                     // `feature`: VTK samples voxmix's own gradient' (the like-for-like scene);
                     // `vtk-gradient`: VTK computes its gradient as a VTK user would set it up.
-                    for y_axis in ["feature", "vtk-gradient"] {
+                    // The narrow scene only like-for-like (VTK's own gradient is a different
+                    // scene, already shown with the fitted one).
+                    let modes: &[&str] = if scene == "fitted" {
+                        &["feature", "vtk-gradient"]
+                    } else {
+                        &["feature"]
+                    };
+                    for &y_axis in modes {
                         match vtk_peer(&vol, model, &a.output, &tag, w, h, 1.0, &cam, y_axis) {
                             Ok(j) => rows.push(RenderRow {
                                 table: "peer".into(),

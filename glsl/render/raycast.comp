@@ -111,87 +111,89 @@ void main() {
                            dv.y != 0.0 ? 1.0 / dv.y : 3.0e38,
                            dv.z != 0.0 ? 1.0 / dv.z : 3.0e38);
         float t_brick = -3.0e38;                  // exit of the brick of `mask` (none yet)
-        uint mask = 0xFFFFFFFFu;
-        // Features and whitened features per ETF at the segment start t, valid when `fresh`:
-        // each sample is fetched and whitened once and serves as the back of one segment and
-        // the front of the next; segments that contribute nothing fetch nothing.
-        bool fresh = false;
+        uint mask = 0xFFFFFFFFu;                  // ETF mask of the brick holding t
+        // The march visits sample points t (one fetch at most per visit): each sample is
+        // fetched and whitened once and serves as the back of one segment and the front of the
+        // next; a point whose neighbouring segments contribute nothing is not fetched.
+        // `open_seg`: the segment [t_prev, t] is to be integrated, with front features xf / zf
+        // and the brick mask mask_prev of t_prev.
+        bool open_seg = false;
+        float t_prev = t;
+        uint mask_prev = mask;
         vec2 xf = vec2(0.0);
         vec2 zf[NUM_ETF > 0u ? NUM_ETF : 1u];
         // ---- march
-        while (t < t_end) {
-            if ((SKIP || CULL) && t >= t_brick) {
+        while (true) {
+            bool last = t >= t_end;
+            if ((SKIP || CULL) && !last && t >= t_brick) {
                 // Entering a brick: its ETF mask, and where the ray leaves it.
                 mask = brick_active[brick_at(ov + t * dv, ov, inv_dv, pos, t_brick)];
-                if (SKIP && mask == 0u && t_next <= t_brick) {
-                    // Every ETF is below the skip bound in this brick: jump to the last
-                    // step-grid sample inside it (every skipped segment lies in the brick;
-                    // the error bound is derived in render::gpu's docs).
-                    float k = floor((t_brick - t_next) / dt);
-                    if (COUNTERS) counters.y += k + 1.0;
-                    t = min(t_next + k * dt, t_end);
-                    t_next = t + dt;
-                    fresh = false;
-                    continue;
-                }
             }
-            float tb = min(t_next, t_end);
-            if (CULL && mask == 0u) {
-                // A segment starting in an empty brick (within the dilated bounds, step ≤ 2):
-                // every ETF is culled, nothing to sample.
-                if (COUNTERS) counters.y += 1.0;
-                t = tb;
+            // The segment starting at t adds nothing: it starts in a brick where every ETF is
+            // below the skip bound (within the dilated bounds, step ≤ 2).
+            bool culled = last || (CULL && mask == 0u);
+            if (open_seg || !culled) {
+                // sample
+                vec2 xb = sample_features(o + t * dir);
+                vec2 zb[NUM_ETF > 0u ? NUM_ETF : 1u];
+                if (MODE == 0u) {
+                    for (uint j = 0u; j < NUM_ETF; ++j) zb[j] = etf_whiten(E[j], xb);
+                }
+                if (open_seg) {
+                    float d = (t - t_prev) / unit;    // segment length in SPEC units
+                    // classify (ETFs culled for this brick add nothing: their bound is part
+                    // of the skip tolerance; see render::gpu)
+                    float depth = 0.0;
+                    vec3 wc = vec3(0.0);
+                    if (COUNTERS) {
+                        counters.x += 1.0;
+                        counters.z += float(bitCount(mask_prev & ((NUM_ETF >= 32u) ? 0xFFFFFFFFu : ((1u << NUM_ETF) - 1u))));
+                    }
+                    for (uint j = 0u; j < NUM_ETF; ++j) {
+                        float r = 0.0;
+                        if (!CULL || (mask_prev & (1u << j)) != 0u) {
+                            r = (MODE == 0u) ? etf_segment_optical_depth_whitened(E[j], zf[j], zb[j], d)
+                                             : etf_extinction(E[j], xf) * d;
+                        }
+                        depth += r;
+                        wc += r * E[j].color;
+                    }
+                    // composite
+                    if (depth > 0.0) {
+                        vec3 e = etf_segment_emission(depth, wc);
+                        if (SHADING) e = shade(o + (0.5 * (t_prev + t)) * dir, dir, e);
+                        color += T * e;
+                        T *= exp(-depth);
+                    }
+                    // terminate
+                    if (T < frame.march.y) {
+                        if (COUNTERS) counters.w = 1.0;
+                        break;
+                    }
+                }
+                xf = xb;
+                for (uint j = 0u; j < NUM_ETF; ++j) zf[j] = zb[j];
+            }
+            if (last) break;
+            if (SKIP && mask == 0u && t_next <= t_brick) {
+                // Every ETF is below the skip bound in this brick: jump over the step-grid
+                // points inside it (the error bound is derived in render::gpu's docs). With
+                // culling the segment leaving the brick starts in it and is culled too, so the
+                // march goes on at the first point beyond; otherwise that segment is
+                // integrated from the last point inside.
+                float k = floor((t_brick - t_next) / dt) + (CULL ? 1.0 : 0.0);
+                if (COUNTERS) counters.y += k + 1.0;
+                t = min(t_next + k * dt, t_end);
                 t_next = t + dt;
-                fresh = false;
+                open_seg = false;
                 continue;
             }
-            if (!fresh) {
-                xf = sample_features(o + t * dir);
-                if (MODE == 0u) {
-                    for (uint j = 0u; j < NUM_ETF; ++j) zf[j] = etf_whiten(E[j], xf);
-                }
-            }
-            float d = (tb - t) / unit;                // segment length in SPEC units
-            // sample
-            vec2 xb = sample_features(o + tb * dir);
-            // classify (ETFs culled for this brick add nothing: their bound is part of the
-            // skip tolerance; see render::gpu)
-            float depth = 0.0;
-            vec3 wc = vec3(0.0);
-            if (COUNTERS) {
-                counters.x += 1.0;
-                counters.z += float(bitCount(mask & ((NUM_ETF >= 32u) ? 0xFFFFFFFFu : ((1u << NUM_ETF) - 1u))));
-            }
-            for (uint j = 0u; j < NUM_ETF; ++j) {
-                float r = 0.0;
-                if (MODE == 0u) {
-                    vec2 zb = etf_whiten(E[j], xb);
-                    if (!CULL || (mask & (1u << j)) != 0u) {
-                        r = etf_segment_optical_depth_whitened(E[j], zf[j], zb, d);
-                    }
-                    zf[j] = zb;
-                } else if (!CULL || (mask & (1u << j)) != 0u) {
-                    r = etf_extinction(E[j], xf) * d;
-                }
-                depth += r;
-                wc += r * E[j].color;
-            }
-            // composite
-            if (depth > 0.0) {
-                vec3 e = etf_segment_emission(depth, wc);
-                if (SHADING) e = shade(o + (0.5 * (t + tb)) * dir, dir, e);
-                color += T * e;
-                T *= exp(-depth);
-            }
-            // terminate
-            if (T < frame.march.y) {
-                if (COUNTERS) counters.w = 1.0;
-                break;
-            }
-            t = tb;
+            if (COUNTERS && culled) counters.y += 1.0;
+            open_seg = !culled;
+            t_prev = t;
+            mask_prev = mask;
+            t = min(t_next, t_end);
             t_next = t + dt;
-            xf = xb;
-            fresh = true;
         }
     }
     // ---- finalize
