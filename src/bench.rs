@@ -1004,7 +1004,7 @@ pub fn bench_render(cli: &Cli, a: &BenchRenderArgs) -> Result<()> {
                     }
                 }
                 if !want("peer") {
-                    return Ok(());
+                    continue;
                 }
                 // Full-size frame, step 1, this scene; VTK beside it.
                 let cam = Camera::default_for_box(sc.scene.extent, w, h);

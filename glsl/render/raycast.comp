@@ -1,8 +1,10 @@
 // SPDX-License-Identifier: MIT OR Apache-2.0
 // ETF ray caster (SPEC §4–5): one ray per invocation, front-to-back compositing of the
 // extinction τ(x) = Σ_j τ_j(x) and emission Σ_j τ_j(x) c_j along the ray.
-// Phases: setup (camera ray, SPEC §5) → entry/exit (ray–box) → march {sample, classify,
-// composite, terminate} → finalize (background). Analytic mode integrates each segment
+// Phases: setup (camera ray, SPEC §5) → entry/exit (ray–box) → march over the sample
+// points {brick lookup, sample, classify, composite, terminate, skip} → finalize
+// (background). Empty-space skipping and culling (SKIP, CULL) drop only what stays below the
+// skip bound derived in render::gpu. Analytic mode integrates each segment
 // between consecutive samples exactly for linearly varying features (etf.glsl, Wang et al.
 // eqs. 10–11); numeric mode evaluates τ at the segment start and absorbs exp(−τ·d).
 // Spaces: world (SPEC §1, box [0, extent]); texture = world / extent (voxel centres at

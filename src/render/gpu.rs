@@ -9,6 +9,14 @@
 //! ETF count, integration mode, shading, skipping and jitter are specialization constants,
 //! so a scene pays for nothing it does not use; pipelines are cached per configuration.
 //!
+//! Cost on lavapipe (llvmpipe runs 8 rays per SIMD vector; a vector pays for every branch
+//! one of its lanes takes): per sample one trilinear fetch and, per visible ETF, one segment
+//! integral, each about half of the time. The march therefore visits sample points with at
+//! most one fetch each, keeps the ETFs in registers, looks the brick mask up only when the
+//! ray enters a new brick, and fetches nothing for segments that are culled.
+//! [`RenderSettings::counters`] turns a frame into per-ray counters ([`RayCounters`]) to see
+//! where the time goes (`voxmix bench render --counters`).
+//!
 //! Empty-space skipping and per-ETF culling error. With n visible ETFs and a per-unit-length
 //! budget ε, ETF j may be dropped wherever its extinction is below ε/n, at three levels:
 //! * per brick: the upper bound α_j exp(−½ q_j,min) over the brick's feature box (the exact
