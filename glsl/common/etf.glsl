@@ -112,18 +112,16 @@ float etf_gauss_segment_mean_cut(vec2 zf, vec2 zb, float q_cut) {
     vec2 ab = same_tail ? vec2(near_u, (u0 >= 0.0) ? u1 : -u0) * FRAC_1_SQRT_2
                         : vec2(u1, -u0) * FRAC_1_SQRT_2;
     vec2 ex = vx_erfcx2(ab);
-    float integral;
-    if (same_tail) {
-        // Same tail: erfc difference through erfcx, common exponential merged.
-        float delta = (ab.y - ab.x) * (ab.y + ab.x);
-        float bracket = max(ex.x - exp(-delta) * ex.y, 0.0);
-        integral = exp(-0.5 * (h2 + near_u * near_u)) * bracket;
-    } else {
-        // Straddle: a sum of two positive erf values, erf = 1 − erfcx·e^{−x²}; the sum is
-        // ≥ erf(κ/(2√2)) here (long segments only), so the subtractions lose nothing.
-        vec2 erfs = 1.0 - ex * exp(-ab * ab);
-        integral = exp(-0.5 * h2) * (erfs.x + erfs.y);
-    }
+    // Same tail: erfc difference through erfcx, common exponential merged:
+    //     exp(−½(h² + u_near²))·(erfcx(a) − e^{−δ}·erfcx(b)), δ = b² − a².
+    // Straddle: a sum of two positive erf values, erf = 1 − erfcx·e^{−x²}; the sum is
+    // ≥ erf(κ/(2√2)) here (long segments only), so the subtractions lose nothing.
+    // The two exponentials of either branch are one vec2 exp (a SIMD vector whose lanes take
+    // both branches pays for each exp once).
+    float delta = (ab.y - ab.x) * (ab.y + ab.x);
+    vec2 ee = exp(same_tail ? vec2(-delta, -0.5 * (h2 + near_u * near_u)) : -ab * ab);
+    float integral = same_tail ? ee.y * max(ex.x - ee.x * ex.y, 0.0)
+                               : exp(-0.5 * h2) * ((1.0 - ex.x * ee.x) + (1.0 - ex.y * ee.y));
     const float SQRT_FRAC_PI_2 = 1.25331414;
     return min(SQRT_FRAC_PI_2 * integral / s, 1.0);
 }
