@@ -382,3 +382,93 @@ fn quad_form_box_minimum_matches_brute_force() {
         );
     }
 }
+
+/// The diagnostic counters: without skipping every ray integrates one segment per step of its
+/// box chord (± 1 for the f32 ray setup) and skips nothing; with an ETF that no feature comes
+/// near, every brick is skipped and no segment is integrated. Rays that miss are marked.
+#[test]
+fn gpu_render_counters_count_the_march() {
+    use voxmix::render::camera::intersect_box;
+    use voxmix::render::gpu::RayCounters;
+    let ctx = common::gpu();
+    let vol = blob_volume([32, 28, 24], [1.0, 1.0, 1.25], 5);
+    let s = setup(&ctx, &vol, Format::Rg16Unorm);
+    let mut r = GpuRenderer::new();
+    let cam = Camera::default_for_box(s.scene.extent, 40, 32);
+    let mut st = RenderSettings::new(cam.clone());
+    st.counters = true;
+    st.skip_tolerance = None;
+    st.min_transmittance = 0.0;
+    st.step = 0.75;
+    let faint =
+        vec![Etf::new([0.5, 0.3], [0.01, 0.0, 0.01], [1.0, 0.5, 0.2], 1e-3, true).expect("etf")];
+    let (px, _) = r.render(&ctx, &s.scene, &faint, &st).expect("render");
+    let mut hits = 0u64;
+    for v in 0..cam.height {
+        for u in 0..cam.width {
+            let p = px[(v * cam.width + u) as usize];
+            let ray = cam.ray(u, v);
+            match intersect_box(ray.origin, ray.direction, [0.0; 3], s.scene.extent) {
+                Some((t0, t1)) => {
+                    hits += 1;
+                    let want = ((t1 - t0) / (st.step * s.scene.unit)).ceil();
+                    assert!(
+                        (f64::from(p[0]) - want).abs() <= 1.0,
+                        "pixel ({u}, {v}): {} segments, chord gives {want}",
+                        p[0]
+                    );
+                    assert_eq!(p[1], 0.0, "nothing is skipped without skipping");
+                    assert_eq!(p[2], p[0], "one ETF evaluated per segment");
+                    assert_eq!(p[3], 0.0, "no early termination at T threshold 0");
+                }
+                None => assert_eq!(p[3], -1.0, "pixel ({u}, {v}) misses the box"),
+            }
+        }
+    }
+    let c = RayCounters::from_pixels(&px);
+    assert_eq!(c.rays, hits);
+    assert!(hits > 100, "the box must fill part of the image");
+    // An ETF far outside the feature range: every brick skipped, nothing integrated.
+    let far =
+        vec![Etf::new([5.0, 5.0], [1e-3, 0.0, 1e-3], [1.0, 1.0, 1.0], 1.0, true).expect("etf")];
+    st.skip_tolerance = Some(voxmix::render::gpu::DEFAULT_SKIP_TOLERANCE);
+    let (px, stats) = r.render(&ctx, &s.scene, &far, &st).expect("render");
+    assert_eq!(stats.bricks_skipped, stats.bricks);
+    let c = RayCounters::from_pixels(&px);
+    assert_eq!(c.rays, hits);
+    assert_eq!(c.segments, 0.0);
+    assert!(c.skipped_steps > 0.0);
+    s.scene.destroy(&ctx);
+    r.destroy(&ctx);
+    common::assert_clean(&ctx);
+}
+
+/// The per-segment cut-off puts an ETF exactly at its share of the skip budget, is capped at
+/// the f32 underflow cut-off, and culls an ETF that never reaches its share.
+#[test]
+fn cull_q_meets_the_budget_share() {
+    use voxmix::render::gpu::cull_q;
+    use voxmix::tf::shader::Q_CUTOFF_F32;
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    for _ in 0..200 {
+        let opacity: f64 = 10f64.powf(rng.random_range(-3.0..3.0));
+        let n: usize = rng.random_range(1..8);
+        let eps: f64 = 10f64.powf(rng.random_range(-9.0..-4.0));
+        let q = f64::from(cull_q(opacity, n, eps));
+        let share = eps / n as f64;
+        if q < f64::from(Q_CUTOFF_F32) {
+            let tau = opacity * (-0.5 * q).exp();
+            assert!(
+                (tau / share - 1.0).abs() < 1e-5,
+                "τ at the cut {tau} vs share {share}"
+            );
+        } else {
+            assert!(opacity * (-0.5 * q).exp() <= share * (1.0 + 1e-5));
+        }
+    }
+    assert!(
+        cull_q(1e-9, 2, 1e-6) < 0.0,
+        "an ETF below its share is always culled"
+    );
+    assert_eq!(cull_q(1e30, 1, 1e-30), Q_CUTOFF_F32);
+}
