@@ -1,8 +1,10 @@
 // SPDX-License-Identifier: MIT OR Apache-2.0
 // ETF ray caster (SPEC §4–5): one ray per invocation, front-to-back compositing of the
 // extinction τ(x) = Σ_j τ_j(x) and emission Σ_j τ_j(x) c_j along the ray.
-// Phases: setup (camera ray, SPEC §5) → entry/exit (ray–box) → march {sample, classify,
-// composite, terminate} → finalize (background). Analytic mode integrates each segment
+// Phases: setup (camera ray, SPEC §5) → entry/exit (ray–box) → march over the sample
+// points {brick lookup, sample, classify, composite, terminate, skip} → finalize
+// (background). Empty-space skipping and culling (SKIP, CULL) drop only what stays below the
+// skip bound derived in render::gpu. Analytic mode integrates each segment
 // between consecutive samples exactly for linearly varying features (etf.glsl, Wang et al.
 // eqs. 10–11); numeric mode evaluates τ at the segment start and absorbs exp(−τ·d).
 // Spaces: world (SPEC §1, box [0, extent]); texture = world / extent (voxel centres at
@@ -13,13 +15,16 @@
 #include "etf.glsl"
 #include "camera.glsl"
 
-layout(local_size_x = 8, local_size_y = 8) in;
+layout(local_size_x_id = 7, local_size_y_id = 8) in; // render::gpu::WORKGROUP
 layout(constant_id = 0) const uint NUM_ETF = 1;      // visible ETFs only: a scene pays for what it shows
 layout(constant_id = 1) const uint MODE = 0;         // 0 analytic, 1 numeric
 layout(constant_id = 2) const bool SHADING = false;  // gradient-based headlight shading
 layout(constant_id = 3) const bool SKIP = false;     // empty-space skipping through brick flags
 layout(constant_id = 4) const bool JITTER = false;   // per-pixel start offset in [0, step)
 layout(constant_id = 5) const bool CULL = false;     // per-brick ETF masks: skip ETFs a brick cannot see
+// Diagnostics: write per-ray counters instead of the colour, vec4(segments integrated, steps
+// skipped, ETF segment evaluations, terminated early ? 1 : 0); w = −1 for rays missing the box.
+layout(constant_id = 6) const bool COUNTERS = false;
 
 layout(binding = 0) uniform sampler3D features;
 layout(std430, binding = 1) readonly buffer Etfs { Etf etfs[]; };
@@ -36,8 +41,10 @@ layout(std430, binding = 4) readonly buffer FrameBlock {
     vec4 dims;         // volume dims (float), w unused
 } frame;
 
+// Texture coordinates of a world point (the box maps onto [0, 1]³).
+vec3 g_inv_box;
 vec2 sample_features(vec3 p) {
-    return texture(features, p / frame.box.xyz).xy;
+    return textureLod(features, p * g_inv_box, 0.0).xy;
 }
 
 float hash(uvec2 p, float seed) {
@@ -46,23 +53,18 @@ float hash(uvec2 p, float seed) {
     return float(h >> 8) * (1.0 / 16777216.0);
 }
 
-uint brick_index(vec3 p) {
-    vec3 v = clamp(floor(p / frame.box.xyz * frame.dims.xyz), vec3(0.0), frame.dims.xyz - 1.0);
-    uvec3 b = uvec3(v) / frame.grid.w;
-    return b.x + frame.grid.x * (b.y + frame.grid.y * b.z);
-}
-
-// Far end (ray parameter) of the brick containing p.
-float brick_exit(vec3 o, vec3 d, vec3 p) {
-    vec3 vox = frame.box.xyz / frame.dims.xyz;
-    vec3 v = clamp(floor(p / vox), vec3(0.0), frame.dims.xyz - 1.0);
-    vec3 b = floor(v / float(frame.grid.w));
-    vec3 lo = b * float(frame.grid.w) * vox;
-    vec3 hi = min((b + 1.0) * float(frame.grid.w) * vox, frame.box.xyz);
-    vec3 inv = 1.0 / d;
-    vec3 t0 = (lo - o) * inv, t1 = (hi - o) * inv;
-    vec3 tf = max(t0, t1);
-    return min(min(tf.x, tf.y), tf.z);
+// The brick holding voxel-space point v (voxel i spans [i, i + 1)), and the ray parameter at
+// which the ray ov + t·dv leaves it (inv_dv = 1/dv, 0 components mapped to a huge value).
+// Float arithmetic only: the brick edge is a power of two, so v / edge is exact.
+uint brick_at(vec3 v, vec3 ov, vec3 inv_dv, bvec3 pos, out float t_exit) {
+    float edge = float(frame.grid.w);
+    vec3 b = floor(clamp(floor(v), vec3(0.0), frame.dims.xyz - 1.0) / edge);
+    vec3 lo = b * edge;
+    vec3 hi = min(lo + edge, frame.dims.xyz);
+    vec3 tf = (mix(lo, hi, pos) - ov) * inv_dv;
+    t_exit = min(min(tf.x, tf.y), tf.z);
+    uvec3 u = uvec3(b);
+    return u.x + frame.grid.x * (u.y + frame.grid.y * u.z);
 }
 
 vec3 shade(vec3 p, vec3 dir, vec3 c) {
@@ -90,75 +92,114 @@ void main() {
     vec2 span = hit ? vec2(t_in, t_out) : vec2(0.0);
     vec3 color = vec3(0.0);
     float T = 1.0;
+    vec4 counters = vec4(0.0, 0.0, 0.0, -1.0);
     if (span.x < span.y) {
+        if (COUNTERS) counters.w = 0.0;
+        g_inv_box = 1.0 / frame.box.xyz;
         float unit = frame.box.w;
         float dt = frame.march.x * unit;          // world length of one step
         float t_end = span.y;
         float t = span.x;
         float t_next = span.x + (JITTER ? hash(pix, frame.march.z) * dt : dt);
-        vec3 p = o + t * dir;
-        vec2 xf = sample_features(p);
-        // Whitened features per ETF at the current sample: each sample is whitened once and
-        // serves as the back of one segment and the front of the next.
+        // The ETFs in registers: llvmpipe would otherwise reload them from the buffer at
+        // every sample.
+        Etf E[NUM_ETF > 0u ? NUM_ETF : 1u];
+        for (uint j = 0u; j < NUM_ETF; ++j) E[j] = etfs[j];
+        // The ray in voxel space (for the brick lookup).
+        vec3 to_vox = frame.dims.xyz * g_inv_box;
+        vec3 ov = o * to_vox, dv = dir * to_vox;
+        bvec3 pos = greaterThan(dv, vec3(0.0));
+        vec3 inv_dv = vec3(dv.x != 0.0 ? 1.0 / dv.x : 3.0e38,
+                           dv.y != 0.0 ? 1.0 / dv.y : 3.0e38,
+                           dv.z != 0.0 ? 1.0 / dv.z : 3.0e38);
+        float t_brick = -3.0e38;                  // exit of the brick of `mask` (none yet)
+        uint mask = 0xFFFFFFFFu;                  // ETF mask of the brick holding t
+        // The march visits sample points t (one fetch at most per visit): each sample is
+        // fetched and whitened once and serves as the back of one segment and the front of the
+        // next; a point whose neighbouring segments contribute nothing is not fetched.
+        // `open_seg`: the segment [t_prev, t] is to be integrated, with front features xf / zf
+        // and the brick mask mask_prev of t_prev.
+        bool open_seg = false;
+        float t_prev = t;
+        uint mask_prev = mask;
+        vec2 xf = vec2(0.0);
         vec2 zf[NUM_ETF > 0u ? NUM_ETF : 1u];
-        for (uint j = 0u; j < NUM_ETF; ++j) zf[j] = etf_whiten(etfs[j], xf);
         // ---- march
-        while (t < t_end) {
-            float tb = min(t_next, t_end);
-            if (SKIP && brick_active[brick_index(o + t * dir)] == 0u) {
-                // The brick holding the segment start gives every ETF an extinction below the
-                // skip bound: jump to the last step-grid sample inside it, so every skipped
-                // segment lies in the brick and the segment leaving it is integrated normally
-                // (the error bound is derived in render::gpu's docs).
-                float te = brick_exit(o, dir, o + t * dir);
-                if (t_next <= te) {
-                    float k = floor((te - t_next) / dt);
-                    t = min(t_next + k * dt, t_end);
-                    t_next = t + dt;
-                    xf = sample_features(o + t * dir);
-                    for (uint j = 0u; j < NUM_ETF; ++j) zf[j] = etf_whiten(etfs[j], xf);
-                    continue;
-                }
+        while (true) {
+            bool last = t >= t_end;
+            if ((SKIP || CULL) && !last && t >= t_brick) {
+                // Entering a brick: its ETF mask, and where the ray leaves it.
+                mask = brick_active[brick_at(ov + t * dv, ov, inv_dv, pos, t_brick)];
             }
-            float d = (tb - t) / unit;                // segment length in SPEC units
-            vec3 pb = o + tb * dir;
-            // sample
-            vec2 xb = sample_features(pb);
-            // classify (ETFs culled for this brick add nothing: their bound is part of the
-            // skip tolerance; see render::gpu)
-            uint mask = CULL ? brick_active[brick_index(o + t * dir)] : 0xFFFFFFFFu;
-            float depth = 0.0;
-            vec3 wc = vec3(0.0);
-            for (uint j = 0u; j < NUM_ETF; ++j) {
-                float r = 0.0;
+            // The segment starting at t adds nothing: it starts in a brick where every ETF is
+            // below the skip bound (within the dilated bounds, step ≤ 2).
+            bool culled = last || (CULL && mask == 0u);
+            if (open_seg || !culled) {
+                // sample
+                vec2 xb = sample_features(o + t * dir);
+                vec2 zb[NUM_ETF > 0u ? NUM_ETF : 1u];
                 if (MODE == 0u) {
-                    vec2 zb = etf_whiten(etfs[j], xb);
-                    if ((mask & (1u << j)) != 0u) {
-                        r = etf_segment_optical_depth_whitened(etfs[j], zf[j], zb, d);
-                    }
-                    zf[j] = zb;
-                } else if ((mask & (1u << j)) != 0u) {
-                    r = etf_extinction(etfs[j], xf) * d;
+                    for (uint j = 0u; j < NUM_ETF; ++j) zb[j] = etf_whiten(E[j], xb);
                 }
-                depth += r;
-                wc += r * etfs[j].color;
+                if (open_seg) {
+                    float d = (t - t_prev) / unit;    // segment length in SPEC units
+                    // classify (ETFs culled for this brick add nothing: their bound is part
+                    // of the skip tolerance; see render::gpu)
+                    float depth = 0.0;
+                    vec3 wc = vec3(0.0);
+                    if (COUNTERS) {
+                        counters.x += 1.0;
+                        counters.z += float(bitCount(mask_prev & ((NUM_ETF >= 32u) ? 0xFFFFFFFFu : ((1u << NUM_ETF) - 1u))));
+                    }
+                    for (uint j = 0u; j < NUM_ETF; ++j) {
+                        float r = 0.0;
+                        if (!CULL || (mask_prev & (1u << j)) != 0u) {
+                            r = (MODE == 0u) ? etf_segment_optical_depth_whitened(E[j], zf[j], zb[j], d)
+                                             : etf_extinction(E[j], xf) * d;
+                        }
+                        depth += r;
+                        wc += r * E[j].color;
+                    }
+                    // composite
+                    if (depth > 0.0) {
+                        vec3 e = etf_segment_emission(depth, wc);
+                        if (SHADING) e = shade(o + (0.5 * (t_prev + t)) * dir, dir, e);
+                        color += T * e;
+                        T *= exp(-depth);
+                    }
+                    // terminate
+                    if (T < frame.march.y) {
+                        if (COUNTERS) counters.w = 1.0;
+                        break;
+                    }
+                }
+                xf = xb;
+                for (uint j = 0u; j < NUM_ETF; ++j) zf[j] = zb[j];
             }
-            // composite
-            if (depth > 0.0) {
-                vec3 e = etf_segment_emission(depth, wc);
-                if (SHADING) e = shade(o + (0.5 * (t + tb)) * dir, dir, e);
-                color += T * e;
-                T *= exp(-depth);
+            if (last) break;
+            if (SKIP && mask == 0u && t_next <= t_brick) {
+                // Every ETF is below the skip bound in this brick: jump over the step-grid
+                // points inside it (the error bound is derived in render::gpu's docs). With
+                // culling the segment leaving the brick starts in it and is culled too, so the
+                // march goes on at the first point beyond; otherwise that segment is
+                // integrated from the last point inside.
+                float k = floor((t_brick - t_next) / dt) + (CULL ? 1.0 : 0.0);
+                if (COUNTERS) counters.y += k + 1.0;
+                t = min(t_next + k * dt, t_end);
+                t_next = t + dt;
+                open_seg = false;
+                continue;
             }
-            // terminate
-            if (T < frame.march.y) break;
-            t = tb;
+            if (COUNTERS && culled) counters.y += 1.0;
+            open_seg = !culled;
+            t_prev = t;
+            mask_prev = mask;
+            t = min(t_next, t_end);
             t_next = t + dt;
-            xf = xb;
         }
     }
     // ---- finalize
     vec3 rgb = color + T * frame.background.a * frame.background.rgb;
     float alpha = 1.0 - T * (1.0 - frame.background.a);
-    imageStore(target, ivec2(pix), vec4(rgb, alpha));
+    imageStore(target, ivec2(pix), COUNTERS ? counters : vec4(rgb, alpha));
 }
