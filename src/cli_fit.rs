@@ -331,8 +331,9 @@ pub struct RenderArgs {
     /// Early termination threshold on the transmittance.
     #[arg(long, default_value_t = 1e-3)]
     pub min_transmittance: f64,
-    /// Empty-space skipping: largest pixel error it may cause (0 turns skipping off).
-    #[arg(long, default_value_t = 1e-3)]
+    /// Empty-space skipping and culling: largest pixel error they may cause (default half an
+    /// 8-bit level, 0.5/255; 0 turns skipping off).
+    #[arg(long, default_value_t = crate::render::gpu::DEFAULT_SKIP_TOLERANCE)]
     pub skip_tolerance: f64,
     /// Background as r,g,b or r,g,b,a (linear, default opaque black).
     #[arg(long, value_name = "R,G,B[,A]")]
