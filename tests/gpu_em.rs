@@ -138,6 +138,69 @@ fn gpu_em_pass_matches_f64_on_voxels() {
     common::assert_clean(&ctx);
 }
 
+/// Odd voxel counts per chunk: the shader reads voxels in pairs, so the last voxel of every
+/// odd-sized chunk takes a separate path that must be counted exactly once.
+#[test]
+fn gpu_em_pass_handles_odd_chunks() {
+    let ctx = common::gpu();
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    // 37 × 29 voxels per slice (odd), 3 slices per slab, 23 slices: chunks of 3219 voxels and
+    // a last one of 2 slices (2146, even).
+    let dims = [37usize, 29, 23];
+    let data: Vec<f32> = (0..dims.iter().product::<usize>())
+        .map(|i| ((i % 89) as f32 * 0.53).cos() * 50.0 + rng.random::<f32>() * 10.0)
+        .collect();
+    let vol = Volume {
+        dims,
+        spacing: [1.0; 3],
+        data: VoxelData::F32(data),
+        source: "random".into(),
+    };
+    let f = compute_features_gpu(
+        &ctx,
+        &vol,
+        &FeatureOptions {
+            keep_features: true,
+            image: None,
+            bins: None,
+            max_slab_bytes: Some(8 * 37 * 29 * 3),
+            ..Default::default()
+        },
+    )
+    .expect("features");
+    assert!(f.chunks.iter().any(|c| c.voxels % 2 == 1), "no odd chunk");
+    let feats = f.read_features(&ctx).expect("read");
+    let pts: Vec<([f64; 2], f64, [f64; 3])> = feats
+        .iter()
+        .map(|p| ([p[0] as f64, p[1] as f64], 1.0, [0.0; 3]))
+        .collect();
+    // Few and many workgroups: the odd voxel must not depend on who reads it.
+    for wg in [1u32, 7, 300] {
+        let mut em = GpuEmData::from_features(&ctx, &f, wg).expect("em data");
+        for k in [1usize, 2, 5] {
+            let c = comps(&mut rng, k);
+            let g = em.pass(&c).expect("pass");
+            let want = pass_f64(&pts, &c);
+            // An odd voxel counted twice or never shifts n by 1/total ≈ 4e-5, above the bound.
+            compare(
+                &g,
+                &want,
+                vol.len() as f64,
+                &format!("odd chunks wg={wg} K={k}"),
+            );
+            let n: f64 = g.n.iter().sum();
+            assert!(
+                (n - vol.len() as f64).abs() < 0.05,
+                "Σ n = {n}, voxels {}",
+                vol.len()
+            );
+        }
+        em.destroy();
+    }
+    f.destroy(&ctx);
+    common::assert_clean(&ctx);
+}
+
 /// Grouped pass over histogram bins (within-bin covariance correction included).
 #[test]
 fn gpu_em_pass_matches_f64_on_groups() {

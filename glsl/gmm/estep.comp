@@ -3,9 +3,14 @@
 // domain) fused with the M-step's sufficient statistics, about a shift per component
 // (the component's current mean), reduced to one partial per workgroup.
 //   per component j: n_j = Σ w r_j, s_j = Σ w r_j d, m_j = Σ w r_j d dᵀ with d = x − shift_j
-//   and the total Σ w log p(x)  (or, for groups, the Verbeek et al. 2006 lower bound).
+//   and the total Σ w log₂ p(x)  (or, for groups, the Verbeek et al. 2006 lower bound), in
+//   log₂ units: the host multiplies it by ln 2 (in f64).
 // Reduction: grid-stride loop with accumulators in registers, subgroupAdd, one shared-
 // memory step and a single barrier (LAVAPIPE.md: barriers are what costs on llvmpipe).
+// Throughput (measured on lavapipe, see src/gmm/gpu.rs): the component parameters live in
+// registers for the whole loop (llvmpipe fetches every storage-buffer word lane by lane, so
+// loads inside the voxel loop dominated), work is in log₂ units (exp2/log2 without the
+// extra multiplies), two voxels are fetched per 16-byte load and share one log2.
 // Spaces: normalized feature coordinates (SPEC §2).
 #version 460
 #include "version.glsl"
@@ -17,13 +22,16 @@ layout(constant_id = 3) const uint INPUT = 0;      // 0: vec2 points, 1: weighte
 
 const uint STATS = 6u * K + 1u;
 
-// INPUT 0: tightly packed vec2 per voxel (the feature chunks of features::gpu).
-layout(std430, binding = 0) readonly buffer Points { vec2 points[]; };
+// INPUT 0: tightly packed vec2 per voxel (the feature chunks of features::gpu), read as
+// pairs of voxels; an odd last voxel is read by its two scalars (in bounds).
+layout(std430, binding = 0) readonly buffer Points { vec4 pairs[]; };
 // INPUT 1: per group {mean.xy, weight, pad, cov.xx, cov.xy, cov.yy, pad} (8 floats).
 layout(std430, binding = 1) readonly buffer Groups { vec4 groups[]; };
 
-// Per component: {log_norm, shift.x, shift.y, pad, p.xx, p.xy, p.yy, pad} where
-// log_norm = log π_j − log 2π − ½ log|Σ_j| and p = Σ_j⁻¹ (symmetric).
+// Per component, prepared on the host in log₂ units:
+//   {c, shift.x, shift.y, pad, a.xx, a.xy, a.yy, pad} with
+//   c = log₂ e · (log π_j − log 2π − ½ log|Σ_j|) and a = −log₂ e · (½ P_xx, P_xy, ½ P_yy),
+//   P = Σ_j⁻¹, so that log₂ π_j N(x) = c + a.xx dx² + a.xy dx dy + a.yy dy².
 layout(std430, binding = 2) readonly buffer Params { vec4 params[]; };
 layout(std430, binding = 3) writeonly buffer Partials { float partials[]; };
 
@@ -34,66 +42,102 @@ layout(push_constant) uniform Push {
 
 shared float s_red[NSUB * STATS];
 
+// Per-invocation state (registers): parameters and accumulators.
+float g_c[K];
+vec2 g_mu[K];
+vec3 g_a[K];
+float g_n[K];
+vec2 g_s[K];
+vec3 g_m[K];
+
+// The log-likelihood drives convergence and the monotonicity check, so each invocation
+// sums it with Kahan compensation; `precise` keeps the compiler from folding it away.
+void add_ll(inout float ll, inout float llc, float v) {
+    precise float term = v - llc;
+    precise float next = ll + term;
+    precise float comp = (next - ll) - term;
+    llc = comp;
+    ll = next;
+}
+
+// E-step for one point of weight w (with within-group covariance cv for groups): adds its
+// statistics and returns lmax and Σ_j 2^(l_j − lmax) so that log₂ p(x) = lmax + log₂ sum.
+void visit(vec2 x, float w, vec3 cv, out float lmax, out float sum) {
+    float l[K];
+    vec2 d[K];
+    lmax = -3.0e38;
+    for (uint j = 0u; j < K; ++j) {
+        d[j] = x - g_mu[j];
+        vec3 a = g_a[j];
+        l[j] = g_c[j] + d[j].x * (a.x * d[j].x + a.y * d[j].y) + a.z * d[j].y * d[j].y;
+        if (INPUT == 1u) l[j] += a.x * cv.x + a.y * cv.y + a.z * cv.z;
+        lmax = max(lmax, l[j]);
+    }
+    sum = 0.0;
+    for (uint j = 0u; j < K; ++j) {
+        l[j] = exp2(l[j] - lmax);
+        sum += l[j];
+    }
+    float inv = w / sum;
+    for (uint j = 0u; j < K; ++j) {
+        float r = l[j] * inv;
+        vec2 rd = r * d[j];
+        g_n[j] += r;
+        g_s[j] += rd;
+        g_m[j] += vec3(rd.x * d[j].x, rd.x * d[j].y, rd.y * d[j].y);
+        if (INPUT == 1u) g_m[j] += r * cv;
+    }
+}
+
 void main() {
-    float acc[STATS];
-    for (uint s = 0u; s < STATS; ++s) acc[s] = 0.0;
-    // The log-likelihood drives convergence and the monotonicity check, so each invocation
-    // sums it with Kahan compensation; `precise` keeps the compiler from folding it away.
-    precise float ll_sum = 0.0;
-    precise float ll_comp = 0.0;
+    for (uint j = 0u; j < K; ++j) {
+        vec4 p0 = params[2u * j];
+        g_c[j] = p0.x;
+        g_mu[j] = p0.yz;
+        g_a[j] = params[2u * j + 1u].xyz;
+        g_n[j] = 0.0;
+        g_s[j] = vec2(0.0);
+        g_m[j] = vec3(0.0);
+    }
+    precise float ll = 0.0;
+    precise float llc = 0.0;
 
+    uint gid = gl_GlobalInvocationID.x;
     uint stride = gl_NumWorkGroups.x * gl_WorkGroupSize.x;
-    for (uint t = gl_GlobalInvocationID.x; t < pc.count; t += stride) {
-        vec2 x;
-        float w = 1.0;
-        vec3 c = vec3(0.0);
-        if (INPUT == 0u) {
-            x = points[t];
-        } else {
+    if (INPUT == 0u) {
+        uint npairs = pc.count / 2u;
+        for (uint t = gid; t < npairs; t += stride) {
+            vec4 x2 = pairs[t];
+            float m0, s0, m1, s1;
+            visit(x2.xy, 1.0, vec3(0.0), m0, s0);
+            visit(x2.zw, 1.0, vec3(0.0), m1, s1);
+            // One log2 per pair: both sums lie in [1, K], so the product cannot overflow.
+            add_ll(ll, llc, (m0 + m1) + log2(s0 * s1));
+        }
+        if ((pc.count & 1u) == 1u && gid == 0u) {
+            float m0, s0;
+            visit(vec2(pairs[npairs].x, pairs[npairs].y), 1.0, vec3(0.0), m0, s0);
+            add_ll(ll, llc, m0 + log2(s0));
+        }
+    } else {
+        for (uint t = gid; t < pc.count; t += stride) {
             vec4 g0 = groups[2u * t];
-            x = g0.xy;
-            w = g0.z;
-            c = groups[2u * t + 1u].xyz;
-        }
-        // Log-domain E-step: l_j = log π_j N(x | μ_j, Σ_j) (− ½ tr(P_j C) for groups).
-        float l[K];
-        float lmax = -3.0e38;
-        for (uint j = 0u; j < K; ++j) {
-            vec4 a = params[2u * j];
-            vec3 p = params[2u * j + 1u].xyz;
-            vec2 d = x - a.yz;
-            float q = p.x * d.x * d.x + 2.0 * p.y * d.x * d.y + p.z * d.y * d.y;
-            if (INPUT == 1u) q += p.x * c.x + 2.0 * p.y * c.y + p.z * c.z;
-            l[j] = a.x - 0.5 * q;
-            lmax = max(lmax, l[j]);
-        }
-        float sum = 0.0;
-        for (uint j = 0u; j < K; ++j) {
-            l[j] = exp(l[j] - lmax);
-            sum += l[j];
-        }
-        float inv = w / sum;
-        precise float term = w * (lmax + log(sum)) - ll_comp;
-        precise float next = ll_sum + term;
-        ll_comp = (next - ll_sum) - term;
-        ll_sum = next;
-        for (uint j = 0u; j < K; ++j) {
-            float r = l[j] * inv;
-            vec2 d = x - params[2u * j].yz;
-            acc[6u * j + 0u] += r;
-            acc[6u * j + 1u] += r * d.x;
-            acc[6u * j + 2u] += r * d.y;
-            acc[6u * j + 3u] += r * (d.x * d.x + c.x);
-            acc[6u * j + 4u] += r * (d.x * d.y + c.y);
-            acc[6u * j + 5u] += r * (d.y * d.y + c.z);
+            vec3 cv = groups[2u * t + 1u].xyz;
+            float m0, s0;
+            visit(g0.xy, g0.z, cv, m0, s0);
+            add_ll(ll, llc, g0.z * (m0 + log2(s0)));
         }
     }
 
-    acc[6u * K] = ll_sum;
-    for (uint s = 0u; s < STATS; ++s) {
-        float v = subgroupAdd(acc[s]);
-        if (subgroupElect()) s_red[gl_SubgroupID * STATS + s] = v;
+    for (uint j = 0u; j < K; ++j) {
+        float v[6] = float[6](g_n[j], g_s[j].x, g_s[j].y, g_m[j].x, g_m[j].y, g_m[j].z);
+        for (uint s = 0u; s < 6u; ++s) {
+            float r = subgroupAdd(v[s]);
+            if (subgroupElect()) s_red[gl_SubgroupID * STATS + 6u * j + s] = r;
+        }
     }
+    float r = subgroupAdd(ll);
+    if (subgroupElect()) s_red[gl_SubgroupID * STATS + 6u * K] = r;
     barrier();
     // Invocations split the STATS values of the final per-workgroup sum among themselves.
     for (uint s = gl_LocalInvocationIndex; s < STATS; s += gl_WorkGroupSize.x) {

@@ -263,17 +263,20 @@ impl<'a> GpuEmData<'a> {
                     c.cov, c.weight
                 )));
             }
+            // The shader works in log₂ units (exp2/log2 without extra multiplies); the
+            // constants are folded here in f64, once per pass.
+            let log2e = std::f64::consts::LOG2_E;
             let log_norm = c.weight.ln() - (2.0 * std::f64::consts::PI).ln() - 0.5 * det.ln();
             rec_params.extend_from_slice(&[
-                log_norm as f32,
+                (log2e * log_norm) as f32,
                 c.mean[0] as f32,
                 c.mean[1] as f32,
                 0.0,
             ]);
             rec_params.extend_from_slice(&[
-                (d / det) as f32,
-                (-b / det) as f32,
-                (a / det) as f32,
+                (-0.5 * log2e * d / det) as f32,
+                (log2e * b / det) as f32,
+                (-0.5 * log2e * a / det) as f32,
                 0.0,
             ]);
         }
@@ -330,7 +333,8 @@ impl<'a> GpuEmData<'a> {
             n: vec![0.0; k],
             s: vec![[0.0; 2]; k],
             m: vec![[0.0; 3]; k],
-            loglik: sums[6 * k],
+            // The shader sums log₂ p(x).
+            loglik: sums[6 * k] * std::f64::consts::LN_2,
         };
         for j in 0..k {
             let o = 6 * j;
