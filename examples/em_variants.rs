@@ -11,7 +11,10 @@ use anyhow::{Context as _, Result};
 use voxmix::features::gpu::{compute_features_gpu, FeatureOptions};
 use voxmix::gmm::gpu::{GpuEmData, PassComponent, PassStats};
 use voxmix::gmm::{self, EmParams, GreedyTarget, GroupedData};
-use voxmix::gpu::{Bind, BindingKind, BufferDesc, Context, GpuOptions, PipelineDesc, SpecValue};
+use voxmix::gpu::{
+    Bind, BindingKind, BufferDesc, Context, Format, GpuOptions, ImageDesc, ImageUsage,
+    PipelineDesc, SpecValue,
+};
 
 /// CPU time of all threads of this process (ns): on lavapipe the "GPU" is this process's
 /// threads, and CPU time is far less disturbed by other load on a shared machine than wall time.
@@ -46,6 +49,13 @@ fn main() -> Result<()> {
         .iter()
         .map(|p| Ok((p.clone(), std::fs::read(p)?)))
         .collect::<Result<_>>()?;
+    // EMV_SLOTS_PER_GROUP: partial slots per workgroup written by the variants (1: one per
+    // workgroup as estep.comp; 64: one per invocation).
+    let slots: u32 = wg
+        * std::env::var("EMV_SLOTS_PER_GROUP")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(1u32);
     let ctx = Context::new(&GpuOptions {
         validation: false,
         device_index: None,
@@ -61,10 +71,44 @@ fn main() -> Result<()> {
         },
     )?;
     let mut em = GpuEmData::from_features(&ctx, &f, wg)?;
+    // EMV_IMAGE=fill.spv: variants read the pairs of voxels from 4096-wide rgba32f 2D images
+    // (binding 0 a storage image) filled from the feature chunks by that shader.
+    let mut images = Vec::new();
+    if let Some(fill) = std::env::var_os("EMV_IMAGE") {
+        let spv = std::fs::read(fill)?;
+        let fp = ctx.create_pipeline(&PipelineDesc {
+            name: "fill",
+            spirv: &spv,
+            bindings: &[BindingKind::StorageBuffer, BindingKind::StorageImage],
+            push_constant_bytes: 8,
+            spec: &[],
+        })?;
+        for c in &f.chunks {
+            let np = (c.voxels / 2) as u32;
+            let img = ctx.create_image(
+                ImageDesc {
+                    extent: [4096, np.div_ceil(4096).max(1), 1],
+                    format: Format::Rgba32Float,
+                    usage: ImageUsage::Storage,
+                },
+                "pairs",
+            )?;
+            let mut r = ctx.begin()?;
+            r.dispatch(
+                &fp,
+                &[Bind::Buffer(&c.buffer), Bind::StorageImage(&img)],
+                bytemuck::cast_slice(&[np, 12u32]),
+                [256, 1, 1],
+            )?;
+            r.submit()?;
+            images.push(img);
+        }
+        ctx.destroy_pipeline(fp);
+    }
     let n = em.len();
     let sg = ctx.info().subgroup_size.max(1);
     let partials = ctx.create_buffer(
-        BufferDesc::gpu_only(4 * 193 * wg as u64 * f.chunks.len() as u64),
+        BufferDesc::gpu_only(4 * 193 * slots as u64 * f.chunks.len() as u64),
         "partials",
     )?;
     let mut params_buf = ctx.create_buffer(BufferDesc::gpu_only(32 * 32), "params")?;
@@ -106,7 +150,16 @@ fn main() -> Result<()> {
                 ctx.create_pipeline(&PipelineDesc {
                     name,
                     spirv: spv,
-                    bindings: &[BindingKind::StorageBuffer; 4],
+                    bindings: &[
+                        if images.is_empty() {
+                            BindingKind::StorageBuffer
+                        } else {
+                            BindingKind::StorageImage
+                        },
+                        BindingKind::StorageBuffer,
+                        BindingKind::StorageBuffer,
+                        BindingKind::StorageBuffer,
+                    ],
                     push_constant_bytes: 8,
                     spec: &[
                         (0, SpecValue::U32(64)),
@@ -150,11 +203,14 @@ fn main() -> Result<()> {
                 let mut r = ctx.begin()?;
                 r.begin_pass("variant");
                 for (di, c) in f.chunks.iter().enumerate() {
-                    let push = [c.voxels as u32, di as u32 * wg];
+                    let push = [c.voxels as u32, di as u32 * slots];
                     r.dispatch(
                         pl,
                         &[
-                            Bind::Buffer(&c.buffer),
+                            match images.get(di) {
+                                Some(i) => Bind::StorageImage(i),
+                                None => Bind::Buffer(&c.buffer),
+                            },
                             Bind::Buffer(&params_buf),
                             Bind::Range(&params_buf, 0, 32 * k as u64),
                             Bind::Buffer(&partials),
@@ -169,7 +225,7 @@ fn main() -> Result<()> {
                 let bytes = ctx.read_buffer(
                     &partials,
                     0,
-                    4 * (stats as u64) * wg as u64 * f.chunks.len() as u64,
+                    4 * (stats as u64) * slots as u64 * f.chunks.len() as u64,
                 )?;
                 let vals: &[f32] = bytemuck::cast_slice(&bytes);
                 let mut sums = vec![0.0f64; stats];
@@ -223,6 +279,9 @@ fn main() -> Result<()> {
         for p in pipes {
             ctx.destroy_pipeline(p);
         }
+    }
+    for i in images {
+        ctx.destroy_image(i);
     }
     ctx.destroy_buffer(partials);
     ctx.destroy_buffer(params_buf);

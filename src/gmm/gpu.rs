@@ -2,18 +2,30 @@
 //! over all voxels (or over weighted histogram groups), reduced on the GPU to one partial per
 //! workgroup and summed on the host in f64.
 //!
-//! How it works: per iteration the host writes K component records (log-normalizer, shift =
-//! current mean, precision matrix) into a small buffer, dispatches the pass over every
-//! feature chunk (one storage binding each, so volumes larger than `maxStorageBufferRange`
-//! work), and reads back `groups × (6K + 1)` floats. K is a specialization constant, so a fit
-//! with K components runs a pipeline compiled for exactly K; pipelines are cached per K. The
-//! subgroup count per workgroup is derived from the queried subgroup size, never assumed.
+//! How it works: per iteration the host writes K component records (log₂-normalizer, shift =
+//! current mean, scaled precision matrix; see estep.comp) into a small buffer, dispatches the
+//! pass over every feature chunk (one storage binding each, so volumes larger than
+//! `maxStorageBufferRange` work), and reads back `groups × (6K + 1)` floats. K is a
+//! specialization constant, so a fit with K components runs a pipeline compiled for exactly
+//! K; pipelines are cached per K. The subgroup count per workgroup is derived from the
+//! queried subgroup size, never assumed. The number of workgroups per dispatch follows the
+//! dispatch's size (about 128 voxel pairs per invocation), up to the caller's setting.
 //! The f64 twin is the CPU EM in this module's siblings.
 //!
+//! Throughput (lavapipe, 2 vCPUs, engine 256×256×128, per pass, CPU time of the process so
+//! that other load on the machine cancels; `examples/em_variants.rs`): parameters hoisted
+//! out of the voxel loop 1.5× (k = 2) to 4.4× (k = 8) faster than reloading them per voxel;
+//! two voxels per 16-byte load a further 1.6–2.3×. What did not help there: four voxels
+//! per iteration (register pressure), 64-bit loads (u64vec2 or dvec4 + unpack: 1.3–1.5×
+//! slower), reading the voxels through an rgba32f storage image (1.5× slower), contiguous
+//! per-subgroup ranges instead of a grid stride (±10 %, noise), per-invocation partials
+//! without the subgroup step (≤ 6 %). What remains: llvmpipe fetches storage-buffer words
+//! one lane at a time (about 60 % of the loop's instructions at k = 2).
+//!
 //! # Limitations
-//! Per-invocation partial sums are f32 (each invocation adds count/(groups·64) voxels,
-//! ~500 for a 256³ volume with 512 groups); the host sums the per-workgroup partials in f64.
-//! Statistics are about the component means, so no large offsets cancel.
+//! Per-invocation partial sums are f32 (each invocation adds about 256 voxels, or 128
+//! groups; more when the caller caps the workgroups); the host sums the per-workgroup
+//! partials in f64. Statistics are about the component means, so no large offsets cancel.
 
 use std::collections::HashMap;
 
@@ -26,6 +38,21 @@ use crate::gpu::{
 
 /// Threads per workgroup of the EM pass.
 const LOCAL: u32 = 64;
+
+/// Items (voxel pairs or groups) each invocation should visit per pass: enough to amortize
+/// the per-invocation parameter loads and the subgroup/shared-memory reduction (on lavapipe
+/// each reduction step is a serial loop over the lanes), few enough that the f32 register
+/// sums stay short. Measured on lavapipe (tooth, 1.56 M voxels, k = 2 and 8): 64–128 pairs
+/// per invocation were 5–8 % faster than 48, and 512 workgroups 10–15 % slower than 64.
+const ITEMS_PER_INVOCATION: u64 = 128;
+
+/// Workgroups for one dispatch over `items` items: as many as the items fill at
+/// [`ITEMS_PER_INVOCATION`] each, at most `cap` (the caller's setting, itself clamped to the
+/// device limit).
+fn dispatch_groups(items: u64, cap: u32) -> u32 {
+    let want = items.div_ceil(LOCAL as u64 * ITEMS_PER_INVOCATION).max(1);
+    want.min(cap as u64) as u32
+}
 
 /// Largest K a GPU pass supports (registers: 6K accumulators per invocation).
 pub const MAX_GPU_COMPONENTS: usize = 32;
@@ -63,6 +90,10 @@ enum Source {
 
 /// EM data resident on the GPU: either the per-voxel features of [`GpuFeatures`] or the
 /// occupied bins of a histogram as weighted groups. Release with [`GpuEmData::destroy`].
+///
+/// `workgroups` (constructors) is the most workgroups one dispatch uses; a dispatch with
+/// few items uses fewer, so that each invocation has about `ITEMS_PER_INVOCATION` = 128
+/// voxel pairs or groups to visit.
 pub struct GpuEmData<'a> {
     ctx: &'a Context,
     chunks: Vec<(&'a Buffer, u64)>,
@@ -282,9 +313,12 @@ impl<'a> GpuEmData<'a> {
         }
         let ctx = self.ctx;
         ctx.write_buffer(&mut self.params, 0, bytemuck::cast_slice(&rec_params))?;
-        let groups = self.workgroups;
+        let cap = self.workgroups;
         let stats = 6 * k + 1;
-        let dispatches: Vec<(Option<usize>, u64)> = match &self.source {
+        // (chunk, item count, workgroups, first partial slot) per dispatch.
+        let mut dispatches: Vec<(Option<usize>, u64, u32, u32)> = Vec::new();
+        let mut slots = 0u32;
+        let items: Vec<(Option<usize>, u64)> = match &self.source {
             Source::Points => self
                 .chunks
                 .iter()
@@ -293,12 +327,19 @@ impl<'a> GpuEmData<'a> {
                 .collect(),
             Source::Groups { count, .. } => vec![(None, *count)],
         };
+        for (chunk, count) in items {
+            // Voxels are visited in pairs (estep.comp).
+            let per = if chunk.is_some() { count / 2 } else { count };
+            let g = dispatch_groups(per, cap);
+            dispatches.push((chunk, count, g, slots));
+            slots += g;
+        }
         self.pipeline(k)?;
         let p = &self.pipelines[&k];
         let mut rec = ctx.begin()?;
         rec.begin_pass("gmm: E-step + statistics");
-        for (di, (chunk, count)) in dispatches.iter().enumerate() {
-            let push: [u32; 2] = [*count as u32, di as u32 * groups];
+        for (chunk, count, groups, first) in &dispatches {
+            let push: [u32; 2] = [*count as u32, *first];
             let (pts, grp) = match (&self.source, chunk) {
                 (Source::Points, Some(i)) => (self.chunks[*i].0, &self.params),
                 (Source::Groups { buffer, .. }, _) => (&self.params, buffer),
@@ -313,15 +354,14 @@ impl<'a> GpuEmData<'a> {
                     Bind::Buffer(&self.partials),
                 ],
                 bytemuck::cast_slice(&push),
-                [groups, 1, 1],
+                [*groups, 1, 1],
             )?;
         }
         rec.end_pass();
         let t = rec.submit()?;
         self.timings.passes.extend(t.passes);
         self.passes += 1;
-        let n_slots = dispatches.len() as u64 * groups as u64;
-        let bytes = ctx.read_buffer(&self.partials, 0, 4 * stats as u64 * n_slots)?;
+        let bytes = ctx.read_buffer(&self.partials, 0, 4 * stats as u64 * slots as u64)?;
         let vals: &[f32] = bytemuck::cast_slice(&bytes);
         let mut sums = vec![0.0f64; stats];
         for slot in vals.chunks_exact(stats) {
