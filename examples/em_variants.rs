@@ -129,19 +129,31 @@ fn main() -> Result<()> {
             .collect();
         // Variants take the built-in pass's component records (log₂ units, see estep.comp)
         // and return the log-likelihood in log₂ units as it does.
+        // EMV_OLD_LAYOUT: records and log-likelihood in nats as before commit 65ae7f9
+        // ({log_norm, μ, ·, P}), to time the old shader (`git show ba4d2a2:glsl/gmm/estep.comp`).
+        let old = std::env::var_os("EMV_OLD_LAYOUT").is_some();
         let mut rec: Vec<f32> = Vec::new();
-        let l2e = std::f64::consts::LOG2_E;
+        let l2e = if old { 1.0 } else { std::f64::consts::LOG2_E };
         for c in &comps {
             let [a, b, d] = c.cov;
             let det = a * d - b * b;
             let ln = c.weight.ln() - (2.0 * std::f64::consts::PI).ln() - 0.5 * det.ln();
             rec.extend_from_slice(&[(l2e * ln) as f32, c.mean[0] as f32, c.mean[1] as f32, 0.0]);
-            rec.extend_from_slice(&[
-                (-0.5 * l2e * d / det) as f32,
-                (l2e * b / det) as f32,
-                (-0.5 * l2e * a / det) as f32,
-                0.0,
-            ]);
+            if old {
+                rec.extend_from_slice(&[
+                    (d / det) as f32,
+                    (-b / det) as f32,
+                    (a / det) as f32,
+                    0.0,
+                ]);
+            } else {
+                rec.extend_from_slice(&[
+                    (-0.5 * l2e * d / det) as f32,
+                    (l2e * b / det) as f32,
+                    (-0.5 * l2e * a / det) as f32,
+                    0.0,
+                ]);
+            }
         }
         ctx.write_buffer(&mut params_buf, 0, bytemuck::cast_slice(&rec))?;
         let pipes = spvs
@@ -241,7 +253,7 @@ fn main() -> Result<()> {
                 times[vi + 1].1 += w;
                 times[vi + 1].2 = times[vi + 1].2.min(g);
                 if let Some(rs) = &refst {
-                    let ll = sums[6 * k] * std::f64::consts::LN_2;
+                    let ll = sums[6 * k] * if old { 1.0 } else { std::f64::consts::LN_2 };
                     let mut e = ((ll - rs.loglik) / n as f64).abs();
                     for j in 0..k {
                         let o = 6 * j;

@@ -46,12 +46,19 @@ const LOCAL: u32 = 64;
 /// per invocation were 5–8 % faster than 48, and 512 workgroups 10–15 % slower than 64.
 const ITEMS_PER_INVOCATION: u64 = 128;
 
+/// Fewest workgroups of a dispatch (when the caller allows as many): small dispatches (a
+/// few thousand histogram groups) still spread over a CPU device's worker threads or a GPU's
+/// compute units; the extra partial sums cost nothing there.
+const MIN_GROUPS: u64 = 16;
+
 /// Workgroups for one dispatch over `items` items: as many as the items fill at
-/// [`ITEMS_PER_INVOCATION`] each, at most `cap` (the caller's setting, itself clamped to the
-/// device limit).
+/// [`ITEMS_PER_INVOCATION`] each, at least [`MIN_GROUPS`], at most `cap` (the caller's
+/// setting, itself clamped to the device limit).
 fn dispatch_groups(items: u64, cap: u32) -> u32 {
-    let want = items.div_ceil(LOCAL as u64 * ITEMS_PER_INVOCATION).max(1);
-    want.min(cap as u64) as u32
+    let want = items
+        .div_ceil(LOCAL as u64 * ITEMS_PER_INVOCATION)
+        .max(MIN_GROUPS);
+    want.min(cap as u64).max(1) as u32
 }
 
 /// Largest K a GPU pass supports (registers: 6K accumulators per invocation).
@@ -498,5 +505,23 @@ impl<C: super::EmData> super::EmData for GpuEm<'_, C> {
         cands: &[super::Candidate],
     ) -> super::error::Result<Vec<super::SuffStats>> {
         self.cpu.accumulate_candidates(cands)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::dispatch_groups;
+
+    /// Workgroup choice: the floor, the fill rule and the caller's cap, in that order.
+    #[test]
+    fn dispatch_groups_follows_size_floor_and_cap() {
+        assert_eq!(dispatch_groups(0, 256), 16);
+        assert_eq!(dispatch_groups(5000, 256), 16);
+        // 1e6 pairs / (64 invocations × 128 pairs) = 122.07 → 123.
+        assert_eq!(dispatch_groups(1_000_000, 256), 123);
+        assert_eq!(dispatch_groups(100_000_000, 256), 256);
+        assert_eq!(dispatch_groups(5000, 7), 7);
+        assert_eq!(dispatch_groups(0, 1), 1);
+        assert_eq!(dispatch_groups(100_000_000, 0), 1);
     }
 }
