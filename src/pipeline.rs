@@ -356,8 +356,9 @@ pub fn fit(
     } else {
         Vec::new()
     };
-    // The GPU grouped pass reads the plain histogram (no atoms), so its CPU twin must too.
-    let split = if prep.ctx.is_none() && spec.method == Method::Histogram {
+    // Atoms split out of their bins on either device: the GPU grouped pass reads exactly the
+    // groups of its CPU twin.
+    let split = if spec.method == Method::Histogram {
         atoms(prep)
     } else {
         Vec::new()
@@ -374,8 +375,9 @@ pub fn fit(
             (r?, ms, n)
         }
         (Method::Histogram, Some(ctx), _) => {
-            let gd = GpuEmData::from_histogram(ctx, &prep.hist, spec.workgroups)?;
-            let mut d = GpuEm::new(gd, GroupedData::from_histogram(&prep.hist)?);
+            let twin = GroupedData::from_histogram_atoms(&prep.hist, atoms)?;
+            let gd = GpuEmData::from_groups(ctx, twin.groups(), spec.workgroups)?;
+            let mut d = GpuEm::new(gd, twin);
             let r = run_greedy(&mut d, spec, coarse, progress);
             let (ms, n) = (d.gpu.timings.total_ms(), d.gpu.passes);
             d.destroy();

@@ -159,8 +159,8 @@ pub struct Atom {
 /// Misra–Gries summaries with [`ATOM_SLOTS`] slots per bin (merged across threads as mergeable
 /// summaries; they keep every vector holding more than a third of its bin), then exact counts
 /// of the kept vectors. A vector with a smaller share of its bin may be missed, which only
-/// costs grouped EM tightness, never correctness. The number of threads can change which
-/// vectors under a third of their bin are found, never any count.
+/// costs grouped EM tightness, never correctness. The voxels are cut into at most 8 chunks
+/// by their number alone (one thread each), so the result is the same on every machine.
 pub fn find_atoms(points: &[[f32; 2]], bins: [usize; 2], min_count: f64) -> Vec<Atom> {
     let nb = bins[0] * bins[1];
     if nb == 0 || points.is_empty() {
@@ -170,10 +170,9 @@ pub fn find_atoms(points: &[[f32; 2]], bins: [usize; 2], min_count: f64) -> Vec<
         Histogram2D::axis_bin(f64::from(p[0]), bins[0])
             + bins[0] * Histogram2D::axis_bin(f64::from(p[1]), bins[1])
     };
-    let nt = std::thread::available_parallelism()
-        .map_or(1, std::num::NonZeroUsize::get)
-        .clamp(1, 8)
-        .min(points.len().div_ceil(1 << 20));
+    // The chunking depends on the data size only, never on the machine's cores, so that every
+    // machine finds the same atoms (one thread per chunk; at most 8).
+    let nt = points.len().div_ceil(1 << 20).clamp(1, 8);
     let chunks: Vec<&[[f32; 2]]> = points.chunks(points.len().div_ceil(nt)).collect();
     // Pass 1: a summary per chunk, merged.
     let summaries: Vec<Summary> = std::thread::scope(|s| {

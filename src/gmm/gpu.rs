@@ -2,18 +2,30 @@
 //! over all voxels (or over weighted histogram groups), reduced on the GPU to one partial per
 //! workgroup and summed on the host in f64.
 //!
-//! How it works: per iteration the host writes K component records (log-normalizer, shift =
-//! current mean, precision matrix) into a small buffer, dispatches the pass over every
-//! feature chunk (one storage binding each, so volumes larger than `maxStorageBufferRange`
-//! work), and reads back `groups × (6K + 1)` floats. K is a specialization constant, so a fit
-//! with K components runs a pipeline compiled for exactly K; pipelines are cached per K. The
-//! subgroup count per workgroup is derived from the queried subgroup size, never assumed.
+//! How it works: per iteration the host writes K component records (log₂-normalizer, shift =
+//! current mean, scaled precision matrix; see estep.comp) into a small buffer, dispatches the
+//! pass over every feature chunk (one storage binding each, so volumes larger than
+//! `maxStorageBufferRange` work), and reads back `groups × (6K + 1)` floats. K is a
+//! specialization constant, so a fit with K components runs a pipeline compiled for exactly
+//! K; pipelines are cached per K. The subgroup count per workgroup is derived from the
+//! queried subgroup size, never assumed. The number of workgroups per dispatch follows the
+//! dispatch's size (about 128 voxel pairs per invocation), up to the caller's setting.
 //! The f64 twin is the CPU EM in this module's siblings.
 //!
+//! Throughput (lavapipe, 2 vCPUs, engine 256×256×128, per pass, CPU time of the process so
+//! that other load on the machine cancels; `examples/em_variants.rs`): parameters hoisted
+//! out of the voxel loop 1.5× (k = 2) to 4.4× (k = 8) faster than reloading them per voxel;
+//! two voxels per 16-byte load a further 1.6–2.3×. What did not help there: four voxels
+//! per iteration (register pressure), 64-bit loads (u64vec2 or dvec4 + unpack: 1.3–1.5×
+//! slower), reading the voxels through an rgba32f storage image (1.5× slower), contiguous
+//! per-subgroup ranges instead of a grid stride (±10 %, noise), per-invocation partials
+//! without the subgroup step (≤ 6 %). What remains: llvmpipe fetches storage-buffer words
+//! one lane at a time (about 60 % of the loop's instructions at k = 2).
+//!
 //! # Limitations
-//! Per-invocation partial sums are f32 (each invocation adds count/(groups·64) voxels,
-//! ~500 for a 256³ volume with 512 groups); the host sums the per-workgroup partials in f64.
-//! Statistics are about the component means, so no large offsets cancel.
+//! Per-invocation partial sums are f32 (each invocation adds about 256 voxels, or 128
+//! groups; more when the caller caps the workgroups); the host sums the per-workgroup
+//! partials in f64. Statistics are about the component means, so no large offsets cancel.
 
 use std::collections::HashMap;
 
@@ -26,6 +38,28 @@ use crate::gpu::{
 
 /// Threads per workgroup of the EM pass.
 const LOCAL: u32 = 64;
+
+/// Items (voxel pairs or groups) each invocation should visit per pass: enough to amortize
+/// the per-invocation parameter loads and the subgroup/shared-memory reduction (on lavapipe
+/// each reduction step is a serial loop over the lanes), few enough that the f32 register
+/// sums stay short. Measured on lavapipe (tooth, 1.56 M voxels, k = 2 and 8): 64–128 pairs
+/// per invocation were 5–8 % faster than 48, and 512 workgroups 10–15 % slower than 64.
+const ITEMS_PER_INVOCATION: u64 = 128;
+
+/// Fewest workgroups of a dispatch (when the caller allows as many): small dispatches (a
+/// few thousand histogram groups) still spread over a CPU device's worker threads or a GPU's
+/// compute units; the extra partial sums cost nothing there.
+const MIN_GROUPS: u64 = 16;
+
+/// Workgroups for one dispatch over `items` items: as many as the items fill at
+/// [`ITEMS_PER_INVOCATION`] each, at least [`MIN_GROUPS`], at most `cap` (the caller's
+/// setting, itself clamped to the device limit).
+fn dispatch_groups(items: u64, cap: u32) -> u32 {
+    let want = items
+        .div_ceil(LOCAL as u64 * ITEMS_PER_INVOCATION)
+        .max(MIN_GROUPS);
+    want.min(cap as u64).max(1) as u32
+}
 
 /// Largest K a GPU pass supports (registers: 6K accumulators per invocation).
 pub const MAX_GPU_COMPONENTS: usize = 32;
@@ -63,6 +97,10 @@ enum Source {
 
 /// EM data resident on the GPU: either the per-voxel features of [`GpuFeatures`] or the
 /// occupied bins of a histogram as weighted groups. Release with [`GpuEmData::destroy`].
+///
+/// `workgroups` (constructors) is the most workgroups one dispatch uses; a dispatch with
+/// few items uses fewer, so that each invocation has about `ITEMS_PER_INVOCATION` = 128
+/// voxel pairs or groups to visit.
 pub struct GpuEmData<'a> {
     ctx: &'a Context,
     chunks: Vec<(&'a Buffer, u64)>,
@@ -113,18 +151,36 @@ impl<'a> GpuEmData<'a> {
         h: &Histogram2D,
         workgroups: u32,
     ) -> Result<Self, GpuError> {
+        let groups = h.occupied().filter_map(|b| {
+            let (m, c) = (h.bin_mean(b)?, h.bin_cov(b)?);
+            Some((h.count[b], m, c))
+        });
+        Self::from_groups(ctx, groups, workgroups)
+    }
+
+    /// EM over arbitrary weighted groups (weight, mean, within-group covariance [xx, xy, yy]),
+    /// e.g. `GroupedData::groups()` of a histogram with its atoms split out, so the GPU pass
+    /// sees exactly the groups its CPU twin sees.
+    ///
+    /// # Errors
+    /// No group with positive weight, GPU failures.
+    pub fn from_groups(
+        ctx: &'a Context,
+        groups: impl Iterator<Item = (f64, [f64; 2], [f64; 3])>,
+        workgroups: u32,
+    ) -> Result<Self, GpuError> {
         let mut data: Vec<f32> = Vec::new();
         let mut total = 0.0;
-        for b in h.occupied() {
-            let (Some(m), Some(c)) = (h.bin_mean(b), h.bin_cov(b)) else {
+        for (w, m, c) in groups {
+            if !(w > 0.0) {
                 continue;
-            };
-            data.extend_from_slice(&[m[0] as f32, m[1] as f32, h.count[b] as f32, 0.0]);
+            }
+            data.extend_from_slice(&[m[0] as f32, m[1] as f32, w as f32, 0.0]);
             data.extend_from_slice(&[c[0] as f32, c[1] as f32, c[2] as f32, 0.0]);
-            total += h.count[b];
+            total += w;
         }
         if data.is_empty() {
-            return Err(GpuError::Usage("the histogram is empty".into()));
+            return Err(GpuError::Usage("no group has positive weight".into()));
         }
         let count = (data.len() / 8) as u64;
         let mut buffer = ctx.create_buffer(
@@ -268,32 +324,38 @@ impl<'a> GpuEmData<'a> {
                     c.cov, c.weight
                 )));
             }
-            // A component whose weight died (incremental EM can drive π_j to exactly 0) takes
-            // no responsibility: ln 0 = −∞ becomes a finite −1e30 so that f32 arithmetic in the
-            // shader never meets an infinity (exp(l − lmax) underflows to exactly 0).
+            // The shader works in log₂ units (exp2/log2 without extra multiplies); the
+            // constants are folded here in f64, once per pass. A component whose weight died
+            // (incremental EM can drive π_j to exactly 0) takes no responsibility: ln 0 = −∞
+            // becomes a finite −1e30 so that f32 arithmetic in the shader never meets an
+            // infinity (exp2(l − lmax) underflows to exactly 0).
+            let log2e = std::f64::consts::LOG2_E;
             let log_norm = if c.weight > 0.0 {
                 c.weight.ln() - (2.0 * std::f64::consts::PI).ln() - 0.5 * det.ln()
             } else {
                 -1e30
             };
             rec_params.extend_from_slice(&[
-                log_norm as f32,
+                (log2e * log_norm) as f32,
                 c.mean[0] as f32,
                 c.mean[1] as f32,
                 0.0,
             ]);
             rec_params.extend_from_slice(&[
-                (d / det) as f32,
-                (-b / det) as f32,
-                (a / det) as f32,
+                (-0.5 * log2e * d / det) as f32,
+                (log2e * b / det) as f32,
+                (-0.5 * log2e * a / det) as f32,
                 0.0,
             ]);
         }
         let ctx = self.ctx;
         ctx.write_buffer(&mut self.params, 0, bytemuck::cast_slice(&rec_params))?;
-        let groups = self.workgroups;
+        let cap = self.workgroups;
         let stats = 6 * k + 1;
-        let dispatches: Vec<(Option<usize>, u64)> = match &self.source {
+        // (chunk, item count, workgroups, first partial slot) per dispatch.
+        let mut dispatches: Vec<(Option<usize>, u64, u32, u32)> = Vec::new();
+        let mut slots = 0u32;
+        let items: Vec<(Option<usize>, u64)> = match &self.source {
             Source::Points => self
                 .chunks
                 .iter()
@@ -302,12 +364,19 @@ impl<'a> GpuEmData<'a> {
                 .collect(),
             Source::Groups { count, .. } => vec![(None, *count)],
         };
+        for (chunk, count) in items {
+            // Voxels are visited in pairs (estep.comp).
+            let per = if chunk.is_some() { count / 2 } else { count };
+            let g = dispatch_groups(per, cap);
+            dispatches.push((chunk, count, g, slots));
+            slots += g;
+        }
         self.pipeline(k)?;
         let p = &self.pipelines[&k];
         let mut rec = ctx.begin()?;
         rec.begin_pass("gmm: E-step + statistics");
-        for (di, (chunk, count)) in dispatches.iter().enumerate() {
-            let push: [u32; 2] = [*count as u32, di as u32 * groups];
+        for (chunk, count, groups, first) in &dispatches {
+            let push: [u32; 2] = [*count as u32, *first];
             let (pts, grp) = match (&self.source, chunk) {
                 (Source::Points, Some(i)) => (self.chunks[*i].0, &self.params),
                 (Source::Groups { buffer, .. }, _) => (&self.params, buffer),
@@ -322,15 +391,14 @@ impl<'a> GpuEmData<'a> {
                     Bind::Buffer(&self.partials),
                 ],
                 bytemuck::cast_slice(&push),
-                [groups, 1, 1],
+                [*groups, 1, 1],
             )?;
         }
         rec.end_pass();
         let t = rec.submit()?;
         self.timings.passes.extend(t.passes);
         self.passes += 1;
-        let n_slots = dispatches.len() as u64 * groups as u64;
-        let bytes = ctx.read_buffer(&self.partials, 0, 4 * stats as u64 * n_slots)?;
+        let bytes = ctx.read_buffer(&self.partials, 0, 4 * stats as u64 * slots as u64)?;
         let vals: &[f32] = bytemuck::cast_slice(&bytes);
         let mut sums = vec![0.0f64; stats];
         for slot in vals.chunks_exact(stats) {
@@ -342,7 +410,8 @@ impl<'a> GpuEmData<'a> {
             n: vec![0.0; k],
             s: vec![[0.0; 2]; k],
             m: vec![[0.0; 3]; k],
-            loglik: sums[6 * k],
+            // The shader sums log₂ p(x).
+            loglik: sums[6 * k] * std::f64::consts::LN_2,
         };
         for j in 0..k {
             let o = 6 * j;
@@ -466,5 +535,23 @@ impl<C: super::EmData> super::EmData for GpuEm<'_, C> {
         cands: &[super::Candidate],
     ) -> super::error::Result<Vec<super::SuffStats>> {
         self.cpu.accumulate_candidates(cands)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::dispatch_groups;
+
+    /// Workgroup choice: the floor, the fill rule and the caller's cap, in that order.
+    #[test]
+    fn dispatch_groups_follows_size_floor_and_cap() {
+        assert_eq!(dispatch_groups(0, 256), 16);
+        assert_eq!(dispatch_groups(5000, 256), 16);
+        // 1e6 pairs / (64 invocations × 128 pairs) = 122.07 → 123.
+        assert_eq!(dispatch_groups(1_000_000, 256), 123);
+        assert_eq!(dispatch_groups(100_000_000, 256), 256);
+        assert_eq!(dispatch_groups(5000, 7), 7);
+        assert_eq!(dispatch_groups(0, 1), 1);
+        assert_eq!(dispatch_groups(100_000_000, 0), 1);
     }
 }
