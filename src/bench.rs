@@ -415,8 +415,10 @@ pub fn bench_em(cli: &Cli, a: &BenchEmArgs) -> Result<()> {
                         continue;
                     }
                     let t = Instant::now();
-                    let g = GpuEmData::from_histogram(&ctx, &h, 256)?;
-                    let mut d = GpuEm::new(g, GroupedData::from_histogram(&h)?);
+                    // The same groups as the CPU row (atoms split out), as `voxmix fit` uses.
+                    let twin = GroupedData::from_histogram_atoms(&h, &atoms)?;
+                    let g = GpuEmData::from_groups(&ctx, twin.groups(), 256)?;
+                    let mut d = GpuEm::new(g, twin);
                     let r =
                         gmm::greedy_em(&mut d, GreedyTarget::K(k), &params, &mut gmm::no_progress);
                     let wall = t.elapsed().as_secs_f64();

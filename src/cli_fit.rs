@@ -75,8 +75,9 @@ pub struct FitArgs {
     /// Workgroups of the GPU EM pass.
     #[arg(long, default_value_t = 256)]
     pub workgroups: u32,
-    /// Histogram fits: insert components greedily on the 2×2-merged histogram, then run EM
-    /// at full resolution (1.2–2× faster at equal quality in benches/results).
+    /// Histogram fits: insert components greedily on the histogram merged down to 64 bins a
+    /// side, then run EM at each finer level up to full resolution (k = 8 at B = 256: 27–42 ms
+    /// against 57–126 ms, within 2.3e-4 nats of voxel EM, in benches/results/em.md).
     #[arg(long)]
     pub coarse_to_fine: bool,
     /// Hide the components that cover the background (the mean feature vector of the
