@@ -554,16 +554,22 @@ fn with_em_data<T>(
             d.destroy();
             r?
         }
+        // Histogram EM with the atoms split out (exact feature vectors many voxels share, e.g.
+        // a constant background), as `voxmix fit` does; the GPU pass reads the twin's groups.
         (Method::Histogram, Some(ctx), _) => {
-            let gd = GpuEmData::from_histogram(ctx, &prep.hist, workgroups)
+            let twin = GroupedData::from_histogram_atoms(&prep.hist, &pipeline::atoms(prep))?;
+            let gd = GpuEmData::from_groups(ctx, twin.groups(), workgroups)
                 .map_err(PipelineError::from)?;
-            let mut d = GpuEm::new(gd, GroupedData::from_histogram(&prep.hist)?);
+            let mut d = GpuEm::new(gd, twin);
             let r = f(&mut d);
             d.destroy();
             r?
         }
         (Method::Voxels, _, _) => f(&mut PointData::new(&prep.host, None)?)?,
-        (Method::Histogram, _, _) => f(&mut GroupedData::from_histogram(&prep.hist)?)?,
+        (Method::Histogram, _, _) => f(&mut GroupedData::from_histogram_atoms(
+            &prep.hist,
+            &pipeline::atoms(prep),
+        )?)?,
     })
 }
 
