@@ -285,7 +285,15 @@ fn all_features_in_one_bin() {
     let (m, c) = (h.bin_mean(b).unwrap(), h.bin_cov(b).unwrap());
     let got = &r.mixture.comps[0];
     assert!((got.mean[0] - m[0]).abs() < 1e-14 && (got.mean[1] - m[1]).abs() < 1e-14);
-    assert!((got.cov[0] - c[0] - r.reg_covar).abs() < 1e-15 && (got.cov[1] - c[1]).abs() < 1e-15);
+    // The bin's exact covariance with its eigenvalues floored at reg_covar.
+    let want = voxmix::gmm::em::floor_eigenvalues(c[0], c[1], c[2], r.reg_covar);
+    for q in 0..3 {
+        assert!(
+            (got.cov[q] - want[q]).abs() < 1e-15,
+            "{q}: {:?} vs {want:?}",
+            got.cov
+        );
+    }
     let gr = greedy_em(&mut d, GreedyTarget::K(3), &p(3), &mut no_progress).unwrap();
     check(&gr.fit);
     assert_eq!(gr.fit.mixture.k(), 1);
@@ -443,4 +451,66 @@ fn far_outlier_does_not_underflow() {
     .unwrap();
     check(&r);
     assert!(r.mean_loglik.is_finite());
+}
+
+/// The regularized M-step floors eigenvalues (`gmm::em::floor_eigenvalues`): the result has
+/// every eigenvalue ≥ the floor, keeps the eigenvectors, leaves a covariance above the floor
+/// untouched, and maximizes the Gaussian M-step objective Q(Σ) = −ln|Σ| − tr(SΣ⁻¹) over
+/// {Σ ⪰ floor·I} (checked against random members of that set) — which is what makes EM with
+/// regularization monotone.
+#[test]
+fn eigenvalue_floor_is_the_constrained_m_step() {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
+    let q = |s: [f64; 3], c: [f64; 3]| {
+        let det = c[0] * c[2] - c[1] * c[1];
+        -det.ln() - (s[0] * c[2] - 2.0 * s[1] * c[1] + s[2] * c[0]) / det
+    };
+    let spd = |rng: &mut rand_chacha::ChaCha8Rng, lo: f64, scale: f64| {
+        let th: f64 = rng.random_range(0.0..std::f64::consts::PI);
+        let (a, b) = (
+            lo + scale * rng.random::<f64>(),
+            lo + scale * rng.random::<f64>(),
+        );
+        let (c, s) = (th.cos(), th.sin());
+        [
+            a * c * c + b * s * s,
+            (a - b) * c * s,
+            a * s * s + b * c * c,
+        ]
+    };
+    for case in 0..500 {
+        let f = 10f64.powf(rng.random_range(-9.0..-2.0));
+        // S from rank 0 (all zero) to well above the floor.
+        let s = match case % 4 {
+            0 => [0.0; 3],
+            1 => spd(&mut rng, 0.0, f),
+            2 => spd(&mut rng, 0.0, 100.0 * f),
+            _ => spd(&mut rng, 2.0 * f, 100.0 * f),
+        };
+        let r = voxmix::gmm::em::floor_eigenvalues(s[0], s[1], s[2], f);
+        let mid = 0.5 * (r[0] + r[2]);
+        let half = (0.25 * (r[0] - r[2]).powi(2) + r[1] * r[1]).sqrt();
+        assert!(
+            mid - half >= f * (1.0 - 1e-9),
+            "case {case}: {r:?} below {f}"
+        );
+        // Same eigenvectors: R and S commute.
+        let comm = r[0] * s[1] + r[1] * s[2] - (s[0] * r[1] + s[1] * r[2]);
+        assert!(
+            comm.abs() <= 1e-9 * (r[0] + r[2]) * (s[0] + s[2] + f),
+            "case {case}"
+        );
+        if case % 4 == 3 {
+            assert_eq!(r, s, "case {case}: above the floor must be untouched");
+        }
+        let best = q(s, r);
+        for _ in 0..20 {
+            let c = spd(&mut rng, f, 100.0 * f);
+            assert!(
+                q(s, c) <= best + 1e-9 * best.abs(),
+                "case {case}: {c:?} beats {r:?}"
+            );
+        }
+    }
 }

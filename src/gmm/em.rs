@@ -152,9 +152,30 @@ pub fn data_moments(data: &mut dyn EmData) -> Result<Moments> {
     })
 }
 
-/// The M-step for component j: mean = shift + s/n, cov = m/n − d dᵀ + reg·I (d = s/n).
-/// Rounding is kept from making the covariance indefinite (diagonal clamped at 0,
-/// |xy| ≤ √(xx·yy)) before adding `reg`.
+/// Symmetric 2×2 [xx, xy, yy] with its eigenvalues raised to at least `floor`, eigenvectors
+/// kept: the maximizer of the Gaussian M-step objective over {Σ ⪰ floor·I}. Unlike adding
+/// floor·I (scikit-learn's reg_covar), this is a generalized M-step — the previous Σ lies in
+/// the same set — so EM stays monotone also while a component sits at the floor (adding
+/// floor·I lowers Q when S ≪ floor: ln(1+u) + u/(1+u) > u for u = S/floor small).
+pub fn floor_eigenvalues(xx: f64, xy: f64, yy: f64, floor: f64) -> [f64; 3] {
+    let mid = 0.5 * (xx + yy);
+    let half = (0.25 * (xx - yy) * (xx - yy) + xy * xy).sqrt();
+    let (l1, l2) = (mid + half, mid - half);
+    if l2 >= floor {
+        return [xx, xy, yy];
+    }
+    let (f1, f2) = (l1.max(floor), l2.max(floor));
+    if half <= 0.0 {
+        return [f1, 0.0, f1];
+    }
+    // Σ' = f2·I + (f1 − f2)·v vᵀ with v the major eigenvector: v vᵀ = (S − l2 I)/(l1 − l2).
+    let g = (f1 - f2) / (l1 - l2);
+    [f2 + g * (xx - l2), g * xy, f2 + g * (yy - l2)]
+}
+
+/// The M-step for component j: mean = shift + s/n, cov = m/n − d dᵀ (d = s/n) with its
+/// eigenvalues floored at `reg` ([`floor_eigenvalues`]). Rounding is kept from making the
+/// covariance indefinite (diagonal clamped at 0, |xy| ≤ √(xx·yy)) before the floor.
 ///
 /// # Errors
 /// [`GmmError::Covariance`] if the result is not positive definite (only possible with
@@ -174,7 +195,7 @@ pub fn m_step_component(
     let xy = (m[1] / n - d[0] * d[1]).clamp(-lim, lim);
     Gaussian2::with_index(
         [shift[0] + d[0], shift[1] + d[1]],
-        [xx + reg, xy, yy + reg],
+        floor_eigenvalues(xx, xy, yy, reg),
         j,
     )
 }

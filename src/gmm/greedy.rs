@@ -308,7 +308,7 @@ fn insert_one(
             let yy = (st.m[0][2] / n - d[1] * d[1]).max(0.0);
             let lim = (xx * yy).sqrt();
             let xy = (st.m[0][1] / n - d[0] * d[1]).clamp(-lim, lim);
-            match Gaussian2::new(mean, [xx + ctx.reg, xy, yy + ctx.reg]) {
+            match Gaussian2::new(mean, super::em::floor_eigenvalues(xx, xy, yy, ctx.reg)) {
                 Ok(g) => cands[c] = Candidate { alpha: a, comp: g },
                 Err(_) => {
                     alive[c] = false;

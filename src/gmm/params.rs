@@ -8,10 +8,12 @@
 //!   and per-voxel log-likelihoods of feature spaces are large (2–10 nats); on the engine
 //!   volume 1e-6 instead of 1e-5 changes the per-voxel log-likelihood by 3e-4 nats.
 //! - `max_iter = 500` EM iterations (M-steps) per EM run.
-//! - `reg_covar = Relative(1e-6)`: λ = 1e-6 · max(tr Cov(data), 1e-6) is added to the
-//!   diagonal of every covariance after each M-step (so the smallest possible standard
-//!   deviation is 1e-6 in normalized units, well above f32 feature rounding, 6e-8).
-//!   `Absolute(λ)` adds λ itself (the CLI flag `--reg-covar`, in normalized feature units²).
+//! - `reg_covar = Relative(1e-6)`: λ = 1e-6 · max(tr Cov(data), 1e-6) is the floor of every
+//!   covariance eigenvalue after each M-step (so the smallest possible variance is λ, well
+//!   above f32 feature rounding). `Absolute(λ)` uses λ itself (the CLI flag `--reg-covar`, in
+//!   normalized feature units²). Flooring, not adding λ·I as scikit-learn does, keeps EM
+//!   monotone ([`crate::gmm::em::floor_eigenvalues`]): adding λ·I lowered the log-likelihood
+//!   by up to 0.02 nats/voxel over a voxel EM run on resampled volumes with a (0, 0) spike.
 //! - `seed = 0`, `n_init = 1` (k-means++ restarts of [`crate::gmm::fit`], best kept).
 //! - greedy EM: `greedy_worst = 4` candidates at the worst-explained data besides the two
 //!   split candidates per component, `partial_iter = 4` partial-EM updates per candidate,
