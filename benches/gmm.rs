@@ -37,16 +37,7 @@ fn benches(c: &mut Criterion) {
         let mut d = PointData::new(&prep.host, None).expect("points");
         b.iter(|| d.accumulate(&mix, &means).expect("pass"))
     });
-    let comps: Vec<PassComponent> = mix
-        .weights
-        .iter()
-        .zip(&mix.comps)
-        .map(|(&w, g)| PassComponent {
-            weight: w,
-            mean: g.mean,
-            cov: g.cov,
-        })
-        .collect();
+    let comps = PassComponent::from_mixture(&mix);
     let mut gd = GpuEmData::from_features(&ctx, prep.gpu.as_ref().expect("gpu features"), 256)
         .expect("gpu data");
     c.bench_function("voxel E-step k=8 (GPU, 381k voxels)", |b| {

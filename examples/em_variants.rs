@@ -117,16 +117,7 @@ fn main() -> Result<()> {
         let mut gd = GroupedData::from_histogram(f.histogram.as_ref().context("hist")?)?;
         let r = gmm::greedy_em(&mut gd, GreedyTarget::K(k), &p, &mut gmm::no_progress)?;
         let mix = r.fit.mixture;
-        let comps: Vec<PassComponent> = mix
-            .weights
-            .iter()
-            .zip(&mix.comps)
-            .map(|(&w, g)| PassComponent {
-                weight: w,
-                mean: g.mean,
-                cov: g.cov,
-            })
-            .collect();
+        let comps = PassComponent::from_mixture(&mix);
         // Variants take the built-in pass's component records (log₂ units, see estep.comp)
         // and return the log-likelihood in log₂ units as it does.
         // EMV_OLD_LAYOUT: records and log-likelihood in nats as before commit 65ae7f9

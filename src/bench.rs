@@ -756,7 +756,7 @@ pub fn plot_xy(
 #[derive(Clone, Debug, Serialize)]
 pub struct RenderRow {
     pub table: String,
-    /// `fitted` (the model as fitted, heaviest component hidden) or `narrow` (its visible
+    /// `fitted` (the model as fitted, background hidden) or `narrow` (its visible
     /// ETFs' radii scaled by [`NARROW`], as a user narrows an ETF onto a boundary).
     pub scene: String,
     pub volume: String,
@@ -833,18 +833,13 @@ fn quick_model(ctx: &Context, vol: &Volume, k: usize) -> Result<Model> {
         ["value", "gradient_magnitude"],
         &mut gmm::no_progress,
     );
+    let hist = prep.hist.clone();
     prep.destroy();
     let mut m = out?.model;
     // The paper's opacity = weight makes the dominant (background) component opaque; a
-    // benchmark scene hides the heaviest component so rays see the structures.
-    if let Some((i, _)) = m
-        .components
-        .iter()
-        .enumerate()
-        .max_by(|a, b| a.1.weight.total_cmp(&b.1.weight))
-    {
-        m.components[i].visible = false;
-    }
+    // benchmark scene hides the background as `voxmix fit --hide-background` does (the
+    // exact-zero spike and the air noise of CT included), so rays see the structures.
+    crate::explore::ops::hide_background(&mut m, &hist);
     Ok(m)
 }
 
@@ -1002,7 +997,7 @@ pub fn bench_render(cli: &Cli, a: &BenchRenderArgs) -> Result<()> {
             .file_name()
             .map(|s| s.to_string_lossy().into_owned())
             .unwrap_or_default();
-        let model = quick_model(&ctx, &vol, 3)?;
+        let model = quick_model(&ctx, &vol, 4)?;
         let mut sc = Scene::new(&ctx, &vol, &model.feature_space)?;
         let scenes = [
             ("fitted", model.clone()),
@@ -1148,8 +1143,8 @@ pub fn bench_render(cli: &Cli, a: &BenchRenderArgs) -> Result<()> {
         .unwrap_or_default();
     let ks: &[usize] = if want("etfs") { &[1, 2, 4, 8, 16] } else { &[] };
     for &k in ks {
-        let mut model = quick_model(&ctx, &vol, (k + 1).max(2))?;
-        // quick_model hides the heaviest; keep exactly k visible.
+        let mut model = quick_model(&ctx, &vol, k + 3)?;
+        // quick_model hides the background; keep k visible (the row counts what is).
         let mut visible = 0;
         for c in &mut model.components {
             if c.visible {

@@ -222,20 +222,9 @@ pub fn cmd_fit(cli: &Cli, a: &FitArgs) -> Result<()> {
         finish_gpu(c)?;
     }
     if a.hide_background {
-        let hist = &picture_data.0;
-        let fullest = (0..hist.len())
-            .max_by(|&i, &j| hist.count[i].total_cmp(&hist.count[j]))
-            .filter(|&i| hist.count[i] > 0.0);
-        if let Some(i) = fullest {
-            let n = hist.count[i];
-            let mode = [hist.sum[i][0] / n, hist.sum[i][1] / n];
-            let hide = crate::explore::ops::background_components(&out.model, mode, 3.0);
-            let names = crate::explore::component_names(&out.model);
-            for (c, name) in out.model.components.iter_mut().zip(&names) {
-                if hide.contains(name) {
-                    c.visible = false;
-                }
-            }
+        if let Some((mode, hide)) =
+            crate::explore::ops::hide_background(&mut out.model, &picture_data.0)
+        {
             eprintln!(
                 "voxmix: hidden as background (they cover the fullest histogram bin, value' {:.4}, gradient' {:.4}): {hide:?}",
                 mode[0], mode[1]

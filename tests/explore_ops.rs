@@ -846,3 +846,57 @@ fn background_components_are_the_modes_side() {
     ]);
     assert!(ops::background_components(&all, [0.03, 0.002], 3.0).is_empty());
 }
+
+/// 8-bit CT: the fullest bin is the exact-zero spike, whose 3σ margin (σ ≈ 2e-4) misses the
+/// air noise next to it. With the Otsu threshold of the value' marginal, the noise (mean on
+/// the background's side, its 3σ ellipse containing the mode) is hidden too, while a broad
+/// material component whose ellipse also reaches the mode stays (its mean is across).
+#[test]
+fn hide_background_takes_the_air_noise_next_to_an_exact_zero_spike() {
+    use voxmix::features::histogram::Histogram2D;
+    let m = model(vec![
+        comp("zeros", 0.32, [0.0, 0.0002], [[4.7e-8, 0.0], [0.0, 7e-7]]),
+        comp(
+            "noise",
+            0.47,
+            [0.0122, 0.0088],
+            [[1.08e-4, 0.0], [0.0, 2.5e-5]],
+        ),
+        comp("metal", 0.21, [0.396, 0.154], [[0.059, 0.0], [0.0, 0.028]]),
+    ]);
+    // The histogram: 40% at zero, 45% air noise in [0, 0.03], 15% material in [0.3, 0.7].
+    let mut h = Histogram2D::new([256, 256]);
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    for _ in 0..4000 {
+        h.add([0.0, 0.0], 1.0);
+    }
+    for _ in 0..4500 {
+        h.add(
+            [rng.random_range(0.0..0.03), rng.random_range(0.0..0.02)],
+            1.0,
+        );
+    }
+    for _ in 0..1500 {
+        h.add(
+            [rng.random_range(0.3..0.7), rng.random_range(0.0..0.4)],
+            1.0,
+        );
+    }
+    let t = ops::otsu_value_threshold(&h).expect("a threshold");
+    assert!(t > 0.03 && t < 0.3, "Otsu threshold {t}");
+    // Without the threshold only the spike goes; with it the noise goes too.
+    assert_eq!(
+        ops::background_components(&m, [0.0, 0.0002], 3.0),
+        vec!["zeros"]
+    );
+    let mut hidden = m.clone();
+    let (mode, names) = ops::hide_background(&mut hidden, &h).expect("a mode");
+    assert!(mode[0] < 1e-3 && mode[1] < 1e-3, "mode {mode:?}");
+    assert_eq!(names, vec!["zeros", "noise"]);
+    let vis: Vec<bool> = hidden.components.iter().map(|c| c.visible).collect();
+    assert_eq!(vis, vec![false, false, true]);
+    // One distinct value: no threshold.
+    let mut flat = Histogram2D::new([8, 8]);
+    flat.add([0.5, 0.5], 3.0);
+    assert_eq!(ops::otsu_value_threshold(&flat), None);
+}

@@ -346,8 +346,25 @@ pub fn remove(model: &Model, name: &str) -> Result<(Model, Undo), OpError> {
 /// every component whose mean value' lies on the mode's side of the value axis (the nearer
 /// end of [0, 1]) up to 3σ past the mode — the core, exact-zero spikes below it, the noise
 /// around it — while the materials across the axis stay. What `voxmix fit
-/// --hide-background` does; nothing is hidden when every component qualifies.
+/// --hide-background` does (with the threshold rule of [`background_components_split`]);
+/// nothing is hidden when every component qualifies.
 pub fn background_components(model: &Model, mode: [f64; 2], sigmas: f64) -> Vec<String> {
+    background_components_split(model, mode, sigmas, None)
+}
+
+/// [`background_components`] plus, given a value' threshold between background and
+/// materials (e.g. [`otsu_value_threshold`]), every component whose mean lies on the mode's
+/// side of the threshold and whose `sigmas` ellipse contains the mode. This catches the
+/// noise around an exact-zero background: on 8-bit CT the core at the mode is the zero
+/// spike itself (σ ≈ 2e-4), whose margin misses the air-noise component next to it, which
+/// then fogs every rendering. A broad material component that reaches the mode stays
+/// visible as long as its mean is across the threshold.
+pub fn background_components_split(
+    model: &Model,
+    mode: [f64; 2],
+    sigmas: f64,
+    threshold: Option<f64>,
+) -> Vec<String> {
     let names = component_names(model);
     // ln w_j N(mode; μ_j, Σ_j) up to the common −ln 2π, with |Σ|^½ = l00·l11.
     let core = model
@@ -370,11 +387,20 @@ pub fn background_components(model: &Model, mode: [f64; 2], sigmas: f64) -> Vec<
         .iter()
         .zip(&names)
         .filter(|(c, _)| {
-            if low_side {
+            let margin = if low_side {
                 c.mean[0] <= mode[0] + sigmas * sd
             } else {
                 c.mean[0] >= mode[0] - sigmas * sd
-            }
+            };
+            let split = threshold.is_some_and(|t| {
+                let modes_side = if low_side {
+                    c.mean[0] < t
+                } else {
+                    c.mean[0] > t
+                };
+                modes_side && mahalanobis2(c, mode).is_some_and(|d2| d2 <= sigmas * sigmas)
+            });
+            margin || split
         })
         .map(|(_, n)| n.clone())
         .collect();
@@ -383,6 +409,60 @@ pub fn background_components(model: &Model, mode: [f64; 2], sigmas: f64) -> Vec<
     } else {
         hits
     }
+}
+
+/// Otsu's threshold on the value' marginal of a histogram (the bin means weighted by their
+/// counts): the value' that best splits the voxels into two classes, here background and
+/// materials. `None` for a histogram with fewer than two distinct bin means.
+pub fn otsu_value_threshold(hist: &crate::features::histogram::Histogram2D) -> Option<f64> {
+    let mut bins: Vec<(f64, f64)> = (0..hist.len())
+        .filter(|&i| hist.count[i] > 0.0)
+        .map(|i| (hist.sum[i][0] / hist.count[i], hist.count[i]))
+        .collect();
+    bins.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let total: f64 = bins.iter().map(|b| b.1).sum();
+    let first: f64 = bins.iter().map(|b| b.0 * b.1).sum();
+    let mut w = 0.0;
+    let mut m = 0.0;
+    let mut best: Option<(f64, f64)> = None;
+    for pair in bins.windows(2) {
+        w += pair[0].1;
+        m += pair[0].0 * pair[0].1;
+        if pair[1].0 <= pair[0].0 {
+            continue; // no split between equal values
+        }
+        let (p, q) = (w / total, 1.0 - w / total);
+        // Between-class variance p·q·(μ₀ − μ₁)², from the running sums.
+        let d = m / w - (first - m) / (total - w);
+        let sb = p * q * d * d;
+        if best.map_or(true, |b| sb > b.0) {
+            best = Some((sb, 0.5 * (pair[0].0 + pair[1].0)));
+        }
+    }
+    best.map(|b| b.1)
+}
+
+/// Hides the background components of `model` ([`background_components_split`], 3σ, with
+/// the mode from the fullest bin of `hist` and [`otsu_value_threshold`]); returns the mode
+/// and the names hidden (none for an empty histogram). What `voxmix fit --hide-background`
+/// and the benchmark scenes do.
+pub fn hide_background(
+    model: &mut Model,
+    hist: &crate::features::histogram::Histogram2D,
+) -> Option<([f64; 2], Vec<String>)> {
+    let fullest = (0..hist.len())
+        .max_by(|&i, &j| hist.count[i].total_cmp(&hist.count[j]))
+        .filter(|&i| hist.count[i] > 0.0)?;
+    let n = hist.count[fullest];
+    let mode = [hist.sum[fullest][0] / n, hist.sum[fullest][1] / n];
+    let hide = background_components_split(model, mode, 3.0, otsu_value_threshold(hist));
+    let names = component_names(model);
+    for (c, name) in model.components.iter_mut().zip(&names) {
+        if hide.contains(name) {
+            c.visible = false;
+        }
+    }
+    Some((mode, hide))
 }
 
 /// Squared Mahalanobis distance of `x` from component `c`, or `None` if Σ is not SPD.

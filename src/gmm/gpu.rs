@@ -88,6 +88,21 @@ pub struct PassComponent {
     pub cov: [f64; 3],
 }
 
+impl PassComponent {
+    /// The components of a mixture, in order.
+    pub fn from_mixture(mix: &super::Mixture) -> Vec<Self> {
+        mix.weights
+            .iter()
+            .zip(&mix.comps)
+            .map(|(&w, g)| Self {
+                weight: w,
+                mean: g.mean,
+                cov: g.cov,
+            })
+            .collect()
+    }
+}
+
 enum Source {
     /// Borrowed feature chunks: (buffer index into `chunks`, count).
     Points,
@@ -489,16 +504,7 @@ impl<C: super::EmData> super::EmData for GpuEm<'_, C> {
             // Beyond the register budget of the GPU pass: the CPU twin takes over.
             return self.cpu.accumulate(mix, shifts);
         }
-        let comps: Vec<PassComponent> = mix
-            .weights
-            .iter()
-            .zip(&mix.comps)
-            .map(|(&w, g)| PassComponent {
-                weight: w,
-                mean: g.mean,
-                cov: g.cov,
-            })
-            .collect();
+        let comps = PassComponent::from_mixture(mix);
         let st = self.gpu.pass(&comps).map_err(device)?;
         if !st.loglik.is_finite() || st.n.iter().any(|x| !x.is_finite()) {
             return Err(super::GmmError::InvalidData(

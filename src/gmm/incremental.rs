@@ -11,7 +11,9 @@
 //!   and covariance Σ̂_{t,j}:
 //!   - n'_j = a_j + n_j,  π'_j = n'_j / Σ_l n'_l,
 //!   - μ'_j = (a_j μ_{t,j} + Σ_i r_ij x_i) / n'_j,
-//!   - Σ'_j = (a_j [Σ̂_{t,j} + (μ_{t,j} − μ'_j)(μ_{t,j} − μ'_j)ᵀ] + Σ_i r_ij (x_i − μ'_j)(x_i − μ'_j)ᵀ) / n'_j + reg·I.
+//!   - Σ'_j = floor_reg((a_j [Σ_{t,j} + (μ_{t,j} − μ'_j)(μ_{t,j} − μ'_j)ᵀ] + Σ_i r_ij (x_i − μ'_j)(x_i − μ'_j)ᵀ) / n'_j),
+//!     with floor_reg raising the eigenvalues to at least reg (the regularization of every
+//!     EM M-step of this crate, [`super::em::floor_eigenvalues`]).
 //!
 //!   Computed without E[x²] − E[x]²: the statistics arrive about the current mean c_j
 //!   (s = Σ r (x − c), m = Σ r (x − c)(x − c)ᵀ); the new data's scatter about its own mean
@@ -19,9 +21,10 @@
 //!   small because c_j is close to x̄_j), and the two groups are merged by the pairwise
 //!   (Chan et al.) rule n'Σ' = a Σ̂_t + W + (a n / n') (μ_t − x̄)(μ_t − x̄)ᵀ, which is the
 //!   formula above with every term positive semi-definite.
-//! - **Σ̂_{t,j} = Σ_{t,j} − reg·I** (clamped to positive semi-definite): the regularization
-//!   of step t is not carried over as data, so that a converged model is an exact fixed point
-//!   on stationary data (see below) instead of growing by reg/2 per step.
+//! - **The previous covariance is carried over as it is.** The floor keeps eigenvectors and
+//!   only raises eigenvalues below reg, so a converged model is an exact fixed point on
+//!   stationary data (see below); adding reg·I instead would grow Σ by reg/2 per step unless
+//!   the previous step's reg were subtracted first.
 //! - **λ ∈ [0, 1]** ([`IncrementalParams::memory`]): 1 is the paper's scheme (the previous
 //!   step weighs as much as the new one), 0 is plain EM warm-started from Θ_t (identical to
 //!   [`crate::gmm::em`] from Θ_t).
@@ -33,16 +36,20 @@
 //!
 //! # What is monotone
 //! The blended M-step is the exact maximizer of the *penalized* (MAP) objective
-//! F(Θ) = Σ_i ln p(x_i | Θ) + Σ_j a_j [ln π_j + ln N(μ_{t,j} | μ_j, Σ_j) − ½ tr(Σ_j⁻¹ Σ̂_{t,j})]
+//! F(Θ) = Σ_i ln p(x_i | Θ) + Σ_j a_j [ln π_j + ln N(μ_{t,j} | μ_j, Σ_j) − ½ tr(Σ_j⁻¹ Σ_{t,j})]
 //! given the responsibilities: the penalty is the log of a conjugate (Dirichlet ×
 //! normal-inverse-Wishart-like) prior, or equivalently k pseudo-groups hard-assigned to their
-//! component. EM for a MAP estimate never decreases F, so F/N_{t+1} (the
-//! [`StepFit::objective_trace`]) is monotone up to the second-order effect of adding reg
-//! after the M-step; the plain log-likelihood of the new data alone is *not* monotone
+//! component. With the covariances constrained to {Σ ⪰ reg·I}, the floored blend is the
+//! constrained maximizer (the argument of [`super::em::floor_eigenvalues`] with the
+//! pseudo-observations' scatter added), so EM for this MAP estimate never decreases F and
+//! F/N_{t+1} (the [`StepFit::objective_trace`]) is monotone; the plain log-likelihood of the
+//! new data alone is *not* monotone
 //! (the prior pulls against it). The driver converges on |ΔF/N_{t+1}| < tol.
 //!
 //! Stationary data: if Θ* is a converged EM fixed point on X and step t+1 is X again, then
-//! E = n, x̄_j = μ*_j and W/n = Σ*_j − reg, so the blend returns Θ* exactly.
+//! E = n, x̄_j = μ*_j and floor_reg(W/n) = Σ*_j; the blend (Σ*_j + W/n)/2 has Σ*_j's
+//! eigenvectors and, along a floored direction, an eigenvalue between W/n's and reg, so
+//! floor_reg returns Σ*_j: Θ* is reproduced exactly.
 //!
 //! Behaviour: with λ = 1 a component whose data move by v per step lags behind by about v
 //! (the lag L obeys L' ≈ (L + v)/2, tested), and after an abrupt change of the feature space
@@ -55,7 +62,9 @@
 use std::ops::Range;
 
 use super::data::{EmData, FeaturePoint, PointData, SuffStats};
-use super::em::{data_moments, em, m_step_component, Progress, ProgressFn, Stage};
+use super::em::{
+    data_moments, em, floor_eigenvalues, m_step_component, Progress, ProgressFn, Stage,
+};
 use super::error::{GmmError, Result};
 use super::gaussian::{Gaussian2, Mixture};
 use super::params::{EmValidParams, DEAD_FRACTION};
@@ -143,21 +152,13 @@ pub fn cumulative_posteriors(data: &mut dyn EmData, mix: &Mixture) -> Result<Vec
     Ok(data.accumulate(mix, &mix.means())?.n)
 }
 
-/// Σ − reg·I, clamped to positive semi-definite.
-fn strip_reg(cov: [f64; 3], reg: f64) -> [f64; 3] {
-    let xx = (cov[0] - reg).max(0.0);
-    let yy = (cov[2] - reg).max(0.0);
-    let lim = (xx * yy).sqrt();
-    [xx, cov[1].clamp(-lim, lim), yy]
-}
-
-/// The penalty Σ_j a_j [ln π_j + ln N(μ_t | μ_j, Σ_j) − ½ tr(Σ_j⁻¹ Σ̂_t)] at `mix`.
-fn penalty(mix: &Mixture, prior: &Mixture, a: &[f64], reg: f64) -> f64 {
+/// The penalty Σ_j a_j [ln π_j + ln N(μ_t | μ_j, Σ_j) − ½ tr(Σ_j⁻¹ Σ_t)] at `mix`.
+fn penalty(mix: &Mixture, prior: &Mixture, a: &[f64]) -> f64 {
     let mut p = 0.0;
     for j in 0..mix.k() {
         if a[j] > 0.0 {
             let g = &mix.comps[j];
-            let sh = strip_reg(prior.comps[j].cov, reg);
+            let sh = prior.comps[j].cov;
             p += a[j]
                 * (mix.weights[j].ln() + g.log_pdf(prior.comps[j].mean) - 0.5 * g.trace_prec(sh));
         }
@@ -196,15 +197,11 @@ fn blended_m_step(
             continue;
         }
         let pm = prior.comps[j].mean;
-        let sh = strip_reg(prior.comps[j].cov, reg);
+        let sh = prior.comps[j].cov;
         if !alive {
-            // Only the pseudo-observations: the previous parameters (plus this step's reg).
+            // Only the pseudo-observations: the previous parameters.
             weights.push(a[j]);
-            comps.push(Gaussian2::with_index(
-                pm,
-                [sh[0] + reg, sh[1], sh[2] + reg],
-                j,
-            )?);
+            comps.push(prior.comps[j]);
             continue;
         }
         let np = a[j] + n;
@@ -226,7 +223,11 @@ fn blended_m_step(
         let xy = (a[j] * sh[1] + wxy + f * e[0] * e[1]) / np;
         let yy = (a[j] * sh[2] + wyy + f * e[1] * e[1]) / np;
         weights.push(np);
-        comps.push(Gaussian2::with_index(mean, [xx + reg, xy, yy + reg], j)?);
+        comps.push(Gaussian2::with_index(
+            mean,
+            floor_eigenvalues(xx, xy, yy, reg),
+            j,
+        )?);
     }
     Ok((Mixture::new(weights, comps)?, dying))
 }
@@ -283,7 +284,7 @@ pub fn step(
     loop {
         let shifts = mix.means();
         let st = data.accumulate(&mix, &shifts)?;
-        let obj = (st.loglik + penalty(&mix, &prior.mixture, &a, reg)) / st.weight;
+        let obj = (st.loglik + penalty(&mix, &prior.mixture, &a)) / st.weight;
         if !obj.is_finite() {
             return Err(GmmError::InvalidData(format!(
                 "incremental EM objective is {obj} at iteration {iterations}"
@@ -522,6 +523,49 @@ mod tests {
     }
 
     #[test]
+    fn model_with_a_component_at_the_floor_is_a_fixed_point() {
+        // Stiff case: 40% of the points at one exact feature vector (background zeros), so
+        // one component collapses onto the reg floor. The floored blend must reproduce the
+        // converged model exactly (adding reg·I to a blend of floored covariances would not),
+        // and the penalized objective must not decrease.
+        let truth = mix_at(&[[0.5, 0.6], [0.8, 0.3]], 0.004);
+        let (mut x, _) = sample_mixture(&truth, 3000, 11);
+        x.extend(std::iter::repeat([0.0, 0.0]).take(2000));
+        let p = params(1e-13, 1.0);
+        let mut d = PointData::new(&x, None).unwrap();
+        let start = mix_at(&[[0.01, 0.01], [0.5, 0.6], [0.8, 0.3]], 0.004);
+        let base = em(&mut d, start, &p.em, &mut no_progress).unwrap();
+        assert!(base.converged);
+        let reg = p.em.reg_covar().resolve({
+            let m = data_moments(&mut d).unwrap();
+            m.cov[0] + m.cov[2]
+        });
+        let atom = base
+            .mixture
+            .comps
+            .iter()
+            .position(|g| g.mean[0].abs() < 1e-9 && g.mean[1].abs() < 1e-9)
+            .expect("a component on the atom");
+        let c = base.mixture.comps[atom].cov;
+        assert!(
+            (c[0] - reg).abs() <= 1e-12 * reg && (c[2] - reg).abs() <= 1e-12 * reg,
+            "atom component at the floor: {c:?}, reg {reg}"
+        );
+        let prior = Prior {
+            mass: cumulative_posteriors(&mut d, &base.mixture).unwrap(),
+            mixture: base.mixture.clone(),
+        };
+        for memory in [1.0, 0.5] {
+            let inc = step(&mut d, &prior, &params(1e-13, memory), &mut no_progress).unwrap();
+            let diff = max_diff(&inc.mixture, &base.mixture);
+            assert!(diff < 1e-7, "λ = {memory}: moved by {diff}");
+            for w in inc.objective_trace.windows(2) {
+                assert!(w[1] >= w[0] - 1e-12, "objective decreased: {w:?}");
+            }
+        }
+    }
+
+    #[test]
     fn blend_matches_pooled_moments() {
         // One component, λ = 1, responsibilities exactly 1: the blended M-step must equal the
         // weighted pooled mean and covariance of (pseudo-group, data), computed directly.
@@ -564,7 +608,7 @@ mod tests {
             (a * mu_t[0] + n * mean1[0]) / (a + n),
             (a * mu_t[1] + n * mean1[1]) / (a + n),
         ];
-        let sh = strip_reg(m0.mixture.comps[0].cov, reg);
+        let sh = m0.mixture.comps[0].cov;
         let dt = [mu_t[0] - mu[0], mu_t[1] - mu[1]];
         let mut c = [
             a * (sh[0] + dt[0] * dt[0]),
@@ -581,7 +625,7 @@ mod tests {
         for q in 0..2 {
             assert!((g.mean[q] - mu[q]).abs() < 1e-13);
         }
-        let want = [c[0] / (a + n) + reg, c[1] / (a + n), c[2] / (a + n) + reg];
+        let want = floor_eigenvalues(c[0] / (a + n), c[1] / (a + n), c[2] / (a + n), reg);
         for q in 0..3 {
             assert!(
                 (g.cov[q] - want[q]).abs() < 1e-13,
