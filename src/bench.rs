@@ -789,6 +789,27 @@ pub const NARROW: f64 = 0.25;
 /// Components centred below this normalized value are air (hidden in the `narrow` scene).
 pub const AIR_VALUE: f64 = 0.02;
 
+/// Gradient variance of the `value` scene's ETFs: τ changes by < 5e-5 over gradient' ∈ [0, 1].
+pub const VALUE_ONLY_GRADIENT_VAR: f64 = 1e4;
+
+/// The `value` bench scene, a diagnostic of the error study: the [`narrowed`] scene with
+/// every visible ETF made independent of gradient' (value' variance scaled by `radius²`,
+/// no correlation, gradient' variance [`VALUE_ONLY_GRADIENT_VAR`]): a 1D transfer function,
+/// whose feature path along a ray bends far less than the (value', gradient') path, which
+/// arches up through high gradient' at every boundary while the chord between two samples
+/// stays low. It separates the two sources of the analytic mode's error: the linear feature
+/// path (the same here) and the 2D arch (absent here).
+pub fn value_only(m: &Model, radius: f64) -> Model {
+    let mut m = narrowed(m, 1.0);
+    for c in m.components.iter_mut().filter(|c| c.visible) {
+        c.covariance = [
+            [c.covariance[0][0] * radius * radius, 0.0],
+            [0.0, VALUE_ONLY_GRADIENT_VAR],
+        ];
+    }
+    m
+}
+
 /// The `narrow` bench scene, a user's exploration of the fitted model: components centred in
 /// the air (mean value' < [`AIR_VALUE`]; e.g. the engine's exact-zero voxels, which greedy EM
 /// on 8-bit data fits with a σ of 2e-4) hidden, and every other visible component's
@@ -1002,6 +1023,7 @@ pub fn bench_render(cli: &Cli, a: &BenchRenderArgs) -> Result<()> {
         let scenes = [
             ("fitted", model.clone()),
             ("narrow", narrowed(&model, NARROW)),
+            ("value", value_only(&model, NARROW)),
         ];
         let res = (|| -> Result<()> {
             for (scene, model) in &scenes {
@@ -1047,7 +1069,8 @@ pub fn bench_render(cli: &Cli, a: &BenchRenderArgs) -> Result<()> {
                         }
                     }
                 }
-                if !want("peer") {
+                // The value-only scene is a diagnostic of the error study only.
+                if !want("peer") || scene == "value" {
                     continue;
                 }
                 // Full-size frame, step 1, this scene; VTK beside it.
@@ -1143,8 +1166,16 @@ pub fn bench_render(cli: &Cli, a: &BenchRenderArgs) -> Result<()> {
         .unwrap_or_default();
     let ks: &[usize] = if want("etfs") { &[1, 2, 4, 8, 16] } else { &[] };
     for &k in ks {
-        let mut model = quick_model(&ctx, &vol, k + 3)?;
-        // quick_model hides the background; keep k visible (the row counts what is).
+        // quick_model hides the background (on 8-bit CT up to half of the components: the
+        // zero spike and the air noise split into several); fit more until k stay visible,
+        // then keep exactly k (the row counts what is).
+        let max = crate::gmm::gpu::MAX_GPU_COMPONENTS;
+        let mut fit_k = (k + 4).min(max);
+        let mut model = quick_model(&ctx, &vol, fit_k)?;
+        while model.components.iter().filter(|c| c.visible).count() < k && fit_k < max {
+            fit_k = (2 * fit_k).min(max);
+            model = quick_model(&ctx, &vol, fit_k)?;
+        }
         let mut visible = 0;
         for c in &mut model.components {
             if c.visible {
@@ -1279,7 +1310,7 @@ fn t2_summary(rows: &[RenderRow]) -> String {
         .map(|r| (r.volume.clone(), r.scene.clone()))
         .collect();
     keys.dedup();
-    let mut out = String::from("## accuracy target: analytic at d vs numeric at d/4\n\nMet when RMSE(analytic, d) < RMSE(numeric, d/4) and ms(analytic, d) ≤ 1.5 × ms(numeric, d).\n\n| volume | scene | d | RMSE analytic d | RMSE numeric d/4 | ms analytic d / ms numeric d | met |\n|---|---|---|---|---|---|---|\n");
+    let mut out = String::from("## accuracy target: analytic at d vs numeric at d/4\n\nMet when RMSE(analytic, d) < RMSE(numeric, d/4) (accuracy) and ms(analytic, d) ≤ 1.5 × ms(numeric, d) (cost). Also: RMSE of numeric at the same step d.\n\n| volume | scene | d | RMSE analytic d | RMSE numeric d | RMSE numeric d/4 | ms analytic d / ms numeric d | accuracy | cost | met |\n|---|---|---|---|---|---|---|---|---|---|\n");
     for (v, sc) in &keys {
         for d in [2.0, 1.0, 0.5] {
             let (Some(a), Some(n4), Some(n)) = (
@@ -1290,11 +1321,14 @@ fn t2_summary(rows: &[RenderRow]) -> String {
                 continue;
             };
             let (ra, rn) = (a.rmse.unwrap_or(f64::NAN), n4.rmse.unwrap_or(f64::NAN));
+            let rd = n.rmse.unwrap_or(f64::NAN);
             let cost = a.ms_per_frame / n.ms_per_frame;
-            let met = ra < rn && cost <= 1.5;
+            let yes = |b: bool| if b { "yes" } else { "no" };
             out.push_str(&format!(
-                "| {v} | {sc} | {d} | {ra:.2e} | {rn:.2e} | {cost:.2} | {} |\n",
-                if met { "yes" } else { "no" }
+                "| {v} | {sc} | {d} | {ra:.2e} | {rd:.2e} | {rn:.2e} | {cost:.2} | {} | {} | {} |\n",
+                yes(ra < rn),
+                yes(cost <= 1.5),
+                yes(ra < rn && cost <= 1.5)
             ));
         }
     }
@@ -1347,7 +1381,7 @@ fn write_render_outputs(rows: &[RenderRow], dir: &Path, device: &str) -> Result<
     vols.dedup();
     for (i, v) in vols.iter().enumerate() {
         let mut series: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
-        for scene in ["fitted", "narrow"] {
+        for scene in ["fitted", "narrow", "value"] {
             for m in ["analytic", "numeric"] {
                 let pts: Vec<(f64, f64)> = rows
                     .iter()

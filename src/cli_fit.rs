@@ -72,17 +72,21 @@ pub struct FitArgs {
     /// Model to add components to (with --add).
     #[arg(long, value_name = "IN.json")]
     pub model: Option<PathBuf>,
-    /// Workgroups of the GPU EM pass.
+    /// Most workgroups of one GPU EM dispatch: each dispatch takes as many as its data fill
+    /// (64 invocations × 128 items each, at least 16), up to this cap and the device limit.
     #[arg(long, default_value_t = 256)]
     pub workgroups: u32,
     /// Histogram fits: insert components greedily on the histogram merged down to 64 bins a
-    /// side, then run EM at each finer level up to full resolution (k = 8 at B = 256: 27–42 ms
-    /// against 57–126 ms, within 2.3e-4 nats of voxel EM, in benches/results/em.md).
+    /// side, then run EM at each finer level up to full resolution (k = 8 at B = 256: 27–50 ms
+    /// against 58–124 ms, in benches/results/em.md; it can settle in a worse optimum, e.g.
+    /// heptane at B = 512 0.055 nats below plain greedy).
     #[arg(long)]
     pub coarse_to_fine: bool,
-    /// Hide the components that cover the background (the mean feature vector of the
-    /// histogram's fullest bin lies within 3 standard deviations of them): what a user hides
-    /// first. The mixture itself and its log-likelihood are unchanged.
+    /// Hide the components that cover the background: the one that explains the
+    /// histogram's fullest bin best, those between it and the nearer end of the value axis,
+    /// and those on its side of the value' Otsu threshold whose 3σ ellipse contains the
+    /// bin (explore::ops::hide_background): what a user hides first. The mixture itself and
+    /// its log-likelihood are unchanged.
     #[arg(long)]
     pub hide_background: bool,
     /// Output model file.
