@@ -45,15 +45,14 @@ impl Histogram2D {
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
-    /// Bin index along one axis for a coordinate in [0, 1] (clamped).
+    /// Bin index along one axis for a coordinate in [0, 1] (clamped): ⌊x·b⌋ clamped to
+    /// [0, b − 1], NaN to 0. Computed by truncation — equal to the floor for x·b ≥ 0, and
+    /// Rust's saturating cast sends negatives and NaN to 0 — because without SSE4.1 `floor`
+    /// is a libm call, which cost more than the rest of the histogram pass and of
+    /// [`find_atoms`] per voxel.
     #[inline]
     pub fn axis_bin(x: f64, b: usize) -> usize {
-        let i = (x * b as f64).floor();
-        if i <= 0.0 {
-            0
-        } else {
-            (i as usize).min(b - 1)
-        }
+        ((x * b as f64) as usize).min(b - 1)
     }
     /// Linear bin index of a feature vector.
     #[inline]
@@ -188,19 +187,39 @@ pub fn find_atoms(points: &[[f32; 2]], bins: [usize; 2], min_count: f64) -> Vec<
     for t in &summaries {
         sum.merge(t);
     }
-    // Pass 2: exact counts of the kept vectors and bin totals, per chunk, added.
+    // Pass 2: exact counts of the kept vectors and their bins' totals, per chunk, added.
+    // Only bins with a kept vector matter (a few thousand at most), so the counts live in a
+    // compact list indexed through one shared bin → slot table instead of dense per-chunk
+    // arrays of ATOM_SLOTS·B² entries (their zeroing grew with B²).
+    let mut first = vec![u32::MAX; nb]; // bin → index of its first kept slot in `kept`
+    let mut kept: Vec<(usize, u64)> = Vec::new(); // (bin, key)
+    for b in 0..nb {
+        for i in ATOM_SLOTS * b..ATOM_SLOTS * (b + 1) {
+            if sum.cnt[i] > 0 {
+                if first[b] == u32::MAX {
+                    first[b] = kept.len() as u32;
+                }
+                kept.push((b, sum.keys[i]));
+            }
+        }
+    }
     let counts: Vec<(Vec<u64>, Vec<u64>)> = std::thread::scope(|s| {
-        let sum = &sum;
+        let (first, kept) = (&first, &kept);
         let hs: Vec<_> = chunks
             .iter()
             .map(|c| {
                 s.spawn(move || {
-                    let mut exact = vec![0u64; ATOM_SLOTS * nb];
-                    let mut total = vec![0u64; nb];
+                    let mut exact = vec![0u64; kept.len()];
+                    let mut total = vec![0u64; kept.len()];
                     for (k, b, r) in runs(c, &bin) {
-                        total[b] += r;
-                        for i in ATOM_SLOTS * b..ATOM_SLOTS * (b + 1) {
-                            if sum.cnt[i] > 0 && sum.keys[i] == k {
+                        let f = first[b];
+                        if f == u32::MAX {
+                            continue;
+                        }
+                        let f = f as usize;
+                        total[f] += r;
+                        for i in f..(f + ATOM_SLOTS).min(kept.len()) {
+                            if kept[i].0 == b && kept[i].1 == k {
                                 exact[i] += r;
                             }
                         }
@@ -213,26 +232,24 @@ pub fn find_atoms(points: &[[f32; 2]], bins: [usize; 2], min_count: f64) -> Vec<
             .map(|h| h.join().expect("atom count thread panicked"))
             .collect()
     });
-    let mut exact = vec![0u64; ATOM_SLOTS * nb];
-    let mut total = vec![0u64; nb];
+    let mut exact = vec![0u64; kept.len()];
+    let mut total = vec![0u64; kept.len()];
     for (e, t) in &counts {
         exact.iter_mut().zip(e).for_each(|(a, b)| *a += b);
         total.iter_mut().zip(t).for_each(|(a, b)| *a += b);
     }
     let mut out = Vec::new();
-    for b in 0..nb {
-        for i in ATOM_SLOTS * b..ATOM_SLOTS * (b + 1) {
-            let c = exact[i];
-            if sum.cnt[i] > 0 && c as f64 >= min_count.max(2.0) && c < total[b] {
-                let k = sum.keys[i];
-                out.push(Atom {
-                    at: [
-                        f64::from(f32::from_bits((k >> 32) as u32)),
-                        f64::from(f32::from_bits(k as u32)),
-                    ],
-                    count: c as f64,
-                });
-            }
+    for (i, &(b, k)) in kept.iter().enumerate() {
+        let c = exact[i];
+        let bin_total = total[first[b] as usize];
+        if c as f64 >= min_count.max(2.0) && c < bin_total {
+            out.push(Atom {
+                at: [
+                    f64::from(f32::from_bits((k >> 32) as u32)),
+                    f64::from(f32::from_bits(k as u32)),
+                ],
+                count: c as f64,
+            });
         }
     }
     out
@@ -308,7 +325,14 @@ impl Summary {
     fn merge(&mut self, o: &Summary) {
         for b in 0..self.cnt.len() / ATOM_SLOTS {
             let r = ATOM_SLOTS * b..ATOM_SLOTS * (b + 1);
-            let mut all: Vec<(u64, u64)> = Vec::with_capacity(2 * ATOM_SLOTS);
+            // Most bins are empty in the other summary: nothing to merge there (the result
+            // of the rule below is then this summary unchanged). On the stack, since a
+            // per-bin allocation made the merge cost grow with B² (65k–262k bins).
+            if o.cnt[r.clone()].iter().all(|&c| c == 0) {
+                continue;
+            }
+            let mut buf = [(0u64, 0u64); 2 * ATOM_SLOTS];
+            let mut n = 0;
             for (&k, &c) in self.keys[r.clone()]
                 .iter()
                 .zip(&self.cnt[r.clone()])
@@ -317,11 +341,15 @@ impl Summary {
                 if c == 0 {
                     continue;
                 }
-                match all.iter_mut().find(|e| e.0 == k) {
+                match buf[..n].iter_mut().find(|e| e.0 == k) {
                     Some(e) => e.1 += c,
-                    None => all.push((k, c)),
+                    None => {
+                        buf[n] = (k, c);
+                        n += 1;
+                    }
                 }
             }
+            let all = &mut buf[..n];
             all.sort_unstable_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
             let cut = all.get(ATOM_SLOTS).map_or(0, |e| e.1);
             for (s, i) in r.enumerate() {
@@ -351,4 +379,79 @@ fn summarize(
         s.add(b, k, r);
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Histogram2D;
+
+    /// The truncating `axis_bin` is ⌊x·b⌋ clamped to [0, b − 1], with NaN and negatives at 0:
+    /// checked against the floor form on bin edges, their neighbours, out-of-range values and
+    /// random coordinates.
+    #[test]
+    fn axis_bin_is_the_clamped_floor() {
+        let floor_form = |x: f64, b: usize| {
+            let i = (x * b as f64).floor();
+            if i <= 0.0 || i.is_nan() {
+                0
+            } else {
+                (i as usize).min(b - 1)
+            }
+        };
+        let mut xs = vec![
+            0.0,
+            -0.0,
+            -1e-300,
+            -0.5,
+            1.0,
+            1.0 + 1e-12,
+            2.0,
+            f64::NAN,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::MIN_POSITIVE,
+        ];
+        for b in [1usize, 2, 3, 64, 255, 256, 512] {
+            for i in 0..=b {
+                let e = i as f64 / b as f64;
+                xs.extend([e, e.next_down_compat(), e.next_up_compat()]);
+            }
+        }
+        let mut s = 0x9E37_79B9_7F4A_7C15u64;
+        for _ in 0..10_000 {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            xs.push((s >> 11) as f64 / (1u64 << 53) as f64 * 1.2 - 0.1);
+        }
+        for b in [1usize, 2, 3, 64, 255, 256, 512] {
+            for &x in &xs {
+                assert_eq!(
+                    Histogram2D::axis_bin(x, b),
+                    floor_form(x, b),
+                    "x = {x:e}, b = {b}"
+                );
+            }
+        }
+    }
+
+    /// `f64::next_up`/`next_down` are newer than the crate's MSRV.
+    trait NextCompat {
+        fn next_up_compat(self) -> Self;
+        fn next_down_compat(self) -> Self;
+    }
+    impl NextCompat for f64 {
+        fn next_up_compat(self) -> f64 {
+            if self == 0.0 {
+                f64::from_bits(1)
+            } else if self > 0.0 {
+                f64::from_bits(self.to_bits() + 1)
+            } else {
+                f64::from_bits(self.to_bits() - 1)
+            }
+        }
+        fn next_down_compat(self) -> f64 {
+            -(-self).next_up_compat()
+        }
+    }
 }
