@@ -1408,3 +1408,58 @@ fn write_render_outputs(rows: &[RenderRow], dir: &Path, device: &str) -> Result<
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::{narrowed, value_only, AIR_VALUE, NARROW, VALUE_ONLY_GRADIENT_VAR};
+    use crate::gmm::model::Model;
+
+    fn model() -> Model {
+        let json = r#"{"format": "voxmix-model", "version": 1,
+            "feature_space": {"axes": ["value", "gradient_magnitude"],
+                "value_range": [0, 255], "gradient_max": 40.0},
+            "components": [
+              {"name": "air", "weight": 0.5, "mean": [0.01, 0.01],
+               "covariance": [[1e-4, 0.0], [0.0, 1e-4]], "color": [0.5, 0.5, 0.5],
+               "opacity": 0.5, "visible": true},
+              {"name": "bone", "weight": 0.3, "mean": [0.6, 0.2],
+               "covariance": [[0.01, 0.004], [0.004, 0.005]], "color": [0.9, 0.8, 0.7],
+               "opacity": 0.3, "visible": true},
+              {"name": "hidden", "weight": 0.2, "mean": [0.3, 0.1],
+               "covariance": [[0.02, 0.0], [0.0, 0.01]], "color": [0.2, 0.8, 0.3],
+               "opacity": 0.2, "visible": false}]}"#;
+        serde_json::from_str(json).expect("model")
+    }
+
+    /// The bench scenes: `narrow` hides air components and scales visible covariances by
+    /// radius²; `value` keeps only the value' variance (scaled) and makes the ETF
+    /// independent of gradient'. Hidden components stay as they are in both.
+    #[test]
+    fn narrow_and_value_scenes() {
+        let m = model();
+        let n = narrowed(&m, NARROW);
+        assert!(m.components[0].mean[0] < AIR_VALUE && !n.components[0].visible);
+        assert!(n.components[1].visible);
+        let r2 = NARROW * NARROW;
+        for (a, b) in n.components[1]
+            .covariance
+            .iter()
+            .flatten()
+            .zip(m.components[1].covariance.iter().flatten())
+        {
+            assert!((a - b * r2).abs() <= 1e-15);
+        }
+        assert_eq!(n.components[2], m.components[2]);
+        let v = value_only(&m, NARROW);
+        assert!(!v.components[0].visible);
+        assert_eq!(
+            v.components[1].covariance,
+            [[0.01 * r2, 0.0], [0.0, VALUE_ONLY_GRADIENT_VAR]]
+        );
+        assert_eq!(v.components[2], m.components[2]);
+        // τ of the value scene changes by < 5e-5 (relative) over gradient' ∈ [0, 1].
+        let g = v.components[1].mean[1];
+        let worst = (g.max(1.0 - g)).powi(2) / VALUE_ONLY_GRADIENT_VAR;
+        assert!(1.0 - (-0.5 * worst).exp() < 5e-5);
+    }
+}
