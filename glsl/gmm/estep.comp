@@ -10,7 +10,7 @@
 // Throughput (measured on lavapipe, see src/gmm/gpu.rs): the component parameters live in
 // registers for the whole loop (llvmpipe fetches every storage-buffer word lane by lane, so
 // loads inside the voxel loop dominated), work is in log₂ units (exp2/log2 without the
-// extra multiplies), two voxels are fetched per 16-byte load and share one log2.
+// extra multiplies), two voxels are fetched per 16-byte load, and four share one log2.
 // Spaces: normalized feature coordinates (SPEC §2).
 #version 460
 #include "version.glsl"
@@ -105,13 +105,27 @@ void main() {
     uint gid = gl_GlobalInvocationID.x;
     uint stride = gl_NumWorkGroups.x * gl_WorkGroupSize.x;
     if (INPUT == 0u) {
+        // Four voxels (two pairs) per iteration share one log2 and one compensated add:
+        // each sum lies in [1, K], so the product stays below K⁴ ≤ 2²⁰ (K ≤ 32). 12–16% less
+        // CPU per pass than one pair per iteration at K = 2 on lavapipe, the same at K ≥ 4
+        // (examples/em_variants, SPIR-V A/B in one run).
         uint npairs = pc.count / 2u;
-        for (uint t = gid; t < npairs; t += stride) {
-            vec4 x2 = pairs[t];
+        uint nquads = npairs / 2u;
+        for (uint t = gid; t < nquads; t += stride) {
+            vec4 xa = pairs[2u * t];
+            vec4 xb = pairs[2u * t + 1u];
+            float m0, s0, m1, s1, m2, s2, m3, s3;
+            visit(xa.xy, 1.0, vec3(0.0), m0, s0);
+            visit(xa.zw, 1.0, vec3(0.0), m1, s1);
+            visit(xb.xy, 1.0, vec3(0.0), m2, s2);
+            visit(xb.zw, 1.0, vec3(0.0), m3, s3);
+            add_ll(ll, llc, ((m0 + m1) + (m2 + m3)) + log2((s0 * s1) * (s2 * s3)));
+        }
+        if ((npairs & 1u) == 1u && gid == 0u) {
+            vec4 x2 = pairs[npairs - 1u];
             float m0, s0, m1, s1;
             visit(x2.xy, 1.0, vec3(0.0), m0, s0);
             visit(x2.zw, 1.0, vec3(0.0), m1, s1);
-            // One log2 per pair: both sums lie in [1, K], so the product cannot overflow.
             add_ll(ll, llc, (m0 + m1) + log2(s0 * s1));
         }
         if ((pc.count & 1u) == 1u && gid == 0u) {
