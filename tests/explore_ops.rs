@@ -895,6 +895,33 @@ fn hide_background_takes_the_air_noise_next_to_an_exact_zero_spike() {
     assert_eq!(names, vec!["zeros", "noise"]);
     let vis: Vec<bool> = hidden.components.iter().map(|c| c.visible).collect();
     assert_eq!(vis, vec![false, false, true]);
+    // Mirrored (background at value' 1, e.g. an inverted scan): the same components go.
+    let mut r = m.clone();
+    for c in r.components.iter_mut() {
+        c.mean[0] = 1.0 - c.mean[0];
+    }
+    let mut hr = Histogram2D::new([256, 256]);
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    for _ in 0..4000 {
+        hr.add([1.0, 0.0], 1.0);
+    }
+    for _ in 0..4500 {
+        hr.add(
+            [
+                1.0 - rng.random_range(0.0..0.03),
+                rng.random_range(0.0..0.02),
+            ],
+            1.0,
+        );
+    }
+    for _ in 0..1500 {
+        hr.add(
+            [1.0 - rng.random_range(0.3..0.7), rng.random_range(0.0..0.4)],
+            1.0,
+        );
+    }
+    let (_, names) = ops::hide_background(&mut r, &hr).expect("a mode");
+    assert_eq!(names, vec!["zeros", "noise"]);
     // One distinct value: no threshold.
     let mut flat = Histogram2D::new([8, 8]);
     flat.add([0.5, 0.5], 3.0);
