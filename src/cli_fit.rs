@@ -275,7 +275,15 @@ pub fn cmd_fit(cli: &Cli, a: &FitArgs) -> Result<()> {
         if f.converged { "converged" } else { "NOT converged (raise --max-iter or --tol)" },
         f.log_likelihood_per_voxel,
         f.seconds,
-        if out.gpu_ms > 0.0 { format!(" ({:.1} ms GPU)", out.gpu_ms) } else { String::new() },
+        {
+            let atoms = f.extra.get("atoms_seconds").and_then(|v| v.as_f64());
+            match (out.gpu_ms > 0.0, atoms) {
+                (true, Some(t)) => format!(" (atoms {:.0} ms, {:.1} ms GPU)", t * 1e3, out.gpu_ms),
+                (true, None) => format!(" ({:.1} ms GPU)", out.gpu_ms),
+                (false, Some(t)) => format!(" (atoms {:.0} ms)", t * 1e3),
+                (false, None) => String::new(),
+            }
+        },
         a.output.display()
     );
     Ok(())

@@ -358,11 +358,13 @@ pub fn fit(
     };
     // Atoms split out of their bins on either device: the GPU grouped pass reads exactly the
     // groups of its CPU twin.
+    let ta = Instant::now();
     let split = if spec.method == Method::Histogram {
         atoms(prep)
     } else {
         Vec::new()
     };
+    let atoms_seconds = ta.elapsed().as_secs_f64();
     let atoms = &split[..];
     let coarse = (!levels.is_empty()).then_some((&levels[..], atoms));
     let (greedy, gpu_ms, gpu_passes) = match (spec.method, prep.ctx, prep.gpu.as_ref()) {
@@ -406,6 +408,8 @@ pub fn fit(
     extra.insert("bins".into(), serde_json::json!(prep.hist.bins));
     if spec.method == Method::Histogram {
         extra.insert("atoms".into(), serde_json::json!(split.len()));
+        // Part of `seconds`: the host pass that finds the atoms (often longer than EM).
+        extra.insert("atoms_seconds".into(), serde_json::json!(atoms_seconds));
     }
     extra.insert("reg_covar".into(), serde_json::json!(greedy.fit.reg_covar));
     extra.insert("tol".into(), serde_json::json!(spec.params.tol()));
