@@ -82,7 +82,7 @@ fn find_atoms_counts_exactly_and_skips_lonely_vectors() {
 }
 
 /// Over a million points the passes run on several threads; the merged summaries still give
-/// exact counts and find every vector holding more than a third of its bin.
+/// exact counts and find every vector holding more than a quarter of its bin.
 #[test]
 fn find_atoms_threaded_counts_are_exact() {
     let (pts, spike) = spiky(20_000, 6);
@@ -104,6 +104,51 @@ fn find_atoms_threaded_counts_are_exact() {
         atoms.iter().any(|a| a.at == spike),
         "the spike holds most of its bin"
     );
+}
+
+/// From `ATOM_SAMPLE_MIN` points on, the first pass reads a sample: counts stay exact (the
+/// second pass reads everything), and every vector holding most of its bin is still found.
+#[test]
+fn find_atoms_sampled_first_pass_keeps_exact_counts() {
+    use voxmix::features::histogram::{ATOM_SAMPLE_MIN, ATOM_SAMPLE_STRIDE};
+    let (pts, spike) = spiky(20_000, 7);
+    let one = f32s(&pts);
+    let mut big: Vec<[f32; 2]> = Vec::with_capacity(ATOM_SAMPLE_MIN + one.len());
+    while big.len() < ATOM_SAMPLE_MIN {
+        big.extend_from_slice(&one);
+    }
+    assert!(big.len() >= ATOM_SAMPLE_MIN && ATOM_SAMPLE_STRIDE > 1);
+    let atoms = find_atoms(&big, [256, 256], 1000.0);
+    let mut count: std::collections::HashMap<(u32, u32), f64> = Default::default();
+    for p in &big {
+        *count.entry((p[0].to_bits(), p[1].to_bits())).or_default() += 1.0;
+    }
+    for a in &atoms {
+        let k = ((a.at[0] as f32).to_bits(), (a.at[1] as f32).to_bits());
+        assert_eq!(a.count, count[&k], "{a:?}");
+    }
+    let spike_count = count[&((spike[0] as f32).to_bits(), (spike[1] as f32).to_bits())];
+    assert!(
+        atoms
+            .iter()
+            .any(|a| a.at == spike && a.count == spike_count),
+        "the spike holds most of its bin"
+    );
+    // The same atoms as from the unsampled pass over one copy, scaled: the data repeat.
+    let small = find_atoms(
+        &one,
+        [256, 256],
+        1000.0 * one.len() as f64 / big.len() as f64,
+    );
+    for a in small
+        .iter()
+        .filter(|a| a.count >= 0.5 * (one.len() as f64) / 256.0)
+    {
+        assert!(
+            atoms.iter().any(|b| b.at == a.at),
+            "{a:?} found without sampling but not with it"
+        );
+    }
 }
 
 /// The remainder group equals the moments of the non-atom members computed directly.

@@ -156,9 +156,10 @@ pub struct Atom {
 ///
 /// Two passes over runs of identical consecutive vectors, each split over the cores: weighted
 /// Misra–Gries summaries with [`ATOM_SLOTS`] slots per bin (merged across threads as mergeable
-/// summaries; they keep every vector holding more than a third of its bin), then exact counts
-/// of the kept vectors. A vector with a smaller share of its bin may be missed, which only
-/// costs grouped EM tightness, never correctness. The voxels are cut into at most 8 chunks
+/// summaries; they keep every vector holding more than a quarter of its bin, of a sample of
+/// every [`ATOM_SAMPLE_STRIDE`]-th vector from [`ATOM_SAMPLE_MIN`] vectors on), then exact
+/// counts of the kept vectors. A vector with a smaller share of its bin may be missed, which
+/// only costs grouped EM tightness, never correctness. The voxels are cut into at most 8 chunks
 /// by their number alone (one thread each), so the result is the same on every machine.
 pub fn find_atoms(points: &[[f32; 2]], bins: [usize; 2], min_count: f64) -> Vec<Atom> {
     let nb = bins[0] * bins[1];
@@ -173,11 +174,20 @@ pub fn find_atoms(points: &[[f32; 2]], bins: [usize; 2], min_count: f64) -> Vec<
     // machine finds the same atoms (one thread per chunk; at most 8).
     let nt = points.len().div_ceil(1 << 20).clamp(1, 8);
     let chunks: Vec<&[[f32; 2]]> = points.chunks(points.len().div_ceil(nt)).collect();
-    // Pass 1: a summary per chunk, merged.
+    // Pass 1: a summary per chunk, merged. On large inputs it reads every
+    // ATOM_SAMPLE_STRIDE-th vector only: it just nominates candidates (pass 2 counts them
+    // exactly), and a vector holding a quarter of a bin of a large volume holds about a
+    // quarter of its sample too. On engine (8.4 M voxels, B = 256) sampling with 3 slots finds
+    // 74 atoms in 135–147 ms where reading everything with 2 slots found 55 in 170–193 ms.
+    let stride = if points.len() >= ATOM_SAMPLE_MIN {
+        ATOM_SAMPLE_STRIDE
+    } else {
+        1
+    };
     let summaries: Vec<Summary> = std::thread::scope(|s| {
         let hs: Vec<_> = chunks
             .iter()
-            .map(|c| s.spawn(move || summarize(c, nb, &bin)))
+            .map(|c| s.spawn(move || summarize(c, nb, &bin, stride)))
             .collect();
         hs.into_iter()
             .map(|h| h.join().expect("atom summary thread panicked"))
@@ -255,8 +265,9 @@ pub fn find_atoms(points: &[[f32; 2]], bins: [usize; 2], min_count: f64) -> Vec<
     out
 }
 
-/// Misra–Gries slots per bin of [`find_atoms`].
-pub const ATOM_SLOTS: usize = 2;
+/// Misra–Gries slots per bin of [`find_atoms`]: a vector holding more than 1/(SLOTS + 1) of
+/// its bin is always nominated.
+pub const ATOM_SLOTS: usize = 3;
 
 #[inline]
 fn atom_key(p: &[f32; 2]) -> u64 {
@@ -373,13 +384,45 @@ fn summarize(
     points: &[[f32; 2]],
     nb: usize,
     bin: &(impl Fn(&[f32; 2]) -> usize + Sync),
+    stride: usize,
 ) -> Summary {
     let mut s = Summary::new(nb);
-    for (k, b, r) in runs(points, bin) {
-        s.add(b, k, r);
+    if stride <= 1 {
+        for (k, b, r) in runs(points, bin) {
+            s.add(b, k, r);
+        }
+        return s;
+    }
+    // Runs of identical sampled vectors, as in `runs`.
+    let mut run: Option<(u64, usize, u64)> = None;
+    for p in points.iter().step_by(stride) {
+        if !(p[0].is_finite() && p[1].is_finite()) {
+            continue;
+        }
+        let k = atom_key(p);
+        match &mut run {
+            Some((rk, _, r)) if *rk == k => *r += 1,
+            _ => {
+                if let Some((rk, rb, r)) = run.take() {
+                    s.add(rb, rk, r);
+                }
+                run = Some((k, bin(p), 1));
+            }
+        }
+    }
+    if let Some((rk, rb, r)) = run {
+        s.add(rb, rk, r);
     }
     s
 }
+
+/// Inputs from this many vectors on sample every [`ATOM_SAMPLE_STRIDE`]-th one in
+/// [`find_atoms`]'s first pass (4 Mi: a 160³ volume).
+pub const ATOM_SAMPLE_MIN: usize = 1 << 22;
+
+/// Sampling stride of [`find_atoms`]'s first pass on large inputs. Odd, so that it does not
+/// follow power-of-two volume rows.
+pub const ATOM_SAMPLE_STRIDE: usize = 7;
 
 #[cfg(test)]
 mod tests {
