@@ -475,8 +475,29 @@ pub fn bench_em(cli: &Cli, a: &BenchEmArgs) -> Result<()> {
                     let r = gmm::em(&mut d, start.clone(), &params, &mut gmm::no_progress);
                     let wall = t.elapsed().as_secs_f64();
                     let (gms, passes) = (d.gpu.timings.total_ms(), d.gpu.passes);
+                    // The per-pass figure compared with scikit-learn: the median over at least
+                    // TIMING_PASSES timestamped passes (extra ones at the final mixture), since
+                    // a fit of a few passes on a small volume is swayed by one slow pass.
+                    let timing = r.as_ref().ok().map(|r| {
+                        let comps = crate::gmm::gpu::PassComponent::from_mixture(&r.mixture);
+                        let mut extra = 0;
+                        while d.gpu.timings.passes.len() < TIMING_PASSES {
+                            if d.gpu.pass(&comps).is_err() {
+                                break;
+                            }
+                            extra += 1;
+                        }
+                        let mut ms: Vec<f64> = d.gpu.timings.passes.iter().map(|p| p.1).collect();
+                        ms.sort_by(f64::total_cmp);
+                        (
+                            ms.get(ms.len() / 2).copied().unwrap_or(f64::NAN),
+                            ms.len(),
+                            extra,
+                        )
+                    });
                     d.destroy();
                     let r = r?;
+                    let (median, timed, extra) = timing.unwrap_or((f64::NAN, 0, 0));
                     let ll = pipeline::exact_loglik(&prep, &r.mixture)?.0;
                     let mut rw = row(
                         "voxel EM from greedy B=256",
@@ -487,7 +508,7 @@ pub fn bench_em(cli: &Cli, a: &BenchEmArgs) -> Result<()> {
                         r.iterations,
                         ll,
                         format!(
-                            "{passes} GPU passes, {:.2} ms GPU/pass",
+                            "{passes} GPU passes, {:.2} ms GPU/pass; median {median:.2} ms over {timed} passes ({extra} extra)",
                             gms / passes.max(1) as f64
                         ),
                     );
@@ -751,6 +772,9 @@ pub fn plot_xy(
     crate::util::write_atomic(path, svg.as_bytes())?;
     Ok(())
 }
+
+/// Fewest timestamped passes behind the per-pass GPU time of a voxel EM row.
+pub const TIMING_PASSES: usize = 10;
 
 /// One row of the render tables.
 #[derive(Clone, Debug, Serialize)]
