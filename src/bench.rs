@@ -516,6 +516,25 @@ pub fn bench_em(cli: &Cli, a: &BenchEmArgs) -> Result<()> {
                         Some(n as f64 * k as f64 * passes as f64 / (gms * 1e-3).max(1e-12));
                     vrows.push(rw);
                 }
+                // CPU voxel EM from the greedy start on (weighted) points, timed from `t`:
+                // the row, its iterations and wall seconds.
+                let cpu_voxel_em = |pts: &[[f32; 2]], ws: Option<&[f64]>, t: Instant, note| {
+                    let mut d = PointData::new(pts, ws)?;
+                    let r = gmm::em(&mut d, start.clone(), &params, &mut gmm::no_progress)?;
+                    let wall = t.elapsed().as_secs_f64();
+                    let ll = crate::gmm::exact_loglik_per_voxel(&prep.host, &r.mixture)?;
+                    let rw = row(
+                        "voxel EM from greedy B=256",
+                        "cpu (f64)",
+                        None,
+                        wall,
+                        None,
+                        r.iterations,
+                        ll,
+                        note,
+                    );
+                    anyhow::Ok((rw, r.iterations, wall))
+                };
                 if a.grouped_only {
                     // Voxel EM on the distinct feature vectors weighted by their multiplicity:
                     // the same objective and iterates as EM over every voxel, far cheaper on
@@ -532,38 +551,14 @@ pub fn bench_em(cli: &Cli, a: &BenchEmArgs) -> Result<()> {
                         .map(|e| [f32::from_bits(e.0 .0), f32::from_bits(e.0 .1)])
                         .collect();
                     let ws: Vec<f64> = u.iter().map(|e| e.1).collect();
-                    let mut d = PointData::new(&pts, Some(&ws))?;
-                    let r = gmm::em(&mut d, start.clone(), &params, &mut gmm::no_progress)?;
-                    let wall = t.elapsed().as_secs_f64();
-                    let ll = crate::gmm::exact_loglik_per_voxel(&prep.host, &r.mixture)?;
-                    vrows.push(row(
-                        "voxel EM from greedy B=256",
-                        "cpu (f64)",
-                        None,
-                        wall,
-                        None,
-                        r.iterations,
-                        ll,
-                        format!("on {} distinct vectors with multiplicities", pts.len()),
-                    ));
+                    let note = format!("on {} distinct vectors with multiplicities", pts.len());
+                    vrows.push(cpu_voxel_em(&pts, Some(&ws), t, note)?.0);
                 }
                 if n <= a.cpu_voxels_max {
                     let t = Instant::now();
-                    let mut d = PointData::new(&prep.host, None)?;
-                    let r = gmm::em(&mut d, start.clone(), &params, &mut gmm::no_progress)?;
-                    let wall = t.elapsed().as_secs_f64();
-                    let ll = crate::gmm::exact_loglik_per_voxel(&prep.host, &r.mixture)?;
-                    let mut rw = row(
-                        "voxel EM from greedy B=256",
-                        "cpu (f64)",
-                        None,
-                        wall,
-                        None,
-                        r.iterations,
-                        ll,
-                        String::new(),
-                    );
-                    rw.throughput = Some(n as f64 * k as f64 * (r.iterations + 1) as f64 / wall);
+                    let (mut rw, iterations, wall) =
+                        cpu_voxel_em(&prep.host, None, t, String::new())?;
+                    rw.throughput = Some(n as f64 * k as f64 * (iterations + 1) as f64 / wall);
                     vrows.push(rw);
                 }
                 if a.sklearn_max > 0 && n <= a.sklearn_max {

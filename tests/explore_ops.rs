@@ -12,6 +12,7 @@ use voxmix::explore::edits::{self, Edit, EditError, EditList};
 use voxmix::explore::ellipse::{compose, wrap_angle, Ellipse, EllipseError, MAX_CONDITION};
 use voxmix::explore::ops::{self, NewComponent, OpError, DEFAULT_SPREAD};
 use voxmix::explore::with_names;
+use voxmix::features::histogram::Histogram2D;
 use voxmix::gmm::model::{Component, FeatureSpace, Model};
 use voxmix::tf::etf::{det_sym2, Etf};
 
@@ -847,13 +848,31 @@ fn background_components_are_the_modes_side() {
     assert!(ops::background_components(&all, [0.03, 0.002], 3.0).is_empty());
 }
 
+/// A CT-like histogram: 40% at value' 0, 45% air noise in [0, 0.03], 15% material in
+/// [0.3, 0.7], with value' mapped through `flip` (identity, or 1 − v for a mirrored scan).
+fn ct_histogram(flip: impl Fn(f64) -> f64) -> Histogram2D {
+    let mut h = Histogram2D::new([256, 256]);
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    for _ in 0..4000 {
+        h.add([flip(0.0), 0.0], 1.0);
+    }
+    for _ in 0..4500 {
+        let v = rng.random_range(0.0..0.03);
+        h.add([flip(v), rng.random_range(0.0..0.02)], 1.0);
+    }
+    for _ in 0..1500 {
+        let v = rng.random_range(0.3..0.7);
+        h.add([flip(v), rng.random_range(0.0..0.4)], 1.0);
+    }
+    h
+}
+
 /// 8-bit CT: the fullest bin is the exact-zero spike, whose 3σ margin (σ ≈ 2e-4) misses the
 /// air noise next to it. With the Otsu threshold of the value' marginal, the noise (mean on
 /// the background's side, its 3σ ellipse containing the mode) is hidden too, while a broad
 /// material component whose ellipse also reaches the mode stays (its mean is across).
 #[test]
 fn hide_background_takes_the_air_noise_next_to_an_exact_zero_spike() {
-    use voxmix::features::histogram::Histogram2D;
     let m = model(vec![
         comp("zeros", 0.32, [0.0, 0.0002], [[4.7e-8, 0.0], [0.0, 7e-7]]),
         comp(
@@ -865,23 +884,7 @@ fn hide_background_takes_the_air_noise_next_to_an_exact_zero_spike() {
         comp("metal", 0.21, [0.396, 0.154], [[0.059, 0.0], [0.0, 0.028]]),
     ]);
     // The histogram: 40% at zero, 45% air noise in [0, 0.03], 15% material in [0.3, 0.7].
-    let mut h = Histogram2D::new([256, 256]);
-    let mut rng = ChaCha8Rng::seed_from_u64(4);
-    for _ in 0..4000 {
-        h.add([0.0, 0.0], 1.0);
-    }
-    for _ in 0..4500 {
-        h.add(
-            [rng.random_range(0.0..0.03), rng.random_range(0.0..0.02)],
-            1.0,
-        );
-    }
-    for _ in 0..1500 {
-        h.add(
-            [rng.random_range(0.3..0.7), rng.random_range(0.0..0.4)],
-            1.0,
-        );
-    }
+    let h = ct_histogram(|v| v);
     let t = ops::otsu_value_threshold(&h).expect("a threshold");
     assert!(t > 0.03 && t < 0.3, "Otsu threshold {t}");
     // Without the threshold only the spike goes; with it the noise goes too.
@@ -900,26 +903,7 @@ fn hide_background_takes_the_air_noise_next_to_an_exact_zero_spike() {
     for c in r.components.iter_mut() {
         c.mean[0] = 1.0 - c.mean[0];
     }
-    let mut hr = Histogram2D::new([256, 256]);
-    let mut rng = ChaCha8Rng::seed_from_u64(4);
-    for _ in 0..4000 {
-        hr.add([1.0, 0.0], 1.0);
-    }
-    for _ in 0..4500 {
-        hr.add(
-            [
-                1.0 - rng.random_range(0.0..0.03),
-                rng.random_range(0.0..0.02),
-            ],
-            1.0,
-        );
-    }
-    for _ in 0..1500 {
-        hr.add(
-            [1.0 - rng.random_range(0.3..0.7), rng.random_range(0.0..0.4)],
-            1.0,
-        );
-    }
+    let hr = ct_histogram(|v| 1.0 - v);
     let (_, names) = ops::hide_background(&mut r, &hr).expect("a mode");
     assert_eq!(names, vec!["zeros", "noise"]);
     // One distinct value: no threshold.

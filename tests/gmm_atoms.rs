@@ -81,6 +81,23 @@ fn find_atoms_counts_exactly_and_skips_lonely_vectors() {
     assert!(find_atoms(&[], [256, 256], 1.0).is_empty());
 }
 
+/// Asserts that every atom's count is the exact multiplicity of its vector in `points`;
+/// returns the multiplicities by bit pattern.
+fn assert_counts_exact(
+    points: &[[f32; 2]],
+    atoms: &[Atom],
+) -> std::collections::HashMap<(u32, u32), f64> {
+    let mut count: std::collections::HashMap<(u32, u32), f64> = Default::default();
+    for p in points {
+        *count.entry((p[0].to_bits(), p[1].to_bits())).or_default() += 1.0;
+    }
+    for a in atoms {
+        let k = ((a.at[0] as f32).to_bits(), (a.at[1] as f32).to_bits());
+        assert_eq!(a.count, count[&k], "{a:?}");
+    }
+    count
+}
+
 /// Over a million points the passes run on several threads; the merged summaries still give
 /// exact counts and find every vector holding more than a quarter of its bin.
 #[test]
@@ -92,14 +109,7 @@ fn find_atoms_threaded_counts_are_exact() {
     }
     assert!(big.len() > 1 << 20, "two chunks at least");
     let atoms = find_atoms(&big, [256, 256], 1000.0);
-    let mut count: std::collections::HashMap<(u32, u32), f64> = Default::default();
-    for p in &big {
-        *count.entry((p[0].to_bits(), p[1].to_bits())).or_default() += 1.0;
-    }
-    for a in &atoms {
-        let k = ((a.at[0] as f32).to_bits(), (a.at[1] as f32).to_bits());
-        assert_eq!(a.count, count[&k], "{a:?}");
-    }
+    assert_counts_exact(&big, &atoms);
     assert!(
         atoms.iter().any(|a| a.at == spike),
         "the spike holds most of its bin"
@@ -119,14 +129,7 @@ fn find_atoms_sampled_first_pass_keeps_exact_counts() {
     }
     assert!(big.len() >= ATOM_SAMPLE_MIN && ATOM_SAMPLE_STRIDE > 1);
     let atoms = find_atoms(&big, [256, 256], 1000.0);
-    let mut count: std::collections::HashMap<(u32, u32), f64> = Default::default();
-    for p in &big {
-        *count.entry((p[0].to_bits(), p[1].to_bits())).or_default() += 1.0;
-    }
-    for a in &atoms {
-        let k = ((a.at[0] as f32).to_bits(), (a.at[1] as f32).to_bits());
-        assert_eq!(a.count, count[&k], "{a:?}");
-    }
+    let count = assert_counts_exact(&big, &atoms);
     let spike_count = count[&((spike[0] as f32).to_bits(), (spike[1] as f32).to_bits())];
     assert!(
         atoms
