@@ -241,17 +241,7 @@ pub fn exact_loglik(prep: &Prepared<'_>, mix: &Mixture) -> Result<(f64, f64)> {
     if let (Some(ctx), Some(g)) = (prep.ctx, prep.gpu.as_ref()) {
         if mix.k() <= crate::gmm::gpu::MAX_GPU_COMPONENTS {
             let mut d = GpuEmData::from_features(ctx, g, 256)?;
-            let comps: Vec<PassComponent> = mix
-                .weights
-                .iter()
-                .zip(&mix.comps)
-                .map(|(&w, c)| PassComponent {
-                    weight: w,
-                    mean: c.mean,
-                    cov: c.cov,
-                })
-                .collect();
-            let r = d.pass(&comps);
+            let r = d.pass(&PassComponent::from_mixture(mix));
             let ms = d.timings.total_ms();
             let total = d.total_weight();
             d.destroy();

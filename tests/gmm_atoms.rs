@@ -24,11 +24,7 @@ fn blob() -> Mixture {
 }
 
 fn hist(points: &[[f64; 2]], bins: usize) -> Histogram2D {
-    let mut h = Histogram2D::new([bins, bins]);
-    for p in points {
-        h.add(*p, 1.0);
-    }
-    h
+    Histogram2D::from_points(points, [bins, bins])
 }
 
 fn f32s(points: &[[f64; 2]]) -> Vec<[f32; 2]> {

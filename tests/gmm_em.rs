@@ -38,11 +38,7 @@ fn truth4() -> Mixture {
 }
 
 fn hist(points: &[[f64; 2]], bins: usize) -> Histogram2D {
-    let mut h = Histogram2D::new([bins, bins]);
-    for p in points {
-        h.add(*p, 1.0);
-    }
-    h
+    Histogram2D::from_points(points, [bins, bins])
 }
 
 /// Best permutation match: max over components of the mean distance, and the matching.

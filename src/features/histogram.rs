@@ -27,6 +27,15 @@ pub struct Histogram2D {
 }
 
 impl Histogram2D {
+    /// The histogram of unit-weight points (tests, small inputs; volumes go through
+    /// `features`' passes).
+    pub fn from_points(points: &[[f64; 2]], bins: [usize; 2]) -> Self {
+        let mut h = Self::new(bins);
+        for p in points {
+            h.add(*p, 1.0);
+        }
+        h
+    }
     /// An empty histogram.
     pub fn new(bins: [usize; 2]) -> Self {
         let n = bins[0] * bins[1];
