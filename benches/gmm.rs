@@ -3,10 +3,10 @@
 //! `voxmix bench em` is the full error-against-run-time study; these track regressions.
 
 use criterion::{criterion_group, criterion_main, Criterion};
+use voxmix::fitting::{self, PrepareOptions};
 use voxmix::gmm::gpu::{GpuEmData, PassComponent};
 use voxmix::gmm::{self, EmData, EmParams, GreedyTarget, GroupedData, PointData};
 use voxmix::gpu::{Context, GpuOptions};
-use voxmix::pipeline::{self, PrepareOptions};
 
 fn volume() -> voxmix::volume::Volume {
     let p = std::path::Path::new(concat!(
@@ -19,7 +19,7 @@ fn volume() -> voxmix::volume::Volume {
 fn benches(c: &mut Criterion) {
     let vol = volume();
     let ctx = Context::new(&GpuOptions::default()).expect("a Vulkan device (lavapipe)");
-    let prep = pipeline::prepare(Some(&ctx), &vol, &PrepareOptions::default()).expect("features");
+    let prep = fitting::prepare(Some(&ctx), &vol, &PrepareOptions::default()).expect("features");
     let params = EmParams::new(8).check().expect("params");
     c.bench_function("grouped greedy EM k=8 (256² bins, CPU f64)", |b| {
         b.iter(|| {

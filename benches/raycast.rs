@@ -3,8 +3,8 @@
 //! volume size, VTK peer).
 
 use criterion::{criterion_group, criterion_main, Criterion};
+use voxmix::fitting::{self, PrepareOptions};
 use voxmix::gpu::{Context, Format, GpuOptions};
-use voxmix::pipeline::{self, PrepareOptions};
 use voxmix::render::camera::Camera;
 use voxmix::render::cpu::Integration;
 use voxmix::render::gpu::{GpuRenderer, GpuScene, RenderSettings};
@@ -18,7 +18,7 @@ fn benches(c: &mut Criterion) {
     let vol =
         voxmix::volume::open(p, &voxmix::volume::OpenOptions::default()).expect("shipped volume");
     let ctx = Context::new(&GpuOptions::default()).expect("a Vulkan device (lavapipe)");
-    let mut prep = pipeline::prepare(
+    let mut prep = fitting::prepare(
         Some(&ctx),
         &vol,
         &PrepareOptions {

@@ -13,23 +13,21 @@
 //!                       tf (ETFs, analytic segment integral) ──► render (ray casting)
 //! ```
 //!
-//! Every module but [`gpu`] is free of Vulkan; GPU kernels live next to their f64 CPU twins
-//! (`features::gpu`, `gmm::gpu`, `render::gpu`) and reach the device only through [`gpu`].
+//! Layers only look down: `volume → features → gmm → tf → fitting / plot → render /
+//! explore / series`, with [`gpu`] and [`io`] beneath them all. The command line (argument
+//! parsing, printing, timing, peers) is the binary's `app` module and is not part of this
+//! library. Every module but [`gpu`] is free of Vulkan; GPU kernels live next to their f64
+//! CPU twins (`features::gpu`, `gmm::gpu`, `render::gpu`) and reach the device only through
+//! [`gpu`].
 
-pub mod bench;
-pub mod cli;
-pub mod cli_fit;
-pub mod cli_series;
-pub mod cli_series_render;
-pub mod cli_series_score;
 pub mod explore;
 pub mod features;
+pub mod fitting;
 pub mod gmm;
 pub mod gpu;
-pub mod pipeline;
+pub mod io;
 pub mod plot;
 pub mod render;
 pub mod series;
 pub mod tf;
-pub mod util;
 pub mod volume;

@@ -1,5 +1,8 @@
-//! The `voxmix` command: parse, init logging, run. Everything else lives in the library.
+//! The `voxmix` command: parse, init logging, run. The commands live in [`app`], on top of
+//! the `voxmix` library.
+
+mod app;
 
 fn main() {
-    std::process::exit(voxmix::cli::main());
+    std::process::exit(app::main());
 }

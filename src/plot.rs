@@ -104,7 +104,7 @@ impl Canvas {
             .map_err(|e| {
                 std::io::Error::other(format!("{}: PNG encoding failed: {e}", path.display()))
             })?;
-        crate::util::write_atomic(path, &bytes)
+        crate::io::write_atomic(path, &bytes)
     }
 }
 
@@ -302,6 +302,32 @@ pub fn histogram_picture(
     c
 }
 
+/// Ellipses of a model's components, for the histogram picture. Warns when the model's
+/// normalization differs from the histogram's (the ellipses would then be misplaced).
+pub fn model_ellipses(m: &crate::gmm::model::Model, norm: &Normalization) -> Vec<Ellipse> {
+    let fs = &m.feature_space;
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-6 * a.abs().max(b.abs()).max(1e-12);
+    if !(close(fs.value_range[0], norm.vmin)
+        && close(fs.value_range[1], norm.vmax)
+        && close(fs.gradient_max, norm.gmax))
+    {
+        log::warn!(
+            "the model's feature space (value range {:?}, gradient max {}) differs from this volume's ([{}, {}], {}): ellipses are drawn in the model's normalized coordinates",
+            fs.value_range, fs.gradient_max, norm.vmin, norm.vmax, norm.gmax
+        );
+    }
+    m.components
+        .iter()
+        .filter(|c| c.visible)
+        .map(|c| Ellipse {
+            mean: c.mean,
+            cov: [c.covariance[0][0], c.covariance[0][1], c.covariance[1][1]],
+            color: c.color,
+            label: c.name.clone(),
+        })
+        .collect()
+}
+
 /// Compact number formatting for axis labels.
 pub fn fmt_num(v: f64) -> String {
     let a = v.abs();
@@ -316,4 +342,78 @@ pub fn fmt_num(v: f64) -> String {
     } else {
         format!("{v:.3}")
     }
+}
+
+/// A log–log line plot of `series` (name, points) as an SVG file, written atomically.
+/// Points with a non-positive coordinate are left out; nothing is written when none remain.
+///
+/// # Errors
+/// Drawing or I/O errors, with the path in the message.
+pub fn log_log_svg(
+    path: &std::path::Path,
+    title: &str,
+    xl: &str,
+    yl: &str,
+    series: &[(String, Vec<(f64, f64)>)],
+) -> std::io::Result<()> {
+    use plotters::prelude::*;
+    let all: Vec<(f64, f64)> = series
+        .iter()
+        .flat_map(|s| s.1.iter().cloned())
+        .filter(|p| p.0 > 0.0 && p.1 > 0.0)
+        .collect();
+    if all.is_empty() {
+        return Ok(());
+    }
+    let (x0, x1) = all
+        .iter()
+        .fold((f64::MAX, f64::MIN), |a, p| (a.0.min(p.0), a.1.max(p.0)));
+    let (y0, y1) = all
+        .iter()
+        .fold((f64::MAX, f64::MIN), |a, p| (a.0.min(p.1), a.1.max(p.1)));
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, (900, 600)).into_drawing_area();
+        root.fill(&WHITE).map_err(draw_err)?;
+        let mut c = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 16))
+            .margin(12)
+            .x_label_area_size(45)
+            .y_label_area_size(70)
+            .build_cartesian_2d(
+                (x0 / 1.5..x1 * 1.5).log_scale(),
+                (y0 / 2.0..y1 * 2.0).log_scale(),
+            )
+            .map_err(draw_err)?;
+        c.configure_mesh()
+            .x_desc(xl)
+            .y_desc(yl)
+            .draw()
+            .map_err(draw_err)?;
+        for (i, (name, pts)) in series.iter().enumerate() {
+            let col = Palette99::pick(i).to_rgba();
+            let mut p = pts.clone();
+            p.sort_by(|a, b| a.0.total_cmp(&b.0));
+            c.draw_series(LineSeries::new(p.clone(), col.stroke_width(2)))
+                .map_err(draw_err)?
+                .label(name.clone())
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2))
+                });
+            c.draw_series(p.iter().map(|&q| Circle::new(q, 4, col.filled())))
+                .map_err(draw_err)?;
+        }
+        c.configure_series_labels()
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .position(SeriesLabelPosition::UpperRight)
+            .draw()
+            .map_err(draw_err)?;
+        root.present().map_err(draw_err)?;
+    }
+    crate::io::write_atomic(path, svg.as_bytes())
+}
+
+fn draw_err<E: std::fmt::Debug>(e: E) -> std::io::Error {
+    std::io::Error::other(format!("SVG plot: {e:?}"))
 }

@@ -4,9 +4,9 @@
 #![allow(clippy::unwrap_used, clippy::needless_range_loop)]
 
 use voxmix::features::{find_atoms, Atom, Histogram2D};
+use voxmix::gmm::coarse::{coarse_levels, coarse_to_fine_greedy};
 use voxmix::gmm::synth::{quantize, sample_mixture};
 use voxmix::gmm::*;
-use voxmix::pipeline::{coarse_levels, coarse_to_fine_greedy};
 
 fn g(m: [f64; 2], c: [f64; 3]) -> Gaussian2 {
     Gaussian2::new(m, c).unwrap()

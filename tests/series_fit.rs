@@ -6,9 +6,9 @@
 mod common;
 
 use voxmix::features::compute_features_f64;
+use voxmix::fitting::Method;
 use voxmix::gmm::model::Model;
 use voxmix::gmm::{EmParams, Mixture};
-use voxmix::pipeline::Method;
 use voxmix::series::synth::{shells_step, write_nrrd, ShellsSpec};
 use voxmix::series::{
     fit_series, glob_match, natural_cmp, shared_normalization, Init, Series, SeriesFitOptions,

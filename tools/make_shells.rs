@@ -73,7 +73,7 @@ fn run(a: &Args) -> Result<()> {
         "steps": truths,
     });
     let p = a.output.join("series.json");
-    voxmix::util::write_atomic(&p, &serde_json::to_vec_pretty(&doc)?)
+    voxmix::io::write_atomic(&p, &serde_json::to_vec_pretty(&doc)?)
         .with_context(|| format!("{}: cannot write", p.display()))?;
     println!("{} steps of {}³ -> {}", a.steps, a.size, a.output.display());
     Ok(())

@@ -27,7 +27,7 @@
 
 use super::ops::{self, NewComponent, OpError, Undo, DEFAULT_SPREAD};
 use crate::gmm::model::Model;
-use crate::util::write_atomic;
+use crate::io::write_atomic;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 

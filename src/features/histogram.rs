@@ -3,7 +3,7 @@
 //!
 //! [`find_atoms`] finds the exact feature vectors that many voxels share (uint8 data: a level
 //! with gradient exactly 0, background zeros). Grouped EM keeps them as zero-variance groups of
-//! their own beside their bin's remainder ([`crate::gmm::GroupedData::from_histogram_atoms`]):
+//! their own beside their bin's remainder (`GroupedData::from_histogram_atoms` in `gmm`):
 //! voxel EM can collapse a component onto such a spike, and grouped EM only sees it when the
 //! bin's within-bin scatter does not hide it.
 

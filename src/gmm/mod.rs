@@ -24,6 +24,7 @@
 // Index loops over parallel per-component arrays (n, s, m, shifts) read better than zips.
 #![allow(clippy::needless_range_loop)]
 
+pub mod coarse;
 pub mod data;
 pub mod em;
 pub mod error;

@@ -369,7 +369,7 @@ impl Model {
         Ok(())
     }
 
-    /// Writes the model as pretty JSON, atomically ([`crate::util::write_atomic`]).
+    /// Writes the model as pretty JSON, atomically ([`crate::io::write_atomic`]).
     ///
     /// # Errors
     /// [`GmmError::Io`] naming the file.
@@ -380,6 +380,6 @@ impl Model {
             field: "(document)".into(),
             what: format!("cannot serialize: {e} (a non-finite number?)"),
         })?;
-        crate::util::write_atomic(path, &bytes).map_err(|source| GmmError::Io { path: p, source })
+        crate::io::write_atomic(path, &bytes).map_err(|source| GmmError::Io { path: p, source })
     }
 }

@@ -1,11 +1,11 @@
 //! Float images and their writers: 8-bit PNG exactly as SPEC §4 fixes it (linear RGB, rounded,
 //! no gamma curve, row 0 at the top) and, for `--float`, PFM and NumPy `.npy`. Every writer is
-//! atomic (`util::write_atomic`): a file is complete or absent.
+//! atomic (`io::write_atomic`): a file is complete or absent.
 //!
 //! Pixels are linear, premultiplied RGBA in f32 (the renderers' output: rgb = emitted light +
 //! transmitted background, a = 1 − T + T·background alpha).
 
-use crate::util::write_atomic;
+use crate::io::write_atomic;
 use std::path::Path;
 
 /// A linear RGBA float image, row-major, row 0 at the top.
@@ -129,24 +129,14 @@ impl FloatImage {
     /// NumPy `.npy` (format 1.0) bytes: a C-order little-endian float32 array of shape
     /// (height, width, 4), row 0 at the top (so `np.load(f)[0, 0]` is the top-left pixel).
     pub fn npy_bytes(&self) -> Vec<u8> {
-        let dict = format!(
-            "{{'descr': '<f4', 'fortran_order': False, 'shape': ({}, {}, 4), }}",
-            self.height, self.width
-        );
-        // Magic (6) + version (2) + header length (2) + dict + padding + '\n' ≡ 0 mod 64.
-        let unpadded = 10 + dict.len() + 1;
-        let pad = (64 - unpadded % 64) % 64;
-        let header = format!("{dict}{}\n", " ".repeat(pad));
-        let mut out = Vec::with_capacity(10 + header.len() + self.rgba.len() * 16);
-        out.extend_from_slice(b"\x93NUMPY\x01\x00");
-        out.extend_from_slice(&(header.len() as u16).to_le_bytes());
-        out.extend_from_slice(header.as_bytes());
-        for p in &self.rgba {
-            for c in p {
-                out.extend_from_slice(&c.to_le_bytes());
-            }
-        }
-        out
+        crate::io::npy_f32_bytes(
+            &[self.height as usize, self.width as usize, 4],
+            self.rgba
+                .iter()
+                .flat_map(|p| p.iter().copied())
+                .collect::<Vec<_>>()
+                .into_iter(),
+        )
     }
 
     /// Writes a `.npy` file (see [`FloatImage::npy_bytes`]).

@@ -12,7 +12,7 @@
 //!   steps, then gmax = max over steps of max|∇value'| computed with that shared range. Two
 //!   streaming passes; one step's voxels (plus, on the GPU, its transient feature buffers)
 //!   are resident at a time.
-//! - [`fit_series`]: per step either an individual greedy fit ([`crate::pipeline::fit`]) or
+//! - [`fit_series`]: per step either an individual greedy fit ([`crate::fitting::fit`]) or
 //!   incremental classification ([`crate::gmm::incremental`]) from a start step forward and
 //!   backward through an interval, optionally with the individual fits alongside for
 //!   comparison. Steps are streamed: a step is loaded, its features prepared with the shared
@@ -39,6 +39,7 @@ use std::time::Instant;
 
 use crate::features::gpu::{compute_features_gpu, FeatureOptions};
 use crate::features::{compute_features_f64, FeatureError, Normalization};
+use crate::fitting::{self, FitSpec, FittingError, Method, PrepareOptions, Prepared};
 use crate::gmm::gpu::{GpuEm, GpuEmData};
 use crate::gmm::incremental::{self, IncrementalParams, Prior};
 use crate::gmm::model::{FeatureSpace, FitInfo, Model};
@@ -46,7 +47,6 @@ use crate::gmm::{
     em, EmData, EmValidParams, GmmError, GreedyTarget, GroupedData, Mixture, PointData, Progress,
 };
 use crate::gpu::Context;
-use crate::pipeline::{self, FitSpec, Method, PipelineError, PrepareOptions, Prepared};
 use crate::volume::{self, OpenOptions, Volume, VolumeError, VoxelType};
 
 /// Default threshold of the suggested interval boundaries, nats per voxel.
@@ -66,7 +66,7 @@ pub enum SeriesError {
     Gmm(#[from] GmmError),
     /// Preparing or fitting a step failed.
     #[error(transparent)]
-    Pipeline(#[from] PipelineError),
+    Pipeline(#[from] FittingError),
     /// The series itself is unusable (message names the file or flag and what to do).
     #[error("{0}")]
     Invalid(String),
@@ -548,7 +548,7 @@ fn with_em_data<T>(
 ) -> Result<T> {
     Ok(match (method, prep.ctx, prep.gpu.as_ref()) {
         (Method::Voxels, Some(ctx), Some(g)) => {
-            let gd = GpuEmData::from_features(ctx, g, workgroups).map_err(PipelineError::from)?;
+            let gd = GpuEmData::from_features(ctx, g, workgroups).map_err(FittingError::from)?;
             let mut d = GpuEm::new(gd, PointData::new(&prep.host, None)?);
             let r = f(&mut d);
             d.destroy();
@@ -557,9 +557,9 @@ fn with_em_data<T>(
         // Histogram EM with the atoms split out (exact feature vectors many voxels share, e.g.
         // a constant background), as `voxmix fit` does; the GPU pass reads the twin's groups.
         (Method::Histogram, Some(ctx), _) => {
-            let twin = GroupedData::from_histogram_atoms(&prep.hist, &pipeline::atoms(prep))?;
+            let twin = GroupedData::from_histogram_atoms(&prep.hist, &fitting::atoms(prep))?;
             let gd = GpuEmData::from_groups(ctx, twin.groups(), workgroups)
-                .map_err(PipelineError::from)?;
+                .map_err(FittingError::from)?;
             let mut d = GpuEm::new(gd, twin);
             let r = f(&mut d);
             d.destroy();
@@ -568,7 +568,7 @@ fn with_em_data<T>(
         (Method::Voxels, _, _) => f(&mut PointData::new(&prep.host, None)?)?,
         (Method::Histogram, _, _) => f(&mut GroupedData::from_histogram_atoms(
             &prep.hist,
-            &pipeline::atoms(prep),
+            &fitting::atoms(prep),
         )?)?,
     })
 }
@@ -602,7 +602,7 @@ fn individual_fit(
         workgroups: o.workgroups,
         coarse_to_fine: false,
     };
-    let out = pipeline::fit(prep, &spec, ["value", "gradient_magnitude"], progress)?;
+    let out = fitting::fit(prep, &spec, ["value", "gradient_magnitude"], progress)?;
     let ind = IndividualFit {
         loglik: out.exact_loglik,
         iterations: out.greedy.fit.total_iterations,
@@ -672,7 +672,7 @@ pub fn fit_series(
     for (t, pred) in order {
         let t0 = Instant::now();
         let vol = series.load(t)?;
-        let prep = pipeline::prepare(ctx, &vol, &popts)?;
+        let prep = fitting::prepare(ctx, &vol, &popts)?;
         drop(vol);
         let r = fit_step(&prep, o, &iparams, &norm, t, pred, &priors, progress);
         prep.destroy();
@@ -796,7 +796,7 @@ fn fit_step(
         }
     };
     let fit_seconds = ts.elapsed().as_secs_f64();
-    let (loglik, _) = pipeline::exact_loglik(prep, &mix)?;
+    let (loglik, _) = fitting::exact_loglik(prep, &mix)?;
     let mut extra = extra;
     extra.insert("posterior_mass".into(), serde_json::json!(mass));
     extra.insert("step".into(), t.into());

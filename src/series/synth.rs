@@ -186,14 +186,14 @@ pub fn nrrd_bytes(vol: &Volume, gzip: bool) -> std::io::Result<Vec<u8>> {
     Ok(out)
 }
 
-/// Writes a NRRD file atomically ([`crate::util::write_atomic`]).
+/// Writes a NRRD file atomically ([`crate::io::write_atomic`]).
 ///
 /// # Errors
 /// As [`nrrd_bytes`] and I/O errors naming the file.
 pub fn write_nrrd(path: &Path, vol: &Volume, gzip: bool) -> std::io::Result<()> {
     let b = nrrd_bytes(vol, gzip)
         .map_err(|e| std::io::Error::new(e.kind(), format!("{}: {e}", path.display())))?;
-    crate::util::write_atomic(path, &b)
+    crate::io::write_atomic(path, &b)
 }
 
 #[cfg(test)]

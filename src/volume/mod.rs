@@ -40,6 +40,7 @@ pub mod nifti;
 pub mod nrrd;
 mod open;
 pub mod raw;
+mod resample;
 mod text;
 pub mod vtk;
 
@@ -49,6 +50,7 @@ pub use header::{
 };
 pub use open::{detect, load, open, open_4d, probe};
 pub use raw::{parse_dims_arg, parse_endian, parse_spacing_arg, parse_voxel_type};
+pub use resample::resample;
 
 /// Result alias for volume I/O.
 pub type Result<T, E = VolumeError> = std::result::Result<T, E>;

@@ -4,8 +4,8 @@
 //! anyone with a labelled series instead of living in a test.
 //!
 //! Per step t: the features of the step's volume are computed (f64) with each model's own
-//! feature space (SPEC §2: its value range and gradient maximum), every voxel gets its
-//! dominant component ([`crate::explore::classify`]: posterior or extinction rule, visible
+//! feature space (`docs/features.md`: its value range and gradient maximum), every voxel gets its
+//! dominant component ([`voxmix::explore::classify`]: posterior or extinction rule, visible
 //! components only unless `--include-hidden`), and the balanced accuracy under the best
 //! one-to-one matching of components to true classes is reported (voxels no component claims,
 //! or whose component is unmatched, count as wrong), or with `--matching many-to-one` under
@@ -19,14 +19,15 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context as _, Result};
 use clap::{Args, ValueEnum};
 
-use crate::cli::{Cli, VolumeArgs};
-use crate::explore::classify::{
+use crate::app::args::VolumeArgs;
+use crate::app::Cli;
+use voxmix::explore::classify::{
     balanced_accuracy, balanced_accuracy_many_to_one, classify, ClassifyParams, Dominance, NONE,
 };
-use crate::features::compute_features_f64;
-use crate::gmm::model::Model;
-use crate::series::Series;
-use crate::volume::Volume;
+use voxmix::features::compute_features_f64;
+use voxmix::gmm::model::Model;
+use voxmix::series::Series;
+use voxmix::volume::Volume;
 
 /// Which score picks a voxel's component.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -176,7 +177,7 @@ fn score(v: &Volume, labels: &[u8], model: &Model, a: &SeriesScoreArgs, what: &s
 ///
 /// # Errors
 /// Unreadable series, label or model files (named), mismatched lengths, non-integer labels.
-pub fn cmd_series_score(_cli: &Cli, a: &SeriesScoreArgs) -> Result<()> {
+pub(crate) fn run(_cli: &Cli, a: &SeriesScoreArgs) -> Result<()> {
     let opts = a.vol.options()?;
     let series = Series::open(&a.vol.volume, &opts)?;
     let labels = Series::open(&a.labels, &opts)?;
@@ -262,7 +263,7 @@ pub fn cmd_series_score(_cli: &Cli, a: &SeriesScoreArgs) -> Result<()> {
             "steps": rows.iter().map(|(t, r)| serde_json::json!({"step": t, "balanced_accuracy": r})).collect::<Vec<_>>(),
             "mean": means,
         });
-        crate::util::write_atomic(out, &serde_json::to_vec_pretty(&j)?)
+        voxmix::io::write_atomic(out, &serde_json::to_vec_pretty(&j)?)
             .with_context(|| format!("{}: cannot write", out.display()))?;
     }
     Ok(())

@@ -1,7 +1,7 @@
 //! `voxmix series fit`: individual or incremental classification of a time series
-//! (SPEC §6), one model file per step plus an `index.json`.
+//! (`docs/series.md`), one model file per step plus an `index.json`.
 //!
-//! Output folder: `step_NNN.json` (SPEC §3 model files, NNN = index in the whole series,
+//! Output folder: `step_NNN.json` (model files, `docs/model.md`, NNN = index in the whole series,
 //! zero-padded to 3 digits or more) and `index.json`:
 //! `{"format": "voxmix-series-fit", "version": 1, "method": "incremental"|"individual",
 //! "memory", "interval": [a, b], "start", "normalization": {vmin, vmax, gmax},
@@ -15,32 +15,12 @@
 use std::path::PathBuf;
 
 use anyhow::{bail, Context as _, Result};
-use clap::{Args, Subcommand};
+use clap::Args;
 
-use crate::cli::{parse_bins, Cli, VolumeArgs};
-use crate::cli_fit::{maybe_gpu, MethodArg};
-use crate::gmm::model::Model;
-use crate::gmm::{EmParams, RegCovar};
-use crate::pipeline::Method;
-use crate::series::{self, Init, Series, SeriesFitOptions, DEFAULT_GAP_THRESHOLD};
-
-/// `voxmix series …`.
-#[derive(Args, Debug)]
-pub struct SeriesArgs {
-    #[command(subcommand)]
-    pub command: SeriesCommand,
-}
-
-/// Series subcommands.
-#[derive(Subcommand, Debug)]
-pub enum SeriesCommand {
-    /// Fit every step of a series (incremental by default, or --individual).
-    Fit(SeriesFitArgs),
-    /// Render every step with its model, optionally with an edit propagated from one step.
-    Render(crate::cli_series_render::SeriesRenderArgs),
-    /// Balanced accuracy per step of model folders against a ground-truth label series.
-    Score(crate::cli_series_score::SeriesScoreArgs),
-}
+use crate::app::args::{EmArgs, RawArgs};
+use crate::app::{finish_gpu, maybe_gpu, peak_rss_bytes, Cli};
+use voxmix::gmm::model::Model;
+use voxmix::series::{self, Init, Series, SeriesFitOptions, DEFAULT_GAP_THRESHOLD};
 
 /// `voxmix series fit`.
 #[derive(Args, Debug)]
@@ -48,21 +28,9 @@ pub struct SeriesFitArgs {
     /// The series: a folder of volumes (natural file-name order), a glob pattern such as
     /// 'data/gs_v_t*.raw' (quote it), or a 4D NIfTI/NRRD/MetaImage file.
     pub series: PathBuf,
-    /// Raw layout of every step: dims as X,Y,Z.
-    #[arg(long, value_name = "X,Y,Z")]
-    pub dims: Option<String>,
-    /// Raw voxel type: uint8 int8 uint16 int16 uint32 int32 float32 float64.
-    #[arg(long = "type", value_name = "TYPE")]
-    pub voxel_type: Option<String>,
-    /// Raw byte order: little or big.
-    #[arg(long, value_name = "little|big")]
-    pub endian: Option<String>,
-    /// Raw header bytes to skip.
-    #[arg(long, default_value_t = 0)]
-    pub header_bytes: u64,
-    /// Override the spacing: X,Y,Z (or one number).
-    #[arg(long, value_name = "X,Y,Z")]
-    pub spacing: Option<String>,
+    /// Layout of raw steps and a spacing override.
+    #[command(flatten)]
+    pub raw: RawArgs,
     /// Steps to fit: A..B (half-open), A..=B, A.. or ..B (default: all).
     #[arg(long, value_name = "A..B")]
     pub interval: Option<String>,
@@ -90,27 +58,8 @@ pub struct SeriesFitArgs {
     /// Memory λ ∈ [0, 1] of incremental EM (1: the paper; 0: EM warm-started from t−1).
     #[arg(long, default_value_t = 1.0)]
     pub memory: f64,
-    /// Data EM runs on.
-    #[arg(long, value_enum, default_value = "histogram")]
-    pub method: MethodArg,
-    /// Histogram bins: B or BXxBY.
-    #[arg(long, default_value = "256")]
-    pub bins: String,
-    /// Random seed of the greedy fits.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Absolute covariance regularization (normalized units²).
-    #[arg(long, value_name = "R")]
-    pub reg_covar: Option<f64>,
-    /// Convergence tolerance (nats per voxel).
-    #[arg(long, default_value_t = 1e-5)]
-    pub tol: f64,
-    /// Maximum EM iterations per EM run.
-    #[arg(long, default_value_t = 500)]
-    pub max_iter: usize,
-    /// Workgroups of the GPU EM pass.
-    #[arg(long, default_value_t = 256)]
-    pub workgroups: u32,
+    #[command(flatten)]
+    pub em: EmArgs,
     /// Gap (individual − incremental log-likelihood, nats/voxel) above which a step is a
     /// suggested interval boundary.
     #[arg(long, default_value_t = DEFAULT_GAP_THRESHOLD)]
@@ -155,18 +104,6 @@ pub fn parse_interval(s: &str, n: usize) -> Result<std::ops::Range<usize>> {
     Ok(a..b)
 }
 
-/// `voxmix series …`.
-///
-/// # Errors
-/// Any failure, naming the file or flag.
-pub fn cmd_series(cli: &Cli, a: &SeriesArgs) -> Result<()> {
-    match &a.command {
-        SeriesCommand::Fit(f) => cmd_series_fit(cli, f),
-        SeriesCommand::Render(r) => crate::cli_series_render::cmd_series_render(cli, r),
-        SeriesCommand::Score(r) => crate::cli_series_score::cmd_series_score(cli, r),
-    }
-}
-
 fn bar(len: usize, prefix: &str) -> indicatif::ProgressBar {
     let pb = indicatif::ProgressBar::new(len as u64);
     pb.set_style(
@@ -177,17 +114,9 @@ fn bar(len: usize, prefix: &str) -> indicatif::ProgressBar {
     pb
 }
 
-fn cmd_series_fit(cli: &Cli, a: &SeriesFitArgs) -> Result<()> {
-    let vargs = VolumeArgs {
-        volume: a.series.clone(),
-        dims: a.dims.clone(),
-        voxel_type: a.voxel_type.clone(),
-        endian: a.endian.clone(),
-        header_bytes: a.header_bytes,
-        spacing: a.spacing.clone(),
-        ..Default::default()
-    };
-    let opts = vargs.options()?;
+/// `voxmix series fit`.
+pub(crate) fn run(cli: &Cli, a: &SeriesFitArgs) -> Result<()> {
+    let opts = a.raw.options()?;
     let s = Series::open(&a.series, &opts)?;
     let n = s.len();
     let interval = match &a.interval {
@@ -201,13 +130,7 @@ fn cmd_series_fit(cli: &Cli, a: &SeriesFitArgs) -> Result<()> {
         (None, None) => bail!("give the component count -k K or a start model --init MODEL.json"),
         (Some(_), Some(_)) => bail!("-k and --init exclude each other"),
     };
-    let mut p = EmParams::new(init_k(&init).max(1))
-        .tol(a.tol)
-        .max_iter(a.max_iter)
-        .seed(a.seed);
-    if let Some(r) = a.reg_covar {
-        p = p.reg_covar(RegCovar::Absolute(r));
-    }
+    let p = a.em.params(init_k(&init));
     let o = SeriesFitOptions {
         interval: interval.clone(),
         start,
@@ -215,13 +138,10 @@ fn cmd_series_fit(cli: &Cli, a: &SeriesFitArgs) -> Result<()> {
         individual: a.individual,
         compare: a.compare,
         memory: a.memory,
-        method: match a.method {
-            MethodArg::Voxels => Method::Voxels,
-            MethodArg::Histogram => Method::Histogram,
-        },
-        bins: parse_bins(&a.bins)?,
+        method: a.em.method.into(),
+        bins: a.em.bins()?,
         params: p.check()?,
-        workgroups: a.workgroups,
+        workgroups: a.em.workgroups,
         gap_threshold: a.gap_threshold,
     };
     let ctx = maybe_gpu(cli)?;
@@ -234,14 +154,14 @@ fn cmd_series_fit(cli: &Cli, a: &SeriesFitArgs) -> Result<()> {
     // Peak RSS after each step: flat after the first steps when memory is O(one step).
     let mut rss: Vec<(usize, Option<u64>)> = Vec::new();
     let mut on_step = |sf: &series::StepFit| {
-        rss.push((sf.step, crate::util::peak_rss_bytes()));
+        rss.push((sf.step, peak_rss_bytes()));
         pb.inc(1);
         pb.set_message(format!(
             "step {}: {:.4} nats/voxel, {} iterations",
             sf.step, sf.loglik, sf.iterations
         ));
     };
-    let mut progress = |_: &crate::gmm::Progress| std::ops::ControlFlow::Continue(());
+    let mut progress = |_: &voxmix::gmm::Progress| std::ops::ControlFlow::Continue(());
     let fit = series::fit_series(
         &s,
         ctx.as_ref(),
@@ -253,7 +173,7 @@ fn cmd_series_fit(cli: &Cli, a: &SeriesFitArgs) -> Result<()> {
     pb.finish_and_clear();
     let fit = fit?;
     if let Some(c) = &ctx {
-        crate::cli::finish_gpu(c)?;
+        finish_gpu(c)?;
     }
     let width = format!("{}", n.saturating_sub(1)).len().max(3);
     let mut steps = Vec::new();
@@ -291,7 +211,7 @@ fn cmd_series_fit(cli: &Cli, a: &SeriesFitArgs) -> Result<()> {
         "suggested_boundaries": fit.boundaries,
     });
     let idx = a.output.join("index.json");
-    crate::util::write_atomic(&idx, &serde_json::to_vec_pretty(&index)?)
+    voxmix::io::write_atomic(&idx, &serde_json::to_vec_pretty(&index)?)
         .with_context(|| format!("{}: cannot write", idx.display()))?;
     for sf in &fit.steps {
         let extra = match sf.individual.as_ref() {
@@ -318,7 +238,7 @@ fn cmd_series_fit(cli: &Cli, a: &SeriesFitArgs) -> Result<()> {
             a.gap_threshold, fit.boundaries
         );
     }
-    if let Some(r) = crate::util::peak_rss_bytes() {
+    if let Some(r) = peak_rss_bytes() {
         println!(
             "peak resident memory: {:.1} MiB",
             r as f64 / (1024.0 * 1024.0)

@@ -1,13 +1,14 @@
-//! Orchestration shared by the CLI, the benchmarks and the time-series code: compute a
-//! volume's features and histogram on the chosen device, fit a model by greedy EM on the
-//! voxels or on the histogram, and report the exact per-voxel log-likelihood.
+//! Fitting a volume end to end, shared by the commands, the benchmarks and the time-series
+//! code: compute a volume's features and histogram on the chosen device, fit a model by
+//! greedy EM on the voxels or on the histogram, and report the exact per-voxel
+//! log-likelihood.
 //!
 //! How it works: [`prepare`] runs the feature kernels (GPU) or their f64 twin (CPU) and keeps
 //! the per-voxel features on the host (and on the GPU for voxel EM). [`fit`] wraps the data in
 //! the matching [`EmData`] — `PointData`/`GroupedData` on the CPU, [`GpuEm`] on the GPU, where
 //! every EM iteration's E-step and reductions run in `glsl/gmm/estep.comp` — runs greedy EM (or
 //! adds components to a given model), then evaluates the exact mean log p(x) over all voxels
-//! (on the GPU when there is one), which is what the model file records (SPEC §3).
+//! (on the GPU when there is one), which is what the model file records (`docs/model.md`).
 
 use std::ops::ControlFlow;
 use std::time::Instant;
@@ -25,9 +26,9 @@ use crate::gmm::{
 use crate::gpu::{Context, Format};
 use crate::volume::Volume;
 
-/// Errors of the pipeline.
+/// Errors of fitting a volume.
 #[derive(Debug, thiserror::Error)]
-pub enum PipelineError {
+pub enum FittingError {
     /// Feature computation failed.
     #[error(transparent)]
     Features(#[from] FeatureError),
@@ -40,7 +41,7 @@ pub enum PipelineError {
 }
 
 /// Result alias.
-pub type Result<T, E = PipelineError> = std::result::Result<T, E>;
+pub type Result<T, E = FittingError> = std::result::Result<T, E>;
 
 /// Which data EM runs on.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -181,14 +182,14 @@ pub fn prepare<'c>(
 }
 
 /// Share of the voxels an exact feature vector must hold to become an [`Atom`] of grouped EM.
-/// On uint8 volumes the background (0, 0) holds 32% (engine) to 77% (heptane); smaller
-/// spikes matter less (a component collapsing onto a share f gains about
-/// f·½ ln(bin variance / reg_covar) nats per voxel).
+/// Background spikes of 8-bit volumes hold far more; a smaller spike matters less, since a
+/// component collapsing onto a share f gains about f·½ ln(bin variance / reg_covar) nats per
+/// voxel.
 pub const ATOM_MIN_SHARE: f64 = 1e-3;
 
 /// The atoms of grouped EM on `prep`'s histogram: [`find_atoms`] over the host features at the
-/// histogram's bins, each holding at least [`ATOM_MIN_SHARE`] of the voxels. Two passes over
-/// the voxels (about as long as building the histogram twice on the CPU).
+/// histogram's bins, each holding at least [`ATOM_MIN_SHARE`] of the voxels (two passes over
+/// the voxels).
 pub fn atoms(prep: &Prepared<'_>) -> Vec<Atom> {
     find_atoms(
         &prep.host,
@@ -211,8 +212,8 @@ pub struct FitSpec {
     /// Workgroups of the GPU EM pass.
     pub workgroups: u32,
     /// Histogram fits only: greedy EM on the histogram merged 2×2 down to
-    /// [`COARSE_MIN_BINS`] bins a side, then EM at each finer level up to full resolution
-    /// ([`coarse_to_fine_greedy`]; faster at equal quality in `voxmix bench em`).
+    /// [`crate::gmm::coarse::COARSE_MIN_BINS`] bins a side, then EM at each finer level up to full resolution
+    /// ([`crate::gmm::coarse::coarse_to_fine_greedy`]).
     pub coarse_to_fine: bool,
 }
 
@@ -252,69 +253,6 @@ pub fn exact_loglik(prep: &Prepared<'_>, mix: &Mixture) -> Result<(f64, f64)> {
     Ok((crate::gmm::exact_loglik_per_voxel(&prep.host, mix)?, 0.0))
 }
 
-/// Coarse-to-fine greedy EM merges 2×2 bins while both sides stay at least this large.
-pub const COARSE_MIN_BINS: usize = 64;
-
-/// The coarser levels of coarse-to-fine greedy EM, finest first: `h` merged 2×2 (exactly,
-/// [`Histogram2D::coarsen`]) again and again while both sides stay ≥ [`COARSE_MIN_BINS`].
-/// Empty when `h` is already that coarse or has an odd side.
-pub fn coarse_levels(h: &Histogram2D) -> Vec<Histogram2D> {
-    let mut out: Vec<Histogram2D> = Vec::new();
-    loop {
-        let last = out.last().unwrap_or(h);
-        if last.bins.iter().any(|&b| b < 2 * COARSE_MIN_BINS) {
-            break;
-        }
-        match last.coarsen() {
-            Some(c) => out.push(c),
-            None => break,
-        }
-    }
-    out
-}
-
-/// Coarse-to-fine greedy EM: the greedy insertions (candidates, partial and intermediate EM)
-/// on the coarsest of `levels` (see [`coarse_levels`]), then over-relaxed EM at each finer
-/// level and finally on `data` itself (plain EM if `params.greedy_overrelax()` is off).
-/// `atoms` are split out at every level. The returned
-/// path holds the coarse greedy steps (their log-likelihoods are coarse-level bounds); the fit
-/// is the one on `data`, its `total_iterations` counting every level.
-///
-/// # Errors
-/// As [`greedy_em`].
-pub fn coarse_to_fine_greedy(
-    data: &mut dyn EmData,
-    levels: &[Histogram2D],
-    atoms: &[Atom],
-    target: GreedyTarget,
-    params: &EmValidParams,
-    progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>,
-) -> Result<GreedyResult> {
-    let Some(coarsest) = levels.last() else {
-        return Ok(greedy_em(data, target, params, progress)?);
-    };
-    let mut gc = GroupedData::from_histogram_atoms(coarsest, atoms)?;
-    let mut g = greedy_em(&mut gc, target, params, progress)?;
-    let mut total = g.fit.total_iterations;
-    let mut mix = g.fit.mixture.clone();
-    let run = if params.greedy_overrelax() {
-        crate::gmm::em_overrelaxed
-    } else {
-        crate::gmm::em
-    };
-    for h in levels.iter().rev().skip(1) {
-        let mut d = GroupedData::from_histogram_atoms(h, atoms)?;
-        let f = run(&mut d, mix, params, progress)?;
-        total += f.iterations;
-        mix = f.mixture;
-    }
-    let mut fine = run(data, mix, params, progress)?;
-    fine.total_iterations = total + fine.iterations;
-    fine.events.splice(0..0, g.fit.events.iter().copied());
-    g.fit = fine;
-    Ok(g)
-}
-
 fn run_greedy(
     data: &mut dyn EmData,
     spec: &FitSpec,
@@ -323,9 +261,14 @@ fn run_greedy(
 ) -> Result<GreedyResult> {
     Ok(match (&spec.add_to, coarse) {
         (Some((m, n)), _) => add_components(data, m.mixture()?, *n, &spec.params, progress)?,
-        (None, Some((levels, atoms))) => {
-            coarse_to_fine_greedy(data, levels, atoms, spec.target, &spec.params, progress)?
-        }
+        (None, Some((levels, atoms))) => crate::gmm::coarse::coarse_to_fine_greedy(
+            data,
+            levels,
+            atoms,
+            spec.target,
+            &spec.params,
+            progress,
+        )?,
         (None, None) => greedy_em(data, spec.target, &spec.params, progress)?,
     })
 }
@@ -342,7 +285,7 @@ pub fn fit(
 ) -> Result<FitOutcome> {
     let t = Instant::now();
     let levels = if spec.coarse_to_fine && spec.method == Method::Histogram {
-        coarse_levels(&prep.hist)
+        crate::gmm::coarse::coarse_levels(&prep.hist)
     } else {
         Vec::new()
     };

@@ -1,6 +1,6 @@
 //! `voxmix series render`: every step of a fitted series rendered with its model — the
 //! suggestive ETFs, or a user's edit list made at one step and propagated to all others
-//! coherently (SPEC §6, eqs. 15–17) or by direct transfer — plus a labelled contact sheet.
+//! coherently (`docs/series.md`; the paper's eqs. 15–17) or by direct transfer — plus a labelled contact sheet.
 //!
 //! Steps are streamed: one step's voxels and one feature image are resident at a time.
 
@@ -9,17 +9,18 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context as _, Result};
 use clap::{Args, ValueEnum};
 
-use crate::cli::{finish_gpu, gpu_context, Cli, VolumeArgs};
-use crate::cli_fit::RenderJob;
-use crate::explore::edits::{self, EditList};
-use crate::explore::propagate::{propagate_edits, Transfer};
-use crate::gmm::model::Model;
-use crate::gpu::Format;
-use crate::plot::Canvas;
-use crate::render::camera::Camera;
-use crate::render::gpu::RenderSettings;
-use crate::render::image::FloatImage;
-use crate::series::Series;
+use crate::app::args::VolumeArgs;
+use crate::app::{finish_gpu, gpu_context, Cli};
+use voxmix::explore::edits::{self, EditList};
+use voxmix::explore::propagate::{propagate_edits, Transfer};
+use voxmix::gmm::model::Model;
+use voxmix::gpu::Format;
+use voxmix::plot::Canvas;
+use voxmix::render::camera::Camera;
+use voxmix::render::gpu::RenderSettings;
+use voxmix::render::image::FloatImage;
+use voxmix::render::job::RenderJob;
+use voxmix::series::Series;
 
 /// How an edit travels to the other steps.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -48,7 +49,7 @@ pub struct SeriesRenderArgs {
     /// How edits travel to the other steps.
     #[arg(long, value_enum, default_value = "coherent")]
     pub propagate: PropagateArg,
-    /// Camera file (SPEC §5); default: looking along +z at the box centre.
+    /// Camera file (`docs/camera.md`); default: looking along +z at the box centre.
     #[arg(long, value_name = "CAMERA.json")]
     pub camera: Option<PathBuf>,
     /// Image width.
@@ -167,7 +168,7 @@ pub fn contact_sheet(thumbs: &[(String, Canvas)], title: &str) -> Canvas {
 ///
 /// # Errors
 /// Any failure, with the file named.
-pub fn cmd_series_render(cli: &Cli, a: &SeriesRenderArgs) -> Result<()> {
+pub(crate) fn run(cli: &Cli, a: &SeriesRenderArgs) -> Result<()> {
     let series = Series::open(&a.vol.volume, &a.vol.options()?)?;
     let (norm, steps) = read_models(&a.models)?;
     let suggestive: Vec<Model> = steps.iter().map(|s| s.1.clone()).collect();
@@ -213,14 +214,14 @@ pub fn cmd_series_render(cli: &Cli, a: &SeriesRenderArgs) -> Result<()> {
             );
         }
         let vol = series.load(*t)?;
-        let etfs = crate::tf::etfs_from_model(m)?;
+        let etfs = voxmix::tf::etfs_from_model(m)?;
         let mut job = RenderJob::new(&ctx, &vol, Format::Rg16Unorm, Some(norm))?;
         let cam = camera
             .get_or_insert_with(|| Camera::default_for_box(job.scene.extent, a.width, a.height))
             .clone();
         let mut st = RenderSettings::new(cam);
         st.step = a.step;
-        let r = job.renderer.render(&ctx, &job.scene, &etfs, &st);
+        let r = job.render(&etfs, &st);
         job.destroy();
         let (px, _) = r?;
         let mut img = FloatImage::new(st.camera.width, st.camera.height, [0.0; 4]);

@@ -1,0 +1,210 @@
+//! Benchmark reports: the JSON rows, Markdown tables and SVG plots of `bench em` and
+//! `bench render`, each written atomically.
+
+use std::path::Path;
+
+use anyhow::Result;
+
+use super::em::EmRow;
+use super::render::RenderRow;
+
+pub(super) fn write_em_outputs(rows: &[EmRow], dir: &Path, device: &str) -> Result<()> {
+    voxmix::io::write_atomic(
+        &dir.join("em.json"),
+        serde_json::to_string_pretty(rows)?.as_bytes(),
+    )?;
+    let mut md = format!(
+        "# voxmix bench em\n\nGPU: {device}. Exact log-likelihood per voxel of the final model, gap to the best method of the same volume and k.\n\n| volume | voxels | k | method | device | bins | wall s | GPU ms | iterations | s/iteration | exact ll | gap | voxel·comp·it/s | note |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+    );
+    for r in rows {
+        md.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} | {:.3} | {} | {} | {:.4} | {:.5} | {:.2e} | {} | {} |\n",
+            r.volume,
+            r.voxels,
+            r.k,
+            r.method,
+            r.device,
+            r.bins.map(|b| b.to_string()).unwrap_or_default(),
+            r.wall_s,
+            r.gpu_ms.map(|g| format!("{g:.1}")).unwrap_or_default(),
+            r.iterations,
+            r.s_per_iteration,
+            r.exact_loglik,
+            r.gap_to_best,
+            r.throughput.map(|t| format!("{t:.3e}")).unwrap_or_default(),
+            r.note
+        ));
+    }
+    voxmix::io::write_atomic(&dir.join("em.md"), md.as_bytes())?;
+    // One plot per volume: gap to best (log) against wall time (log), a series per method.
+    let vols: Vec<String> = {
+        let mut v: Vec<String> = rows.iter().map(|r| r.volume.clone()).collect();
+        v.dedup();
+        v
+    };
+    for (vi, vname) in vols.iter().enumerate() {
+        let pts: Vec<&EmRow> = rows.iter().filter(|r| &r.volume == vname).collect();
+        let series = |r: &EmRow| {
+            format!(
+                "{} · {}{}",
+                r.method,
+                if r.device.starts_with("cpu") {
+                    "CPU"
+                } else {
+                    "GPU"
+                },
+                r.bins.map(|b| format!(" B={b}")).unwrap_or_default()
+            )
+        };
+        let names: Vec<String> = {
+            let mut v: Vec<String> = pts.iter().map(|r| series(r)).collect();
+            v.sort();
+            v.dedup();
+            v
+        };
+        let path = dir.join(format!("em_error_vs_time_{vi}.svg"));
+        voxmix::plot::log_log_svg(
+            &path,
+            &format!(
+                "{vname}: exact log-likelihood gap vs wall time (k = {:?})",
+                {
+                    let mut ks: Vec<usize> = pts.iter().map(|r| r.k).collect();
+                    ks.dedup();
+                    ks
+                }
+            ),
+            "wall time [s]",
+            "gap to best [nats/voxel] (floored at 1e-6)",
+            &names
+                .iter()
+                .map(|nm| {
+                    (
+                        nm.clone(),
+                        pts.iter()
+                            .filter(|r| &series(r) == nm)
+                            .map(|r| (r.wall_s.max(1e-4), r.gap_to_best.max(1e-6)))
+                            .collect(),
+                    )
+                })
+                .collect::<Vec<_>>(),
+        )?;
+    }
+    Ok(())
+}
+
+/// The accuracy comparison of the error table: analytic at step d against numeric at
+/// d/4 (RMSE), and analytic's cost at d against numeric's at d.
+fn t2_summary(rows: &[RenderRow]) -> String {
+    let find = |v: &str, sc: &str, m: &str, step: f64| {
+        rows.iter().find(|r| {
+            r.table == "error_vs_time"
+                && r.volume == v
+                && r.scene == sc
+                && r.integration == m
+                && (r.step - step).abs() < 1e-9
+        })
+    };
+    let mut keys: Vec<(String, String)> = rows
+        .iter()
+        .filter(|r| r.table == "error_vs_time")
+        .map(|r| (r.volume.clone(), r.scene.clone()))
+        .collect();
+    keys.dedup();
+    let mut out = String::from("## accuracy target: analytic at d vs numeric at d/4\n\nMet when RMSE(analytic, d) < RMSE(numeric, d/4) (accuracy) and ms(analytic, d) ≤ 1.5 × ms(numeric, d) (cost). Also: RMSE of numeric at the same step d.\n\n| volume | scene | d | RMSE analytic d | RMSE numeric d | RMSE numeric d/4 | ms analytic d / ms numeric d | accuracy | cost | met |\n|---|---|---|---|---|---|---|---|---|---|\n");
+    for (v, sc) in &keys {
+        for d in [2.0, 1.0, 0.5] {
+            let (Some(a), Some(n4), Some(n)) = (
+                find(v, sc, "analytic", d),
+                find(v, sc, "numeric", d / 4.0),
+                find(v, sc, "numeric", d),
+            ) else {
+                continue;
+            };
+            let (ra, rn) = (a.rmse.unwrap_or(f64::NAN), n4.rmse.unwrap_or(f64::NAN));
+            let rd = n.rmse.unwrap_or(f64::NAN);
+            let cost = a.ms_per_frame / n.ms_per_frame;
+            let yes = |b: bool| if b { "yes" } else { "no" };
+            out.push_str(&format!(
+                "| {v} | {sc} | {d} | {ra:.2e} | {rd:.2e} | {rn:.2e} | {cost:.2} | {} | {} | {} |\n",
+                yes(ra < rn),
+                yes(cost <= 1.5),
+                yes(ra < rn && cost <= 1.5)
+            ));
+        }
+    }
+    out.push('\n');
+    out
+}
+
+pub(super) fn write_render_outputs(rows: &[RenderRow], dir: &Path, device: &str) -> Result<()> {
+    voxmix::io::write_atomic(
+        &dir.join("render.json"),
+        serde_json::to_string_pretty(rows)?.as_bytes(),
+    )?;
+    let mut md = format!("# voxmix bench render\n\nvoxmix device: {device}. GPU ms per frame from timestamp queries (median of 3 after a warm-up); VTK: wall seconds per frame.\n\n");
+    for table in ["error_vs_time", "peer", "vs_etfs", "vs_size"] {
+        let t: Vec<&RenderRow> = rows.iter().filter(|r| r.table == table).collect();
+        if t.is_empty() {
+            continue;
+        }
+        md.push_str(&format!("## {table}\n\n| volume | scene | dims | image | integration | step | ETFs | renderer | device | ms/frame | fps | RMSE | max err |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"));
+        for r in t {
+            md.push_str(&format!(
+                "| {} | {} | {}x{}x{} | {}x{} | {} | {} | {} | {} | {} | {:.1} | {:.2} | {} | {} |\n",
+                r.volume,
+                r.scene,
+                r.dims[0],
+                r.dims[1],
+                r.dims[2],
+                r.width,
+                r.height,
+                r.integration,
+                r.step,
+                r.etfs,
+                r.renderer,
+                r.device,
+                r.ms_per_frame,
+                r.fps,
+                r.rmse.map(|x| format!("{x:.2e}")).unwrap_or_default(),
+                r.max_err.map(|x| format!("{x:.2e}")).unwrap_or_default()
+            ));
+        }
+        md.push('\n');
+    }
+    md.push_str(&t2_summary(rows));
+    voxmix::io::write_atomic(&dir.join("render.md"), md.as_bytes())?;
+    let mut vols: Vec<String> = rows
+        .iter()
+        .filter(|r| r.table == "error_vs_time")
+        .map(|r| r.volume.clone())
+        .collect();
+    vols.dedup();
+    for (i, v) in vols.iter().enumerate() {
+        let mut series: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
+        for scene in ["fitted", "narrow", "value"] {
+            for m in ["analytic", "numeric"] {
+                let pts: Vec<(f64, f64)> = rows
+                    .iter()
+                    .filter(|r| {
+                        r.table == "error_vs_time"
+                            && &r.volume == v
+                            && r.scene == scene
+                            && r.integration == m
+                    })
+                    .map(|r| (r.ms_per_frame, r.rmse.unwrap_or(0.0).max(1e-7)))
+                    .collect();
+                if !pts.is_empty() {
+                    series.push((format!("{m} ({scene})"), pts));
+                }
+            }
+        }
+        voxmix::plot::log_log_svg(
+            &dir.join(format!("render_error_vs_time_{i}.svg")),
+            &format!("{v}: RMSE vs GPU ms per frame (steps 2 … 1/8)"),
+            "GPU ms per frame",
+            "RMSE vs step-1/32 reference",
+            &series,
+        )?;
+    }
+    Ok(())
+}

@@ -1,0 +1,109 @@
+//! `voxmix histogram`: the 2D feature histogram as a picture (and JSON).
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context as _, Result};
+use clap::Args;
+
+use super::args::{parse_bins, VolumeArgs};
+use super::{finish_gpu, gpu_context, write_png, Cli, DeviceChoice};
+use voxmix::features::{self, Histogram2D, Normalization};
+use voxmix::volume::Volume;
+
+/// `voxmix histogram`.
+#[derive(Args, Debug)]
+pub struct HistogramArgs {
+    #[command(flatten)]
+    pub vol: VolumeArgs,
+    /// Output PNG.
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Bins: B or BXxBY.
+    #[arg(long, default_value = "256")]
+    pub bins: String,
+    /// Compute on the CPU (the f64 reference) instead of the GPU (same as --device cpu).
+    #[arg(long)]
+    pub cpu: bool,
+    /// Draw the 1σ and 2σ ellipses of this model's components over the histogram.
+    #[arg(long, value_name = "MODEL.json")]
+    pub model: Option<PathBuf>,
+    /// Also write the histogram (counts and moments) as JSON.
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
+}
+
+/// The histogram of `vol` on the GPU, or with the f64 reference when `cpu`: histogram,
+/// normalization, seconds.
+///
+/// # Errors
+/// Feature and device errors.
+pub(crate) fn volume_histogram(
+    cli: &Cli,
+    vol: &Volume,
+    bins: [usize; 2],
+    cpu: bool,
+) -> Result<(Histogram2D, Normalization, f64)> {
+    let t = Instant::now();
+    if cpu {
+        let f = features::compute_features_f64(vol, None, None)?;
+        let h = f.histogram(bins);
+        return Ok((h, f.norm, t.elapsed().as_secs_f64()));
+    }
+    let ctx = gpu_context(cli)?;
+    let opts = features::gpu::FeatureOptions {
+        bins: Some(bins),
+        image: None,
+        ..Default::default()
+    };
+    let g = features::gpu::compute_features_gpu(&ctx, vol, &opts)?;
+    let norm = g.norm;
+    let hist = g.histogram.clone();
+    log::info!(
+        "GPU feature passes: {:.2} ms over {} slab(s)",
+        g.timings.total_ms(),
+        g.slabs
+    );
+    g.destroy(&ctx);
+    finish_gpu(&ctx)?;
+    let h = hist.context("GPU histogram missing")?;
+    Ok((h, norm, t.elapsed().as_secs_f64()))
+}
+
+/// `voxmix histogram`.
+pub(crate) fn run(cli: &Cli, a: &HistogramArgs) -> Result<()> {
+    let bins = parse_bins(&a.bins)?;
+    let vol = a.vol.open()?;
+    let cpu = a.cpu || cli.device_choice()? == DeviceChoice::Cpu;
+    let (h, norm, secs) = volume_histogram(cli, &vol, bins, cpu)?;
+    let name = a
+        .vol
+        .volume
+        .file_name()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let ellipses = match &a.model {
+        Some(m) => voxmix::plot::model_ellipses(&voxmix::gmm::model::Model::load(m)?, &norm),
+        None => Vec::new(),
+    };
+    let pic = voxmix::plot::histogram_picture(&h, &norm, &name, &ellipses);
+    write_png(&pic, &a.output)?;
+    if let Some(j) = &a.json {
+        let doc = serde_json::json!({"normalization": norm, "histogram": h});
+        voxmix::io::write_atomic(j, serde_json::to_string(&doc)?.as_bytes())
+            .with_context(|| format!("writing {}", j.display()))?;
+    }
+    println!(
+        "{}: {} voxels, value [{}, {}], max |grad| {:.4} per unit length, {}x{} bins, {:.3} s -> {}",
+        name,
+        vol.len(),
+        norm.vmin,
+        norm.vmax,
+        norm.gmax,
+        bins[0],
+        bins[1],
+        secs,
+        a.output.display()
+    );
+    Ok(())
+}

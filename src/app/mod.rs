@@ -1,0 +1,240 @@
+//! The `voxmix` command line, on top of the library: one file per command, shared flags in
+//! [`args`]. Everything that parses arguments, prints, times or runs a peer lives here; the
+//! library never sees `clap` or `anyhow`.
+//!
+//! Every command returns `anyhow::Result`; [`main`] prints the error chain on one line
+//! (`voxmix: error: …`) and exits with status 1, so scripts see a cause and never a panic.
+
+mod args;
+mod bench;
+mod devices;
+mod edit;
+mod fit;
+mod histogram;
+mod info;
+mod render;
+mod series;
+
+use std::ops::ControlFlow;
+use std::path::Path;
+
+use anyhow::{bail, Context as _, Result};
+use clap::{Parser, Subcommand};
+
+use voxmix::gmm::{Progress, Stage};
+use voxmix::gpu::{Context, GpuOptions};
+
+/// voxmix: explore volumes with Gaussian mixtures and elliptical transfer functions.
+#[derive(Parser, Debug)]
+#[command(name = "voxmix", version, about, long_about = None)]
+pub struct Cli {
+    /// Where to compute: `gpu` (the best scored Vulkan device, default), `cpu` (the f64
+    /// reference code, no Vulkan), or a device index N from `voxmix devices`.
+    #[arg(long, global = true, value_name = "gpu|cpu|N")]
+    pub device: Option<String>,
+    /// Enable the Khronos validation layer and report its messages.
+    #[arg(long, global = true)]
+    pub validation: bool,
+    /// More log output (-v info, -vv debug).
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    pub verbose: u8,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// Subcommands.
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// List Vulkan devices with the limits voxmix respects.
+    Devices,
+    /// Dims, type, spacing, value range and memory needs of a volume.
+    Info(info::InfoArgs),
+    /// The 2D feature histogram (value × gradient magnitude) as a PNG.
+    Histogram(histogram::HistogramArgs),
+    /// Fit a Gaussian mixture (greedy EM) and write a model file.
+    Fit(fit::FitArgs),
+    /// Ray-cast a volume with the ETFs of a model to a PNG.
+    Render(render::RenderArgs),
+    /// Apply an edit list (ETF operations) to a model file.
+    Edit(edit::EditArgs),
+    /// Benchmarks: error against run time, with peers measured in the same run.
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
+    /// Time series: fit every step (individually or incrementally), render, score.
+    Series(series::SeriesArgs),
+}
+
+/// Where to compute.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DeviceChoice {
+    /// The GPU, optionally a given physical device.
+    Gpu(Option<usize>),
+    /// The f64 CPU reference.
+    Cpu,
+}
+
+impl Cli {
+    /// The `--device` choice.
+    ///
+    /// # Errors
+    /// An unknown value.
+    pub fn device_choice(&self) -> Result<DeviceChoice> {
+        match self.device.as_deref().map(str::trim) {
+            None | Some("gpu") => Ok(DeviceChoice::Gpu(None)),
+            Some("cpu") => Ok(DeviceChoice::Cpu),
+            Some(n) => n
+                .parse::<usize>()
+                .map(|i| DeviceChoice::Gpu(Some(i)))
+                .map_err(|_| anyhow::anyhow!("--device: expected gpu, cpu or a device index (see `voxmix devices`), got `{n}`")),
+        }
+    }
+}
+
+/// Opens the Vulkan device the flags ask for.
+pub(crate) fn gpu_context(cli: &Cli) -> Result<Context> {
+    let ctx = Context::new(&GpuOptions {
+        validation: cli.validation,
+        device_index: match cli.device_choice()? {
+            DeviceChoice::Gpu(i) => i,
+            DeviceChoice::Cpu => None,
+        },
+    })?;
+    log::info!("GPU: {}", ctx.info().summary());
+    Ok(ctx)
+}
+
+/// Reports validation messages at the end of a GPU command.
+pub(crate) fn finish_gpu(ctx: &Context) -> Result<()> {
+    if ctx.validation_enabled() && ctx.validation().total() > 0 {
+        bail!(
+            "{} Vulkan validation message(s) (run with -v to see them): {}",
+            ctx.validation().total(),
+            ctx.validation()
+                .messages()
+                .first()
+                .cloned()
+                .unwrap_or_default()
+        );
+    }
+    Ok(())
+}
+
+/// Opens the device the flags ask for (None for the CPU).
+pub(crate) fn maybe_gpu(cli: &Cli) -> Result<Option<Context>> {
+    Ok(match cli.device_choice()? {
+        DeviceChoice::Cpu => None,
+        DeviceChoice::Gpu(_) => Some(gpu_context(cli)?),
+    })
+}
+
+/// A progress bar fed by EM's progress callback.
+pub(crate) fn progress_bar(what: &str) -> indicatif::ProgressBar {
+    let pb = indicatif::ProgressBar::new_spinner();
+    pb.set_style(
+        indicatif::ProgressStyle::with_template("{spinner} {prefix} [{elapsed}] {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_spinner()),
+    );
+    pb.set_prefix(what.to_string());
+    pb.enable_steady_tick(std::time::Duration::from_millis(120));
+    pb
+}
+
+pub(crate) fn report(pb: &indicatif::ProgressBar) -> impl FnMut(&Progress) -> ControlFlow<()> + '_ {
+    move |p: &Progress| {
+        let stage = match p.stage {
+            Stage::Init => "init",
+            Stage::Em => "EM",
+            Stage::Partial => "candidates",
+        };
+        pb.set_message(format!(
+            "k = {} · {stage} iteration {} · mean log-likelihood {:.5}",
+            p.k, p.iteration, p.mean_loglik
+        ));
+        ControlFlow::Continue(())
+    }
+}
+
+pub(crate) fn write_png(c: &voxmix::plot::Canvas, path: &Path) -> Result<()> {
+    c.save_png(path)
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+/// The peak resident set size of this process so far (`VmHWM` of `/proc/self/status`), in
+/// bytes; `None` where the kernel does not report it (not Linux). The series commands record it
+/// after every step so that a run shows its memory stays O(one step) as the series grows.
+pub(crate) fn peak_rss_bytes() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line
+        .trim_start_matches("VmHWM:")
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()?;
+    Some(kb * 1024)
+}
+
+/// Runs the command line; returns the process exit code.
+pub(crate) fn main() -> i32 {
+    let cli = Cli::parse();
+    let level = match cli.verbose {
+        0 => "warn",
+        1 => "info",
+        _ => "debug",
+    };
+    let _ = env_logger::Builder::from_env(env_logger::Env::default().default_filter_or(level))
+        .format_timestamp(None)
+        .try_init();
+    // Reject a malformed --device before any work, whatever the subcommand.
+    if let Err(e) = cli.device_choice() {
+        eprintln!("voxmix: error: {}", one_line(&e));
+        return 1;
+    }
+    let r = match &cli.command {
+        Command::Devices => devices::run(),
+        Command::Info(a) => info::run(a),
+        Command::Histogram(a) => histogram::run(&cli, a),
+        Command::Fit(a) => fit::run(&cli, a),
+        Command::Render(a) => render::run(&cli, a),
+        Command::Edit(a) => edit::run(a),
+        Command::Bench(b) => bench::run(&cli, b),
+        Command::Series(a) => series::run(&cli, a),
+    };
+    match r {
+        Ok(()) => 0,
+        Err(e) => {
+            eprintln!("voxmix: error: {}", one_line(&e));
+            1
+        }
+    }
+}
+
+/// The error chain on one line, without repeating causes that a message already quotes.
+fn one_line(e: &anyhow::Error) -> String {
+    let mut msg = String::new();
+    for part in e.chain() {
+        let p = part.to_string();
+        if msg.contains(&p) {
+            continue;
+        }
+        if !msg.is_empty() {
+            msg.push_str(": ");
+        }
+        msg.push_str(&p);
+    }
+    msg.replace('\n', " ")
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn peak_rss_grows_with_a_touched_allocation() {
+        let before = super::peak_rss_bytes().expect("Linux reports VmHWM");
+        // Touch 64 MiB so it is resident; the high-water mark must cover it.
+        let v = vec![1u8; 64 << 20];
+        let after = super::peak_rss_bytes().expect("VmHWM");
+        assert!(v.iter().map(|&b| b as u64).sum::<u64>() == 64 << 20);
+        assert!(after >= before && after >= 64 << 20, "{before} → {after}");
+    }
+}

@@ -1,0 +1,262 @@
+//! `voxmix render`: ray-cast a volume with the ETFs of a model (or of a fit made on the spot).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context as _, Result};
+use clap::{Args, ValueEnum};
+
+use super::args::VolumeArgs;
+use super::fit::fit_prepared;
+use super::{finish_gpu, gpu_context, Cli, DeviceChoice};
+use voxmix::fitting::{self, FitSpec, Method, PrepareOptions};
+use voxmix::gmm::model::Model;
+use voxmix::gmm::{Criterion, EmParams, GreedyTarget};
+use voxmix::gpu::Format;
+use voxmix::render::camera::Camera;
+use voxmix::render::cpu::Integration;
+use voxmix::render::gpu::RenderSettings;
+use voxmix::render::image::FloatImage;
+use voxmix::render::job::RenderJob;
+
+/// Integration mode on the command line.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum IntegrationArg {
+    /// Pre-integrated segments (erf), the default.
+    Analytic,
+    /// Per-sample extinction with exp(−τ·d) absorption.
+    Numeric,
+}
+
+/// `voxmix render`.
+#[derive(Args, Debug, Clone)]
+pub struct RenderArgs {
+    #[command(flatten)]
+    pub vol: VolumeArgs,
+    /// The model whose ETFs classify the volume.
+    #[arg(long, value_name = "MODEL.json")]
+    pub model: Option<PathBuf>,
+    /// Without --model: fit this many components first (histogram greedy EM).
+    #[arg(short = 'k', long = "components", value_name = "K")]
+    pub k: Option<usize>,
+    /// Camera file (`docs/camera.md`); default: looking along +z at the box centre.
+    #[arg(long, value_name = "CAMERA.json")]
+    pub camera: Option<PathBuf>,
+    /// Integration of the ray integral.
+    #[arg(long, value_enum, default_value = "analytic")]
+    pub integration: IntegrationArg,
+    /// Sample step in units of the smallest spacing.
+    #[arg(long, default_value_t = 0.5)]
+    pub step: f64,
+    /// Image width (default: the camera file's, else 512).
+    #[arg(long)]
+    pub width: Option<u32>,
+    /// Image height (default: the camera file's, else 512).
+    #[arg(long)]
+    pub height: Option<u32>,
+    /// Gradient headlight shading (off by default; verification runs keep it off).
+    #[arg(long)]
+    pub shading: bool,
+    /// Jitter the first sample per pixel with this seed.
+    #[arg(long, value_name = "SEED")]
+    pub jitter: Option<u32>,
+    /// Early termination threshold on the transmittance.
+    #[arg(long, default_value_t = 1e-3)]
+    pub min_transmittance: f64,
+    /// Empty-space skipping and culling: largest pixel error they may cause (default half an
+    /// 8-bit level, 0.5/255; 0 turns skipping off).
+    #[arg(long, default_value_t = voxmix::render::gpu::DEFAULT_SKIP_TOLERANCE)]
+    pub skip_tolerance: f64,
+    /// Background as r,g,b or r,g,b,a (linear, default opaque black).
+    #[arg(long, value_name = "R,G,B[,A]")]
+    pub background: Option<String>,
+    /// Feature image format: unorm16 (4 bytes/voxel) or float32 (8 bytes/voxel).
+    #[arg(long, default_value = "unorm16")]
+    pub features: String,
+    /// Also write the float image (.pfm or .npy).
+    #[arg(long, value_name = "OUT.pfm|OUT.npy")]
+    pub float: Option<PathBuf>,
+    /// Write N frames orbiting the volume into the directory given by -o.
+    #[arg(long, value_name = "N")]
+    pub orbit: Option<usize>,
+    /// Output PNG (a directory with --orbit).
+    #[arg(short, long)]
+    pub output: PathBuf,
+}
+
+fn parse_background(s: &str) -> Result<[f64; 4]> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| {
+            anyhow::anyhow!("--background: expected r,g,b or r,g,b,a numbers in [0, 1], got `{s}`")
+        })?;
+    let out = match v.as_slice() {
+        [r, g, b] => [*r, *g, *b, 1.0],
+        [r, g, b, a] => [*r, *g, *b, *a],
+        _ => bail!("--background: expected 3 or 4 numbers, got `{s}`"),
+    };
+    if out.iter().any(|x| !(0.0..=1.0).contains(x)) {
+        bail!("--background: every component must be in [0, 1], got `{s}`");
+    }
+    Ok(out)
+}
+
+fn float_image(px: Vec<[f32; 4]>, w: u32, h: u32) -> FloatImage {
+    let mut img = FloatImage::new(w, h, [0.0; 4]);
+    img.rgba = px;
+    img
+}
+
+fn write_outputs(img: &FloatImage, png: &Path, float: Option<&Path>) -> Result<()> {
+    img.write_png(png, false)
+        .with_context(|| format!("writing {}", png.display()))?;
+    if let Some(f) = float {
+        match f.extension().and_then(|e| e.to_str()) {
+            Some("pfm") => img.write_pfm(f)?,
+            Some("npy") => img.write_npy(f)?,
+            _ => bail!("--float {}: use a .pfm or .npy file name", f.display()),
+        }
+    }
+    Ok(())
+}
+
+/// `voxmix render`.
+///
+/// # Errors
+/// Any failure, with the file named.
+pub(crate) fn run(cli: &Cli, a: &RenderArgs) -> Result<()> {
+    if cli.device_choice()? == DeviceChoice::Cpu {
+        bail!("voxmix render runs on the GPU (lavapipe when there is none); the CPU reference renderer is for tests");
+    }
+    if !(a.step.is_finite() && a.step > 0.0) {
+        bail!("--step must be a positive number of voxels, got {}", a.step);
+    }
+    let format = match a.features.as_str() {
+        "unorm16" => Format::Rg16Unorm,
+        "float32" => Format::Rg32Float,
+        other => bail!("--features: expected unorm16 or float32, got `{other}`"),
+    };
+    let vol = a.vol.open()?;
+    let ctx = gpu_context(cli)?;
+    // The model: given, or fitted now with the fit command's defaults.
+    let model = match (&a.model, a.k) {
+        (Some(m), _) => Model::load(m)?,
+        (None, k) => {
+            let prep = fitting::prepare(Some(&ctx), &vol, &PrepareOptions::default())?;
+            let spec = FitSpec {
+                method: Method::Histogram,
+                target: match k {
+                    Some(k) => GreedyTarget::K(k),
+                    None => GreedyTarget::Auto {
+                        max_k: 8,
+                        criterion: Criterion::Bic,
+                    },
+                },
+                params: EmParams::new(k.unwrap_or(8).max(1)).check()?,
+                add_to: None,
+                workgroups: 256,
+                coarse_to_fine: false,
+            };
+            let out = fit_prepared(&prep, &spec);
+            prep.destroy();
+            let out = out?;
+            eprintln!(
+                "voxmix: fitted k = {} (log-likelihood {:.5} nats/voxel)",
+                out.model.components.len(),
+                out.exact_loglik
+            );
+            out.model
+        }
+    };
+    let etfs = voxmix::tf::etfs_from_model(&model)?;
+    let fs = &model.feature_space;
+    let t = Instant::now();
+    let mut job = RenderJob::new(
+        &ctx,
+        &vol,
+        format,
+        Some((fs.value_range[0], fs.value_range[1], fs.gradient_max)),
+    )?;
+    let res = (|| -> Result<()> {
+        let mut cam = match &a.camera {
+            Some(p) => Camera::load(p)?,
+            None => Camera::default_for_box(
+                job.scene.extent,
+                a.width.unwrap_or(512),
+                a.height.unwrap_or(512),
+            ),
+        };
+        if let Some(w) = a.width {
+            cam.width = w;
+        }
+        if let Some(h) = a.height {
+            cam.height = h;
+        }
+        let mut st = RenderSettings::new(cam.clone());
+        st.step = a.step;
+        st.integration = match a.integration {
+            IntegrationArg::Analytic => Integration::Analytic,
+            IntegrationArg::Numeric => Integration::Numeric,
+        };
+        st.shading = a.shading;
+        st.jitter = a.jitter;
+        st.min_transmittance = a.min_transmittance;
+        st.skip_tolerance = (a.skip_tolerance > 0.0).then_some(a.skip_tolerance);
+        if let Some(b) = &a.background {
+            st.background = parse_background(b)?;
+        }
+        let cams = match a.orbit {
+            Some(n) if n > 0 => {
+                std::fs::create_dir_all(&a.output)
+                    .with_context(|| format!("creating {}", a.output.display()))?;
+                cam.orbit(n)
+            }
+            Some(_) => bail!("--orbit needs N ≥ 1"),
+            None => vec![cam],
+        };
+        let pb = indicatif::ProgressBar::new(cams.len() as u64);
+        let mut gpu_ms = 0.0;
+        for (i, c) in cams.iter().enumerate() {
+            st.camera = c.clone();
+            let (px, stats) = job.render(&etfs, &st)?;
+            gpu_ms += stats.timings.total_ms();
+            let img = float_image(px, c.width, c.height);
+            if a.orbit.is_some() {
+                let p = a.output.join(format!("orbit_{i:04}.png"));
+                write_outputs(&img, &p, None)?;
+            } else {
+                write_outputs(&img, &a.output, a.float.as_deref())?;
+                println!(
+                    "{}: {}x{} {:?} step {} with {} ETFs, {}/{} bricks skipped, {:.1} ms GPU -> {}",
+                    a.vol.volume.display(),
+                    c.width,
+                    c.height,
+                    st.integration,
+                    st.step,
+                    stats.etfs,
+                    stats.bricks_skipped,
+                    stats.bricks,
+                    stats.timings.total_ms(),
+                    a.output.display()
+                );
+            }
+            pb.inc(1);
+        }
+        pb.finish_and_clear();
+        if let Some(n) = a.orbit {
+            println!(
+                "{} frames in {:.2} s ({:.1} ms GPU per frame) -> {}",
+                n,
+                t.elapsed().as_secs_f64(),
+                gpu_ms / n as f64,
+                a.output.display()
+            );
+        }
+        Ok(())
+    })();
+    job.destroy();
+    res?;
+    finish_gpu(&ctx)
+}

@@ -1,0 +1,241 @@
+//! [`PointData`]: EM over feature vectors (voxels), optionally weighted.
+
+use super::super::error::{GmmError, Result};
+use super::super::gaussian::Mixture;
+use super::kernels::*;
+use super::*;
+
+/// Feature vectors with optional per-point weights.
+#[derive(Debug)]
+pub struct PointData<'a, P: FeaturePoint = [f32; 2]> {
+    pub(super) points: &'a [P],
+    pub(super) weights: Option<&'a [f64]>,
+    pub(super) total: f64,
+    pub(super) xs: Vec<f64>,
+    pub(super) ys: Vec<f64>,
+    pub(super) ws: Vec<f64>,
+    pub(super) sc: Scratch,
+    pub(super) lold: Option<Vec<f64>>,
+}
+
+/// Items per block of [`PointData`]'s kernels.
+pub(super) const BLOCK: usize = 2048;
+
+impl<'a, P: FeaturePoint> PointData<'a, P> {
+    /// Points with optional weights (one per point).
+    ///
+    /// # Errors
+    /// [`GmmError::InvalidData`] for a non-finite coordinate, a negative or non-finite weight,
+    /// a length mismatch, or zero total weight.
+    pub fn new(points: &'a [P], weights: Option<&'a [f64]>) -> Result<Self> {
+        if let Some((i, p)) = points
+            .iter()
+            .enumerate()
+            .find(|(_, p)| !(p.xy()[0].is_finite() && p.xy()[1].is_finite()))
+        {
+            return Err(GmmError::InvalidData(format!(
+                "feature vector {i} is {:?}; features must be finite",
+                p.xy()
+            )));
+        }
+        let total = match weights {
+            Some(w) => {
+                if w.len() != points.len() {
+                    return Err(GmmError::InvalidData(format!(
+                        "{} weights for {} points",
+                        w.len(),
+                        points.len()
+                    )));
+                }
+                if let Some((i, v)) = w
+                    .iter()
+                    .enumerate()
+                    .find(|(_, v)| !(v.is_finite() && **v >= 0.0))
+                {
+                    return Err(GmmError::InvalidData(format!(
+                        "weight {i} is {v}; weights must be finite and ≥ 0"
+                    )));
+                }
+                w.iter().sum()
+            }
+            None => points.len() as f64,
+        };
+        if !(total > 0.0 && total.is_finite()) {
+            return Err(GmmError::InvalidData(format!(
+                "total weight is {total}; need at least one point of positive weight"
+            )));
+        }
+        Ok(Self {
+            points,
+            weights,
+            total,
+            xs: Vec::new(),
+            ys: Vec::new(),
+            ws: Vec::new(),
+            sc: Scratch::default(),
+            lold: None,
+        })
+    }
+
+    /// Number of points.
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+    /// True if there are no points.
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+
+    pub(super) fn weight(&self, i: usize) -> f64 {
+        self.weights.map_or(1.0, |w| w[i])
+    }
+
+    /// Fills the SoA buffers with block `[lo, hi)`.
+    pub(super) fn load(&mut self, lo: usize, hi: usize) {
+        self.xs.clear();
+        self.ys.clear();
+        self.ws.clear();
+        for p in &self.points[lo..hi] {
+            let [x, y] = p.xy();
+            self.xs.push(x);
+            self.ys.push(y);
+        }
+        match self.weights {
+            Some(w) => self.ws.extend_from_slice(&w[lo..hi]),
+            None => self.ws.resize(hi - lo, 1.0),
+        }
+    }
+
+    pub(super) fn blocks(&self) -> impl Iterator<Item = (usize, usize)> {
+        let n = self.points.len();
+        (0..n.div_ceil(BLOCK)).map(move |b| (b * BLOCK, ((b + 1) * BLOCK).min(n)))
+    }
+}
+
+impl<P: FeaturePoint> EmData for PointData<'_, P> {
+    fn kind(&self) -> &'static str {
+        "voxels"
+    }
+    fn total_weight(&self) -> f64 {
+        self.total
+    }
+    fn accumulate(&mut self, mix: &Mixture, shifts: &[[f64; 2]]) -> Result<SuffStats> {
+        check_mix(mix, shifts)?;
+        let terms = Terms::of(mix);
+        let mut acc = SuffStats::zeros(mix.k());
+        let mut part = SuffStats::zeros(mix.k());
+        let blocks: Vec<_> = self.blocks().collect();
+        for (lo, hi) in blocks {
+            self.load(lo, hi);
+            part.n.fill(0.0);
+            part.s.fill([0.0; 2]);
+            part.m.fill([0.0; 3]);
+            part.loglik = 0.0;
+            let bl = Block {
+                x: &self.xs,
+                y: &self.ys,
+                w: &self.ws,
+                c: None,
+            };
+            estep_block(&terms, shifts, &bl, None, &mut self.sc, &mut part);
+            acc.add(&part);
+        }
+        acc.weight = self.total;
+        check_stats(&acc)?;
+        Ok(acc)
+    }
+    fn d2_sample(&mut self, centres: &[[f64; 2]], u: f64) -> Result<Option<[f64; 2]>> {
+        let d = |p: [f64; 2]| {
+            if centres.is_empty() {
+                1.0
+            } else {
+                centres
+                    .iter()
+                    .map(|c| (p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2))
+                    .fold(f64::INFINITY, f64::min)
+            }
+        };
+        let total: f64 = (0..self.len())
+            .map(|i| self.weight(i) * d(self.points[i].xy()))
+            .sum();
+        if !(total > 0.0) {
+            return Ok(None);
+        }
+        let target = u.clamp(0.0, 1.0) * total;
+        let mut cum = 0.0;
+        let mut last = None;
+        for i in 0..self.len() {
+            let v = self.weight(i) * d(self.points[i].xy());
+            if v > 0.0 {
+                cum += v;
+                last = Some(self.points[i].xy());
+                if cum > target {
+                    break;
+                }
+            }
+        }
+        Ok(last)
+    }
+    fn set_fixed(&mut self, mix: &Mixture) -> Result<f64> {
+        let terms = Terms::of(mix);
+        let mut lold = self.lold.take().unwrap_or_default();
+        lold.resize(self.len(), 0.0);
+        let blocks: Vec<_> = self.blocks().collect();
+        let mut sum = 0.0;
+        for (lo, hi) in blocks {
+            self.load(lo, hi);
+            let bl = Block {
+                x: &self.xs,
+                y: &self.ys,
+                w: &self.ws,
+                c: None,
+            };
+            logp_block(&terms, &bl, None, &mut self.sc, &mut lold[lo..hi]);
+            sum += lold[lo..hi]
+                .iter()
+                .zip(&self.ws)
+                .map(|(l, w)| l * w)
+                .sum::<f64>();
+        }
+        self.lold = Some(lold);
+        Ok(sum / self.total)
+    }
+    fn worst_explained(&mut self, count: usize, min_sep: f64) -> Result<Vec<[f64; 2]>> {
+        let lold = self
+            .lold
+            .as_ref()
+            .ok_or_else(|| GmmError::InvalidData("worst_explained before set_fixed".into()))?;
+        Ok(pick_worst(
+            count,
+            min_sep,
+            lold,
+            |i| self.weight(i),
+            |i| self.points[i].xy(),
+        ))
+    }
+    fn accumulate_candidates(&mut self, cands: &[Candidate]) -> Result<Vec<SuffStats>> {
+        let lold = self.lold.take().ok_or_else(|| {
+            GmmError::InvalidData("accumulate_candidates before set_fixed".into())
+        })?;
+        let mut out = vec![SuffStats::zeros(1); cands.len()];
+        let blocks: Vec<_> = self.blocks().collect();
+        for (lo, hi) in blocks {
+            self.load(lo, hi);
+            let bl = Block {
+                x: &self.xs,
+                y: &self.ys,
+                w: &self.ws,
+                c: None,
+            };
+            for (c, acc) in cands.iter().zip(out.iter_mut()) {
+                candidate_block(c, &bl, &lold[lo..hi], None, &mut self.sc, acc);
+            }
+        }
+        self.lold = Some(lold);
+        for o in &mut out {
+            o.weight = self.total;
+            check_stats(o)?;
+        }
+        Ok(out)
+    }
+}
