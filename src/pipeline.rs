@@ -81,11 +81,10 @@ pub struct Prepared<'c> {
 }
 
 impl Prepared<'_> {
-    /// Frees GPU resources.
+    /// Frees the GPU resources now (the same as dropping: the GPU features free
+    /// themselves); kept for callers being migrated.
     pub fn destroy(self) {
-        if let (Some(g), Some(ctx)) = (self.gpu, self.ctx) {
-            g.destroy(ctx);
-        }
+        drop(self);
     }
     /// Takes the GPU features out (e.g. to build a render scene); `None` on the CPU path.
     pub fn take_gpu(&mut self) -> Option<GpuFeatures> {

@@ -153,8 +153,8 @@ fn gpu_em_pass_matches_f64_on_voxels() {
     }
     assert!(em.pass(&c).is_err());
     assert!(em.pass(&[]).is_err());
-    em.destroy();
-    f.destroy(&ctx);
+    drop(em);
+    drop(f);
     common::assert_clean(&ctx);
 }
 
@@ -215,9 +215,8 @@ fn gpu_em_pass_handles_odd_chunks() {
                 vol.len()
             );
         }
-        em.destroy();
     }
-    f.destroy(&ctx);
+    drop(f);
     common::assert_clean(&ctx);
 }
 
@@ -245,7 +244,7 @@ fn gpu_em_pass_matches_f64_on_groups() {
         let g = em.pass(&c).expect("pass");
         compare(&g, &pass_f64(&pts, &c), h.total(), &format!("groups K={k}"));
     }
-    em.destroy();
+    drop(em);
     // Arbitrary groups (what grouped EM with atoms hands the GPU): zero-variance atoms beside
     // ordinary groups, and a zero-weight group that must be left out.
     let mut groups: Vec<(f64, [f64; 2], [f64; 3])> = pts.iter().map(|p| (p.1, p.0, p.2)).collect();
@@ -270,7 +269,7 @@ fn gpu_em_pass_matches_f64_on_groups() {
             &format!("arbitrary groups K={k}"),
         );
     }
-    em.destroy();
+    drop(em);
     assert!(
         GpuEmData::from_groups(&ctx, std::iter::once((0.0, [0.5, 0.5], [0.0; 3])), 16).is_err()
     );
@@ -369,7 +368,7 @@ fn gpu_em_matches_cpu_em_on_real_volume() {
         "converged log-likelihoods differ by {}",
         (lc - lg).abs()
     );
-    gpu.destroy();
-    f.destroy(&ctx);
+    drop(gpu);
+    drop(f);
     common::assert_clean(&ctx);
 }

@@ -132,7 +132,6 @@ fn gpu_features_match_f64_reference_across_slabs() {
             moved <= 0.001 * vol.len() as f64 + 2.0,
             "{moved} voxels changed bins"
         );
-        g.destroy(&ctx);
     }
     common::assert_clean(&ctx);
 }
@@ -196,7 +195,7 @@ fn gpu_histogram_edges_and_heavy_bins() {
             );
         }
     }
-    g.destroy(&ctx);
+    drop(g);
     common::assert_clean(&ctx);
 }
 
@@ -242,7 +241,7 @@ fn gpu_features_match_f64_on_real_volume() {
         vol.len()
     );
     assert!(moved <= 1e-3 * vol.len() as f64);
-    g.destroy(&ctx);
+    drop(g);
     common::assert_clean(&ctx);
 }
 

@@ -154,9 +154,8 @@ fn gpu_render_matches_cpu_reference() {
                 assert!(err <= 2.0 / 255.0, "GPU vs CPU differ by {err}");
             }
         }
-        s.scene.destroy(&ctx);
     }
-    r.destroy(&ctx);
+    drop(r);
     common::assert_clean(&ctx);
 }
 
@@ -194,8 +193,8 @@ fn gpu_render_skipping_within_bound() {
             "skipping changed a pixel by {err} > {tol}"
         );
     }
-    s.scene.destroy(&ctx);
-    r.destroy(&ctx);
+    drop(s);
+    drop(r);
     common::assert_clean(&ctx);
 }
 
@@ -283,8 +282,8 @@ fn gpu_render_stiff_etfs_never_nan() {
             );
         }
     }
-    s.scene.destroy(&ctx);
-    r.destroy(&ctx);
+    drop(s);
+    drop(r);
     common::assert_clean(&ctx);
 }
 
@@ -338,8 +337,8 @@ fn gpu_render_culling_within_bound() {
             "culling changed a pixel by {err} at step {step}"
         );
     }
-    s.scene.destroy(&ctx);
-    r.destroy(&ctx);
+    drop(s);
+    drop(r);
     common::assert_clean(&ctx);
 }
 
@@ -438,8 +437,8 @@ fn gpu_render_counters_count_the_march() {
     assert_eq!(c.rays, hits);
     assert_eq!(c.segments, 0.0);
     assert!(c.skipped_steps > 0.0);
-    s.scene.destroy(&ctx);
-    r.destroy(&ctx);
+    drop(s);
+    drop(r);
     common::assert_clean(&ctx);
 }
 

@@ -73,7 +73,7 @@ pub struct FeatureChunk {
     pub voxels: u64,
 }
 
-/// Results of [`compute_features_gpu`]. Release with [`GpuFeatures::destroy`].
+/// Results of [`compute_features_gpu`]; its GPU buffers and image free themselves.
 pub struct GpuFeatures {
     /// Volume dims.
     pub dims: [usize; 3],
@@ -94,14 +94,9 @@ pub struct GpuFeatures {
 }
 
 impl GpuFeatures {
-    /// Frees the GPU resources.
-    pub fn destroy(self, ctx: &Context) {
-        for c in self.chunks {
-            ctx.destroy_buffer(c.buffer);
-        }
-        if let Some(i) = self.image {
-            ctx.destroy_image(i);
-        }
+    /// Frees the GPU resources now (the same as dropping); kept for callers being migrated.
+    pub fn destroy(self, _ctx: &Context) {
+        drop(self);
     }
 
     /// Reads the kept per-voxel features back (tests and CPU fallbacks).
@@ -255,32 +250,7 @@ pub fn compute_features_gpu(
 ) -> Result<GpuFeatures, FeatureError> {
     let (lo, hi) = value_range(vol, opts.value_range)?;
     let p = plan(ctx, vol, opts)?;
-    let mut owned = Owned {
-        buffers: Vec::new(),
-        pipelines: Vec::new(),
-        ctx,
-    };
-    let res = run(ctx, vol, opts, lo, hi, &p, &mut owned);
-    owned.release();
-    res
-}
-
-/// Resources that live only during [`compute_features_gpu`] (released on every path).
-struct Owned<'c> {
-    buffers: Vec<Buffer>,
-    pipelines: Vec<ComputePipeline>,
-    ctx: &'c Context,
-}
-
-impl Owned<'_> {
-    fn release(&mut self) {
-        for b in self.buffers.drain(..) {
-            self.ctx.destroy_buffer(b);
-        }
-        for p in self.pipelines.drain(..) {
-            self.ctx.destroy_pipeline(p);
-        }
-    }
+    run(ctx, vol, opts, lo, hi, &p)
 }
 
 fn run(
@@ -290,7 +260,6 @@ fn run(
     lo: f64,
     hi: f64,
     p: &Plan,
-    owned: &mut Owned<'_>,
 ) -> Result<GpuFeatures, FeatureError> {
     let [nx, ny, nz] = vol.dims;
     let layer = nx * ny;
@@ -301,18 +270,16 @@ fn run(
     let bins = opts.bins.unwrap_or([1, 1]);
     let mut timings = Timings::default();
 
-    owned.buffers.push(ctx.create_buffer(
+    // Every GPU object below frees itself when it goes out of scope, on error paths too.
+    let mut values = ctx.create_buffer(
         BufferDesc::gpu_only(4 * (p.layers_per_slab as u64 + 2) * layer as u64),
         "features: value' slab",
-    )?);
-    owned.buffers.push(ctx.create_buffer(
+    )?;
+    let partials = ctx.create_buffer(
         BufferDesc::gpu_only(4 * groups as u64),
         "features: partial max",
-    )?);
-    owned
-        .buffers
-        .push(ctx.create_buffer(BufferDesc::gpu_only(16), "features: unused binding")?);
-    let (i_values, i_partials, i_dummy) = (0, 1, 2);
+    )?;
+    let dummy = ctx.create_buffer(BufferDesc::gpu_only(16), "features: unused binding")?;
 
     let push_for = |z0: usize, zc: usize, bz0: usize, g_scale: f64| Push {
         nx: nx as u32,
@@ -340,41 +307,33 @@ fn run(
     let gmax = match opts.gradient_max {
         Some(g) => g,
         None => {
-            owned.pipelines.push(make_pipeline(ctx, 0, false, false)?);
+            let pipeline = make_pipeline(ctx, 0, false, false)?;
             let mut m = 0.0f64;
             for s in 0..p.slabs {
                 let (z0, z1, bz0, bz1) = slab(s);
                 let vals = normalized_layers(vol, lo, hi, bz0, bz1);
-                ctx.write_buffer(&mut owned.buffers[i_values], 0, bytemuck::cast_slice(&vals))?;
+                ctx.write_buffer(&mut values, 0, bytemuck::cast_slice(&vals))?;
                 let push = push_for(z0, z1 - z0, bz0, 0.0);
                 let mut rec = ctx.begin()?;
                 rec.begin_pass("features: gradient max");
-                let (v, pm, d) = (
-                    &owned.buffers[i_values],
-                    &owned.buffers[i_partials],
-                    &owned.buffers[i_dummy],
-                );
                 rec.dispatch(
-                    &owned.pipelines[0],
+                    &pipeline,
                     &[
-                        Bind::Buffer(v),
-                        Bind::Buffer(d),
-                        Bind::Buffer(d),
-                        Bind::Buffer(d),
-                        Bind::Buffer(pm),
+                        Bind::Buffer(&values),
+                        Bind::Buffer(&dummy),
+                        Bind::Buffer(&dummy),
+                        Bind::Buffer(&dummy),
+                        Bind::Buffer(&partials),
                     ],
                     bytemuck::bytes_of(&push),
                     [groups, 1, 1],
                 )?;
                 rec.end_pass();
                 timings.passes.extend(rec.submit()?.passes);
-                let bytes = ctx.read_buffer(&owned.buffers[i_partials], 0, 4 * groups as u64)?;
+                let bytes = ctx.read_buffer(&partials, 0, 4 * groups as u64)?;
                 for &x in bytemuck::cast_slice::<u8, f32>(&bytes) {
                     m = m.max(x as f64);
                 }
-            }
-            for p in owned.pipelines.drain(..) {
-                ctx.destroy_pipeline(p);
             }
             m
         }
@@ -388,20 +347,14 @@ fn run(
 
     // Pass 2: classify, pack, histogram.
     let want_packed = opts.image == Some(Format::Rg16Unorm);
-    owned
-        .pipelines
-        .push(make_pipeline(ctx, 1, want_packed, opts.bins.is_some())?);
+    let pipeline = make_pipeline(ctx, 1, want_packed, opts.bins.is_some())?;
     let hist_words = (bins[0] * bins[1] * 12) as u64;
-    owned
-        .buffers
-        .push(ctx.create_buffer(BufferDesc::gpu_only(4 * hist_words), "features: histogram")?);
-    let i_hist = owned.buffers.len() - 1;
-    let i_packed = if want_packed {
-        owned.buffers.push(ctx.create_buffer(
+    let hist = ctx.create_buffer(BufferDesc::gpu_only(4 * hist_words), "features: histogram")?;
+    let packed = if want_packed {
+        Some(ctx.create_buffer(
             BufferDesc::gpu_only(4 * (p.layers_per_slab * layer) as u64),
             "features: packed unorm16x2 slab",
-        )?);
-        Some(owned.buffers.len() - 1)
+        )?)
     } else {
         None
     };
@@ -424,96 +377,71 @@ fn run(
         image,
         histogram: None,
         slabs: p.slabs,
-        timings: Timings::default(),
+        timings,
     };
-    let result = (|| -> Result<(), FeatureError> {
-        let mut scratch: Option<Buffer> = None;
-        {
-            let mut rec = ctx.begin()?;
-            rec.fill_buffer(&owned.buffers[i_hist], 0, None, 0);
-            rec.submit()?;
-        }
-        for s in 0..p.slabs {
-            let (z0, z1, bz0, bz1) = slab(s);
-            let nvox = ((z1 - z0) * layer) as u64;
-            let vals = normalized_layers(vol, lo, hi, bz0, bz1);
-            ctx.write_buffer(&mut owned.buffers[i_values], 0, bytemuck::cast_slice(&vals))?;
-            let feat = if opts.keep_features {
-                ctx.create_buffer(
-                    BufferDesc::gpu_only(8 * nvox),
-                    &format!("features: slab {s}"),
-                )?
-            } else {
-                match scratch.take() {
-                    Some(b) => b,
-                    None => ctx.create_buffer(
-                        BufferDesc::gpu_only(8 * (p.layers_per_slab * layer) as u64),
-                        "features: scratch slab",
-                    )?,
-                }
-            };
-            let push = push_for(z0, z1 - z0, bz0, g_scale);
-            let run_slab = (|| -> Result<(), FeatureError> {
-                let mut rec = ctx.begin()?;
-                rec.begin_pass("features: classify + histogram");
-                let d = &owned.buffers[i_dummy];
-                let packed = i_packed.map(|i| &owned.buffers[i]).unwrap_or(d);
-                rec.dispatch(
-                    &owned.pipelines[0],
-                    &[
-                        Bind::Buffer(&owned.buffers[i_values]),
-                        Bind::Range(&feat, 0, 8 * nvox),
-                        Bind::Buffer(packed),
-                        Bind::Buffer(&owned.buffers[i_hist]),
-                        Bind::Buffer(d),
-                    ],
-                    bytemuck::bytes_of(&push),
-                    [groups, 1, 1],
-                )?;
-                rec.end_pass();
-                if let Some(img) = &out.image {
-                    rec.begin_pass("features: copy to 3D image");
-                    let src = if want_packed { packed } else { &feat };
-                    rec.copy_buffer_to_image(src, 0, img, z0 as u32, (z1 - z0) as u32);
-                    rec.end_pass();
-                }
-                out.timings.passes.extend(rec.submit()?.passes);
-                Ok(())
-            })();
-            if let Err(e) = run_slab {
-                ctx.destroy_buffer(feat);
-                if let Some(b) = scratch.take() {
-                    ctx.destroy_buffer(b);
-                }
-                return Err(e);
+    {
+        let mut rec = ctx.begin()?;
+        rec.fill_buffer(&hist, 0, None, 0);
+        rec.submit()?;
+    }
+    // Without kept features, one scratch slab serves every slab in turn.
+    let mut scratch: Option<Buffer> = None;
+    for s in 0..p.slabs {
+        let (z0, z1, bz0, bz1) = slab(s);
+        let nvox = ((z1 - z0) * layer) as u64;
+        let vals = normalized_layers(vol, lo, hi, bz0, bz1);
+        ctx.write_buffer(&mut values, 0, bytemuck::cast_slice(&vals))?;
+        let feat = if opts.keep_features {
+            ctx.create_buffer(
+                BufferDesc::gpu_only(8 * nvox),
+                &format!("features: slab {s}"),
+            )?
+        } else {
+            match scratch.take() {
+                Some(b) => b,
+                None => ctx.create_buffer(
+                    BufferDesc::gpu_only(8 * (p.layers_per_slab * layer) as u64),
+                    "features: scratch slab",
+                )?,
             }
-            if opts.keep_features {
-                out.chunks.push(FeatureChunk {
-                    buffer: feat,
-                    first_voxel: (z0 * layer) as u64,
-                    voxels: nvox,
-                });
-            } else {
-                scratch = Some(feat);
-            }
+        };
+        let push = push_for(z0, z1 - z0, bz0, g_scale);
+        let mut rec = ctx.begin()?;
+        rec.begin_pass("features: classify + histogram");
+        let packed = packed.as_ref().unwrap_or(&dummy);
+        rec.dispatch(
+            &pipeline,
+            &[
+                Bind::Buffer(&values),
+                Bind::Range(&feat, 0, 8 * nvox),
+                Bind::Buffer(packed),
+                Bind::Buffer(&hist),
+                Bind::Buffer(&dummy),
+            ],
+            bytemuck::bytes_of(&push),
+            [groups, 1, 1],
+        )?;
+        rec.end_pass();
+        if let Some(img) = &out.image {
+            rec.begin_pass("features: copy to 3D image");
+            let src = if want_packed { packed } else { &feat };
+            rec.copy_buffer_to_image(src, 0, img, z0 as u32, (z1 - z0) as u32);
+            rec.end_pass();
         }
-        if let Some(b) = scratch.take() {
-            ctx.destroy_buffer(b);
-        }
-        if let Some(b) = opts.bins {
-            let bytes = ctx.read_buffer(&owned.buffers[i_hist], 0, 4 * hist_words)?;
-            out.histogram = Some(decode_histogram(bytemuck::cast_slice(&bytes), b));
-        }
-        Ok(())
-    })();
-    let mut all = timings;
-    all.passes.append(&mut out.timings.passes);
-    out.timings = all;
-    match result {
-        Ok(()) => Ok(out),
-        Err(e) => {
-            out.destroy(ctx);
-            Err(e)
+        out.timings.passes.extend(rec.submit()?.passes);
+        if opts.keep_features {
+            out.chunks.push(FeatureChunk {
+                buffer: feat,
+                first_voxel: (z0 * layer) as u64,
+                voxels: nvox,
+            });
+        } else {
+            scratch = Some(feat);
         }
     }
+    if let Some(b) = opts.bins {
+        let bytes = ctx.read_buffer(&hist, 0, 4 * hist_words)?;
+        out.histogram = Some(decode_histogram(bytemuck::cast_slice(&bytes), b));
+    }
+    Ok(out)
 }

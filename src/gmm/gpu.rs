@@ -111,7 +111,8 @@ enum Source {
 }
 
 /// EM data resident on the GPU: either the per-voxel features of [`GpuFeatures`] or the
-/// occupied bins of a histogram as weighted groups. Release with [`GpuEmData::destroy`].
+/// occupied bins of a histogram as weighted groups. Its GPU buffers and pipelines free
+/// themselves when it is dropped.
 ///
 /// `workgroups` (constructors) is the most workgroups one dispatch uses; a dispatch with
 /// few items uses fewer, so that each invocation has about `ITEMS_PER_INVOCATION` = 128
@@ -202,10 +203,7 @@ impl<'a> GpuEmData<'a> {
             BufferDesc::gpu_only(4 * data.len() as u64),
             "gmm: histogram groups",
         )?;
-        if let Err(e) = ctx.write_buffer(&mut buffer, 0, bytemuck::cast_slice(&data)) {
-            ctx.destroy_buffer(buffer);
-            return Err(e);
-        }
+        ctx.write_buffer(&mut buffer, 0, bytemuck::cast_slice(&data))?;
         Self::new(
             ctx,
             Vec::new(),
@@ -228,30 +226,11 @@ impl<'a> GpuEmData<'a> {
         let params = ctx.create_buffer(
             BufferDesc::gpu_only(32 * MAX_GPU_COMPONENTS as u64),
             "gmm: component params",
-        );
-        let params = match params {
-            Ok(p) => p,
-            Err(e) => {
-                if let Source::Groups { buffer, .. } = source {
-                    ctx.destroy_buffer(buffer);
-                }
-                return Err(e);
-            }
-        };
+        )?;
         let partials = ctx.create_buffer(
             BufferDesc::gpu_only(4 * stats * workgroups as u64 * n_dispatch),
             "gmm: partials",
-        );
-        let partials = match partials {
-            Ok(p) => p,
-            Err(e) => {
-                ctx.destroy_buffer(params);
-                if let Source::Groups { buffer, .. } = source {
-                    ctx.destroy_buffer(buffer);
-                }
-                return Err(e);
-            }
-        };
+        )?;
         Ok(Self {
             ctx,
             chunks,
@@ -437,17 +416,10 @@ impl<'a> GpuEmData<'a> {
         Ok(out)
     }
 
-    /// Frees the GPU resources of this data set (not the borrowed feature chunks).
+    /// Frees the GPU resources of this data set now (not the borrowed feature chunks), the
+    /// same as dropping it; kept for callers being migrated.
     pub fn destroy(self) {
-        let ctx = self.ctx;
-        for (_, p) in self.pipelines {
-            ctx.destroy_pipeline(p);
-        }
-        ctx.destroy_buffer(self.params);
-        ctx.destroy_buffer(self.partials);
-        if let Source::Groups { buffer, .. } = self.source {
-            ctx.destroy_buffer(buffer);
-        }
+        drop(self);
     }
 }
 
@@ -467,9 +439,9 @@ impl<'a, C: super::EmData> GpuEm<'a, C> {
     pub fn new(gpu: GpuEmData<'a>, cpu: C) -> Self {
         Self { gpu, cpu }
     }
-    /// Frees the GPU side.
+    /// Frees the GPU side now, the same as dropping; kept for callers being migrated.
     pub fn destroy(self) {
-        self.gpu.destroy();
+        drop(self);
     }
 }
 

@@ -9,12 +9,15 @@
 //! makes their early release impossible. Passes opened with [`Recorder::begin_pass`] get a
 //! debug label and a pair of timestamps; [`Timings`] reports them in milliseconds.
 
+use std::sync::Arc;
+
 use ash::vk;
 
 use super::context::Context;
+use super::context::Live;
 use super::error::{GpuError, Result, VkCtx};
 use super::pipeline::{BindingKind, ComputePipeline};
-use super::resource::{color_range, Buffer, BufferDesc, Image, ImageUsage};
+use super::resource::{color_range, Buffer, BufferDesc, Image, ImageUsage, TrackedLayout};
 
 /// One descriptor bound to a dispatch, in binding order.
 #[derive(Clone, Copy)]
@@ -53,7 +56,9 @@ impl Timings {
 
 const MAX_QUERIES: u32 = 256;
 
-/// Records commands for one submission. Drop without submit discards them.
+/// Records commands for one submission. Drop without submit discards them, frees what the
+/// recorder created and puts the tracked layouts of the images it transitioned back to
+/// what they were, since the recorded transitions never run.
 pub struct Recorder<'c> {
     ctx: &'c Context,
     cmd: vk::CommandBuffer,
@@ -64,7 +69,13 @@ pub struct Recorder<'c> {
     open: Vec<(String, u32)>,
     closed: Vec<(String, u32, u32)>,
     last_label: String,
+    /// The command buffer is between begin and end.
+    recording: bool,
+    /// The commands were handed to the queue: the recorded layout transitions take effect.
     submitted: bool,
+    /// Each image this recorder transitioned, with its tracked layout before the first
+    /// transition.
+    touched: Vec<(Arc<TrackedLayout>, vk::ImageLayout)>,
 }
 
 impl Context {
@@ -73,7 +84,8 @@ impl Context {
     /// # Errors
     /// Command buffer or query pool creation failures.
     pub fn begin(&self) -> Result<Recorder<'_>> {
-        let pool = *self
+        let core = &self.core;
+        let pool = *core
             .command_pool
             .lock()
             .map_err(|_| GpuError::Usage("command pool mutex poisoned".into()))?;
@@ -81,42 +93,49 @@ impl Context {
             .command_pool(pool)
             .level(vk::CommandBufferLevel::PRIMARY)
             .command_buffer_count(1);
+        core.checkpoint("command buffer")?;
         // SAFETY: the pool belongs to this device; access is serialised by the mutex above
         // only for allocation, and voxmix records from one thread at a time.
-        let cmd = unsafe { self.device.allocate_command_buffers(&info) }
+        let cmd = unsafe { core.device().allocate_command_buffers(&info) }
             .vk("vkAllocateCommandBuffers")?[0];
-        let query_pool = if self.timestamps_supported {
-            let qi = vk::QueryPoolCreateInfo::default()
-                .query_type(vk::QueryType::TIMESTAMP)
-                .query_count(MAX_QUERIES);
-            // SAFETY: valid device.
-            unsafe { self.device.create_query_pool(&qi, None) }.vk("vkCreateQueryPool")?
-        } else {
-            vk::QueryPool::null()
-        };
-        let bi = vk::CommandBufferBeginInfo::default()
-            .flags(vk::CommandBufferUsageFlags::ONE_TIME_SUBMIT);
-        // SAFETY: fresh command buffer.
-        unsafe { self.device.begin_command_buffer(cmd, &bi) }.vk("vkBeginCommandBuffer")?;
-        if query_pool != vk::QueryPool::null() {
-            // SAFETY: recording state; the pool is fresh.
-            unsafe {
-                self.device
-                    .cmd_reset_query_pool(cmd, query_pool, 0, MAX_QUERIES)
-            };
-        }
-        Ok(Recorder {
+        // From here on, dropping `rec` on an error path frees what exists.
+        Live::add(&core.live.command_buffers);
+        let mut rec = Recorder {
             ctx: self,
             cmd,
             pools: Vec::new(),
             staging: Vec::new(),
-            query_pool,
+            query_pool: vk::QueryPool::null(),
             queries: 0,
             open: Vec::new(),
             closed: Vec::new(),
             last_label: "(none)".into(),
+            recording: false,
             submitted: false,
-        })
+            touched: Vec::new(),
+        };
+        if core.timestamps_supported {
+            let qi = vk::QueryPoolCreateInfo::default()
+                .query_type(vk::QueryType::TIMESTAMP)
+                .query_count(MAX_QUERIES);
+            core.checkpoint("query pool")?;
+            // SAFETY: valid device.
+            rec.query_pool =
+                unsafe { core.device().create_query_pool(&qi, None) }.vk("vkCreateQueryPool")?;
+        }
+        let bi = vk::CommandBufferBeginInfo::default()
+            .flags(vk::CommandBufferUsageFlags::ONE_TIME_SUBMIT);
+        // SAFETY: fresh command buffer.
+        unsafe { core.device().begin_command_buffer(cmd, &bi) }.vk("vkBeginCommandBuffer")?;
+        rec.recording = true;
+        if rec.query_pool != vk::QueryPool::null() {
+            // SAFETY: recording state; the pool is fresh.
+            unsafe {
+                core.device()
+                    .cmd_reset_query_pool(cmd, rec.query_pool, 0, MAX_QUERIES)
+            };
+        }
+        Ok(rec)
     }
 
     /// Copies bytes into a buffer at `offset`: directly through the mapping when the buffer
@@ -170,14 +189,10 @@ impl Context {
             BufferDesc::readback(len),
             &format!("readback of {}", buf.name()),
         )?;
-        let res = (|| {
-            let mut rec = self.begin()?;
-            rec.copy_buffer(buf, offset, &rb, 0, len);
-            rec.submit()?;
-            Ok(rb.mapped().map(|m| m.to_vec()).unwrap_or_default())
-        })();
-        self.destroy_buffer(rb);
-        res
+        let mut rec = self.begin()?;
+        rec.copy_buffer(buf, offset, &rb, 0, len);
+        rec.submit()?;
+        Ok(rb.mapped().map(|m| m.to_vec()).unwrap_or_default())
     }
 }
 
@@ -194,7 +209,7 @@ impl<'c> Recorder<'c> {
             );
         // SAFETY: recording state.
         unsafe {
-            self.ctx.device.cmd_pipeline_barrier(
+            self.ctx.core.device().cmd_pipeline_barrier(
                 self.cmd,
                 vk::PipelineStageFlags::COMPUTE_SHADER | vk::PipelineStageFlags::TRANSFER,
                 vk::PipelineStageFlags::COMPUTE_SHADER
@@ -208,10 +223,17 @@ impl<'c> Recorder<'c> {
         };
     }
 
-    fn transition(&self, img: &Image, to: vk::ImageLayout) {
+    fn transition(&mut self, img: &Image, to: vk::ImageLayout) {
         let from = img.layout.get();
         if from == to {
             return;
+        }
+        if !self
+            .touched
+            .iter()
+            .any(|(l, _)| Arc::ptr_eq(l, &img.layout))
+        {
+            self.touched.push((Arc::clone(&img.layout), from));
         }
         let b = vk::ImageMemoryBarrier::default()
             .old_layout(from)
@@ -230,7 +252,7 @@ impl<'c> Recorder<'c> {
         // SAFETY: recording state; the layout tracked in `img` is the one the image will be in
         // at this point of the queue, since recorders are submitted in recording order.
         unsafe {
-            self.ctx.device.cmd_pipeline_barrier(
+            self.ctx.core.device().cmd_pipeline_barrier(
                 self.cmd,
                 vk::PipelineStageFlags::TOP_OF_PIPE
                     | vk::PipelineStageFlags::COMPUTE_SHADER
@@ -247,7 +269,7 @@ impl<'c> Recorder<'c> {
 
     /// Opens a named pass: a debug label and a start timestamp.
     pub fn begin_pass(&mut self, name: &str) {
-        if let Some(d) = &self.ctx.debug_device {
+        if let Some(d) = &self.ctx.core.debug_device {
             if let Ok(c) = std::ffi::CString::new(name) {
                 let label = vk::DebugUtilsLabelEXT::default().label_name(&c);
                 // SAFETY: recording state; the label outlives the call.
@@ -258,7 +280,7 @@ impl<'c> Recorder<'c> {
         if self.query_pool != vk::QueryPool::null() && self.queries + 2 <= MAX_QUERIES {
             // SAFETY: query index within the pool, reset at begin.
             unsafe {
-                self.ctx.device.cmd_write_timestamp(
+                self.ctx.core.device().cmd_write_timestamp(
                     self.cmd,
                     vk::PipelineStageFlags::TOP_OF_PIPE,
                     self.query_pool,
@@ -278,7 +300,7 @@ impl<'c> Recorder<'c> {
             if q0 != u32::MAX {
                 // SAFETY: as in begin_pass; begin_pass reserved room for this query.
                 unsafe {
-                    self.ctx.device.cmd_write_timestamp(
+                    self.ctx.core.device().cmd_write_timestamp(
                         self.cmd,
                         vk::PipelineStageFlags::BOTTOM_OF_PIPE,
                         self.query_pool,
@@ -288,7 +310,7 @@ impl<'c> Recorder<'c> {
                 self.closed.push((name, q0, self.queries));
                 self.queries += 1;
             }
-            if let Some(d) = &self.ctx.debug_device {
+            if let Some(d) = &self.ctx.core.debug_device {
                 // SAFETY: matches the label opened in begin_pass.
                 unsafe { d.cmd_end_debug_utils_label(self.cmd) };
             }
@@ -335,48 +357,12 @@ impl<'c> Recorder<'c> {
             }
         }
         let range_limit = self.ctx.info().max_storage_buffer_range;
-        // Pool with exactly the descriptors this dispatch needs.
-        let mut sizes: Vec<vk::DescriptorPoolSize> = Vec::new();
-        for kind in &p.bindings {
-            let ty = match kind {
-                BindingKind::StorageBuffer => vk::DescriptorType::STORAGE_BUFFER,
-                BindingKind::StorageImage => vk::DescriptorType::STORAGE_IMAGE,
-                BindingKind::SampledImage => vk::DescriptorType::COMBINED_IMAGE_SAMPLER,
-            };
-            match sizes.iter_mut().find(|s| s.ty == ty) {
-                Some(s) => s.descriptor_count += 1,
-                None => sizes.push(vk::DescriptorPoolSize {
-                    ty,
-                    descriptor_count: 1,
-                }),
-            }
-        }
-        let pool = if sizes.is_empty() {
-            vk::DescriptorPool::null()
-        } else {
-            let pi = vk::DescriptorPoolCreateInfo::default()
-                .max_sets(1)
-                .pool_sizes(&sizes);
-            // SAFETY: valid device.
-            let pool = unsafe { self.ctx.device.create_descriptor_pool(&pi, None) }
-                .vk("vkCreateDescriptorPool")?;
-            self.pools.push(pool);
-            pool
-        };
-        let set = if pool == vk::DescriptorPool::null() {
-            vk::DescriptorSet::null()
-        } else {
-            let ai = vk::DescriptorSetAllocateInfo::default()
-                .descriptor_pool(pool)
-                .set_layouts(std::slice::from_ref(&p.set_layout));
-            // SAFETY: the pool was sized for this layout.
-            unsafe { self.ctx.device.allocate_descriptor_sets(&ai) }
-                .vk("vkAllocateDescriptorSets")?[0]
-        };
         let mut buf_infos: Vec<vk::DescriptorBufferInfo> = Vec::new();
         let mut img_infos: Vec<vk::DescriptorImageInfo> = Vec::new();
-        // First pass: validate, transition and collect infos (indices into the vectors).
+        // First pass: validate and collect infos (indices into the vectors) and the layout
+        // transitions, so that a dispatch that fails records nothing.
         let mut slots: Vec<(usize, bool)> = Vec::new();
+        let mut transitions: Vec<(&Image, vk::ImageLayout)> = Vec::new();
         for (i, (b, kind)) in binds.iter().zip(&p.bindings).enumerate() {
             match (b, kind) {
                 (Bind::Buffer(buf), BindingKind::StorageBuffer)
@@ -414,7 +400,7 @@ impl<'c> Recorder<'c> {
                             img.name
                         )));
                     }
-                    self.transition(img, vk::ImageLayout::GENERAL);
+                    transitions.push((img, vk::ImageLayout::GENERAL));
                     slots.push((img_infos.len(), false));
                     img_infos.push(vk::DescriptorImageInfo {
                         sampler: vk::Sampler::null(),
@@ -429,10 +415,10 @@ impl<'c> Recorder<'c> {
                             img.name
                         )));
                     }
-                    self.transition(img, vk::ImageLayout::SHADER_READ_ONLY_OPTIMAL);
+                    transitions.push((img, vk::ImageLayout::SHADER_READ_ONLY_OPTIMAL));
                     slots.push((img_infos.len(), false));
                     img_infos.push(vk::DescriptorImageInfo {
-                        sampler: self.ctx.sampler_linear,
+                        sampler: self.ctx.core.sampler_linear,
                         image_view: img.view,
                         image_layout: vk::ImageLayout::SHADER_READ_ONLY_OPTIMAL,
                     });
@@ -444,6 +430,49 @@ impl<'c> Recorder<'c> {
                     )))
                 }
             }
+        }
+        // Pool with exactly the descriptors this dispatch needs.
+        let mut sizes: Vec<vk::DescriptorPoolSize> = Vec::new();
+        for kind in &p.bindings {
+            let ty = match kind {
+                BindingKind::StorageBuffer => vk::DescriptorType::STORAGE_BUFFER,
+                BindingKind::StorageImage => vk::DescriptorType::STORAGE_IMAGE,
+                BindingKind::SampledImage => vk::DescriptorType::COMBINED_IMAGE_SAMPLER,
+            };
+            match sizes.iter_mut().find(|s| s.ty == ty) {
+                Some(s) => s.descriptor_count += 1,
+                None => sizes.push(vk::DescriptorPoolSize {
+                    ty,
+                    descriptor_count: 1,
+                }),
+            }
+        }
+        let pool = if sizes.is_empty() {
+            vk::DescriptorPool::null()
+        } else {
+            let pi = vk::DescriptorPoolCreateInfo::default()
+                .max_sets(1)
+                .pool_sizes(&sizes);
+            self.ctx.core.checkpoint("descriptor pool")?;
+            // SAFETY: valid device.
+            let pool = unsafe { self.ctx.core.device().create_descriptor_pool(&pi, None) }
+                .vk("vkCreateDescriptorPool")?;
+            self.pools.push(pool);
+            pool
+        };
+        let set = if pool == vk::DescriptorPool::null() {
+            vk::DescriptorSet::null()
+        } else {
+            let ai = vk::DescriptorSetAllocateInfo::default()
+                .descriptor_pool(pool)
+                .set_layouts(std::slice::from_ref(&p.set_layout));
+            self.ctx.core.checkpoint("descriptor set")?;
+            // SAFETY: the pool was sized for this layout.
+            unsafe { self.ctx.core.device().allocate_descriptor_sets(&ai) }
+                .vk("vkAllocateDescriptorSets")?[0]
+        };
+        for (img, layout) in transitions {
+            self.transition(img, layout);
         }
         let writes: Vec<vk::WriteDescriptorSet<'_>> = slots
             .iter()
@@ -468,13 +497,15 @@ impl<'c> Recorder<'c> {
         // SAFETY: the set, buffers and views are alive; the infos outlive the call.
         unsafe {
             if !writes.is_empty() {
-                self.ctx.device.update_descriptor_sets(&writes, &[]);
+                self.ctx.core.device().update_descriptor_sets(&writes, &[]);
             }
-            self.ctx
-                .device
-                .cmd_bind_pipeline(self.cmd, vk::PipelineBindPoint::COMPUTE, p.pipeline);
+            self.ctx.core.device().cmd_bind_pipeline(
+                self.cmd,
+                vk::PipelineBindPoint::COMPUTE,
+                p.pipeline,
+            );
             if set != vk::DescriptorSet::null() {
-                self.ctx.device.cmd_bind_descriptor_sets(
+                self.ctx.core.device().cmd_bind_descriptor_sets(
                     self.cmd,
                     vk::PipelineBindPoint::COMPUTE,
                     p.layout,
@@ -484,7 +515,7 @@ impl<'c> Recorder<'c> {
                 );
             }
             if !push.is_empty() {
-                self.ctx.device.cmd_push_constants(
+                self.ctx.core.device().cmd_push_constants(
                     self.cmd,
                     p.layout,
                     vk::ShaderStageFlags::COMPUTE,
@@ -493,7 +524,8 @@ impl<'c> Recorder<'c> {
                 );
             }
             self.ctx
-                .device
+                .core
+                .device()
                 .cmd_dispatch(self.cmd, groups[0], groups[1], groups[2]);
         }
         self.barrier();
@@ -517,7 +549,8 @@ impl<'c> Recorder<'c> {
         // SAFETY: recording state; callers pass in-range regions (checked by Vulkan validation).
         unsafe {
             self.ctx
-                .device
+                .core
+                .device()
                 .cmd_copy_buffer(self.cmd, src.raw, dst.raw, &[region])
         };
         self.barrier();
@@ -527,7 +560,7 @@ impl<'c> Recorder<'c> {
     pub fn fill_buffer(&mut self, buf: &Buffer, offset: u64, size: Option<u64>, value: u32) {
         // SAFETY: recording state.
         unsafe {
-            self.ctx.device.cmd_fill_buffer(
+            self.ctx.core.device().cmd_fill_buffer(
                 self.cmd,
                 buf.raw,
                 offset,
@@ -553,10 +586,7 @@ impl<'c> Recorder<'c> {
         )?;
         match st.mapped_mut() {
             Some(m) => m.copy_from_slice(bytes),
-            None => {
-                self.ctx.destroy_buffer(st);
-                return Err(GpuError::Usage("upload buffer is not host-visible".into()));
-            }
+            None => return Err(GpuError::Usage("upload buffer is not host-visible".into())),
         }
         self.copy_buffer(&st, 0, dst, offset, bytes.len() as u64);
         self.staging.push(st);
@@ -598,7 +628,7 @@ impl<'c> Recorder<'c> {
         };
         // SAFETY: recording state; image in TRANSFER_DST layout.
         unsafe {
-            self.ctx.device.cmd_copy_buffer_to_image(
+            self.ctx.core.device().cmd_copy_buffer_to_image(
                 self.cmd,
                 src.raw,
                 img.raw,
@@ -633,9 +663,13 @@ impl<'c> Recorder<'c> {
         };
         // SAFETY: recording state; layout matches the transition above.
         unsafe {
-            self.ctx
-                .device
-                .cmd_copy_image_to_buffer(self.cmd, img.raw, layout, dst.raw, &[region])
+            self.ctx.core.device().cmd_copy_image_to_buffer(
+                self.cmd,
+                img.raw,
+                layout,
+                dst.raw,
+                &[region],
+            )
         };
         self.barrier();
     }
@@ -648,19 +682,24 @@ impl<'c> Recorder<'c> {
         while !self.open.is_empty() {
             self.end_pass();
         }
-        let d = &self.ctx.device;
+        let core = &self.ctx.core;
+        let d = core.device();
         // SAFETY: recording state.
         unsafe { d.end_command_buffer(self.cmd) }.vk("vkEndCommandBuffer")?;
+        self.recording = false;
         let fi = vk::FenceCreateInfo::default();
+        core.checkpoint("fence")?;
         // SAFETY: valid device.
         let fence = unsafe { d.create_fence(&fi, None) }.vk("vkCreateFence")?;
         let si = vk::SubmitInfo::default().command_buffers(std::slice::from_ref(&self.cmd));
         // SAFETY: the command buffer is complete; the queue is used from one thread at a time.
-        let r = unsafe { d.queue_submit(self.ctx.queue, &[si], fence) }
-            .and_then(|_| unsafe { d.wait_for_fences(&[fence], true, u64::MAX) });
+        let r = unsafe { d.queue_submit(core.queue, &[si], fence) };
+        // Once on the queue, the recorded layout transitions happen.
+        self.submitted = r.is_ok();
+        // SAFETY: the fence belongs to the submission above.
+        let r = r.and_then(|_| unsafe { d.wait_for_fences(&[fence], true, u64::MAX) });
         // SAFETY: the fence has signalled (or submission failed); it is not in use.
         unsafe { d.destroy_fence(fence, None) };
-        self.submitted = true;
         if let Err(e) = r {
             return Err(if e == vk::Result::ERROR_DEVICE_LOST {
                 GpuError::DeviceLost {
@@ -700,25 +739,28 @@ impl<'c> Recorder<'c> {
 
 impl Drop for Recorder<'_> {
     fn drop(&mut self) {
-        let d = &self.ctx.device;
+        let core = &self.ctx.core;
+        let d = core.device();
         // SAFETY: either the submission completed (submit waited on its fence) or the command
         // buffer was never submitted; nothing below is in use by the GPU.
         unsafe {
-            if !self.submitted {
+            if self.recording {
                 let _ = d.end_command_buffer(self.cmd);
             }
             for p in self.pools.drain(..) {
                 d.destroy_descriptor_pool(p, None);
             }
-            if self.query_pool != vk::QueryPool::null() {
-                d.destroy_query_pool(self.query_pool, None);
-            }
-            if let Ok(pool) = self.ctx.command_pool.lock() {
+            d.destroy_query_pool(self.query_pool, None);
+            if let Ok(pool) = core.command_pool.lock() {
                 d.free_command_buffers(*pool, &[self.cmd]);
             }
         }
-        for s in self.staging.drain(..) {
-            self.ctx.destroy_buffer(s);
+        Live::sub(&core.live.command_buffers);
+        if !self.submitted {
+            for (layout, before) in self.touched.drain(..) {
+                layout.set(before);
+            }
         }
+        // The staging buffers drop with the recorder's fields, after the command buffer.
     }
 }

@@ -6,12 +6,18 @@
 //! [`GpuOptions::validation`] is set), scores the physical devices (discrete > integrated >
 //! virtual > CPU; [`GpuOptions::device_index`] or `VOXMIX_DEVICE` overrides), and creates a
 //! device with one compute queue. The messenger counts warnings and errors in
-//! [`ValidationCounter`], which every GPU test asserts to be zero. Teardown in `Drop` waits
-//! for the device, reports leaked allocations, and destroys in reverse creation order.
+//! [`ValidationCounter`], which every GPU test asserts to be zero.
+//!
+//! Ownership: the device, the allocator and the live-object counters live in a shared
+//! `Core` behind an `Arc`; every buffer, image and pipeline holds a clone, so it can free
+//! itself in `Drop` and the device outlives it. The instance and messenger are owned by the
+//! device's owner and destroyed after it. Each construction stage owns what the previous
+//! ones created, so a failure anywhere in [`Context::new`] destroys exactly what exists.
+//! [`Context::fail_after`] makes a chosen later creation fail, to test the error paths.
 
 use std::ffi::{c_void, CStr, CString};
 use std::mem::ManuallyDrop;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
 use ash::vk;
@@ -219,23 +225,230 @@ unsafe extern "system" fn debug_callback(
     vk::FALSE
 }
 
-/// The Vulkan device and everything that lives as long as it.
-pub struct Context {
-    pub(crate) entry: ash::Entry,
-    pub(crate) instance: ash::Instance,
+/// Instances and devices alive in this process (see [`live_instances`], [`live_devices`]).
+static LIVE_INSTANCES: AtomicU64 = AtomicU64::new(0);
+static LIVE_DEVICES: AtomicU64 = AtomicU64::new(0);
+
+/// Vulkan instances created by voxmix and not yet destroyed, process-wide. Tests use it to
+/// check that a failed [`Context::new`] destroys what it created.
+pub fn live_instances() -> u64 {
+    LIVE_INSTANCES.load(Ordering::SeqCst)
+}
+
+/// Vulkan devices created by voxmix and not yet destroyed, process-wide.
+pub fn live_devices() -> u64 {
+    LIVE_DEVICES.load(Ordering::SeqCst)
+}
+
+/// The instance, its loader and its debug messenger. Destroyed after the device: the
+/// device's owner [`DeviceCore`] holds it as a field, so it drops after the device.
+struct InstanceCore {
+    entry: ash::Entry,
+    instance: ash::Instance,
     debug: Option<(ash::ext::debug_utils::Instance, vk::DebugUtilsMessengerEXT)>,
+    /// The messenger's user data points into this counter; it outlives the messenger.
+    validation: Arc<ValidationCounter>,
+}
+
+impl InstanceCore {
+    fn new(validation: bool) -> Result<Self> {
+        let entry = load_entry()?;
+        let instance = create_instance(&entry, validation)?;
+        LIVE_INSTANCES.fetch_add(1, Ordering::SeqCst);
+        Ok(Self {
+            entry,
+            instance,
+            debug: None,
+            validation: Arc::new(ValidationCounter::default()),
+        })
+    }
+
+    /// Installs the messenger that counts validation messages in `self.validation`.
+    fn add_messenger(&mut self) -> Result<()> {
+        let loader = ash::ext::debug_utils::Instance::new(&self.entry, &self.instance);
+        let info = vk::DebugUtilsMessengerCreateInfoEXT::default()
+            .message_severity(
+                vk::DebugUtilsMessageSeverityFlagsEXT::ERROR
+                    | vk::DebugUtilsMessageSeverityFlagsEXT::WARNING
+                    | vk::DebugUtilsMessageSeverityFlagsEXT::INFO,
+            )
+            .message_type(
+                vk::DebugUtilsMessageTypeFlagsEXT::GENERAL
+                    | vk::DebugUtilsMessageTypeFlagsEXT::VALIDATION
+                    | vk::DebugUtilsMessageTypeFlagsEXT::PERFORMANCE,
+            )
+            .pfn_user_callback(Some(debug_callback))
+            .user_data(Arc::as_ptr(&self.validation) as *mut c_void);
+        // SAFETY: the counter behind user_data lives in `self.validation`, which is dropped
+        // after the messenger is destroyed (`InstanceCore::drop`).
+        let m = unsafe { loader.create_debug_utils_messenger(&info, None) }
+            .vk("vkCreateDebugUtilsMessengerEXT")?;
+        self.debug = Some((loader, m));
+        Ok(())
+    }
+}
+
+impl Drop for InstanceCore {
+    fn drop(&mut self) {
+        // SAFETY: nothing created from the instance is alive: a device made from it is owned
+        // by the `DeviceCore` that owns this value, and is destroyed before its fields drop.
+        unsafe {
+            if let Some((l, m)) = self.debug.take() {
+                l.destroy_debug_utils_messenger(m, None);
+            }
+            self.instance.destroy_instance(None);
+        }
+        LIVE_INSTANCES.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+/// A logical device and the instance it belongs to (destroyed in that order).
+struct DeviceCore {
+    device: ash::Device,
+    instance: InstanceCore,
+}
+
+impl Drop for DeviceCore {
+    fn drop(&mut self) {
+        // SAFETY: every object made from the device is gone: each holds an `Arc<Core>`, and
+        // `Core` (the owner of this value) destroys its own objects in its `Drop` first.
+        unsafe {
+            let _ = self.device.device_wait_idle();
+            self.device.destroy_device(None);
+        }
+        LIVE_DEVICES.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+/// Live objects of one device, per kind.
+#[derive(Debug, Default)]
+pub(crate) struct Live {
+    pub(crate) buffers: AtomicU64,
+    pub(crate) images: AtomicU64,
+    pub(crate) pipelines: AtomicU64,
+    pub(crate) command_buffers: AtomicU64,
+}
+
+impl Live {
+    pub(crate) fn add(counter: &AtomicU64) {
+        counter.fetch_add(1, Ordering::SeqCst);
+    }
+    pub(crate) fn sub(counter: &AtomicU64) {
+        counter.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+/// The injectable failure point ([`Context::fail_after`]): a countdown of creations, −1 when
+/// disarmed.
+#[derive(Debug)]
+struct FailPoint(AtomicI64);
+
+impl FailPoint {
+    fn disarmed() -> Self {
+        Self(AtomicI64::new(-1))
+    }
+    fn arm(&self, n: u64) {
+        self.0
+            .store(i64::try_from(n).unwrap_or(i64::MAX), Ordering::SeqCst);
+    }
+    fn disarm(&self) -> bool {
+        self.0.swap(-1, Ordering::SeqCst) >= 0
+    }
+    fn check(&self, what: &'static str) -> Result<()> {
+        let prev = self
+            .0
+            .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |v| {
+                (v >= 0).then(|| v - 1)
+            });
+        match prev {
+            Ok(0) => Err(GpuError::Injected { what }),
+            _ => Ok(()),
+        }
+    }
+}
+
+/// What every GPU object shares: the device, the allocator and the live-object counters.
+///
+/// Each buffer, image and pipeline holds an `Arc<Core>`, so the device outlives all of
+/// them, and the instance (the last field) outlives the device. `Drop` frees the
+/// context-level objects and the allocator; the fields then destroy the device and the
+/// instance.
+pub(crate) struct Core {
+    allocator: ManuallyDrop<Mutex<Allocator>>,
     pub(crate) debug_device: Option<ash::ext::debug_utils::Device>,
     pub(crate) physical: vk::PhysicalDevice,
-    pub(crate) device: ash::Device,
     pub(crate) queue: vk::Queue,
     pub(crate) queue_family: u32,
-    pub(crate) allocator: ManuallyDrop<Mutex<Allocator>>,
     pub(crate) command_pool: Mutex<vk::CommandPool>,
     pub(crate) sampler_linear: vk::Sampler,
     pub(crate) timestamps_supported: bool,
-    pub(crate) live_resources: AtomicU64,
-    info: DeviceInfo,
-    validation: Arc<ValidationCounter>,
+    pub(crate) info: DeviceInfo,
+    pub(crate) live: Live,
+    fail: FailPoint,
+    /// Device-local buffers are treated as not host-visible ([`Context::stage_transfers`]).
+    pub(crate) staged_only: AtomicBool,
+    dev: DeviceCore,
+}
+
+impl Core {
+    /// The logical device.
+    pub(crate) fn device(&self) -> &ash::Device {
+        &self.dev.device
+    }
+
+    /// The instance.
+    pub(crate) fn instance(&self) -> &ash::Instance {
+        &self.dev.instance.instance
+    }
+
+    /// The allocator.
+    pub(crate) fn allocator(&self) -> Result<std::sync::MutexGuard<'_, Allocator>> {
+        self.allocator
+            .lock()
+            .map_err(|_| GpuError::Usage("allocator mutex poisoned".into()))
+    }
+
+    /// Passes the failure point before creating `what`: fails there when
+    /// [`Context::fail_after`] counted down to this creation.
+    pub(crate) fn checkpoint(&self, what: &'static str) -> Result<()> {
+        self.fail.check(what)
+    }
+
+    /// Gives a Vulkan object a debug name (no-op without validation).
+    pub(crate) fn set_name<H: vk::Handle>(&self, handle: H, name: &str) {
+        if let Some(d) = &self.debug_device {
+            if let Ok(cname) = CString::new(name) {
+                let info = vk::DebugUtilsObjectNameInfoEXT::default()
+                    .object_handle(handle)
+                    .object_name(&cname);
+                // SAFETY: the handle belongs to this device; the name outlives the call.
+                let _ = unsafe { d.set_debug_utils_object_name(&info) };
+            }
+        }
+    }
+}
+
+impl Drop for Core {
+    fn drop(&mut self) {
+        // SAFETY: no other object of this device is alive (each holds an `Arc<Core>`); the
+        // device is idle after the wait. Null handles (a failed `Context::new`) are no-ops.
+        unsafe {
+            let d = &self.dev.device;
+            let _ = d.device_wait_idle();
+            d.destroy_sampler(self.sampler_linear, None);
+            if let Ok(pool) = self.command_pool.lock() {
+                d.destroy_command_pool(*pool, None);
+            }
+            // The allocator frees its memory blocks in Drop and logs leaked allocations.
+            ManuallyDrop::drop(&mut self.allocator);
+        }
+    }
+}
+
+/// The Vulkan device and everything that lives as long as it. Buffers, images and pipelines
+/// made from it share its device (see the module docs) and free themselves when dropped.
+pub struct Context {
+    pub(crate) core: Arc<Core>,
 }
 
 fn version_string(v: u32) -> String {
@@ -404,180 +617,62 @@ impl Context {
     /// # Errors
     /// Missing loader, layer, device, or a device without Vulkan 1.2 / subgroup arithmetic.
     pub fn new(opts: &GpuOptions) -> Result<Self> {
-        let entry = load_entry()?;
-        let instance = create_instance(&entry, opts.validation)?;
-        let validation = Arc::new(ValidationCounter::default());
-        let debug = if opts.validation {
-            let loader = ash::ext::debug_utils::Instance::new(&entry, &instance);
-            let info = vk::DebugUtilsMessengerCreateInfoEXT::default()
-                .message_severity(
-                    vk::DebugUtilsMessageSeverityFlagsEXT::ERROR
-                        | vk::DebugUtilsMessageSeverityFlagsEXT::WARNING
-                        | vk::DebugUtilsMessageSeverityFlagsEXT::INFO,
-                )
-                .message_type(
-                    vk::DebugUtilsMessageTypeFlagsEXT::GENERAL
-                        | vk::DebugUtilsMessageTypeFlagsEXT::VALIDATION
-                        | vk::DebugUtilsMessageTypeFlagsEXT::PERFORMANCE,
-                )
-                .pfn_user_callback(Some(debug_callback))
-                .user_data(Arc::as_ptr(&validation) as *mut c_void);
-            // SAFETY: the counter behind user_data lives in `validation`, which the Context
-            // keeps until after the messenger is destroyed in Drop.
-            let m = unsafe { loader.create_debug_utils_messenger(&info, None) }
-                .vk("vkCreateDebugUtilsMessengerEXT")?;
-            Some((loader, m))
-        } else {
-            None
-        };
+        Self::open(opts, FailPoint::disarmed())
+    }
+
+    /// As [`Context::new`], with the failure point armed ([`Context::fail_after`]) from the
+    /// start, so that the creations inside `new` (messenger, device, allocator, command pool,
+    /// sampler) can fail. For tests of the error paths.
+    ///
+    /// # Errors
+    /// As [`Context::new`], and [`GpuError::Injected`].
+    pub fn new_failing_after(opts: &GpuOptions, n: u64) -> Result<Self> {
+        let fail = FailPoint::disarmed();
+        fail.arm(n);
+        Self::open(opts, fail)
+    }
+
+    fn open(opts: &GpuOptions, fail: FailPoint) -> Result<Self> {
+        // Each stage owns what was created before it, so an error anywhere drops (destroys)
+        // exactly what exists, in reverse order.
+        let mut inst = InstanceCore::new(opts.validation)?;
+        if opts.validation {
+            fail.check("debug messenger")?;
+            inst.add_messenger()?;
+        }
         let requested = opts.device_index.or_else(|| {
             std::env::var("VOXMIX_DEVICE")
                 .ok()
                 .and_then(|s| s.trim().parse::<usize>().ok())
         });
         // SAFETY: valid instance.
-        let pds =
-            unsafe { instance.enumerate_physical_devices() }.vk("vkEnumeratePhysicalDevices")?;
+        let pds = unsafe { inst.instance.enumerate_physical_devices() }
+            .vk("vkEnumeratePhysicalDevices")?;
         let infos: Vec<DeviceInfo> = pds
             .iter()
             .enumerate()
-            .map(|(i, &pd)| query_info(&instance, pd, i))
+            .map(|(i, &pd)| query_info(&inst.instance, pd, i))
             .collect();
-        let chosen = match pick_device(&infos, requested) {
-            Ok(c) => c,
-            Err(e) => {
-                // SAFETY: destroy what was created so far, in reverse order.
-                unsafe {
-                    if let Some((l, m)) = &debug {
-                        l.destroy_debug_utils_messenger(*m, None);
-                    }
-                    instance.destroy_instance(None);
-                }
-                return Err(e);
-            }
-        };
+        let chosen = pick_device(&infos, requested)?;
         let info = infos[chosen].clone();
         let physical = pds[chosen];
-        match Self::create_device(&entry, &instance, physical, &info, debug.is_some()) {
-            Ok((device, queue_family, queue, debug_device)) => {
-                let ctx = Self::finish(
-                    entry,
-                    instance,
-                    debug,
-                    debug_device,
-                    physical,
-                    device,
-                    queue,
-                    queue_family,
-                    info,
-                    validation,
-                );
-                if let Ok(c) = &ctx {
-                    log::info!("using Vulkan device {}", c.info.summary());
-                }
-                ctx
-            }
-            Err(e) => {
-                // SAFETY: reverse-order cleanup of the instance-level objects.
-                unsafe {
-                    if let Some((l, m)) = &debug {
-                        l.destroy_debug_utils_messenger(*m, None);
-                    }
-                    instance.destroy_instance(None);
-                }
-                Err(e)
-            }
-        }
-    }
-
-    #[allow(clippy::type_complexity)]
-    fn create_device(
-        _entry: &ash::Entry,
-        instance: &ash::Instance,
-        physical: vk::PhysicalDevice,
-        info: &DeviceInfo,
-        debug: bool,
-    ) -> Result<(
-        ash::Device,
-        u32,
-        vk::Queue,
-        Option<ash::ext::debug_utils::Device>,
-    )> {
-        // SAFETY: `physical` belongs to `instance`.
-        let api = unsafe { instance.get_physical_device_properties(physical) }.api_version;
-        if vk::api_version_major(api) == 1 && vk::api_version_minor(api) < 2 {
-            return Err(GpuError::Unsupported {
-                device: info.name.clone(),
-                what: format!(
-                    "Vulkan {} < 1.2 (SPIR-V 1.5 shaders need 1.2)",
-                    info.api_version
-                ),
-            });
-        }
-        if !info.subgroup_arithmetic {
-            return Err(GpuError::Unsupported {
-                device: info.name.clone(),
-                what: "no subgroup arithmetic in compute shaders (needed by the EM reductions)"
-                    .into(),
-            });
-        }
-        // SAFETY: as above.
-        let families = unsafe { instance.get_physical_device_queue_family_properties(physical) };
-        // Prefer a family with graphics+compute (the viewer presents from it), else any compute.
-        let family = families
-            .iter()
-            .position(|f| {
-                f.queue_flags
-                    .contains(vk::QueueFlags::COMPUTE | vk::QueueFlags::GRAPHICS)
-            })
-            .or_else(|| {
-                families
-                    .iter()
-                    .position(|f| f.queue_flags.contains(vk::QueueFlags::COMPUTE))
-            })
-            .ok_or_else(|| GpuError::Unsupported {
-                device: info.name.clone(),
-                what: "no compute queue".into(),
-            })? as u32;
-        let prio = [1.0f32];
-        let qinfo = vk::DeviceQueueCreateInfo::default()
-            .queue_family_index(family)
-            .queue_priorities(&prio);
-        // SAFETY: as above.
-        let supported = unsafe { instance.get_physical_device_features(physical) };
-        let features = vk::PhysicalDeviceFeatures::default()
-            .shader_float64(info.shader_float64)
-            .shader_int64(supported.shader_int64 == vk::TRUE);
-        let dinfo = vk::DeviceCreateInfo::default()
-            .queue_create_infos(std::slice::from_ref(&qinfo))
-            .enabled_features(&features);
-        // SAFETY: create-info chain outlives the call.
-        let device =
-            unsafe { instance.create_device(physical, &dinfo, None) }.vk("vkCreateDevice")?;
-        // SAFETY: family/index were requested above.
-        let queue = unsafe { device.get_device_queue(family, 0) };
-        let debug_device = debug.then(|| ash::ext::debug_utils::Device::new(instance, &device));
-        Ok((device, family, queue, debug_device))
-    }
-
-    #[allow(clippy::too_many_arguments)]
-    fn finish(
-        entry: ash::Entry,
-        instance: ash::Instance,
-        debug: Option<(ash::ext::debug_utils::Instance, vk::DebugUtilsMessengerEXT)>,
-        debug_device: Option<ash::ext::debug_utils::Device>,
-        physical: vk::PhysicalDevice,
-        device: ash::Device,
-        queue: vk::Queue,
-        queue_family: u32,
-        info: DeviceInfo,
-        validation: Arc<ValidationCounter>,
-    ) -> Result<Self> {
+        fail.check("device")?;
+        let (device, queue_family, queue) = create_device(&inst.instance, physical, &info)?;
+        LIVE_DEVICES.fetch_add(1, Ordering::SeqCst);
+        let debug_device = inst
+            .debug
+            .is_some()
+            .then(|| ash::ext::debug_utils::Device::new(&inst.instance, &device));
+        let dev = DeviceCore {
+            device,
+            instance: inst,
+        };
+        fail.check("allocator")?;
         let mut debug_settings = gpu_allocator::AllocatorDebugSettings::default();
         debug_settings.log_leaks_on_shutdown = true;
         let allocator = Allocator::new(&AllocatorCreateDesc {
-            instance: instance.clone(),
-            device: device.clone(),
+            instance: dev.instance.instance.clone(),
+            device: dev.device.clone(),
             physical_device: physical,
             debug_settings,
             buffer_device_address: false,
@@ -588,6 +683,30 @@ impl Context {
             bytes: 0,
             source,
         })?;
+        // SAFETY: `physical` belongs to the instance.
+        let families = unsafe {
+            dev.instance
+                .instance
+                .get_physical_device_queue_family_properties(physical)
+        };
+        let timestamps_supported = families[queue_family as usize].timestamp_valid_bits > 0
+            && info.timestamp_period_ns > 0.0;
+        let mut core = Core {
+            allocator: ManuallyDrop::new(Mutex::new(allocator)),
+            debug_device,
+            physical,
+            queue,
+            queue_family,
+            command_pool: Mutex::new(vk::CommandPool::null()),
+            sampler_linear: vk::Sampler::null(),
+            timestamps_supported,
+            info,
+            live: Live::default(),
+            fail,
+            staged_only: AtomicBool::new(false),
+            dev,
+        };
+        core.checkpoint("command pool")?;
         let pool_info = vk::CommandPoolCreateInfo::default()
             .queue_family_index(queue_family)
             .flags(
@@ -595,8 +714,10 @@ impl Context {
                     | vk::CommandPoolCreateFlags::TRANSIENT,
             );
         // SAFETY: valid device.
-        let command_pool =
-            unsafe { device.create_command_pool(&pool_info, None) }.vk("vkCreateCommandPool")?;
+        let pool = unsafe { core.device().create_command_pool(&pool_info, None) }
+            .vk("vkCreateCommandPool")?;
+        core.command_pool = Mutex::new(pool);
+        core.checkpoint("sampler")?;
         let sampler_info = vk::SamplerCreateInfo::default()
             .mag_filter(vk::Filter::LINEAR)
             .min_filter(vk::Filter::LINEAR)
@@ -606,82 +727,97 @@ impl Context {
             .address_mode_w(vk::SamplerAddressMode::CLAMP_TO_EDGE)
             .max_lod(0.0);
         // SAFETY: valid device.
-        let sampler_linear =
-            unsafe { device.create_sampler(&sampler_info, None) }.vk("vkCreateSampler")?;
-        // SAFETY: `physical` belongs to `instance`.
-        let families = unsafe { instance.get_physical_device_queue_family_properties(physical) };
-        let timestamps_supported = families[queue_family as usize].timestamp_valid_bits > 0
-            && info.timestamp_period_ns > 0.0;
-        let ctx = Self {
-            entry,
-            instance,
-            debug,
-            debug_device,
-            physical,
-            device,
-            queue,
-            queue_family,
-            allocator: ManuallyDrop::new(Mutex::new(allocator)),
-            command_pool: Mutex::new(command_pool),
-            sampler_linear,
-            timestamps_supported,
-            live_resources: AtomicU64::new(0),
-            info,
-            validation,
-        };
-        ctx.set_name(ctx.sampler_linear, "sampler: linear clamp-to-edge");
-        Ok(ctx)
+        core.sampler_linear =
+            unsafe { core.device().create_sampler(&sampler_info, None) }.vk("vkCreateSampler")?;
+        core.set_name(core.sampler_linear, "sampler: linear clamp-to-edge");
+        log::info!("using Vulkan device {}", core.info.summary());
+        Ok(Self {
+            core: Arc::new(core),
+        })
     }
 
     /// The device in use and its limits.
     pub fn info(&self) -> &DeviceInfo {
-        &self.info
+        &self.core.info
     }
 
     /// The validation-message counter (all zero when validation is off).
     pub fn validation(&self) -> &ValidationCounter {
-        &self.validation
+        &self.core.dev.instance.validation
+    }
+
+    /// A handle on the validation-message counter that stays readable after the context is
+    /// dropped: the layer reports objects still alive when the device is destroyed.
+    pub fn validation_handle(&self) -> Arc<ValidationCounter> {
+        Arc::clone(&self.core.dev.instance.validation)
     }
 
     /// True when validation was enabled at creation.
     pub fn validation_enabled(&self) -> bool {
-        self.debug.is_some()
+        self.core.dev.instance.debug.is_some()
     }
 
-    /// Buffers and images created and not yet destroyed.
+    /// Buffers and images alive on this device.
     pub fn live_resources(&self) -> u64 {
-        self.live_resources.load(Ordering::SeqCst)
+        self.live_buffers() + self.live_images()
     }
 
-    /// Allocations the allocator still holds (0 after every resource was destroyed).
+    /// Buffers alive on this device.
+    pub fn live_buffers(&self) -> u64 {
+        self.core.live.buffers.load(Ordering::SeqCst)
+    }
+
+    /// Images alive on this device.
+    pub fn live_images(&self) -> u64 {
+        self.core.live.images.load(Ordering::SeqCst)
+    }
+
+    /// Compute pipelines alive on this device.
+    pub fn live_pipelines(&self) -> u64 {
+        self.core.live.pipelines.load(Ordering::SeqCst)
+    }
+
+    /// Command buffers allocated and not yet freed.
+    pub fn live_command_buffers(&self) -> u64 {
+        self.core.live.command_buffers.load(Ordering::SeqCst)
+    }
+
+    /// Allocations the allocator still holds (0 once every buffer and image is dropped).
     pub fn live_allocations(&self) -> usize {
-        self.allocator
-            .lock()
+        self.core
+            .allocator()
             .map(|a| a.generate_report().allocations.len())
             .unwrap_or(usize::MAX)
     }
 
     /// Queue family of the compute queue (the viewer presents from it).
     pub fn queue_family(&self) -> u32 {
-        self.queue_family
+        self.core.queue_family
     }
 
     /// Whether GPU timestamps are available on the compute queue.
     pub fn timestamps_supported(&self) -> bool {
-        self.timestamps_supported
+        self.core.timestamps_supported
     }
 
-    /// Gives a Vulkan object a debug name (no-op without validation).
-    pub(crate) fn set_name<H: vk::Handle>(&self, handle: H, name: &str) {
-        if let Some(d) = &self.debug_device {
-            if let Ok(cname) = CString::new(name) {
-                let info = vk::DebugUtilsObjectNameInfoEXT::default()
-                    .object_handle(handle)
-                    .object_name(&cname);
-                // SAFETY: the handle belongs to this device; the name outlives the call.
-                let _ = unsafe { d.set_debug_utils_object_name(&info) };
-            }
-        }
+    /// Arms the failure point: the `n`-th following creation (0: the next) of a buffer,
+    /// image, pipeline, descriptor pool or set, command buffer, query pool or fence — or of
+    /// one of their parts: memory, view, shader module, layouts — fails with
+    /// [`GpuError::Injected`]. It fires once. For tests of the error paths.
+    pub fn fail_after(&self, n: u64) {
+        self.core.fail.arm(n);
+    }
+
+    /// With `on`, device-local buffers are used as if they were not host-visible, so that
+    /// uploads and readbacks take the staged path of discrete GPUs on a unified-memory device
+    /// too (tests of that path).
+    pub fn stage_transfers(&self, on: bool) {
+        self.core.staged_only.store(on, Ordering::SeqCst);
+    }
+
+    /// Disarms the failure point; true when it was armed and had not fired yet.
+    pub fn clear_failure(&self) -> bool {
+        self.core.fail.disarm()
     }
 
     /// Blocks until the device is idle (teardown and load-time setup only).
@@ -690,32 +826,77 @@ impl Context {
     /// Device loss.
     pub fn wait_idle(&self) -> Result<()> {
         // SAFETY: valid device; callers hold no queue submission locks.
-        unsafe { self.device.device_wait_idle() }.vk("vkDeviceWaitIdle")
+        unsafe { self.core.device().device_wait_idle() }.vk("vkDeviceWaitIdle")
     }
 }
 
 impl Drop for Context {
     fn drop(&mut self) {
-        // SAFETY: teardown in reverse creation order after the device is idle; every handle
-        // below was created by this context and is destroyed exactly once.
-        unsafe {
-            let _ = self.device.device_wait_idle();
-            let live = self.live_resources.load(Ordering::SeqCst);
-            if live != 0 {
-                log::error!("gpu: {live} buffer(s)/image(s) were never destroyed (leak)");
-            }
-            self.device.destroy_sampler(self.sampler_linear, None);
-            if let Ok(pool) = self.command_pool.lock() {
-                self.device.destroy_command_pool(*pool, None);
-            }
-            // The allocator frees its memory blocks in Drop and logs leaked allocations.
-            ManuallyDrop::drop(&mut self.allocator);
-            self.device.destroy_device(None);
-            if let Some((l, m)) = self.debug.take() {
-                l.destroy_debug_utils_messenger(m, None);
-            }
-            self.instance.destroy_instance(None);
+        // Objects still alive keep the device (through their `Arc<Core>`) until they drop;
+        // the device and instance are destroyed with the last of them.
+        let _ = self.wait_idle();
+        let live = self.live_resources() + self.live_pipelines();
+        if live != 0 {
+            log::debug!("gpu: {live} object(s) outlive their context; the device waits for them");
         }
-        let _ = &self.entry;
     }
+}
+
+fn create_device(
+    instance: &ash::Instance,
+    physical: vk::PhysicalDevice,
+    info: &DeviceInfo,
+) -> Result<(ash::Device, u32, vk::Queue)> {
+    // SAFETY: `physical` belongs to `instance`.
+    let api = unsafe { instance.get_physical_device_properties(physical) }.api_version;
+    if vk::api_version_major(api) == 1 && vk::api_version_minor(api) < 2 {
+        return Err(GpuError::Unsupported {
+            device: info.name.clone(),
+            what: format!(
+                "Vulkan {} < 1.2 (SPIR-V 1.5 shaders need 1.2)",
+                info.api_version
+            ),
+        });
+    }
+    if !info.subgroup_arithmetic {
+        return Err(GpuError::Unsupported {
+            device: info.name.clone(),
+            what: "no subgroup arithmetic in compute shaders (needed by the EM reductions)".into(),
+        });
+    }
+    // SAFETY: as above.
+    let families = unsafe { instance.get_physical_device_queue_family_properties(physical) };
+    // Prefer a family with graphics+compute (the viewer presents from it), else any compute.
+    let family = families
+        .iter()
+        .position(|f| {
+            f.queue_flags
+                .contains(vk::QueueFlags::COMPUTE | vk::QueueFlags::GRAPHICS)
+        })
+        .or_else(|| {
+            families
+                .iter()
+                .position(|f| f.queue_flags.contains(vk::QueueFlags::COMPUTE))
+        })
+        .ok_or_else(|| GpuError::Unsupported {
+            device: info.name.clone(),
+            what: "no compute queue".into(),
+        })? as u32;
+    let prio = [1.0f32];
+    let qinfo = vk::DeviceQueueCreateInfo::default()
+        .queue_family_index(family)
+        .queue_priorities(&prio);
+    // SAFETY: as above.
+    let supported = unsafe { instance.get_physical_device_features(physical) };
+    let features = vk::PhysicalDeviceFeatures::default()
+        .shader_float64(info.shader_float64)
+        .shader_int64(supported.shader_int64 == vk::TRUE);
+    let dinfo = vk::DeviceCreateInfo::default()
+        .queue_create_infos(std::slice::from_ref(&qinfo))
+        .enabled_features(&features);
+    // SAFETY: create-info chain outlives the call.
+    let device = unsafe { instance.create_device(physical, &dinfo, None) }.vk("vkCreateDevice")?;
+    // SAFETY: family/index were requested above.
+    let queue = unsafe { device.get_device_queue(family, 0) };
+    Ok((device, family, queue))
 }

@@ -42,6 +42,9 @@ pub enum GpuError {
         needed: u64,
         limit: u64,
     },
+    /// The failure point armed by `Context::fail_after` fired (tests of the error paths).
+    #[error("injected failure: creating a {what} failed on purpose (Context::fail_after)")]
+    Injected { what: &'static str },
     /// Bad usage of the API (a bug in the caller).
     #[error("{0}")]
     Usage(String),

@@ -1,10 +1,11 @@
 //! The Vulkan core: the only module that touches ash and gpu-allocator.
 //!
 //! It knows nothing about volumes or mixtures. It offers a [`Context`] (instance, validation
-//! messenger, device, queue, allocator), named [`Buffer`]s and [`Image`]s with explicit
-//! lifetimes, [`ComputePipeline`]s built from the SPIR-V that `tools/build.rs` compiled from
-//! `glsl/` (module [`shaders`]) with specialization constants, and a [`Recorder`] for
-//! one-shot submissions with per-pass GPU timestamps. Kernels of other modules
+//! messenger, device, queue, allocator), named [`Buffer`]s and [`Image`]s and
+//! [`ComputePipeline`]s that free themselves when dropped (each holds a share of the device,
+//! so the device outlives them), the pipelines built from the SPIR-V that `tools/build.rs`
+//! compiled from `glsl/` (module [`shaders`]) with specialization constants, and a
+//! [`Recorder`] for one-shot submissions with per-pass GPU timestamps. Kernels of other modules
 //! (`features::gpu`, `gmm::gpu`, `render::gpu`) are written against this API only.
 //!
 //! # Limitations
@@ -18,7 +19,10 @@ pub mod pipeline;
 pub mod resource;
 
 pub use commands::{Bind, Recorder, Timings};
-pub use context::{list_devices, Context, DeviceInfo, DeviceKind, GpuOptions, ValidationCounter};
+pub use context::{
+    list_devices, live_devices, live_instances, Context, DeviceInfo, DeviceKind, GpuOptions,
+    ValidationCounter,
+};
 pub use error::{GpuError, Result};
 pub use pipeline::{BindingKind, ComputePipeline, PipelineDesc, SpecValue};
 pub use resource::{Buffer, BufferDesc, Format, Image, ImageDesc, ImageUsage, MemLoc};

@@ -6,9 +6,11 @@
 //! what it does not need (component counts, integration modes, shading on/off): the driver
 //! compiles a pipeline for exactly that configuration.
 
+use std::sync::Arc;
+
 use ash::vk;
 
-use super::context::Context;
+use super::context::{Context, Core, Live};
 use super::error::{GpuError, Result, VkCtx};
 
 /// Kind of one descriptor binding.
@@ -68,15 +70,16 @@ pub struct PipelineDesc<'a> {
     pub spec: &'a [(u32, SpecValue)],
 }
 
-/// A compute pipeline with its layouts. Destroy with [`Context::destroy_pipeline`].
+/// A compute pipeline with its layouts. Destroyed when dropped (the GPU must no longer use
+/// it, which holds between voxmix's synchronous submissions).
 pub struct ComputePipeline {
+    core: Arc<Core>,
     pub(crate) pipeline: vk::Pipeline,
     pub(crate) layout: vk::PipelineLayout,
     pub(crate) set_layout: vk::DescriptorSetLayout,
     pub(crate) bindings: Vec<BindingKind>,
     pub(crate) push_constant_bytes: u32,
     pub(crate) name: String,
-    alive: bool,
 }
 
 impl ComputePipeline {
@@ -88,12 +91,25 @@ impl ComputePipeline {
 
 impl Drop for ComputePipeline {
     fn drop(&mut self) {
-        if self.alive && cfg!(debug_assertions) {
-            log::error!(
-                "gpu: pipeline `{}` dropped without Context::destroy_pipeline (leak)",
-                self.name
-            );
+        // SAFETY: idle objects destroyed once; the null handles of a half-built pipeline are
+        // no-ops.
+        unsafe {
+            let d = self.core.device();
+            d.destroy_pipeline(self.pipeline, None);
+            d.destroy_pipeline_layout(self.layout, None);
+            d.destroy_descriptor_set_layout(self.set_layout, None);
         }
+        Live::sub(&self.core.live.pipelines);
+    }
+}
+
+/// A shader module that lives only while its pipeline is created.
+struct Module<'a>(&'a Core, vk::ShaderModule);
+
+impl Drop for Module<'_> {
+    fn drop(&mut self) {
+        // SAFETY: a module is only needed during pipeline creation.
+        unsafe { self.0.device().destroy_shader_module(self.1, None) };
     }
 }
 
@@ -111,12 +127,28 @@ impl Context {
                 limit: self.info().max_push_constants_size as u64,
             });
         }
+        let core = &self.core;
         let words = ash::util::read_spv(&mut std::io::Cursor::new(desc.spirv))
             .map_err(|e| GpuError::Usage(format!("SPIR-V of `{}` is malformed: {e}", desc.name)))?;
         let module_info = vk::ShaderModuleCreateInfo::default().code(&words);
+        core.checkpoint("shader module")?;
         // SAFETY: valid device; SPIR-V words produced by shaderc at build time.
-        let module = unsafe { self.device.create_shader_module(&module_info, None) }
-            .vk("vkCreateShaderModule")?;
+        let module = Module(
+            core,
+            unsafe { core.device().create_shader_module(&module_info, None) }
+                .vk("vkCreateShaderModule")?,
+        );
+        // From here on, dropping `p` on an error path destroys what exists.
+        Live::add(&core.live.pipelines);
+        let mut p = ComputePipeline {
+            core: Arc::clone(core),
+            pipeline: vk::Pipeline::null(),
+            layout: vk::PipelineLayout::null(),
+            set_layout: vk::DescriptorSetLayout::null(),
+            bindings: desc.bindings.to_vec(),
+            push_constant_bytes: desc.push_constant_bytes,
+            name: desc.name.to_string(),
+        };
         let binding_infos: Vec<vk::DescriptorSetLayoutBinding<'_>> = desc
             .bindings
             .iter()
@@ -130,8 +162,9 @@ impl Context {
             })
             .collect();
         let sl_info = vk::DescriptorSetLayoutCreateInfo::default().bindings(&binding_infos);
+        core.checkpoint("descriptor set layout")?;
         // SAFETY: valid device and create-info.
-        let set_layout = unsafe { self.device.create_descriptor_set_layout(&sl_info, None) }
+        p.set_layout = unsafe { core.device().create_descriptor_set_layout(&sl_info, None) }
             .vk("vkCreateDescriptorSetLayout")?;
         let ranges = [vk::PushConstantRange {
             stage_flags: vk::ShaderStageFlags::COMPUTE,
@@ -139,14 +172,15 @@ impl Context {
             size: desc.push_constant_bytes,
         }];
         let pl_info = vk::PipelineLayoutCreateInfo::default()
-            .set_layouts(std::slice::from_ref(&set_layout))
+            .set_layouts(std::slice::from_ref(&p.set_layout))
             .push_constant_ranges(if desc.push_constant_bytes > 0 {
                 &ranges[..]
             } else {
                 &[]
             });
+        core.checkpoint("pipeline layout")?;
         // SAFETY: as above.
-        let layout = unsafe { self.device.create_pipeline_layout(&pl_info, None) }
+        p.layout = unsafe { core.device().create_pipeline_layout(&pl_info, None) }
             .vk("vkCreatePipelineLayout")?;
         let mut data = Vec::with_capacity(desc.spec.len() * 4);
         let mut entries = Vec::with_capacity(desc.spec.len());
@@ -163,56 +197,34 @@ impl Context {
             .data(&data);
         let stage = vk::PipelineShaderStageCreateInfo::default()
             .stage(vk::ShaderStageFlags::COMPUTE)
-            .module(module)
+            .module(module.1)
             .name(c"main")
             .specialization_info(&spec_info);
         let cinfo = vk::ComputePipelineCreateInfo::default()
             .stage(stage)
-            .layout(layout);
+            .layout(p.layout);
+        core.checkpoint("pipeline")?;
         // SAFETY: all referenced objects are alive for the call.
         let res = unsafe {
-            self.device
+            core.device()
                 .create_compute_pipelines(vk::PipelineCache::null(), &[cinfo], None)
         };
-        // SAFETY: the module is only needed during pipeline creation.
-        unsafe { self.device.destroy_shader_module(module, None) };
-        let pipeline = match res {
-            Ok(p) => p[0],
+        drop(module);
+        p.pipeline = match res {
+            Ok(v) => v[0],
             Err((_, e)) => {
-                // SAFETY: unused layouts created above.
-                unsafe {
-                    self.device.destroy_pipeline_layout(layout, None);
-                    self.device.destroy_descriptor_set_layout(set_layout, None);
-                }
                 return Err(GpuError::Vk {
                     call: "vkCreateComputePipelines",
                     result: e,
-                });
+                })
             }
         };
-        self.set_name(pipeline, desc.name);
-        Ok(ComputePipeline {
-            pipeline,
-            layout,
-            set_layout,
-            bindings: desc.bindings.to_vec(),
-            push_constant_bytes: desc.push_constant_bytes,
-            name: desc.name.to_string(),
-            alive: true,
-        })
+        core.set_name(p.pipeline, desc.name);
+        Ok(p)
     }
 
-    /// Destroys a pipeline the GPU no longer uses.
-    pub fn destroy_pipeline(&self, mut p: ComputePipeline) {
-        if p.alive {
-            // SAFETY: idle objects destroyed once.
-            unsafe {
-                self.device.destroy_pipeline(p.pipeline, None);
-                self.device.destroy_pipeline_layout(p.layout, None);
-                self.device
-                    .destroy_descriptor_set_layout(p.set_layout, None);
-            }
-            p.alive = false;
-        }
+    /// Destroys a pipeline now (the same as dropping it); kept for callers being migrated.
+    pub fn destroy_pipeline(&self, p: ComputePipeline) {
+        drop(p);
     }
 }

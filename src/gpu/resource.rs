@@ -1,15 +1,18 @@
-//! Named buffers and images with explicit lifetimes.
+//! Named buffers and images that free themselves.
 //!
-//! A [`Buffer`] or [`Image`] holds its handle, its allocation and its name but not the
-//! device: it is freed with [`Context::destroy_buffer`] / [`Context::destroy_image`]. A debug
-//! build logs an error if one is dropped without being destroyed, and the context counts
-//! live resources so tests can assert that nothing leaked.
+//! A [`Buffer`] or [`Image`] holds its handle, its allocation, its name and a share of the
+//! device ([`Core`]); dropping it destroys the handle and returns the memory, so the device
+//! outlives every resource and no caller writes cleanup code. The device counts live
+//! buffers and images so tests can assert that nothing leaked.
+
+use std::sync::atomic::{AtomicI32, Ordering};
+use std::sync::Arc;
 
 use ash::vk;
 use gpu_allocator::vulkan::{Allocation, AllocationCreateDesc, AllocationScheme};
 use gpu_allocator::MemoryLocation;
 
-use super::context::Context;
+use super::context::{Context, Core, Live};
 use super::error::{GpuError, Result, VkCtx};
 
 /// Where a buffer lives, named for its intent.
@@ -56,8 +59,11 @@ impl BufferDesc {
     }
 }
 
-/// A storage buffer. Destroy with [`Context::destroy_buffer`].
+/// A storage buffer. Freed (memory and handle) when dropped; the caller guarantees the GPU
+/// no longer uses it then, which holds in voxmix because every submission is waited for
+/// inside [`crate::gpu::Recorder::submit`].
 pub struct Buffer {
+    core: Arc<Core>,
     pub(crate) raw: vk::Buffer,
     pub(crate) allocation: Option<Allocation>,
     pub(crate) desc: BufferDesc,
@@ -74,8 +80,11 @@ impl Buffer {
         &self.name
     }
     /// Mapped bytes when the memory is host-visible (always for Upload/Readback; for GpuOnly
-    /// on unified-memory devices such as lavapipe).
+    /// on unified-memory devices such as lavapipe, unless [`Context::stage_transfers`]).
     pub fn mapped(&self) -> Option<&[u8]> {
+        if self.staged_only() {
+            return None;
+        }
         self.allocation
             .as_ref()
             .and_then(|a| a.mapped_slice())
@@ -86,6 +95,9 @@ impl Buffer {
     /// The caller must not write while the GPU may be reading the buffer; voxmix only writes
     /// mapped memory between submissions (every submission waits on its fence).
     pub fn mapped_mut(&mut self) -> Option<&mut [u8]> {
+        if self.staged_only() {
+            return None;
+        }
         let n = self.desc.size as usize;
         self.allocation
             .as_mut()
@@ -94,14 +106,21 @@ impl Buffer {
     }
 }
 
+impl Buffer {
+    fn staged_only(&self) -> bool {
+        self.desc.loc == MemLoc::GpuOnly && self.core.staged_only.load(Ordering::SeqCst)
+    }
+}
+
 impl Drop for Buffer {
     fn drop(&mut self) {
-        if self.allocation.is_some() && cfg!(debug_assertions) {
-            log::error!(
-                "gpu: buffer `{}` dropped without Context::destroy_buffer (leak)",
-                self.name
-            );
+        // SAFETY: the buffer is idle (see the type docs) and destroyed once, before its memory
+        // returns to the allocator.
+        unsafe { self.core.device().destroy_buffer(self.raw, None) };
+        if let Some(a) = self.allocation.take() {
+            free_allocation(&self.core, a, &self.name);
         }
+        Live::sub(&self.core.live.buffers);
     }
 }
 
@@ -157,15 +176,31 @@ pub struct ImageDesc {
     pub usage: ImageUsage,
 }
 
-/// A 2D/3D image with its view. Destroy with [`Context::destroy_image`].
+/// A 2D/3D image with its view. Freed when dropped, as a [`Buffer`].
 pub struct Image {
+    core: Arc<Core>,
     pub(crate) raw: vk::Image,
     pub(crate) view: vk::ImageView,
     pub(crate) allocation: Option<Allocation>,
     pub(crate) desc: ImageDesc,
     pub(crate) name: String,
-    /// Layout at the end of everything recorded so far (recorders submit in order).
-    pub(crate) layout: std::cell::Cell<vk::ImageLayout>,
+    /// Layout at the end of everything recorded so far (recorders submit in order); shared
+    /// with the recorders that transition it, which put it back when they are dropped
+    /// unsubmitted.
+    pub(crate) layout: Arc<TrackedLayout>,
+}
+
+/// The tracked layout of an image (a `vk::ImageLayout` value).
+#[derive(Debug)]
+pub(crate) struct TrackedLayout(AtomicI32);
+
+impl TrackedLayout {
+    pub(crate) fn get(&self) -> vk::ImageLayout {
+        vk::ImageLayout::from_raw(self.0.load(Ordering::SeqCst))
+    }
+    pub(crate) fn set(&self, l: vk::ImageLayout) {
+        self.0.store(l.as_raw(), Ordering::SeqCst);
+    }
 }
 
 impl Image {
@@ -185,12 +220,16 @@ impl Image {
 
 impl Drop for Image {
     fn drop(&mut self) {
-        if self.allocation.is_some() && cfg!(debug_assertions) {
-            log::error!(
-                "gpu: image `{}` dropped without Context::destroy_image (leak)",
-                self.name
-            );
+        // SAFETY: idle image and view (see [`Buffer`]), destroyed once; null handles of a
+        // half-built image are no-ops.
+        unsafe {
+            self.core.device().destroy_image_view(self.view, None);
+            self.core.device().destroy_image(self.raw, None);
         }
+        if let Some(a) = self.allocation.take() {
+            free_allocation(&self.core, a, &self.name);
+        }
+        Live::sub(&self.core.live.images);
     }
 }
 
@@ -211,6 +250,7 @@ impl Context {
                 limit: self.info().max_memory_allocation_size,
             });
         }
+        let core = &self.core;
         let usage = vk::BufferUsageFlags::STORAGE_BUFFER
             | vk::BufferUsageFlags::TRANSFER_SRC
             | vk::BufferUsageFlags::TRANSFER_DST;
@@ -218,55 +258,42 @@ impl Context {
             .size(desc.size)
             .usage(usage)
             .sharing_mode(vk::SharingMode::EXCLUSIVE);
+        core.checkpoint("buffer")?;
         // SAFETY: valid device and create-info.
-        let raw = unsafe { self.device.create_buffer(&info, None) }.vk("vkCreateBuffer")?;
+        let raw = unsafe { core.device().create_buffer(&info, None) }.vk("vkCreateBuffer")?;
+        // From here on, dropping `buf` on an error path frees what exists.
+        Live::add(&core.live.buffers);
+        let mut buf = Buffer {
+            core: Arc::clone(core),
+            raw,
+            allocation: None,
+            desc,
+            name: name.to_string(),
+        };
         // SAFETY: `raw` was just created on this device.
-        let requirements = unsafe { self.device.get_buffer_memory_requirements(raw) };
+        let requirements = unsafe { core.device().get_buffer_memory_requirements(raw) };
         let location = match desc.loc {
             MemLoc::GpuOnly => MemoryLocation::GpuOnly,
             MemLoc::Upload => MemoryLocation::CpuToGpu,
             MemLoc::Readback => MemoryLocation::GpuToCpu,
         };
-        let alloc = match self.allocate(name, requirements, location, true) {
-            Ok(a) => a,
-            Err(e) => {
-                // SAFETY: the buffer has no memory bound and is not in use.
-                unsafe { self.device.destroy_buffer(raw, None) };
-                return Err(e);
-            }
-        };
+        core.checkpoint("buffer memory")?;
+        let alloc = buf
+            .allocation
+            .insert(allocate(core, name, requirements, location, true)?);
         // SAFETY: memory and offset come from an allocation satisfying `requirements`.
-        let bound = unsafe {
-            self.device
+        unsafe {
+            core.device()
                 .bind_buffer_memory(raw, alloc.memory(), alloc.offset())
-        };
-        if let Err(e) = bound.vk("vkBindBufferMemory") {
-            self.free_allocation(alloc, name);
-            // SAFETY: unbound, unused buffer.
-            unsafe { self.device.destroy_buffer(raw, None) };
-            return Err(e);
         }
-        self.set_name(raw, name);
-        self.live_resources
-            .fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-        Ok(Buffer {
-            raw,
-            allocation: Some(alloc),
-            desc,
-            name: name.to_string(),
-        })
+        .vk("vkBindBufferMemory")?;
+        core.set_name(raw, name);
+        Ok(buf)
     }
 
-    /// Destroys a buffer. The caller guarantees the GPU no longer uses it (every submission
-    /// in voxmix is waited for before its results are read).
-    pub fn destroy_buffer(&self, mut buf: Buffer) {
-        if let Some(a) = buf.allocation.take() {
-            self.free_allocation(a, &buf.name);
-            // SAFETY: the buffer is idle (see above) and destroyed once.
-            unsafe { self.device.destroy_buffer(buf.raw, None) };
-            self.live_resources
-                .fetch_sub(1, std::sync::atomic::Ordering::SeqCst);
-        }
+    /// Frees a buffer now (the same as dropping it); kept for callers being migrated.
+    pub fn destroy_buffer(&self, buf: Buffer) {
+        drop(buf);
     }
 
     /// Creates a named image (2D when depth is 1) with a view.
@@ -300,6 +327,7 @@ impl Context {
                 limit: lim as u64,
             });
         }
+        let core = &self.core;
         let usage = match desc.usage {
             ImageUsage::Sampled => vk::ImageUsageFlags::SAMPLED | vk::ImageUsageFlags::TRANSFER_DST,
             ImageUsage::Storage => {
@@ -311,8 +339,8 @@ impl Context {
         let fmt = desc.format.vk();
         // SAFETY: plain query.
         let fprops = unsafe {
-            self.instance
-                .get_physical_device_format_properties(self.physical, fmt)
+            core.instance()
+                .get_physical_device_format_properties(core.physical, fmt)
         };
         let need = match desc.usage {
             ImageUsage::Sampled => {
@@ -347,29 +375,38 @@ impl Context {
             .usage(usage)
             .sharing_mode(vk::SharingMode::EXCLUSIVE)
             .initial_layout(vk::ImageLayout::UNDEFINED);
+        core.checkpoint("image")?;
         // SAFETY: valid device and create-info.
-        let raw = unsafe { self.device.create_image(&info, None) }.vk("vkCreateImage")?;
+        let raw = unsafe { core.device().create_image(&info, None) }.vk("vkCreateImage")?;
+        // From here on, dropping `img` on an error path frees what exists.
+        Live::add(&core.live.images);
+        let mut img = Image {
+            core: Arc::clone(core),
+            raw,
+            view: vk::ImageView::null(),
+            allocation: None,
+            desc,
+            name: name.to_string(),
+            layout: Arc::new(TrackedLayout(AtomicI32::new(
+                vk::ImageLayout::UNDEFINED.as_raw(),
+            ))),
+        };
         // SAFETY: `raw` was just created.
-        let requirements = unsafe { self.device.get_image_memory_requirements(raw) };
-        let alloc = match self.allocate(name, requirements, MemoryLocation::GpuOnly, false) {
-            Ok(a) => a,
-            Err(e) => {
-                // SAFETY: unbound, unused image.
-                unsafe { self.device.destroy_image(raw, None) };
-                return Err(e);
-            }
-        };
+        let requirements = unsafe { core.device().get_image_memory_requirements(raw) };
+        core.checkpoint("image memory")?;
+        let alloc = img.allocation.insert(allocate(
+            core,
+            name,
+            requirements,
+            MemoryLocation::GpuOnly,
+            false,
+        )?);
         // SAFETY: allocation satisfies the requirements.
-        let bound = unsafe {
-            self.device
+        unsafe {
+            core.device()
                 .bind_image_memory(raw, alloc.memory(), alloc.offset())
-        };
-        if let Err(e) = bound.vk("vkBindImageMemory") {
-            self.free_allocation(alloc, name);
-            // SAFETY: unused image.
-            unsafe { self.device.destroy_image(raw, None) };
-            return Err(e);
         }
+        .vk("vkBindImageMemory")?;
         let vty = if is3d {
             vk::ImageViewType::TYPE_3D
         } else {
@@ -380,79 +417,53 @@ impl Context {
             .view_type(vty)
             .format(fmt)
             .subresource_range(color_range());
+        core.checkpoint("image view")?;
         // SAFETY: valid image with bound memory.
-        let view =
-            match unsafe { self.device.create_image_view(&vinfo, None) }.vk("vkCreateImageView") {
-                Ok(v) => v,
-                Err(e) => {
-                    self.free_allocation(alloc, name);
-                    // SAFETY: unused image.
-                    unsafe { self.device.destroy_image(raw, None) };
-                    return Err(e);
-                }
-            };
-        self.set_name(raw, name);
-        self.set_name(view, &format!("{name} (view)"));
-        self.live_resources
-            .fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-        Ok(Image {
-            raw,
-            view,
-            allocation: Some(alloc),
-            desc,
-            name: name.to_string(),
-            layout: std::cell::Cell::new(vk::ImageLayout::UNDEFINED),
-        })
+        img.view =
+            unsafe { core.device().create_image_view(&vinfo, None) }.vk("vkCreateImageView")?;
+        core.set_name(raw, name);
+        core.set_name(img.view, &format!("{name} (view)"));
+        Ok(img)
     }
 
-    /// Destroys an image that the GPU no longer uses.
-    pub fn destroy_image(&self, mut img: Image) {
-        if let Some(a) = img.allocation.take() {
-            // SAFETY: idle image and view, destroyed once.
-            unsafe {
-                self.device.destroy_image_view(img.view, None);
-                self.device.destroy_image(img.raw, None);
-            }
-            self.free_allocation(a, &img.name);
-            self.live_resources
-                .fetch_sub(1, std::sync::atomic::Ordering::SeqCst);
-        }
+    /// Frees an image now (the same as dropping it); kept for callers being migrated.
+    pub fn destroy_image(&self, img: Image) {
+        drop(img);
     }
 }
 
-impl Context {
-    /// Allocates memory for a resource, naming it for leak reports.
-    fn allocate(
-        &self,
-        name: &str,
-        requirements: vk::MemoryRequirements,
-        location: MemoryLocation,
-        linear: bool,
-    ) -> Result<Allocation> {
-        self.allocator
-            .lock()
-            .map_err(|_| GpuError::Usage("allocator mutex poisoned".into()))?
-            .allocate(&AllocationCreateDesc {
-                name,
-                requirements,
-                location,
-                linear,
-                allocation_scheme: AllocationScheme::GpuAllocatorManaged,
-            })
-            .map_err(|source| GpuError::Alloc {
-                name: name.into(),
-                bytes: requirements.size,
-                source,
-            })
-    }
+/// Allocates memory for a resource, naming it for leak reports.
+fn allocate(
+    core: &Core,
+    name: &str,
+    requirements: vk::MemoryRequirements,
+    location: MemoryLocation,
+    linear: bool,
+) -> Result<Allocation> {
+    core.allocator()?
+        .allocate(&AllocationCreateDesc {
+            name,
+            requirements,
+            location,
+            linear,
+            allocation_scheme: AllocationScheme::GpuAllocatorManaged,
+        })
+        .map_err(|source| GpuError::Alloc {
+            name: name.into(),
+            bytes: requirements.size,
+            source,
+        })
+}
 
-    /// Returns an allocation to the allocator (logs, never fails: used on teardown paths).
-    fn free_allocation(&self, a: Allocation, name: &str) {
-        if let Ok(mut al) = self.allocator.lock() {
+/// Returns an allocation to the allocator (logs, never fails: used on teardown paths).
+fn free_allocation(core: &Core, a: Allocation, name: &str) {
+    match core.allocator() {
+        Ok(mut al) => {
             if let Err(e) = al.free(a) {
                 log::error!("gpu: freeing `{name}` failed: {e}");
             }
         }
+        Err(e) => log::error!("gpu: freeing `{name}` failed: {e}"),
     }
 }
 

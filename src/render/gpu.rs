@@ -138,18 +138,12 @@ impl GpuScene {
     /// # Errors
     /// Missing image, GPU failures.
     pub fn from_features(ctx: &Context, mut features: GpuFeatures) -> Result<Self, GpuError> {
-        let image = match features.image.take() {
-            Some(i) => i,
-            None => {
-                features.destroy(ctx);
-                return Err(GpuError::Usage(
-                    "ray casting needs the feature image (FeatureOptions::image)".into(),
-                ));
-            }
-        };
+        let image = features.image.take().ok_or_else(|| {
+            GpuError::Usage("ray casting needs the feature image (FeatureOptions::image)".into())
+        })?;
         let dims = features.dims;
         let spacing = features.spacing;
-        features.destroy(ctx);
+        drop(features);
         let grid = [
             (dims[0] as u32).div_ceil(BRICK),
             (dims[1] as u32).div_ceil(BRICK),
@@ -157,13 +151,7 @@ impl GpuScene {
         ];
         let nb = grid.iter().map(|&g| g as u64).product::<u64>();
         let bounds_buffer =
-            match ctx.create_buffer(BufferDesc::gpu_only(16 * nb), "render: brick bounds") {
-                Ok(b) => b,
-                Err(e) => {
-                    ctx.destroy_image(image);
-                    return Err(e);
-                }
-            };
+            ctx.create_buffer(BufferDesc::gpu_only(16 * nb), "render: brick bounds")?;
         let mut scene = Self {
             image,
             bounds: Vec::new(),
@@ -178,10 +166,7 @@ impl GpuScene {
             unit: spacing[0].min(spacing[1]).min(spacing[2]),
             timings: Timings::default(),
         };
-        if let Err(e) = scene.compute_bounds(ctx, nb) {
-            scene.destroy(ctx);
-            return Err(e);
-        }
+        scene.compute_bounds(ctx, nb)?;
         Ok(scene)
     }
 
@@ -203,32 +188,27 @@ impl GpuScene {
             self.dims[2] as u32,
             DILATION,
         ];
-        let r = (|| {
-            let mut rec = ctx.begin()?;
-            rec.begin_pass("render: brick bounds");
-            rec.dispatch(
-                &p,
-                &[
-                    Bind::Sampled(&self.image),
-                    Bind::Buffer(&self.bounds_buffer),
-                ],
-                bytemuck::cast_slice(&push),
-                [crate::gpu::groups_for(nb, 64), 1, 1],
-            )?;
-            rec.end_pass();
-            self.timings = rec.submit()?;
-            let bytes = ctx.read_buffer(&self.bounds_buffer, 0, 16 * nb)?;
-            self.bounds = bytemuck::cast_slice::<u8, [f32; 4]>(&bytes).to_vec();
-            Ok(())
-        })();
-        ctx.destroy_pipeline(p);
-        r
+        let mut rec = ctx.begin()?;
+        rec.begin_pass("render: brick bounds");
+        rec.dispatch(
+            &p,
+            &[
+                Bind::Sampled(&self.image),
+                Bind::Buffer(&self.bounds_buffer),
+            ],
+            bytemuck::cast_slice(&push),
+            [crate::gpu::groups_for(nb, 64), 1, 1],
+        )?;
+        rec.end_pass();
+        self.timings = rec.submit()?;
+        let bytes = ctx.read_buffer(&self.bounds_buffer, 0, 16 * nb)?;
+        self.bounds = bytemuck::cast_slice::<u8, [f32; 4]>(&bytes).to_vec();
+        Ok(())
     }
 
-    /// Frees the GPU resources.
-    pub fn destroy(self, ctx: &Context) {
-        ctx.destroy_image(self.image);
-        ctx.destroy_buffer(self.bounds_buffer);
+    /// Frees the GPU resources now (the same as dropping); kept for callers being migrated.
+    pub fn destroy(self, _ctx: &Context) {
+        drop(self);
     }
 
     /// Box diagonal in SPEC length units.
@@ -403,17 +383,9 @@ impl GpuRenderer {
         }
     }
 
-    /// Frees the GPU resources.
-    pub fn destroy(mut self, ctx: &Context) {
-        for (_, p) in self.pipelines.drain() {
-            ctx.destroy_pipeline(p);
-        }
-        if let Some(t) = self.target.take() {
-            ctx.destroy_image(t);
-        }
-        for b in self.buffers.drain(..) {
-            ctx.destroy_buffer(b);
-        }
+    /// Frees the GPU resources now (the same as dropping); kept for callers being migrated.
+    pub fn destroy(self, _ctx: &Context) {
+        drop(self);
     }
 
     fn pipeline(&mut self, ctx: &Context, key: Key) -> Result<&ComputePipeline, GpuError> {
@@ -493,9 +465,7 @@ impl GpuRenderer {
             .map(|t| t.extent() != [width, height, 1])
             .unwrap_or(true);
         if need_new {
-            if let Some(t) = self.target.take() {
-                ctx.destroy_image(t);
-            }
+            self.target = None;
             self.target = Some(ctx.create_image(
                 ImageDesc {
                     extent: [width, height, 1],
@@ -505,9 +475,7 @@ impl GpuRenderer {
                 "render: target",
             )?);
         }
-        for b in self.buffers.drain(..) {
-            ctx.destroy_buffer(b);
-        }
+        self.buffers.clear();
         // With no visible ETF the image is the background: keep one dummy ETF record so the
         // pipeline has a valid binding, and render with NUM_ETF = 0.
         let etf_bytes: Vec<u8> = if visible.is_empty() {
@@ -541,10 +509,7 @@ impl GpuRenderer {
         );
         let mk = |ctx: &Context, bytes: &[u8], name: &str| -> Result<Buffer, GpuError> {
             let mut b = ctx.create_buffer(BufferDesc::gpu_only(bytes.len() as u64), name)?;
-            if let Err(e) = ctx.write_buffer(&mut b, 0, bytes) {
-                ctx.destroy_buffer(b);
-                return Err(e);
-            }
+            ctx.write_buffer(&mut b, 0, bytes)?;
             Ok(b)
         };
         self.buffers.push(mk(ctx, &etf_bytes, "render: etfs")?);
@@ -575,43 +540,39 @@ impl GpuRenderer {
             BufferDesc::readback(16 * width as u64 * height as u64),
             "render: readback",
         )?;
-        let res = (|| {
-            let mut rec = ctx.begin()?;
-            rec.begin_pass("render: ray cast");
-            rec.dispatch(
-                p,
-                &[
-                    Bind::Sampled(&scene.image),
-                    Bind::Buffer(&self.buffers[0]),
-                    Bind::StorageImage(target),
-                    Bind::Buffer(&self.buffers[1]),
-                    Bind::Buffer(&self.buffers[2]),
-                ],
-                &[],
-                [
-                    width.div_ceil(key.workgroup[0]),
-                    height.div_ceil(key.workgroup[1]),
-                    1,
-                ],
-            )?;
-            rec.end_pass();
-            rec.copy_image_to_buffer(target, &out);
-            let t = rec.submit()?;
-            let px = out
-                .mapped()
-                .map(|m| bytemuck::cast_slice::<u8, [f32; 4]>(m).to_vec())
-                .ok_or_else(|| GpuError::Usage("readback buffer is not mapped".into()))?;
-            Ok((
-                px,
-                FrameStats {
-                    timings: t,
-                    bricks_skipped: skipped,
-                    bricks: nb,
-                    etfs: visible.len(),
-                },
-            ))
-        })();
-        ctx.destroy_buffer(out);
-        res
+        let mut rec = ctx.begin()?;
+        rec.begin_pass("render: ray cast");
+        rec.dispatch(
+            p,
+            &[
+                Bind::Sampled(&scene.image),
+                Bind::Buffer(&self.buffers[0]),
+                Bind::StorageImage(target),
+                Bind::Buffer(&self.buffers[1]),
+                Bind::Buffer(&self.buffers[2]),
+            ],
+            &[],
+            [
+                width.div_ceil(key.workgroup[0]),
+                height.div_ceil(key.workgroup[1]),
+                1,
+            ],
+        )?;
+        rec.end_pass();
+        rec.copy_image_to_buffer(target, &out);
+        let t = rec.submit()?;
+        let px = out
+            .mapped()
+            .map(|m| bytemuck::cast_slice::<u8, [f32; 4]>(m).to_vec())
+            .ok_or_else(|| GpuError::Usage("readback buffer is not mapped".into()))?;
+        Ok((
+            px,
+            FrameStats {
+                timings: t,
+                bricks_skipped: skipped,
+                bricks: nb,
+                etfs: visible.len(),
+            },
+        ))
     }
 }

@@ -421,9 +421,7 @@ pub fn shared_normalization(
                         ..Default::default()
                     },
                 )?;
-                let g = f.norm.gmax;
-                f.destroy(c);
-                g
+                f.norm.gmax
             }
             None => compute_features_f64(&v, Some((lo, hi)), None)?.norm.gmax,
         };
@@ -549,10 +547,7 @@ fn with_em_data<T>(
     Ok(match (method, prep.ctx, prep.gpu.as_ref()) {
         (Method::Voxels, Some(ctx), Some(g)) => {
             let gd = GpuEmData::from_features(ctx, g, workgroups).map_err(PipelineError::from)?;
-            let mut d = GpuEm::new(gd, PointData::new(&prep.host, None)?);
-            let r = f(&mut d);
-            d.destroy();
-            r?
+            f(&mut GpuEm::new(gd, PointData::new(&prep.host, None)?))?
         }
         // Histogram EM with the atoms split out (exact feature vectors many voxels share, e.g.
         // a constant background), as `voxmix fit` does; the GPU pass reads the twin's groups.
@@ -560,10 +555,7 @@ fn with_em_data<T>(
             let twin = GroupedData::from_histogram_atoms(&prep.hist, &pipeline::atoms(prep))?;
             let gd = GpuEmData::from_groups(ctx, twin.groups(), workgroups)
                 .map_err(PipelineError::from)?;
-            let mut d = GpuEm::new(gd, twin);
-            let r = f(&mut d);
-            d.destroy();
-            r?
+            f(&mut GpuEm::new(gd, twin))?
         }
         (Method::Voxels, _, _) => f(&mut PointData::new(&prep.host, None)?)?,
         (Method::Histogram, _, _) => f(&mut GroupedData::from_histogram_atoms(
@@ -675,7 +667,8 @@ pub fn fit_series(
         let prep = pipeline::prepare(ctx, &vol, &popts)?;
         drop(vol);
         let r = fit_step(&prep, o, &iparams, &norm, t, pred, &priors, progress);
-        prep.destroy();
+        // The step's GPU features are freed before the next step loads.
+        drop(prep);
         let (mut sf, prior) = r?;
         sf.source = series.step_name(t);
         sf.seconds = t0.elapsed().as_secs_f64();

@@ -29,6 +29,8 @@ pub fn assert_clean(ctx: &Context) {
     );
     assert_eq!(v.total(), 0, "validation messages: {:#?}", v.messages());
     assert_eq!(ctx.live_resources(), 0, "GPU buffers/images leaked");
+    assert_eq!(ctx.live_pipelines(), 0, "GPU pipelines leaked");
+    assert_eq!(ctx.live_command_buffers(), 0, "command buffers leaked");
     assert_eq!(
         ctx.live_allocations(),
         0,
