@@ -6,9 +6,9 @@
 // rational in x²), ≤ 4 (erfcx rational in x), > 4 (asymptotic rational in 1/x²). exp(−x²)
 // is formed as exp(−x̃²)·exp(−(x−x̃)(x+x̃)), x̃ = trunc(16x)/16, so x² is not rounded into
 // the exponent. Mirrored operation for operation by `voxmix::tf::shader::{erf_f32,
-// erfc_f32, erfcx_f32}`; `tests/tf_shader.rs` measures (with Rust's f32 exp, ≤ 1 ulp):
-// erf abs error 1.0e-7, erfc rel error 3.6e-7 for x ∈ [−3, 9], erfcx rel error 3.6e-7
-// for x ∈ [−3, 1e6] (asserted: 2e-7, 1e-6, 1e-6). A Vulkan exp is allowed (3 + 2|x|) ulp, which adds up to
+// erfc_f32, erfcx_f32}`; `tests/tf_erf.rs` bounds the emulation (with Rust's f32 exp,
+// ≤ 1 ulp): erf absolute error 2e-7, erfc relative error 1e-6 for x ∈ [−3, 9], erfcx
+// relative error 1e-6 for x ∈ [−3, 1e6]. A Vulkan exp is allowed (3 + 2|x|) ulp, which adds up to
 // (3 + 2x²)·6e-8 relative to erfc(x) (≤ 1e-5 at x = 9, where erfc is ~1e-37).
 #ifndef VX_ERF_GLSL
 #define VX_ERF_GLSL

@@ -105,8 +105,8 @@ float etf_gauss_segment_mean_cut(vec2 zf, vec2 zb, float q_cut) {
     float h2 = hp * hp;
     const float FRAC_1_SQRT_2 = 0.707106769;
     // Both branches need erfcx at two non-negative arguments: one vectorized, branch-free
-    // evaluation (vx_erfcx2) keeps the shader small, which on llvmpipe halves the cost of
-    // the whole march loop compared with four inlined piecewise erf/erfcx calls.
+    // evaluation (vx_erfcx2) keeps the shader small: the march loop inlines this function
+    // once per visible ETF, and four inlined piecewise erf/erfcx calls would be much larger.
     bool same_tail = (u0 >= 0.0 || u1 <= 0.0);
     float near_u = (u0 >= 0.0) ? u0 : -u1;
     vec2 ab = same_tail ? vec2(near_u, (u0 >= 0.0) ? u1 : -u0) * FRAC_1_SQRT_2

@@ -3,19 +3,21 @@
 // Input: value' (already min-max normalized on the host in f64) for the slab's layers plus
 // one halo layer on each side where they exist. Gradient: numpy.gradient semantics in units
 // of the smallest spacing (central differences inside, one-sided on border faces).
-// MODE 0: per-workgroup max |∇value'| (a partial for the global max).
-// MODE 1: features (value', |∇value'|·g_scale clamped to [0,1]) written as vec2 per voxel,
+// MODE VX_FEATURES_MODE_GRADIENT_MAX: per-workgroup max |∇value'| (a partial for the global
+// max).
+// MODE VX_FEATURES_MODE_CLASSIFY: features (value', |∇value'|·g_scale clamped to [0,1]) written as vec2 per voxel,
 //         optionally packed to unorm16x2 for the sampled 3D image, and a 2D histogram with
 //         per-bin count and moments about the bin centre in 64-bit fixed point.
 // Spaces: voxel index (i, j, k), k global; buffers hold slab-local voxel indices.
 #version 460
 #include "version.glsl"
+#include "shader_ids.glsl"
 #include "fixed64.glsl"
 
-layout(local_size_x_id = 0) in;
-layout(constant_id = 1) const uint MODE = 0;
-layout(constant_id = 2) const bool WRITE_PACKED = false;
-layout(constant_id = 3) const bool WRITE_HISTOGRAM = true;
+layout(local_size_x_id = VX_FEATURES_SPEC_LOCAL) in;               // VX_FEATURES_LOCAL
+layout(constant_id = VX_FEATURES_SPEC_MODE) const uint MODE = 0;   // VX_FEATURES_MODE_*
+layout(constant_id = VX_FEATURES_SPEC_WRITE_PACKED) const bool WRITE_PACKED = false;
+layout(constant_id = VX_FEATURES_SPEC_WRITE_HISTOGRAM) const bool WRITE_HISTOGRAM = true;
 
 layout(std430, binding = 0) readonly buffer Values { float values[]; };
 layout(std430, binding = 1) writeonly buffer Features { vec2 features[]; };
@@ -29,11 +31,11 @@ layout(push_constant) uniform Push {
     uint z_count;          // layers output
     uint buf_z0;           // global layer stored at values[0]
     float inv_hx, inv_hy, inv_hz; // 1 / (spacing / min spacing)
-    float g_scale;         // 1 / max |∇value'| (MODE 1)
+    float g_scale;         // 1 / max |∇value'| (MODE VX_FEATURES_MODE_CLASSIFY)
     uint bins_x, bins_y;
 } pc;
 
-shared float s_max[64];
+shared float s_max[VX_FEATURES_LOCAL];
 
 float val(uint i, uint j, uint k) {
     return values[i + pc.nx * (j + pc.ny * (k - pc.buf_z0))];
@@ -75,7 +77,7 @@ void main() {
         uint j = (t / pc.nx) % pc.ny;
         uint k = pc.z_begin + t / layer;
         float g = grad_mag(i, j, k);
-        if (MODE == 0u) {
+        if (MODE == VX_FEATURES_MODE_GRADIENT_MAX) {
             local_max = max(local_max, g);
         } else {
             float v = clamp(val(i, j, k), 0.0, 1.0);
@@ -100,7 +102,7 @@ void main() {
             }
         }
     }
-    if (MODE == 0u) {
+    if (MODE == VX_FEATURES_MODE_GRADIENT_MAX) {
         // Subgroup reduction first, one shared-memory step, a single barrier (LAVAPIPE.md).
         float m = subgroupMax(local_max);
         if (subgroupElect()) s_max[gl_SubgroupID] = m;

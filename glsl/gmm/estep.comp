@@ -6,19 +6,20 @@
 //   and the total Σ w log₂ p(x)  (or, for groups, the Verbeek et al. 2006 lower bound), in
 //   log₂ units: the host multiplies it by ln 2 (in f64).
 // Reduction: grid-stride loop with accumulators in registers, subgroupAdd, one shared-
-// memory step and a single barrier (LAVAPIPE.md: barriers are what costs on llvmpipe).
-// Throughput (measured on lavapipe, see src/gmm/gpu.rs): the component parameters live in
-// registers for the whole loop (llvmpipe fetches every storage-buffer word lane by lane, so
-// loads inside the voxel loop dominated), work is in log₂ units (exp2/log2 without the
-// extra multiplies), two voxels are fetched per 16-byte load, and four share one log2.
+// memory step and a single barrier (barriers are expensive on CPU devices).
+// Throughput: the component parameters live in registers for the whole loop (a CPU device
+// fetches storage-buffer words lane by lane, so loads inside the voxel loop would dominate),
+// work is in log₂ units (exp2/log2 without the extra multiplies), two voxels are fetched
+// per 16-byte load, and four share one log2.
 // Spaces: normalized feature coordinates (SPEC §2).
 #version 460
 #include "version.glsl"
+#include "shader_ids.glsl"
 
-layout(local_size_x_id = 0) in;
-layout(constant_id = 1) const uint K = 1;          // components: a fit pays for exactly K
-layout(constant_id = 2) const uint NSUB = 8;       // max subgroups per workgroup (queried)
-layout(constant_id = 3) const uint INPUT = 0;      // 0: vec2 points, 1: weighted groups
+layout(local_size_x_id = VX_ESTEP_SPEC_LOCAL) in;             // VX_ESTEP_LOCAL
+layout(constant_id = VX_ESTEP_SPEC_K) const uint K = 1;       // components: a fit pays for exactly K
+layout(constant_id = VX_ESTEP_SPEC_NSUB) const uint NSUB = 8; // max subgroups per workgroup (queried)
+layout(constant_id = VX_ESTEP_SPEC_INPUT) const uint INPUT = 0; // VX_ESTEP_INPUT_POINTS or _GROUPS
 
 const uint STATS = 6u * K + 1u;
 
@@ -70,7 +71,7 @@ void visit(vec2 x, float w, vec3 cv, out float lmax, out float sum) {
         d[j] = x - g_mu[j];
         vec3 a = g_a[j];
         l[j] = g_c[j] + d[j].x * (a.x * d[j].x + a.y * d[j].y) + a.z * d[j].y * d[j].y;
-        if (INPUT == 1u) l[j] += a.x * cv.x + a.y * cv.y + a.z * cv.z;
+        if (INPUT == VX_ESTEP_INPUT_GROUPS) l[j] += a.x * cv.x + a.y * cv.y + a.z * cv.z;
         lmax = max(lmax, l[j]);
     }
     sum = 0.0;
@@ -85,7 +86,7 @@ void visit(vec2 x, float w, vec3 cv, out float lmax, out float sum) {
         g_n[j] += r;
         g_s[j] += rd;
         g_m[j] += vec3(rd.x * d[j].x, rd.x * d[j].y, rd.y * d[j].y);
-        if (INPUT == 1u) g_m[j] += r * cv;
+        if (INPUT == VX_ESTEP_INPUT_GROUPS) g_m[j] += r * cv;
     }
 }
 
@@ -104,11 +105,9 @@ void main() {
 
     uint gid = gl_GlobalInvocationID.x;
     uint stride = gl_NumWorkGroups.x * gl_WorkGroupSize.x;
-    if (INPUT == 0u) {
+    if (INPUT == VX_ESTEP_INPUT_POINTS) {
         // Four voxels (two pairs) per iteration share one log2 and one compensated add:
-        // each sum lies in [1, K], so the product stays below K⁴ ≤ 2²⁰ (K ≤ 32). 12–16% less
-        // CPU per pass than one pair per iteration at K = 2 on lavapipe, the same at K ≥ 4
-        // (examples/em_variants, SPIR-V A/B in one run).
+        // each sum lies in [1, K], so the product stays below K⁴ ≤ 2²⁰ (K ≤ 32).
         uint npairs = pc.count / 2u;
         uint nquads = npairs / 2u;
         for (uint t = gid; t < nquads; t += stride) {

@@ -8,8 +8,9 @@
 // Spaces: texel (voxel) indices; brick b covers voxels [b·BRICK, (b+1)·BRICK).
 #version 460
 #include "version.glsl"
+#include "shader_ids.glsl"
 
-layout(local_size_x = 64) in;
+layout(local_size_x = VX_BRICKS_LOCAL) in;
 layout(binding = 0) uniform sampler3D features;
 layout(std430, binding = 1) writeonly buffer Bounds { vec4 bounds[]; };
 

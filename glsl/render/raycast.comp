@@ -14,17 +14,20 @@
 #include "version.glsl"
 #include "etf.glsl"
 #include "camera.glsl"
+#include "shader_ids.glsl"
 
-layout(local_size_x_id = 7, local_size_y_id = 8) in; // render::gpu::WORKGROUP
-layout(constant_id = 0) const uint NUM_ETF = 1;      // visible ETFs only: a scene pays for what it shows
-layout(constant_id = 1) const uint MODE = 0;         // 0 analytic, 1 numeric
-layout(constant_id = 2) const bool SHADING = false;  // gradient-based headlight shading
-layout(constant_id = 3) const bool SKIP = false;     // empty-space skipping through brick flags
-layout(constant_id = 4) const bool JITTER = false;   // per-pixel start offset in [0, step)
-layout(constant_id = 5) const bool CULL = false;     // per-brick ETF masks: skip ETFs a brick cannot see
+// VX_RAYCAST_WORKGROUP_X × VX_RAYCAST_WORKGROUP_Y pixels per workgroup.
+layout(local_size_x_id = VX_RAYCAST_SPEC_WORKGROUP_X, local_size_y_id = VX_RAYCAST_SPEC_WORKGROUP_Y) in;
+// Visible ETFs only: a scene pays for what it shows.
+layout(constant_id = VX_RAYCAST_SPEC_NUM_ETF) const uint NUM_ETF = 1;
+layout(constant_id = VX_RAYCAST_SPEC_MODE) const uint MODE = 0;        // VX_RAYCAST_MODE_*
+layout(constant_id = VX_RAYCAST_SPEC_SHADING) const bool SHADING = false; // gradient-based headlight shading
+layout(constant_id = VX_RAYCAST_SPEC_SKIP) const bool SKIP = false;    // empty-space skipping through brick flags
+layout(constant_id = VX_RAYCAST_SPEC_JITTER) const bool JITTER = false; // per-pixel start offset in [0, step)
+layout(constant_id = VX_RAYCAST_SPEC_CULL) const bool CULL = false;    // per-brick ETF masks: skip ETFs a brick cannot see
 // Diagnostics: write per-ray counters instead of the colour, vec4(segments integrated, steps
 // skipped, ETF segment evaluations, terminated early ? 1 : 0); w = −1 for rays missing the box.
-layout(constant_id = 6) const bool COUNTERS = false;
+layout(constant_id = VX_RAYCAST_SPEC_COUNTERS) const bool COUNTERS = false;
 
 layout(binding = 0) uniform sampler3D features;
 layout(std430, binding = 1) readonly buffer Etfs { Etf etfs[]; };
@@ -138,7 +141,7 @@ void main() {
                 // sample
                 vec2 xb = sample_features(o + t * dir);
                 vec2 zb[NUM_ETF > 0u ? NUM_ETF : 1u];
-                if (MODE == 0u) {
+                if (MODE == VX_RAYCAST_MODE_ANALYTIC) {
                     for (uint j = 0u; j < NUM_ETF; ++j) zb[j] = etf_whiten(E[j], xb);
                 }
                 if (open_seg) {
@@ -154,7 +157,7 @@ void main() {
                     for (uint j = 0u; j < NUM_ETF; ++j) {
                         float r = 0.0;
                         if (!CULL || (mask_prev & (1u << j)) != 0u) {
-                            r = (MODE == 0u) ? etf_segment_optical_depth_whitened(E[j], zf[j], zb[j], d)
+                            r = (MODE == VX_RAYCAST_MODE_ANALYTIC) ? etf_segment_optical_depth_whitened(E[j], zf[j], zb[j], d)
                                              : etf_extinction(E[j], xf) * d;
                         }
                         depth += r;

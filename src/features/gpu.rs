@@ -2,8 +2,7 @@
 //! histogram with per-bin moments (`glsl/features/features.comp`), processed in z-slabs.
 //!
 //! How it works: the volume is cut into slabs of whole z-layers such that one slab's
-//! features fit a single storage-buffer binding (`maxStorageBufferRange`, 128 MiB on
-//! lavapipe). Pass 1 streams the slabs (value' plus a halo layer on each side, normalized on
+//! features fit a single storage-buffer binding (`maxStorageBufferRange`). Pass 1 streams the slabs (value' plus a halo layer on each side, normalized on
 //! the host in f64) and reduces max |∇value'| per workgroup; pass 2 streams them again,
 //! writes (value', gradient') per voxel into one buffer per slab (kept for voxel EM when
 //! asked), packs them into the 3D feature image for rendering and accumulates the
@@ -25,8 +24,7 @@ use crate::gpu::{
 };
 use crate::volume::Volume;
 
-/// Workgroup width of the feature kernel (its shared array holds one slot per subgroup).
-const LOCAL: u32 = 64;
+use crate::gpu::shader_ids as ids;
 
 /// What to compute on the GPU.
 #[derive(Clone, Debug)]
@@ -117,21 +115,34 @@ impl GpuFeatures {
     }
 }
 
+/// The push constants of `glsl/features/features.comp` (`Push`, std430).
 #[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Push {
-    nx: u32,
-    ny: u32,
-    nz: u32,
-    z_begin: u32,
-    z_count: u32,
-    buf_z0: u32,
-    inv_hx: f32,
-    inv_hy: f32,
-    inv_hz: f32,
-    g_scale: f32,
-    bins_x: u32,
-    bins_y: u32,
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct FeaturesPush {
+    /// Whole-volume dims.
+    pub nx: u32,
+    /// See `nx`.
+    pub ny: u32,
+    /// See `nx`.
+    pub nz: u32,
+    /// First layer (global) this dispatch outputs.
+    pub z_begin: u32,
+    /// Layers output.
+    pub z_count: u32,
+    /// Global layer stored at the start of the value slab.
+    pub buf_z0: u32,
+    /// 1 / (spacing / smallest spacing) along x.
+    pub inv_hx: f32,
+    /// Along y.
+    pub inv_hy: f32,
+    /// Along z.
+    pub inv_hz: f32,
+    /// 1 / max |∇value'| (classify mode).
+    pub g_scale: f32,
+    /// Histogram bins along value'.
+    pub bins_x: u32,
+    /// Histogram bins along gradient'.
+    pub bins_y: u32,
 }
 
 /// Converts the GPU histogram words (12 u32 per bin: six 64-bit fixed-point sums) to f64.
@@ -222,19 +233,22 @@ fn make_pipeline(
     hist: bool,
 ) -> gpu::Result<ComputePipeline> {
     ctx.create_pipeline(&PipelineDesc {
-        name: if mode == 0 {
+        name: if mode == ids::FEATURES_MODE_GRADIENT_MAX {
             "features: gradient max"
         } else {
             "features: classify + histogram"
         },
         spirv: shaders::FEATURES_FEATURES_COMP,
         bindings: &[BindingKind::StorageBuffer; 5],
-        push_constant_bytes: std::mem::size_of::<Push>() as u32,
+        push_constant_bytes: std::mem::size_of::<FeaturesPush>() as u32,
         spec: &[
-            (0, SpecValue::U32(LOCAL)),
-            (1, SpecValue::U32(mode)),
-            (2, SpecValue::Bool(packed)),
-            (3, SpecValue::Bool(hist)),
+            (
+                ids::FEATURES_SPEC_LOCAL,
+                SpecValue::U32(ids::FEATURES_LOCAL),
+            ),
+            (ids::FEATURES_SPEC_MODE, SpecValue::U32(mode)),
+            (ids::FEATURES_SPEC_WRITE_PACKED, SpecValue::Bool(packed)),
+            (ids::FEATURES_SPEC_WRITE_HISTOGRAM, SpecValue::Bool(hist)),
         ],
     })
 }
@@ -281,7 +295,7 @@ fn run(
     )?;
     let dummy = ctx.create_buffer(BufferDesc::gpu_only(16), "features: unused binding")?;
 
-    let push_for = |z0: usize, zc: usize, bz0: usize, g_scale: f64| Push {
+    let push_for = |z0: usize, zc: usize, bz0: usize, g_scale: f64| FeaturesPush {
         nx: nx as u32,
         ny: ny as u32,
         nz: nz as u32,
@@ -307,7 +321,7 @@ fn run(
     let gmax = match opts.gradient_max {
         Some(g) => g,
         None => {
-            let pipeline = make_pipeline(ctx, 0, false, false)?;
+            let pipeline = make_pipeline(ctx, ids::FEATURES_MODE_GRADIENT_MAX, false, false)?;
             let mut m = 0.0f64;
             for s in 0..p.slabs {
                 let (z0, z1, bz0, bz1) = slab(s);
@@ -347,7 +361,12 @@ fn run(
 
     // Pass 2: classify, pack, histogram.
     let want_packed = opts.image == Some(Format::Rg16Unorm);
-    let pipeline = make_pipeline(ctx, 1, want_packed, opts.bins.is_some())?;
+    let pipeline = make_pipeline(
+        ctx,
+        ids::FEATURES_MODE_CLASSIFY,
+        want_packed,
+        opts.bins.is_some(),
+    )?;
     let hist_words = (bins[0] * bins[1] * 12) as u64;
     let hist = ctx.create_buffer(BufferDesc::gpu_only(4 * hist_words), "features: histogram")?;
     let packed = if want_packed {

@@ -12,15 +12,10 @@
 //! dispatch's size (about 128 voxel pairs per invocation), up to the caller's setting.
 //! The f64 twin is the CPU EM in this module's siblings.
 //!
-//! Throughput (lavapipe, 2 vCPUs, engine 256×256×128, per pass, CPU time of the process so
-//! that other load on the machine cancels; `examples/em_variants.rs`): parameters hoisted
-//! out of the voxel loop 1.5× (k = 2) to 4.4× (k = 8) faster than reloading them per voxel;
-//! two voxels per 16-byte load a further 1.6–2.3×. What did not help there: four voxels
-//! per iteration (register pressure), 64-bit loads (u64vec2 or dvec4 + unpack: 1.3–1.5×
-//! slower), reading the voxels through an rgba32f storage image (1.5× slower), contiguous
-//! per-subgroup ranges instead of a grid stride (±10 %, noise), per-invocation partials
-//! without the subgroup step (≤ 6 %). What remains: llvmpipe fetches storage-buffer words
-//! one lane at a time (about 60 % of the loop's instructions at k = 2).
+//! The pass keeps the component parameters in registers for the whole voxel loop and
+//! reads two voxels per 16-byte load: on CPU devices, which fetch storage-buffer words one
+//! lane at a time, loads inside the loop would dominate. `examples/em_variants.rs` compares
+//! variants of the shader; their timings live in `benches/results/`.
 //!
 //! # Limitations
 //! Per-invocation partial sums are f32 (each invocation adds about 256 voxels, or 128
@@ -36,14 +31,15 @@ use crate::gpu::{
     PipelineDesc, SpecValue, Timings,
 };
 
+use crate::gpu::shader_ids as ids;
+
 /// Threads per workgroup of the EM pass.
-const LOCAL: u32 = 64;
+const LOCAL: u32 = ids::ESTEP_LOCAL;
 
 /// Items (voxel pairs or groups) each invocation should visit per pass: enough to amortize
-/// the per-invocation parameter loads and the subgroup/shared-memory reduction (on lavapipe
-/// each reduction step is a serial loop over the lanes), few enough that the f32 register
-/// sums stay short. Measured on lavapipe (tooth, 1.56 M voxels, k = 2 and 8): 64–128 pairs
-/// per invocation were 5–8 % faster than 48, and 512 workgroups 10–15 % slower than 64.
+/// the per-invocation parameter loads and the subgroup/shared-memory reduction (on a CPU
+/// device each reduction step is a serial loop over the lanes), few enough that the f32
+/// register sums stay short.
 const ITEMS_PER_INVOCATION: u64 = 128;
 
 /// Fewest workgroups of a dispatch (when the caller allows as many): small dispatches (a
@@ -59,6 +55,49 @@ fn dispatch_groups(items: u64, cap: u32) -> u32 {
         .div_ceil(LOCAL as u64 * ITEMS_PER_INVOCATION)
         .max(MIN_GROUPS);
     want.min(cap as u64).max(1) as u32
+}
+
+/// The push constants of `glsl/gmm/estep.comp` (`Push`, std430).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct EstepPush {
+    /// Points or groups in this dispatch.
+    pub count: u32,
+    /// First workgroup slot of this dispatch in the partials buffer.
+    pub out_base: u32,
+}
+
+/// One component as `glsl/gmm/estep.comp` reads it from `Params` (two `vec4`, std430), in
+/// log₂ units: log₂ π_j N(x) = c + a_xx dx² + a_xy dx dy + a_yy dy² with d = x − shift.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct ComponentGpu {
+    /// c = log₂ e · (log π_j − log 2π − ½ log|Σ_j|).
+    pub c: f32,
+    /// The shift (the component mean).
+    pub shift: [f32; 2],
+    /// Padding (0).
+    pub pad0: f32,
+    /// a = −log₂ e · (½ P_xx, P_xy, ½ P_yy) with P = Σ_j⁻¹ (the P_xy term carries the sign).
+    pub a: [f32; 3],
+    /// Padding (0).
+    pub pad1: f32,
+}
+
+/// One weighted group as `glsl/gmm/estep.comp` reads it from `Groups` (two `vec4`, std430).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct GroupGpu {
+    /// Group mean.
+    pub mean: [f32; 2],
+    /// Weight.
+    pub weight: f32,
+    /// Padding (0).
+    pub pad0: f32,
+    /// Within-group covariance [xx, xy, yy].
+    pub cov: [f32; 3],
+    /// Padding (0).
+    pub pad1: f32,
 }
 
 /// Largest K a GPU pass supports (registers: 6K accumulators per invocation).
@@ -115,8 +154,8 @@ enum Source {
 /// themselves when it is dropped.
 ///
 /// `workgroups` (constructors) is the most workgroups one dispatch uses; a dispatch with
-/// few items uses fewer, so that each invocation has about `ITEMS_PER_INVOCATION` = 128
-/// voxel pairs or groups to visit.
+/// few items uses fewer, so that each invocation has about `ITEMS_PER_INVOCATION` voxel
+/// pairs or groups to visit.
 pub struct GpuEmData<'a> {
     ctx: &'a Context,
     chunks: Vec<(&'a Buffer, u64)>,
@@ -185,22 +224,27 @@ impl<'a> GpuEmData<'a> {
         groups: impl Iterator<Item = (f64, [f64; 2], [f64; 3])>,
         workgroups: u32,
     ) -> Result<Self, GpuError> {
-        let mut data: Vec<f32> = Vec::new();
+        let mut data: Vec<GroupGpu> = Vec::new();
         let mut total = 0.0;
         for (w, m, c) in groups {
             if !(w > 0.0) {
                 continue;
             }
-            data.extend_from_slice(&[m[0] as f32, m[1] as f32, w as f32, 0.0]);
-            data.extend_from_slice(&[c[0] as f32, c[1] as f32, c[2] as f32, 0.0]);
+            data.push(GroupGpu {
+                mean: [m[0] as f32, m[1] as f32],
+                weight: w as f32,
+                pad0: 0.0,
+                cov: [c[0] as f32, c[1] as f32, c[2] as f32],
+                pad1: 0.0,
+            });
             total += w;
         }
         if data.is_empty() {
             return Err(GpuError::Usage("no group has positive weight".into()));
         }
-        let count = (data.len() / 8) as u64;
+        let count = data.len() as u64;
         let mut buffer = ctx.create_buffer(
-            BufferDesc::gpu_only(4 * data.len() as u64),
+            BufferDesc::gpu_only(std::mem::size_of_val(&data[..]) as u64),
             "gmm: histogram groups",
         )?;
         ctx.write_buffer(&mut buffer, 0, bytemuck::cast_slice(&data))?;
@@ -224,7 +268,7 @@ impl<'a> GpuEmData<'a> {
         let n_dispatch = chunks.len().max(1) as u64;
         let stats = (6 * MAX_GPU_COMPONENTS + 1) as u64;
         let params = ctx.create_buffer(
-            BufferDesc::gpu_only(32 * MAX_GPU_COMPONENTS as u64),
+            BufferDesc::gpu_only((std::mem::size_of::<ComponentGpu>() * MAX_GPU_COMPONENTS) as u64),
             "gmm: component params",
         )?;
         let partials = ctx.create_buffer(
@@ -270,21 +314,25 @@ impl<'a> GpuEmData<'a> {
             // many as 8-wide subgroups would need, since some drivers run compute narrower
             // than the size they report.
             let nsub = LOCAL.div_ceil(sg).max(LOCAL / 8);
-            let input = matches!(self.source, Source::Groups { .. }) as u32;
+            let input = if matches!(self.source, Source::Groups { .. }) {
+                ids::ESTEP_INPUT_GROUPS
+            } else {
+                ids::ESTEP_INPUT_POINTS
+            };
             let p = self.ctx.create_pipeline(&PipelineDesc {
-                name: if input == 1 {
+                name: if input == ids::ESTEP_INPUT_GROUPS {
                     "gmm: grouped E-step + statistics"
                 } else {
                     "gmm: E-step + statistics"
                 },
                 spirv: shaders::GMM_ESTEP_COMP,
                 bindings: &[BindingKind::StorageBuffer; 4],
-                push_constant_bytes: 8,
+                push_constant_bytes: std::mem::size_of::<EstepPush>() as u32,
                 spec: &[
-                    (0, SpecValue::U32(LOCAL)),
-                    (1, SpecValue::U32(k as u32)),
-                    (2, SpecValue::U32(nsub)),
-                    (3, SpecValue::U32(input)),
+                    (ids::ESTEP_SPEC_LOCAL, SpecValue::U32(LOCAL)),
+                    (ids::ESTEP_SPEC_K, SpecValue::U32(k as u32)),
+                    (ids::ESTEP_SPEC_NSUB, SpecValue::U32(nsub)),
+                    (ids::ESTEP_SPEC_INPUT, SpecValue::U32(input)),
                 ],
             })?;
             self.pipelines.insert(k, p);
@@ -308,7 +356,7 @@ impl<'a> GpuEmData<'a> {
                 "every component has weight 0: nothing can take responsibility".into(),
             ));
         }
-        let mut rec_params: Vec<f32> = Vec::with_capacity(8 * k);
+        let mut rec_params: Vec<ComponentGpu> = Vec::with_capacity(k);
         for (j, c) in comps.iter().enumerate() {
             let [a, b, d] = c.cov;
             let det = a * d - b * b;
@@ -329,18 +377,17 @@ impl<'a> GpuEmData<'a> {
             } else {
                 -1e30
             };
-            rec_params.extend_from_slice(&[
-                (log2e * log_norm) as f32,
-                c.mean[0] as f32,
-                c.mean[1] as f32,
-                0.0,
-            ]);
-            rec_params.extend_from_slice(&[
-                (-0.5 * log2e * d / det) as f32,
-                (log2e * b / det) as f32,
-                (-0.5 * log2e * a / det) as f32,
-                0.0,
-            ]);
+            rec_params.push(ComponentGpu {
+                c: (log2e * log_norm) as f32,
+                shift: [c.mean[0] as f32, c.mean[1] as f32],
+                pad0: 0.0,
+                a: [
+                    (-0.5 * log2e * d / det) as f32,
+                    (log2e * b / det) as f32,
+                    (-0.5 * log2e * a / det) as f32,
+                ],
+                pad1: 0.0,
+            });
         }
         let ctx = self.ctx;
         ctx.write_buffer(&mut self.params, 0, bytemuck::cast_slice(&rec_params))?;
@@ -370,7 +417,10 @@ impl<'a> GpuEmData<'a> {
         let mut rec = ctx.begin()?;
         rec.begin_pass("gmm: E-step + statistics");
         for (chunk, count, groups, first) in &dispatches {
-            let push: [u32; 2] = [*count as u32, *first];
+            let push = EstepPush {
+                count: *count as u32,
+                out_base: *first,
+            };
             let (pts, grp) = match (&self.source, chunk) {
                 (Source::Points, Some(i)) => (self.chunks[*i].0, &self.params),
                 (Source::Groups { buffer, .. }, _) => (&self.params, buffer),
@@ -381,10 +431,14 @@ impl<'a> GpuEmData<'a> {
                 &[
                     Bind::Buffer(pts),
                     Bind::Buffer(grp),
-                    Bind::Range(&self.params, 0, 32 * k as u64),
+                    Bind::Range(
+                        &self.params,
+                        0,
+                        (std::mem::size_of::<ComponentGpu>() * k) as u64,
+                    ),
                     Bind::Buffer(&self.partials),
                 ],
-                bytemuck::cast_slice(&push),
+                bytemuck::bytes_of(&push),
                 [*groups, 1, 1],
             )?;
         }
@@ -458,7 +512,7 @@ impl<C: super::EmData> super::EmData for GpuEm<'_, C> {
     }
     fn loglik_rounding(&self) -> f64 {
         // f32 per-workgroup partials (compensated within each invocation, plain across the
-        // subgroup and workgroup steps): measured ≲ 3e-8 relative, bounded here with margin.
+        // subgroup and workgroup steps): a bound with a wide margin over their rounding.
         1e-6
     }
     fn accumulate(

@@ -17,6 +17,9 @@ pub mod context;
 pub mod error;
 pub mod pipeline;
 pub mod resource;
+/// Specialization-constant IDs, their enumerated values and workgroup sizes, shared with the
+/// GLSL through the header `tools/build.rs` generates from this file.
+pub mod shader_ids;
 
 pub use commands::{Bind, Recorder, Timings};
 pub use context::{

@@ -9,9 +9,9 @@
 //! ETF count, integration mode, shading, skipping and jitter are specialization constants,
 //! so a scene pays for nothing it does not use; pipelines are cached per configuration.
 //!
-//! Cost on lavapipe (llvmpipe runs 8 rays per SIMD vector; a vector pays for every branch
-//! one of its lanes takes): per sample one trilinear fetch and, per visible ETF, one segment
-//! integral, each about half of the time. The march therefore visits sample points with at
+//! Cost on a CPU device such as lavapipe (8 rays per SIMD vector; a vector pays for every
+//! branch one of its lanes takes): per sample one trilinear fetch and, per visible ETF, one
+//! segment integral dominate. The march therefore visits sample points with at
 //! most one fetch each, keeps the ETFs in registers, looks the brick mask up only when the
 //! ray enters a new brick, and fetches nothing for segments that are culled.
 //! [`RenderSettings::counters`] turns a frame into per-ray counters ([`RayCounters`]) to see
@@ -48,6 +48,7 @@
 use std::collections::HashMap;
 
 use crate::features::gpu::GpuFeatures;
+use crate::gpu::shader_ids as ids;
 use crate::gpu::{
     shaders, Bind, BindingKind, Buffer, BufferDesc, ComputePipeline, Context, Format, GpuError,
     Image, ImageDesc, ImageUsage, PipelineDesc, SpecValue, Timings,
@@ -59,12 +60,39 @@ use crate::tf::{Etf, EtfGpu};
 /// Default largest pixel error of empty-space skipping and culling: half an 8-bit level.
 pub const DEFAULT_SKIP_TOLERANCE: f64 = 0.5 / 255.0;
 
-/// Ray-cast workgroup shape (pixels along x, y). llvmpipe runs 8 invocations per SIMD vector
-/// in local-index order, so 8×8 puts a row of 8 pixels in one vector.
-pub const WORKGROUP: [u32; 2] = [8, 8];
+/// Ray-cast workgroup shape (pixels along x, y; see [`ids::RAYCAST_WORKGROUP_X`]).
+pub const WORKGROUP: [u32; 2] = [ids::RAYCAST_WORKGROUP_X, ids::RAYCAST_WORKGROUP_Y];
 
 /// Brick edge in voxels for empty-space skipping.
 pub const BRICK: u32 = 8;
+
+/// The push constants of `glsl/render/bricks.comp` (`Push`, std430: two `uvec4`).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct BricksPush {
+    /// Bricks along x, y, z; brick edge in voxels.
+    pub grid: [u32; 4],
+    /// Volume dims; w: dilation in voxels.
+    pub dims: [u32; 4],
+}
+
+/// The frame block of `glsl/render/raycast.comp` (`FrameBlock`, a std430 storage buffer).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct FrameGpu {
+    /// The camera (`Camera` of `glsl/common/camera.glsl`).
+    pub camera: CameraGpu,
+    /// xyz: box extent in world units; w: unit length (smallest spacing).
+    pub box_extent: [f32; 4],
+    /// Background RGBA.
+    pub background: [f32; 4],
+    /// x: step (units), y: transmittance threshold, z: jitter seed, w: shading ambient.
+    pub march: [f32; 4],
+    /// Bricks along x, y, z; brick edge in voxels.
+    pub grid: [u32; 4],
+    /// Volume dims (float); w: 0.
+    pub dims: [f32; 4],
+}
 
 /// Everything that changes the picture besides volume and ETFs.
 #[derive(Clone, Debug, PartialEq)]
@@ -175,19 +203,18 @@ impl GpuScene {
             name: "render: brick bounds",
             spirv: shaders::RENDER_BRICKS_COMP,
             bindings: &[BindingKind::SampledImage, BindingKind::StorageBuffer],
-            push_constant_bytes: 32,
+            push_constant_bytes: std::mem::size_of::<BricksPush>() as u32,
             spec: &[],
         })?;
-        let push: [u32; 8] = [
-            self.grid[0],
-            self.grid[1],
-            self.grid[2],
-            BRICK,
-            self.dims[0] as u32,
-            self.dims[1] as u32,
-            self.dims[2] as u32,
-            DILATION,
-        ];
+        let push = BricksPush {
+            grid: [self.grid[0], self.grid[1], self.grid[2], BRICK],
+            dims: [
+                self.dims[0] as u32,
+                self.dims[1] as u32,
+                self.dims[2] as u32,
+                DILATION,
+            ],
+        };
         let mut rec = ctx.begin()?;
         rec.begin_pass("render: brick bounds");
         rec.dispatch(
@@ -196,8 +223,8 @@ impl GpuScene {
                 Bind::Sampled(&self.image),
                 Bind::Buffer(&self.bounds_buffer),
             ],
-            bytemuck::cast_slice(&push),
-            [crate::gpu::groups_for(nb, 64), 1, 1],
+            bytemuck::bytes_of(&push),
+            [crate::gpu::groups_for(nb, ids::BRICKS_LOCAL), 1, 1],
         )?;
         rec.end_pass();
         self.timings = rec.submit()?;
@@ -402,15 +429,21 @@ impl GpuRenderer {
                 ],
                 push_constant_bytes: 0,
                 spec: &[
-                    (0, SpecValue::U32(key.etfs)),
-                    (1, SpecValue::U32(key.mode)),
-                    (2, SpecValue::Bool(key.shading)),
-                    (3, SpecValue::Bool(key.skip)),
-                    (4, SpecValue::Bool(key.jitter)),
-                    (5, SpecValue::Bool(key.cull)),
-                    (6, SpecValue::Bool(key.counters)),
-                    (7, SpecValue::U32(key.workgroup[0])),
-                    (8, SpecValue::U32(key.workgroup[1])),
+                    (ids::RAYCAST_SPEC_NUM_ETF, SpecValue::U32(key.etfs)),
+                    (ids::RAYCAST_SPEC_MODE, SpecValue::U32(key.mode)),
+                    (ids::RAYCAST_SPEC_SHADING, SpecValue::Bool(key.shading)),
+                    (ids::RAYCAST_SPEC_SKIP, SpecValue::Bool(key.skip)),
+                    (ids::RAYCAST_SPEC_JITTER, SpecValue::Bool(key.jitter)),
+                    (ids::RAYCAST_SPEC_CULL, SpecValue::Bool(key.cull)),
+                    (ids::RAYCAST_SPEC_COUNTERS, SpecValue::Bool(key.counters)),
+                    (
+                        ids::RAYCAST_SPEC_WORKGROUP_X,
+                        SpecValue::U32(key.workgroup[0]),
+                    ),
+                    (
+                        ids::RAYCAST_SPEC_WORKGROUP_Y,
+                        SpecValue::U32(key.workgroup[1]),
+                    ),
                 ],
             })?;
             slot.insert(p);
@@ -483,30 +516,25 @@ impl GpuRenderer {
         } else {
             bytemuck::cast_slice(&visible).to_vec()
         };
-        let cam = CameraGpu::from_camera(&s.camera);
-        let mut words: Vec<u32> =
-            bytemuck::cast_slice::<CameraGpu, u32>(std::slice::from_ref(&cam)).to_vec();
-        let mut f32s: Vec<f32> = Vec::with_capacity(12);
-        f32s.extend(scene.extent.map(|x| x as f32));
-        f32s.push(scene.unit as f32);
-        f32s.extend(s.background.map(|x| x as f32));
-        f32s.extend([
-            s.step as f32,
-            s.min_transmittance as f32,
-            s.jitter.unwrap_or(0) as f32,
-            s.ambient as f32,
-        ]);
-        words.extend(f32s.iter().map(|x| x.to_bits()));
-        words.extend([scene.grid[0], scene.grid[1], scene.grid[2], BRICK]);
-        words.extend(
-            [
+        let [ex, ey, ez] = scene.extent.map(|x| x as f32);
+        let frame = FrameGpu {
+            camera: CameraGpu::from_camera(&s.camera),
+            box_extent: [ex, ey, ez, scene.unit as f32],
+            background: s.background.map(|x| x as f32),
+            march: [
+                s.step as f32,
+                s.min_transmittance as f32,
+                s.jitter.unwrap_or(0) as f32,
+                s.ambient as f32,
+            ],
+            grid: [scene.grid[0], scene.grid[1], scene.grid[2], BRICK],
+            dims: [
                 scene.dims[0] as f32,
                 scene.dims[1] as f32,
                 scene.dims[2] as f32,
                 0.0,
-            ]
-            .map(|x: f32| x.to_bits()),
-        );
+            ],
+        };
         let mk = |ctx: &Context, bytes: &[u8], name: &str| -> Result<Buffer, GpuError> {
             let mut b = ctx.create_buffer(BufferDesc::gpu_only(bytes.len() as u64), name)?;
             ctx.write_buffer(&mut b, 0, bytes)?;
@@ -519,12 +547,12 @@ impl GpuRenderer {
             "render: brick activity",
         )?);
         self.buffers
-            .push(mk(ctx, bytemuck::cast_slice(&words), "render: frame")?);
+            .push(mk(ctx, bytemuck::bytes_of(&frame), "render: frame")?);
         let key = Key {
             etfs: visible.len() as u32,
             mode: match s.integration {
-                Integration::Analytic => 0,
-                Integration::Numeric => 1,
+                Integration::Analytic => ids::RAYCAST_MODE_ANALYTIC,
+                Integration::Numeric => ids::RAYCAST_MODE_NUMERIC,
             },
             shading: s.shading,
             skip,

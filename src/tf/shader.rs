@@ -6,22 +6,15 @@
 //! It performs the same f32 operations in the same order as the GLSL. A Vulkan driver may
 //! still fuse a·b + c into an fma (SPIR-V without `NoContraction`) and its `exp` is only
 //! required to be within (3 + 2|x|) ulp (Vulkan spec, "Precision and Operation of SPIR-V
-//! instructions"), whereas Rust's `f32::exp` is within 1 ulp. The measured bounds of
-//! `tests/tf_shader.rs` therefore hold for the emulation; on a GPU, add the driver's `exp`
-//! error (relative ≈ (3 + 2·½q)·6e-8 for an exponent −½q, i.e. ≤ 1.1e-5 at q = 174 where
-//! f32 underflows anyway).
-//!
-//! Measured once on lavapipe (llvmpipe 15.0.6, a throwaway ash harness running these
-//! includes on 200 000 random inputs, not part of the test suite): device vs emulation
-//! vx_erf 1.2e-7 absolute, vx_erfc 7.5e-6 relative (worst at x = 7.4, i.e. exp(−55)),
-//! vx_erfcx 8.0e-7, etf_gauss_segment_mean 4.1e-7·(1 + q), etf_segment_optical_depth
-//! 2.2e-5 relative (segments whose ends have q ≈ 600–15000), etf_extinction 3.5e-6,
-//! vx_one_minus_exp_neg_over 3.3e-7, camera_ray + intersect_box 4e-7 of the scene size.
+//! instructions"), whereas Rust's `f32::exp` is within 1 ulp. The bounds that
+//! `tests/tf_erf.rs` and `tests/tf_segment.rs` assert therefore hold for the emulation; on a
+//! GPU, add the driver's `exp` error (relative ≈ (3 + 2·½q)·6e-8 for an exponent −½q, i.e.
+//! ≤ 1.1e-5 at q = 174 where f32 underflows anyway).
 //!
 //! # Algorithm differences from f64
 //! Same three branches as [`super::etf`]; the series branch is taken while
-//! s·(1 + |u_m|) ≤ 1 ([`SERIES_KAPPA_F32`]) with a fixed 6 terms (the 7th is < 1e-9
-//! relative), and erf/erfcx use Cody's coefficients rounded to f32 with f32 cut-offs
+//! s·(1 + |u_m|) ≤ 1 ([`SERIES_KAPPA_F32`]) with a fixed [`SERIES_TERMS_F32`] terms (the
+//! next is below 2.3e-8 of the first, under f32 resolution), and erf/erfcx use Cody's coefficients rounded to f32 with f32 cut-offs
 //! (erfc underflows above 9.194, erfcx returns `f32::MAX` below −9.382).
 
 use super::etf::Etf;
@@ -355,7 +348,7 @@ pub fn extinction_f32(e: &EtfGpu, x: [f32; 2]) -> f32 {
 
 /// `vx_one_minus_exp_neg_over` of `etf.glsl`: (1 − e^{−r})/r without cancellation for
 /// small r. GLSL has no expm1, and 1 − exp(−r) loses log10(1/r) digits to the rounding of a
-/// device `exp` (lavapipe showed 1.2e-5 relative at r = 0.01), so below r = 0.5 the Taylor
+/// device `exp` (whose error bound is several ulp), so below r = 0.5 the Taylor
 /// series Σ (−r)ᵏ/(k+1)! to k = 8 is used (truncation < 6e-10 relative there); above, 1 −
 /// e^{−r} ≥ 0.39 and nothing cancels.
 pub fn one_minus_exp_neg_over_f32(r: f32) -> f32 {
