@@ -44,8 +44,6 @@ fn benches(c: &mut Criterion) {
         b.iter(|| gd.pass(&comps).expect("pass"))
     });
     eprintln!("GPU device: {}", ctx.info().summary());
-    gd.destroy();
-    prep.destroy();
 }
 
 criterion_group! {

@@ -29,7 +29,6 @@ fn benches(c: &mut Criterion) {
     )
     .expect("features");
     let scene = GpuScene::from_features(&ctx, prep.take_gpu().expect("gpu")).expect("scene");
-    prep.destroy();
     let etfs = vec![
         Etf::new(
             [0.25, 0.05],
@@ -58,8 +57,6 @@ fn benches(c: &mut Criterion) {
             b.iter(|| r.render(&ctx, &scene, &etfs, &st).expect("render"))
         });
     }
-    r.destroy(&ctx);
-    scene.destroy(&ctx);
 }
 
 criterion_group! {

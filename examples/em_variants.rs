@@ -103,7 +103,6 @@ fn main() -> Result<()> {
             r.submit()?;
             images.push(img);
         }
-        ctx.destroy_pipeline(fp);
     }
     let n = em.len();
     let sg = ctx.info().subgroup_size.max(1);
@@ -279,16 +278,8 @@ fn main() -> Result<()> {
                 n as f64 * k as f64 / (mn * 1e-3)
             );
         }
-        for p in pipes {
-            ctx.destroy_pipeline(p);
-        }
+        drop(pipes);
     }
-    for i in images {
-        ctx.destroy_image(i);
-    }
-    ctx.destroy_buffer(partials);
-    ctx.destroy_buffer(params_buf);
-    em.destroy();
-    f.destroy(&ctx);
+    drop(images);
     Ok(())
 }

@@ -82,12 +82,6 @@ pub struct Prepared<'c> {
 }
 
 impl Prepared<'_> {
-    /// Frees GPU resources.
-    pub fn destroy(self) {
-        if let (Some(g), Some(ctx)) = (self.gpu, self.ctx) {
-            g.destroy(ctx);
-        }
-    }
     /// Takes the GPU features out (e.g. to build a render scene); `None` on the CPU path.
     pub fn take_gpu(&mut self) -> Option<GpuFeatures> {
         self.gpu.take()
@@ -145,7 +139,6 @@ pub fn prepare<'c>(
             let host = match g.read_features(c) {
                 Ok(h) => h,
                 Err(e) => {
-                    g.destroy(c);
                     return Err(e.into());
                 }
             };
@@ -245,7 +238,6 @@ pub fn exact_loglik(prep: &Prepared<'_>, mix: &Mixture) -> Result<(f64, f64)> {
             let r = d.pass(&PassComponent::from_mixture(mix));
             let ms = d.timings.total_ms();
             let total = d.total_weight();
-            d.destroy();
             let st = r?;
             return Ok((st.loglik / total, ms));
         }
@@ -306,7 +298,6 @@ pub fn fit(
             let mut d = GpuEm::new(gd, PointData::new(&prep.host, None)?);
             let r = run_greedy(&mut d, spec, coarse, progress);
             let (ms, n) = (d.gpu.timings.total_ms(), d.gpu.passes);
-            d.destroy();
             (r?, ms, n)
         }
         (Method::Histogram, Some(ctx), _) => {
@@ -315,7 +306,6 @@ pub fn fit(
             let mut d = GpuEm::new(gd, twin);
             let r = run_greedy(&mut d, spec, coarse, progress);
             let (ms, n) = (d.gpu.timings.total_ms(), d.gpu.passes);
-            d.destroy();
             (r?, ms, n)
         }
         (Method::Voxels, _, _) => (

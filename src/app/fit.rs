@@ -137,7 +137,6 @@ pub(crate) fn run(cli: &Cli, a: &FitArgs) -> Result<()> {
     )?;
     let out = fit_prepared(&prep, &spec);
     let picture_data = (prep.hist.clone(), prep.norm);
-    prep.destroy();
     let mut out = out?;
     if let Some(c) = &ctx {
         finish_gpu(c)?;

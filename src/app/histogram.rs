@@ -64,7 +64,6 @@ pub(crate) fn volume_histogram(
         g.timings.total_ms(),
         g.slabs
     );
-    g.destroy(&ctx);
     finish_gpu(&ctx)?;
     let h = hist.context("GPU histogram missing")?;
     Ok((h, norm, t.elapsed().as_secs_f64()))

@@ -160,7 +160,6 @@ pub(crate) fn run(cli: &Cli, a: &RenderArgs) -> Result<()> {
                 coarse_to_fine: false,
             };
             let out = fit_prepared(&prep, &spec);
-            prep.destroy();
             let out = out?;
             eprintln!(
                 "voxmix: fitted k = {} (log-likelihood {:.5} nats/voxel)",
@@ -179,7 +178,7 @@ pub(crate) fn run(cli: &Cli, a: &RenderArgs) -> Result<()> {
         format,
         Some((fs.value_range[0], fs.value_range[1], fs.gradient_max)),
     )?;
-    let res = (|| -> Result<()> {
+    {
         let mut cam = match &a.camera {
             Some(p) => Camera::load(p)?,
             None => Camera::default_for_box(
@@ -254,9 +253,6 @@ pub(crate) fn run(cli: &Cli, a: &RenderArgs) -> Result<()> {
                 a.output.display()
             );
         }
-        Ok(())
-    })();
-    job.destroy();
-    res?;
+    }
     finish_gpu(&ctx)
 }

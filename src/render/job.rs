@@ -65,10 +65,4 @@ impl<'c> RenderJob<'c> {
     ) -> Result<(Vec<[f32; 4]>, FrameStats), GpuError> {
         self.renderer.render(self.ctx, &self.scene, etfs, settings)
     }
-
-    /// Frees the device objects (kept for callers being migrated to `Drop`).
-    pub fn destroy(self) {
-        self.renderer.destroy(self.ctx);
-        self.scene.destroy(self.ctx);
-    }
 }

@@ -222,7 +222,6 @@ fn grouped_rows(c: &Case<'_>, b: usize) -> Result<(Vec<EmRow>, Mixture)> {
         );
         let wall = t.elapsed().as_secs_f64();
         let gms = d.gpu.timings.total_ms();
-        d.destroy();
         let r = r?;
         rows.push(c.row(
             "grouped greedy EM",
@@ -293,7 +292,6 @@ fn gpu_voxel_row(c: &Case<'_>, start: &Mixture) -> Result<EmRow> {
             extra,
         )
     });
-    d.destroy();
     let r = r?;
     let (median, timed, extra) = timing.unwrap_or((f64::NAN, 0, 0));
     let mut rw = c.row(
@@ -490,7 +488,7 @@ pub(crate) fn run(cli: &Cli, a: &BenchEmArgs) -> Result<()> {
                 ..Default::default()
             },
         )?;
-        let res = (|| -> Result<()> {
+        {
             for &k in &ks {
                 pb.set_message(format!("{name} k={k}"));
                 let case = Case {
@@ -507,10 +505,7 @@ pub(crate) fn run(cli: &Cli, a: &BenchEmArgs) -> Result<()> {
                 pb.inc(1);
                 write_em_outputs(&rows, &a.output, &device)?;
             }
-            Ok(())
-        })();
-        prep.destroy();
-        res?;
+        }
     }
     pb.finish_and_clear();
     write_em_outputs(&rows, &a.output, &device)?;

@@ -153,7 +153,6 @@ fn quick_model(ctx: &Context, vol: &Volume, k: usize) -> Result<Model> {
         &mut gmm::no_progress,
     );
     let hist = prep.hist.clone();
-    prep.destroy();
     let mut m = out?.model;
     // The paper's opacity = weight makes the dominant (background) component opaque; a
     // benchmark scene hides the background as `voxmix fit --hide-background` does (the
@@ -240,7 +239,7 @@ pub(crate) fn run(cli: &Cli, a: &BenchRenderArgs) -> Result<()> {
             ("narrow", narrowed(&model, NARROW)),
             ("value", value_only(&model, NARROW)),
         ];
-        let res = (|| -> Result<()> {
+        {
             for (scene, model) in &scenes {
                 let scene = scene.to_string();
                 let etfs = voxmix::tf::etfs_from_model(model)?;
@@ -359,10 +358,7 @@ pub(crate) fn run(cli: &Cli, a: &BenchRenderArgs) -> Result<()> {
                     }
                 }
             }
-            Ok(())
-        })();
-        sc.destroy();
-        res?;
+        }
         write_render_outputs(&rows, &a.output, &device)?;
     }
     // (b) frame time vs ETF count (first volume) and vs volume size.
@@ -404,7 +400,6 @@ pub(crate) fn run(cli: &Cli, a: &BenchRenderArgs) -> Result<()> {
         let mut st = RenderSettings::new(cam);
         st.step = 1.0;
         let r = time_frames(&mut sc, &etfs, &st, 3);
-        sc.destroy();
         let (ms, _) = r?;
         let ne = etfs.iter().filter(|e| e.visible).count();
         rows.push(frame_row(
@@ -431,7 +426,6 @@ pub(crate) fn run(cli: &Cli, a: &BenchRenderArgs) -> Result<()> {
         let mut st = RenderSettings::new(cam);
         st.step = 1.0;
         let r = time_frames(&mut sc, &etfs, &st, 3);
-        sc.destroy();
         let (ms, _) = r?;
         let ne = etfs.iter().filter(|e| e.visible).count();
         rows.push(frame_row(

@@ -222,7 +222,6 @@ pub(crate) fn run(cli: &Cli, a: &SeriesRenderArgs) -> Result<()> {
         let mut st = RenderSettings::new(cam);
         st.step = a.step;
         let r = job.render(&etfs, &st);
-        job.destroy();
         let (px, _) = r?;
         let mut img = FloatImage::new(st.camera.width, st.camera.height, [0.0; 4]);
         img.rgba = px;
