@@ -1,12 +1,12 @@
-//! Volume readers (SPEC §1): every single-volume data set of the shared store loads with the
-//! dims, type and spacing of its README and the value statistics computed independently
-//! with numpy 2 / nibabel 5.5 (script in the test docs below); round trips of all 8 voxel
-//! types through every format; and one test per kind of malformed input.
+//! Volume readers (docs/formats.md): real files written by other tools (`tests/data/`, see its
+//! README for origin and license) load with the dims, type and spacing of their headers and
+//! value statistics computed independently of voxmix; round trips of all 8 voxel types
+//! through every format; and one test per kind of malformed input.
 //!
 //! Reference statistics: `sum` = Σ v, `wsum` = Σ v·((i mod 1009) + 1) over the x-fastest
 //! linear index i (position-sensitive, so a wrong axis order or byte order fails), all in
-//! f64. Computed with numpy (`np.frombuffer(..., dtype).reshape(shape, order='F')`) for
-//! raw/NRRD/MetaImage/VTK data and `nibabel.load(...).dataobj` for NIfTI.
+//! f64. For raw/NRRD/MetaImage/VTK data they come from `tools/make-test-data.py` (Python's
+//! standard library only); for NIfTI from `nibabel.load(...).dataobj` (nibabel 5.5).
 
 mod volume_common;
 
@@ -43,7 +43,7 @@ struct Expect {
 }
 
 fn check(e: &Expect, opts: &OpenOptions) {
-    let p = shared(e.rel);
+    let p = data(e.rel);
     let v = volume::open(&p, opts).unwrap_or_else(|err| panic!("{}: {err}", e.rel));
     assert_eq!(v.dims, e.dims, "{}", e.rel);
     assert_eq!(v.data.voxel_type(), e.ty, "{}", e.rel);
@@ -57,8 +57,8 @@ fn check(e: &Expect, opts: &OpenOptions) {
     }
     let (lo, hi, s, w) = stats(&v);
     assert_eq!((lo, hi), (e.min, e.max), "{}: min/max", e.rel);
-    // Integer data: sums are exact in f64 (< 2^53). Float data: numpy sums pairwise,
-    // we sum sequentially; 1e-9 relative is far below any layout or byte-order error.
+    // Integer data: sums are exact in f64 (< 2^53). Float data: the reference may sum in
+    // another order; 1e-9 relative is far below any layout or byte-order error.
     let tol = if matches!(e.ty, VoxelType::F32 | VoxelType::F64) {
         1e-9
     } else {
@@ -84,42 +84,23 @@ fn check(e: &Expect, opts: &OpenOptions) {
 const U8: VoxelType = VoxelType::U8;
 
 #[test]
-fn shared_raw_nrrd_metaimage_vtk_volumes() {
+fn real_raw_nrrd_metaimage_vtk_volumes() {
     let o = OpenOptions::default();
     let cases = [
+        // A detached-header NRRD, big-endian uint16 (a slab of the tooth CT).
         Expect {
-            rel: "engine_volvis/engine_256x256x128_uint8.raw.gz",
-            dims: [256, 256, 128],
-            ty: U8,
-            spacing: [1.0; 3],
-            min: 0.0,
-            max: 255.0,
-            sum: 187475057.0,
-            wsum: 94688159251.0,
-        },
-        Expect {
-            rel: "tooth_seg3d/tooth.nhdr",
-            dims: [103, 94, 161],
+            rel: "tooth/tooth.nhdr",
+            dims: [103, 94, 16],
             ty: VoxelType::U16,
             spacing: [1.0; 3],
-            min: 0.0,
-            max: 1300.0,
-            sum: 821287590.0,
-            wsum: 414722651910.0,
-        },
-        Expect {
-            rel: "vtk_headsq/headsq_64x64x93_int16le.raw",
-            dims: [64, 64, 93],
-            ty: VoxelType::I16,
-            spacing: [1.0; 3],
-            min: 0.0,
-            max: 3926.0,
-            sum: 193392317.0,
-            wsum: 97587502200.0,
+            min: 45.0,
+            max: 892.0,
+            sum: 79369121.0,
+            wsum: 40025672085.0,
         },
         // The original header: 93 slice files through `data file: quarter.%d 1 93 1`.
         Expect {
-            rel: "vtk_headsq/headsq/quarter.nhdr",
+            rel: "headsq/quarter.nhdr",
             dims: [64, 64, 93],
             ty: VoxelType::I16,
             spacing: [3.2, 3.2, 1.5],
@@ -129,7 +110,7 @@ fn shared_raw_nrrd_metaimage_vtk_volumes() {
             wsum: 97587502200.0,
         },
         Expect {
-            rel: "vtk_headmr/HeadMRVolume.mhd",
+            rel: "headmr/HeadMRVolume.mhd",
             dims: [48, 62, 42],
             ty: U8,
             spacing: [4.0; 3],
@@ -138,8 +119,9 @@ fn shared_raw_nrrd_metaimage_vtk_volumes() {
             sum: 3058332.0,
             wsum: 1543898290.0,
         },
+        // Legacy VTK 1.0 with ASPECT_RATIO instead of SPACING.
         Expect {
-            rel: "vtk_ironprot/ironProt.vtk",
+            rel: "ironProt.vtk",
             dims: [68, 68, 68],
             ty: U8,
             spacing: [1.0; 3],
@@ -148,38 +130,20 @@ fn shared_raw_nrrd_metaimage_vtk_volumes() {
             sum: 4131089.0,
             wsum: 2085601972.0,
         },
+        // Big-endian float32 scalars followed by a VECTORS array.
         Expect {
-            rel: "vtk_neghip/neghip_66x66x66_uint8.raw",
-            dims: [66, 66, 66],
-            ty: U8,
-            spacing: [1.0; 3],
-            min: 0.0,
-            max: 255.0,
-            sum: 4824177.0,
-            wsum: 2437929751.0,
-        },
-        Expect {
-            rel: "vtk_carotid/carotid.vtk",
-            dims: [76, 49, 45],
+            rel: "carotid_z20-24.vtk",
+            dims: [76, 49, 5],
             ty: VoxelType::F32,
             spacing: [1.0; 3],
             min: 0.0,
             max: 580.0,
-            sum: 16598647.0,
-            wsum: 8367446308.0,
+            sum: 2080028.0,
+            wsum: 1039389405.0,
         },
+        // A raw file whose name carries its layout.
         Expect {
-            rel: "vtk_hydrogen/hydrogen_64x64x64_float32le.raw",
-            dims: [64, 64, 64],
-            ty: VoxelType::F32,
-            spacing: [1.0; 3],
-            min: 0.0,
-            max: 1.0,
-            sum: 4856.008970333326,
-            wsum: 2395119.4786928482,
-        },
-        Expect {
-            rel: "um_colpex_timevarying/theta_t0_83x83x10_float32le.raw",
+            rel: "theta_t0_83x83x10_float32le.raw",
             dims: [83, 83, 10],
             ty: VoxelType::F32,
             spacing: [1.0; 3],
@@ -188,64 +152,33 @@ fn shared_raw_nrrd_metaimage_vtk_volumes() {
             sum: 19605169.247070312,
             wsum: 9871846112.269989,
         },
-        Expect {
-            rel: "um_uk_hires_timevarying/theta_t0_187x204x7_float32le.raw",
-            dims: [187, 204, 7],
-            ty: VoxelType::F32,
-            spacing: [1.0; 3],
-            min: 285.875,
-            max: 298.75,
-            sum: 77443091.125,
-            wsum: 39075326495.0,
-        },
     ];
     for e in &cases {
         check(e, &o);
     }
-    // The Gray–Scott files follow no naming convention: layout given explicitly.
-    let spec = RawSpec::new([64, 64, 64], VoxelType::F32, Endian::Little);
+    // A raw file that follows no naming convention: layout given explicitly.
+    let spec = RawSpec::new([64, 64, 8], VoxelType::F32, Endian::Little);
     check(
         &Expect {
-            rel: "sim_grayscott3d_pypde/gs_u_t000.raw",
-            dims: [64, 64, 64],
+            rel: "gs_u_t000_first8.raw",
+            dims: [64, 64, 8],
             ty: VoxelType::F32,
             spacing: [1.0; 3],
-            min: 0.45833685994148254,
+            min: 0.4662300944328308,
             max: 1.0451244115829468,
-            sum: 260853.58225655556,
-            wsum: 131588884.93999633,
+            sum: 32679.45273193717,
+            wsum: 16363630.546078563,
         },
         &OpenOptions::with_raw(spec),
     );
 }
 
 #[test]
-fn shared_nifti_volumes() {
+fn real_nifti_volumes() {
     let o = OpenOptions::default();
-    let ig = 0.101800025f32 as f64;
-    let cases = [
-        Expect {
-            rel: "vrd_opensciviz_processed/bonsai.nii.gz",
-            dims: [256, 256, 256],
-            ty: U8,
-            spacing: [1.0; 3],
-            min: 0.0,
-            max: 255.0,
-            sum: 225901147.0,
-            wsum: 114091509454.0,
-        },
-        Expect {
-            rel: "vrd_opensciviz_processed/heptane.nii.gz",
-            dims: [302, 302, 302],
-            ty: U8,
-            spacing: [1.0; 3],
-            min: 0.0,
-            max: 255.0,
-            sum: 213899765.0,
-            wsum: 107977672368.0,
-        },
-        Expect {
-            rel: "vrd_opensciviz_processed/fuel.nii.gz",
+    check(
+        &Expect {
+            rel: "fuel.nii.gz",
             dims: [64, 33, 32],
             ty: U8,
             spacing: [1.0; 3],
@@ -254,75 +187,25 @@ fn shared_nifti_volumes() {
             sum: 509815.0,
             wsum: 265124407.0,
         },
-        Expect {
-            rel: "iguana_microct/Iguana.nii.gz",
-            dims: [210, 256, 179],
-            ty: U8,
-            spacing: [ig; 3],
-            min: 0.0,
-            max: 229.0,
-            sum: 317230873.0,
-            wsum: 160203237529.0,
-        },
-        Expect {
-            rel: "mni152_2009a_nilearn/mni_icbm152_t1_tal_nlin_sym_09a_converted.nii.gz",
-            dims: [197, 233, 189],
-            ty: U8,
-            spacing: [1.0; 3],
-            min: 0.0,
-            max: 255.0,
-            sum: 333468829.0,
-            wsum: 168381589403.0,
-        },
-        Expect {
-            rel: "mni152_2009a_nilearn/mni_icbm152_gm_tal_nlin_sym_09a_converted.nii.gz",
-            dims: [197, 233, 189],
-            ty: U8,
-            spacing: [1.0; 3],
-            min: 0.0,
-            max: 255.0,
-            sum: 257090788.0,
-            wsum: 129823522774.0,
-        },
-        Expect {
-            rel: "mni152_2009a_nilearn/mni_icbm152_wm_tal_nlin_sym_09a_converted.nii.gz",
-            dims: [197, 233, 189],
-            ty: U8,
-            spacing: [1.0; 3],
-            min: 0.0,
-            max: 255.0,
-            sum: 170935158.0,
-            wsum: 86308270411.0,
-        },
-    ];
-    for e in &cases {
-        check(e, &o);
-    }
+        &o,
+    );
 }
 
 #[test]
-fn shared_4d_nifti_needs_open_4d() {
+fn real_4d_nifti_needs_open_4d() {
     let o = OpenOptions::default();
-    let p = shared("pcasl_4d_mri/pcasl.nii.gz");
+    let p = data("example4d.nii.gz");
     let e = volume::open(&p, &o)
         .err()
         .map(|e| e.to_string())
         .unwrap_or_default();
-    assert!(e.contains("4D series of 10 volumes"), "{e}");
+    assert!(e.contains("4D series of 2 volumes"), "{e}");
     let h = volume::probe(&p, &o).expect("probe");
     assert_eq!(
         (h.dims, h.steps, h.stored_type),
-        ([52, 68, 20], 10, VoxelType::F32)
+        ([128, 96, 24], 2, VoxelType::I16)
     );
-    assert_eq!(h.spacing, [3.0, 3.0, 6.0]);
-    let s = volume::open_4d(&p, &o).expect("pcasl");
-    assert_eq!(s.len(), 10);
-    let (lo, hi, sum, w) = stats(&s[0]);
-    assert_eq!((lo, hi, sum, w), (0.0, 2608.0, 32652991.0, 16449210417.0));
-    let (lo, hi, sum, w) = stats(&s[9]);
-    assert_eq!((lo, hi, sum, w), (0.0, 2637.0, 32710416.0, 16476871880.0));
-
-    let s = volume::open_4d(&shared("nibabel_example4d/example4d.nii.gz"), &o).expect("example4d");
+    let s = volume::open_4d(&p, &o).expect("example4d");
     assert_eq!(s.len(), 2);
     assert_eq!(s[0].dims, [128, 96, 24]);
     assert_eq!(s[0].data.voxel_type(), VoxelType::I16);
@@ -331,20 +214,22 @@ fn shared_4d_nifti_needs_open_4d() {
     assert_eq!(stats(&s[1]), (0.0, 1140.0, 50990959.0, 25727153621.0));
 }
 
-/// Guards `tests/data/headsq.nrrd`, the shipped default dataset: identical to the original raw.
+/// Guards `tests/data/headsq.nrrd`, the shipped default dataset: identical to the original
+/// slice files it was made from.
 #[test]
 fn shipped_default_dataset_matches_original() {
     let o = OpenOptions::default();
-    let shipped = Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/data/headsq.nrrd"
-    ));
-    let h = volume::probe(shipped, &o).expect("probe tests/data/headsq.nrrd");
+    let shipped = data("headsq.nrrd");
+    let h = volume::probe(&shipped, &o).expect("probe tests/data/headsq.nrrd");
     assert_eq!((h.format, h.encoding), (FileFormat::Nrrd, Encoding::Gzip));
-    let v = volume::open(shipped, &o).expect("open tests/data/headsq.nrrd");
+    let v = volume::open(&shipped, &o).expect("open tests/data/headsq.nrrd");
     assert_eq!(v.dims, [64, 64, 93]);
     assert_eq!(v.spacing, [3.2, 3.2, 1.5]);
-    let raw = std::fs::read(shared("vtk_headsq/headsq_64x64x93_int16le.raw")).expect("raw");
+    let mut raw = Vec::new();
+    for k in 1..=93 {
+        let slice = std::fs::read(data(&format!("headsq/quarter.{k}"))).expect("slice");
+        raw.extend_from_slice(&slice);
+    }
     let want: Vec<i16> = raw
         .chunks_exact(2)
         .map(|c| i16::from_le_bytes([c[0], c[1]]))
@@ -1279,7 +1164,7 @@ fn detection_by_content_and_probe_fields() {
         b"<?xml version=\"1.0\"?>\n<VTKFile type=\"ImageData\">\n",
     );
     assert!(msg(&p, &o).contains("VTK XML"));
-    let e = volume::open(&shared("pydicom_emri_small/emri_small.dcm"), &o)
+    let e = volume::open(&data("emri_small.dcm"), &o)
         .err()
         .map(|e| e.to_string());
     assert!(e.is_some_and(|m| m.contains("DICOM")));

@@ -19,16 +19,11 @@ pub const ALL_TYPES: [VoxelType; 8] = [
     VoxelType::F64,
 ];
 
-/// Path to the shared data store; panics with a clear message when it is missing.
-pub fn shared(rel: &str) -> PathBuf {
-    let base = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data"));
-    assert!(
-        base.is_dir(),
-        "shared data store missing at {}: the readers' tests need /work/shared/data next to the repository",
-        base.display()
-    );
-    let p = base.join(rel);
-    assert!(p.exists(), "shared data file missing: {}", p.display());
+/// Path of a file in the repository's test data (`tests/data/`); panics with a clear message
+/// when it is missing.
+pub fn data(rel: &str) -> PathBuf {
+    let p = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data")).join(rel);
+    assert!(p.exists(), "test data file missing: {}", p.display());
     p
 }
 
