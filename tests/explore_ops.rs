@@ -806,7 +806,7 @@ fn broken_component_covariance_is_reported() {
     assert!(ops::recolor(&m, "c1", [0.1, 0.0, 0.0]).is_ok());
 }
 
-/// Undo records survive JSON (a viewer may keep its undo stack in the session).
+/// Undo records survive JSON (so an undo stack can be stored in a session file).
 #[test]
 fn undo_records_serialize() {
     let list = EditList::from_json(EXAMPLE, "e".as_ref()).unwrap();

@@ -1,4 +1,4 @@
-//! Propagation of adjusted ETFs through a time series (SPEC §6, eqs. 15–17).
+//! Propagation of adjusted ETFs through a time series (docs/series.md#propagation, eqs. 15–17).
 //!
 //! Tolerances are relative: covariances to ‖Σ‖ (largest entry), means to the component's
 //! scale √‖Σ‖.

@@ -1,6 +1,6 @@
 //! Atoms (exact feature vectors many voxels share) in grouped EM, over-relaxed EM, and
-//! coarse-to-fine greedy EM: exactness of the split groups, the uint8 spike case that made
-//! grouped EM fall 0.45 nats/voxel short of voxel EM, and the accelerated EM's fixed points.
+//! coarse-to-fine greedy EM: exactness of the split groups, the uint8 spike case where grouped
+//! EM without atoms falls short of voxel EM, and the accelerated EM's fixed points.
 #![allow(clippy::unwrap_used, clippy::needless_range_loop)]
 
 use voxmix::features::{find_atoms, Atom, Histogram2D};
@@ -41,7 +41,7 @@ fn spiky(n: usize, seed: u64) -> (Vec<[f64; 2]>, [f64; 2]) {
         .collect();
     let spike = [f64::from((100.0f64 / 255.0) as f32), 0.0];
     // Bin (100, 0) at B = 256 also holds gradient 0.0035 ∈ [0, 1/256), which the blob
-    // covers too (as on the engine volume, where this made the gap 0.45 nats/voxel).
+    // covers too, as on real uint8 volumes: the bin's scatter then hides the spike.
     let other = [spike[0], f64::from(0.0035f32)];
     pts.extend(std::iter::repeat(spike).take(n / 2));
     pts.extend(std::iter::repeat(other).take(n / 20));
@@ -218,7 +218,7 @@ fn atom_groups_are_exact() {
     assert_eq!(d.len(), plain.len());
 }
 
-/// The stiff case behind issue 3's G2 target: without atoms the spike's bin carries gradient
+/// The stiff uint8 case: without atoms the spike's bin carries gradient
 /// scatter, so grouped EM cannot collapse a component onto the spike as voxel EM can; with
 /// atoms it does, gains the spike's density, and agrees with voxel EM started from its
 /// result to 2e-3 nats/voxel.
@@ -230,8 +230,8 @@ fn atoms_let_grouped_em_collapse_onto_a_uint8_spike() {
     let p = EmParams::new(3).check().unwrap();
     let run = |gd: &mut GroupedData| {
         let r = greedy_em(gd, GreedyTarget::K(3), &p, &mut no_progress).unwrap();
-        // (A component collapsing onto the spike makes EM with reg_covar only approximately
-        // monotone: decreases of ~1e-7 nats occur here, far inside em::DECREASE_ASSERT.)
+        // (On a component collapsed onto the spike the trace can dip by rounding, far inside
+        // em::DECREASE_ASSERT.)
         let exact = exact_loglik_per_voxel(&pts, &r.fit.mixture).unwrap();
         assert!(exact >= r.fit.mean_loglik - 1e-9, "the bound is a bound");
         let v = em(

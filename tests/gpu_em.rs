@@ -279,7 +279,7 @@ fn gpu_em_pass_matches_f64_on_groups() {
 
 /// Full EM on the GPU against the f64 CPU EM from the same start on a real volume (the
 /// shipped CT head): parameters after one iteration within 1e-5, and the converged exact
-/// log-likelihood per voxel within 1e-5 nats (the acceptance bound).
+/// log-likelihood per voxel within 1e-5 nats.
 #[test]
 fn gpu_em_matches_cpu_em_on_real_volume() {
     use voxmix::gmm::{self, EmData, EmParams, GreedyTarget, GroupedData, PointData};

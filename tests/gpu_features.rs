@@ -1,4 +1,4 @@
-//! GPU feature space and histogram against their f64 CPU twins (SPEC §2).
+//! GPU feature space and histogram against their f64 CPU twins (docs/features.md).
 //! Guards: `glsl/features/features.comp`, `features::gpu`.
 
 mod common;

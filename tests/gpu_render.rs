@@ -1,5 +1,5 @@
 //! GPU ray caster (`glsl/render/raycast.comp`) against the f64 CPU reference renderer at the
-//! same step (SPEC §4), empty-space skipping within its stated bound, and stiff ETFs.
+//! same step (docs/image-model.md), empty-space skipping within its stated bound, and stiff ETFs.
 //! Guards: `render::gpu`, `glsl/common/etf.glsl`, `glsl/common/camera.glsl`.
 
 mod common;

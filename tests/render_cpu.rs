@@ -1,5 +1,5 @@
 //! The CPU reference ray caster against closed forms, against its continuum reference, and
-//! for SPEC §4–5 conventions. Prints the measured convergence table.
+//! for the conventions of docs/image-model.md and docs/camera.md. Prints the measured convergence table.
 #![allow(clippy::unwrap_used)] // tests may unwrap
 
 use voxmix::render::camera::{intersect_box, Camera, Projection};

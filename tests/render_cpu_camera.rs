@@ -1,4 +1,4 @@
-//! Camera file parsing and validation, SPEC §5 ray generation, the default and orbit
+//! Camera file parsing and validation, docs/camera.md ray generation, the default and orbit
 //! cameras, and slab ray–box intersection.
 #![allow(clippy::unwrap_used)] // tests may unwrap
 

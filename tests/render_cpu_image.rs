@@ -1,4 +1,4 @@
-//! Float image writers: PNG per SPEC §4 (linear, 8-bit, rounded, row 0 on top), PFM and
+//! Float image writers: PNG per docs/formats.md#output-images (linear, 8-bit, rounded, row 0 on top), PFM and
 //! `.npy`, all written atomically.
 #![allow(clippy::unwrap_used)] // tests may unwrap
 

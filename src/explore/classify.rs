@@ -5,7 +5,7 @@
 //! Over the *visible* components j of a model, in log domain (nothing underflows far from
 //! every centre, where τ itself would be 0 for all j):
 //! * [`Dominance::Extinction`]: argmax of ln τ_j(x) = ln α_j − ½ d_j²(x), d_j the Mahalanobis
-//!   distance and α_j the opacity: what the renderer shows most strongly there (SPEC §3).
+//!   distance and α_j the opacity: what the renderer shows most strongly there (docs/image-model.md#etf).
 //!   ETFs with opacity 0 never win.
 //! * [`Dominance::Posterior`]: argmax of the posterior ∝ w_j N(x; μ_j, Σ_j), i.e. of
 //!   ln w_j − ½ ln det Σ_j − ½ d_j²: the mixture's soft classification restricted to the

@@ -1,4 +1,4 @@
-//! The GPU-free exploration core (the paper's §3.4 ETF operations and §4 propagation; SPEC §6).
+//! The GPU-free exploration core (the paper's §3.4 ETF operations and §4 propagation; docs/edits.md, docs/series.md).
 //!
 //! Everything here is a pure function of models: the interactive widgets and the time-series
 //! CLI call it, the renderers only ever see the resulting `Model`.
@@ -16,7 +16,8 @@
 //!   operations work in; it clamps the condition number to [`ellipse::MAX_CONDITION`], which is
 //!   how every operation keeps Σ symmetric positive definite.
 //! * [`ops`]: the ETF operations on a model, components addressed by name.
-//! * [`edits`]: the edit list (`"format": "voxmix-edits"`), the viewer's session format.
+//! * [`edits`]: the edit list (`"format": "voxmix-edits"`), the session file of ETF operations
+//!   that `voxmix edit` and `voxmix series render --edits` apply (docs/edits.md).
 //! * [`propagate`]: coherent and direct transfer of an adjusted model through a time series.
 //! * [`classify`]: per-voxel labels and balanced accuracy.
 //!

@@ -24,7 +24,7 @@
 //! * **insert** appends a user ETF with weight w (default 1/(K+1) for K components, given
 //!   values must lie in (0, 1)) and multiplies the other weights by 1 − w, so the mixture
 //!   stays a mixture; a weight-0 component would never win a posterior and breaks
-//!   log-likelihoods. Opacity defaults to the weight (SPEC §3's initial opacity). The default
+//!   log-likelihoods. Opacity defaults to the weight (a fit's initial opacity, docs/model.md#components). The default
 //!   name is `{N}u{n}`: N the component nearest to the new mean in Mahalanobis distance
 //!   (under N's covariance, trailing `u<digits>` of N's name dropped, so next to `c1u0` comes
 //!   `c1u1`), n the smallest number not taken, so that the name records which component the

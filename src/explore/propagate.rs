@@ -1,4 +1,4 @@
-//! Propagation of a user-adjusted model through a time series (SPEC §6, the paper's
+//! Propagation of a user-adjusted model through a time series (docs/series.md#propagation, the paper's
 //! eqs. 15–17).
 //!
 //! # How it works

@@ -56,9 +56,8 @@ impl Histogram2D {
     }
     /// Bin index along one axis for a coordinate in [0, 1] (clamped): ⌊x·b⌋ clamped to
     /// [0, b − 1], NaN to 0. Computed by truncation — equal to the floor for x·b ≥ 0, and
-    /// Rust's saturating cast sends negatives and NaN to 0 — because without SSE4.1 `floor`
-    /// is a libm call, which cost more than the rest of the histogram pass and of
-    /// [`find_atoms`] per voxel.
+    /// Rust's saturating cast sends negatives and NaN to 0 — because on x86-64 without
+    /// SSE4.1 `floor` is a libm call, the most expensive operation of this per-voxel path.
     #[inline]
     pub fn axis_bin(x: f64, b: usize) -> usize {
         ((x * b as f64) as usize).min(b - 1)
@@ -186,8 +185,7 @@ pub fn find_atoms(points: &[[f32; 2]], bins: [usize; 2], min_count: f64) -> Vec<
     // Pass 1: a summary per chunk, merged. On large inputs it reads every
     // ATOM_SAMPLE_STRIDE-th vector only: it just nominates candidates (pass 2 counts them
     // exactly), and a vector holding a quarter of a bin of a large volume holds about a
-    // quarter of its sample too. On engine (8.4 M voxels, B = 256) sampling with 3 slots finds
-    // 74 atoms in 135–147 ms where reading everything with 2 slots found 55 in 170–193 ms.
+    // quarter of its sample too.
     let stride = if points.len() >= ATOM_SAMPLE_MIN {
         ATOM_SAMPLE_STRIDE
     } else {
@@ -208,8 +206,8 @@ pub fn find_atoms(points: &[[f32; 2]], bins: [usize; 2], min_count: f64) -> Vec<
     }
     // Pass 2: exact counts of the kept vectors and their bins' totals, per chunk, added.
     // Only bins with a kept vector matter (a few thousand at most), so the counts live in a
-    // compact list indexed through one shared bin → slot table instead of dense per-chunk
-    // arrays of ATOM_SLOTS·B² entries (their zeroing grew with B²).
+    // compact list indexed through one shared bin → slot table; dense per-chunk arrays of
+    // ATOM_SLOTS·B² entries would cost O(B²) to clear per chunk.
     let mut first = vec![u32::MAX; nb]; // bin → index of its first kept slot in `kept`
     let mut kept: Vec<(usize, u64)> = Vec::new(); // (bin, key)
     for b in 0..nb {
@@ -346,8 +344,8 @@ impl Summary {
         for b in 0..self.cnt.len() / ATOM_SLOTS {
             let r = ATOM_SLOTS * b..ATOM_SLOTS * (b + 1);
             // Most bins are empty in the other summary: nothing to merge there (the result
-            // of the rule below is then this summary unchanged). On the stack, since a
-            // per-bin allocation made the merge cost grow with B² (65k–262k bins).
+            // of the rule below is then this summary unchanged). The buffer lives on the
+            // stack: a per-bin allocation would make the merge cost grow with B².
             if o.cnt[r.clone()].iter().all(|&c| c == 0) {
                 continue;
             }

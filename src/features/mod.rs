@@ -1,4 +1,4 @@
-//! The 2D feature space (SPEC §2): normalized value × normalized gradient magnitude, and
+//! The 2D feature space (docs/features.md): normalized value × normalized gradient magnitude, and
 //! 2D histograms of it that keep per-bin moments.
 //!
 //! How it works: value' = (v − vmin)/(vmax − vmin) is computed on the host in f64 (exact for
@@ -23,7 +23,7 @@ use crate::volume::Volume;
 #[derive(Debug, thiserror::Error)]
 pub enum FeatureError {
     /// The volume has one value only, so value' is undefined.
-    #[error("{file}: every voxel has the value {value}; a constant volume has no feature space (SPEC §2) — pick another volume or field")]
+    #[error("{file}: every voxel has the value {value}; a constant volume has no feature space (docs/features.md) — pick another volume or field")]
     Constant { file: String, value: f64 },
     /// A given value range is unusable.
     #[error("{file}: value range [{lo}, {hi}] is empty or not finite; pass vmin < vmax")]
@@ -36,14 +36,14 @@ pub enum FeatureError {
     TooLarge(String),
 }
 
-/// The normalization that maps raw values and gradients to [0, 1] (SPEC §2).
+/// The normalization that maps raw values and gradients to [0, 1] (docs/features.md#normalization).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Normalization {
     /// Raw value mapped to value' = 0.
     pub vmin: f64,
     /// Raw value mapped to value' = 1.
     pub vmax: f64,
-    /// max |∇value'| (per unit length, SPEC §1) mapped to gradient' = 1; 0 for flat data.
+    /// max |∇value'| (per unit length, docs/formats.md#length-unit) mapped to gradient' = 1; 0 for flat data.
     pub gmax: f64,
 }
 
@@ -83,7 +83,7 @@ pub fn value_range(vol: &Volume, given: Option<(f64, f64)>) -> Result<(f64, f64)
     Ok((lo, hi))
 }
 
-/// Grid spacing along each axis in units of the smallest spacing (SPEC §1).
+/// Grid spacing along each axis in units of the smallest spacing (docs/formats.md#length-unit).
 pub fn unit_spacing(vol: &Volume) -> [f64; 3] {
     let m = vol.unit_length();
     [vol.spacing[0] / m, vol.spacing[1] / m, vol.spacing[2] / m]
@@ -123,7 +123,7 @@ pub struct Features64 {
     pub data: Vec<[f64; 2]>,
 }
 
-/// Computes SPEC §2's features in f64. `range` and `gmax` override the volume's own
+/// Computes the features of docs/features.md in f64. `range` and `gmax` override the volume's own
 /// normalization (a time series shares one over all steps).
 ///
 /// # Errors

@@ -20,8 +20,9 @@ use super::params::{EmValidParams, EmptyPolicy, DEAD_FRACTION};
 /// warning (rounding in f64 sums of millions of terms stays below 1e-12).
 pub const DECREASE_TOL: f64 = 1e-10;
 /// A decrease larger than `DECREASE_ASSERT · (1 + |ℓ|)` fails a `debug_assert`. It is looser
-/// than [`DECREASE_TOL`] because adding `reg_covar` after the M-step makes EM only
-/// approximately monotone (the loss is second order in reg_covar / variance).
+/// than [`DECREASE_TOL`]: a warning reports a decrease that rounding can still explain (the
+/// floored M-step is the exact constrained maximizer, so EM itself never decreases), the
+/// assertion one that only a defect can.
 pub const DECREASE_ASSERT: f64 = 1e-6;
 
 /// Where a fit is, for progress reports.
@@ -303,8 +304,8 @@ fn overrelax(old: &Mixture, em: &Mixture, eta: f64, reg: f64) -> Option<Mixture>
 /// nor the iteration count, its E-step is wasted), EM falls back to the plain update θ_em and
 /// η to 1. The trace is therefore monotone either way.
 /// [`em`] with adaptive over-relaxation (Salakhutdinov & Roweis 2003): the same fixed points
-/// and a monotone trace, typically 2–4× fewer iterations on slowly converging fits; rejected
-/// over-relaxed steps cost an E-step each and are not counted as iterations.
+/// and a monotone trace in fewer iterations on slowly converging fits; rejected over-relaxed
+/// steps cost an E-step each and are not counted as iterations.
 ///
 /// # Errors
 /// As [`em`].

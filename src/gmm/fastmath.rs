@@ -66,7 +66,8 @@ pub const EXP_REL_CUTOFF: f64 = -40.0;
 
 /// e^x for x ≤ 0 relative to a maximum (log-sum-exp terms): exactly 0 below
 /// [`EXP_REL_CUTOFF`]. Such terms are negligible against the maximum's 1, and flushing them
-/// keeps responsibilities from underflowing into subnormals, whose arithmetic is ~100× slower.
+/// keeps responsibilities from underflowing into subnormals, whose arithmetic is slow on
+/// common CPUs.
 #[inline(always)]
 pub fn exp_rel<const F: bool>(x: f64) -> f64 {
     let e = exp::<F>(x);

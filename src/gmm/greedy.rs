@@ -6,8 +6,8 @@
 //! (lowest ln p), isotropic with variance mean-data-variance/(k+1), weight 1/(k+1) — run
 //! partial EM on each (mixture (1−α)·p_old + α·φ with p_old fixed, only α and φ updated,
 //! all candidates batched in one pass per iteration through
-//! [`EmData::accumulate_candidates`]; pruning weak candidates early was tried and picks
-//! worse insertions on real volumes),
+//! [`EmData::accumulate_candidates`]; every candidate runs the full partial EM, because a
+//! candidate that starts weak can still end as the best insertion),
 //! insert the one with the largest log-likelihood, then run full EM (at the looser
 //! `greedy_tol`; the final mixture is refined at `tol`). Every EM run here is adaptively
 //! over-relaxed (see [`crate::gmm::em_overrelaxed`]). Everything goes through [`EmData`], so

@@ -1,4 +1,4 @@
-//! Incremental classification of a time series (SPEC §6; Wang et al. 2011, eqs. 13–14):
+//! Incremental classification of a time series (docs/series.md; Wang et al. 2011, eqs. 13–14):
 //! step t+1 is fitted from step t's model Θ_t and its cumulative posteriors E_t.
 //!
 //! # The reading implemented here

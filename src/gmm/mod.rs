@@ -1,4 +1,4 @@
-//! Gaussian mixture models of the 2D feature space (SPEC §3), fitted by EM in f64.
+//! Gaussian mixture models of the 2D feature space (docs/model.md), fitted by EM in f64.
 //!
 //! - [`gaussian`]: [`Gaussian2`] (Cholesky precomputed) and [`Mixture`].
 //! - [`data`]: the [`EmData`] trait (E-step + reductions) with [`PointData`] (voxels) and
@@ -16,8 +16,8 @@
 //! stays a legitimate component, its (large) density enters the log-likelihood as is, and
 //! [`FitResult::collapsed`] lists it so the CLI can warn. Grouped EM sees such a spike only
 //! when it is a group of its own: [`GroupedData::from_histogram_atoms`] splits exact feature
-//! vectors shared by many voxels ([`crate::features::find_atoms`]) out of their bins, which on
-//! uint8 volumes closes a 0.45–0.76 nats/voxel gap to voxel EM at 256 bins.
+//! vectors shared by many voxels ([`crate::features::find_atoms`]) out of their bins, so that
+//! on quantized (uint8) volumes grouped EM finds the same collapsed components as voxel EM.
 
 // `!(x > 0.0)` is deliberate throughout: NaN must fail every validity check.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]

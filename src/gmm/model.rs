@@ -1,4 +1,4 @@
-//! The model file (SPEC §3): a JSON document holding a Gaussian mixture of the feature space
+//! The model file (docs/model.md): a JSON document holding a Gaussian mixture of the feature space
 //! and, per component, its elliptical transfer function (colour, opacity, visibility).
 //!
 //! Loading validates every field and names the offending one; saving is atomic.
@@ -10,14 +10,14 @@ pub const MODEL_FORMAT: &str = "voxmix-model";
 /// Current model file version.
 pub const MODEL_VERSION: u32 = 1;
 
-/// The feature space a model lives in (SPEC §2).
+/// The feature space a model lives in (docs/features.md).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct FeatureSpace {
     /// Axis names, default `["value", "gradient_magnitude"]`.
     pub axes: [String; 2],
     /// (vmin, vmax) of the raw values that map to value' = 0 and 1.
     pub value_range: [f64; 2],
-    /// max |∇ value'| (per unit length, SPEC §1) that maps to gradient' = 1.
+    /// max |∇ value'| (per unit length, docs/formats.md#length-unit) that maps to gradient' = 1.
     pub gradient_max: f64,
 }
 
@@ -35,7 +35,7 @@ pub struct Component {
     pub covariance: [[f64; 2]; 2],
     /// Linear RGB emission colour of the ETF.
     pub color: [f64; 3],
-    /// Peak extinction per unit length (SPEC §3).
+    /// Peak extinction per unit length (docs/image-model.md#etf).
     pub opacity: f64,
     /// Whether the ETF is rendered.
     #[serde(default = "yes")]

@@ -5,25 +5,26 @@
 //! - `tol = 1e-5`: EM stops when the mean log-likelihood per unit weight (per voxel; for
 //!   grouped data the mean lower bound) changes by less than `tol` nats between iterations.
 //!   scikit-learn uses 1e-3 on the same quantity; voxmix is tighter because the fits are cheap
-//!   and per-voxel log-likelihoods of feature spaces are large (2–10 nats); on the engine
-//!   volume 1e-6 instead of 1e-5 changes the per-voxel log-likelihood by 3e-4 nats.
+//!   and a looser tolerance stops slowly converging fits visibly short of their optimum.
 //! - `max_iter = 500` EM iterations (M-steps) per EM run.
 //! - `reg_covar = Relative(1e-6)`: λ = 1e-6 · max(tr Cov(data), 1e-6) is the floor of every
 //!   covariance eigenvalue after each M-step (so the smallest possible variance is λ, well
 //!   above f32 feature rounding). `Absolute(λ)` uses λ itself (the CLI flag `--reg-covar`, in
 //!   normalized feature units²). Flooring, not adding λ·I as scikit-learn does, keeps EM
-//!   monotone ([`crate::gmm::em::floor_eigenvalues`]): adding λ·I lowered the log-likelihood
-//!   by up to 0.02 nats/voxel over a voxel EM run on resampled volumes with a (0, 0) spike.
+//!   monotone ([`crate::gmm::em::floor_eigenvalues`]): the floored covariance is the exact
+//!   M-step under the constraint Σ ⪰ λ·I, while adding λ·I moves every M-step off the
+//!   maximizer and can lower the log-likelihood from one iteration to the next.
 //! - `seed = 0`, `n_init = 1` (k-means++ restarts of [`crate::gmm::fit`], best kept).
 //! - greedy EM: `greedy_worst = 4` candidates at the worst-explained data besides the two
 //!   split candidates per component, `partial_iter = 4` partial-EM updates per candidate,
 //!   `greedy_tol = 1e-4`: EM after an intermediate insertion stops at this (looser)
 //!   tolerance; the mixture greedy EM returns is refined with `tol`; `greedy_overrelax = true`:
-//!   those EM runs are adaptively over-relaxed (same fixed points, 1.5–3× fewer iterations).
+//!   those EM runs are adaptively over-relaxed (same fixed points, fewer iterations).
 
 use super::error::{GmmError, Result};
 
-/// How much is added to covariance diagonals after every M-step.
+/// The floor λ of every covariance eigenvalue after each M-step (eigenvalues below it are
+/// raised to it, eigenvectors kept; see [`crate::gmm::em::floor_eigenvalues`]).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum RegCovar {
     /// λ itself, in normalized feature units².

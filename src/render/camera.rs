@@ -1,9 +1,9 @@
-//! The camera (SPEC §5): the camera file, ray generation, the default and orbit cameras, and
-//! ray–box intersection. World coordinates are those of SPEC §1 (the volume box is
+//! The camera (docs/camera.md): the camera file, ray generation, the default and orbit cameras, and
+//! ray–box intersection. World coordinates are those of docs/formats.md#volumes (the volume box is
 //! [0, nx·sx] × [0, ny·sy] × [0, nz·sz]). `glsl/common/camera.glsl` mirrors [`Camera::ray`]
 //! and [`intersect_box`] for the GPU.
 //!
-//! # Conventions (SPEC §5, restated)
+//! # Conventions (docs/camera.md, restated)
 //! forward = normalize(focal_point − position); right = normalize(forward × view_up);
 //! up = right × forward. Pixel (u, v), u rightwards, v downwards (row 0 at the top), has
 //! ndc = (2(u + ½)/W − 1, 1 − 2(v + ½)/H), aspect = W/H.
@@ -28,7 +28,7 @@ pub enum Projection {
     Orthographic,
 }
 
-/// A camera file (SPEC §5). Build through [`Camera::from_json`] / [`Camera::load`] /
+/// A camera file (docs/camera.md). Build through [`Camera::from_json`] / [`Camera::load`] /
 /// [`Camera::validated`], which check every field.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -57,7 +57,7 @@ fn default_angle() -> f64 {
     DEFAULT_VIEW_ANGLE_DEG
 }
 
-/// Default vertical view angle (SPEC §5).
+/// Default vertical view angle (docs/camera.md#default-camera).
 pub const DEFAULT_VIEW_ANGLE_DEG: f64 = 30.0;
 /// Fraction of the image height (or width) the default camera fills with the box.
 pub const DEFAULT_FILL: f64 = 0.8;
@@ -242,7 +242,7 @@ impl Camera {
         serde_json::to_string_pretty(self).expect("a camera always serializes")
     }
 
-    /// The camera frame (forward, right, up) of SPEC §5. Valid for validated cameras.
+    /// The camera frame (forward, right, up) of docs/camera.md#frame. Valid for validated cameras.
     pub fn frame(&self) -> Frame {
         let forward = normalize(sub(self.focal_point, self.position));
         let right = normalize(cross(forward, self.view_up));
@@ -293,7 +293,7 @@ impl Camera {
         }
     }
 
-    /// The default camera for a volume box [0, extent] (SPEC §5): perspective, 30°,
+    /// The default camera for a volume box [0, extent] (docs/camera.md#default-camera): perspective, 30°,
     /// focal point at the box centre, view_up +y, looking along +z from the −z side, at the
     /// distance where the box's nearest face (z = 0, the largest part of its silhouette)
     /// fills [`DEFAULT_FILL`] = 80% of the image height — or of the width, whichever is

@@ -1,9 +1,9 @@
-//! The f64 CPU reference ray caster (SPEC §4): the renderer every GPU image is checked
-//! against, plus a continuum reference that approximates the SPEC's integral itself.
+//! The f64 CPU reference ray caster (docs/image-model.md): the renderer every GPU image is checked
+//! against, plus a continuum reference that approximates the model's integral itself.
 //!
 //! # How it works
 //! Each pixel's ray ([`Camera::ray`]) is clipped to the volume box ([`intersect_box`]) and
-//! parametrized by s, the distance from the entry point in SPEC §1 units (the smallest
+//! parametrized by s, the distance from the entry point in units of the smallest
 //! spacing). Features at a point are the trilinear interpolation of the per-voxel features
 //! ([`FeatureVolume::sample`]), clamped to the edge outside the box of voxel centres.
 //! Samples sit at s_k = k·step from the entry point, k = 0, 1, …, plus the exit point.
@@ -18,7 +18,7 @@
 //!   VTK); its colour the extinction-weighted mix c = Σⱼ τⱼ cⱼ / τ; front-to-back
 //!   compositing E += T·a·c, T ← T·(1 − a). First order in the step (a left Riemann sum).
 //!
-//! Both stop once T < `termination` (default 1e-3, SPEC §4's bound). The pixel is
+//! Both stop once T < `termination` (default 1e-3, docs/image-model.md#step-and-early-termination). The pixel is
 //! rgb = E + T·α_bg·rgb_bg, a = 1 − T + T·α_bg (premultiplied; background non-premultiplied,
 //! default opaque black).
 //!
@@ -26,7 +26,7 @@
 //! voxel centres (where the trilinear interpolant has kinks), so the features are smooth
 //! (cubic) on each piece, and integrates the ODE Θ' = τ(s), E' = e^{−Θ} Σⱼ τⱼ(s) cⱼ there
 //! with classical RK4 on sub-steps ≤ `max_substep` — fourth order, no termination, no
-//! linearization: an image of the SPEC §4 model independent of the segment formula.
+//! linearization: an image of the docs/image-model.md model independent of the segment formula.
 
 use super::camera::{intersect_box, Camera, Ray};
 use super::image::FloatImage;
@@ -48,7 +48,7 @@ pub enum RenderError {
     },
 }
 
-/// Per-voxel features (SPEC §2) on the grid of SPEC §1, borrowed.
+/// Per-voxel features (docs/features.md) on the grid of docs/formats.md#volumes, borrowed.
 #[derive(Clone, Copy, Debug)]
 pub struct FeatureVolume<'a> {
     dims: [usize; 3],
@@ -117,13 +117,13 @@ impl<'a> FeatureVolume<'a> {
         [0, 1, 2].map(|i| self.dims[i] as f64 * self.spacing[i])
     }
 
-    /// The SPEC §1 length unit: the smallest spacing.
+    /// The length unit (docs/formats.md#length-unit): the smallest spacing.
     pub fn unit(&self) -> f64 {
         self.spacing.iter().copied().fold(f64::INFINITY, f64::min)
     }
 
     /// Trilinear interpolation of the features at world point `p`, clamped to the edge
-    /// outside the box of voxel centres (SPEC §4).
+    /// outside the box of voxel centres (docs/image-model.md#emission-absorption).
     pub fn sample(&self, p: [f64; 3]) -> [f64; 2] {
         let mut i0 = [0usize; 3];
         let mut fr = [0.0f64; 3];
@@ -175,7 +175,7 @@ pub enum Integration {
 /// Parameters of [`render`].
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct CpuParams {
-    /// Sample spacing along the ray in SPEC §1 units (> 0). Default 0.5.
+    /// Sample spacing along the ray in length units (> 0). Default 0.5.
     pub step: f64,
     /// Analytic (default) or numeric.
     pub integration: Integration,
@@ -227,7 +227,7 @@ impl CpuParams {
 /// Parameters of [`render_reference`].
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ReferenceParams {
-    /// Largest RK4 sub-step in SPEC §1 units (> 0). Default 1/16.
+    /// Largest RK4 sub-step in length units (> 0). Default 1/16.
     pub max_substep: f64,
     /// Background RGBA, not premultiplied. Default opaque black.
     pub background: [f64; 4],
@@ -262,7 +262,7 @@ pub fn render_ray(vol: &FeatureVolume<'_>, etfs: &[Etf], ray: &Ray, p: &CpuParam
         return finish([0.0; 3], 1.0, p.background);
     };
     let unit = vol.unit();
-    let len = (t1 - t0) / unit; // SPEC §1 units
+    let len = (t1 - t0) / unit; // length units (the smallest spacing)
     let at = |s: f64| vol.sample(point(ray, t0 + s * unit));
     let mut e = [0.0f64; 3];
     let mut trans = 1.0f64;

@@ -1,4 +1,4 @@
-//! Float images and their writers: 8-bit PNG exactly as SPEC §4 fixes it (linear RGB, rounded,
+//! Float images and their writers: 8-bit PNG exactly as docs/formats.md#output-images fixes it (linear RGB, rounded,
 //! no gamma curve, row 0 at the top) and, for `--float`, PFM and NumPy `.npy`. Every writer is
 //! atomic (`util::write_atomic`): a file is complete or absent.
 //!
@@ -55,7 +55,7 @@ impl FloatImage {
         self.rgba[v as usize * self.width as usize + u as usize]
     }
 
-    /// Linear RGB8 bytes, row 0 first (SPEC §4).
+    /// Linear RGB8 bytes, row 0 first (docs/formats.md#output-images).
     pub fn to_rgb8(&self) -> Vec<u8> {
         self.rgba
             .iter()
@@ -87,7 +87,7 @@ impl FloatImage {
         Ok(out)
     }
 
-    /// Writes an 8-bit PNG (SPEC §4): RGB unless `alpha`.
+    /// Writes an 8-bit PNG (docs/formats.md#output-images): RGB unless `alpha`.
     ///
     /// # Errors
     /// [`ImageError::Write`] naming the file.

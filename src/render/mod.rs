@@ -1,4 +1,4 @@
-//! Ray casting of ETF-classified volumes (SPEC §4–5).
+//! Ray casting of ETF-classified volumes (docs/image-model.md, docs/camera.md).
 //!
 //! * [`camera`]: the camera file, ray generation (perspective/orthographic), the default
 //!   and orbit cameras, ray–box intersection.

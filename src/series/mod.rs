@@ -1,4 +1,4 @@
-//! Time series of volumes (SPEC §1, §2 and §6): opening a series, its one shared
+//! Time series of volumes (docs/series.md): opening a series, its one shared
 //! normalization, and individual or incremental classification of its steps.
 //!
 //! - [`Series`]: an ordered list of steps of equal dims and voxel type — a folder (every
@@ -8,7 +8,7 @@
 //!   an error names the offending step's file) and loaded one step at a time by
 //!   [`Series::load`]. A 4D file is decoded once and held in memory as a whole (its format
 //!   does not allow reading one step alone cheaply); [`Series::load`] then copies one step.
-//! - [`shared_normalization`]: one normalization for all steps (SPEC §2): vmin/vmax over all
+//! - [`shared_normalization`]: one normalization for all steps (docs/series.md#shared-normalization): vmin/vmax over all
 //!   steps, then gmax = max over steps of max|∇value'| computed with that shared range. Two
 //!   streaming passes; one step's voxels (plus, on the GPU, its transient feature buffers)
 //!   are resident at a time.
@@ -22,7 +22,7 @@
 //! # Suggested interval boundaries (beyond the paper)
 //! With the individual fits at hand, the gap of a step is
 //! `individual log-likelihood − incremental log-likelihood` (exact mean ln p(x) per voxel,
-//! SPEC §3). The incremental model is constrained (same components, memory of the previous
+//! docs/model.md#log-likelihood). The incremental model is constrained (same components, memory of the previous
 //! step), so the gap is ≥ 0 up to fitting noise; a large gap says that the feature space has
 //! changed beyond what the tracked components can follow (a feature appeared, split or
 //! vanished). Steps whose gap exceeds [`SeriesFitOptions::gap_threshold`] (default
@@ -400,7 +400,7 @@ pub fn shared_normalization(
     }
     if hi.partial_cmp(&lo) != Some(Ordering::Greater) {
         return Err(SeriesError::Invalid(format!(
-            "{}: every voxel of every step has the value {lo}; a constant series has no feature space (SPEC §2)",
+            "{}: every voxel of every step has the value {lo}; a constant series has no feature space (docs/features.md)",
             series.step_name(0)
         )));
     }
@@ -501,7 +501,7 @@ pub struct StepFit {
     pub step: usize,
     /// Where the step came from.
     pub source: String,
-    /// The model (SPEC §3), in the shared feature space.
+    /// The model (docs/model.md), in the shared feature space.
     pub model: Model,
     /// E_t: posterior mass per component at the model (incremental runs; empty otherwise).
     pub mass: Vec<f64>,

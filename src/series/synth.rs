@@ -9,7 +9,7 @@
 //! standard deviation `noise` (seeded per step; optionally growing linearly to `noise_end`). Over the steps (τ = t/(steps−1) ∈ [0, 1])
 //! the centre moves along a straight line through the box centre, and s₂ and s₃ converge
 //! (s₂: 0.65 → 0.53, s₃: 0.35 → 0.47, s₁ = 0.9), so the histogram arc between shells 2 and
-//! 3 shrinks from 0.3 to 0.06 in value. Labels are by the voxel centre's radius (SPEC §1
+//! 3 shrinks from 0.3 to 0.06 in value. Labels are by the voxel centre's radius (docs/formats.md#volumes
 //! centres), so a label and the smooth value disagree only within the boundary width.
 
 use std::io::Write;

@@ -16,11 +16,12 @@
 //! so `x̃²` is exact and `exp(−x̃²)·exp(−(x − x̃)(x + x̃))` carries no rounding of x² into
 //! the exponent (Cody's trick).
 //!
-//! # Accuracy (measured by `tests/tf_erf.rs` against a double-double reference)
-//! Over a dense sweep of [−6, 26.5] (6000 points plus the branch boundaries): erf
-//! 4.1e-16 relative, erfc 7.1e-16 relative (x > 26.54 returns 0, the value underflows),
-//! erfcx 5.9e-16 relative on [−6, 1e8]; the test asserts 6e-16, 1e-15, 1e-15. The theoretical accuracy of the rational
-//! approximations themselves is better than 1e-18 (Cody), so the error is rounding only.
+//! # Accuracy
+//! `tests/tf_erf.rs` checks the three functions against a double-double reference over a
+//! dense sweep of [−6, 26.5] plus the branch boundaries: relative error at most 6e-16 (erf),
+//! 1e-15 (erfc; x > 26.54 returns 0, where the value underflows) and 1e-15 (erfcx, on
+//! [−6, 1e8]). The rational approximations themselves are accurate to better than 1e-18
+//! (Cody), so the error is rounding only.
 //!
 //! The same algorithm in f32 arithmetic, as the shaders run it, is [`crate::tf::shader`].
 

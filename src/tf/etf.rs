@@ -1,4 +1,4 @@
-//! Elliptical transfer functions (SPEC §3) and their analytic segment integrals (the paper's
+//! Elliptical transfer functions (docs/image-model.md#etf) and their analytic segment integrals (the paper's
 //! eqs. 10–11), in f64.
 //!
 //! # How it works
@@ -39,7 +39,7 @@
 //! * **Straddle** when u₀ < 0 < u₁: erf(b) + erf(−a), a sum of two positive terms.
 //!
 //! # Colour of a segment
-//! The pixel integral (SPEC §4) over one segment, entered with transmittance 1, is
+//! The pixel integral (docs/image-model.md) over one segment, entered with transmittance 1, is
 //! E = ∫₀ᴰ T(λ) Σⱼ τⱼ(λ) cⱼ dλ, T(λ) = exp(−∫₀^λ τ). [`segment`] returns the standard
 //! pre-integrated approximation E ≈ (1 − e^{−R})·Σⱼ Rⱼ cⱼ / R, exact when the mix τⱼ/τ is
 //! constant along the segment (one ETF, or constant features). Otherwise its error is
@@ -85,7 +85,7 @@ pub struct Etf {
     pub mean: [f64; 2],
     /// Linear RGB emission colour.
     pub color: [f64; 3],
-    /// Peak extinction per unit length (SPEC §3), ≥ 0.
+    /// Peak extinction per unit length (docs/image-model.md#etf), ≥ 0.
     pub opacity: f64,
     /// Whether renderers include this ETF.
     pub visible: bool,
@@ -164,7 +164,7 @@ impl Etf {
         })
     }
 
-    /// The ETF of one model component (SPEC §3).
+    /// The ETF of one model component (docs/model.md#components).
     ///
     /// # Errors
     /// As [`Etf::new`]; also when the covariance matrix is not symmetric.
@@ -316,7 +316,7 @@ fn closed_mean(zf: [f64; 2], zb: [f64; 2], dir: [f64; 2], s: f64) -> f64 {
     (SQRT_FRAC_PI_2 * integral / s).min(1.0)
 }
 
-/// Optical depth R = ∫₀ᴰ τ(x(λ)) dλ of one ETF over a segment of length `d` (SPEC §1
+/// Optical depth R = ∫₀ᴰ τ(x(λ)) dλ of one ETF over a segment of length `d` (docs/formats.md#length-unit
 /// units) whose features move linearly from `xf` to `xb`. Ignores `visible`.
 pub fn segment_optical_depth(etf: &Etf, xf: [f64; 2], xb: [f64; 2], d: f64) -> f64 {
     if d.is_nan() || d <= 0.0 || etf.opacity == 0.0 {

@@ -1,4 +1,5 @@
-//! Elliptical transfer functions (ETFs) and their analytic segment integrals (SPEC §3–4).
+//! Elliptical transfer functions (ETFs) and their analytic segment integrals
+//! (docs/image-model.md).
 //!
 //! * [`erf`]: erf, erfc and the scaled erfcx in f64 (Cody's rational approximations).
 //! * [`etf`]: the [`Etf`] type, the closed-form optical depth of a linear feature segment
@@ -44,7 +45,7 @@ pub enum TfError {
     },
 }
 
-/// The ETFs of all components of a model (SPEC §3), in order (invisible ones included,
+/// The ETFs of all components of a model (docs/model.md), in order (invisible ones included,
 /// with `visible = false`).
 ///
 /// # Errors

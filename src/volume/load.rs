@@ -2,7 +2,7 @@
 //! [`VolumeHeader`] into typed memory, fixes byte order, applies NIfTI scaling and enforces
 //! the NaN/Inf policy.
 //!
-//! How it bounds memory (SPEC §1 readers must not trust headers):
+//! How it bounds memory (readers must not trust headers, docs/formats.md#values-voxmix-refuses):
 //! - before anything is allocated, the peak footprint is compared with
 //!   [`OpenOptions::max_bytes`];
 //! - uncompressed data is compared with the file's size first, so a header cannot make the

@@ -1,4 +1,5 @@
-//! Volumes: a 3D grid of scalars with spacing, and the readers that load them (SPEC §1).
+//! Volumes: a 3D grid of scalars with spacing, and the readers that load them
+//! (docs/formats.md).
 //!
 //! GPU-free. Data is kept in its file type ([`VoxelData`]) so nothing is lost before
 //! normalization; [`Volume::value_f64`] and [`Volume::value_range`] read any type uniformly.
@@ -18,8 +19,9 @@
 //!   |pixdim|; NRRD `space directions` give spacing as vector norms. Files without any
 //!   spacing get 1.
 //! - **NaN / Inf voxels are rejected** ([`VolumeError::NonFinite`]) with their count and
-//!   the (x, y, z) of the first, because min/max normalization and the GMM fit (SPEC §2–3)
-//!   have no meaning for them. Replace them in the source (e.g. `numpy.nan_to_num`).
+//!   the (x, y, z) of the first, because min/max normalization and the GMM fit
+//!   (docs/features.md, docs/model.md) have no meaning for them. Replace them in the
+//!   source (e.g. `numpy.nan_to_num`).
 //! - **NIfTI scaling** (`scl_slope` ≠ 0, (slope, inter) ≠ (1, 0)) is applied on load; the
 //!   volume is then F32 (8/16-bit and float32 sources) or F64 (32-bit integer and float64
 //!   sources). See [`nifti`].
@@ -150,7 +152,7 @@ impl VoxelData {
     }
 }
 
-/// A 3D scalar volume (SPEC §1).
+/// A 3D scalar volume (docs/formats.md#volumes).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Volume {
     /// Number of voxels along x, y, z.
@@ -196,7 +198,8 @@ impl Volume {
         });
         (lo, hi)
     }
-    /// Smallest spacing: the unit of length along rays and of gradients (SPEC §1–2).
+    /// Smallest spacing: the unit of length along rays and of gradients
+    /// (docs/formats.md#length-unit).
     pub fn unit_length(&self) -> f64 {
         self.spacing[0].min(self.spacing[1]).min(self.spacing[2])
     }

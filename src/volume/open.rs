@@ -120,7 +120,7 @@ pub fn load(header: &VolumeHeader, opts: &OpenOptions) -> Result<Vec<Volume>> {
     loader::load(header, opts)
 }
 
-/// Opens a single 3D volume (SPEC §1).
+/// Opens a single 3D volume (docs/formats.md).
 ///
 /// # Errors
 /// Everything [`probe`] reports, a 4D file with more than one step (use [`open_4d`]),

@@ -6,7 +6,7 @@
 //! [`OpenOptions::field`]. Other attribute sections (`VECTORS`, `NORMALS`, `TENSORS`,
 //! `TEXTURE_COORDINATES`, `COLOR_SCALARS`, `FIELD` arrays, `LOOKUP_TABLE` tables, and all
 //! of `CELL_DATA`) are skipped. Binary legacy VTK is big-endian by definition.
-//! `ORIGIN` is ignored (SPEC §1 puts the box at the origin).
+//! `ORIGIN` is ignored: the volume box starts at the world origin (docs/formats.md#volumes).
 
 use std::path::Path;
 
