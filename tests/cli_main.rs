@@ -2,20 +2,22 @@
 //! model whose log-likelihood is recomputed independently, `histogram --model` draws it,
 //! `render` writes the image, and bad input fails with one line and no output file.
 
+mod support;
+
 use std::process::Command;
+
+use support::HEADSQ;
 
 fn voxmix() -> Command {
     Command::new(env!("CARGO_BIN_EXE_voxmix"))
 }
-
-const HEAD: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/headsq.nrrd");
 
 #[test]
 fn fit_histogram_render_end_to_end() {
     let d = tempfile::tempdir().expect("tempdir");
     let model = d.path().join("m.json");
     let out = voxmix()
-        .args(["--validation", "fit", HEAD, "-k", "3", "-o"])
+        .args(["--validation", "fit", HEADSQ, "-k", "3", "-o"])
         .arg(&model)
         .output()
         .expect("run");
@@ -28,7 +30,7 @@ fn fit_histogram_render_end_to_end() {
     assert_eq!(m.components.len(), 3);
     // The file's log-likelihood per voxel against an independent f64 evaluation.
     let vol =
-        voxmix::volume::open(std::path::Path::new(HEAD), &Default::default()).expect("volume");
+        voxmix::volume::open(std::path::Path::new(HEADSQ), &Default::default()).expect("volume");
     let f = voxmix::features::compute_features_f64(&vol, None, None).expect("features");
     let pts: Vec<[f64; 2]> = f.data.clone();
     let ll = voxmix::gmm::exact_loglik_per_voxel(&pts, &m.mixture().expect("mixture")).expect("ll");
@@ -40,7 +42,7 @@ fn fit_histogram_render_end_to_end() {
 
     let png = d.path().join("h.png");
     let out = voxmix()
-        .args(["histogram", HEAD, "--model"])
+        .args(["histogram", HEADSQ, "--model"])
         .arg(&model)
         .arg("-o")
         .arg(&png)
@@ -53,7 +55,7 @@ fn fit_histogram_render_end_to_end() {
     );
     let plain = d.path().join("h0.png");
     let out = voxmix()
-        .args(["histogram", HEAD, "-o"])
+        .args(["histogram", HEADSQ, "-o"])
         .arg(&plain)
         .output()
         .expect("run");
@@ -66,7 +68,7 @@ fn fit_histogram_render_end_to_end() {
 
     let img = d.path().join("r.png");
     let out = voxmix()
-        .args(["--validation", "render", HEAD, "--model"])
+        .args(["--validation", "render", HEADSQ, "--model"])
         .arg(&model)
         .args(["--width", "48", "--height", "40", "-o"])
         .arg(&img)
@@ -88,10 +90,10 @@ fn bad_input_fails_cleanly_without_output() {
     std::fs::write(&garbage, vec![7u8; 500]).expect("write");
     for args in [
         vec!["histogram".to_string(), garbage.display().to_string()],
-        vec!["fit".into(), HEAD.into(), "-k".into(), "0".into()],
+        vec!["fit".into(), HEADSQ.into(), "-k".into(), "0".into()],
         vec![
             "render".into(),
-            HEAD.into(),
+            HEADSQ.into(),
             "--model".into(),
             garbage.display().to_string(),
         ],

@@ -1,37 +1,23 @@
 //! Dominant-ETF classification and balanced accuracy with optimal class matching.
 #![allow(clippy::unwrap_used)] // tests may unwrap
 
+mod support;
+
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use support::models::{component, model};
 use voxmix::explore::classify::{
     balanced_accuracy, classify, classify_etfs, ClassifyError, ClassifyParams, Dominance, NONE,
 };
-use voxmix::gmm::model::{Component, FeatureSpace, Model};
+use voxmix::gmm::model::Component;
 use voxmix::tf::etf::Etf;
 
-fn model(components: Vec<Component>) -> Model {
-    Model {
-        format: "voxmix-model".into(),
-        version: 1,
-        feature_space: FeatureSpace {
-            axes: ["value".into(), "gradient_magnitude".into()],
-            value_range: [0.0, 1.0],
-            gradient_max: 1.0,
-        },
-        components,
-        fit: None,
-    }
-}
-
+/// An unnamed white component with isotropic variance `var`.
 fn comp(w: f64, opacity: f64, mean: [f64; 2], var: f64) -> Component {
     Component {
-        name: String::new(),
-        weight: w,
-        mean,
-        covariance: [[var, 0.0], [0.0, var]],
         color: [1.0, 1.0, 1.0],
         opacity,
-        visible: true,
+        ..component("", w, mean, [[var, 0.0], [0.0, var]])
     }
 }
 

@@ -5,68 +5,32 @@
 //! to ≈ ε·cond relative by those entries, so stiff checks are stated in that unit.
 #![allow(clippy::unwrap_used)] // tests may unwrap
 
+mod support;
+
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::f64::consts::{FRAC_PI_2, PI};
+use support::models::{component, mat_norm, mat_rel_diff, model};
 use voxmix::explore::edits::{self, Edit, EditError, EditList};
 use voxmix::explore::ellipse::{compose, wrap_angle, Ellipse, EllipseError, MAX_CONDITION};
 use voxmix::explore::ops::{self, NewComponent, OpError, DEFAULT_SPREAD};
 use voxmix::explore::with_names;
 use voxmix::features::histogram::Histogram2D;
-use voxmix::gmm::model::{Component, FeatureSpace, Model};
+use voxmix::gmm::model::{Component, Model};
 use voxmix::tf::etf::{det_sym2, Etf};
-
-fn model(components: Vec<Component>) -> Model {
-    Model {
-        format: "voxmix-model".into(),
-        version: 1,
-        feature_space: FeatureSpace {
-            axes: ["value".into(), "gradient_magnitude".into()],
-            value_range: [0.0, 255.0],
-            gradient_max: 1.0,
-        },
-        components,
-        fit: None,
-    }
-}
-
-fn comp(name: &str, w: f64, mean: [f64; 2], cov: [[f64; 2]; 2]) -> Component {
-    Component {
-        name: name.into(),
-        weight: w,
-        mean,
-        covariance: cov,
-        color: [0.5, 0.4, 0.3],
-        opacity: w,
-        visible: true,
-    }
-}
 
 fn three() -> Model {
     model(vec![
-        comp("", 0.5, [0.2, 0.1], [[0.004, 0.001], [0.001, 0.002]]),
-        comp("", 0.3, [0.6, 0.3], [[0.001, 0.0], [0.0, 0.001]]),
-        comp("", 0.2, [0.8, 0.05], [[0.0003, -0.0002], [-0.0002, 0.0009]]),
+        component("", 0.5, [0.2, 0.1], [[0.004, 0.001], [0.001, 0.002]]),
+        component("", 0.3, [0.6, 0.3], [[0.001, 0.0], [0.0, 0.001]]),
+        component("", 0.2, [0.8, 0.05], [[0.0003, -0.0002], [-0.0002, 0.0009]]),
     ])
 }
 
-fn norm(m: [[f64; 2]; 2]) -> f64 {
-    m.iter().flatten().fold(0.0f64, |a, v| a.max(v.abs()))
-}
-
-fn rel_diff(a: [[f64; 2]; 2], b: [[f64; 2]; 2]) -> f64 {
-    let d = [
-        [a[0][0] - b[0][0], a[0][1] - b[0][1]],
-        [a[1][0] - b[1][0], a[1][1] - b[1][1]],
-    ];
-    norm(d) / norm(b)
-}
-
 /// A random SPD covariance: log-uniform scale 1e-6..1, condition 1..10^max_log_cond, any angle.
+/// Random covariances of major radius 1e-3 … 1.
 fn random_cov(rng: &mut ChaCha8Rng, max_log_cond: f64) -> [[f64; 2]; 2] {
-    let r0 = 10f64.powf(rng.random_range(-3.0..0.0));
-    let ratio = 10f64.powf(-0.5 * rng.random_range(0.0..max_log_cond));
-    compose([r0, r0 * ratio], rng.random_range(-PI..PI))
+    support::models::random_cov(rng, -3.0..0.0, max_log_cond)
 }
 
 fn assert_spd(c: &Component) {
@@ -104,7 +68,7 @@ fn ellipse_round_trip_random_including_stiff() {
         assert!(e.radii[0] >= e.radii[1] && e.radii[1] > 0.0);
         assert!(e.angle > -FRAC_PI_2 && e.angle <= FRAC_PI_2);
         let back = e.covariance();
-        worst = worst.max(rel_diff(back, cov));
+        worst = worst.max(mat_rel_diff(back, cov));
         let det = det_sym2(cov[0][0], cov[0][1], cov[1][1]);
         let prod = (e.radii[0] * e.radii[1]).powi(2);
         assert!(
@@ -152,7 +116,7 @@ fn ellipse_nearly_circular_is_stable() {
         let cov = compose([r * (1.0 + gap), r], rng.random_range(-PI..PI));
         let e = Ellipse::from_covariance(cov).unwrap();
         assert!(e.angle.is_finite() && e.angle > -FRAC_PI_2 && e.angle <= FRAC_PI_2);
-        assert!(rel_diff(e.covariance(), cov) <= 12.0 * f64::EPSILON);
+        assert!(mat_rel_diff(e.covariance(), cov) <= 12.0 * f64::EPSILON);
         let p = Ellipse::from_precision(e.precision()).unwrap();
         assert!(((p.radii[0] - e.radii[0]) / e.radii[0]).abs() <= 1e-14);
     }
@@ -197,7 +161,7 @@ fn ellipse_rebuild_is_always_spd() {
         let r0 = 10f64.powf(rng.random_range(-80.0..80.0));
         let r1 = r0 * 10f64.powf(rng.random_range(-20.0..3.0));
         let cov = compose([r0, r1], rng.random_range(-10.0..10.0));
-        let c = comp("x", 1.0, [0.0, 0.0], cov);
+        let c = component("x", 1.0, [0.0, 0.0], cov);
         assert_spd(&c);
         let e = Ellipse::from_covariance(cov).unwrap();
         let cond = (e.radii[0] / e.radii[1]).powi(2);
@@ -317,10 +281,14 @@ fn rotate_adds_angle() {
     }
     assert_eq!(ops::undo(&r, &u).unwrap(), with_names(&m));
     let (r, _) = ops::rotate(&m, "c2", PI).unwrap();
-    assert!(rel_diff(r.components[2].covariance, m.components[2].covariance) <= 4.0 * f64::EPSILON);
+    assert!(
+        mat_rel_diff(r.components[2].covariance, m.components[2].covariance) <= 4.0 * f64::EPSILON
+    );
     // A circle is unchanged by any rotation.
     let (r, _) = ops::rotate(&m, "c1", 1.234).unwrap();
-    assert!(rel_diff(r.components[1].covariance, m.components[1].covariance) <= 4.0 * f64::EPSILON);
+    assert!(
+        mat_rel_diff(r.components[1].covariance, m.components[1].covariance) <= 4.0 * f64::EPSILON
+    );
 }
 
 /// 200 random rotations of a condition-1e12 and of an almost circular ellipse: always SPD;
@@ -332,7 +300,7 @@ fn repeated_rotations_of_extreme_ellipses_stay_spd() {
     for (cond, tol_minor) in [(1e12, 5e-2), (1e6, 1e-7), (1.0 + 1e-15, 1e-12)] {
         let r0 = 0.05;
         let cov = compose([r0, r0 / f64::sqrt(cond)], 0.4);
-        let mut m = model(vec![comp("c0", 1.0, [0.5, 0.5], cov)]);
+        let mut m = model(vec![component("c0", 1.0, [0.5, 0.5], cov)]);
         let e0 = Ellipse::from_covariance(cov).unwrap();
         for _ in 0..200 {
             m = ops::rotate(&m, "c0", rng.random_range(-3.0..3.0))
@@ -365,8 +333,8 @@ fn subdivide_preserves_moments() {
             rng.random_range(0.05..0.95)
         };
         let m = model(vec![
-            comp("c0", 0.6, mean, cov),
-            comp("c1", 0.4, [0.1, 0.1], [[0.01, 0.0], [0.0, 0.01]]),
+            component("c0", 0.6, mean, cov),
+            component("c1", 0.4, [0.1, 0.1], [[0.01, 0.0], [0.0, 0.01]]),
         ]);
         let (s, u) = ops::subdivide(&m, "c0", spread).unwrap();
         assert_valid(&s);
@@ -379,7 +347,7 @@ fn subdivide_preserves_moments() {
         );
         assert_eq!((b.color, b.opacity), (m.components[0].color, 0.6));
         assert_eq!(s.components[2].name, "c1");
-        let lam1 = norm(cov);
+        let lam1 = mat_norm(cov);
         let mm = [0.5 * (a.mean[0] + b.mean[0]), 0.5 * (a.mean[1] + b.mean[1])];
         let em = (mm[0] - mean[0]).abs().max((mm[1] - mean[1]).abs()) / lam1.sqrt();
         let mut mix = a.covariance;
@@ -391,7 +359,7 @@ fn subdivide_preserves_moments() {
                 }
             }
         }
-        worst = worst.max(em).max(rel_diff(mix, cov));
+        worst = worst.max(em).max(mat_rel_diff(mix, cov));
         assert_eq!(ops::undo(&s, &u).unwrap(), m);
     }
     assert!(worst <= 1e-12, "worst moment error {worst:e}");
@@ -416,8 +384,8 @@ fn subdivide_geometry_and_names() {
     let (s3, _) = ops::subdivide(&s2, "c1b", 0.5).unwrap();
     assert_eq!(s3.components[3].name, "c1ba");
     let taken = model(vec![
-        comp("p", 0.5, [0.0, 0.0], [[1.0, 0.0], [0.0, 1.0]]),
-        comp("pa", 0.5, [1.0, 0.0], [[1.0, 0.0], [0.0, 1.0]]),
+        component("p", 0.5, [0.0, 0.0], [[1.0, 0.0], [0.0, 1.0]]),
+        component("pa", 0.5, [1.0, 0.0], [[1.0, 0.0], [0.0, 1.0]]),
     ]);
     let (t, _) = ops::subdivide(&taken, "p", 0.5).unwrap();
     assert_eq!(t.components[0].name, "pa2");
@@ -443,7 +411,12 @@ fn remove_renormalizes_and_refuses_the_last() {
     assert!((r.components[0].weight - 0.5 / 0.7).abs() <= 1e-15);
     assert!((r.components[1].weight - 0.2 / 0.7).abs() <= 1e-15);
     assert_eq!(ops::undo(&r, &u).unwrap(), with_names(&m));
-    let one = model(vec![comp("c0", 1.0, [0.0, 0.0], [[1.0, 0.0], [0.0, 1.0]])]);
+    let one = model(vec![component(
+        "c0",
+        1.0,
+        [0.0, 0.0],
+        [[1.0, 0.0], [0.0, 1.0]],
+    )]);
     let e = ops::remove(&one, "c0").unwrap_err();
     assert!(e.to_string().contains("last component"), "{e}");
     let e = ops::remove(&m, "c7").unwrap_err();
@@ -564,14 +537,14 @@ fn random_sequences_keep_models_valid_and_undo_exactly() {
     let mut rng = ChaCha8Rng::seed_from_u64(8);
     for run in 0..30 {
         let start = model(vec![
-            comp("c0", 0.4, [0.2, 0.2], compose([0.1, 0.1 * 1e-6], 0.3)),
-            comp(
+            component("c0", 0.4, [0.2, 0.2], compose([0.1, 0.1 * 1e-6], 0.3)),
+            component(
                 "c1",
                 0.3,
                 [0.5, 0.1],
                 compose([0.02, 0.02 * (1.0 - 1e-15)], -1.0),
             ),
-            comp("c2", 0.3, [0.7, 0.4], random_cov(&mut rng, 8.0)),
+            component("c2", 0.3, [0.7, 0.4], random_cov(&mut rng, 8.0)),
         ]);
         let mut m = start.clone();
         let mut undos = Vec::new();
@@ -823,11 +796,11 @@ fn undo_records_serialize() {
 #[test]
 fn background_components_are_the_modes_side() {
     let m = model(vec![
-        comp("air", 0.4, [0.03, 0.002], [[2.5e-5, 0.0], [0.0, 1e-6]]),
-        comp("zeros", 0.1, [0.0, 0.0], [[1e-8, 0.0], [0.0, 1e-8]]),
-        comp("noise", 0.1, [0.04, 0.01], [[2e-4, 0.0], [0.0, 6e-5]]),
-        comp("tissue", 0.2, [0.27, 0.02], [[1.7e-4, 0.0], [0.0, 1.6e-4]]),
-        comp("edges", 0.2, [0.27, 0.12], [[0.027, 0.0], [0.0, 0.005]]),
+        component("air", 0.4, [0.03, 0.002], [[2.5e-5, 0.0], [0.0, 1e-6]]),
+        component("zeros", 0.1, [0.0, 0.0], [[1e-8, 0.0], [0.0, 1e-8]]),
+        component("noise", 0.1, [0.04, 0.01], [[2e-4, 0.0], [0.0, 6e-5]]),
+        component("tissue", 0.2, [0.27, 0.02], [[1.7e-4, 0.0], [0.0, 1.6e-4]]),
+        component("edges", 0.2, [0.27, 0.12], [[0.027, 0.0], [0.0, 0.005]]),
     ]);
     let hide = ops::background_components(&m, [0.031, 0.0015], 3.0);
     assert_eq!(hide, vec!["air", "zeros", "noise"]);
@@ -842,8 +815,8 @@ fn background_components_are_the_modes_side() {
     );
     // When every component qualifies, nothing is hidden (the volume has no background).
     let all = model(vec![
-        comp("a", 0.5, [0.03, 0.002], [[2.5e-5, 0.0], [0.0, 1e-6]]),
-        comp("b", 0.5, [0.031, 0.002], [[2.5e-5, 0.0], [0.0, 1e-6]]),
+        component("a", 0.5, [0.03, 0.002], [[2.5e-5, 0.0], [0.0, 1e-6]]),
+        component("b", 0.5, [0.031, 0.002], [[2.5e-5, 0.0], [0.0, 1e-6]]),
     ]);
     assert!(ops::background_components(&all, [0.03, 0.002], 3.0).is_empty());
 }
@@ -874,14 +847,14 @@ fn ct_histogram(flip: impl Fn(f64) -> f64) -> Histogram2D {
 #[test]
 fn hide_background_takes_the_air_noise_next_to_an_exact_zero_spike() {
     let m = model(vec![
-        comp("zeros", 0.32, [0.0, 0.0002], [[4.7e-8, 0.0], [0.0, 7e-7]]),
-        comp(
+        component("zeros", 0.32, [0.0, 0.0002], [[4.7e-8, 0.0], [0.0, 7e-7]]),
+        component(
             "noise",
             0.47,
             [0.0122, 0.0088],
             [[1.08e-4, 0.0], [0.0, 2.5e-5]],
         ),
-        comp("metal", 0.21, [0.396, 0.154], [[0.059, 0.0], [0.0, 0.028]]),
+        component("metal", 0.21, [0.396, 0.154], [[0.059, 0.0], [0.0, 0.028]]),
     ]);
     // The histogram: 40% at zero, 45% air noise in [0, 0.03], 15% material in [0.3, 0.7].
     let h = ct_histogram(|v| v);

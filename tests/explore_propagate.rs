@@ -4,48 +4,33 @@
 //! scale √‖Σ‖.
 #![allow(clippy::unwrap_used)] // tests may unwrap
 
+mod support;
+
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::f64::consts::PI;
+use support::models::{component, mat_norm, mat_rel_diff, model};
 use voxmix::explore::edits::{self, Edit, EditList};
 use voxmix::explore::ellipse::{compose, Ellipse};
 use voxmix::explore::ops::NewComponent;
 use voxmix::explore::propagate::{
     anchor_of, propagate_edits, propagate_step, transfer, transfer_matrix, PropagateError, Transfer,
 };
-use voxmix::gmm::model::{Component, FeatureSpace, Model};
+use voxmix::gmm::model::{Component, Model};
 use voxmix::tf::etf::Etf;
 
-fn model(components: Vec<Component>) -> Model {
-    Model {
-        format: "voxmix-model".into(),
-        version: 1,
-        feature_space: FeatureSpace {
-            axes: ["value".into(), "gradient_magnitude".into()],
-            value_range: [0.0, 1.0],
-            gradient_max: 1.0,
-        },
-        components,
-        fit: None,
-    }
-}
-
+/// A component with colour (0.2, 0.7, 0.9) and opacity 0.7, so that both are seen to travel.
 fn comp(name: &str, w: f64, mean: [f64; 2], cov: [[f64; 2]; 2]) -> Component {
     Component {
-        name: name.into(),
-        weight: w,
-        mean,
-        covariance: cov,
         color: [0.2, 0.7, 0.9],
         opacity: 0.7,
-        visible: true,
+        ..component(name, w, mean, cov)
     }
 }
 
+/// Random covariances of major radius 10^-2.5 … 10^-0.5.
 fn random_cov(rng: &mut ChaCha8Rng, max_log_cond: f64) -> [[f64; 2]; 2] {
-    let r0 = 10f64.powf(rng.random_range(-2.5..-0.5));
-    let ratio = 10f64.powf(-0.5 * rng.random_range(0.0..max_log_cond));
-    compose([r0, r0 * ratio], rng.random_range(-PI..PI))
+    support::models::random_cov(rng, -2.5..-0.5, max_log_cond)
 }
 
 /// A suggestive model with components c0..c{k-1}, random means and covariances.
@@ -85,18 +70,6 @@ fn perturb(rng: &mut ChaCha8Rng, m: &Model) -> Model {
     out
 }
 
-fn norm(m: [[f64; 2]; 2]) -> f64 {
-    m.iter().flatten().fold(0.0f64, |a, v| a.max(v.abs()))
-}
-
-fn rel(a: [[f64; 2]; 2], b: [[f64; 2]; 2]) -> f64 {
-    let d = [
-        [a[0][0] - b[0][0], a[0][1] - b[0][1]],
-        [a[1][0] - b[1][0], a[1][1] - b[1][1]],
-    ];
-    norm(d) / norm(b)
-}
-
 /// Largest relative difference of means and covariances (and exact equality of everything
 /// that must travel unchanged), component by component.
 fn model_diff(a: &Model, b: &Model) -> f64 {
@@ -108,12 +81,12 @@ fn model_diff(a: &Model, b: &Model) -> f64 {
             (x.color, x.opacity, x.visible),
             (y.color, y.opacity, y.visible)
         );
-        let s = norm(y.covariance).sqrt();
+        let s = mat_norm(y.covariance).sqrt();
         let dm = (x.mean[0] - y.mean[0])
             .abs()
             .max((x.mean[1] - y.mean[1]).abs())
             / s;
-        worst = worst.max(dm).max(rel(x.covariance, y.covariance));
+        worst = worst.max(dm).max(mat_rel_diff(x.covariance, y.covariance));
         worst = worst.max((x.weight - y.weight).abs());
     }
     worst
@@ -143,7 +116,7 @@ fn transfer_matrix_maps_covariances() {
         let (s0, s1) = (random_cov(&mut rng, 4.0), random_cov(&mut rng, 4.0));
         let a = transfer_matrix(s0, s1).unwrap();
         assert_eq!(a[0][1], 0.0, "lower triangular");
-        worst = worst.max(rel(mul(mul(a, s0), t(a)), s1));
+        worst = worst.max(mat_rel_diff(mul(mul(a, s0), t(a)), s1));
     }
     assert!(worst <= 1e-12, "{worst:e}");
     assert!(transfer_matrix([[1.0, 2.0], [2.0, 1.0]], [[1.0, 0.0], [0.0, 1.0]]).is_none());
@@ -248,12 +221,12 @@ fn forward_then_backward_round_trips() {
                     capped += 1;
                     continue;
                 }
-                let s = norm(y.covariance).sqrt();
+                let s = mat_norm(y.covariance).sqrt();
                 let dm = (x.mean[0] - y.mean[0])
                     .abs()
                     .max((x.mean[1] - y.mean[1]).abs())
                     / s;
-                worst = worst.max(dm).max(rel(x.covariance, y.covariance));
+                worst = worst.max(dm).max(mat_rel_diff(x.covariance, y.covariance));
                 worst = worst.max((x.weight - y.weight).abs());
                 assert_eq!(
                     (&x.name, x.color, x.opacity, x.visible),
@@ -322,7 +295,7 @@ fn direct_transfer_keeps_offset_and_shape() {
         mt[1] + a[1][0] * d[0] + a[1][1] * d[1],
     ];
     assert!((m[0] - want[0]).abs() <= 1e-15 && (m[1] - want[1]).abs() <= 1e-15);
-    assert!(rel(s, mul(mul(a, adj.1), t(a))) <= 1e-14);
+    assert!(mat_rel_diff(s, mul(mul(a, adj.1), t(a))) <= 1e-14);
 }
 
 /// Stiff covariances (condition 1e10) with unrelated orientations at the two steps, the
@@ -349,7 +322,7 @@ fn stiff_covariances_stay_spd() {
                 Etf::from_component(c).unwrap_or_else(|e| panic!("{:?}: {e}", c.covariance));
             }
             if mode == Transfer::Coherent {
-                worst = worst.max(rel(
+                worst = worst.max(mat_rel_diff(
                     fwd.components[1].covariance,
                     m1.components[0].covariance,
                 ));
@@ -421,7 +394,7 @@ fn stiff_series_round_trips() {
         }
         let back = propagate_edits(&series, 7, &out[7], Transfer::Coherent).unwrap();
         for (x, y) in back[0].components.iter().zip(&adj.components) {
-            worst = worst.max(rel(x.covariance, y.covariance));
+            worst = worst.max(mat_rel_diff(x.covariance, y.covariance));
         }
     }
     assert!(worst <= 1e-6, "{worst:e}");

@@ -3,28 +3,23 @@
 //! EM without atoms falls short of voxel EM, and the accelerated EM's fixed points.
 #![allow(clippy::unwrap_used, clippy::needless_range_loop)]
 
-use voxmix::features::{find_atoms, Atom, Histogram2D};
+mod support;
+
+use support::models::{gaussian, histogram, truth4};
+use voxmix::features::{find_atoms, Atom};
 use voxmix::gmm::synth::{quantize, sample_mixture};
 use voxmix::gmm::*;
 use voxmix::pipeline::{coarse_levels, coarse_to_fine_greedy};
-
-fn g(m: [f64; 2], c: [f64; 3]) -> Gaussian2 {
-    Gaussian2::new(m, c).unwrap()
-}
 
 fn blob() -> Mixture {
     Mixture::new(
         vec![0.6, 0.4],
         vec![
-            g([100.0 / 255.0, 0.007], [2e-5, 3e-6, 9e-6]),
-            g([0.5, 0.3], [0.02, 0.0, 0.02]),
+            gaussian([100.0 / 255.0, 0.007], [2e-5, 3e-6, 9e-6]),
+            gaussian([0.5, 0.3], [0.02, 0.0, 0.02]),
         ],
     )
     .unwrap()
-}
-
-fn hist(points: &[[f64; 2]], bins: usize) -> Histogram2D {
-    Histogram2D::from_points(points, [bins, bins])
 }
 
 fn f32s(points: &[[f64; 2]]) -> Vec<[f32; 2]> {
@@ -60,7 +55,7 @@ fn find_atoms_counts_exactly_and_skips_lonely_vectors() {
         .expect("the spike is an atom");
     assert_eq!(a.count, want);
     // Every atom's count is exact and at least the threshold; none is alone in its bin.
-    let h = hist(&pts, 256);
+    let h = histogram(&pts, 256);
     for a in &atoms {
         let c = pts.iter().filter(|p| **p == a.at).count() as f64;
         assert_eq!(a.count, c, "{a:?}");
@@ -155,7 +150,7 @@ fn find_atoms_sampled_first_pass_keeps_exact_counts() {
 fn atom_groups_are_exact() {
     let (pts, spike) = spiky(20_000, 2);
     let other = [spike[0], f64::from(0.0035f32)];
-    let h = hist(&pts, 256);
+    let h = histogram(&pts, 256);
     let b = h.bin_of(spike);
     assert_eq!(h.bin_of(other), b, "the test needs both vectors in one bin");
     let atoms = find_atoms(&f32s(&pts), [256, 256], 100.0);
@@ -171,7 +166,7 @@ fn atom_groups_are_exact() {
     for i in 0..50 {
         pts2.push([spike[0] + 1e-4 * (i % 7) as f64, 2e-3 * (i % 3) as f64]);
     }
-    let h2 = hist(&pts2, 256);
+    let h2 = histogram(&pts2, 256);
     let atoms2 = find_atoms(&f32s(&pts2), [256, 256], 100.0);
     let gd = GroupedData::from_histogram_atoms(&h2, &atoms2).unwrap();
     let plain = GroupedData::from_histogram(&h2).unwrap();
@@ -225,7 +220,7 @@ fn atom_groups_are_exact() {
 #[test]
 fn atoms_let_grouped_em_collapse_onto_a_uint8_spike() {
     let (pts, spike) = spiky(30_000, 3);
-    let h = hist(&pts, 256);
+    let h = histogram(&pts, 256);
     let atoms = find_atoms(&f32s(&pts), [256, 256], 1e-3 * pts.len() as f64);
     let p = EmParams::new(3).check().unwrap();
     let run = |gd: &mut GroupedData| {
@@ -271,8 +266,8 @@ fn overrelaxed_em_matches_plain_em_in_fewer_iterations() {
     let truth = Mixture::new(
         vec![0.5, 0.5],
         vec![
-            g([0.45, 0.5], [0.004, 0.001, 0.003]),
-            g([0.55, 0.52], [0.003, -0.0005, 0.004]),
+            gaussian([0.45, 0.5], [0.004, 0.001, 0.003]),
+            gaussian([0.55, 0.52], [0.003, -0.0005, 0.004]),
         ],
     )
     .unwrap();
@@ -280,8 +275,8 @@ fn overrelaxed_em_matches_plain_em_in_fewer_iterations() {
     let init = Mixture::new(
         vec![0.5, 0.5],
         vec![
-            g([0.3, 0.4], [0.01, 0.0, 0.01]),
-            g([0.7, 0.6], [0.01, 0.0, 0.01]),
+            gaussian([0.3, 0.4], [0.01, 0.0, 0.01]),
+            gaussian([0.7, 0.6], [0.01, 0.0, 0.01]),
         ],
     )
     .unwrap();
@@ -312,24 +307,15 @@ fn overrelaxed_em_matches_plain_em_in_fewer_iterations() {
 /// quality (exact log-likelihood within 5e-3) on a smooth mixture.
 #[test]
 fn coarse_to_fine_greedy_matches_direct_greedy() {
-    let truth = Mixture::new(
-        vec![0.4, 0.25, 0.2, 0.15],
-        vec![
-            g([0.2, 0.15], [0.002, 0.0005, 0.001]),
-            g([0.75, 0.2], [0.003, -0.001, 0.002]),
-            g([0.5, 0.8], [0.002, 0.0, 0.001]),
-            g([0.3, 0.6], [0.0008, 0.0003, 0.0015]),
-        ],
-    )
-    .unwrap();
+    let truth = truth4();
     let (pts, _) = sample_mixture(&truth, 40_000, 5);
-    let h = hist(&pts, 256);
+    let h = histogram(&pts, 256);
     let levels = coarse_levels(&h);
     assert_eq!(
         levels.iter().map(|l| l.bins[0]).collect::<Vec<_>>(),
         vec![128, 64]
     );
-    assert!(coarse_levels(&hist(&pts, 64)).is_empty());
+    assert!(coarse_levels(&histogram(&pts, 64)).is_empty());
     let p = EmParams::new(4).check().unwrap();
     let direct = greedy_em(
         &mut GroupedData::from_histogram(&h).unwrap(),

@@ -2,43 +2,25 @@
 //! weights, grouped ≈ point EM, recovery of known mixtures, greedy EM.
 #![allow(clippy::unwrap_used, clippy::needless_range_loop)]
 
+mod support;
+
 use std::ops::ControlFlow;
+use support::models::{gaussian, histogram, truth4};
 
 use voxmix::features::Histogram2D;
 use voxmix::gmm::synth::sample_mixture;
 use voxmix::gmm::*;
 
-fn g(m: [f64; 2], c: [f64; 3]) -> Gaussian2 {
-    Gaussian2::new(m, c).unwrap()
-}
-
 fn truth3() -> Mixture {
     Mixture::new(
         vec![0.5, 0.3, 0.2],
         vec![
-            g([0.25, 0.2], [0.004, 0.001, 0.002]),
-            g([0.7, 0.3], [0.003, -0.0015, 0.004]),
-            g([0.45, 0.75], [0.002, 0.0, 0.001]),
+            gaussian([0.25, 0.2], [0.004, 0.001, 0.002]),
+            gaussian([0.7, 0.3], [0.003, -0.0015, 0.004]),
+            gaussian([0.45, 0.75], [0.002, 0.0, 0.001]),
         ],
     )
     .unwrap()
-}
-
-fn truth4() -> Mixture {
-    Mixture::new(
-        vec![0.4, 0.25, 0.2, 0.15],
-        vec![
-            g([0.2, 0.15], [0.002, 0.0005, 0.001]),
-            g([0.75, 0.2], [0.003, -0.001, 0.002]),
-            g([0.5, 0.8], [0.002, 0.0, 0.001]),
-            g([0.3, 0.6], [0.0008, 0.0003, 0.0015]),
-        ],
-    )
-    .unwrap()
-}
-
-fn hist(points: &[[f64; 2]], bins: usize) -> Histogram2D {
-    Histogram2D::from_points(points, [bins, bins])
 }
 
 /// Best permutation match: max over components of the mean distance, and the matching.
@@ -315,7 +297,7 @@ fn grouped_bound_is_below_exact_and_tight_for_point_bins() {
     let mix = truth3();
     let (pts, _) = sample_mixture(&mix, 20_000, 3);
     let exact = exact_loglik_per_voxel(&pts, &mix).unwrap();
-    let mut gd = GroupedData::from_histogram(&hist(&pts, 32)).unwrap();
+    let mut gd = GroupedData::from_histogram(&histogram(&pts, 32)).unwrap();
     let st = gd.accumulate(&mix, &mix.means()).unwrap();
     let bound = st.loglik / st.weight;
     assert!(bound <= exact + 1e-12, "bound {bound} > exact {exact}");
@@ -373,7 +355,7 @@ fn moments_through_the_trait() {
     assert!((m.mean[0] - mean[0]).abs() < 1e-14 && (m.mean[1] - mean[1]).abs() < 1e-14);
     assert!((m.cov[1] - cxy).abs() < 1e-14);
     // Grouped moments include within-bin scatter, so they equal the point moments.
-    let mg = data_moments(&mut GroupedData::from_histogram(&hist(&pts, 16)).unwrap()).unwrap();
+    let mg = data_moments(&mut GroupedData::from_histogram(&histogram(&pts, 16)).unwrap()).unwrap();
     for e in 0..3 {
         assert!(
             (mg.cov[e] - m.cov[e]).abs() < 1e-12,
@@ -388,9 +370,9 @@ fn rough_init() -> Mixture {
     Mixture::new(
         vec![1.0, 1.0, 1.0],
         vec![
-            g([0.3, 0.3], [0.01, 0.0, 0.01]),
-            g([0.6, 0.3], [0.01, 0.0, 0.01]),
-            g([0.5, 0.6], [0.01, 0.0, 0.01]),
+            gaussian([0.3, 0.3], [0.01, 0.0, 0.01]),
+            gaussian([0.6, 0.3], [0.01, 0.0, 0.01]),
+            gaussian([0.5, 0.6], [0.01, 0.0, 0.01]),
         ],
     )
     .unwrap()
@@ -412,7 +394,7 @@ fn loglik_is_monotone_points_and_groups() {
     }
     assert!(r.loglik_trace.last().unwrap() > &(r.loglik_trace[0] + 0.1));
     let rg = run_em(
-        &mut GroupedData::from_histogram(&hist(&pts, 64)).unwrap(),
+        &mut GroupedData::from_histogram(&histogram(&pts, 64)).unwrap(),
         rough_init(),
         &p,
     );
@@ -535,7 +517,7 @@ fn grouped_em_on_fine_histogram_matches_point_em() {
     let p = EmParams::new(3).tol(1e-9).check().unwrap();
     let a = run_em(&mut PointData::new(&pts, None).unwrap(), rough_init(), &p);
     let b = run_em(
-        &mut GroupedData::from_histogram(&hist(&pts, 512)).unwrap(),
+        &mut GroupedData::from_histogram(&histogram(&pts, 512)).unwrap(),
         rough_init(),
         &p,
     );
@@ -576,7 +558,7 @@ fn recovers_known_mixture_groups() {
     let (pts, _) = sample_mixture(&t, 30_000, 12);
     let p = EmParams::new(3).n_init(3).check().unwrap();
     let r = fit(
-        &mut GroupedData::from_histogram(&hist(&pts, 128)).unwrap(),
+        &mut GroupedData::from_histogram(&histogram(&pts, 128)).unwrap(),
         &p,
         &mut no_progress,
     )
@@ -633,7 +615,7 @@ fn greedy_recovers_four_components_points() {
 fn greedy_recovers_four_components_groups() {
     let t = truth4();
     let (pts, _) = sample_mixture(&t, 30_000, 15);
-    let mut d = GroupedData::from_histogram(&hist(&pts, 128)).unwrap();
+    let mut d = GroupedData::from_histogram(&histogram(&pts, 128)).unwrap();
     let r = greedy_em(&mut d, GreedyTarget::K(4), &params(4), &mut no_progress).unwrap();
     assert_close(&t, &r.fit.mixture, 0.01, 0.15, 0.02);
 }
@@ -642,7 +624,7 @@ fn greedy_recovers_four_components_groups() {
 fn greedy_bic_selects_true_k() {
     let t = truth4();
     let (pts, _) = sample_mixture(&t, 20_000, 16);
-    let mut d = GroupedData::from_histogram(&hist(&pts, 128)).unwrap();
+    let mut d = GroupedData::from_histogram(&histogram(&pts, 128)).unwrap();
     let target = GreedyTarget::Auto {
         max_k: 8,
         criterion: Criterion::Bic,

@@ -4,20 +4,18 @@
 //! regularization. None may produce NaN or Inf.
 #![allow(clippy::unwrap_used, clippy::needless_range_loop)]
 
-use voxmix::features::Histogram2D;
+mod support;
+
+use support::models::{gaussian, histogram};
 use voxmix::gmm::synth::{quantize, sample_mixture};
 use voxmix::gmm::*;
-
-fn g(m: [f64; 2], c: [f64; 3]) -> Gaussian2 {
-    Gaussian2::new(m, c).unwrap()
-}
 
 fn two() -> Mixture {
     Mixture::new(
         vec![0.6, 0.4],
         vec![
-            g([0.3, 0.3], [0.004, 0.001, 0.003]),
-            g([0.7, 0.6], [0.003, -0.001, 0.004]),
+            gaussian([0.3, 0.3], [0.004, 0.001, 0.003]),
+            gaussian([0.7, 0.6], [0.003, -0.001, 0.004]),
         ],
     )
     .unwrap()
@@ -41,14 +39,6 @@ fn check(r: &FitResult) {
     assert_eq!(r.decrease_warnings, 0, "trace {:?}", r.loglik_trace);
 }
 
-fn hist(points: &[[f64; 2]], bins: usize) -> Histogram2D {
-    let mut h = Histogram2D::new([bins, bins]);
-    for p in points {
-        h.add(*p, 1.0);
-    }
-    h
-}
-
 fn p(k: usize) -> EmValidParams {
     EmParams::new(k).n_init(2).check().unwrap()
 }
@@ -61,7 +51,7 @@ fn component_collapses_onto_one_histogram_bin_of_quantized_data() {
     let mut pts = quantize(&blob, [256, 256]);
     let spike = [100.0 / 255.0, 0.0];
     pts.extend(std::iter::repeat_n(spike, 6_000));
-    let mut d = GroupedData::from_histogram(&hist(&pts, 256)).unwrap();
+    let mut d = GroupedData::from_histogram(&histogram(&pts, 256)).unwrap();
     let r = fit(&mut d, &p(3), &mut no_progress).unwrap();
     check(&r);
     let j = r
@@ -92,7 +82,7 @@ fn component_collapses_onto_one_histogram_bin_of_quantized_data() {
 #[test]
 fn component_losing_all_weight_is_reseeded_or_dropped() {
     let (pts, _) = sample_mixture(&two(), 5000, 2);
-    let far = g([5.0, 5.0], [1e-6, 0.0, 1e-6]);
+    let far = gaussian([5.0, 5.0], [1e-6, 0.0, 1e-6]);
     let init = Mixture::new(
         vec![0.4, 0.3, 0.3],
         vec![two().comps[0], two().comps[1], far],
@@ -176,7 +166,7 @@ fn background_77_percent_at_origin_collapses_to_reg_floor() {
     assert!(exact > 0.77 * (peak + r.mixture.weights[j].ln()) - 1.0);
     // Grouped EM agrees on the background component.
     let rg = fit(
-        &mut GroupedData::from_histogram(&hist(&pts, 128)).unwrap(),
+        &mut GroupedData::from_histogram(&histogram(&pts, 128)).unwrap(),
         &p(3),
         &mut no_progress,
     )
@@ -237,7 +227,7 @@ fn constant_second_axis() {
     let pts: Vec<[f64; 2]> = raw.iter().map(|q| [q[0], 0.25]).collect();
     for data in [
         &mut PointData::new(&pts, None).unwrap() as &mut dyn EmData,
-        &mut GroupedData::from_histogram(&hist(&pts, 128)).unwrap(),
+        &mut GroupedData::from_histogram(&histogram(&pts, 128)).unwrap(),
     ] {
         let r = fit(data, &p(2), &mut no_progress).unwrap();
         check(&r);
@@ -260,7 +250,7 @@ fn constant_second_axis() {
 #[test]
 fn all_features_in_one_bin() {
     let (raw, _) = sample_mixture(
-        &Mixture::single(g([0.53, 0.53], [1e-5, 0.0, 1e-5])),
+        &Mixture::single(gaussian([0.53, 0.53], [1e-5, 0.0, 1e-5])),
         3000,
         5,
     );
@@ -268,7 +258,7 @@ fn all_features_in_one_bin() {
         .iter()
         .map(|q| [q[0].clamp(0.5001, 0.5624), q[1].clamp(0.5001, 0.5624)])
         .collect();
-    let h = hist(&pts, 16);
+    let h = histogram(&pts, 16);
     assert_eq!(h.occupied().count(), 1);
     let b = h.occupied().next().unwrap();
     let mut d = GroupedData::from_histogram(&h).unwrap();
@@ -303,7 +293,11 @@ fn all_features_in_one_bin() {
 #[test]
 fn weights_1e_minus_9_versus_1() {
     let (a, _) = sample_mixture(&two(), 5000, 6);
-    let (b, _) = sample_mixture(&Mixture::single(g([0.9, 0.1], [1e-4, 0.0, 1e-4])), 1000, 7);
+    let (b, _) = sample_mixture(
+        &Mixture::single(gaussian([0.9, 0.1], [1e-4, 0.0, 1e-4])),
+        1000,
+        7,
+    );
     let mut pts = a.clone();
     pts.extend(&b);
     let w: Vec<f64> = (0..pts.len())
@@ -369,7 +363,7 @@ fn huge_weights_are_scale_invariant() {
 
 #[test]
 fn two_identical_components_at_init_stay_identical() {
-    let one = Mixture::single(g([0.5, 0.4], [0.01, 0.002, 0.005]));
+    let one = Mixture::single(gaussian([0.5, 0.4], [0.01, 0.002, 0.005]));
     let (pts, _) = sample_mixture(&one, 4000, 9);
     let dup = Mixture::new(vec![0.5, 0.5], vec![one.comps[0], one.comps[0]]).unwrap();
     let prm = EmParams::new(2).check().unwrap();

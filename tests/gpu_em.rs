@@ -1,7 +1,8 @@
 //! GPU EM pass (`glsl/gmm/estep.comp`) against an f64 evaluation of the same statistics.
 //! Guards: `gmm::gpu::GpuEmData::pass` for voxel chunks and histogram groups.
 
-mod common;
+mod support;
+use support as common;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -284,10 +285,7 @@ fn gpu_em_pass_matches_f64_on_groups() {
 fn gpu_em_matches_cpu_em_on_real_volume() {
     use voxmix::gmm::{self, EmData, EmParams, GreedyTarget, GroupedData, PointData};
     let ctx = common::gpu();
-    let path = std::path::Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/data/headsq.nrrd"
-    ));
+    let path = &support::headsq();
     let vol = voxmix::volume::open(path, &voxmix::volume::OpenOptions::default())
         .expect("shipped volume");
     let f = compute_features_gpu(

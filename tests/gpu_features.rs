@@ -1,7 +1,9 @@
 //! GPU feature space and histogram against their f64 CPU twins (docs/features.md).
 //! Guards: `glsl/features/features.comp`, `features::gpu`.
 
-mod common;
+mod support;
+use support as common;
+use support::volumes::random_volume;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -9,34 +11,6 @@ use voxmix::features::gpu::{compute_features_gpu, FeatureOptions};
 use voxmix::features::{compute_features_f64, Histogram2D};
 use voxmix::gpu::Format;
 use voxmix::volume::{Volume, VoxelData};
-
-/// A smooth field plus noise, quantized to u16: realistic gradients, many distinct values.
-fn random_volume(dims: [usize; 3], spacing: [f64; 3], seed: u64) -> Volume {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let n = dims[0] * dims[1] * dims[2];
-    let mut data = Vec::with_capacity(n);
-    let c: [f64; 3] = [rng.random(), rng.random(), rng.random()];
-    for k in 0..dims[2] {
-        for j in 0..dims[1] {
-            for i in 0..dims[0] {
-                let p = [
-                    i as f64 / dims[0] as f64,
-                    j as f64 / dims[1] as f64,
-                    k as f64 / dims[2] as f64,
-                ];
-                let r2: f64 = (0..3).map(|a| (p[a] - c[a]).powi(2)).sum();
-                let v = 30000.0 * (-4.0 * r2).exp() + 3000.0 * rng.random::<f64>();
-                data.push(v.round() as u16);
-            }
-        }
-    }
-    Volume {
-        dims,
-        spacing,
-        data: VoxelData::U16(data),
-        source: format!("random volume seed {seed}"),
-    }
-}
 
 fn max_abs_diff(gpu: &[[f32; 2]], cpu: &[[f64; 2]], axis: usize) -> f64 {
     gpu.iter()
@@ -205,10 +179,7 @@ fn gpu_histogram_edges_and_heavy_bins() {
 #[test]
 fn gpu_features_match_f64_on_real_volume() {
     let ctx = common::gpu();
-    let p = std::path::Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/data/headsq.nrrd"
-    ));
+    let p = &support::headsq();
     let vol =
         voxmix::volume::open(p, &voxmix::volume::OpenOptions::default()).expect("shipped volume");
     let cpu = compute_features_f64(&vol, None, None).expect("cpu");

@@ -2,7 +2,9 @@
 //! same step (docs/image-model.md), empty-space skipping within its stated bound, and stiff ETFs.
 //! Guards: `render::gpu`, `glsl/common/etf.glsl`, `glsl/common/camera.glsl`.
 
-mod common;
+mod support;
+use support as common;
+use support::volumes::blob_volume;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -12,38 +14,7 @@ use voxmix::render::camera::{Camera, Projection};
 use voxmix::render::cpu::{self, CpuParams, FeatureVolume, Integration};
 use voxmix::render::gpu::{GpuRenderer, GpuScene, RenderSettings};
 use voxmix::tf::Etf;
-use voxmix::volume::{Volume, VoxelData};
-
-fn blob_volume(dims: [usize; 3], spacing: [f64; 3], seed: u64) -> Volume {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let centres: Vec<[f64; 3]> = (0..3)
-        .map(|_| [rng.random(), rng.random(), rng.random()])
-        .collect();
-    let mut data = Vec::new();
-    for k in 0..dims[2] {
-        for j in 0..dims[1] {
-            for i in 0..dims[0] {
-                let p = [
-                    (i as f64 + 0.5) / dims[0] as f64,
-                    (j as f64 + 0.5) / dims[1] as f64,
-                    (k as f64 + 0.5) / dims[2] as f64,
-                ];
-                let mut v = 0.0;
-                for (n, c) in centres.iter().enumerate() {
-                    let r2: f64 = (0..3).map(|a| (p[a] - c[a]).powi(2)).sum();
-                    v += (n as f64 + 1.0) * (-12.0 * r2).exp();
-                }
-                data.push(v as f32);
-            }
-        }
-    }
-    Volume {
-        dims,
-        spacing,
-        data: VoxelData::F32(data),
-        source: format!("blobs {seed}"),
-    }
-}
+use voxmix::volume::Volume;
 
 fn etfs() -> Vec<Etf> {
     vec![

@@ -3,7 +3,9 @@
 //! and `series score` (the measurement itself: `tools/series-shells`).
 #![allow(clippy::unwrap_used)]
 
-mod common;
+mod support;
+use support as common;
+use support::volumes::from_fn;
 
 use voxmix::features::compute_features_f64;
 use voxmix::gmm::model::Model;
@@ -14,15 +16,6 @@ use voxmix::series::{
     fit_series, glob_match, natural_cmp, shared_normalization, Init, Series, SeriesFitOptions,
 };
 use voxmix::volume::{OpenOptions, Volume, VoxelData};
-
-fn vol(dims: [usize; 3], f: impl Fn(usize) -> f32) -> Volume {
-    Volume {
-        dims,
-        spacing: [1.0; 3],
-        data: VoxelData::F32((0..dims[0] * dims[1] * dims[2]).map(f).collect()),
-        source: "test".into(),
-    }
-}
 
 #[test]
 fn names_and_patterns() {
@@ -58,7 +51,7 @@ fn open_folder_glob_and_mismatch() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     for t in [0usize, 1, 2, 10] {
-        let v = vol([4, 3, 2], |i| (i + t) as f32);
+        let v = from_fn([4, 3, 2], |i| (i + t) as f32);
         write_nrrd(&d.join(format!("s_t{t}.nrrd")), &v, t % 2 == 0).unwrap();
     }
     std::fs::write(d.join("notes.txt"), "not a volume").unwrap();
@@ -72,14 +65,19 @@ fn open_folder_glob_and_mismatch() {
     assert_eq!(g.load(2).unwrap().value_f64(0), 2.0);
     assert!(Series::open(&d.join("x*.nrrd"), &o).is_err());
     // Other dims: the error names the offending file.
-    write_nrrd(&d.join("s_t11.nrrd"), &vol([4, 3, 3], |i| i as f32), true).unwrap();
+    write_nrrd(
+        &d.join("s_t11.nrrd"),
+        &from_fn([4, 3, 3], |i| i as f32),
+        true,
+    )
+    .unwrap();
     let e = Series::open(d, &o).err().unwrap().to_string();
     assert!(e.contains("s_t11.nrrd") && e.contains("4×3×3"), "{e}");
     // Other type.
     std::fs::remove_file(d.join("s_t11.nrrd")).unwrap();
     let u8v = Volume {
         data: VoxelData::U8(vec![1; 24]),
-        ..vol([4, 3, 2], |_| 0.0)
+        ..from_fn([4, 3, 2], |_| 0.0)
     };
     write_nrrd(&d.join("s_t12.nrrd"), &u8v, false).unwrap();
     let e = Series::open(d, &o).err().unwrap().to_string();
@@ -108,9 +106,9 @@ fn shared_normalization_is_over_all_steps() {
     // Step 1 has the steepest gradient, step 2 the largest value, step 0 the smallest.
     let d = [9, 8, 7];
     let steps = vec![
-        vol(d, |i| -1.0 + (i % 9) as f32 * 0.1),
-        vol(d, |i| if i % 9 < 4 { 0.0 } else { 2.0 }),
-        vol(d, |i| 3.0 + ((i / 9) % 8) as f32 * 0.01),
+        from_fn(d, |i| -1.0 + (i % 9) as f32 * 0.1),
+        from_fn(d, |i| if i % 9 < 4 { 0.0 } else { 2.0 }),
+        from_fn(d, |i| 3.0 + ((i / 9) % 8) as f32 * 0.01),
     ];
     let s = Series::from_volumes(steps.clone()).unwrap();
     let mut calls = 0;
@@ -130,7 +128,7 @@ fn shared_normalization_is_over_all_steps() {
     // Step 1's steepest jump: 2/range over a central difference of 2 → 1/range... per unit.
     let want = (2.0 / (n.vmax - n.vmin)) / 2.0;
     assert!((n.gmax - want).abs() < 1e-6, "{} vs {want}", n.gmax);
-    let c = Series::from_volumes(vec![vol(d, |_| 1.0), vol(d, |_| 1.0)]).unwrap();
+    let c = Series::from_volumes(vec![from_fn(d, |_| 1.0), from_fn(d, |_| 1.0)]).unwrap();
     let e = shared_normalization(&c, None, &mut |_, _| {})
         .err()
         .unwrap()

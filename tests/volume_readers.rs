@@ -8,11 +8,12 @@
 //! f64. For raw/NRRD/MetaImage/VTK data they come from `tools/make-test-data.py` (Python's
 //! standard library only); for NIfTI from `nibabel.load(...).dataobj` (nibabel 5.5).
 
-mod volume_common;
+mod support;
 
 use std::path::Path;
 
-use volume_common::*;
+use support::data;
+use support::formats::*;
 use voxmix::volume::{
     self, Encoding, Endian, FileFormat, OpenOptions, RawSpec, Volume, VolumeError, VoxelData,
     VoxelType,

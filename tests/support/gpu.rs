@@ -1,6 +1,5 @@
-//! Shared helpers of the GPU tests: open the device with validation on (failing, never
-//! skipping, when none exists) and check that a test left no validation message or leak.
-#![allow(dead_code)]
+//! The GPU of the tests: open the device with validation on (failing, never skipping, when
+//! none exists) and check that a test left no validation message or leak.
 
 use voxmix::gpu::{Context, GpuOptions};
 

@@ -1,6 +1,5 @@
 //! Test-only writers for every format voxmix reads, so round trips need no external tools.
 //! Each writer follows the format's definition independently of the readers' code.
-#![allow(dead_code)]
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -18,14 +17,6 @@ pub const ALL_TYPES: [VoxelType; 8] = [
     VoxelType::F32,
     VoxelType::F64,
 ];
-
-/// Path of a file in the repository's test data (`tests/data/`); panics with a clear message
-/// when it is missing.
-pub fn data(rel: &str) -> PathBuf {
-    let p = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data")).join(rel);
-    assert!(p.exists(), "test data file missing: {}", p.display());
-    p
-}
 
 /// Seeded random voxels of type `t` including the type's extremes (finite only).
 pub fn random_data(t: VoxelType, n: usize, seed: u64) -> VoxelData {
