@@ -1,7 +1,7 @@
 //! GPU EM pass (`glsl/gmm/estep.comp`) against an f64 evaluation of the same statistics.
 //! Guards: `gmm::gpu::GpuEmData::pass` for voxel chunks and histogram groups.
 
-mod common;
+mod support;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -91,7 +91,7 @@ fn comps(rng: &mut ChaCha8Rng, k: usize) -> Vec<PassComponent> {
 /// Voxel EM statistics over several feature chunks, K = 1, 3, 8, 16.
 #[test]
 fn gpu_em_pass_matches_f64_on_voxels() {
-    let ctx = common::gpu();
+    let ctx = support::gpu();
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     let dims = [48usize, 40, 36];
     let data: Vec<f32> = (0..dims.iter().product::<usize>())
@@ -155,14 +155,14 @@ fn gpu_em_pass_matches_f64_on_voxels() {
     assert!(em.pass(&[]).is_err());
     drop(em);
     drop(f);
-    common::assert_clean(&ctx);
+    support::assert_clean(&ctx);
 }
 
 /// Odd voxel counts per chunk: the shader reads voxels in pairs, so the last voxel of every
 /// odd-sized chunk takes a separate path that must be counted exactly once.
 #[test]
 fn gpu_em_pass_handles_odd_chunks() {
-    let ctx = common::gpu();
+    let ctx = support::gpu();
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     // 37 × 29 voxels per slice (odd), 3 slices per slab, 23 slices: chunks of 3219 voxels and
     // a last one of 2 slices (2146, even).
@@ -217,13 +217,13 @@ fn gpu_em_pass_handles_odd_chunks() {
         }
     }
     drop(f);
-    common::assert_clean(&ctx);
+    support::assert_clean(&ctx);
 }
 
 /// Grouped pass over histogram bins (within-bin covariance correction included).
 #[test]
 fn gpu_em_pass_matches_f64_on_groups() {
-    let ctx = common::gpu();
+    let ctx = support::gpu();
     let mut rng = ChaCha8Rng::seed_from_u64(6);
     let mut h = voxmix::features::Histogram2D::new([32, 32]);
     for _ in 0..20000 {
@@ -273,20 +273,17 @@ fn gpu_em_pass_matches_f64_on_groups() {
     assert!(
         GpuEmData::from_groups(&ctx, std::iter::once((0.0, [0.5, 0.5], [0.0; 3])), 16).is_err()
     );
-    common::assert_clean(&ctx);
+    support::assert_clean(&ctx);
 }
 
 /// Full EM on the GPU against the f64 CPU EM from the same start on a real volume (the
 /// shipped CT head): parameters after one iteration within 1e-5, and the converged exact
-/// log-likelihood per voxel within 1e-5 nats (the acceptance bound).
+/// log-likelihood per voxel within 1e-5 nats.
 #[test]
 fn gpu_em_matches_cpu_em_on_real_volume() {
     use voxmix::gmm::{self, EmData, EmParams, GreedyTarget, GroupedData, PointData};
-    let ctx = common::gpu();
-    let path = std::path::Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/data/headsq.nrrd"
-    ));
+    let ctx = support::gpu();
+    let path = &support::headsq();
     let vol = voxmix::volume::open(path, &voxmix::volume::OpenOptions::default())
         .expect("shipped volume");
     let f = compute_features_gpu(
@@ -370,5 +367,5 @@ fn gpu_em_matches_cpu_em_on_real_volume() {
     );
     drop(gpu);
     drop(f);
-    common::assert_clean(&ctx);
+    support::assert_clean(&ctx);
 }

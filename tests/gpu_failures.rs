@@ -8,7 +8,7 @@
 //! Guards: `gpu` (ownership, recorder, `Context::new`), `features::gpu`, `gmm::gpu`,
 //! `render::gpu`.
 
-mod common;
+mod support;
 
 use std::sync::{Arc, Mutex, MutexGuard};
 
@@ -168,7 +168,7 @@ fn features(ctx: &Context, vol: &Volume, keep: bool) -> Result<GpuFeatures, Stri
 #[test]
 fn feature_pass_frees_everything_on_every_failure() {
     let _serial = serial();
-    let ctx = common::gpu();
+    let ctx = support::gpu();
     let vol = blob_volume([12, 10, 11], 1);
     for staged in [false, true] {
         ctx.stage_transfers(staged);
@@ -189,7 +189,7 @@ fn feature_pass_frees_everything_on_every_failure() {
         }
     }
     ctx.stage_transfers(false);
-    common::assert_clean(&ctx);
+    support::assert_clean(&ctx);
     close(ctx);
 }
 
@@ -215,7 +215,7 @@ fn em_passes(em: &mut GpuEmData<'_>) -> Result<Vec<PassStats>, String> {
 #[test]
 fn em_pass_frees_everything_on_every_failure() {
     let _serial = serial();
-    let ctx = common::gpu();
+    let ctx = support::gpu();
     let vol = blob_volume([12, 10, 11], 2);
     let f = features(&ctx, &vol, true).expect("features");
     let h = f.histogram.clone().expect("histogram");
@@ -250,7 +250,7 @@ fn em_pass_frees_everything_on_every_failure() {
     }
     ctx.stage_transfers(false);
     drop(f);
-    common::assert_clean(&ctx);
+    support::assert_clean(&ctx);
     close(ctx);
 }
 
@@ -281,7 +281,7 @@ fn scene(ctx: &Context, vol: &Volume) -> Result<GpuScene, String> {
 #[test]
 fn render_pass_frees_everything_on_every_failure() {
     let _serial = serial();
-    let ctx = common::gpu();
+    let ctx = support::gpu();
     let vol = blob_volume([12, 10, 11], 3);
     let etfs = etfs();
     let settings = RenderSettings::new(Camera::default_for_box([12.0, 10.0, 11.0], 24, 20));
@@ -335,7 +335,7 @@ fn render_pass_frees_everything_on_every_failure() {
         assert!(frame_failures > 3, "{name}: the frame itself must fail too");
     }
     ctx.stage_transfers(false);
-    common::assert_clean(&ctx);
+    support::assert_clean(&ctx);
     close(ctx);
 }
 
@@ -345,7 +345,7 @@ fn render_pass_frees_everything_on_every_failure() {
 #[test]
 fn dropped_recorder_keeps_image_layouts_in_step() {
     let _serial = serial();
-    let ctx = common::gpu();
+    let ctx = support::gpu();
     let img = ctx
         .create_image(
             ImageDesc {
@@ -405,7 +405,7 @@ fn dropped_recorder_keeps_image_layouts_in_step() {
         ctx.validation().messages()
     );
     drop((img, out, staging, p));
-    common::assert_clean(&ctx);
+    support::assert_clean(&ctx);
     close(ctx);
 }
 

@@ -1,7 +1,9 @@
-//! GPU feature space and histogram against their f64 CPU twins (SPEC §2).
+//! GPU feature space and histogram against their f64 CPU twins (docs/features.md).
 //! Guards: `glsl/features/features.comp`, `features::gpu`.
 
-mod common;
+mod support;
+
+use support::volumes::random_volume;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -9,34 +11,6 @@ use voxmix::features::gpu::{compute_features_gpu, FeatureOptions};
 use voxmix::features::{compute_features_f64, Histogram2D};
 use voxmix::gpu::Format;
 use voxmix::volume::{Volume, VoxelData};
-
-/// A smooth field plus noise, quantized to u16: realistic gradients, many distinct values.
-fn random_volume(dims: [usize; 3], spacing: [f64; 3], seed: u64) -> Volume {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let n = dims[0] * dims[1] * dims[2];
-    let mut data = Vec::with_capacity(n);
-    let c: [f64; 3] = [rng.random(), rng.random(), rng.random()];
-    for k in 0..dims[2] {
-        for j in 0..dims[1] {
-            for i in 0..dims[0] {
-                let p = [
-                    i as f64 / dims[0] as f64,
-                    j as f64 / dims[1] as f64,
-                    k as f64 / dims[2] as f64,
-                ];
-                let r2: f64 = (0..3).map(|a| (p[a] - c[a]).powi(2)).sum();
-                let v = 30000.0 * (-4.0 * r2).exp() + 3000.0 * rng.random::<f64>();
-                data.push(v.round() as u16);
-            }
-        }
-    }
-    Volume {
-        dims,
-        spacing,
-        data: VoxelData::U16(data),
-        source: format!("random volume seed {seed}"),
-    }
-}
 
 fn max_abs_diff(gpu: &[[f32; 2]], cpu: &[[f64; 2]], axis: usize) -> f64 {
     gpu.iter()
@@ -49,7 +23,7 @@ fn max_abs_diff(gpu: &[[f32; 2]], cpu: &[[f64; 2]], axis: usize) -> f64 {
 /// the volume is cut into many slabs, with anisotropic spacing.
 #[test]
 fn gpu_features_match_f64_reference_across_slabs() {
-    let ctx = common::gpu();
+    let ctx = support::gpu();
     for (seed, dims, spacing, slab_bytes) in [
         (1u64, [37usize, 29, 23], [1.0, 1.0, 1.0], None),
         (2, [33, 40, 27], [0.7, 1.3, 2.1], Some(8 * 33 * 40 * 5)),
@@ -133,13 +107,13 @@ fn gpu_features_match_f64_reference_across_slabs() {
             "{moved} voxels changed bins"
         );
     }
-    common::assert_clean(&ctx);
+    support::assert_clean(&ctx);
 }
 
 /// A constant volume is an input error, not NaN features.
 #[test]
 fn gpu_features_reject_constant_volume() {
-    let ctx = common::gpu();
+    let ctx = support::gpu();
     let vol = Volume {
         dims: [4, 4, 4],
         spacing: [1.0; 3],
@@ -154,13 +128,13 @@ fn gpu_features_reject_constant_volume() {
         msg.contains("flat.raw") && msg.contains("constant"),
         "{msg}"
     );
-    common::assert_clean(&ctx);
+    support::assert_clean(&ctx);
 }
 
 /// Many voxels at the same extreme positions (bin edges 0 and 1) are counted exactly.
 #[test]
 fn gpu_histogram_edges_and_heavy_bins() {
-    let ctx = common::gpu();
+    let ctx = support::gpu();
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     let dims = [64usize, 64, 32];
     let data: Vec<u8> = (0..dims.iter().product::<usize>())
@@ -196,18 +170,15 @@ fn gpu_histogram_edges_and_heavy_bins() {
         }
     }
     drop(g);
-    common::assert_clean(&ctx);
+    support::assert_clean(&ctx);
 }
 
 /// GPU features of a real volume (the shipped CT head, anisotropic spacing 3.2×3.2×1.5)
 /// against the f64 reference: stated bounds 1e-5 on value' and 1e-4 on gradient'.
 #[test]
 fn gpu_features_match_f64_on_real_volume() {
-    let ctx = common::gpu();
-    let p = std::path::Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/data/headsq.nrrd"
-    ));
+    let ctx = support::gpu();
+    let p = &support::headsq();
     let vol =
         voxmix::volume::open(p, &voxmix::volume::OpenOptions::default()).expect("shipped volume");
     let cpu = compute_features_f64(&vol, None, None).expect("cpu");
@@ -242,7 +213,7 @@ fn gpu_features_match_f64_on_real_volume() {
     );
     assert!(moved <= 1e-3 * vol.len() as f64);
     drop(g);
-    common::assert_clean(&ctx);
+    support::assert_clean(&ctx);
 }
 
 /// Merging 2×2 bins of a histogram equals binning the same points at half the resolution.

@@ -1,8 +1,10 @@
 //! GPU ray caster (`glsl/render/raycast.comp`) against the f64 CPU reference renderer at the
-//! same step (SPEC §4), empty-space skipping within its stated bound, and stiff ETFs.
+//! same step (docs/image-model.md), empty-space skipping within its stated bound, and stiff ETFs.
 //! Guards: `render::gpu`, `glsl/common/etf.glsl`, `glsl/common/camera.glsl`.
 
-mod common;
+mod support;
+
+use support::volumes::blob_volume;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -12,38 +14,7 @@ use voxmix::render::camera::{Camera, Projection};
 use voxmix::render::cpu::{self, CpuParams, FeatureVolume, Integration};
 use voxmix::render::gpu::{GpuRenderer, GpuScene, RenderSettings};
 use voxmix::tf::Etf;
-use voxmix::volume::{Volume, VoxelData};
-
-fn blob_volume(dims: [usize; 3], spacing: [f64; 3], seed: u64) -> Volume {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let centres: Vec<[f64; 3]> = (0..3)
-        .map(|_| [rng.random(), rng.random(), rng.random()])
-        .collect();
-    let mut data = Vec::new();
-    for k in 0..dims[2] {
-        for j in 0..dims[1] {
-            for i in 0..dims[0] {
-                let p = [
-                    (i as f64 + 0.5) / dims[0] as f64,
-                    (j as f64 + 0.5) / dims[1] as f64,
-                    (k as f64 + 0.5) / dims[2] as f64,
-                ];
-                let mut v = 0.0;
-                for (n, c) in centres.iter().enumerate() {
-                    let r2: f64 = (0..3).map(|a| (p[a] - c[a]).powi(2)).sum();
-                    v += (n as f64 + 1.0) * (-12.0 * r2).exp();
-                }
-                data.push(v as f32);
-            }
-        }
-    }
-    Volume {
-        dims,
-        spacing,
-        data: VoxelData::F32(data),
-        source: format!("blobs {seed}"),
-    }
-}
+use voxmix::volume::Volume;
 
 fn etfs() -> Vec<Etf> {
     vec![
@@ -112,7 +83,7 @@ fn max_err(a: &[[f32; 4]], b: &voxmix::render::image::FloatImage) -> f64 {
 /// numeric, perspective and orthographic, RG32F and RG16 feature images.
 #[test]
 fn gpu_render_matches_cpu_reference() {
-    let ctx = common::gpu();
+    let ctx = support::gpu();
     let vol = blob_volume([40, 36, 30], [1.0, 1.2, 1.5], 3);
     let e = etfs();
     let mut r = GpuRenderer::new();
@@ -156,13 +127,13 @@ fn gpu_render_matches_cpu_reference() {
         }
     }
     drop(r);
-    common::assert_clean(&ctx);
+    support::assert_clean(&ctx);
 }
 
 /// Empty-space skipping skips bricks and changes no pixel by more than its bound.
 #[test]
 fn gpu_render_skipping_within_bound() {
-    let ctx = common::gpu();
+    let ctx = support::gpu();
     let vol = blob_volume([48, 48, 48], [1.0; 3], 8);
     let s = setup(&ctx, &vol, Format::Rg16Unorm);
     let e =
@@ -195,7 +166,7 @@ fn gpu_render_skipping_within_bound() {
     }
     drop(s);
     drop(r);
-    common::assert_clean(&ctx);
+    support::assert_clean(&ctx);
 }
 
 /// Stiff ETFs: extremely narrow and wide, huge and tiny opacities, near-singular covariance,
@@ -203,7 +174,7 @@ fn gpu_render_skipping_within_bound() {
 /// jitter) still within 2/255 of the CPU reference.
 #[test]
 fn gpu_render_stiff_etfs_never_nan() {
-    let ctx = common::gpu();
+    let ctx = support::gpu();
     let vol = blob_volume([24, 24, 24], [1.0; 3], 11);
     let s = setup(&ctx, &vol, Format::Rg32Float);
     let fv = FeatureVolume::new(s.dims, s.spacing, &s.feats).expect("fv");
@@ -284,14 +255,14 @@ fn gpu_render_stiff_etfs_never_nan() {
     }
     drop(s);
     drop(r);
-    common::assert_clean(&ctx);
+    support::assert_clean(&ctx);
 }
 
 /// Per-ETF culling with several narrow ETFs: skipping/culling on vs off differ by at most the
 /// tolerance, and culling actually removes ETF evaluations (bricks with partial masks).
 #[test]
 fn gpu_render_culling_within_bound() {
-    let ctx = common::gpu();
+    let ctx = support::gpu();
     let vol = blob_volume([48, 40, 44], [1.0, 1.1, 0.9], 21);
     let s = setup(&ctx, &vol, Format::Rg16Unorm);
     let e: Vec<Etf> = [(0.2, 0.3), (0.45, 0.5), (0.7, 0.25), (0.9, 0.1)]
@@ -339,7 +310,7 @@ fn gpu_render_culling_within_bound() {
     }
     drop(s);
     drop(r);
-    common::assert_clean(&ctx);
+    support::assert_clean(&ctx);
 }
 
 /// The exact box minimum of a quadratic form against a dense grid search.
@@ -389,7 +360,7 @@ fn quad_form_box_minimum_matches_brute_force() {
 fn gpu_render_counters_count_the_march() {
     use voxmix::render::camera::intersect_box;
     use voxmix::render::gpu::RayCounters;
-    let ctx = common::gpu();
+    let ctx = support::gpu();
     let vol = blob_volume([32, 28, 24], [1.0, 1.0, 1.25], 5);
     let s = setup(&ctx, &vol, Format::Rg16Unorm);
     let mut r = GpuRenderer::new();
@@ -439,7 +410,7 @@ fn gpu_render_counters_count_the_march() {
     assert!(c.skipped_steps > 0.0);
     drop(s);
     drop(r);
-    common::assert_clean(&ctx);
+    support::assert_clean(&ctx);
 }
 
 /// The per-segment cut-off puts an ETF exactly at its share of the skip budget, is capped at

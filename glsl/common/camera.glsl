@@ -1,5 +1,5 @@
 // SPDX-License-Identifier: MIT OR Apache-2.0
-// Camera rays (SPEC §5) and slab ray–box intersection, in world space (SPEC §1). Pure
+// Camera rays (docs/camera.md) and slab ray–box intersection, in world space (docs/formats.md). Pure
 // functions; the including shader supplies a `Camera` (e.g. in a uniform block or push
 // constants). Mirrors `voxmix::render::camera::{Camera::ray, intersect_box}`; the frame
 // (forward, right, up) is computed on the CPU by `Camera::frame` and packed by

@@ -5,7 +5,7 @@
 //     layout(std430, set = 0, binding = N) readonly buffer Etfs { Etf etfs[]; };
 //
 // Spaces: x = normalized feature (value', gradient'); z = W (x − μ) whitened, |z|² the
-// quadratic form. Lengths d in SPEC §1 units (the smallest voxel spacing).
+// quadratic form. Lengths d in length units (the smallest voxel spacing, docs/formats.md).
 //
 // Mirrored operation for operation by `voxmix::tf::shader` (f32 emulation, tested against
 // the f64 code in `voxmix::tf::etf`, whose docs derive the three branches).

@@ -1,5 +1,5 @@
 // SPDX-License-Identifier: MIT OR Apache-2.0
-// The feature space of SPEC §2 over one z-slab of a volume.
+// The feature space (docs/features.md) over one z-slab of a volume.
 // Input: value' (already min-max normalized on the host in f64) for the slab's layers plus
 // one halo layer on each side where they exist. Gradient: numpy.gradient semantics in units
 // of the smallest spacing (central differences inside, one-sided on border faces).
@@ -103,7 +103,7 @@ void main() {
         }
     }
     if (MODE == VX_FEATURES_MODE_GRADIENT_MAX) {
-        // Subgroup reduction first, one shared-memory step, a single barrier (LAVAPIPE.md).
+        // Subgroup reduction first, one shared-memory step, a single barrier: the cheapest reduction on lavapipe's subgroup-8 devices.
         float m = subgroupMax(local_max);
         if (subgroupElect()) s_max[gl_SubgroupID] = m;
         barrier();

@@ -11,7 +11,7 @@
 // fetches storage-buffer words lane by lane, so loads inside the voxel loop would dominate),
 // work is in log₂ units (exp2/log2 without the extra multiplies), two voxels are fetched
 // per 16-byte load, and four share one log2.
-// Spaces: normalized feature coordinates (SPEC §2).
+// Spaces: normalized feature coordinates (docs/features.md).
 #version 460
 #include "version.glsl"
 #include "shader_ids.glsl"

@@ -1,14 +1,14 @@
 // SPDX-License-Identifier: MIT OR Apache-2.0
-// ETF ray caster (SPEC §4–5): one ray per invocation, front-to-back compositing of the
+// ETF ray caster (docs/image-model.md, docs/camera.md): one ray per invocation, front-to-back compositing of the
 // extinction τ(x) = Σ_j τ_j(x) and emission Σ_j τ_j(x) c_j along the ray.
-// Phases: setup (camera ray, SPEC §5) → entry/exit (ray–box) → march over the sample
+// Phases: setup (camera ray, docs/camera.md) → entry/exit (ray–box) → march over the sample
 // points {brick lookup, sample, classify, composite, terminate, skip} → finalize
 // (background). Empty-space skipping and culling (SKIP, CULL) drop only what stays below the
 // skip bound derived in render::gpu. Analytic mode integrates each segment
 // between consecutive samples exactly for linearly varying features (etf.glsl, Wang et al.
 // eqs. 10–11); numeric mode evaluates τ at the segment start and absorbs exp(−τ·d).
-// Spaces: world (SPEC §1, box [0, extent]); texture = world / extent (voxel centres at
-// (i+0.5)/n, so clamp-to-edge sampling is SPEC §4's "clamped outside the centres");
+// Spaces: world (docs/formats.md, box [0, extent]); texture = world / extent (voxel centres at
+// (i+0.5)/n, so clamp-to-edge sampling clamps features outside the centres, docs/image-model.md);
 // lengths d in units of the smallest spacing.
 #version 460
 #include "version.glsl"
@@ -36,7 +36,7 @@ layout(binding = 2, rgba32f) uniform writeonly image2D target;
 // 0 marks a brick every ETF leaves below it (skipped whole when SKIP).
 layout(std430, binding = 3) readonly buffer Bricks { uint brick_active[]; };
 layout(std430, binding = 4) readonly buffer FrameBlock {
-    Camera camera;     // SPEC §5, packed by render::camera::CameraGpu
+    Camera camera;     // docs/camera.md, packed by render::camera::CameraGpu
     vec4 box;          // xyz extent; w: unit length (smallest spacing)
     vec4 background;   // rgba
     vec4 march;        // x: step (units), y: T threshold, z: jitter seed, w: shading ambient
@@ -145,7 +145,7 @@ void main() {
                     for (uint j = 0u; j < NUM_ETF; ++j) zb[j] = etf_whiten(E[j], xb);
                 }
                 if (open_seg) {
-                    float d = (t - t_prev) / unit;    // segment length in SPEC units
+                    float d = (t - t_prev) / unit;    // segment length in length units
                     // classify (ETFs culled for this brick add nothing: their bound is part
                     // of the skip tolerance; see render::gpu)
                     float depth = 0.0;

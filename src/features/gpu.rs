@@ -248,7 +248,7 @@ fn make_pipeline(
     })
 }
 
-/// Computes SPEC §2's features of `vol` on the GPU (see the module docs).
+/// Computes the features of `vol` (`docs/features.md`) on the GPU (see the module docs).
 ///
 /// # Errors
 /// Constant volumes, data too large for the device, GPU failures.

@@ -30,7 +30,7 @@
 //!   (`EtfGpu::cull_q`, the shader's existing far-segment test with a lower threshold).
 //!
 //! Each (ETF, segment) pair is dropped at most once and only where τ_j < ε/n, so the optical
-//! depth left out along a ray is Δ ≤ ε·L (L: ray length in the box, SPEC units). Front-to-back
+//! depth left out along a ray is Δ ≤ ε·L (L: ray length in the box, in length units, `docs/formats.md#length-unit`). Front-to-back
 //! compositing is the colour of a ray's first interaction, with competing exponential clocks
 //! per ETF (a pre-integrated segment interacts with probability 1 − e^{−R} and takes colour
 //! c_j with probability R_j/R), so dropping clocks of total depth Δ changes the first
@@ -109,7 +109,7 @@ pub struct RenderSettings {
     pub ambient: f64,
     /// Per-pixel jitter of the first sample with this seed.
     pub jitter: Option<u32>,
-    /// Early termination when transmittance drops below this (SPEC §4: ≤ 1e-3).
+    /// Early termination when transmittance drops below this (`docs/image-model.md#step-and-early-termination`: ≤ 1e-3).
     pub min_transmittance: f64,
     /// Background RGBA (default opaque black).
     pub background: [f64; 4],
@@ -122,7 +122,7 @@ pub struct RenderSettings {
 }
 
 impl RenderSettings {
-    /// Verification defaults of SPEC §4: analytic, step 0.5, no shading, no jitter, T < 1e-3,
+    /// Verification defaults (`docs/image-model.md`): analytic, step 0.5, no shading, no jitter, T < 1e-3,
     /// black background, skipping with error ≤ [`DEFAULT_SKIP_TOLERANCE`].
     pub fn new(camera: Camera) -> Self {
         Self {
@@ -233,7 +233,7 @@ impl GpuScene {
         Ok(())
     }
 
-    /// Box diagonal in SPEC length units.
+    /// Box diagonal in length units (`docs/formats.md#length-unit`).
     pub fn diagonal_units(&self) -> f64 {
         (self.extent.iter().map(|e| e * e).sum::<f64>()).sqrt() / self.unit
     }

@@ -1,5 +1,5 @@
 //! `voxmix series score`: balanced accuracy, per step, of one or more folders of step models
-//! against a ground-truth label series — the measurement behind issue 5's comparisons
+//! against a ground-truth label series — the measurement behind the series comparisons
 //! (individual vs incremental classification, coherent vs direct propagation), available to
 //! anyone with a labelled series instead of living in a test.
 //!
