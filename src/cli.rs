@@ -112,7 +112,8 @@ impl Cli {
 /// How to read a volume; raw layouts for headerless files.
 #[derive(Args, Debug, Clone, Default)]
 pub struct VolumeArgs {
-    /// The volume: .nrrd/.nhdr, .nii/.nii.gz, .mhd/.mha, .vtk, or raw (.raw, .raw.gz).
+    /// The volume: .nrrd/.nhdr, .nii/.nii.gz (NIfTI-1/2), .mhd/.mha, .vtk, DICOM (a folder
+    /// of slices or a multi-frame .dcm), or raw (.raw, .raw.gz).
     pub volume: PathBuf,
     /// Raw layout: dims as X,Y,Z (or XxYxZ).
     #[arg(long, value_name = "X,Y,Z")]
@@ -135,6 +136,9 @@ pub struct VolumeArgs {
     /// Most memory a load may use, in MiB (default: 3/4 of RAM).
     #[arg(long, value_name = "MiB")]
     pub max_memory: Option<u64>,
+    /// DICOM folder with several series: the SeriesInstanceUID to read.
+    #[arg(long, value_name = "UID")]
+    pub series_uid: Option<String>,
 }
 
 #[derive(Args, Debug)]
@@ -204,6 +208,7 @@ impl VolumeArgs {
             o.max_bytes = m.saturating_mul(1 << 20);
         }
         o.field.clone_from(&self.field);
+        o.series_uid.clone_from(&self.series_uid);
         match (&self.dims, &self.voxel_type) {
             (Some(d), Some(t)) => {
                 let dims = volume::parse_dims_arg(d).with_context(|| {
@@ -293,40 +298,22 @@ fn cmd_devices() -> Result<()> {
 
 fn cmd_info(a: &InfoArgs) -> Result<()> {
     let o = a.vol.options()?;
-    let h = volume::probe(&a.vol.volume, &o)?;
-    let vol = volume::open(&a.vol.volume, &o)?;
-    let (lo, hi) = vol.value_range();
-    let n = vol.len() as u64;
-    // What voxmix will hold: the voxels, per-voxel features (2 × f32) for voxel EM, the
-    // unorm16×2 feature image for rendering.
-    let features_bytes = 8 * n;
-    let image_bytes = 4 * n;
+    let d = volume::describe(&a.vol.volume, &o)?;
+    // What voxmix will hold per volume: the voxels, per-voxel features (2 × f32) for voxel
+    // EM, the unorm16×2 feature image for rendering.
+    let n = d.header.voxels_per_step();
+    let (features_bytes, image_bytes) = (8 * n, 4 * n);
     if a.json {
-        let j = serde_json::json!({
-            "file": a.vol.volume.display().to_string(),
-            "format": h.format.name(),
-            "dims": vol.dims,
-            "spacing": vol.spacing,
-            "voxel_type": vol.data.voxel_type().name(),
-            "stored_type": h.stored_type.name(),
-            "endian": h.endian.name(),
-            "encoding": h.encoding.name(),
-            "value_range": [lo, hi],
-            "voxels": n,
-            "memory": {"voxels": h.memory_bytes(), "features": features_bytes, "feature_image": image_bytes},
-        });
+        let mut j = d.to_json();
+        j["memory"]["features"] = features_bytes.into();
+        j["memory"]["feature_image"] = image_bytes.into();
         println!("{}", serde_json::to_string_pretty(&j)?);
         return Ok(());
     }
-    let text = h.to_string();
-    print!("{text}");
-    if !text.ends_with('\n') {
-        println!();
-    }
-    println!("range:    [{lo}, {hi}]");
+    println!("{d}");
     println!(
         "needs:    voxels {} + per-voxel features {} (voxel EM) + feature image {} (rendering)",
-        volume::human_bytes(h.memory_bytes()),
+        volume::human_bytes(d.header.memory_bytes() / d.header.steps.max(1) as u64),
         volume::human_bytes(features_bytes),
         volume::human_bytes(image_bytes)
     );

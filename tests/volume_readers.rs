@@ -838,8 +838,8 @@ fn unknown_type_encoding_and_fields() {
         ),
         (base.replace("type: uchar", "type: int64"), "64-bit"),
         (
-            base.replace("encoding: raw", "encoding: bzip2"),
-            "`bzip2` is not supported",
+            base.replace("encoding: raw", "encoding: hex"),
+            "`hex` is not supported",
         ),
         (
             base.replace("encoding: raw", "encoding: rot13"),
@@ -880,7 +880,7 @@ fn unknown_type_encoding_and_fields() {
     }
     let p = write(dir.path(), "noblank.nrrd", base.as_bytes());
     assert!(msg(&p, &o).contains("no `data file`"));
-    // NIfTI: unsupported datatype and NIfTI-2.
+    // NIfTI: unsupported datatype and a NIfTI-2 size with a NIfTI-1 header.
     let mut b = nifti_bytes(&[2, 2, 2], &VoxelData::U8(vec![0; 8]), NiftiOpts::default());
     b[70..72].copy_from_slice(&1024i16.to_le_bytes());
     let p = write(dir.path(), "i64.nii", &b);
@@ -1279,10 +1279,18 @@ fn detection_by_content_and_probe_fields() {
         b"<?xml version=\"1.0\"?>\n<VTKFile type=\"ImageData\">\n",
     );
     assert!(msg(&p, &o).contains("VTK XML"));
-    let e = volume::open(&shared("pydicom_emri_small/emri_small.dcm"), &o)
-        .err()
-        .map(|e| e.to_string());
-    assert!(e.is_some_and(|m| m.contains("DICOM")));
+    // DICOM is detected by its preamble whatever the name.
+    let dcm = std::fs::read(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/data/dicom/emri_small.dcm"
+    ))
+    .expect("tests/data/dicom/emri_small.dcm");
+    let p = write(dir.path(), "mr.img0", &dcm);
+    assert_eq!(volume::detect(&p, &o).ok(), Some(FileFormat::Dicom));
+    assert_eq!(
+        volume::open(&p, &o).ok().map(|v| v.dims),
+        Some([64, 64, 10])
+    );
 }
 
 #[test]

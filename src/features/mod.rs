@@ -9,6 +9,12 @@
 //! sample (numpy refuses such an axis; a 2D slice stack is still a valid volume here).
 //! gradient' = |∇value'| / max|∇value'|, 0 everywhere when the max is 0.
 //!
+//! Missing voxels (NaN/Inf, kept by [`crate::volume::InvalidPolicy::Mask`]) are left out:
+//! the value range is that of the finite voxels, a finite voxel next to a missing one takes
+//! the one-sided difference away from it (as on a border face; 0 when both neighbours on an
+//! axis are missing), missing voxels get the features (0, 0), no part in gmax, and
+//! [`Features64::valid`] marks them so histograms and fits skip them.
+//!
 //! [`compute_features_f64`] is the f64 reference, the CPU twin of `features::gpu`.
 //! [`Histogram2D`] is the binned form used by grouped EM.
 
@@ -98,17 +104,16 @@ pub fn normalized_layers(vol: &Volume, lo: f64, hi: f64, z0: usize, z1: usize) -
         .collect()
 }
 
-/// One axis of numpy.gradient at index `i` of `n` samples.
+/// One axis of numpy.gradient at a sample whose lower / upper neighbour may be absent
+/// (border, or a missing voxel): central difference with both, one-sided with one, 0 with
+/// neither.
 #[inline]
-fn deriv(fm: f64, f0: f64, fp: f64, i: usize, n: usize, h: f64) -> f64 {
-    if n < 2 {
-        0.0
-    } else if i == 0 {
-        (fp - f0) / h
-    } else if i == n - 1 {
-        (f0 - fm) / h
-    } else {
-        (fp - fm) / (2.0 * h)
+fn deriv(fm: Option<f64>, f0: f64, fp: Option<f64>, h: f64) -> f64 {
+    match (fm, fp) {
+        (Some(m), Some(p)) => (p - m) / (2.0 * h),
+        (None, Some(p)) => (p - f0) / h,
+        (Some(m), None) => (f0 - m) / h,
+        (None, None) => 0.0,
     }
 }
 
@@ -119,8 +124,10 @@ pub struct Features64 {
     pub dims: [usize; 3],
     /// The normalization.
     pub norm: Normalization,
-    /// (value', gradient') per voxel, x fastest.
+    /// (value', gradient') per voxel, x fastest; (0, 0) for missing voxels.
     pub data: Vec<[f64; 2]>,
+    /// Which voxels are valid (finite), x fastest; `None` when all are.
+    pub valid: Option<Vec<bool>>,
 }
 
 /// Computes SPEC §2's features in f64. `range` and `gmax` override the volume's own
@@ -137,36 +144,40 @@ pub fn compute_features_f64(
     let [nx, ny, nz] = vol.dims;
     let h = unit_spacing(vol);
     let inv = 1.0 / (hi - lo);
-    let v = |i: usize, j: usize, k: usize| (vol.value_f64(vol.index(i, j, k)) - lo) * inv;
+    let valid = vol.validity();
+    let ok = |idx: usize| valid.as_ref().map_or(true, |m| m[idx]);
+    // value' of voxel (i, j, k) when it exists and is valid.
+    let v = |i: usize, j: usize, k: usize| {
+        let idx = vol.index(i, j, k);
+        ok(idx).then(|| (vol.value_f64(idx) - lo) * inv)
+    };
     let mut grad = Vec::with_capacity(vol.len());
     let mut vals = Vec::with_capacity(vol.len());
     let mut m = 0.0f64;
     for k in 0..nz {
         for j in 0..ny {
             for i in 0..nx {
-                let f0 = v(i, j, k);
+                let Some(f0) = v(i, j, k) else {
+                    grad.push(0.0);
+                    vals.push(0.0);
+                    continue;
+                };
                 let fx = deriv(
-                    if i > 0 { v(i - 1, j, k) } else { f0 },
+                    if i > 0 { v(i - 1, j, k) } else { None },
                     f0,
-                    if i + 1 < nx { v(i + 1, j, k) } else { f0 },
-                    i,
-                    nx,
+                    if i + 1 < nx { v(i + 1, j, k) } else { None },
                     h[0],
                 );
                 let fy = deriv(
-                    if j > 0 { v(i, j - 1, k) } else { f0 },
+                    if j > 0 { v(i, j - 1, k) } else { None },
                     f0,
-                    if j + 1 < ny { v(i, j + 1, k) } else { f0 },
-                    j,
-                    ny,
+                    if j + 1 < ny { v(i, j + 1, k) } else { None },
                     h[1],
                 );
                 let fz = deriv(
-                    if k > 0 { v(i, j, k - 1) } else { f0 },
+                    if k > 0 { v(i, j, k - 1) } else { None },
                     f0,
-                    if k + 1 < nz { v(i, j, k + 1) } else { f0 },
-                    k,
-                    nz,
+                    if k + 1 < nz { v(i, j, k + 1) } else { None },
                     h[2],
                 );
                 let g = (fx * fx + fy * fy + fz * fz).sqrt();
@@ -193,6 +204,7 @@ pub fn compute_features_f64(
         dims: vol.dims,
         norm,
         data,
+        valid,
     })
 }
 
@@ -200,9 +212,32 @@ impl Features64 {
     /// The histogram of these features (f64 reference of the GPU histogram).
     pub fn histogram(&self, bins: [usize; 2]) -> Histogram2D {
         let mut h = Histogram2D::new(bins);
-        for x in &self.data {
-            h.add(*x, 1.0);
+        for (i, x) in self.data.iter().enumerate() {
+            if self.is_valid(i) {
+                h.add(*x, 1.0);
+            }
         }
         h
+    }
+    /// True when voxel `i` is valid (finite in the volume).
+    #[inline]
+    pub fn is_valid(&self, i: usize) -> bool {
+        self.valid.as_ref().map_or(true, |m| m[i])
+    }
+    /// Number of missing (masked) voxels.
+    pub fn invalid_count(&self) -> usize {
+        self.valid
+            .as_ref()
+            .map_or(0, |m| m.iter().filter(|&&ok| !ok).count())
+    }
+    /// The features of the valid voxels only, in voxel order: the points a fit and its
+    /// log-likelihood use.
+    pub fn valid_points(&self) -> Vec<[f64; 2]> {
+        self.data
+            .iter()
+            .enumerate()
+            .filter(|&(i, _)| self.is_valid(i))
+            .map(|(_, x)| *x)
+            .collect()
     }
 }

@@ -39,21 +39,27 @@ pub enum Encoding {
     Zlib,
     /// Whitespace-separated decimal text.
     Ascii,
+    /// A bzip2 stream (concatenated streams allowed; NRRD `encoding: bzip2`).
+    Bzip2,
+    /// DICOM pixel data, decoded per the file's transfer syntax (see [`super::dicom`]).
+    Dicom,
 }
 
 impl Encoding {
-    /// Lowercase name (`raw`, `gzip`, `zlib`, `ascii`).
+    /// Lowercase name (`raw`, `gzip`, `zlib`, `ascii`, `bzip2`).
     pub fn name(self) -> &'static str {
         match self {
             Self::Raw => "raw",
             Self::Gzip => "gzip",
             Self::Zlib => "zlib",
             Self::Ascii => "ascii",
+            Self::Bzip2 => "bzip2",
+            Self::Dicom => "dicom",
         }
     }
     /// True for streams whose size on disk says nothing about the decoded size.
     pub fn is_compressed(self) -> bool {
-        matches!(self, Self::Gzip | Self::Zlib)
+        matches!(self, Self::Gzip | Self::Zlib | Self::Bzip2)
     }
 }
 
@@ -67,10 +73,14 @@ pub enum FileFormat {
     Nrrd,
     /// NIfTI-1 (`.nii`, `.nii.gz`, `.hdr`/`.img` pair).
     Nifti,
+    /// NIfTI-2 (the same file names; 64-bit dims, detected from the header).
+    Nifti2,
     /// MetaImage (`.mhd` with a data file, `.mha` with LOCAL data).
     MetaImage,
     /// Legacy VTK structured points (`.vtk`).
     Vtk,
+    /// DICOM: a folder of single-frame slices, or one multi-frame object.
+    Dicom,
 }
 
 impl FileFormat {
@@ -80,8 +90,10 @@ impl FileFormat {
             Self::Raw => "raw",
             Self::Nrrd => "NRRD",
             Self::Nifti => "NIfTI-1",
+            Self::Nifti2 => "NIfTI-2",
             Self::MetaImage => "MetaImage",
             Self::Vtk => "legacy VTK",
+            Self::Dicom => "DICOM",
         }
     }
 }
@@ -122,6 +134,15 @@ impl DataSource {
     }
 }
 
+/// Spacing between the steps of a 4D file.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TimeSpacing {
+    /// As written in the file (NIfTI `pixdim[4]`, NRRD `spacings`, MetaImage `ElementSpacing`).
+    pub value: f64,
+    /// The same in seconds, where the file names its time unit (NIfTI `xyzt_units`).
+    pub seconds: Option<f64>,
+}
+
 /// Everything known about a volume file without reading its voxels (for `voxmix info`).
 #[derive(Clone, Debug, PartialEq)]
 pub struct VolumeHeader {
@@ -150,6 +171,11 @@ pub struct VolumeHeader {
     pub scaling: Option<(f64, f64)>,
     /// Name of the field read (VTK `SCALARS` name), if the format names fields.
     pub field: Option<String>,
+    /// Spacing of the steps of a 4D file, where the file gives one.
+    pub time_spacing: Option<TimeSpacing>,
+    /// What else the format tells, in one line (DICOM: modality, series, slices, transfer
+    /// syntax).
+    pub detail: Option<String>,
 }
 
 impl VolumeHeader {
@@ -201,6 +227,17 @@ impl std::fmt::Display for VolumeHeader {
             write!(f, ", {} steps", self.steps)?;
         }
         writeln!(f)?;
+        if self.steps > 1 {
+            match self.time_spacing {
+                Some(TimeSpacing {
+                    seconds: Some(s), ..
+                }) => writeln!(f, "time:     {} steps, {s} s apart", self.steps)?,
+                Some(TimeSpacing { value, .. }) => {
+                    writeln!(f, "time:     {} steps, {value} (no unit) apart", self.steps)?
+                }
+                None => writeln!(f, "time:     {} steps, spacing not given", self.steps)?,
+            }
+        }
         let order = if self.stored_type.size() > 1 {
             format!(", {}-endian", self.endian.name())
         } else {
@@ -217,6 +254,9 @@ impl std::fmt::Display for VolumeHeader {
         writeln!(f)?;
         if let Some(field) = &self.field {
             writeln!(f, "field:    {field}")?;
+        }
+        if let Some(detail) = &self.detail {
+            writeln!(f, "detail:   {detail}")?;
         }
         let [sx, sy, sz] = self.spacing;
         writeln!(f, "spacing:  {sx} {sy} {sz}")?;
@@ -270,6 +310,45 @@ pub struct OpenOptions {
     pub max_bytes: u64,
     /// Field to read from files with several (VTK `SCALARS` name); `None`: the first.
     pub field: Option<String>,
+    /// DICOM folder holding several series: the SeriesInstanceUID to read.
+    pub series_uid: Option<String>,
+    /// What to do with NaN / infinite voxels.
+    pub invalid: InvalidPolicy,
+}
+
+/// What a load does with NaN or infinite voxels.
+#[derive(
+    Clone, Copy, Debug, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum InvalidPolicy {
+    /// Refuse the file ([`super::VolumeError::NonFinite`], with the count and the first).
+    #[default]
+    Error,
+    /// Keep the voxels as they are; they count as missing: [`super::Volume::invalid_count`],
+    /// [`super::Volume::validity`], and the features and fits leave them out.
+    Mask,
+}
+
+impl InvalidPolicy {
+    /// `"error"` or `"mask"`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Error => "error",
+            Self::Mask => "mask",
+        }
+    }
+    /// Parses `error` / `mask` (command-line values).
+    ///
+    /// # Errors
+    /// A message naming the accepted values.
+    pub fn parse(s: &str) -> std::result::Result<Self, String> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "error" => Ok(Self::Error),
+            "mask" => Ok(Self::Mask),
+            o => Err(format!("invalid-voxel policy `{o}`: use `mask` or `error`")),
+        }
+    }
 }
 
 impl Default for OpenOptions {
@@ -279,6 +358,8 @@ impl Default for OpenOptions {
             spacing: None,
             max_bytes: default_max_bytes(),
             field: None,
+            series_uid: None,
+            invalid: InvalidPolicy::default(),
         }
     }
 }

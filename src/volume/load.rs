@@ -1,6 +1,6 @@
 //! The one voxel loader behind every format: reads the [`DataSource`]s of a
 //! [`VolumeHeader`] into typed memory, fixes byte order, applies NIfTI scaling and enforces
-//! the NaN/Inf policy.
+//! the NaN/Inf policy ([`InvalidPolicy`]). DICOM headers are handed to [`super::dicom`].
 //!
 //! How it bounds memory (SPEC §1 readers must not trust headers):
 //! - before anything is allocated, the peak footprint is compared with
@@ -17,7 +17,7 @@ use std::path::Path;
 
 use flate2::read::{MultiGzDecoder, ZlibDecoder};
 
-use super::header::{DataSource, Encoding, Endian, OpenOptions, VolumeHeader};
+use super::header::{DataSource, Encoding, Endian, InvalidPolicy, OpenOptions, VolumeHeader};
 use super::{Result, Volume, VolumeError, VoxelData, VoxelType};
 
 /// Element types the loader handles.
@@ -109,6 +109,7 @@ pub(crate) fn load(h: &VolumeHeader, opts: &OpenOptions) -> Result<Vec<Volume>> 
         });
     }
     let data = match h.stored_type {
+        _ if h.format == super::FileFormat::Dicom => super::dicom::load(h, opts)?,
         VoxelType::U8 => load_typed::<u8>(h, opts)?,
         VoxelType::I8 => load_typed::<i8>(h, opts)?,
         VoxelType::U16 => load_typed::<u16>(h, opts)?,
@@ -122,7 +123,9 @@ pub(crate) fn load(h: &VolumeHeader, opts: &OpenOptions) -> Result<Vec<Volume>> 
         Some((slope, inter)) => scale(data, slope, inter, h.voxel_type),
         None => data,
     };
-    check_finite(&name, &data, h.dims)?;
+    if opts.invalid == InvalidPolicy::Error {
+        check_finite(&name, &data, h.dims)?;
+    }
     Ok(split_steps(data, h))
 }
 
@@ -265,14 +268,17 @@ fn read_source<T: Elem>(
             r.read_exact(bytemuck::cast_slice_mut(&mut out[start..]))
                 .map_err(|e| io_err(p, e))?;
         }
-        Encoding::Gzip | Encoding::Zlib => {
+        Encoding::Gzip | Encoding::Zlib | Encoding::Bzip2 => {
             let (r, _) = position(src)?;
-            let mut dec: Box<dyn Read> = if enc == Encoding::Gzip {
-                Box::new(MultiGzDecoder::new(r))
-            } else {
-                Box::new(ZlibDecoder::new(r))
+            let mut dec: Box<dyn Read> = match enc {
+                Encoding::Gzip => Box::new(MultiGzDecoder::new(r)),
+                Encoding::Bzip2 => Box::new(bzip2::read::MultiBzDecoder::new(r)),
+                _ => Box::new(ZlibDecoder::new(r)),
             };
             let what = enc.name();
+            if src.from_end {
+                return read_tail(&mut dec, share, count, out, opts, p, what);
+            }
             let skipped = std::io::copy(&mut (&mut dec).take(src.skip), &mut std::io::sink())
                 .map_err(|e| corrupt(p, what, e))?;
             if skipped < src.skip {
@@ -303,6 +309,13 @@ fn read_source<T: Elem>(
                     });
                 }
             }
+        }
+        Encoding::Dicom => {
+            // DICOM headers are loaded by `dicom::load`, never through data sources.
+            return Err(VolumeError::format(
+                name,
+                "DICOM pixel data is read through the DICOM reader, not as a data stream",
+            ));
         }
         Encoding::Ascii => {
             let (r, avail) = position(src)?;
@@ -349,6 +362,44 @@ fn read_source<T: Elem>(
             }
         }
     }
+    Ok(())
+}
+
+/// The last `share` bytes of a decoded stream (NRRD `byte skip: -1` on gzip or bzip2 data),
+/// reading at most `opts.max_bytes` of it.
+fn read_tail<T: Elem>(
+    dec: &mut dyn Read,
+    share: u64,
+    count: usize,
+    out: &mut Vec<T>,
+    opts: &OpenOptions,
+    p: &Path,
+    what: &str,
+) -> Result<()> {
+    let name = p.display().to_string();
+    let mut all = Vec::new();
+    let got = dec
+        .take(opts.max_bytes.saturating_add(1))
+        .read_to_end(&mut all)
+        .map_err(|e| corrupt(p, what, e))? as u64;
+    if got > opts.max_bytes {
+        return Err(VolumeError::TooLarge {
+            path: name,
+            needed: got,
+            limit: opts.max_bytes,
+        });
+    }
+    if got < share {
+        return Err(VolumeError::Truncated {
+            path: name,
+            expected: share,
+            actual: got,
+        });
+    }
+    let tail = &all[(got - share) as usize..];
+    let start = out.len();
+    out.resize(start + count, T::zeroed());
+    bytemuck::cast_slice_mut::<T, u8>(&mut out[start..]).copy_from_slice(tail);
     Ok(())
 }
 

@@ -215,6 +215,8 @@ pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
         sources,
         scaling: None,
         field: None,
+        time_spacing: None,
+        detail: None,
     })
 }
 

@@ -9,17 +9,21 @@
 //! the header ([`VolumeHeader`]: dims, types, spacing, encoding, bytes needed). The format
 //! comes from [`OpenOptions::raw`], the file name, or the first bytes ([`detect`]):
 //! raw ([`raw`]: layout from options > sidecar JSON > `name_XxYxZ_type[le|be].raw`),
-//! NRRD ([`nrrd`]), NIfTI-1 ([`nifti`]), MetaImage ([`metaimage`]), legacy VTK ([`vtk`]).
-//! One loader serves all formats: headers become [`DataSource`]s that it reads.
+//! NRRD ([`nrrd`]), NIfTI-1 and NIfTI-2 ([`nifti`]), MetaImage ([`metaimage`]), legacy VTK
+//! ([`vtk`]), DICOM folders and multi-frame objects ([`dicom`]). One loader serves the
+//! first five: headers become [`DataSource`]s that it reads; DICOM decodes through dicom-rs.
+//! [`describe`] says what a file holds and which commands take it.
 //!
 //! # Policies
 //! - **Spacing** must be finite and > 0 on every axis, else the file is refused;
 //!   [`OpenOptions::spacing`] overrides it (and so fixes such files). NIfTI uses
 //!   |pixdim|; NRRD `space directions` give spacing as vector norms. Files without any
 //!   spacing get 1.
-//! - **NaN / Inf voxels are rejected** ([`VolumeError::NonFinite`]) with their count and
-//!   the (x, y, z) of the first, because min/max normalization and the GMM fit (SPEC §2–3)
-//!   have no meaning for them. Replace them in the source (e.g. `numpy.nan_to_num`).
+//! - **NaN / Inf voxels** follow [`OpenOptions::invalid`]: [`InvalidPolicy::Error`] (the
+//!   default) rejects them ([`VolumeError::NonFinite`]) with their count and the (x, y, z)
+//!   of the first; [`InvalidPolicy::Mask`] keeps them as missing voxels:
+//!   [`Volume::value_range`] skips them, [`Volume::invalid_count`] counts them and
+//!   [`Volume::validity`] is the mask the features and fits use to leave them out.
 //! - **NIfTI scaling** (`scl_slope` ≠ 0, (slope, inter) ≠ (1, 0)) is applied on load; the
 //!   volume is then F32 (8/16-bit and float32 sources) or F64 (32-bit integer and float64
 //!   sources). See [`nifti`].
@@ -32,6 +36,8 @@
 //! - Readers never panic on malformed input (property-tested with random and mutated
 //!   headers); every error names the file, the field and what to do.
 
+mod describe;
+pub mod dicom;
 pub mod error;
 mod header;
 mod load;
@@ -43,9 +49,11 @@ pub mod raw;
 mod text;
 pub mod vtk;
 
+pub use describe::{describe, Description, Values, SERIES_COMMANDS, VOLUME_COMMANDS};
 pub use error::{human_bytes, VolumeError};
 pub use header::{
-    default_max_bytes, DataSource, Encoding, Endian, FileFormat, OpenOptions, RawSpec, VolumeHeader,
+    default_max_bytes, DataSource, Encoding, Endian, FileFormat, InvalidPolicy, OpenOptions,
+    RawSpec, TimeSpacing, VolumeHeader,
 };
 pub use open::{detect, load, open, open_4d, probe};
 pub use raw::{parse_dims_arg, parse_endian, parse_spacing_arg, parse_voxel_type};
@@ -182,7 +190,7 @@ impl Volume {
     pub fn value_f64(&self, idx: usize) -> f64 {
         self.data.get_f64(idx)
     }
-    /// (min, max) over all voxels. Readers reject NaN/Inf, so this is well defined.
+    /// (min, max) over the finite voxels; (+∞, −∞) when there are none.
     #[allow(clippy::unnecessary_cast)] // the macro also expands for f64
     pub fn value_range(&self) -> (f64, f64) {
         let mut lo = f64::INFINITY;
@@ -190,11 +198,38 @@ impl Volume {
         each_data!(&self.data, v => {
             for &x in v.iter() {
                 let x = x as f64;
-                lo = lo.min(x);
-                hi = hi.max(x);
+                if x.is_finite() {
+                    lo = lo.min(x);
+                    hi = hi.max(x);
+                }
             }
         });
         (lo, hi)
+    }
+    /// True when voxel `idx` holds a finite value (integer types always do).
+    #[inline]
+    pub fn is_valid(&self, idx: usize) -> bool {
+        match &self.data {
+            VoxelData::F32(v) => v[idx].is_finite(),
+            VoxelData::F64(v) => v[idx].is_finite(),
+            _ => true,
+        }
+    }
+    /// Number of NaN or infinite voxels (0 for integer types; only
+    /// [`InvalidPolicy::Mask`] loads produce them).
+    pub fn invalid_count(&self) -> usize {
+        match &self.data {
+            VoxelData::F32(v) => v.iter().filter(|x| !x.is_finite()).count(),
+            VoxelData::F64(v) => v.iter().filter(|x| !x.is_finite()).count(),
+            _ => 0,
+        }
+    }
+    /// The validity mask (true = finite), x fastest; `None` when every voxel is valid.
+    pub fn validity(&self) -> Option<Vec<bool>> {
+        if self.invalid_count() == 0 {
+            return None;
+        }
+        Some((0..self.len()).map(|i| self.is_valid(i)).collect())
     }
     /// Smallest spacing: the unit of length along rays and of gradients (SPEC §1–2).
     pub fn unit_length(&self) -> f64 {

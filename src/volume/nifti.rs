@@ -1,14 +1,18 @@
-//! NIfTI-1 reader (`.nii`, `.nii.gz`, `.hdr`/`.img` pairs), after the NIfTI-1 header
-//! definition (`nifti1.h`, <https://nifti.nimh.nih.gov/nifti-1>).
+//! NIfTI-1 and NIfTI-2 reader (`.nii`, `.nii.gz`, `.hdr`/`.img` pairs), after the header
+//! definitions `nifti1.h` (<https://nifti.nimh.nih.gov/nifti-1>) and `nifti2.h`
+//! (<https://nifti.nimh.nih.gov/nifti-2>). Both versions are decoded into one
+//! [`RawHeader`] and handled alike from there.
 //!
-//! - Byte order: found from `sizeof_hdr` (348 in little or big endian).
+//! - Version and byte order: found from `sizeof_hdr` (348 = NIfTI-1, 540 = NIfTI-2, in
+//!   little or big endian); the magic must match (`n+1`/`ni1`, `n+2`/`ni2` + `\r\n\x1a\n`).
 //! - Compression: a file starting with the gzip magic is decompressed, whatever its name.
 //! - `datatype` codes 2 (uint8), 256 (int8), 512 (uint16), 4 (int16), 768 (uint32),
 //!   8 (int32), 16 (float32), 64 (float64); others are refused with their name.
 //! - Spacing: |pixdim[1..3]| (an axis of size 1 with pixdim 0 gets spacing 1).
-//! - `vox_offset`: where the voxels start; below 352 in a single file it is taken as 352
-//!   (what nifti_clib does for headers written with 0).
-//! - `dim[0]` ≥ 4: `dim[4]` is the number of time steps; `dim[5..7]` must be 1.
+//! - `vox_offset`: where the voxels start; below 352 (NIfTI-2: 544) in a single file it is
+//!   taken as that minimum (what nifti_clib does for headers written with 0).
+//! - `dim[0]` ≥ 4: `dim[4]` is the number of time steps, `pixdim[4]` their spacing (in
+//!   the time unit of `xyzt_units`); `dim[5..7]` must be 1.
 //! - Scaling: when `scl_slope` is finite, non-zero and (slope, inter) ≠ (1, 0), voxels are
 //!   converted to value = slope · stored + inter (non-finite `scl_inter` counts as 0, as in
 //!   nibabel). The result is **F32 for 8/16-bit and float32 data, F64 for 32-bit integer
@@ -24,14 +28,17 @@ use flate2::read::MultiGzDecoder;
 
 use super::header::{
     check_spacing, checked_bytes, DataSource, Encoding, Endian, FileFormat, OpenOptions,
-    VolumeHeader,
+    TimeSpacing, VolumeHeader,
 };
 use super::{Result, VolumeError, VoxelType};
 
 /// Size of the NIfTI-1 header.
-const HDR: usize = 348;
+const HDR1: usize = 348;
+/// Size of the NIfTI-2 header.
+const HDR2: usize = 540;
 
-/// Reads the first `HDR` bytes (decompressing when gzip). Returns them and whether gzip.
+/// Reads the first bytes of the header (up to the NIfTI-2 size, decompressing when gzip).
+/// Returns them and whether the file is gzip.
 fn read_header_bytes(path: &Path) -> Result<(Vec<u8>, bool)> {
     let name = path.display().to_string();
     let mut f = File::open(path).map_err(|e| VolumeError::io(name.clone(), e))?;
@@ -44,19 +51,14 @@ fn read_header_bytes(path: &Path) -> Result<(Vec<u8>, bool)> {
     } else {
         Box::new(f)
     };
-    let mut buf = vec![0u8; HDR];
+    let mut buf = vec![0u8; HDR2];
     let got = read_up_to(&mut r, &mut buf).map_err(|e| {
         VolumeError::format(
             name.clone(),
             format!("cannot decompress the header ({e}); the gzip stream is damaged"),
         )
     })?;
-    if got < HDR {
-        return Err(VolumeError::format(
-            name,
-            format!("the file has {got} header bytes, a NIfTI-1 header needs {HDR}; the file is truncated or not NIfTI"),
-        ));
-    }
+    buf.truncate(got);
     Ok((buf, gz))
 }
 
@@ -73,9 +75,12 @@ fn read_up_to(r: &mut dyn Read, buf: &mut [u8]) -> std::io::Result<usize> {
     Ok(filled)
 }
 
-/// True when `bytes` begin like a NIfTI-1 header (for format sniffing).
+/// True when `bytes` begin like a NIfTI-1 or NIfTI-2 header (for format sniffing).
 pub(crate) fn looks_like_nifti(bytes: &[u8]) -> bool {
-    bytes.len() >= 4 && (bytes[..4] == 348i32.to_le_bytes() || bytes[..4] == 348i32.to_be_bytes())
+    bytes.len() >= 4
+        && [348i32, 540]
+            .iter()
+            .any(|s| bytes[..4] == s.to_le_bytes() || bytes[..4] == s.to_be_bytes())
 }
 
 /// Datatype code → voxel type, or the name of an unsupported type.
@@ -102,53 +107,157 @@ fn datatype(code: i16) -> std::result::Result<VoxelType, &'static str> {
     })
 }
 
-/// Reads the header of a NIfTI-1 file.
+/// The fields voxmix uses, in the same form for both header versions.
+#[derive(Clone, Debug, PartialEq)]
+pub(crate) struct RawHeader {
+    /// 1 or 2.
+    pub version: u8,
+    pub endian: Endian,
+    /// Voxels in a separate `.img` file (magic `ni1` / `ni2`).
+    pub pair: bool,
+    pub dim: [i64; 8],
+    pub datatype: i16,
+    pub pixdim: [f64; 8],
+    pub vox_offset: f64,
+    pub scl_slope: f64,
+    pub scl_inter: f64,
+    pub xyzt_units: u8,
+}
+
+/// Decodes the binary header `h` (348 or more bytes for NIfTI-1, 540 for NIfTI-2).
+/// `Err` carries the message (field and what to do) without the file name.
+pub(crate) fn parse_header(h: &[u8]) -> std::result::Result<RawHeader, String> {
+    if h.len() < 4 {
+        return Err(format!(
+            "the file has {} header bytes, a NIfTI header needs {HDR1} (NIfTI-1) or {HDR2} (NIfTI-2); \
+             the file is truncated or not NIfTI",
+            h.len()
+        ));
+    }
+    let size_le = i32::from_le_bytes([h[0], h[1], h[2], h[3]]);
+    let size_be = i32::from_be_bytes([h[0], h[1], h[2], h[3]]);
+    let (version, endian, need) = match (size_le, size_be) {
+        (348, _) => (1, Endian::Little, HDR1),
+        (_, 348) => (1, Endian::Big, HDR1),
+        (540, _) => (2, Endian::Little, HDR2),
+        (_, 540) => (2, Endian::Big, HDR2),
+        _ => {
+            return Err(format!(
+                "field `sizeof_hdr`: {:?} is neither 348 (NIfTI-1) nor 540 (NIfTI-2), little- or \
+                 big-endian; this is not a NIfTI file",
+                &h[..4]
+            ))
+        }
+    };
+    if h.len() < need {
+        return Err(format!(
+            "the file has {} header bytes, a NIfTI-{version} header needs {need}; the file is truncated",
+            h.len()
+        ));
+    }
+    let le = endian == Endian::Little;
+    let arr = |o: usize, n: usize| -> Vec<u8> {
+        let mut b = h[o..o + n].to_vec();
+        if !le {
+            b.reverse();
+        }
+        b
+    };
+    let i16_at = |o: usize| {
+        let b = arr(o, 2);
+        i16::from_le_bytes([b[0], b[1]])
+    };
+    let i64_at = |o: usize| {
+        let b = arr(o, 8);
+        i64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]])
+    };
+    let f32_at = |o: usize| {
+        let b = arr(o, 4);
+        f32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64
+    };
+    let f64_at = |o: usize| {
+        let b = arr(o, 8);
+        f64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]])
+    };
+    let magic_err = |m: &[u8], want: &str| {
+        format!(
+            "field `magic`: {:?} is not a NIfTI-{version} magic ({want}); Analyze 7.5 and damaged headers are not supported",
+            String::from_utf8_lossy(m)
+        )
+    };
+    let mut dim = [0i64; 8];
+    let mut pixdim = [0f64; 8];
+    if version == 1 {
+        let pair = match &h[344..348] {
+            b"n+1\0" => false,
+            b"ni1\0" => true,
+            m => return Err(magic_err(m, "\"n+1\" or \"ni1\"")),
+        };
+        for i in 0..8 {
+            dim[i] = i16_at(40 + 2 * i) as i64;
+            pixdim[i] = f32_at(76 + 4 * i);
+        }
+        Ok(RawHeader {
+            version,
+            endian,
+            pair,
+            dim,
+            datatype: i16_at(70),
+            pixdim,
+            vox_offset: f32_at(108),
+            scl_slope: f32_at(112),
+            scl_inter: f32_at(116),
+            xyzt_units: h[123],
+        })
+    } else {
+        let pair = match &h[4..12] {
+            b"n+2\0\r\n\x1a\n" => false,
+            b"ni2\0\r\n\x1a\n" => true,
+            m => {
+                return Err(magic_err(
+                    m,
+                    "\"n+2\" or \"ni2\" followed by \\0\\r\\n\\x1a\\n",
+                ))
+            }
+        };
+        for i in 0..8 {
+            dim[i] = i64_at(16 + 8 * i);
+            pixdim[i] = f64_at(104 + 8 * i);
+        }
+        Ok(RawHeader {
+            version,
+            endian,
+            pair,
+            dim,
+            datatype: i16_at(12),
+            pixdim,
+            vox_offset: i64_at(168) as f64,
+            scl_slope: f64_at(176),
+            scl_inter: f64_at(184),
+            // A 32-bit field in NIfTI-2; its low byte holds the codes.
+            xyzt_units: arr(500, 4)[0],
+        })
+    }
+}
+
+/// Seconds per unit of the NIfTI `xyzt_units` time code (bits 3–5); `None` when unknown.
+fn time_unit_seconds(units: u8) -> Option<f64> {
+    match units & 0x38 {
+        8 => Some(1.0),
+        16 => Some(1e-3),
+        24 => Some(1e-6),
+        _ => None,
+    }
+}
+
+/// Reads the header of a NIfTI-1 or NIfTI-2 file.
 pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
     let name = path.display().to_string();
     let err = |what: String| VolumeError::format(name.clone(), what);
-    let (h, gz) = read_header_bytes(path)?;
-    let endian = if h[..4] == 348i32.to_le_bytes() {
-        Endian::Little
-    } else if h[..4] == 348i32.to_be_bytes() {
-        Endian::Big
-    } else if h[..4] == 540i32.to_le_bytes() || h[..4] == 540i32.to_be_bytes() {
-        return Err(err(
-            "field `sizeof_hdr`: 540 means NIfTI-2, which is not supported; save as NIfTI-1".into(),
-        ));
-    } else {
-        return Err(err(format!(
-            "field `sizeof_hdr`: {:?} is neither 348 little- nor big-endian; this is not a NIfTI-1 file",
-            &h[..4]
-        )));
-    };
-    let i16_at = |o: usize| {
-        let b = [h[o], h[o + 1]];
-        if endian == Endian::Little {
-            i16::from_le_bytes(b)
-        } else {
-            i16::from_be_bytes(b)
-        }
-    };
-    let f32_at = |o: usize| {
-        let b = [h[o], h[o + 1], h[o + 2], h[o + 3]];
-        if endian == Endian::Little {
-            f32::from_le_bytes(b)
-        } else {
-            f32::from_be_bytes(b)
-        }
-    };
-    let magic = &h[344..348];
-    let pair = match magic {
-        b"n+1\0" => false,
-        b"ni1\0" => true,
-        _ => {
-            return Err(err(format!(
-                "field `magic`: {:?} is neither \"n+1\" nor \"ni1\"; Analyze 7.5 and damaged headers are not supported",
-                String::from_utf8_lossy(magic)
-            )))
-        }
-    };
-    let dim: Vec<i16> = (0..8).map(|i| i16_at(40 + 2 * i)).collect();
+    let (bytes, gz) = read_header_bytes(path)?;
+    let rh = parse_header(&bytes).map_err(&err)?;
+    let (endian, pair) = (rh.endian, rh.pair);
+    let dim = rh.dim;
     let nd = dim[0];
     if !(1..=7).contains(&nd) {
         return Err(err(format!(
@@ -165,7 +274,12 @@ pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
                 &dim[..=nd]
             )));
         }
-        sizes[i - 1] = dim[i] as usize;
+        sizes[i - 1] = usize::try_from(dim[i]).map_err(|_| {
+            err(format!(
+                "field `dim[{i}]`: {} voxels are more than this machine can address",
+                dim[i]
+            ))
+        })?;
     }
     if let Some(i) = (4..7).find(|&i| sizes[i] > 1) {
         return Err(err(format!(
@@ -174,7 +288,7 @@ pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
             sizes[i]
         )));
     }
-    let code = i16_at(70);
+    let code = rh.datatype;
     let stored_type = datatype(code).map_err(|n| {
         err(format!(
             "field `datatype`: code {code} ({n}) is not supported; use uint8, int8, uint16, int16, uint32, int32, float32 or float64"
@@ -182,7 +296,7 @@ pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
     })?;
     checked_bytes(path, "dim", &sizes[..4], stored_type.size())?;
 
-    let pix = [f32_at(80) as f64, f32_at(84) as f64, f32_at(88) as f64];
+    let pix = [rh.pixdim[1], rh.pixdim[2], rh.pixdim[3]];
     let mut sp = [pix[0].abs(), pix[1].abs(), pix[2].abs()];
     for a in 0..3 {
         // A flat axis (a 2D image) often leaves pixdim 0: its spacing cannot matter much.
@@ -194,8 +308,18 @@ pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
         Some(s) => check_spacing(path, "spacing (options)", s)?,
         None => check_spacing(path, "pixdim[1..3]", sp)?,
     };
+    let time_spacing = if sizes[3] > 1 {
+        let dt = rh.pixdim[4].abs();
+        (dt.is_finite() && dt > 0.0).then(|| TimeSpacing {
+            value: dt,
+            seconds: time_unit_seconds(rh.xyzt_units).map(|u| u * dt),
+        })
+    } else {
+        None
+    };
 
-    let vox_offset = f32_at(108) as f64;
+    let min_offset = if rh.version == 1 { 352 } else { 544 };
+    let vox_offset = rh.vox_offset;
     if !(vox_offset.is_finite()
         && vox_offset >= 0.0
         && vox_offset.fract() == 0.0
@@ -206,12 +330,15 @@ pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
         )));
     }
     let mut vox_offset = vox_offset as u64;
-    if !pair && vox_offset < 352 {
-        vox_offset = 352;
+    if !pair && vox_offset < min_offset {
+        vox_offset = min_offset;
     }
-    let slope = f32_at(112) as f64;
-    let inter = f32_at(116) as f64;
-    let inter = if inter.is_finite() { inter } else { 0.0 };
+    let slope = rh.scl_slope;
+    let inter = if rh.scl_inter.is_finite() {
+        rh.scl_inter
+    } else {
+        0.0
+    };
     let scaling = if slope.is_finite() && slope != 0.0 && !(slope == 1.0 && inter == 0.0) {
         Some((slope, inter))
     } else {
@@ -229,7 +356,8 @@ pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
     let (encoding, source) = if pair {
         let img = image_of(path).ok_or_else(|| {
             err(
-                "header says the voxels are in a separate .img file, but none was found next to it"
+                "header says the voxels are in a separate .img file, but none was found next to it; \
+                 put the .img (or .img.gz) beside the .hdr with the same name"
                     .into(),
             )
         })?;
@@ -258,7 +386,11 @@ pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
     };
     Ok(VolumeHeader {
         path: path.to_path_buf(),
-        format: FileFormat::Nifti,
+        format: if rh.version == 1 {
+            FileFormat::Nifti
+        } else {
+            FileFormat::Nifti2
+        },
         dims: [sizes[0], sizes[1], sizes[2]],
         steps: sizes[3],
         spacing,
@@ -269,6 +401,8 @@ pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
         sources: vec![source],
         scaling,
         field: None,
+        time_spacing,
+        detail: None,
     })
 }
 

@@ -3,16 +3,17 @@
 //!
 //! Supported: `dimension` 3 (and 4 for series: the 4th axis is time unless `kinds` marks
 //! axis 0 as a component axis), `type` (all C and stdint spellings of the 8 types),
-//! `sizes`, `endian`, `encoding` raw / gzip (`gz`) / ascii (`text`, `txt`), `spacings` or
+//! `sizes`, `endian`, `encoding` raw / gzip (`gz`) / bzip2 (`bz2`) / ascii (`text`, `txt`), `spacings` or
 //! `space directions` (the vector norms are the spacings; these win when both are given),
 //! `data file` / `datafile` (one file relative to the header, a printf pattern
-//! `name%03d 1 93 1`, or `LIST`), `byte skip` (−1 = data at the end of the file, raw only;
-//! for gzip it is skipped after decompression) and `line skip`.
+//! `name%03d 1 93 1`, or `LIST`), `byte skip` (−1 = data at the end of the file, or of the
+//! decoded stream for gzip and bzip2; otherwise for gzip and bzip2 it is skipped after decompression) and `line skip`. For 4D files the
+//! time axis's `spacings` entry is the time spacing.
 //! Without `spacings` and `space directions` the spacing is 1. Negative, zero or NaN
 //! spacings of the three space axes are errors (override with [`OpenOptions::spacing`]).
 //!
 //! # Limitations
-//! `bzip2` and `hex` encodings, `block` and 64-bit types, and multi-component axes are
+//! `hex` and `zrl` encodings, `block` and 64-bit types, and multi-component axes are
 //! refused with an error that says how to convert the file.
 
 use std::collections::HashMap;
@@ -20,7 +21,7 @@ use std::path::Path;
 
 use super::header::{
     check_spacing, checked_bytes, DataSource, Encoding, Endian, FileFormat, OpenOptions,
-    VolumeHeader,
+    TimeSpacing, VolumeHeader,
 };
 use super::text::{expand_pattern, parse_dims, resolve_relative, HeaderLines};
 use super::{Result, VolumeError, VoxelType};
@@ -183,12 +184,13 @@ pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
         "raw" => Encoding::Raw,
         "gzip" | "gz" => Encoding::Gzip,
         "ascii" | "text" | "txt" => Encoding::Ascii,
-        e @ ("bzip2" | "bz2" | "hex" | "zrl") => {
+        "bzip2" | "bz2" => Encoding::Bzip2,
+        e @ ("hex" | "zrl") => {
             return Err(err(format!(
-                "field `encoding`: `{e}` is not supported; re-save with raw or gzip encoding (`unu save -e gzip`)"
+                "field `encoding`: `{e}` is not supported; re-save with raw, gzip or bzip2 encoding (`unu save -e gzip`)"
             )))
         }
-        e => return Err(err(format!("field `encoding`: unknown encoding `{e}`; use raw or gzip"))),
+        e => return Err(err(format!("field `encoding`: unknown encoding `{e}`; use raw, gzip or bzip2"))),
     };
     let endian = match get("endian") {
         Some(e) => match e.to_ascii_lowercase().as_str() {
@@ -227,6 +229,19 @@ pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
     } else {
         None
     };
+    // The time axis: its `spacings` entry (NaN there means "not given").
+    let time_spacing = if dim == 4 {
+        get("spacings")
+            .and_then(|sp| super::text::parse_floats(path, "spacings", sp, dim).ok())
+            .map(|v| v[3].abs())
+            .filter(|t| t.is_finite() && *t > 0.0)
+            .map(|value| TimeSpacing {
+                value,
+                seconds: None,
+            })
+    } else {
+        None
+    };
     let spacing = match (opts.spacing, spacing_raw) {
         (Some(s), _) => check_spacing(path, "spacing (options)", s)?,
         (None, Some((s, f))) => check_spacing(path, f, s)?,
@@ -245,9 +260,10 @@ pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
     };
     let byte_skip = int_field("byte skip", -1)?;
     let line_skip = int_field("line skip", 0)? as u64;
-    if byte_skip == -1 && encoding != Encoding::Raw {
+    if byte_skip == -1 && encoding == Encoding::Ascii {
         return Err(err(
-            "field `byte skip`: -1 (data at the end) works only with raw encoding".into(),
+            "field `byte skip`: -1 (data at the end) works only with raw, gzip or bzip2 encoding"
+                .into(),
         ));
     }
 
@@ -302,6 +318,8 @@ pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
         sources,
         scaling: None,
         field: None,
+        time_spacing,
+        detail: None,
     })
 }
 

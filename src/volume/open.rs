@@ -1,16 +1,17 @@
 //! Entry points: [`probe`], [`open`], [`open_4d`], and format detection.
 //!
-//! Detection: an explicit [`OpenOptions::raw`] means raw; else the file name decides
-//! (`.nrrd`/`.nhdr`, `.nii`/`.nii.gz`/`.hdr`, `.mhd`/`.mha`, `.vtk`, `.raw`/`.raw.gz`);
-//! else the first bytes (NRRD magic, VTK banner, NIfTI `sizeof_hdr`, gzip holding a NIfTI
-//! header, MetaImage `NDims`/`ObjectType` keys); else raw (sidecar or name convention).
+//! Detection: an explicit [`OpenOptions::raw`] means raw; a folder is a DICOM series; else
+//! the file name decides (`.nrrd`/`.nhdr`, `.nii`/`.nii.gz`/`.hdr`, `.mhd`/`.mha`, `.vtk`,
+//! `.dcm`, `.raw`/`.raw.gz`); else the first bytes (DICOM preamble, NRRD magic, VTK banner,
+//! NIfTI-1/-2 `sizeof_hdr`, gzip holding a NIfTI header, MetaImage `NDims`/`ObjectType`
+//! keys); else raw (sidecar or name convention).
 
 use std::io::Read;
 use std::path::Path;
 
 use super::header::{FileFormat, OpenOptions, VolumeHeader};
 use super::load as loader;
-use super::{metaimage, nifti, nrrd, raw, vtk, Result, Volume, VolumeError};
+use super::{dicom, metaimage, nifti, nrrd, raw, vtk, Result, Volume, VolumeError};
 
 /// Decides the format of `path`.
 ///
@@ -19,6 +20,15 @@ use super::{metaimage, nifti, nrrd, raw, vtk, Result, Volume, VolumeError};
 pub fn detect(path: &Path, opts: &OpenOptions) -> Result<FileFormat> {
     if opts.raw.is_some() {
         return Ok(FileFormat::Raw);
+    }
+    if path.is_dir() {
+        if dicom::folder_has_dicom(path) {
+            return Ok(FileFormat::Dicom);
+        }
+        return Err(VolumeError::format(
+            path.display().to_string(),
+            "is a folder without DICOM files (none has `DICM` at byte 128);              give a volume file, or a folder holding one DICOM series",
+        ));
     }
     let lower = path
         .file_name()
@@ -34,6 +44,7 @@ pub fn detect(path: &Path, opts: &OpenOptions) -> Result<FileFormat> {
         (".mhd", FileFormat::MetaImage),
         (".mha", FileFormat::MetaImage),
         (".vtk", FileFormat::Vtk),
+        (".dcm", FileFormat::Dicom),
         (".raw", FileFormat::Raw),
         (".raw.gz", FileFormat::Raw),
     ];
@@ -60,14 +71,14 @@ fn unsupported(head: &[u8]) -> Option<&'static str> {
              convert it to .nrrd, .mha or legacy .vtk (e.g. ParaView: Save Data)",
         );
     }
-    if head.len() >= 132 && &head[128..132] == b"DICM" {
-        return Some("is DICOM, which voxmix does not read; convert it to NIfTI (e.g. `dcm2niix`)");
-    }
     None
 }
 
 /// Format from the first bytes of a file (raw when nothing matches).
 fn sniff(head: &[u8]) -> FileFormat {
+    if dicom::has_preamble(head) {
+        return FileFormat::Dicom;
+    }
     if head.starts_with(b"NRRD000") {
         return FileFormat::Nrrd;
     }
@@ -106,9 +117,10 @@ pub fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
     match detect(path, opts)? {
         FileFormat::Raw => raw::probe(path, opts),
         FileFormat::Nrrd => nrrd::probe(path, opts),
-        FileFormat::Nifti => nifti::probe(path, opts),
+        FileFormat::Nifti | FileFormat::Nifti2 => nifti::probe(path, opts),
         FileFormat::MetaImage => metaimage::probe(path, opts),
         FileFormat::Vtk => vtk::probe(path, opts),
+        FileFormat::Dicom => dicom::probe(path, opts),
     }
 }
 
@@ -173,7 +185,7 @@ mod tests {
         assert!(unsupported(b"<?xml version=\"1.0\"?>\n<VTKFile").is_some());
         let mut dcm = vec![0u8; 128];
         dcm.extend_from_slice(b"DICM");
-        assert!(unsupported(&dcm).is_some());
+        assert_eq!(sniff(&dcm), FileFormat::Dicom);
         assert!(unsupported(b"NRRD0004").is_none());
     }
 }

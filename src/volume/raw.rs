@@ -281,6 +281,8 @@ pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
         sources: vec![src],
         scaling: None,
         field: None,
+        time_spacing: None,
+        detail: None,
     })
 }
 

@@ -295,6 +295,8 @@ pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
                             sources: vec![DataSource::at(path, data_at)],
                             scaling: None,
                             field: Some(fname.to_string()),
+                            time_spacing: None,
+                            detail: None,
                         });
                     }
                     if is_point {

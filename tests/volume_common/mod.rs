@@ -273,6 +273,46 @@ pub fn nifti_bytes(dims: &[usize], data: &VoxelData, o: NiftiOpts) -> Vec<u8> {
     h
 }
 
+/// A single-file NIfTI-2 (`n+2`) with `dims` (3 or 4 entries), data in `o.endian`, the
+/// voxels at byte 544 (`o.vox_offset` is ignored).
+pub fn nifti2_bytes(dims: &[usize], data: &VoxelData, o: NiftiOpts) -> Vec<u8> {
+    let mut h = vec![0u8; 544];
+    let le = o.endian == Endian::Little;
+    let put = |h: &mut Vec<u8>, at: usize, b: &[u8]| {
+        let mut b = b.to_vec();
+        if !le {
+            b.reverse();
+        }
+        h[at..at + b.len()].copy_from_slice(&b);
+    };
+    put(&mut h, 0, &540i32.to_le_bytes());
+    h[4..12].copy_from_slice(b"n+2\0\r\n\x1a\n");
+    let t = data.voxel_type();
+    put(&mut h, 12, &nifti_code(t).to_le_bytes());
+    put(&mut h, 14, &((t.size() * 8) as i16).to_le_bytes());
+    put(&mut h, 16, &(dims.len() as i64).to_le_bytes());
+    for i in 0..7 {
+        let d = dims.get(i).copied().unwrap_or(1) as i64;
+        put(&mut h, 24 + 8 * i, &d.to_le_bytes());
+    }
+    put(&mut h, 104, &1f64.to_le_bytes());
+    for i in 0..3 {
+        put(&mut h, 112 + 8 * i, &(o.pixdim[i] as f64).to_le_bytes());
+    }
+    put(&mut h, 168, &544i64.to_le_bytes());
+    put(&mut h, 176, &(o.slope as f64).to_le_bytes());
+    put(&mut h, 184, &(o.inter as f64).to_le_bytes());
+    h.extend_from_slice(&to_bytes(data, o.endian));
+    h
+}
+
+/// `bytes` as one bzip2 stream.
+pub fn bzip2(bytes: &[u8]) -> Vec<u8> {
+    let mut e = bzip2::write::BzEncoder::new(Vec::new(), bzip2::Compression::best());
+    e.write_all(bytes).expect("bzip2 in memory");
+    e.finish().expect("bzip2 in memory")
+}
+
 /// A MetaImage header for `dims`; `data_file` is `LOCAL` or a file name.
 pub fn mhd_header(
     dims: [usize; 3],
