@@ -197,9 +197,10 @@ impl VolumeHeader {
             .saturating_mul(self.steps as u64)
             .saturating_mul(self.voxel_type.size() as u64)
     }
-    /// Peak bytes while loading (stored data plus, when scaling, the converted copy).
+    /// Peak bytes while loading (stored data plus, when scaling or converting, the converted
+    /// copy).
     pub fn peak_bytes(&self) -> u64 {
-        if self.scaling.is_some() {
+        if self.scaling.is_some() || self.voxel_type != self.stored_type {
             self.data_bytes().saturating_add(self.memory_bytes())
         } else {
             self.data_bytes()
@@ -250,6 +251,8 @@ impl std::fmt::Display for VolumeHeader {
                 ", scaled by {slope} and offset {inter} to {}",
                 self.voxel_type.name()
             )?;
+        } else if self.voxel_type != self.stored_type {
+            write!(f, ", rescaled to {}", self.voxel_type.name())?;
         }
         writeln!(f)?;
         if let Some(field) = &self.field {
