@@ -13,7 +13,8 @@ use voxmix::volume::{self, Endian, OpenOptions, RawSpec, Volume};
 /// How to read a volume: the file, the raw layout of headerless files, a field, a memory cap.
 #[derive(Args, Debug, Clone, Default)]
 pub struct VolumeArgs {
-    /// The volume: .nrrd/.nhdr, .nii/.nii.gz, .mhd/.mha, .vtk, or raw (.raw, .raw.gz).
+    /// The volume: .nrrd/.nhdr, .nii/.nii.gz (NIfTI-1/2), .mhd/.mha, .vtk, DICOM (a folder
+    /// of slices or a multi-frame .dcm), or raw (.raw, .raw.gz).
     pub volume: PathBuf,
     #[command(flatten)]
     pub raw: RawArgs,
@@ -23,6 +24,9 @@ pub struct VolumeArgs {
     /// Most memory a load may use, in MiB (default: 3/4 of RAM).
     #[arg(long, value_name = "MiB")]
     pub max_memory: Option<u64>,
+    /// DICOM folder with several series: the SeriesInstanceUID to read.
+    #[arg(long, value_name = "UID")]
+    pub series_uid: Option<String>,
 }
 
 /// The layout of headerless (raw) volumes, and a spacing override for any volume.
@@ -148,6 +152,7 @@ impl VolumeArgs {
             o.max_bytes = m.saturating_mul(1 << 20);
         }
         o.field.clone_from(&self.field);
+        o.series_uid.clone_from(&self.series_uid);
         Ok(o)
     }
 

@@ -6,7 +6,7 @@ use anyhow::{bail, Context as _, Result};
 use clap::Args;
 
 use super::args::{EmArgs, VolumeArgs};
-use super::{finish_gpu, maybe_gpu, progress_bar, report, write_png, Cli};
+use crate::app::common::{finish_gpu, maybe_gpu, progress_bar, report, write_png, Global};
 use voxmix::fitting::{self, FitOutcome, FitSpec, PrepareOptions, Prepared};
 use voxmix::gmm::model::Model;
 use voxmix::gmm::{Criterion, GreedyTarget};
@@ -122,7 +122,7 @@ pub(crate) fn fit_prepared(prep: &Prepared<'_>, spec: &FitSpec) -> Result<FitOut
 ///
 /// # Errors
 /// Any failure, with the file named.
-pub(crate) fn run(cli: &Cli, a: &FitArgs) -> Result<()> {
+pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
     let spec = a.spec()?;
     let bins = a.em.bins()?;
     let vol = a.vol.open()?;

@@ -7,7 +7,7 @@ use anyhow::{Context as _, Result};
 use clap::Args;
 
 use super::args::{parse_bins, VolumeArgs};
-use super::{finish_gpu, gpu_context, write_png, Cli, DeviceChoice};
+use crate::app::common::{finish_gpu, gpu_context, write_png, DeviceChoice, Global};
 use voxmix::features::{self, Histogram2D, Normalization};
 use voxmix::volume::Volume;
 
@@ -39,7 +39,7 @@ pub struct HistogramArgs {
 /// # Errors
 /// Feature and device errors.
 pub(crate) fn volume_histogram(
-    cli: &Cli,
+    cli: &Global,
     vol: &Volume,
     bins: [usize; 2],
     cpu: bool,
@@ -70,7 +70,7 @@ pub(crate) fn volume_histogram(
 }
 
 /// `voxmix histogram`.
-pub(crate) fn run(cli: &Cli, a: &HistogramArgs) -> Result<()> {
+pub(crate) fn run(cli: &Global, a: &HistogramArgs) -> Result<()> {
     let bins = parse_bins(&a.bins)?;
     let vol = a.vol.open()?;
     let cpu = a.cpu || cli.device_choice()? == DeviceChoice::Cpu;

@@ -8,7 +8,7 @@ use clap::{Args, ValueEnum};
 
 use super::args::VolumeArgs;
 use super::fit::fit_prepared;
-use super::{finish_gpu, gpu_context, Cli, DeviceChoice};
+use crate::app::common::{finish_gpu, gpu_context, DeviceChoice, Global};
 use voxmix::fitting::{self, FitSpec, Method, PrepareOptions};
 use voxmix::gmm::model::Model;
 use voxmix::gmm::{Criterion, EmParams, GreedyTarget};
@@ -126,7 +126,7 @@ fn write_outputs(img: &FloatImage, png: &Path, float: Option<&Path>) -> Result<(
 ///
 /// # Errors
 /// Any failure, with the file named.
-pub(crate) fn run(cli: &Cli, a: &RenderArgs) -> Result<()> {
+pub(crate) fn run(cli: &Global, a: &RenderArgs) -> Result<()> {
     if cli.device_choice()? == DeviceChoice::Cpu {
         bail!("voxmix render runs on the GPU (lavapipe when there is none); the CPU reference renderer is for tests");
     }

@@ -6,12 +6,11 @@ use std::time::Instant;
 
 use anyhow::{Context as _, Result};
 use clap::Args;
-use serde::Serialize;
 
+use super::inputs::{open, parse_list, shared_data};
 use super::peers::sklearn;
-use super::report::write_em_outputs;
-use super::{open, parse_list, shared_data};
-use crate::app::{gpu_context, Cli};
+use super::report::{write_em_outputs, EmRow};
+use crate::app::common::{gpu_context, Global};
 use voxmix::fitting::{self, PrepareOptions, Prepared};
 use voxmix::gmm::coarse::{coarse_levels, coarse_to_fine_greedy};
 use voxmix::gmm::gpu::{GpuEm, GpuEmData};
@@ -54,25 +53,6 @@ pub struct BenchEmArgs {
     /// Output folder (em.json, em.md, em_*.svg).
     #[arg(short, long, default_value = "bench-out")]
     pub output: PathBuf,
-}
-
-/// One row of the EM table.
-#[derive(Clone, Debug, Serialize)]
-pub struct EmRow {
-    pub volume: String,
-    pub voxels: usize,
-    pub k: usize,
-    pub method: String,
-    pub device: String,
-    pub bins: Option<usize>,
-    pub wall_s: f64,
-    pub gpu_ms: Option<f64>,
-    pub iterations: usize,
-    pub s_per_iteration: f64,
-    pub exact_loglik: f64,
-    pub gap_to_best: f64,
-    pub throughput: Option<f64>,
-    pub note: String,
 }
 
 /// Fewest timestamped passes behind the per-pass GPU time of a voxel EM row.
@@ -452,7 +432,7 @@ fn case_rows(c: &Case<'_>, bins: &[usize]) -> Result<Vec<EmRow>> {
 ///
 /// # Errors
 /// Any failure.
-pub(crate) fn run(cli: &Cli, a: &BenchEmArgs) -> Result<()> {
+pub(crate) fn run(cli: &Global, a: &BenchEmArgs) -> Result<()> {
     let ks: Vec<usize> = parse_list(&a.ks, "--ks")?;
     let bins: Vec<usize> = parse_list(&a.bins, "--bins")?;
     let ctx = gpu_context(cli)?;

@@ -5,12 +5,11 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Result};
 use clap::Args;
-use serde::Serialize;
 
+use super::inputs::{open, parse_size, shared_data};
 use super::peers::vtk_peer;
-use super::report::write_render_outputs;
-use super::{open, parse_size, shared_data};
-use crate::app::{gpu_context, Cli};
+use super::report::{write_render_outputs, RenderRow};
+use crate::app::common::{gpu_context, Global};
 use voxmix::fitting::{self, PrepareOptions};
 use voxmix::gmm::model::{FeatureSpace, Model};
 use voxmix::gmm::{self, EmParams, GreedyTarget};
@@ -48,28 +47,6 @@ pub struct BenchRenderArgs {
     /// Output folder (render.json, render.md, render_*.svg).
     #[arg(short, long, default_value = "bench-out")]
     pub output: PathBuf,
-}
-
-/// One row of the render tables.
-#[derive(Clone, Debug, Serialize)]
-pub struct RenderRow {
-    pub table: String,
-    /// `fitted` (the model as fitted, background hidden) or `narrow` (its visible
-    /// ETFs' radii scaled by [`NARROW`], as a user narrows an ETF onto a boundary).
-    pub scene: String,
-    pub volume: String,
-    pub dims: [usize; 3],
-    pub width: u32,
-    pub height: u32,
-    pub integration: String,
-    pub step: f64,
-    pub etfs: usize,
-    pub renderer: String,
-    pub device: String,
-    pub ms_per_frame: f64,
-    pub fps: f64,
-    pub rmse: Option<f64>,
-    pub max_err: Option<f64>,
 }
 
 fn default_render_volumes() -> Vec<PathBuf> {
@@ -206,7 +183,7 @@ fn errors(a: &[[f32; 4]], b: &[[f32; 4]]) -> (f64, f64) {
 ///
 /// # Errors
 /// Any failure.
-pub(crate) fn run(cli: &Cli, a: &BenchRenderArgs) -> Result<()> {
+pub(crate) fn run(cli: &Global, a: &BenchRenderArgs) -> Result<()> {
     let (w, h) = parse_size(&a.size)?;
     let (ew, eh) = parse_size(&a.error_size)?;
     std::fs::create_dir_all(&a.output)?;

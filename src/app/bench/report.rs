@@ -5,8 +5,48 @@ use std::path::Path;
 
 use anyhow::Result;
 
-use super::em::EmRow;
-use super::render::RenderRow;
+use serde::Serialize;
+
+/// One row of the EM table.
+#[derive(Clone, Debug, Serialize)]
+pub struct EmRow {
+    pub volume: String,
+    pub voxels: usize,
+    pub k: usize,
+    pub method: String,
+    pub device: String,
+    pub bins: Option<usize>,
+    pub wall_s: f64,
+    pub gpu_ms: Option<f64>,
+    pub iterations: usize,
+    pub s_per_iteration: f64,
+    pub exact_loglik: f64,
+    pub gap_to_best: f64,
+    pub throughput: Option<f64>,
+    pub note: String,
+}
+
+/// One row of the render tables.
+#[derive(Clone, Debug, Serialize)]
+pub struct RenderRow {
+    pub table: String,
+    /// `fitted` (the model as fitted, background hidden) or `narrow` (its visible
+    /// ETFs' radii scaled by [`NARROW`], as a user narrows an ETF onto a boundary).
+    pub scene: String,
+    pub volume: String,
+    pub dims: [usize; 3],
+    pub width: u32,
+    pub height: u32,
+    pub integration: String,
+    pub step: f64,
+    pub etfs: usize,
+    pub renderer: String,
+    pub device: String,
+    pub ms_per_frame: f64,
+    pub fps: f64,
+    pub rmse: Option<f64>,
+    pub max_err: Option<f64>,
+}
 
 pub(super) fn write_em_outputs(rows: &[EmRow], dir: &Path, device: &str) -> Result<()> {
     voxmix::io::write_atomic(

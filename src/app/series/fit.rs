@@ -18,7 +18,7 @@ use anyhow::{bail, Context as _, Result};
 use clap::Args;
 
 use crate::app::args::{EmArgs, RawArgs};
-use crate::app::{finish_gpu, maybe_gpu, peak_rss_bytes, Cli};
+use crate::app::common::{finish_gpu, maybe_gpu, peak_rss_bytes, Global};
 use voxmix::gmm::model::Model;
 use voxmix::series::{self, Init, Series, SeriesFitOptions, DEFAULT_GAP_THRESHOLD};
 
@@ -115,7 +115,7 @@ fn bar(len: usize, prefix: &str) -> indicatif::ProgressBar {
 }
 
 /// `voxmix series fit`.
-pub(crate) fn run(cli: &Cli, a: &SeriesFitArgs) -> Result<()> {
+pub(crate) fn run(cli: &Global, a: &SeriesFitArgs) -> Result<()> {
     let opts = a.raw.options()?;
     let s = Series::open(&a.series, &opts)?;
     let n = s.len();

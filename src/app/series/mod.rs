@@ -7,7 +7,7 @@ mod score;
 use anyhow::Result;
 use clap::{Args, Subcommand};
 
-use crate::app::Cli;
+use crate::app::common::Global;
 
 /// `voxmix series …`.
 #[derive(Args, Debug)]
@@ -31,7 +31,7 @@ pub enum SeriesCommand {
 ///
 /// # Errors
 /// Any failure, naming the file or flag.
-pub(crate) fn run(cli: &Cli, a: &SeriesArgs) -> Result<()> {
+pub(crate) fn run(cli: &Global, a: &SeriesArgs) -> Result<()> {
     match &a.command {
         SeriesCommand::Fit(f) => fit::run(cli, f),
         SeriesCommand::Render(r) => render::run(cli, r),

@@ -10,7 +10,7 @@ use anyhow::{bail, Context as _, Result};
 use clap::{Args, ValueEnum};
 
 use crate::app::args::VolumeArgs;
-use crate::app::{finish_gpu, gpu_context, Cli};
+use crate::app::common::{finish_gpu, gpu_context, Global};
 use voxmix::explore::edits::{self, EditList};
 use voxmix::explore::propagate::{propagate_edits, Transfer};
 use voxmix::gmm::model::Model;
@@ -168,7 +168,7 @@ pub fn contact_sheet(thumbs: &[(String, Canvas)], title: &str) -> Canvas {
 ///
 /// # Errors
 /// Any failure, with the file named.
-pub(crate) fn run(cli: &Cli, a: &SeriesRenderArgs) -> Result<()> {
+pub(crate) fn run(cli: &Global, a: &SeriesRenderArgs) -> Result<()> {
     let series = Series::open(&a.vol.volume, &a.vol.options()?)?;
     let (norm, steps) = read_models(&a.models)?;
     let suggestive: Vec<Model> = steps.iter().map(|s| s.1.clone()).collect();

@@ -20,7 +20,7 @@ use anyhow::{bail, Context as _, Result};
 use clap::{Args, ValueEnum};
 
 use crate::app::args::VolumeArgs;
-use crate::app::Cli;
+use crate::app::common::Global;
 use voxmix::explore::classify::{
     balanced_accuracy, balanced_accuracy_many_to_one, classify, ClassifyParams, Dominance, NONE,
 };
@@ -177,7 +177,7 @@ fn score(v: &Volume, labels: &[u8], model: &Model, a: &SeriesScoreArgs, what: &s
 ///
 /// # Errors
 /// Unreadable series, label or model files (named), mismatched lengths, non-integer labels.
-pub(crate) fn run(_cli: &Cli, a: &SeriesScoreArgs) -> Result<()> {
+pub(crate) fn run(_cli: &Global, a: &SeriesScoreArgs) -> Result<()> {
     let opts = a.vol.options()?;
     let series = Series::open(&a.vol.volume, &opts)?;
     let labels = Series::open(&a.labels, &opts)?;
