@@ -52,6 +52,8 @@ pub enum Command {
     Bench(crate::bench::BenchCommand),
     /// Fit every step of a time series, individually or incrementally (SPEC §6).
     Series(crate::cli_series::SeriesArgs),
+    /// The interactive explorer: a window with the 3D view, the histogram and its ETF widgets.
+    View(crate::cli_view::ViewArgs),
 }
 
 /// `voxmix edit`.
@@ -438,7 +440,14 @@ pub(crate) fn write_png(c: &crate::plot::Canvas, path: &Path) -> Result<()> {
 
 /// Runs the command line; returns the process exit code.
 pub fn main() -> i32 {
-    let cli = Cli::parse();
+    // `voxmix render --session S.json` takes the volume from the session.
+    let cmd = <Cli as clap::CommandFactory>::command().mut_subcommand("render", |c| {
+        c.mut_arg("volume", |a| a.required_unless_present("session"))
+    });
+    let cli = match <Cli as clap::FromArgMatches>::from_arg_matches(&cmd.get_matches()) {
+        Ok(c) => c,
+        Err(e) => e.exit(),
+    };
     let level = match cli.verbose {
         0 => "warn",
         1 => "info",
@@ -464,6 +473,7 @@ pub fn main() -> i32 {
             crate::bench::bench_render(&cli, a)
         }
         Command::Series(a) => crate::cli_series::cmd_series(&cli, a),
+        Command::View(a) => crate::cli_view::cmd_view(&cli, a),
     };
     match r {
         Ok(()) => 0,

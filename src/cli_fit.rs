@@ -352,6 +352,9 @@ pub struct RenderArgs {
     /// Output PNG (a directory with --orbit).
     #[arg(short, long)]
     pub output: PathBuf,
+    /// Render a session saved by `voxmix view` (its volume, model, camera and settings).
+    #[arg(long, value_name = "S.json")]
+    pub session: Option<PathBuf>,
 }
 
 fn parse_background(s: &str) -> Result<[f64; 4]> {
@@ -437,6 +440,9 @@ fn write_outputs(img: &FloatImage, png: &Path, float: Option<&Path>) -> Result<(
 /// # Errors
 /// Any failure, with the file named.
 pub fn cmd_render(cli: &Cli, a: &RenderArgs) -> Result<()> {
+    if let Some(s) = &a.session {
+        return crate::cli_view::render_session(cli, s, &a.output);
+    }
     if cli.device_choice()? == DeviceChoice::Cpu {
         bail!("voxmix render runs on the GPU (lavapipe when there is none); the CPU reference renderer is for tests");
     }

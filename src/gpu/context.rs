@@ -253,7 +253,11 @@ fn load_entry() -> Result<ash::Entry> {
     unsafe { ash::Entry::load() }.map_err(|e| GpuError::Loading(e.to_string()))
 }
 
-fn create_instance(entry: &ash::Entry, validation: bool) -> Result<ash::Instance> {
+fn create_instance(
+    entry: &ash::Entry,
+    validation: bool,
+    extra_extensions: &[*const std::ffi::c_char],
+) -> Result<ash::Instance> {
     let app_name = c"voxmix";
     let app = vk::ApplicationInfo::default()
         .application_name(app_name)
@@ -261,7 +265,7 @@ fn create_instance(entry: &ash::Entry, validation: bool) -> Result<ash::Instance
         .engine_name(app_name)
         .api_version(vk::API_VERSION_1_2);
     let mut layers: Vec<*const std::ffi::c_char> = Vec::new();
-    let mut exts: Vec<*const std::ffi::c_char> = Vec::new();
+    let mut exts: Vec<*const std::ffi::c_char> = extra_extensions.to_vec();
     if validation {
         // SAFETY: plain query of the loader.
         let available = unsafe { entry.enumerate_instance_layer_properties() }
@@ -366,7 +370,7 @@ fn query_info(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) ->
 /// Loader or instance creation failures.
 pub fn list_devices() -> Result<Vec<DeviceInfo>> {
     let entry = load_entry()?;
-    let instance = create_instance(&entry, false)?;
+    let instance = create_instance(&entry, false, &[])?;
     // SAFETY: the instance is valid until destroyed below.
     let pds = unsafe { instance.enumerate_physical_devices() }.vk("vkEnumeratePhysicalDevices");
     let out = pds.map(|pds| {
@@ -404,8 +408,25 @@ impl Context {
     /// # Errors
     /// Missing loader, layer, device, or a device without Vulkan 1.2 / subgroup arithmetic.
     pub fn new(opts: &GpuOptions) -> Result<Self> {
+        Self::open(opts, &[])
+    }
+
+    /// Like [`Context::new`], for a window: the instance also enables `instance_extensions`
+    /// (the surface extensions the window system needs) and the device `VK_KHR_swapchain`.
+    ///
+    /// # Errors
+    /// As [`Context::new`]; a device without `VK_KHR_swapchain`.
+    pub fn new_presenting(
+        opts: &GpuOptions,
+        instance_extensions: &[*const std::ffi::c_char],
+    ) -> Result<Self> {
+        Self::open(opts, instance_extensions)
+    }
+
+    fn open(opts: &GpuOptions, instance_extensions: &[*const std::ffi::c_char]) -> Result<Self> {
+        let present = !instance_extensions.is_empty();
         let entry = load_entry()?;
-        let instance = create_instance(&entry, opts.validation)?;
+        let instance = create_instance(&entry, opts.validation, instance_extensions)?;
         let validation = Arc::new(ValidationCounter::default());
         let debug = if opts.validation {
             let loader = ash::ext::debug_utils::Instance::new(&entry, &instance);
@@ -458,7 +479,7 @@ impl Context {
         };
         let info = infos[chosen].clone();
         let physical = pds[chosen];
-        match Self::create_device(&entry, &instance, physical, &info, debug.is_some()) {
+        match Self::create_device(&instance, physical, &info, debug.is_some(), present) {
             Ok((device, queue_family, queue, debug_device)) => {
                 let ctx = Self::finish(
                     entry,
@@ -492,11 +513,11 @@ impl Context {
 
     #[allow(clippy::type_complexity)]
     fn create_device(
-        _entry: &ash::Entry,
         instance: &ash::Instance,
         physical: vk::PhysicalDevice,
         info: &DeviceInfo,
         debug: bool,
+        present: bool,
     ) -> Result<(
         ash::Device,
         u32,
@@ -548,8 +569,14 @@ impl Context {
         let features = vk::PhysicalDeviceFeatures::default()
             .shader_float64(info.shader_float64)
             .shader_int64(supported.shader_int64 == vk::TRUE);
+        let device_exts = if present {
+            vec![ash::khr::swapchain::NAME.as_ptr()]
+        } else {
+            Vec::new()
+        };
         let dinfo = vk::DeviceCreateInfo::default()
             .queue_create_infos(std::slice::from_ref(&qinfo))
+            .enabled_extension_names(&device_exts)
             .enabled_features(&features);
         // SAFETY: create-info chain outlives the call.
         let device =

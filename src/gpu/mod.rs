@@ -13,8 +13,10 @@
 
 pub mod commands;
 pub mod context;
+pub mod egui;
 pub mod error;
 pub mod pipeline;
+pub mod present;
 pub mod resource;
 
 pub use commands::{Bind, Recorder, Timings};

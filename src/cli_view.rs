@@ -1,0 +1,887 @@
+//! `voxmix view`: the interactive explorer's window and frame loop (winit 0.30
+//! `ApplicationHandler`), and `voxmix render --session` (a saved session rendered headless).
+//!
+//! Each redraw: (1) if the document (model or camera or settings) changed since the shown
+//! image, or the shown image is a preview and the user stopped, ray-cast it at the resolution
+//! the progressive scheduler picks ([`crate::view::schedule`]) and upload it as the view
+//! texture; (2) run the egui pass ([`Explorer::ui`]), with scripted events injected;
+//! (3) apply egui's texture delta, draw, present (FIFO). Between redraws the loop sleeps
+//! (`ControlFlow::Wait`, or `WaitUntil` for the next scripted event or the end of a wheel
+//! hold): an idle explorer uses no CPU. `--screenshot` writes the window once the script is
+//! done and the view is refined, then exits.
+
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context as _, Result};
+use clap::Args;
+use winit::application::ApplicationHandler;
+use winit::event::WindowEvent;
+use winit::event_loop::{ActiveEventLoop, ControlFlow, EventLoop};
+use winit::raw_window_handle::{HasDisplayHandle, HasWindowHandle};
+use winit::window::{Window, WindowId};
+
+use crate::cli::{Cli, DeviceChoice, VolumeArgs};
+use crate::cli_fit::RenderJob;
+use crate::gmm::model::Model;
+use crate::gpu::egui::{window_allocator, EguiPainter};
+use crate::gpu::present::{required_extensions, Presenter};
+use crate::gpu::{Context, Format, GpuError};
+use crate::pipeline::{self, PrepareOptions};
+use crate::render::gpu::RenderSettings;
+use crate::render::image::FloatImage;
+use crate::view::schedule::{needs_refine, next_downscale, scaled_size, LastFrame, DEFAULT_BUDGET_MS};
+use crate::view::script::{Button, Event as ScriptEvent, Script, Target};
+use crate::view::session::Session;
+use crate::view::ui::{Explorer, ViewImage};
+
+/// `voxmix view`.
+#[derive(Args, Debug)]
+pub struct ViewArgs {
+    #[command(flatten)]
+    pub vol: VolumeArgs,
+    /// The model whose ETFs the explorer starts from.
+    #[arg(long, value_name = "MODEL.json", conflicts_with = "k")]
+    pub model: Option<PathBuf>,
+    /// Without --model: fit this many components first (histogram greedy EM; default: up to
+    /// 8, chosen by BIC).
+    #[arg(short = 'k', long = "components", value_name = "K")]
+    pub k: Option<usize>,
+    /// The session file: opened if it exists (else the explorer starts from the volume and
+    /// model), and where Ctrl+S saves.
+    #[arg(long, value_name = "S.json")]
+    pub session: Option<PathBuf>,
+    /// Write the window's content to this PNG once the view has refined (after --script),
+    /// then exit.
+    #[arg(long, value_name = "OUT.png")]
+    pub screenshot: Option<PathBuf>,
+    /// Replay timed input events from this file (format "voxmix-script").
+    #[arg(long, value_name = "EVENTS.json")]
+    pub script: Option<PathBuf>,
+    /// Write one JSON line per frame (times, resolution, input-to-screen latency).
+    #[arg(long, value_name = "FILE")]
+    pub trace: Option<PathBuf>,
+    /// Window size in pixels: W,H (or WxH).
+    #[arg(long, default_value = "1280x800", value_name = "WxH")]
+    pub window: String,
+    /// Histogram bins: B or BXxBY.
+    #[arg(long, default_value = "256")]
+    pub bins: String,
+}
+
+fn parse_size(s: &str) -> Result<[u32; 2]> {
+    let v: Vec<u32> = s
+        .split(['x', 'X', ','])
+        .map(|p| p.trim().parse::<u32>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| anyhow::anyhow!("--window: expected WxH like 1280x800, got `{s}`"))?;
+    match v.as_slice() {
+        [w, h] if *w >= 64 && *h >= 64 && *w <= 16384 && *h <= 16384 => Ok([*w, *h]),
+        _ => bail!("--window: expected WxH with both in 64..=16384, got `{s}`"),
+    }
+}
+
+/// One clear line for the failures a window can meet.
+fn gpu_line(e: GpuError) -> anyhow::Error {
+    match e {
+        GpuError::Vk {
+            result: ash::vk::Result::ERROR_DEVICE_LOST,
+            call,
+        } => anyhow::anyhow!("the Vulkan device was lost during `{call}`; the driver crashed or reset: restart voxmix view"),
+        GpuError::Vk {
+            result: ash::vk::Result::ERROR_SURFACE_LOST_KHR,
+            call,
+        } => anyhow::anyhow!("the window's Vulkan surface was lost during `{call}` (display server gone?)"),
+        other => other.into(),
+    }
+}
+
+/// `voxmix render --session S.json -o OUT.png`: the session's model, camera and settings,
+/// rendered exactly as the explorer's refined view.
+///
+/// # Errors
+/// A damaged session, a volume that does not match it, GPU failures.
+pub fn render_session(cli: &Cli, session: &Path, output: &Path) -> Result<()> {
+    let s = Session::load(session)?;
+    let vol = crate::volume::open(&s.volume, &crate::volume::OpenOptions::default())
+        .with_context(|| format!("opening the session's volume {}", s.volume.display()))?;
+    let ctx = crate::cli::gpu_context(cli)?;
+    let etfs = crate::tf::etfs_from_model(&s.model)?;
+    let fs = &s.model.feature_space;
+    let mut job = RenderJob::new(
+        &ctx,
+        &vol,
+        Format::Rg16Unorm,
+        Some((fs.value_range[0], fs.value_range[1], fs.gradient_max)),
+    )?;
+    let st = s.render.settings(s.camera.clone());
+    let res = job.renderer.render(&ctx, &job.scene, &etfs, &st);
+    job.destroy();
+    let (px, stats) = res?;
+    let mut img = FloatImage::new(st.camera.width, st.camera.height, [0.0; 4]);
+    img.rgba = px;
+    img.write_png(output, false)
+        .with_context(|| format!("writing {}", output.display()))?;
+    println!(
+        "{}: session {} ({} ETFs, {} edits) {}x{}, {:.1} ms GPU -> {}",
+        s.volume.display(),
+        session.display(),
+        stats.etfs,
+        s.edits.edits.len(),
+        st.camera.width,
+        st.camera.height,
+        stats.timings.total_ms(),
+        output.display()
+    );
+    crate::cli::finish_gpu(&ctx)
+}
+
+/// What the shown image was rendered from.
+#[derive(Clone, Debug, PartialEq)]
+struct Shown {
+    model: Model,
+    settings: RenderSettings,
+    downscale: u32,
+}
+
+/// Scripted events being replayed.
+struct Player {
+    events: Vec<ScriptEvent>,
+    next: usize,
+    start: Option<Instant>,
+    pointer: egui::Pos2,
+    modifiers: egui::Modifiers,
+    key_up: Option<(egui::Key, egui::Modifiers)>,
+}
+
+impl Player {
+    fn done(&self) -> bool {
+        self.next >= self.events.len() && self.key_up.is_none()
+    }
+}
+
+struct App<'c> {
+    ctx: &'c Arc<Context>,
+    job: Option<RenderJob<'c>>,
+    explorer: Explorer,
+    size: [u32; 2],
+    title: String,
+    window: Option<Arc<Window>>,
+    egui_ctx: egui::Context,
+    egui_state: Option<egui_winit::State>,
+    allocator: Arc<Mutex<gpu_allocator::vulkan::Allocator>>,
+    presenter: Option<Presenter>,
+    painter: Option<EguiPainter>,
+    view: Option<ViewImage>,
+    shown: Option<Shown>,
+    view_size: [u32; 2],
+    last: Option<LastFrame>,
+    player: Option<Player>,
+    screenshot: Option<PathBuf>,
+    frames_since_event: u32,
+    recreate: bool,
+    error: Option<anyhow::Error>,
+    trace: Option<std::io::BufWriter<std::fs::File>>,
+    started: Instant,
+    pending_since: Option<Instant>,
+    wake_at: Option<Instant>,
+}
+
+impl App<'_> {
+    fn fail(&mut self, event_loop: &ActiveEventLoop, e: anyhow::Error) {
+        if self.error.is_none() {
+            self.error = Some(e);
+        }
+        event_loop.exit();
+    }
+
+    fn trace(&mut self, line: serde_json::Value) {
+        if let Some(t) = self.trace.as_mut() {
+            use std::io::Write as _;
+            let _ = writeln!(t, "{line}");
+        }
+    }
+
+    /// Renders the document if the shown image is stale or a preview to refine.
+    fn render_if_needed(&mut self) -> Result<bool> {
+        let interacting = self.explorer.interacting();
+        let mut cam = self.explorer.camera.clone();
+        cam.width = self.view_size[0].max(1);
+        cam.height = self.view_size[1].max(1);
+        self.explorer.camera = cam.clone();
+        let settings = self.explorer.render.settings(cam.clone());
+        let model = self.explorer.display_model();
+        let stale = self
+            .shown
+            .as_ref()
+            .is_none_or(|s| s.model != *model || s.settings != settings);
+        let refine = self
+            .shown
+            .as_ref()
+            .is_some_and(|s| needs_refine(s.downscale, interacting));
+        if !(stale || refine) {
+            return Ok(false);
+        }
+        let downscale = next_downscale(self.last, interacting, DEFAULT_BUDGET_MS);
+        let [w, h] = scaled_size(self.view_size, downscale);
+        let mut st = settings.clone();
+        st.camera.width = w;
+        st.camera.height = h;
+        let etfs = crate::tf::etfs_from_model(model)?;
+        let model = model.clone();
+        let Some(job) = self.job.as_mut() else {
+            return Ok(false);
+        };
+        let t = Instant::now();
+        let (px, stats) = job
+            .renderer
+            .render(self.ctx, &job.scene, &etfs, &st)
+            .map_err(gpu_line)?;
+        let render_ms = t.elapsed().as_secs_f64() * 1e3;
+        let painter = self.painter.as_mut().context("no painter")?;
+        let texture = painter.upload_view(&px, [w, h]).map_err(gpu_line)?;
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        self.view = Some(ViewImage {
+            texture,
+            size: [w, h],
+            downscale,
+        });
+        self.last = Some(LastFrame { downscale, ms });
+        self.explorer.status.frame_ms = ms;
+        self.shown = Some(Shown {
+            model,
+            settings,
+            downscale,
+        });
+        let t_ms = self.started.elapsed().as_secs_f64() * 1e3;
+        self.trace(serde_json::json!({
+            "t_ms": t_ms, "kind": "render", "downscale": downscale, "width": w, "height": h,
+            "render_ms": render_ms, "upload_ms": ms - render_ms, "gpu_ms": stats.timings.total_ms(),
+            "interacting": interacting,
+        }));
+        Ok(true)
+    }
+
+    /// Scripted events due now, as egui events (at most one button or key event per frame,
+    /// so egui sees presses and releases in separate passes).
+    fn scripted_events(&mut self, raw: &mut egui::RawInput) -> Result<()> {
+        let refined = self.view.is_some_and(|v| v.downscale == 1);
+        let Some(p) = self.player.as_mut() else {
+            return Ok(());
+        };
+        if let Some((key, modifiers)) = p.key_up.take() {
+            raw.events.push(egui::Event::Key {
+                key,
+                physical_key: None,
+                pressed: false,
+                repeat: false,
+                modifiers,
+            });
+            raw.events.push(egui::Event::ModifiersChanged(p.modifiers));
+            return Ok(());
+        }
+        if p.start.is_none() {
+            if !refined {
+                return Ok(());
+            }
+            p.start = Some(Instant::now());
+        }
+        let start = p.start.expect("set above");
+        let elapsed = start.elapsed().as_millis() as u64;
+        while let Some(e) = p.events.get(p.next) {
+            if e.at_ms() > elapsed {
+                self.wake_at = Some(start + Duration::from_millis(e.at_ms()));
+                break;
+            }
+            let e = e.clone();
+            let pressed = matches!(e, ScriptEvent::Press { .. });
+            p.next += 1;
+            self.frames_since_event = 0;
+            match e {
+                ScriptEvent::Move {
+                    pos,
+                    target,
+                    offset,
+                    ..
+                } => {
+                    let px = match (pos, target) {
+                        (Some(px), _) => px,
+                        (None, Some(t)) => {
+                            let layout = self
+                                .explorer
+                                .layout
+                                .context("script: no layout yet (window not drawn)")?;
+                            let t = Target::parse(&t).map_err(anyhow::Error::msg)?;
+                            crate::view::script::resolve(
+                                &t,
+                                offset,
+                                &layout,
+                                self.explorer.history.model(),
+                            )
+                            .map_err(anyhow::Error::msg)?
+                        }
+                        (None, None) => bail!("script: a move needs pos or target"),
+                    };
+                    let ppp = self.egui_ctx.pixels_per_point();
+                    p.pointer = egui::Pos2::new(px[0] as f32 / ppp, px[1] as f32 / ppp);
+                    raw.events.push(egui::Event::PointerMoved(p.pointer));
+                    continue;
+                }
+                ScriptEvent::Press { button, .. } | ScriptEvent::Release { button, .. } => {
+                    raw.events.push(egui::Event::PointerButton {
+                        pos: p.pointer,
+                        button: match button {
+                            Button::Left => egui::PointerButton::Primary,
+                            Button::Middle => egui::PointerButton::Middle,
+                            Button::Right => egui::PointerButton::Secondary,
+                        },
+                        pressed,
+                        modifiers: p.modifiers,
+                    });
+                }
+                ScriptEvent::Wheel { delta, .. } => {
+                    raw.events.push(egui::Event::MouseWheel {
+                        unit: egui::MouseWheelUnit::Line,
+                        delta: egui::Vec2::new(delta[0] as f32, delta[1] as f32),
+                        phase: egui::TouchPhase::Move,
+                        modifiers: p.modifiers,
+                    });
+                }
+                ScriptEvent::Modifiers {
+                    ctrl, shift, alt, ..
+                } => {
+                    p.modifiers = egui::Modifiers {
+                        alt,
+                        ctrl,
+                        shift,
+                        mac_cmd: false,
+                        command: ctrl,
+                    };
+                    raw.events.push(egui::Event::ModifiersChanged(p.modifiers));
+                    continue;
+                }
+                ScriptEvent::Key {
+                    key,
+                    ctrl,
+                    shift,
+                    alt,
+                    ..
+                } => {
+                    let key = egui::Key::from_name(&key)
+                        .with_context(|| format!("script: unknown key {key:?}"))?;
+                    let modifiers = egui::Modifiers {
+                        alt,
+                        ctrl,
+                        shift,
+                        mac_cmd: false,
+                        command: ctrl,
+                    };
+                    raw.events.push(egui::Event::ModifiersChanged(modifiers));
+                    raw.events.push(egui::Event::Key {
+                        key,
+                        physical_key: None,
+                        pressed: true,
+                        repeat: false,
+                        modifiers,
+                    });
+                    p.key_up = Some((key, modifiers));
+                }
+            }
+            // A button, wheel or key event ends this frame's batch.
+            self.wake_at = Some(Instant::now());
+            break;
+        }
+        Ok(())
+    }
+
+    fn redraw(&mut self, event_loop: &ActiveEventLoop) -> Result<()> {
+        let Some(window) = self.window.clone() else {
+            return Ok(());
+        };
+        if self.recreate {
+            let s = window.inner_size();
+            if let Some(p) = self.presenter.as_mut() {
+                p.recreate([s.width, s.height]).map_err(gpu_line)?;
+            }
+            self.recreate = false;
+        }
+        let Some(extent) = self.presenter.as_ref().and_then(Presenter::extent) else {
+            return Ok(()); // minimized
+        };
+        let frame_start = Instant::now();
+        self.wake_at = None;
+        let rendered = self.render_if_needed()?;
+        let Some(state) = self.egui_state.as_mut() else {
+            return Ok(());
+        };
+        let mut raw = state.take_egui_input(&window);
+        self.scripted_events(&mut raw)?;
+        let view = self.view;
+        let explorer = &mut self.explorer;
+        let mut out = Default::default();
+        let full = self.egui_ctx.run_ui(raw, |ui| {
+            out = explorer.ui(ui, view);
+        });
+        self.view_size = out.view_size;
+        if let Some(state) = self.egui_state.as_mut() {
+            state.handle_platform_output(&window, full.platform_output);
+        }
+        if out.save {
+            self.save();
+        }
+        let mut delta = full.textures_delta;
+        let primitives = self
+            .egui_ctx
+            .tessellate(full.shapes, full.pixels_per_point);
+        let ready_for_shot = self.screenshot.is_some()
+            && self.player.as_ref().is_none_or(Player::done)
+            && self.frames_since_event >= 3
+            && self.view.is_some_and(|v| v.downscale == 1)
+            && !self.explorer.interacting()
+            && !rendered
+            && !self.document_changed();
+        let ppp = full.pixels_per_point;
+        let painter = self.painter.as_mut().context("no painter")?;
+        let set = painter.set_textures(&mut delta);
+        let outcome = match set {
+            Ok(()) => {
+                let presenter = self.presenter.as_mut().context("no presenter")?;
+                presenter.frame([0.0, 0.0, 0.0, 1.0], ready_for_shot, |cmd, ext| {
+                    painter.draw(cmd, ext, ppp, &primitives)
+                })
+            }
+            Err(e) => Err(e),
+        };
+        let freed = painter.free_textures(&mut delta);
+        delta.clear();
+        let outcome = outcome.map_err(gpu_line)?;
+        freed.map_err(gpu_line)?;
+        self.recreate |= outcome.recreate;
+        self.frames_since_event = self.frames_since_event.saturating_add(1);
+        let frame_ms = frame_start.elapsed().as_secs_f64() * 1e3;
+        let latency = if rendered {
+            self.pending_since.take().map(|t| t.elapsed().as_secs_f64() * 1e3)
+        } else {
+            None
+        };
+        if self.document_changed() && self.pending_since.is_none() {
+            self.pending_since = Some(Instant::now());
+        }
+        let t_ms = self.started.elapsed().as_secs_f64() * 1e3;
+        self.trace(serde_json::json!({
+            "t_ms": t_ms, "kind": "frame", "frame_ms": frame_ms, "rendered": rendered,
+            "extent": [extent[0], extent[1]], "input_to_screen_ms": latency,
+            "downscale": self.view.map(|v| v.downscale),
+        }));
+        if let Some((w, h, px)) = outcome.screenshot {
+            self.write_screenshot(w, h, px)?;
+            event_loop.exit();
+            return Ok(());
+        }
+        if out.quit {
+            event_loop.exit();
+            return Ok(());
+        }
+        // What wakes the loop next.
+        let repaint = full
+            .viewport_output
+            .get(&egui::ViewportId::ROOT)
+            .map(|v| v.repaint_delay)
+            .unwrap_or(Duration::MAX);
+        let refine_pending = self
+            .shown
+            .as_ref()
+            .is_some_and(|s| s.downscale != 1);
+        let shot_pending = self.screenshot.is_some();
+        if repaint.is_zero()
+            || self.document_changed()
+            || (refine_pending && !self.explorer.interacting())
+            || (shot_pending && self.player.as_ref().is_none_or(Player::done))
+            || self.player.as_ref().is_some_and(|p| p.key_up.is_some())
+        {
+            window.request_redraw();
+        }
+        let mut wake = self.wake_at;
+        if repaint < Duration::from_secs(3600) {
+            let w = Instant::now() + repaint;
+            wake = Some(wake.map_or(w, |x| x.min(w)));
+        }
+        if let Some(left) = self.explorer.wheel_hold_left() {
+            let w = Instant::now() + left;
+            wake = Some(wake.map_or(w, |x| x.min(w)));
+        }
+        if self.player.as_ref().is_some_and(|p| p.start.is_none()) {
+            window.request_redraw();
+        }
+        event_loop.set_control_flow(match wake {
+            Some(t) => ControlFlow::WaitUntil(t),
+            None => ControlFlow::Wait,
+        });
+        Ok(())
+    }
+
+    /// Whether the document differs from what the shown image was rendered from.
+    fn document_changed(&self) -> bool {
+        let Some(s) = &self.shown else {
+            return true;
+        };
+        let mut cam = self.explorer.camera.clone();
+        cam.width = self.view_size[0].max(1);
+        cam.height = self.view_size[1].max(1);
+        s.model != *self.explorer.display_model()
+            || s.settings != self.explorer.render.settings(cam)
+    }
+
+    fn save(&mut self) {
+        let Some(path) = self.explorer.session_path.clone() else {
+            self.explorer.message =
+                Some("no session file: start voxmix view with --session FILE to save".into());
+            return;
+        };
+        match self.explorer.session().save(&path) {
+            Ok(()) => {
+                self.explorer.status.work = format!("saved {}", path.display());
+                log::info!("saved session {}", path.display());
+            }
+            Err(e) => self.explorer.message = Some(e.to_string()),
+        }
+    }
+
+    fn write_screenshot(&self, w: u32, h: u32, px: Vec<u8>) -> Result<()> {
+        let Some(path) = &self.screenshot else {
+            return Ok(());
+        };
+        let img = image::RgbaImage::from_raw(w, h, px).context("screenshot size")?;
+        let rgb = image::DynamicImage::ImageRgba8(img).to_rgb8();
+        let mut bytes = Vec::new();
+        rgb.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)
+            .context("encoding the screenshot")?;
+        crate::util::write_atomic(path, &bytes)
+            .with_context(|| format!("writing {}", path.display()))?;
+        let v = self
+            .explorer
+            .layout
+            .map(|l| l.view)
+            .unwrap_or(([0.0, 0.0], [0.0, 0.0]));
+        let hist = self.explorer.layout.map(|l| l.histogram);
+        println!(
+            "screenshot {}x{} -> {} (view at {:?} size {:?}, histogram at {:?} histogram size {:?})",
+            w,
+            h,
+            path.display(),
+            v.0,
+            self.view_size,
+            hist.map(|f| f.min).unwrap_or_default(),
+            hist.map(|f| f.size).unwrap_or_default()
+        );
+        Ok(())
+    }
+
+    fn create_window(&mut self, event_loop: &ActiveEventLoop) -> Result<()> {
+        let attrs = Window::default_attributes()
+            .with_title(self.title.clone())
+            .with_inner_size(winit::dpi::PhysicalSize::new(self.size[0], self.size[1]));
+        let window = Arc::new(
+            event_loop
+                .create_window(attrs)
+                .context("cannot create the window")?,
+        );
+        let display = window
+            .display_handle()
+            .map_err(|e| anyhow::anyhow!("display handle: {e}"))?
+            .as_raw();
+        let handle = window
+            .window_handle()
+            .map_err(|e| anyhow::anyhow!("window handle: {e}"))?
+            .as_raw();
+        let s = window.inner_size();
+        let presenter = Presenter::new(
+            self.ctx.clone(),
+            display,
+            handle,
+            [s.width, s.height],
+            self.allocator.clone(),
+        )
+        .map_err(gpu_line)?;
+        let painter = EguiPainter::new(
+            self.ctx.clone(),
+            self.allocator.clone(),
+            presenter.render_pass(),
+        )
+        .map_err(gpu_line)?;
+        let state = egui_winit::State::new(
+            self.egui_ctx.clone(),
+            egui::ViewportId::ROOT,
+            &window,
+            Some(window.scale_factor() as f32),
+            None,
+            Some(self.ctx.info().max_image_dimension_2d as usize),
+        );
+        self.presenter = Some(presenter);
+        self.painter = Some(painter);
+        self.egui_state = Some(state);
+        window.request_redraw();
+        self.window = Some(window);
+        Ok(())
+    }
+}
+
+impl ApplicationHandler for App<'_> {
+    fn resumed(&mut self, event_loop: &ActiveEventLoop) {
+        if self.window.is_none() {
+            if let Err(e) = self.create_window(event_loop) {
+                self.fail(event_loop, e);
+            }
+        }
+    }
+
+    fn window_event(&mut self, event_loop: &ActiveEventLoop, _id: WindowId, event: WindowEvent) {
+        let Some(window) = self.window.clone() else {
+            return;
+        };
+        if let Some(state) = self.egui_state.as_mut() {
+            let r = state.on_window_event(&window, &event);
+            if r.repaint {
+                window.request_redraw();
+            }
+        }
+        match event {
+            WindowEvent::CloseRequested => event_loop.exit(),
+            WindowEvent::Resized(_) | WindowEvent::ScaleFactorChanged { .. } => {
+                self.recreate = true;
+                window.request_redraw();
+            }
+            WindowEvent::RedrawRequested => {
+                if let Err(e) = self.redraw(event_loop) {
+                    self.fail(event_loop, e);
+                }
+            }
+            _ => {}
+        }
+    }
+
+    fn about_to_wait(&mut self, _event_loop: &ActiveEventLoop) {
+        if let (Some(w), Some(t)) = (&self.window, self.wake_at) {
+            if Instant::now() >= t {
+                w.request_redraw();
+            }
+        }
+    }
+
+    fn new_events(&mut self, _event_loop: &ActiveEventLoop, cause: winit::event::StartCause) {
+        if matches!(cause, winit::event::StartCause::ResumeTimeReached { .. }) {
+            if let Some(w) = &self.window {
+                w.request_redraw();
+            }
+        }
+    }
+}
+
+fn presenting_context(cli: &Cli, exts: &[*const std::ffi::c_char]) -> Result<Context> {
+    let ctx = Context::new_presenting(
+        &crate::gpu::GpuOptions {
+            validation: cli.validation,
+            device_index: match cli.device_choice()? {
+                DeviceChoice::Gpu(i) => i,
+                DeviceChoice::Cpu => None,
+            },
+        },
+        exts,
+    )
+    .map_err(gpu_line)?;
+    log::info!("GPU: {}", ctx.info().summary());
+    Ok(ctx)
+}
+
+/// The render command's default fit: histogram greedy EM with K components, or up to 8 by BIC.
+fn fit_default(ctx: &Context, vol: &crate::volume::Volume, k: Option<usize>) -> Result<Model> {
+    use crate::gmm::{Criterion, EmParams, GreedyTarget};
+    let prep = pipeline::prepare(Some(ctx), vol, &PrepareOptions::default())?;
+    let spec = pipeline::FitSpec {
+        method: pipeline::Method::Histogram,
+        target: match k {
+            Some(k) => GreedyTarget::K(k),
+            None => GreedyTarget::Auto {
+                max_k: 8,
+                criterion: Criterion::Bic,
+            },
+        },
+        params: EmParams::new(k.unwrap_or(8).max(1)).check()?,
+        add_to: None,
+        workgroups: 256,
+        coarse_to_fine: false,
+    };
+    let out = crate::cli_fit::fit_prepared(&prep, &spec);
+    prep.destroy();
+    let out = out?;
+    eprintln!(
+        "voxmix: fitted k = {} (log-likelihood {:.5} nats/voxel)",
+        out.model.components.len(),
+        out.exact_loglik
+    );
+    Ok(out.model)
+}
+
+/// `voxmix view`.
+///
+/// # Errors
+/// A volume, model, session or script that cannot be used; no display; GPU failures;
+/// validation messages or leaked allocations at exit (with `--validation`).
+pub fn cmd_view(cli: &Cli, a: &ViewArgs) -> Result<()> {
+    let size = parse_size(&a.window)?;
+    let bins = crate::cli::parse_bins(&a.bins)?;
+    let script = a.script.as_deref().map(Script::load).transpose().map_err(anyhow::Error::msg)?;
+    let mut message = None;
+    let session = match &a.session {
+        Some(p) if p.exists() => match Session::load(p) {
+            Ok(s) => Some(s),
+            Err(e) => {
+                let m = format!("{e}; starting from the volume and model instead");
+                eprintln!("voxmix: {m}");
+                message = Some(m);
+                None
+            }
+        },
+        _ => None,
+    };
+    let vol = a.vol.open()?;
+    let event_loop = EventLoop::new().map_err(|e| {
+        anyhow::anyhow!("cannot open a window ({e}); set DISPLAY to a running X server or run under xvfb-run")
+    })?;
+    let display = event_loop
+        .display_handle()
+        .map_err(|e| anyhow::anyhow!("display handle: {e}"))?
+        .as_raw();
+    let exts = required_extensions(display)?;
+    let ctx = Arc::new(presenting_context(cli, &exts)?);
+    // The model: the session's, else given, else fitted now.
+    let fitted_model = match (&session, &a.model) {
+        (Some(s), _) => s.fitted.clone(),
+        (None, Some(m)) => Model::load(m)?,
+        (None, None) => fit_default(&ctx, &vol, a.k)?,
+    };
+    let fs = fitted_model.feature_space.clone();
+    let mut prep = pipeline::prepare(
+        Some(&ctx),
+        &vol,
+        &PrepareOptions {
+            bins,
+            image: None,
+            value_range: Some((fs.value_range[0], fs.value_range[1])),
+            gradient_max: Some(fs.gradient_max),
+        },
+    )?;
+    let hist = std::mem::replace(&mut prep.hist, crate::features::Histogram2D::new([1, 1]));
+    let norm = prep.norm;
+    prep.destroy();
+    let job = RenderJob::new(
+        &ctx,
+        &vol,
+        Format::Rg16Unorm,
+        Some((fs.value_range[0], fs.value_range[1], fs.gradient_max)),
+    )?;
+    let extent = job.scene.extent;
+    let mut explorer = Explorer::new(
+        &fitted_model,
+        hist,
+        norm,
+        a.vol.volume.clone(),
+        extent,
+    );
+    explorer.session_path = a.session.clone();
+    explorer.status.device = ctx.info().name.clone();
+    explorer.message = message;
+    if let Some(s) = &session {
+        if let Err(e) = s
+            .check_feature_space(&norm, a.session.as_deref().unwrap_or(Path::new("")))
+            .map_err(|e| e.to_string())
+            .and_then(|()| explorer.restore(s))
+        {
+            explorer.message = Some(e);
+        }
+    }
+    let name = a
+        .vol
+        .volume
+        .file_name()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let trace = a
+        .trace
+        .as_ref()
+        .map(|p| {
+            std::fs::File::create(p)
+                .map(std::io::BufWriter::new)
+                .with_context(|| format!("creating {}", p.display()))
+        })
+        .transpose()?;
+    let allocator = window_allocator(&ctx).map_err(gpu_line)?;
+    let mut app = App {
+        ctx: &ctx,
+        job: Some(job),
+        explorer,
+        size,
+        title: format!("voxmix — {name}"),
+        window: None,
+        egui_ctx: egui::Context::default(),
+        egui_state: None,
+        allocator,
+        presenter: None,
+        painter: None,
+        view: None,
+        shown: None,
+        view_size: [size[0] / 2, size[1] / 2],
+        last: None,
+        player: script.map(|s| Player {
+            events: s.events,
+            next: 0,
+            start: None,
+            pointer: egui::Pos2::ZERO,
+            modifiers: egui::Modifiers::NONE,
+            key_up: None,
+        }),
+        screenshot: a.screenshot.clone(),
+        frames_since_event: 0,
+        recreate: false,
+        error: None,
+        trace,
+        started: Instant::now(),
+        pending_since: None,
+        wake_at: None,
+    };
+    event_loop.set_control_flow(ControlFlow::Wait);
+    let run = event_loop.run_app(&mut app);
+    // Teardown in dependency order: window objects, then the volume's GPU objects.
+    app.painter = None;
+    app.presenter = None;
+    app.egui_state = None;
+    app.window = None;
+    let window_leaks = app
+        .allocator
+        .lock()
+        .map(|a| a.generate_report().allocations.len())
+        .unwrap_or(usize::MAX);
+    if let Some(job) = app.job.take() {
+        job.destroy();
+    }
+    if let Some(t) = app.trace.as_mut() {
+        use std::io::Write as _;
+        let _ = t.flush();
+    }
+    let error = app.error.take();
+    drop(app);
+    run.context("the window's event loop failed")?;
+    if let Some(e) = error {
+        return Err(e);
+    }
+    let leaks = ctx.live_allocations() + window_leaks;
+    let messages = ctx.validation().total();
+    if cli.validation {
+        println!("voxmix view: {messages} validation message(s), {leaks} leaked allocation(s)");
+    }
+    if leaks > 0 {
+        bail!("{leaks} GPU allocation(s) leaked at exit");
+    }
+    crate::cli::finish_gpu(&ctx)
+}

@@ -1,0 +1,934 @@
+//! The explorer's panels in egui: toolbar, 3D view, feature histogram with ETF widgets, ETF
+//! list, status line and help overlay. Everything the user does becomes an [`Edit`] applied
+//! through [`History`], a camera change, or a request in [`UiOutput`] for the window loop
+//! (save, quit). The 3D view shows an `egui::TextureId` the loop provides; this module never
+//! sees the GPU.
+//!
+//! Keys (also in the F1 overlay): Ctrl+S save, Ctrl+Z undo, Ctrl+Shift+Z / Ctrl+Y redo,
+//! Delete remove, arrows nudge (Shift ×5, Alt ×0.2), Tab next ETF, Esc deselect, V toggle
+//! visibility, D duplicate, B subdivide, R reset camera, X/Y/Z views along the axes, F1 help,
+//! Ctrl+Q quit.
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use egui::emath::GuiRounding as _;
+use egui::{Color32, Pos2, Rect, Sense, Stroke, Vec2};
+
+use super::camera::{along_axis, orbit, pan, zoom};
+use super::drag::{drag_edit, duplicate_edit, insert_edit, nudge_edit};
+use super::geometry::{handles, hit_test, screen_ellipse, HistFrame, Part};
+use super::history::History;
+use super::script::Layout;
+use super::session::{IntegrationMode, Session, ViewRender, SESSION_FORMAT, SESSION_VERSION};
+use crate::explore::component_name;
+use crate::explore::edits::Edit;
+use crate::features::{Histogram2D, Normalization};
+use crate::gmm::model::{default_color, Model};
+use crate::render::camera::Camera;
+
+/// How long after a wheel notch the view still counts as interacting.
+const WHEEL_HOLD: Duration = Duration::from_millis(250);
+/// Opacity slider range (log scale).
+const OPACITY_RANGE: std::ops::RangeInclusive<f64> = 1e-4..=100.0;
+
+/// The ray-cast image the window loop shows in the 3D view.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ViewImage {
+    /// The egui texture.
+    pub texture: egui::TextureId,
+    /// Its size in pixels.
+    pub size: [u32; 2],
+    /// Its divisor of the view's resolution (1 = refined).
+    pub downscale: u32,
+}
+
+/// What the window loop should do after a UI pass.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct UiOutput {
+    /// The 3D view's size in physical pixels.
+    pub view_size: [u32; 2],
+    /// Write the session to its path.
+    pub save: bool,
+    /// Close the window.
+    pub quit: bool,
+}
+
+/// Status shown in the bottom line.
+#[derive(Clone, Debug, Default)]
+pub struct Status {
+    /// The device in use.
+    pub device: String,
+    /// Wall time of the last ray-cast frame in ms.
+    pub frame_ms: f64,
+    /// What is being refined (empty when idle).
+    pub work: String,
+}
+
+#[derive(Clone, Debug)]
+enum Gesture {
+    Widget {
+        part: Part,
+        name: String,
+        start: Model,
+        p0: [f64; 2],
+    },
+    Insert {
+        start: Model,
+        p0: [f64; 2],
+    },
+}
+
+/// The explorer's document and UI state.
+pub struct Explorer {
+    /// The model and its edits.
+    pub history: History,
+    /// Selected component.
+    pub selected: Option<usize>,
+    /// The full-resolution camera of the 3D view.
+    pub camera: Camera,
+    /// Render settings.
+    pub render: ViewRender,
+    /// The volume's histogram.
+    pub hist: Histogram2D,
+    /// Its normalization (axes in raw units).
+    pub norm: Normalization,
+    /// The volume file (stored in sessions).
+    pub volume: PathBuf,
+    /// Where Ctrl+S writes.
+    pub session_path: Option<PathBuf>,
+    /// Box extent of the volume (camera reset and zoom limits).
+    pub extent: [f64; 3],
+    /// A message shown over the view until dismissed (errors, saves).
+    pub message: Option<String>,
+    /// Bottom line.
+    pub status: Status,
+    /// F1 overlay.
+    pub show_help: bool,
+    /// The last pass's panel layout (script targets).
+    pub layout: Option<Layout>,
+    /// The hovered component in the histogram or list.
+    pub hover: Option<usize>,
+    gesture: Option<Gesture>,
+    preview: Option<Model>,
+    camera_drag: bool,
+    last_wheel: Option<Instant>,
+    hist_texture: Option<egui::TextureHandle>,
+}
+
+fn log_norm(count: f64, max: f64) -> f64 {
+    if count <= 0.0 || max <= 0.0 {
+        0.0
+    } else {
+        (1.0 + count).ln() / (1.0 + max).ln()
+    }
+}
+
+/// The histogram as an image: log(1 + count) through viridis, empty bins dark; row 0 is the
+/// highest gradient bin (y up on screen).
+pub fn histogram_image(h: &Histogram2D) -> egui::ColorImage {
+    let [bx, by] = h.bins;
+    let max = h.count.iter().copied().fold(0.0, f64::max);
+    let mut px = Vec::with_capacity(bx * by);
+    for row in 0..by {
+        let y = by - 1 - row;
+        for x in 0..bx {
+            let c = h.count[x + bx * y];
+            px.push(if c > 0.0 {
+                let [r, g, b] = crate::plot::viridis(log_norm(c, max));
+                Color32::from_rgb(r, g, b)
+            } else {
+                Color32::from_rgb(12, 12, 16)
+            });
+        }
+    }
+    egui::ColorImage::new([bx, by], px)
+}
+
+fn color32(c: [f64; 3], alpha: u8) -> Color32 {
+    let q = |v: f64| (v.clamp(0.0, 1.0) * 255.0).round() as u8;
+    Color32::from_rgba_unmultiplied(q(c[0]), q(c[1]), q(c[2]), alpha)
+}
+
+fn pos(p: [f64; 2]) -> Pos2 {
+    Pos2::new(p[0] as f32, p[1] as f32)
+}
+
+fn arr(p: Pos2) -> [f64; 2] {
+    [f64::from(p.x), f64::from(p.y)]
+}
+
+impl Explorer {
+    /// A fresh explorer on `model` (no edits) with the default camera for `extent`.
+    pub fn new(
+        model: &Model,
+        hist: Histogram2D,
+        norm: Normalization,
+        volume: PathBuf,
+        extent: [f64; 3],
+    ) -> Self {
+        Self {
+            history: History::new(model),
+            selected: None,
+            camera: Camera::default_for_box(extent, 800, 600),
+            render: ViewRender::default(),
+            hist,
+            norm,
+            volume,
+            session_path: None,
+            extent,
+            message: None,
+            status: Status::default(),
+            show_help: false,
+            layout: None,
+            hover: None,
+            gesture: None,
+            preview: None,
+            camera_drag: false,
+            last_wheel: None,
+            hist_texture: None,
+        }
+    }
+
+    /// Restores a saved session's edits, camera and settings.
+    ///
+    /// # Errors
+    /// Edits that do not replay (the session loader has checked them already).
+    pub fn restore(&mut self, s: &Session) -> Result<(), String> {
+        self.history = History::from_edits(&s.fitted, &s.edits).map_err(|e| e.to_string())?;
+        self.camera = s.camera.clone();
+        self.render = s.render.clone();
+        Ok(())
+    }
+
+    /// The session of the current state.
+    pub fn session(&self) -> Session {
+        Session {
+            format: SESSION_FORMAT.into(),
+            version: SESSION_VERSION,
+            volume: self.volume.clone(),
+            fitted: self.history.base().clone(),
+            edits: self.history.edits(),
+            model: self.history.model().clone(),
+            camera: self.camera.clone(),
+            render: self.render.clone(),
+            step: None,
+        }
+    }
+
+    /// The model the 3D view should show: the drag preview while a gesture is live.
+    pub fn display_model(&self) -> &Model {
+        self.preview.as_ref().unwrap_or(self.history.model())
+    }
+
+    /// Whether the user is dragging a widget or the camera, or just turned the wheel.
+    pub fn interacting(&self) -> bool {
+        self.gesture.is_some()
+            || self.camera_drag
+            || self.last_wheel.is_some_and(|t| t.elapsed() < WHEEL_HOLD)
+    }
+
+    /// Time until the wheel hold ends (the loop wakes then to refine).
+    pub fn wheel_hold_left(&self) -> Option<Duration> {
+        self.last_wheel
+            .and_then(|t| WHEEL_HOLD.checked_sub(t.elapsed()))
+    }
+
+    fn apply(&mut self, e: Edit) {
+        let op = e.op();
+        if let Err(err) = self.history.apply(e) {
+            self.message = Some(format!("{op}: {err}"));
+        }
+        let k = self.history.model().components.len();
+        if self.selected.is_some_and(|s| s >= k) {
+            self.selected = k.checked_sub(1);
+        }
+    }
+
+    fn undo(&mut self) {
+        if let Err(e) = self.history.undo() {
+            self.message = Some(format!("undo: {e}"));
+        }
+        self.clamp_selection();
+    }
+
+    fn redo(&mut self) {
+        if let Err(e) = self.history.redo() {
+            self.message = Some(format!("redo: {e}"));
+        }
+        self.clamp_selection();
+    }
+
+    fn clamp_selection(&mut self) {
+        let k = self.history.model().components.len();
+        if self.selected.is_some_and(|s| s >= k) {
+            self.selected = None;
+        }
+    }
+
+    fn selected_name(&self) -> Option<String> {
+        self.selected
+            .filter(|&i| i < self.history.model().components.len())
+            .map(|i| component_name(self.history.model(), i))
+    }
+
+    fn reset_camera(&mut self) {
+        let (w, h) = (self.camera.width, self.camera.height);
+        self.camera = Camera::default_for_box(self.extent, w, h);
+    }
+
+    fn diagonal(&self) -> f64 {
+        self.extent.iter().map(|x| x * x).sum::<f64>().sqrt()
+    }
+
+    /// One UI pass over the whole window.
+    pub fn ui(&mut self, ui: &mut egui::Ui, view: Option<ViewImage>) -> UiOutput {
+        let mut out = UiOutput::default();
+        self.keys(ui, &mut out);
+        egui::Panel::top("voxmix-toolbar").show(ui, |ui| self.toolbar(ui, &mut out));
+        egui::Panel::bottom("voxmix-status").show(ui, |ui| self.status_line(ui, view));
+        let mut hframe = None;
+        egui::Panel::right("voxmix-side")
+            .default_size(440.0)
+            .resizable(true)
+            .show(ui, |ui| {
+                hframe = Some(self.histogram(ui));
+                ui.separator();
+                self.etf_list(ui);
+            });
+        let mut view_rect = Rect::NOTHING;
+        egui::CentralPanel::no_frame().show(ui, |ui| {
+            view_rect = self.view_panel(ui, view, &mut out);
+        });
+        if let Some(h) = hframe {
+            self.layout = Some(Layout {
+                histogram: h,
+                view: (
+                    [f64::from(view_rect.min.x), f64::from(view_rect.min.y)],
+                    [f64::from(view_rect.width()), f64::from(view_rect.height())],
+                ),
+            });
+        }
+        if self.show_help {
+            self.help(ui);
+        }
+        if let Some(m) = self.message.clone() {
+            egui::Window::new("voxmix")
+                .collapsible(false)
+                .resizable(false)
+                .anchor(egui::Align2::CENTER_TOP, Vec2::new(0.0, 60.0))
+                .show(ui.ctx(), |ui| {
+                    ui.label(m);
+                    if ui.button("OK").clicked() {
+                        self.message = None;
+                    }
+                });
+        }
+        out
+    }
+
+    fn keys(&mut self, ui: &egui::Ui, out: &mut UiOutput) {
+        use egui::{Key, KeyboardShortcut, Modifiers};
+        let text_focus = ui.ctx().egui_wants_keyboard_input();
+        // Redo first: Ctrl+Z also matches logically while Shift is held.
+        let (save, redo, undo, quit) = ui.input_mut(|i| {
+            let save = i.consume_shortcut(&KeyboardShortcut::new(Modifiers::COMMAND, Key::S));
+            let redo = i.consume_shortcut(&KeyboardShortcut::new(
+                Modifiers::COMMAND | Modifiers::SHIFT,
+                Key::Z,
+            )) || i.consume_shortcut(&KeyboardShortcut::new(Modifiers::COMMAND, Key::Y));
+            let undo = i.consume_shortcut(&KeyboardShortcut::new(Modifiers::COMMAND, Key::Z));
+            let quit = i.consume_shortcut(&KeyboardShortcut::new(Modifiers::COMMAND, Key::Q));
+            (save, redo, undo, quit)
+        });
+        out.save |= save;
+        out.quit |= quit;
+        if redo {
+            self.redo();
+        } else if undo {
+            self.undo();
+        }
+        if text_focus {
+            return;
+        }
+        let pressed = |k: Key| ui.input(|i| i.key_pressed(k));
+        let mods = ui.input(|i| i.modifiers);
+        if pressed(Key::F1) {
+            self.show_help = !self.show_help;
+        }
+        if mods.command {
+            return;
+        }
+        if pressed(Key::Escape) {
+            self.selected = None;
+            self.show_help = false;
+        }
+        if pressed(Key::Tab) {
+            let k = self.history.model().components.len();
+            if k > 0 {
+                self.selected = Some(self.selected.map_or(0, |s| (s + 1) % k));
+            }
+        }
+        if pressed(Key::R) {
+            self.reset_camera();
+        }
+        for (key, axis) in [(Key::X, 0), (Key::Y, 1), (Key::Z, 2)] {
+            if pressed(key) {
+                let sign = if mods.shift { -1.0 } else { 1.0 };
+                self.camera = along_axis(&self.camera, axis, sign);
+            }
+        }
+        let Some(name) = self.selected_name() else {
+            return;
+        };
+        if pressed(Key::Delete) || pressed(Key::Backspace) {
+            self.apply(Edit::Remove { component: name });
+            return;
+        }
+        if pressed(Key::V) {
+            let visible = !self.history.model().components[self.selected.unwrap_or(0)].visible;
+            self.apply(Edit::SetVisibility {
+                component: name.clone(),
+                visible,
+            });
+        }
+        if pressed(Key::D) {
+            if let Some(c) = self.selected.map(|i| self.history.model().components[i].clone()) {
+                self.apply(duplicate_edit(&c));
+            }
+        }
+        if pressed(Key::B) {
+            self.apply(Edit::Subdivide {
+                component: name.clone(),
+                spread: crate::explore::ops::DEFAULT_SPREAD,
+            });
+        }
+        for (key, dir) in [
+            (Key::ArrowLeft, [-1, 0]),
+            (Key::ArrowRight, [1, 0]),
+            (Key::ArrowUp, [0, 1]),
+            (Key::ArrowDown, [0, -1]),
+        ] {
+            if pressed(key) {
+                self.apply(nudge_edit(&name, dir, self.hist.bins, mods.shift, mods.alt));
+            }
+        }
+    }
+
+    fn toolbar(&mut self, ui: &mut egui::Ui, out: &mut UiOutput) {
+        ui.horizontal_wrapped(|ui| {
+            if ui
+                .add_enabled(self.history.can_undo(), egui::Button::new("Undo"))
+                .on_hover_text("Ctrl+Z")
+                .clicked()
+            {
+                self.undo();
+            }
+            if ui
+                .add_enabled(self.history.can_redo(), egui::Button::new("Redo"))
+                .on_hover_text("Ctrl+Shift+Z")
+                .clicked()
+            {
+                self.redo();
+            }
+            if ui
+                .add_enabled(self.session_path.is_some(), egui::Button::new("Save"))
+                .on_hover_text("Ctrl+S (to the --session path)")
+                .clicked()
+            {
+                out.save = true;
+            }
+            ui.separator();
+            if ui.button("Reset view").on_hover_text("R").clicked() {
+                self.reset_camera();
+            }
+            for (label, axis) in [("X", 0), ("Y", 1), ("Z", 2)] {
+                if ui.button(label).on_hover_text("view along this axis").clicked() {
+                    self.camera = along_axis(&self.camera, axis, 1.0);
+                }
+            }
+            ui.separator();
+            egui::ComboBox::from_id_salt("integration")
+                .selected_text(match self.render.integration {
+                    IntegrationMode::Analytic => "analytic",
+                    IntegrationMode::Numeric => "numeric",
+                })
+                .show_ui(ui, |ui| {
+                    ui.selectable_value(
+                        &mut self.render.integration,
+                        IntegrationMode::Analytic,
+                        "analytic",
+                    );
+                    ui.selectable_value(
+                        &mut self.render.integration,
+                        IntegrationMode::Numeric,
+                        "numeric",
+                    );
+                });
+            ui.label("step");
+            ui.add(
+                egui::DragValue::new(&mut self.render.step)
+                    .range(0.05..=4.0)
+                    .speed(0.01),
+            );
+            ui.checkbox(&mut self.render.shading, "shading");
+            let mut bg = [
+                self.render.background[0] as f32,
+                self.render.background[1] as f32,
+                self.render.background[2] as f32,
+            ];
+            if ui.color_edit_button_rgb(&mut bg).changed() {
+                self.render.background = [f64::from(bg[0]), f64::from(bg[1]), f64::from(bg[2]), 1.0];
+            }
+            ui.label("background");
+            ui.separator();
+            if ui.button("Help (F1)").clicked() {
+                self.show_help = !self.show_help;
+            }
+        });
+    }
+
+    fn status_line(&self, ui: &mut egui::Ui, view: Option<ViewImage>) {
+        ui.horizontal(|ui| {
+            ui.label(&self.status.device);
+            ui.separator();
+            ui.label(format!("frame {:.0} ms", self.status.frame_ms));
+            ui.separator();
+            let state = if !self.status.work.is_empty() {
+                self.status.work.clone()
+            } else {
+                match view {
+                    Some(v) if v.downscale > 1 => format!("preview 1/{}", v.downscale),
+                    Some(_) => "refined".into(),
+                    None => "rendering".into(),
+                }
+            };
+            ui.label(state);
+            ui.separator();
+            ui.label(format!(
+                "{} ETFs, {} edits",
+                self.history.model().components.len(),
+                self.history.len()
+            ));
+            if let Some(p) = &self.session_path {
+                ui.separator();
+                ui.label(format!("session {}", p.display()));
+            }
+        });
+    }
+
+    fn histogram(&mut self, ui: &mut egui::Ui) -> HistFrame {
+        let tex = self
+            .hist_texture
+            .get_or_insert_with(|| {
+                ui.ctx().load_texture(
+                    "voxmix-histogram",
+                    histogram_image(&self.hist),
+                    egui::TextureOptions::NEAREST,
+                )
+            })
+            .id();
+        ui.label("feature histogram (log count)");
+        let w = ui.available_width().max(64.0);
+        let h = (w * 0.7).min(ui.available_height() * 0.6).max(64.0);
+        let (outer, _) = ui.allocate_exact_size(Vec2::new(w, h), Sense::hover());
+        // Margins for the axes' labels.
+        let rect = Rect::from_min_max(
+            Pos2::new(outer.min.x + 44.0, outer.min.y + 4.0),
+            Pos2::new(outer.max.x - 8.0, outer.max.y - 30.0),
+        )
+        .round_to_pixels(ui.pixels_per_point());
+        let frame = HistFrame {
+            min: [f64::from(rect.min.x), f64::from(rect.min.y)],
+            size: [
+                f64::from(rect.width().max(1.0)),
+                f64::from(rect.height().max(1.0)),
+            ],
+        };
+        let resp = ui.interact(rect, ui.id().with("hist"), Sense::click_and_drag());
+        let painter = ui.painter_at(outer);
+        painter.image(
+            tex,
+            rect,
+            Rect::from_min_max(Pos2::ZERO, Pos2::new(1.0, 1.0)),
+            Color32::WHITE,
+        );
+        self.axes(&painter, rect);
+        self.hist_interaction(ui, &resp, &frame);
+        self.draw_etfs(&painter, &frame);
+        frame
+    }
+
+    fn axes(&self, painter: &egui::Painter, rect: Rect) {
+        let text = Color32::from_gray(200);
+        let font = egui::FontId::proportional(11.0);
+        let n = &self.norm;
+        for k in 0..=4 {
+            let t = k as f32 / 4.0;
+            let x = rect.min.x + t * rect.width();
+            let v = n.vmin + f64::from(t) * (n.vmax - n.vmin);
+            painter.line_segment(
+                [Pos2::new(x, rect.max.y), Pos2::new(x, rect.max.y + 4.0)],
+                Stroke::new(1.0, text),
+            );
+            painter.text(
+                Pos2::new(x, rect.max.y + 5.0),
+                egui::Align2::CENTER_TOP,
+                crate::plot::fmt_num(v),
+                font.clone(),
+                text,
+            );
+            let y = rect.max.y - t * rect.height();
+            let g = f64::from(t) * n.gmax;
+            painter.line_segment(
+                [Pos2::new(rect.min.x - 4.0, y), Pos2::new(rect.min.x, y)],
+                Stroke::new(1.0, text),
+            );
+            painter.text(
+                Pos2::new(rect.min.x - 5.0, y),
+                egui::Align2::RIGHT_CENTER,
+                crate::plot::fmt_num(g),
+                font.clone(),
+                text,
+            );
+        }
+        painter.text(
+            Pos2::new(rect.center().x, rect.max.y + 17.0),
+            egui::Align2::CENTER_TOP,
+            "value",
+            font.clone(),
+            text,
+        );
+        painter.text(
+            Pos2::new(rect.min.x + 4.0, rect.min.y + 2.0),
+            egui::Align2::LEFT_TOP,
+            "|grad|",
+            font,
+            text,
+        );
+    }
+
+    fn draw_etfs(&self, painter: &egui::Painter, frame: &HistFrame) {
+        let model = self.display_model();
+        for (i, c) in model.components.iter().enumerate() {
+            let Some(e) = screen_ellipse(frame, c) else {
+                continue;
+            };
+            let selected = self.selected == Some(i);
+            let hovered = self.hover == Some(i);
+            let width = if selected { 2.5 } else if hovered { 2.0 } else { 1.3 };
+            let alpha = if c.visible { 255 } else { 110 };
+            let fill = if selected { 40 } else { 0 };
+            painter.add(
+                egui::epaint::EllipseShape {
+                    center: pos(e.centre),
+                    radius: Vec2::new(e.radii[0] as f32, e.radii[1] as f32),
+                    fill: color32(c.color, fill),
+                    stroke: Stroke::new(width, color32(c.color, alpha)),
+                    angle: e.angle as f32,
+                }
+            );
+            painter.circle_filled(pos(e.centre), 2.5, color32(c.color, alpha));
+            if selected {
+                if let Some(h) = handles(frame, c) {
+                    let white = Stroke::new(1.5, Color32::WHITE);
+                    for q in h.major.iter().chain(h.minor.iter()) {
+                        painter.rect_filled(
+                            Rect::from_center_size(pos(*q), Vec2::splat(8.0)),
+                            1.0,
+                            Color32::from_black_alpha(180),
+                        );
+                        painter.rect_stroke(
+                            Rect::from_center_size(pos(*q), Vec2::splat(8.0)),
+                            1.0,
+                            white,
+                            egui::StrokeKind::Middle,
+                        );
+                    }
+                    painter.line_segment([pos(h.major[0]), pos(h.rotate)], white);
+                    painter.circle(pos(h.rotate), 5.0, Color32::from_black_alpha(180), white);
+                }
+            }
+        }
+    }
+
+    fn hist_interaction(&mut self, ui: &egui::Ui, resp: &egui::Response, frame: &HistFrame) {
+        let ctrl = ui.input(|i| i.modifiers.command);
+        self.hover = resp
+            .hover_pos()
+            .and_then(|p| hit_test(frame, self.history.model(), arr(p), self.selected))
+            .map(|h| h.index);
+        if resp.drag_started_by(egui::PointerButton::Primary) {
+            let origin = ui
+                .input(|i| i.pointer.press_origin())
+                .or(resp.interact_pointer_pos());
+            if let Some(o) = origin {
+                let p0 = frame.to_feature(arr(o));
+                let start = self.history.model().clone();
+                let hit = hit_test(frame, &start, arr(o), self.selected);
+                self.gesture = match (hit, ctrl) {
+                    (None, true) | (Some(_), true) => Some(Gesture::Insert { start, p0 }),
+                    (Some(h), false) => {
+                        self.selected = Some(h.index);
+                        Some(Gesture::Widget {
+                            part: h.part,
+                            name: component_name(&start, h.index),
+                            start,
+                            p0,
+                        })
+                    }
+                    (None, false) => None,
+                };
+            }
+        }
+        if let (Some(g), Some(p)) = (&self.gesture, resp.interact_pointer_pos()) {
+            let p1 = frame.to_feature(arr(p));
+            let edit = gesture_edit(g, p1);
+            let start = match g {
+                Gesture::Widget { start, .. } | Gesture::Insert { start, .. } => start,
+            };
+            self.preview = match edit.as_ref().map(|e| e.apply(start)) {
+                Some(Ok((m, _))) => Some(m),
+                _ => None,
+            };
+            if resp.drag_stopped() {
+                if let Some(e) = edit {
+                    let inserted = matches!(e, Edit::Insert(_));
+                    self.apply(e);
+                    if inserted {
+                        self.selected = self.history.model().components.len().checked_sub(1);
+                    }
+                }
+                self.gesture = None;
+                self.preview = None;
+            }
+        } else if resp.drag_stopped() {
+            self.gesture = None;
+            self.preview = None;
+        }
+        if resp.clicked() {
+            self.selected = resp
+                .interact_pointer_pos()
+                .and_then(|p| hit_test(frame, self.history.model(), arr(p), self.selected))
+                .map(|h| h.index);
+        }
+        if resp.secondary_clicked() {
+            if let Some(h) = resp
+                .interact_pointer_pos()
+                .and_then(|p| hit_test(frame, self.history.model(), arr(p), None))
+            {
+                self.selected = Some(h.index);
+            }
+        }
+        let target = self.selected_name();
+        resp.context_menu(|ui| {
+            let Some(name) = target.clone() else {
+                ui.label("right-click an ETF");
+                return;
+            };
+            ui.label(format!("ETF {name}"));
+            if ui.button("Subdivide (B)").clicked() {
+                self.apply(Edit::Subdivide {
+                    component: name.clone(),
+                    spread: crate::explore::ops::DEFAULT_SPREAD,
+                });
+                ui.close();
+            }
+            if ui.button("Recolour").clicked() {
+                let k = self.history.model().components.len();
+                let i = self.selected.unwrap_or(0);
+                self.apply(Edit::Recolor {
+                    component: name.clone(),
+                    color: default_color(k + i + 3),
+                });
+                ui.close();
+            }
+            if ui.button("Duplicate (D)").clicked() {
+                if let Some(c) = self.selected.map(|i| self.history.model().components[i].clone()) {
+                    self.apply(duplicate_edit(&c));
+                }
+                ui.close();
+            }
+            if ui.button("Remove (Delete)").clicked() {
+                self.apply(Edit::Remove { component: name });
+                ui.close();
+            }
+        });
+    }
+
+    fn etf_list(&mut self, ui: &mut egui::Ui) {
+        ui.label("ETFs");
+        let model = self.history.model().clone();
+        let mut edits = Vec::new();
+        egui::ScrollArea::vertical().show(ui, |ui| {
+            for (i, c) in model.components.iter().enumerate() {
+                let name = component_name(&model, i);
+                let row = ui.horizontal(|ui| {
+                    let mut rgb = [c.color[0] as f32, c.color[1] as f32, c.color[2] as f32];
+                    if ui.color_edit_button_rgb(&mut rgb).changed() {
+                        edits.push(Edit::Recolor {
+                            component: name.clone(),
+                            color: rgb.map(f64::from),
+                        });
+                    }
+                    let mut vis = c.visible;
+                    if ui.checkbox(&mut vis, "").on_hover_text("visible (V)").changed() {
+                        edits.push(Edit::SetVisibility {
+                            component: name.clone(),
+                            visible: vis,
+                        });
+                    }
+                    let label = ui.selectable_label(self.selected == Some(i), &name);
+                    if label.clicked() {
+                        self.selected = Some(i);
+                    }
+                    let mut op = c.opacity.clamp(*OPACITY_RANGE.start(), *OPACITY_RANGE.end());
+                    let slider = ui.add(
+                        egui::Slider::new(&mut op, OPACITY_RANGE)
+                            .logarithmic(true)
+                            .text("opacity"),
+                    );
+                    if slider.drag_stopped() || (slider.changed() && !slider.dragged()) {
+                        edits.push(Edit::SetOpacity {
+                            component: name.clone(),
+                            opacity: op,
+                        });
+                    }
+                    ui.label(format!(
+                        "w {:.3}  μ ({}, {})",
+                        c.weight,
+                        crate::plot::fmt_num(self.norm.vmin + c.mean[0] * (self.norm.vmax - self.norm.vmin)),
+                        crate::plot::fmt_num(c.mean[1] * self.norm.gmax)
+                    ));
+                });
+                if row.response.hovered() {
+                    self.hover = Some(i);
+                }
+            }
+        });
+        for e in edits {
+            self.apply(e);
+        }
+    }
+
+    fn view_panel(
+        &mut self,
+        ui: &mut egui::Ui,
+        view: Option<ViewImage>,
+        out: &mut UiOutput,
+    ) -> Rect {
+        let ppp = ui.pixels_per_point();
+        let rect = ui.max_rect().round_to_pixels(ppp);
+        let size_px = [
+            ((rect.width() * ppp).floor() as u32).max(1),
+            ((rect.height() * ppp).floor() as u32).max(1),
+        ];
+        out.view_size = size_px;
+        let resp = ui.interact(rect, ui.id().with("view3d"), Sense::click_and_drag());
+        let painter = ui.painter_at(rect);
+        painter.rect_filled(rect, 0.0, Color32::BLACK);
+        if let Some(v) = view {
+            // Exactly the view's pixels: the image covers size_px / downscale texels.
+            let d = v.downscale.max(1) as f32;
+            let shown = Vec2::new(size_px[0] as f32 / ppp, size_px[1] as f32 / ppp);
+            let uv = Rect::from_min_max(
+                Pos2::ZERO,
+                Pos2::new(
+                    (size_px[0] as f32 / d / v.size[0] as f32).min(1.0),
+                    (size_px[1] as f32 / d / v.size[1] as f32).min(1.0),
+                ),
+            );
+            painter.image(
+                v.texture,
+                Rect::from_min_size(rect.min, shown),
+                uv,
+                Color32::WHITE,
+            );
+        }
+        let mods = ui.input(|i| i.modifiers);
+        let primary = resp.dragged_by(egui::PointerButton::Primary);
+        let middle = resp.dragged_by(egui::PointerButton::Middle);
+        self.camera_drag = primary || middle;
+        if primary || middle {
+            let d = resp.drag_delta() * ppp;
+            if middle || mods.shift {
+                self.camera = pan(&self.camera, f64::from(d.x), f64::from(d.y));
+            } else {
+                self.camera = orbit(&self.camera, f64::from(d.x), f64::from(d.y));
+            }
+        }
+        if resp.hovered() {
+            let notches: f64 = ui.input(|i| {
+                i.events
+                    .iter()
+                    .map(|e| match e {
+                        egui::Event::MouseWheel { unit, delta, .. } => match unit {
+                            egui::MouseWheelUnit::Point => f64::from(delta.y) / 50.0,
+                            _ => f64::from(delta.y),
+                        },
+                        _ => 0.0,
+                    })
+                    .sum()
+            });
+            if notches != 0.0 {
+                self.camera = zoom(&self.camera, notches, self.diagonal());
+                self.last_wheel = Some(Instant::now());
+            }
+        }
+        rect
+    }
+
+    fn help(&mut self, ui: &egui::Ui) {
+        egui::Window::new("voxmix keys")
+            .collapsible(false)
+            .anchor(egui::Align2::CENTER_CENTER, Vec2::ZERO)
+            .show(ui.ctx(), |ui| {
+                egui::Grid::new("keys").show(ui, |ui| {
+                    for (k, what) in HELP {
+                        ui.label(*k);
+                        ui.label(*what);
+                        ui.end_row();
+                    }
+                });
+                if ui.button("Close (F1)").clicked() {
+                    self.show_help = false;
+                }
+            });
+    }
+}
+
+/// The key and mouse bindings, as listed in the help overlay.
+pub const HELP: &[(&str, &str)] = &[
+    ("click", "select an ETF in the histogram"),
+    ("drag inside", "move the ETF"),
+    ("drag square handle", "scale the major / minor radius"),
+    ("drag round handle", "rotate"),
+    ("Ctrl+drag", "draw a new ETF"),
+    ("right-click", "subdivide, recolour, duplicate, remove"),
+    ("Delete", "remove the selected ETF"),
+    ("arrows", "nudge one bin (Shift ×5, Alt ×0.2)"),
+    ("Tab / Esc", "next ETF / deselect"),
+    ("V / D / B", "toggle visibility / duplicate / subdivide"),
+    ("Ctrl+Z / Ctrl+Shift+Z", "undo / redo"),
+    ("Ctrl+S", "save the session"),
+    ("drag in view", "orbit (Shift or middle button: pan)"),
+    ("wheel", "zoom"),
+    ("R / X Y Z", "reset camera / view along an axis (Shift: opposite)"),
+    ("F1", "this help"),
+    ("Ctrl+Q", "quit"),
+];
+
+fn gesture_edit(g: &Gesture, p1: [f64; 2]) -> Option<Edit> {
+    match g {
+        Gesture::Widget {
+            part,
+            name,
+            start,
+            p0,
+        } => {
+            let i = crate::explore::find_component(start, name)?;
+            drag_edit(*part, name, &start.components[i], *p0, p1)
+        }
+        Gesture::Insert { start, p0 } => insert_edit(start.components.len(), *p0, p1),
+    }
+}

@@ -1,0 +1,317 @@
+//! The explorer end to end under Xvfb on lavapipe with the validation layer: a scripted drag
+//! of an ETF's centre, Ctrl+S, and a screenshot once the view has refined; then the saved
+//! session is checked against `voxmix edit` (same model) and `voxmix render --session` (same
+//! 3D-view pixels within 2/255). Also a damaged session (opens with a message) and a resize
+//! plus minimize/restore by real X events (xdotool).
+//!
+//! Each test starts its own Xvfb and FAILS when none can be started (install `xvfb`).
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use voxmix::explore::edits::{Edit, EditList};
+use voxmix::gmm::model::Model;
+use voxmix::view::session::Session;
+
+const HEAD: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/headsq.nrrd");
+
+fn voxmix() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_voxmix"))
+}
+
+/// An Xvfb server on a free display, killed on drop.
+struct Xvfb {
+    child: Child,
+    display: String,
+}
+
+impl Xvfb {
+    fn start() -> Self {
+        for n in 0..50 {
+            let num = 120 + (std::process::id() % 500) + n * 7;
+            if Path::new(&format!("/tmp/.X11-unix/X{num}")).exists()
+                || Path::new(&format!("/tmp/.X{num}-lock")).exists()
+            {
+                continue;
+            }
+            let display = format!(":{num}");
+            let child = Command::new("Xvfb")
+                .args([&display, "-screen", "0", "1280x800x24", "-nolisten", "tcp"])
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .spawn()
+                .unwrap_or_else(|e| {
+                    panic!("cannot start Xvfb ({e}): install it (apt-get install xvfb)")
+                });
+            let mut x = Xvfb { child, display };
+            let t = Instant::now();
+            while t.elapsed() < Duration::from_secs(20) {
+                if Path::new(&format!("/tmp/.X11-unix/X{num}")).exists() {
+                    return x;
+                }
+                if let Ok(Some(_)) = x.child.try_wait() {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            let _ = x.child.kill();
+        }
+        panic!("no Xvfb display could be started");
+    }
+}
+
+impl Drop for Xvfb {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn fit_model(dir: &Path) -> PathBuf {
+    let model = dir.join("m.json");
+    let out = voxmix()
+        .args(["fit", HEAD, "-k", "4", "-o"])
+        .arg(&model)
+        .output()
+        .expect("run fit");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    model
+}
+
+/// Runs `voxmix --validation view …` on `display` and returns stdout.
+fn view(display: &str, args: &[&std::ffi::OsStr]) -> String {
+    let out = voxmix()
+        .env("DISPLAY", display)
+        .env_remove("WAYLAND_DISPLAY")
+        .arg("--validation")
+        .arg("view")
+        .arg(HEAD)
+        .args(args)
+        .output()
+        .expect("run view");
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "view failed: {}\n{stdout}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.contains("0 validation message(s), 0 leaked allocation(s)"),
+        "{stdout}"
+    );
+    stdout
+}
+
+/// The numbers after `key` in `text`, e.g. `view [x, y]`.
+fn numbers_after(text: &str, key: &str) -> Vec<f64> {
+    let i = text.find(key).unwrap_or_else(|| panic!("{key} not in {text}"));
+    let rest = &text[i + key.len()..];
+    let end = rest.find(']').expect("closing bracket");
+    rest[..end]
+        .trim_start_matches([' ', '['])
+        .split(',')
+        .map(|s| s.trim().parse::<f64>().expect("number"))
+        .collect()
+}
+
+#[test]
+fn scripted_drag_saves_a_session_that_replays_and_renders_identically() {
+    let x = Xvfb::start();
+    let d = tempfile::tempdir().expect("tempdir");
+    let model = fit_model(d.path());
+    let session = d.path().join("s.json");
+    let shot = d.path().join("shot.png");
+    let script = d.path().join("drag.json");
+    std::fs::write(
+        &script,
+        r#"{"format": "voxmix-script", "version": 1, "events": [
+          {"kind": "move", "at_ms": 0, "target": "etf:c1:centre"},
+          {"kind": "press", "at_ms": 100, "button": "left"},
+          {"kind": "move", "at_ms": 200, "target": "etf:c1:centre", "offset": [10, -5]},
+          {"kind": "move", "at_ms": 300, "target": "etf:c1:centre", "offset": [20, -10]},
+          {"kind": "move", "at_ms": 400, "target": "etf:c1:centre", "offset": [30, -15]},
+          {"kind": "release", "at_ms": 600, "button": "left"},
+          {"kind": "key", "at_ms": 800, "key": "S", "ctrl": true}
+        ]}"#,
+    )
+    .expect("write script");
+    let stdout = view(
+        &x.display,
+        &[
+            "--model".as_ref(),
+            model.as_os_str(),
+            "--session".as_ref(),
+            session.as_os_str(),
+            "--script".as_ref(),
+            script.as_os_str(),
+            "--screenshot".as_ref(),
+            shot.as_os_str(),
+        ],
+    );
+    // (a) The session holds one translate of c1, and `voxmix edit` with that edit list gives
+    // the session's model.
+    let s = Session::load(&session).expect("session saved by Ctrl+S");
+    let [Edit::Translate { component, delta }] = s.edits.edits.as_slice() else {
+        panic!("expected one translate, got {:?}", s.edits.edits)
+    };
+    assert_eq!(component, "c1");
+    assert!(delta[0] > 0.0 && delta[1] > 0.0, "right and up: {delta:?}");
+    let edits = d.path().join("e.json");
+    EditList::new(s.edits.edits.clone())
+        .save(&edits)
+        .expect("write edits");
+    let edited = d.path().join("edited.json");
+    let out = voxmix()
+        .arg("edit")
+        .arg(&model)
+        .arg(&edits)
+        .arg("-o")
+        .arg(&edited)
+        .output()
+        .expect("run edit");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let by_cli = Model::load(&edited).expect("edited model");
+    assert_eq!(by_cli.components, s.model.components);
+    // (b) The histogram shows the moved ellipse: its centre dot at the new mean.
+    let img = image::open(&shot).expect("screenshot").to_rgb8();
+    let hist_min = numbers_after(&stdout, "histogram at");
+    let hist_size = numbers_after(&stdout, "histogram size");
+    let i = voxmix::explore::find_component(&s.model, "c1").expect("c1");
+    let c = &s.model.components[i];
+    let px = hist_min[0] + c.mean[0] * hist_size[0];
+    let py = hist_min[1] + (1.0 - c.mean[1]) * hist_size[1];
+    let want = c.color.map(|v| (v.clamp(0.0, 1.0) * 255.0).round());
+    let p = img.get_pixel(px.round() as u32, py.round() as u32).0;
+    let dist: f64 = (0..3).map(|k| (f64::from(p[k]) - want[k]).abs()).sum();
+    assert!(dist < 60.0, "centre dot at ({px}, {py}) is {p:?}, ETF colour {want:?}");
+    // (c) The 3D view equals the headless render of the session within 2/255.
+    let reference = d.path().join("ref.png");
+    let out = voxmix()
+        .args(["--validation", "render", "--session"])
+        .arg(&session)
+        .arg("-o")
+        .arg(&reference)
+        .output()
+        .expect("run render");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let r = image::open(&reference).expect("reference").to_rgb8();
+    let view_min = numbers_after(&stdout, "view at");
+    assert_eq!(
+        [r.width(), r.height()],
+        [s.camera.width, s.camera.height],
+        "the session's camera is the view's size"
+    );
+    let (x0, y0) = (view_min[0] as u32, view_min[1] as u32);
+    let mut worst = 0u8;
+    let mut lit = 0usize;
+    for y in 0..r.height() {
+        for x in 0..r.width() {
+            let a = img.get_pixel(x0 + x, y0 + y).0;
+            let b = r.get_pixel(x, y).0;
+            for k in 0..3 {
+                worst = worst.max(a[k].abs_diff(b[k]));
+            }
+            lit += usize::from(b.iter().any(|&v| v > 8));
+        }
+    }
+    assert!(worst <= 2, "largest 3D-view difference {worst}/255");
+    assert!(lit > 1000, "the rendering shows the volume ({lit} lit pixels)");
+}
+
+#[test]
+fn a_damaged_session_opens_with_a_message_and_nothing_is_overwritten() {
+    let x = Xvfb::start();
+    let d = tempfile::tempdir().expect("tempdir");
+    let model = fit_model(d.path());
+    let session = d.path().join("s.json");
+    std::fs::write(&session, "{\"format\": \"voxmix-session\", \"version\": 1, \"vol").expect("write");
+    let shot = d.path().join("shot.png");
+    let out = voxmix()
+        .env("DISPLAY", &x.display)
+        .args(["--validation", "view", HEAD, "--model"])
+        .arg(&model)
+        .arg("--session")
+        .arg(&session)
+        .arg("--screenshot")
+        .arg(&shot)
+        .output()
+        .expect("run view");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("s.json") && stderr.contains("damaged"), "{stderr}");
+    assert!(shot.exists());
+    let text = std::fs::read_to_string(&session).expect("still there");
+    assert!(text.ends_with("\"vol"), "the damaged file is left as it was");
+}
+
+#[test]
+fn real_x_events_resize_minimize_restore_and_save() {
+    let x = Xvfb::start();
+    let d = tempfile::tempdir().expect("tempdir");
+    let model = fit_model(d.path());
+    let session = d.path().join("s.json");
+    let mut child = voxmix()
+        .env("DISPLAY", &x.display)
+        .args(["--validation", "view", HEAD, "--model"])
+        .arg(&model)
+        .arg("--session")
+        .arg(&session)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start view");
+    let xdo = |args: &[&str]| {
+        Command::new("xdotool")
+            .env("DISPLAY", &x.display)
+            .args(args)
+            .output()
+            .expect("xdotool (apt-get install xdotool)")
+    };
+    // Wait for the window.
+    let t = Instant::now();
+    let id = loop {
+        let o = xdo(&["search", "--name", "voxmix"]);
+        let s = String::from_utf8_lossy(&o.stdout).trim().to_string();
+        if let Some(first) = s.lines().next() {
+            break first.to_string();
+        }
+        assert!(t.elapsed() < Duration::from_secs(120), "no voxmix window");
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    std::thread::sleep(Duration::from_secs(3));
+    xdo(&["windowsize", &id, "900", "640"]);
+    std::thread::sleep(Duration::from_secs(2));
+    xdo(&["windowminimize", &id]);
+    std::thread::sleep(Duration::from_secs(1));
+    xdo(&["windowmap", &id]);
+    std::thread::sleep(Duration::from_secs(2));
+    xdo(&["mousemove", "--window", &id, "200", "200"]);
+    xdo(&["key", "--window", &id, "ctrl+s"]);
+    let t = Instant::now();
+    while !session.exists() && t.elapsed() < Duration::from_secs(30) {
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    xdo(&["key", "--window", &id, "ctrl+q"]);
+    let t = Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().expect("wait") {
+            break s;
+        }
+        if t.elapsed() > Duration::from_secs(60) {
+            let _ = child.kill();
+            panic!("view did not quit on Ctrl+Q");
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    let out = child.wait_with_output().expect("output");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        stdout.contains("0 validation message(s), 0 leaked allocation(s)"),
+        "{stdout}"
+    );
+    let s = Session::load(&session).expect("Ctrl+S from a real X event saved the session");
+    assert!(s.edits.edits.is_empty());
+    assert!(s.camera.width < 900 && s.camera.height < 640, "the view followed the resize");
+}
