@@ -266,7 +266,13 @@ impl App<'_> {
     /// Scripted events due now, as egui events (at most one button or key event per frame,
     /// so egui sees presses and releases in separate passes).
     fn scripted_events(&mut self, raw: &mut egui::RawInput) -> Result<()> {
-        let refined = self.view.is_some_and(|v| v.downscale == 1);
+        // Scripts start once a refined image of the laid-out window is shown.
+        let refined = self.view.is_some_and(|v| v.downscale == 1)
+            && self.explorer.layout.is_some()
+            && self.shown.as_ref().is_some_and(|s| {
+                s.settings.camera.width == self.view_size[0]
+                    && s.settings.camera.height == self.view_size[1]
+            });
         let Some(p) = self.player.as_mut() else {
             return Ok(());
         };
@@ -292,6 +298,15 @@ impl App<'_> {
         while let Some(e) = p.events.get(p.next) {
             if e.at_ms() > elapsed {
                 self.wake_at = Some(start + Duration::from_millis(e.at_ms()));
+                break;
+            }
+            let discrete = !matches!(
+                e,
+                ScriptEvent::Move { .. } | ScriptEvent::Modifiers { .. }
+            );
+            if discrete && !raw.events.is_empty() {
+                // Buttons, wheel and keys open a frame of their own.
+                self.wake_at = Some(Instant::now());
                 break;
             }
             let e = e.clone();

@@ -87,6 +87,7 @@ fn view(display: &str, args: &[&std::ffi::OsStr]) -> String {
         .arg("--validation")
         .arg("view")
         .arg(HEAD)
+        .args(["--window", "900x560"])
         .args(args)
         .output()
         .expect("run view");
@@ -229,7 +230,7 @@ fn a_damaged_session_opens_with_a_message_and_nothing_is_overwritten() {
     let shot = d.path().join("shot.png");
     let out = voxmix()
         .env("DISPLAY", &x.display)
-        .args(["--validation", "view", HEAD, "--model"])
+        .args(["--validation", "view", HEAD, "--window", "640x400", "--model"])
         .arg(&model)
         .arg("--session")
         .arg(&session)

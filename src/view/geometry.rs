@@ -224,7 +224,7 @@ pub fn hit_test(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::explore::ellipse::compose;
     use crate::gmm::model::{FeatureSpace, MODEL_FORMAT, MODEL_VERSION};

@@ -147,11 +147,11 @@ mod tests {
         let c = &m.components[i];
         loop {
             let e = match rng.random_range(0..8) {
-                0 => Some(insert_edit(
+                0 => insert_edit(
                     m.components.len(),
                     [rng.random_range(0.0..1.0), rng.random_range(0.0..1.0)],
                     [rng.random_range(0.0..1.0), rng.random_range(0.0..1.0)],
-                )),
+                ),
                 1 if m.components.len() > 1 => Some(Edit::Remove {
                     component: name.clone(),
                 }),

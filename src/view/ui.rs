@@ -571,9 +571,14 @@ impl Explorer {
                 [Pos2::new(x, rect.max.y), Pos2::new(x, rect.max.y + 4.0)],
                 Stroke::new(1.0, text),
             );
+            let align = match k {
+                0 => egui::Align2::LEFT_TOP,
+                4 => egui::Align2::RIGHT_TOP,
+                _ => egui::Align2::CENTER_TOP,
+            };
             painter.text(
                 Pos2::new(x, rect.max.y + 5.0),
-                egui::Align2::CENTER_TOP,
+                align,
                 crate::plot::fmt_num(v),
                 font.clone(),
                 text,
