@@ -442,7 +442,11 @@ pub(crate) fn write_png(c: &crate::plot::Canvas, path: &Path) -> Result<()> {
 pub fn main() -> i32 {
     // `voxmix render --session S.json` takes the volume from the session.
     let cmd = <Cli as clap::CommandFactory>::command().mut_subcommand("render", |c| {
-        c.mut_arg("volume", |a| a.required_unless_present("session"))
+        c.mut_arg("volume", |a| {
+            a.required(false)
+                .required_unless_present("session")
+                .default_value("-")
+        })
     });
     let cli = match <Cli as clap::FromArgMatches>::from_arg_matches(&cmd.get_matches()) {
         Ok(c) => c,

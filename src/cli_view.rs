@@ -31,7 +31,9 @@ use crate::gpu::{Context, Format, GpuError};
 use crate::pipeline::{self, PrepareOptions};
 use crate::render::gpu::RenderSettings;
 use crate::render::image::FloatImage;
-use crate::view::schedule::{needs_refine, next_downscale, scaled_size, LastFrame, DEFAULT_BUDGET_MS};
+use crate::view::schedule::{
+    needs_refine, next_downscale, scaled_size, LastFrame, DEFAULT_BUDGET_MS,
+};
 use crate::view::script::{Button, Event as ScriptEvent, Script, Target};
 use crate::view::session::Session;
 use crate::view::ui::{Explorer, ViewImage};
@@ -186,6 +188,8 @@ struct App<'c> {
     started: Instant,
     pending_since: Option<Instant>,
     wake_at: Option<Instant>,
+    last_layout: Option<crate::view::script::Layout>,
+    stable_layout: u32,
 }
 
 impl App<'_> {
@@ -268,7 +272,7 @@ impl App<'_> {
     fn scripted_events(&mut self, raw: &mut egui::RawInput) -> Result<()> {
         // Scripts start once a refined image of the laid-out window is shown.
         let refined = self.view.is_some_and(|v| v.downscale == 1)
-            && self.explorer.layout.is_some()
+            && self.stable_layout >= 3
             && self.shown.as_ref().is_some_and(|s| {
                 s.settings.camera.width == self.view_size[0]
                     && s.settings.camera.height == self.view_size[1]
@@ -300,10 +304,7 @@ impl App<'_> {
                 self.wake_at = Some(start + Duration::from_millis(e.at_ms()));
                 break;
             }
-            let discrete = !matches!(
-                e,
-                ScriptEvent::Move { .. } | ScriptEvent::Modifiers { .. }
-            );
+            let discrete = !matches!(e, ScriptEvent::Move { .. } | ScriptEvent::Modifiers { .. });
             if discrete && !raw.events.is_empty() {
                 // Buttons, wheel and keys open a frame of their own.
                 self.wake_at = Some(Instant::now());
@@ -439,6 +440,12 @@ impl App<'_> {
             out = explorer.ui(ui, view);
         });
         self.view_size = out.view_size;
+        if self.explorer.layout.is_some() && self.explorer.layout == self.last_layout {
+            self.stable_layout = self.stable_layout.saturating_add(1);
+        } else {
+            self.stable_layout = 0;
+            self.last_layout = self.explorer.layout;
+        }
         if let Some(state) = self.egui_state.as_mut() {
             state.handle_platform_output(&window, full.platform_output);
         }
@@ -446,9 +453,7 @@ impl App<'_> {
             self.save();
         }
         let mut delta = full.textures_delta;
-        let primitives = self
-            .egui_ctx
-            .tessellate(full.shapes, full.pixels_per_point);
+        let primitives = self.egui_ctx.tessellate(full.shapes, full.pixels_per_point);
         let ready_for_shot = self.screenshot.is_some()
             && self.player.as_ref().is_none_or(Player::done)
             && self.frames_since_event >= 3
@@ -476,7 +481,9 @@ impl App<'_> {
         self.frames_since_event = self.frames_since_event.saturating_add(1);
         let frame_ms = frame_start.elapsed().as_secs_f64() * 1e3;
         let latency = if rendered {
-            self.pending_since.take().map(|t| t.elapsed().as_secs_f64() * 1e3)
+            self.pending_since
+                .take()
+                .map(|t| t.elapsed().as_secs_f64() * 1e3)
         } else {
             None
         };
@@ -504,10 +511,7 @@ impl App<'_> {
             .get(&egui::ViewportId::ROOT)
             .map(|v| v.repaint_delay)
             .unwrap_or(Duration::MAX);
-        let refine_pending = self
-            .shown
-            .as_ref()
-            .is_some_and(|s| s.downscale != 1);
+        let refine_pending = self.shown.as_ref().is_some_and(|s| s.downscale != 1);
         let shot_pending = self.screenshot.is_some();
         if repaint.is_zero()
             || self.document_changed()
@@ -526,7 +530,7 @@ impl App<'_> {
             let w = Instant::now() + left;
             wake = Some(wake.map_or(w, |x| x.min(w)));
         }
-        if self.player.as_ref().is_some_and(|p| p.start.is_none()) {
+        if self.player.as_ref().is_some_and(|p| p.start.is_none()) || self.stable_layout < 3 {
             window.request_redraw();
         }
         event_loop.set_control_flow(match wake {
@@ -570,8 +574,11 @@ impl App<'_> {
         let img = image::RgbaImage::from_raw(w, h, px).context("screenshot size")?;
         let rgb = image::DynamicImage::ImageRgba8(img).to_rgb8();
         let mut bytes = Vec::new();
-        rgb.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)
-            .context("encoding the screenshot")?;
+        rgb.write_to(
+            &mut std::io::Cursor::new(&mut bytes),
+            image::ImageFormat::Png,
+        )
+        .context("encoding the screenshot")?;
         crate::util::write_atomic(path, &bytes)
             .with_context(|| format!("writing {}", path.display()))?;
         let v = self
@@ -746,7 +753,12 @@ fn fit_default(ctx: &Context, vol: &crate::volume::Volume, k: Option<usize>) -> 
 pub fn cmd_view(cli: &Cli, a: &ViewArgs) -> Result<()> {
     let size = parse_size(&a.window)?;
     let bins = crate::cli::parse_bins(&a.bins)?;
-    let script = a.script.as_deref().map(Script::load).transpose().map_err(anyhow::Error::msg)?;
+    let script = a
+        .script
+        .as_deref()
+        .map(Script::load)
+        .transpose()
+        .map_err(anyhow::Error::msg)?;
     let mut message = None;
     let session = match &a.session {
         Some(p) if p.exists() => match Session::load(p) {
@@ -762,7 +774,9 @@ pub fn cmd_view(cli: &Cli, a: &ViewArgs) -> Result<()> {
     };
     let vol = a.vol.open()?;
     let event_loop = EventLoop::new().map_err(|e| {
-        anyhow::anyhow!("cannot open a window ({e}); set DISPLAY to a running X server or run under xvfb-run")
+        anyhow::anyhow!(
+            "cannot open a window ({e}); set DISPLAY to a running X server or run under xvfb-run"
+        )
     })?;
     let display = event_loop
         .display_handle()
@@ -797,13 +811,7 @@ pub fn cmd_view(cli: &Cli, a: &ViewArgs) -> Result<()> {
         Some((fs.value_range[0], fs.value_range[1], fs.gradient_max)),
     )?;
     let extent = job.scene.extent;
-    let mut explorer = Explorer::new(
-        &fitted_model,
-        hist,
-        norm,
-        a.vol.volume.clone(),
-        extent,
-    );
+    let mut explorer = Explorer::new(&fitted_model, hist, norm, a.vol.volume.clone(), extent);
     explorer.session_path = a.session.clone();
     explorer.status.device = ctx.info().name.clone();
     explorer.message = message;
@@ -864,6 +872,8 @@ pub fn cmd_view(cli: &Cli, a: &ViewArgs) -> Result<()> {
         started: Instant::now(),
         pending_since: None,
         wake_at: None,
+        last_layout: None,
+        stable_layout: 0,
     };
     event_loop.set_control_flow(ControlFlow::Wait);
     let run = event_loop.run_app(&mut app);

@@ -75,7 +75,11 @@ fn fit_model(dir: &Path) -> PathBuf {
         .arg(&model)
         .output()
         .expect("run fit");
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     model
 }
 
@@ -106,7 +110,9 @@ fn view(display: &str, args: &[&std::ffi::OsStr]) -> String {
 
 /// The numbers after `key` in `text`, e.g. `view [x, y]`.
 fn numbers_after(text: &str, key: &str) -> Vec<f64> {
-    let i = text.find(key).unwrap_or_else(|| panic!("{key} not in {text}"));
+    let i = text
+        .find(key)
+        .unwrap_or_else(|| panic!("{key} not in {text}"));
     let rest = &text[i + key.len()..];
     let end = rest.find(']').expect("closing bracket");
     rest[..end]
@@ -171,7 +177,11 @@ fn scripted_drag_saves_a_session_that_replays_and_renders_identically() {
         .arg(&edited)
         .output()
         .expect("run edit");
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let by_cli = Model::load(&edited).expect("edited model");
     assert_eq!(by_cli.components, s.model.components);
     // (b) The histogram shows the moved ellipse: its centre dot at the new mean.
@@ -185,7 +195,10 @@ fn scripted_drag_saves_a_session_that_replays_and_renders_identically() {
     let want = c.color.map(|v| (v.clamp(0.0, 1.0) * 255.0).round());
     let p = img.get_pixel(px.round() as u32, py.round() as u32).0;
     let dist: f64 = (0..3).map(|k| (f64::from(p[k]) - want[k]).abs()).sum();
-    assert!(dist < 60.0, "centre dot at ({px}, {py}) is {p:?}, ETF colour {want:?}");
+    assert!(
+        dist < 60.0,
+        "centre dot at ({px}, {py}) is {p:?}, ETF colour {want:?}"
+    );
     // (c) The 3D view equals the headless render of the session within 2/255.
     let reference = d.path().join("ref.png");
     let out = voxmix()
@@ -195,7 +208,11 @@ fn scripted_drag_saves_a_session_that_replays_and_renders_identically() {
         .arg(&reference)
         .output()
         .expect("run render");
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let r = image::open(&reference).expect("reference").to_rgb8();
     let view_min = numbers_after(&stdout, "view at");
     assert_eq!(
@@ -217,7 +234,10 @@ fn scripted_drag_saves_a_session_that_replays_and_renders_identically() {
         }
     }
     assert!(worst <= 2, "largest 3D-view difference {worst}/255");
-    assert!(lit > 1000, "the rendering shows the volume ({lit} lit pixels)");
+    assert!(
+        lit > 1000,
+        "the rendering shows the volume ({lit} lit pixels)"
+    );
 }
 
 #[test]
@@ -226,11 +246,22 @@ fn a_damaged_session_opens_with_a_message_and_nothing_is_overwritten() {
     let d = tempfile::tempdir().expect("tempdir");
     let model = fit_model(d.path());
     let session = d.path().join("s.json");
-    std::fs::write(&session, "{\"format\": \"voxmix-session\", \"version\": 1, \"vol").expect("write");
+    std::fs::write(
+        &session,
+        "{\"format\": \"voxmix-session\", \"version\": 1, \"vol",
+    )
+    .expect("write");
     let shot = d.path().join("shot.png");
     let out = voxmix()
         .env("DISPLAY", &x.display)
-        .args(["--validation", "view", HEAD, "--window", "640x400", "--model"])
+        .args([
+            "--validation",
+            "view",
+            HEAD,
+            "--window",
+            "640x400",
+            "--model",
+        ])
         .arg(&model)
         .arg("--session")
         .arg(&session)
@@ -240,10 +271,16 @@ fn a_damaged_session_opens_with_a_message_and_nothing_is_overwritten() {
         .expect("run view");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
-    assert!(stderr.contains("s.json") && stderr.contains("damaged"), "{stderr}");
+    assert!(
+        stderr.contains("s.json") && stderr.contains("damaged"),
+        "{stderr}"
+    );
     assert!(shot.exists());
     let text = std::fs::read_to_string(&session).expect("still there");
-    assert!(text.ends_with("\"vol"), "the damaged file is left as it was");
+    assert!(
+        text.ends_with("\"vol"),
+        "the damaged file is left as it was"
+    );
 }
 
 #[test]
@@ -314,5 +351,8 @@ fn real_x_events_resize_minimize_restore_and_save() {
     );
     let s = Session::load(&session).expect("Ctrl+S from a real X event saved the session");
     assert!(s.edits.edits.is_empty());
-    assert!(s.camera.width < 900 && s.camera.height < 640, "the view followed the resize");
+    assert!(
+        s.camera.width < 900 && s.camera.height < 640,
+        "the view followed the resize"
+    );
 }

@@ -138,7 +138,9 @@ impl EguiPainter {
     }
 
     fn renderer(&mut self) -> &mut Renderer<egui_ash_renderer::allocator::GpuAllocator> {
-        self.renderer.as_mut().expect("set in new, taken only in drop")
+        self.renderer
+            .as_mut()
+            .expect("set in new, taken only in drop")
     }
 
     /// Applies the `set` half of egui's texture delta (before drawing). Textures still in
@@ -231,7 +233,14 @@ impl EguiPainter {
         let v = self.view.as_mut().expect("created above");
         let texels: Vec<f32> = pixels
             .iter()
-            .flat_map(|p| [display_texel(p[0]), display_texel(p[1]), display_texel(p[2]), 1.0])
+            .flat_map(|p| {
+                [
+                    display_texel(p[0]),
+                    display_texel(p[1]),
+                    display_texel(p[2]),
+                    1.0,
+                ]
+            })
             .collect();
         let bytes: &[u8] = bytemuck::cast_slice(&texels);
         let mapped = v
@@ -462,7 +471,10 @@ impl EguiPainter {
             d.destroy_buffer(v.staging, None);
         }
         if let Ok(mut a) = self.allocator.lock() {
-            for m in [v.image_memory.take(), v.staging_memory.take()].into_iter().flatten() {
+            for m in [v.image_memory.take(), v.staging_memory.take()]
+                .into_iter()
+                .flatten()
+            {
                 let _ = a.free(m);
             }
         }

@@ -108,11 +108,10 @@ impl Presenter {
             )));
         }
         // SAFETY: as above.
-        let formats = unsafe {
-            surface_loader.get_physical_device_surface_formats(ctx.physical, surface)
-        }
-        .vk("vkGetPhysicalDeviceSurfaceFormatsKHR")
-        .map_err(destroy_surface)?;
+        let formats =
+            unsafe { surface_loader.get_physical_device_surface_formats(ctx.physical, surface) }
+                .vk("vkGetPhysicalDeviceSurfaceFormatsKHR")
+                .map_err(destroy_surface)?;
         // UNORM (not sRGB): egui's shader encodes its output itself.
         let format = formats
             .iter()
@@ -182,8 +181,7 @@ impl Presenter {
             .subpasses(&subpasses)
             .dependencies(&dependencies);
         // SAFETY: valid device; create-info outlives the call.
-        self.render_pass =
-            unsafe { d.create_render_pass(&info, None) }.vk("vkCreateRenderPass")?;
+        self.render_pass = unsafe { d.create_render_pass(&info, None) }.vk("vkCreateRenderPass")?;
         let pool_info = vk::CommandPoolCreateInfo::default()
             .queue_family_index(self.ctx.queue_family)
             .flags(vk::CommandPoolCreateFlags::RESET_COMMAND_BUFFER);
@@ -464,7 +462,10 @@ impl Presenter {
             .swapchains(&swapchains)
             .image_indices(&indices);
         // SAFETY: as above.
-        let presented = unsafe { self.swapchain_loader.queue_present(self.ctx.queue, &present) };
+        let presented = unsafe {
+            self.swapchain_loader
+                .queue_present(self.ctx.queue, &present)
+        };
         let recreate = match presented {
             Ok(sub) => sub || suboptimal,
             Err(vk::Result::ERROR_OUT_OF_DATE_KHR) => true,
@@ -553,7 +554,13 @@ impl ReadbackBuffer {
         Ok(b)
     }
 
-    fn record_copy(&self, ctx: &Context, cmd: vk::CommandBuffer, image: vk::Image, e: vk::Extent2D) {
+    fn record_copy(
+        &self,
+        ctx: &Context,
+        cmd: vk::CommandBuffer,
+        image: vk::Image,
+        e: vk::Extent2D,
+    ) {
         let range = super::resource::color_range();
         let to_src = vk::ImageMemoryBarrier::default()
             .src_access_mask(vk::AccessFlags::COLOR_ATTACHMENT_WRITE)

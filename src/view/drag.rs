@@ -38,7 +38,13 @@ fn dot(a: [f64; 2], b: [f64; 2]) -> f64 {
 /// The edit for dragging `part` of component `c` (named `name`) from `p0` to `p1`; `None` when
 /// the gesture means no change (no motion, or a pointer on the axis line through the centre
 /// that gives no ratio or angle).
-pub fn drag_edit(part: Part, name: &str, c: &Component, p0: [f64; 2], p1: [f64; 2]) -> Option<Edit> {
+pub fn drag_edit(
+    part: Part,
+    name: &str,
+    c: &Component,
+    p0: [f64; 2],
+    p1: [f64; 2],
+) -> Option<Edit> {
     if p0 == p1 || !p0.iter().chain(p1.iter()).all(|v| v.is_finite()) {
         return None;
     }
@@ -138,8 +144,8 @@ mod tests {
     use super::*;
     use crate::explore::edits::{apply, EditList};
     use crate::explore::{covariance_is_spd, find_component};
-    use crate::view::geometry::{handles, hit_test, HistFrame};
     use crate::view::geometry::tests::{comp, model};
+    use crate::view::geometry::{handles, hit_test, HistFrame};
     use rand::{Rng, SeedableRng};
 
     const FRAME: HistFrame = HistFrame {
@@ -150,8 +156,14 @@ mod tests {
     #[test]
     fn move_is_the_pointer_delta_and_equals_the_edit_api() {
         let m = model(vec![comp("a", [0.3, 0.4], [0.05, 0.02], 0.3)]);
-        let e = drag_edit(Part::Inside, "a", &m.components[0], [0.31, 0.41], [0.36, 0.38])
-            .expect("moved");
+        let e = drag_edit(
+            Part::Inside,
+            "a",
+            &m.components[0],
+            [0.31, 0.41],
+            [0.36, 0.38],
+        )
+        .expect("moved");
         let (out, _) = e.apply(&m).expect("valid");
         let via_list = apply(&m, &EditList::new(vec![e])).expect("valid").0;
         assert_eq!(out, via_list);
@@ -176,7 +188,10 @@ mod tests {
         let Edit::Scale { factors, .. } = &e else {
             panic!("{e:?}")
         };
-        assert!((factors[0] - 2.0).abs() < 1e-9 && factors[1] == 1.0, "{factors:?}");
+        assert!(
+            (factors[0] - 2.0).abs() < 1e-9 && factors[1] == 1.0,
+            "{factors:?}"
+        );
         let out = e.apply(&m).expect("valid").0;
         let el = Ellipse::from_covariance(out.components[0].covariance).expect("SPD");
         assert!((el.radii[0] - 0.16).abs() < 1e-9 && (el.radii[1] - 0.02).abs() < 1e-12);
@@ -206,8 +221,10 @@ mod tests {
         let e = drag_edit(Part::Rotate, "a", &c, p0, p1).expect("rotated");
         let out = e.apply(&model(vec![c])).expect("valid").0;
         let el = Ellipse::from_covariance(out.components[0].covariance).expect("SPD");
-        assert!((el.angle - (0.1 + std::f64::consts::FRAC_PI_2 - std::f64::consts::PI)).abs() < 1e-9
-            || (el.angle - (0.1 + std::f64::consts::FRAC_PI_2)).abs() < 1e-9);
+        assert!(
+            (el.angle - (0.1 + std::f64::consts::FRAC_PI_2 - std::f64::consts::PI)).abs() < 1e-9
+                || (el.angle - (0.1 + std::f64::consts::FRAC_PI_2)).abs() < 1e-9
+        );
     }
 
     #[test]
@@ -223,7 +240,8 @@ mod tests {
             let i = rng.random_range(0..m.components.len());
             let name = crate::explore::component_name(&m, i);
             let c = m.components[i].clone();
-            let part = [Part::Inside, Part::Major, Part::Minor, Part::Rotate][rng.random_range(0..4)];
+            let part =
+                [Part::Inside, Part::Major, Part::Minor, Part::Rotate][rng.random_range(0..4)];
             let p0 = [rng.random_range(-0.2..1.2), rng.random_range(-0.2..1.2)];
             let p1 = [rng.random_range(-0.2..1.2), rng.random_range(-0.2..1.2)];
             if let Some(e) = drag_edit(part, &name, &c, p0, p1) {
@@ -276,6 +294,9 @@ mod tests {
         for part in [Part::Inside, Part::Major, Part::Minor, Part::Rotate] {
             assert_eq!(drag_edit(part, "a", &c, [0.6, 0.5], [0.6, 0.5]), None);
         }
-        assert_eq!(drag_edit(Part::Major, "a", &c, [0.5, 0.5], [0.7, 0.5]), None);
+        assert_eq!(
+            drag_edit(Part::Major, "a", &c, [0.5, 0.5], [0.7, 0.5]),
+            None
+        );
     }
 }

@@ -80,7 +80,17 @@ mod tests {
         // Hopelessly slow: the coarsest.
         assert_eq!(at(1, 1e6), 6);
         assert_eq!(next_downscale(None, true, 66.0), 2);
-        assert_eq!(next_downscale(Some(LastFrame { downscale: 1, ms: f64::NAN }), true, 66.0), 2);
+        assert_eq!(
+            next_downscale(
+                Some(LastFrame {
+                    downscale: 1,
+                    ms: f64::NAN
+                }),
+                true,
+                66.0
+            ),
+            2
+        );
     }
 
     #[test]

@@ -362,8 +362,13 @@ mod tests {
             comp("c0", [0.2, 0.2], [0.05, 0.02], 0.0),
             comp("c1", [0.5, 0.6], [0.05, 0.02], 0.0),
         ]);
-        let by_name = resolve(&Target::parse("etf:c1:centre").expect("ok"), None, &layout, &m)
-            .expect("found");
+        let by_name = resolve(
+            &Target::parse("etf:c1:centre").expect("ok"),
+            None,
+            &layout,
+            &m,
+        )
+        .expect("found");
         assert_eq!(by_name, [60.0, 40.0]);
         let by_index = resolve(
             &Target::parse("etf:1:centre").expect("ok"),
@@ -373,14 +378,25 @@ mod tests {
         )
         .expect("found");
         assert_eq!(by_index, [90.0, 35.0]);
-        let major = resolve(&Target::parse("etf:c1:major").expect("ok"), None, &layout, &m)
-            .expect("found");
+        let major = resolve(
+            &Target::parse("etf:c1:major").expect("ok"),
+            None,
+            &layout,
+            &m,
+        )
+        .expect("found");
         assert!((major[0] - 70.0).abs() < 1e-9 && (major[1] - 40.0).abs() < 1e-9);
         assert_eq!(
             resolve(&Target::View, None, &layout, &m).expect("view"),
             [350.0, 50.0]
         );
-        assert!(resolve(&Target::parse("etf:zz:centre").expect("ok"), None, &layout, &m).is_err());
+        assert!(resolve(
+            &Target::parse("etf:zz:centre").expect("ok"),
+            None,
+            &layout,
+            &m
+        )
+        .is_err());
     }
 
     #[test]

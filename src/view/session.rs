@@ -171,8 +171,7 @@ pub fn models_agree(a: &Model, b: &Model) -> bool {
                 && rel_close(x.opacity, y.opacity)
                 && x.mean.iter().zip(&y.mean).all(|(p, q)| rel_close(*p, *q))
                 && x.color.iter().zip(&y.color).all(|(p, q)| rel_close(*p, *q))
-                && x
-                    .covariance
+                && x.covariance
                     .iter()
                     .flatten()
                     .zip(y.covariance.iter().flatten())
@@ -270,7 +269,11 @@ impl Session {
     ///
     /// # Errors
     /// [`SessionError`] naming both normalizations.
-    pub fn check_feature_space(&self, norm: &Normalization, path: &Path) -> Result<(), SessionError> {
+    pub fn check_feature_space(
+        &self,
+        norm: &Normalization,
+        path: &Path,
+    ) -> Result<(), SessionError> {
         let fs = &self.model.feature_space;
         let close = |a: f64, b: f64| (a - b).abs() <= 1e-6 * a.abs().max(b.abs()).max(1e-12);
         if close(fs.value_range[0], norm.vmin)
@@ -344,7 +347,10 @@ mod tests {
         let text = session().to_json();
         let msg = |t: &str| Session::from_json(t, p).expect_err("rejected").to_string();
         let truncated = msg(&text[..text.len() / 2]);
-        assert!(truncated.contains("s.json") && truncated.contains("damaged"), "{truncated}");
+        assert!(
+            truncated.contains("s.json") && truncated.contains("damaged"),
+            "{truncated}"
+        );
         let other = msg(&text.replace("voxmix-session", "voxmix-model"));
         assert!(other.contains("`format`"), "{other}");
         let newer = msg(&text.replacen("\"version\": 1", "\"version\": 9", 1));
@@ -374,7 +380,10 @@ mod tests {
             gmax: fs.gradient_max,
         };
         assert!(s.check_feature_space(&same, Path::new("s.json")).is_ok());
-        let other = Normalization { vmax: 4095.0, ..same };
+        let other = Normalization {
+            vmax: 4095.0,
+            ..same
+        };
         let e = s
             .check_feature_space(&other, Path::new("s.json"))
             .expect_err("other volume");

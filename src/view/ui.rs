@@ -393,7 +393,10 @@ impl Explorer {
             });
         }
         if pressed(Key::D) {
-            if let Some(c) = self.selected.map(|i| self.history.model().components[i].clone()) {
+            if let Some(c) = self
+                .selected
+                .map(|i| self.history.model().components[i].clone())
+            {
                 self.apply(duplicate_edit(&c));
             }
         }
@@ -443,7 +446,11 @@ impl Explorer {
                 self.reset_camera();
             }
             for (label, axis) in [("X", 0), ("Y", 1), ("Z", 2)] {
-                if ui.button(label).on_hover_text("view along this axis").clicked() {
+                if ui
+                    .button(label)
+                    .on_hover_text("view along this axis")
+                    .clicked()
+                {
                     self.camera = along_axis(&self.camera, axis, 1.0);
                 }
             }
@@ -478,7 +485,8 @@ impl Explorer {
                 self.render.background[2] as f32,
             ];
             if ui.color_edit_button_rgb(&mut bg).changed() {
-                self.render.background = [f64::from(bg[0]), f64::from(bg[1]), f64::from(bg[2]), 1.0];
+                self.render.background =
+                    [f64::from(bg[0]), f64::from(bg[1]), f64::from(bg[2]), 1.0];
             }
             ui.label("background");
             ui.separator();
@@ -621,18 +629,22 @@ impl Explorer {
             };
             let selected = self.selected == Some(i);
             let hovered = self.hover == Some(i);
-            let width = if selected { 2.5 } else if hovered { 2.0 } else { 1.3 };
+            let width = if selected {
+                2.5
+            } else if hovered {
+                2.0
+            } else {
+                1.3
+            };
             let alpha = if c.visible { 255 } else { 110 };
             let fill = if selected { 40 } else { 0 };
-            painter.add(
-                egui::epaint::EllipseShape {
-                    center: pos(e.centre),
-                    radius: Vec2::new(e.radii[0] as f32, e.radii[1] as f32),
-                    fill: color32(c.color, fill),
-                    stroke: Stroke::new(width, color32(c.color, alpha)),
-                    angle: e.angle as f32,
-                }
-            );
+            painter.add(egui::epaint::EllipseShape {
+                center: pos(e.centre),
+                radius: Vec2::new(e.radii[0] as f32, e.radii[1] as f32),
+                fill: color32(c.color, fill),
+                stroke: Stroke::new(width, color32(c.color, alpha)),
+                angle: e.angle as f32,
+            });
             painter.circle_filled(pos(e.centre), 2.5, color32(c.color, alpha));
             if selected {
                 if let Some(h) = handles(frame, c) {
@@ -749,7 +761,10 @@ impl Explorer {
                 ui.close();
             }
             if ui.button("Duplicate (D)").clicked() {
-                if let Some(c) = self.selected.map(|i| self.history.model().components[i].clone()) {
+                if let Some(c) = self
+                    .selected
+                    .map(|i| self.history.model().components[i].clone())
+                {
                     self.apply(duplicate_edit(&c));
                 }
                 ui.close();
@@ -777,7 +792,11 @@ impl Explorer {
                         });
                     }
                     let mut vis = c.visible;
-                    if ui.checkbox(&mut vis, "").on_hover_text("visible (V)").changed() {
+                    if ui
+                        .checkbox(&mut vis, "")
+                        .on_hover_text("visible (V)")
+                        .changed()
+                    {
                         edits.push(Edit::SetVisibility {
                             component: name.clone(),
                             visible: vis,
@@ -787,7 +806,9 @@ impl Explorer {
                     if label.clicked() {
                         self.selected = Some(i);
                     }
-                    let mut op = c.opacity.clamp(*OPACITY_RANGE.start(), *OPACITY_RANGE.end());
+                    let mut op = c
+                        .opacity
+                        .clamp(*OPACITY_RANGE.start(), *OPACITY_RANGE.end());
                     let slider = ui.add(
                         egui::Slider::new(&mut op, OPACITY_RANGE)
                             .logarithmic(true)
@@ -802,7 +823,9 @@ impl Explorer {
                     ui.label(format!(
                         "w {:.3}  μ ({}, {})",
                         c.weight,
-                        crate::plot::fmt_num(self.norm.vmin + c.mean[0] * (self.norm.vmax - self.norm.vmin)),
+                        crate::plot::fmt_num(
+                            self.norm.vmin + c.mean[0] * (self.norm.vmax - self.norm.vmin)
+                        ),
                         crate::plot::fmt_num(c.mean[1] * self.norm.gmax)
                     ));
                 });
@@ -918,7 +941,10 @@ pub const HELP: &[(&str, &str)] = &[
     ("Ctrl+S", "save the session"),
     ("drag in view", "orbit (Shift or middle button: pan)"),
     ("wheel", "zoom"),
-    ("R / X Y Z", "reset camera / view along an axis (Shift: opposite)"),
+    (
+        "R / X Y Z",
+        "reset camera / view along an axis (Shift: opposite)",
+    ),
     ("F1", "this help"),
     ("Ctrl+Q", "quit"),
 ];
