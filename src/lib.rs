@@ -30,4 +30,5 @@ pub mod plot;
 pub mod render;
 pub mod series;
 pub mod tf;
+pub mod view;
 pub mod volume;

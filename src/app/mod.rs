@@ -15,6 +15,7 @@ mod histogram;
 mod info;
 mod render;
 mod series;
+mod view;
 
 use clap::{Parser, Subcommand};
 
@@ -50,11 +51,24 @@ pub enum Command {
     Bench(bench::BenchCommand),
     /// Time series: fit every step (individually or incrementally), render, score.
     Series(series::SeriesArgs),
+    /// The interactive explorer: a window with the 3D view, the histogram and its ETF widgets.
+    View(view::ViewArgs),
 }
 
 /// Runs the command line; returns the process exit code.
 pub(crate) fn main() -> i32 {
-    let cli = Cli::parse();
+    // `voxmix render --session S.json` takes the volume from the session.
+    let cmd = <Cli as clap::CommandFactory>::command().mut_subcommand("render", |c| {
+        c.mut_arg("volume", |a| {
+            a.required(false)
+                .required_unless_present("session")
+                .default_value("-")
+        })
+    });
+    let cli = match <Cli as clap::FromArgMatches>::from_arg_matches(&cmd.get_matches()) {
+        Ok(c) => c,
+        Err(e) => e.exit(),
+    };
     let level = match cli.global.verbose {
         0 => "warn",
         1 => "info",
@@ -77,6 +91,7 @@ pub(crate) fn main() -> i32 {
         Command::Edit(a) => edit::run(a),
         Command::Bench(b) => bench::run(&cli.global, b),
         Command::Series(a) => series::run(&cli.global, a),
+        Command::View(a) => view::run(&cli.global, a),
     };
     match r {
         Ok(()) => 0,

@@ -251,9 +251,9 @@ struct InstanceCore {
 }
 
 impl InstanceCore {
-    fn new(validation: bool) -> Result<Self> {
+    fn new(validation: bool, extensions: &[*const std::ffi::c_char]) -> Result<Self> {
         let entry = load_entry()?;
-        let instance = create_instance(&entry, validation)?;
+        let instance = create_instance(&entry, validation, extensions)?;
         LIVE_INSTANCES.fetch_add(1, Ordering::SeqCst);
         Ok(Self {
             entry,
@@ -466,7 +466,11 @@ fn load_entry() -> Result<ash::Entry> {
     unsafe { ash::Entry::load() }.map_err(|e| GpuError::Loading(e.to_string()))
 }
 
-fn create_instance(entry: &ash::Entry, validation: bool) -> Result<ash::Instance> {
+fn create_instance(
+    entry: &ash::Entry,
+    validation: bool,
+    extra_extensions: &[*const std::ffi::c_char],
+) -> Result<ash::Instance> {
     let app_name = c"voxmix";
     let app = vk::ApplicationInfo::default()
         .application_name(app_name)
@@ -474,7 +478,7 @@ fn create_instance(entry: &ash::Entry, validation: bool) -> Result<ash::Instance
         .engine_name(app_name)
         .api_version(vk::API_VERSION_1_2);
     let mut layers: Vec<*const std::ffi::c_char> = Vec::new();
-    let mut exts: Vec<*const std::ffi::c_char> = Vec::new();
+    let mut exts: Vec<*const std::ffi::c_char> = extra_extensions.to_vec();
     if validation {
         // SAFETY: plain query of the loader.
         let available = unsafe { entry.enumerate_instance_layer_properties() }
@@ -579,7 +583,7 @@ fn query_info(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) ->
 /// Loader or instance creation failures.
 pub fn list_devices() -> Result<Vec<DeviceInfo>> {
     let entry = load_entry()?;
-    let instance = create_instance(&entry, false)?;
+    let instance = create_instance(&entry, false, &[])?;
     // SAFETY: the instance is valid until destroyed below.
     let pds = unsafe { instance.enumerate_physical_devices() }.vk("vkEnumeratePhysicalDevices");
     let out = pds.map(|pds| {
@@ -617,7 +621,19 @@ impl Context {
     /// # Errors
     /// Missing loader, layer, device, or a device without Vulkan 1.2 / subgroup arithmetic.
     pub fn new(opts: &GpuOptions) -> Result<Self> {
-        Self::open(opts, FailPoint::disarmed())
+        Self::open(opts, FailPoint::disarmed(), &[])
+    }
+
+    /// Like [`Context::new`], for a window: the instance also enables `instance_extensions`
+    /// (the surface extensions the window system needs) and the device `VK_KHR_swapchain`.
+    ///
+    /// # Errors
+    /// As [`Context::new`]; a device without `VK_KHR_swapchain`.
+    pub fn new_presenting(
+        opts: &GpuOptions,
+        instance_extensions: &[*const std::ffi::c_char],
+    ) -> Result<Self> {
+        Self::open(opts, FailPoint::disarmed(), instance_extensions)
     }
 
     /// As [`Context::new`], with the failure point armed ([`Context::fail_after`]) from the
@@ -629,13 +645,18 @@ impl Context {
     pub fn new_failing_after(opts: &GpuOptions, n: u64) -> Result<Self> {
         let fail = FailPoint::disarmed();
         fail.arm(n);
-        Self::open(opts, fail)
+        Self::open(opts, fail, &[])
     }
 
-    fn open(opts: &GpuOptions, fail: FailPoint) -> Result<Self> {
+    fn open(
+        opts: &GpuOptions,
+        fail: FailPoint,
+        instance_extensions: &[*const std::ffi::c_char],
+    ) -> Result<Self> {
+        let present = !instance_extensions.is_empty();
         // Each stage owns what was created before it, so an error anywhere drops (destroys)
         // exactly what exists, in reverse order.
-        let mut inst = InstanceCore::new(opts.validation)?;
+        let mut inst = InstanceCore::new(opts.validation, instance_extensions)?;
         if opts.validation {
             fail.check("debug messenger")?;
             inst.add_messenger()?;
@@ -657,7 +678,8 @@ impl Context {
         let info = infos[chosen].clone();
         let physical = pds[chosen];
         fail.check("device")?;
-        let (device, queue_family, queue) = create_device(&inst.instance, physical, &info)?;
+        let (device, queue_family, queue) =
+            create_device(&inst.instance, physical, &info, present)?;
         LIVE_DEVICES.fetch_add(1, Ordering::SeqCst);
         let debug_device = inst
             .debug
@@ -734,6 +756,27 @@ impl Context {
         Ok(Self {
             core: Arc::new(core),
         })
+    }
+
+    /// The Vulkan loader entry (presentation: surface creation).
+    pub(crate) fn entry(&self) -> &ash::Entry {
+        &self.core.dev.instance.entry
+    }
+    /// The instance (presentation).
+    pub(crate) fn instance(&self) -> &ash::Instance {
+        self.core.instance()
+    }
+    /// The logical device (presentation and the egui painter).
+    pub(crate) fn device(&self) -> &ash::Device {
+        self.core.device()
+    }
+    /// The physical device.
+    pub(crate) fn physical(&self) -> vk::PhysicalDevice {
+        self.core.physical
+    }
+    /// The one queue.
+    pub(crate) fn queue(&self) -> vk::Queue {
+        self.core.queue
     }
 
     /// The device in use and its limits.
@@ -846,6 +889,7 @@ fn create_device(
     instance: &ash::Instance,
     physical: vk::PhysicalDevice,
     info: &DeviceInfo,
+    present: bool,
 ) -> Result<(ash::Device, u32, vk::Queue)> {
     // SAFETY: `physical` belongs to `instance`.
     let api = unsafe { instance.get_physical_device_properties(physical) }.api_version;
@@ -891,8 +935,14 @@ fn create_device(
     let features = vk::PhysicalDeviceFeatures::default()
         .shader_float64(info.shader_float64)
         .shader_int64(supported.shader_int64 == vk::TRUE);
+    let device_exts = if present {
+        vec![ash::khr::swapchain::NAME.as_ptr()]
+    } else {
+        Vec::new()
+    };
     let dinfo = vk::DeviceCreateInfo::default()
         .queue_create_infos(std::slice::from_ref(&qinfo))
+        .enabled_extension_names(&device_exts)
         .enabled_features(&features);
     // SAFETY: create-info chain outlives the call.
     let device = unsafe { instance.create_device(physical, &dinfo, None) }.vk("vkCreateDevice")?;

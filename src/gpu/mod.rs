@@ -14,8 +14,10 @@
 
 pub mod commands;
 pub mod context;
+pub mod egui;
 pub mod error;
 pub mod pipeline;
+pub mod present;
 pub mod resource;
 /// Specialization-constant IDs, their enumerated values and workgroup sizes, shared with the
 /// GLSL through the header `tools/build.rs` generates from this file.
