@@ -204,3 +204,35 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
     );
     Ok(())
 }
+
+/// The default fit of `render` and `view` without `--model`: histogram greedy EM with K components, or up to 8 by BIC.
+pub(crate) fn fit_default(
+    ctx: &voxmix::gpu::Context,
+    vol: &voxmix::volume::Volume,
+    k: Option<usize>,
+) -> Result<Model> {
+    use voxmix::gmm::EmParams;
+    let prep = fitting::prepare(Some(ctx), vol, &PrepareOptions::default())?;
+    let spec = fitting::FitSpec {
+        method: fitting::Method::Histogram,
+        target: match k {
+            Some(k) => GreedyTarget::K(k),
+            None => GreedyTarget::Auto {
+                max_k: 8,
+                criterion: Criterion::Bic,
+            },
+        },
+        params: EmParams::new(k.unwrap_or(8).max(1)).check()?,
+        add_to: None,
+        workgroups: 256,
+        coarse_to_fine: false,
+    };
+    let out = fit_prepared(&prep, &spec);
+    let out = out?;
+    eprintln!(
+        "voxmix: fitted k = {} (log-likelihood {:.5} nats/voxel)",
+        out.model.components.len(),
+        out.exact_loglik
+    );
+    Ok(out.model)
+}

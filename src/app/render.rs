@@ -7,11 +7,9 @@ use anyhow::{bail, Context as _, Result};
 use clap::{Args, ValueEnum};
 
 use super::args::VolumeArgs;
-use super::fit::fit_prepared;
+use super::fit::fit_default;
 use crate::app::common::{finish_gpu, gpu_context, DeviceChoice, Global};
-use voxmix::fitting::{self, FitSpec, Method, PrepareOptions};
 use voxmix::gmm::model::Model;
-use voxmix::gmm::{Criterion, EmParams, GreedyTarget};
 use voxmix::gpu::Format;
 use voxmix::render::camera::Camera;
 use voxmix::render::cpu::Integration;
@@ -149,31 +147,7 @@ pub(crate) fn run(cli: &Global, a: &RenderArgs) -> Result<()> {
     // The model: given, or fitted now with the fit command's defaults.
     let model = match (&a.model, a.k) {
         (Some(m), _) => Model::load(m)?,
-        (None, k) => {
-            let prep = fitting::prepare(Some(&ctx), &vol, &PrepareOptions::default())?;
-            let spec = FitSpec {
-                method: Method::Histogram,
-                target: match k {
-                    Some(k) => GreedyTarget::K(k),
-                    None => GreedyTarget::Auto {
-                        max_k: 8,
-                        criterion: Criterion::Bic,
-                    },
-                },
-                params: EmParams::new(k.unwrap_or(8).max(1)).check()?,
-                add_to: None,
-                workgroups: 256,
-                coarse_to_fine: false,
-            };
-            let out = fit_prepared(&prep, &spec);
-            let out = out?;
-            eprintln!(
-                "voxmix: fitted k = {} (log-likelihood {:.5} nats/voxel)",
-                out.model.components.len(),
-                out.exact_loglik
-            );
-            out.model
-        }
+        (None, k) => fit_default(&ctx, &vol, k)?,
     };
     let etfs = voxmix::tf::etfs_from_model(&model)?;
     let fs = &model.feature_space;

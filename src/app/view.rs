@@ -24,7 +24,7 @@ use winit::window::{Window, WindowId};
 
 use crate::app::args::{parse_bins, VolumeArgs};
 use crate::app::common::{finish_gpu, gpu_context, DeviceChoice, Global};
-use crate::app::fit::fit_prepared;
+use crate::app::fit::fit_default;
 use voxmix::fitting::{self, PrepareOptions};
 use voxmix::gmm::model::Model;
 use voxmix::gpu::egui::{window_allocator, EguiPainter};
@@ -715,34 +715,6 @@ fn presenting_context(cli: &Global, exts: &[*const std::ffi::c_char]) -> Result<
     .map_err(gpu_line)?;
     log::info!("GPU: {}", ctx.info().summary());
     Ok(ctx)
-}
-
-/// The render command's default fit: histogram greedy EM with K components, or up to 8 by BIC.
-fn fit_default(ctx: &Context, vol: &voxmix::volume::Volume, k: Option<usize>) -> Result<Model> {
-    use voxmix::gmm::{Criterion, EmParams, GreedyTarget};
-    let prep = fitting::prepare(Some(ctx), vol, &PrepareOptions::default())?;
-    let spec = fitting::FitSpec {
-        method: fitting::Method::Histogram,
-        target: match k {
-            Some(k) => GreedyTarget::K(k),
-            None => GreedyTarget::Auto {
-                max_k: 8,
-                criterion: Criterion::Bic,
-            },
-        },
-        params: EmParams::new(k.unwrap_or(8).max(1)).check()?,
-        add_to: None,
-        workgroups: 256,
-        coarse_to_fine: false,
-    };
-    let out = fit_prepared(&prep, &spec);
-    let out = out?;
-    eprintln!(
-        "voxmix: fitted k = {} (log-likelihood {:.5} nats/voxel)",
-        out.model.components.len(),
-        out.exact_loglik
-    );
-    Ok(out.model)
 }
 
 /// `voxmix view`.
