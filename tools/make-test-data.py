@@ -5,7 +5,7 @@
 
 Small originals are copied unchanged. Large ones are cut to a slab of whole z slices so
 the files stay small while their headers keep the original writer's layout. For every
-file the script prints the reference statistics that tests/volume_readers.rs checks:
+file the script prints the reference statistics that tests/suite/volume_readers.rs checks:
 min, max, sum = sum(v) and wsum = sum(v * ((i mod 1009) + 1)) over the x-fastest linear
 index i, in f64 (integers exactly). Only the Python standard library is used, so the
 numbers do not come from voxmix's own readers.
@@ -57,8 +57,8 @@ def main():
         ("vtk_headmr/HeadMRVolume.raw", "headmr/HeadMRVolume.raw"),
         ("vtk_ironprot/ironProt.vtk", "ironProt.vtk"),
         ("vrd_opensciviz_processed/fuel.nii.gz", "fuel.nii.gz"),
-        ("nibabel_example4d/example4d.nii.gz", "example4d.nii.gz"),
-        ("pydicom_emri_small/emri_small.dcm", "emri_small.dcm"),
+        ("nibabel_example4d/example4d.nii.gz", "nibabel/example4d.nii.gz"),
+        ("pydicom_emri_small/emri_small.dcm", "dicom/emri_small.dcm"),
         ("um_colpex_timevarying/theta_t0_83x83x10_float32le.raw",
          "theta_t0_83x83x10_float32le.raw"),
         ("vtk_headsq/headsq/quarter.nhdr", "headsq/quarter.nhdr"),

@@ -18,6 +18,7 @@
 //! [`compute_features_f64`] is the f64 reference, the CPU twin of `features::gpu`.
 //! [`Histogram2D`] is the binned form used by grouped EM.
 
+pub mod flow;
 pub mod gpu;
 pub mod histogram;
 

@@ -474,7 +474,7 @@ impl<'a> GpuEmData<'a> {
 /// [`crate::gmm::EmData`] whose E-step and sufficient statistics (every EM iteration) run on
 /// the GPU, while the rarely called, selection-type operations of k-means++ and greedy EM
 /// (D² sampling, worst-explained items, candidate partial EM) use the f64 CPU twin over the
-/// same data. The two agree to the tolerances stated in `tests/gpu_em.rs`.
+/// same data. The two agree to the tolerances stated in `tests/suite/gpu_em.rs`.
 pub struct GpuEm<'a, C: super::EmData> {
     /// The GPU data.
     pub gpu: GpuEmData<'a>,

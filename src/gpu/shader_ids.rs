@@ -20,6 +20,22 @@ pub const FEATURES_MODE_GRADIENT_MAX: u32 = 0;
 /// `MODE`: features, packed slab and histogram.
 pub const FEATURES_MODE_CLASSIFY: u32 = 1;
 
+// glsl/features/flow.comp
+/// Workgroup width of the flow-quantity kernel.
+pub const FLOW_LOCAL: u32 = 64;
+/// Specialization constant: workgroup width (`local_size_x_id`).
+pub const FLOW_SPEC_LOCAL: u32 = 0;
+/// Specialization constant: `QUANTITY`, one of `FLOW_QUANTITY_*`.
+pub const FLOW_SPEC_QUANTITY: u32 = 1;
+/// `QUANTITY`: |u|.
+pub const FLOW_QUANTITY_MAGNITUDE: u32 = 0;
+/// `QUANTITY`: |∇ × u|.
+pub const FLOW_QUANTITY_VORTICITY: u32 = 1;
+/// `QUANTITY`: the Q-criterion.
+pub const FLOW_QUANTITY_Q: u32 = 2;
+/// `QUANTITY`: λ2.
+pub const FLOW_QUANTITY_LAMBDA2: u32 = 3;
+
 // glsl/gmm/estep.comp
 /// Workgroup width of the EM pass.
 pub const ESTEP_LOCAL: u32 = 64;

@@ -38,7 +38,7 @@
 //! channel (alpha included) changes by at most 1 − e^{−Δ} ≤ ε·L. voxmix sets ε = tolerance /
 //! L_diag with the box diagonal L_diag ≥ L, so the pixel error is at most `skip_tolerance`,
 //! by default [`DEFAULT_SKIP_TOLERANCE`] = half an 8-bit level (an 8-bit pixel moves by at
-//! most one level). `tests/gpu_render.rs` checks skipped against unskipped images.
+//! most one level). `tests/suite/gpu_render.rs` checks skipped against unskipped images.
 //!
 //! # Limitations
 //! Hardware trilinear filtering: lavapipe filters in float, but some GPUs (NVIDIA) quantize

@@ -17,7 +17,7 @@
 //! the exponent (Cody's trick).
 //!
 //! # Accuracy
-//! `tests/tf_erf.rs` checks the three functions against a double-double reference over a
+//! `tests/suite/tf_erf.rs` checks the three functions against a double-double reference over a
 //! dense sweep of [−6, 26.5] plus the branch boundaries: relative error at most 6e-16 (erf),
 //! 1e-15 (erfc; x > 26.54 returns 0, where the value underflows) and 1e-15 (erfcx, on
 //! [−6, 1e8]). The rational approximations themselves are accurate to better than 1e-18

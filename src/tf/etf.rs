@@ -22,7 +22,7 @@
 //! which is the paper's form with A = s²/D², B, C the coefficients of q(λ) = Aλ² + Bλ + C;
 //! C − B²/(4A) = h² is computed as a square, so it is never negative (no clamp is needed;
 //! the naive difference C − B²/4A can come out negative by rounding when the segment passes
-//! within √ε of the ETF centre, see `tests/tf_segment.rs`).
+//! within √ε of the ETF centre, see `tests/suite/tf_segment.rs`).
 //!
 //! Three evaluation branches, each stable where it is used:
 //! * **Series** when s·(1 + |u_m|) ≤ 2 (u_m the midpoint's u; this covers A → 0 and A = 0):

@@ -7,7 +7,7 @@
 //! still fuse a·b + c into an fma (SPIR-V without `NoContraction`) and its `exp` is only
 //! required to be within (3 + 2|x|) ulp (Vulkan spec, "Precision and Operation of SPIR-V
 //! instructions"), whereas Rust's `f32::exp` is within 1 ulp. The bounds that
-//! `tests/tf_erf.rs` and `tests/tf_segment.rs` assert therefore hold for the emulation; on a
+//! `tests/suite/tf_erf.rs` and `tests/suite/tf_segment.rs` assert therefore hold for the emulation; on a
 //! GPU, add the driver's `exp` error (relative ≈ (3 + 2·½q)·6e-8 for an exponent −½q, i.e.
 //! ≤ 1.1e-5 at q = 174 where f32 underflows anyway).
 //!

@@ -14,7 +14,7 @@ the peer read or that it refused the file:
   sensitive);
 - or, when the peer raises, `"peer_error"` with the exception's type and message.
 
-The Rust test tests/volume_corpus.rs compares voxmix with these numbers.
+The Rust test tests/suite/volume_corpus.rs compares voxmix with these numbers.
 
 Usage (from the repository root; needs `pip install nibabel pynrrd numpy pydicom`):
 

@@ -4,7 +4,7 @@
 //! regularization. None may produce NaN or Inf.
 #![allow(clippy::unwrap_used, clippy::needless_range_loop)]
 
-mod support;
+use crate::support;
 
 use support::models::{gaussian, histogram};
 use voxmix::gmm::synth::{quantize, sample_mixture};

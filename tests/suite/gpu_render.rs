@@ -2,7 +2,7 @@
 //! same step (docs/image-model.md), empty-space skipping within its stated bound, and stiff ETFs.
 //! Guards: `render::gpu`, `glsl/common/etf.glsl`, `glsl/common/camera.glsl`.
 
-mod support;
+use crate::support;
 
 use support::volumes::blob_volume;
 

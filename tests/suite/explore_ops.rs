@@ -5,7 +5,7 @@
 //! to ≈ ε·cond relative by those entries, so stiff checks are stated in that unit.
 #![allow(clippy::unwrap_used)] // tests may unwrap
 
-mod support;
+use crate::support;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

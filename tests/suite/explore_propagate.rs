@@ -4,7 +4,7 @@
 //! scale √‖Σ‖.
 #![allow(clippy::unwrap_used)] // tests may unwrap
 
-mod support;
+use crate::support;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

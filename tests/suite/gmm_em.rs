@@ -2,7 +2,7 @@
 //! weights, grouped ≈ point EM, recovery of known mixtures, greedy EM.
 #![allow(clippy::unwrap_used, clippy::needless_range_loop)]
 
-mod support;
+use crate::support;
 
 use std::ops::ControlFlow;
 use support::models::{gaussian, histogram, truth4};

@@ -3,7 +3,7 @@
 //! EM without atoms falls short of voxel EM, and the accelerated EM's fixed points.
 #![allow(clippy::unwrap_used, clippy::needless_range_loop)]
 
-mod support;
+use crate::support;
 
 use support::models::{gaussian, histogram, truth4};
 use voxmix::features::{find_atoms, Atom};

@@ -2,7 +2,7 @@
 //! model whose log-likelihood is recomputed independently, `histogram --model` draws it,
 //! `render` writes the image, and bad input fails with one line and no output file.
 
-mod support;
+use crate::support;
 
 use std::process::Command;
 

@@ -8,7 +8,7 @@
 //! f64. For raw/NRRD/MetaImage/VTK data they come from `tools/make-test-data.py` (Python's
 //! standard library only); for NIfTI from `nibabel.load(...).dataobj` (nibabel 5.5).
 
-mod support;
+use crate::support;
 
 use std::path::Path;
 
@@ -195,7 +195,7 @@ fn real_nifti_volumes() {
 #[test]
 fn real_4d_nifti_needs_open_4d() {
     let o = OpenOptions::default();
-    let p = data("example4d.nii.gz");
+    let p = data("nibabel/example4d.nii.gz");
     let e = volume::open(&p, &o)
         .err()
         .map(|e| e.to_string())

@@ -1,7 +1,7 @@
 //! GPU feature space and histogram against their f64 CPU twins (docs/features.md).
 //! Guards: `glsl/features/features.comp`, `features::gpu`.
 
-mod support;
+use crate::support;
 
 use support::volumes::random_volume;
 

@@ -1,7 +1,7 @@
 //! Dominant-ETF classification and balanced accuracy with optimal class matching.
 #![allow(clippy::unwrap_used)] // tests may unwrap
 
-mod support;
+use crate::support;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

@@ -8,7 +8,7 @@
 //! Guards: `gpu` (ownership, recorder, `Context::new`), `features::gpu`, `gmm::gpu`,
 //! `render::gpu`.
 
-mod support;
+use crate::support;
 
 use std::sync::{Arc, Mutex, MutexGuard};
 

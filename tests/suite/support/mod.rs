@@ -2,7 +2,7 @@
 //! every volume format ([`formats`]), synthetic volumes ([`volumes`]), model and mixture
 //! builders ([`models`]), and the repository's test data ([`data`], [`headsq`]).
 //!
-//! Each test file compiles this module on its own and uses a part of it.
+//! The suite binary compiles it once; each test module uses a part of it.
 #![allow(dead_code)]
 
 pub mod formats;

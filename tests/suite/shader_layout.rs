@@ -3,12 +3,13 @@
 //! every member's offset and size with the `#[repr(C)]` struct. It also checks that every
 //! specialization-constant ID and workgroup size in `glsl/` is one of the names generated from
 //! `src/gpu/shader_ids.rs`, never a bare number.
-//! Guards: `features::gpu`, `gmm::gpu`, `render::gpu`, `render::camera`, `tf::shader`,
+//! Guards: `features::gpu`, `features::flow::gpu`, `gmm::gpu`, `render::gpu`, `render::camera`, `tf::shader`,
 //! `gpu::shader_ids`, `tools/build.rs`.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
+use voxmix::features::flow::gpu::FlowPush;
 use voxmix::features::gpu::FeaturesPush;
 use voxmix::gmm::gpu::{ComponentGpu, EstepPush, GroupGpu};
 use voxmix::render::camera::CameraGpu;
@@ -202,6 +203,17 @@ fn push_constant_blocks_match_their_mirrors() {
             bins_y
         ),
         std::mem::size_of::<FeaturesPush>(),
+    );
+    let (m, _, size) = layout(
+        &block_members(&read("features/flow.comp"), "uniform Push"),
+        &structs,
+    );
+    compare(
+        "flow Push",
+        &m,
+        size,
+        &rust_layout!(FlowPush, nx, ny, nz, z_begin, z_count, buf_z0, inv_hx, inv_hy, inv_hz),
+        std::mem::size_of::<FlowPush>(),
     );
     let (m, _, size) = layout(
         &block_members(&read("gmm/estep.comp"), "uniform Push"),

@@ -1,7 +1,7 @@
 //! GPU EM pass (`glsl/gmm/estep.comp`) against an f64 evaluation of the same statistics.
 //! Guards: `gmm::gpu::GpuEmData::pass` for voxel chunks and histogram groups.
 
-mod support;
+use crate::support;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

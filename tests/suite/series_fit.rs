@@ -3,7 +3,7 @@
 //! and `series score` (the measurement itself: `tools/series-shells`).
 #![allow(clippy::unwrap_used)]
 
-mod support;
+use crate::support;
 
 use support::volumes::from_fn;
 
