@@ -187,7 +187,10 @@ struct App<'c> {
     error: Option<anyhow::Error>,
     trace: Option<std::io::BufWriter<std::fs::File>>,
     started: Instant,
-    pending_since: Option<Instant>,
+    /// The earliest input not yet handled by a frame.
+    input_at: Option<Instant>,
+    /// The earliest input whose document change is not on screen yet.
+    pending_input: Option<Instant>,
     wake_at: Option<Instant>,
     last_layout: Option<voxmix::view::script::Layout>,
     stable_layout: u32,
@@ -269,8 +272,9 @@ impl App<'_> {
     }
 
     /// Scripted events due now, as egui events (at most one button or key event per frame,
-    /// so egui sees presses and releases in separate passes).
-    fn scripted_events(&mut self, raw: &mut egui::RawInput) -> Result<()> {
+    /// so egui sees presses and releases in separate passes). Returns the due time of the
+    /// earliest event injected.
+    fn scripted_events(&mut self, raw: &mut egui::RawInput) -> Result<Option<Instant>> {
         // Scripts start once a refined image of the laid-out window is shown.
         let refined = self.view.is_some_and(|v| v.downscale == 1)
             && self.stable_layout >= 3
@@ -279,7 +283,7 @@ impl App<'_> {
                     && s.settings.camera.height == self.view_size[1]
             });
         let Some(p) = self.player.as_mut() else {
-            return Ok(());
+            return Ok(None);
         };
         if let Some((key, modifiers)) = p.key_up.take() {
             raw.events.push(egui::Event::Key {
@@ -290,15 +294,16 @@ impl App<'_> {
                 modifiers,
             });
             raw.events.push(egui::Event::ModifiersChanged(p.modifiers));
-            return Ok(());
+            return Ok(None);
         }
         if p.start.is_none() {
             if !refined {
-                return Ok(());
+                return Ok(None);
             }
             p.start = Some(Instant::now());
         }
         let start = p.start.expect("set above");
+        let mut first = None;
         let elapsed = start.elapsed().as_millis() as u64;
         while let Some(e) = p.events.get(p.next) {
             if e.at_ms() > elapsed {
@@ -312,6 +317,8 @@ impl App<'_> {
                 break;
             }
             let e = e.clone();
+            let due = start + Duration::from_millis(e.at_ms());
+            first = Some(first.map_or(due, |f: Instant| f.min(due)));
             let pressed = matches!(e, ScriptEvent::Press { .. });
             p.next += 1;
             self.frames_since_event = 0;
@@ -409,7 +416,19 @@ impl App<'_> {
             self.wake_at = Some(Instant::now());
             break;
         }
-        Ok(())
+        Ok(first)
+    }
+
+    /// One egui pass over the explorer with `raw` input and the current view image.
+    fn ui_pass(&mut self, raw: egui::RawInput) -> (egui::FullOutput, voxmix::view::ui::UiOutput) {
+        let view = self.view;
+        let explorer = &mut self.explorer;
+        let mut out = Default::default();
+        let full = self.egui_ctx.run_ui(raw, |ui| {
+            out = explorer.ui(ui, view);
+        });
+        self.view_size = out.view_size;
+        (full, out)
     }
 
     fn redraw(&mut self, event_loop: &ActiveEventLoop) -> Result<()> {
@@ -428,33 +447,71 @@ impl App<'_> {
         };
         let frame_start = Instant::now();
         self.wake_at = None;
-        let rendered = self.render_if_needed()?;
         let Some(state) = self.egui_state.as_mut() else {
             return Ok(());
         };
         let mut raw = state.take_egui_input(&window);
-        self.scripted_events(&mut raw)?;
-        let view = self.view;
-        let explorer = &mut self.explorer;
-        let mut out = Default::default();
-        let full = self.egui_ctx.run_ui(raw, |ui| {
-            out = explorer.ui(ui, view);
-        });
-        self.view_size = out.view_size;
+        let scripted_at = self.scripted_events(&mut raw)?;
+        let input_at = match (self.input_at.take(), scripted_at) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        };
+        // The input state a second pass repeats (no events).
+        let again = egui::RawInput {
+            viewport_id: raw.viewport_id,
+            viewports: raw.viewports.clone(),
+            screen_rect: raw.screen_rect,
+            max_texture_side: raw.max_texture_side,
+            time: raw.time,
+            focused: raw.focused,
+            system_theme: raw.system_theme,
+            ..Default::default()
+        };
+        // The UI pass first, so that the document it produces is rendered and shown in this
+        // same frame.
+        let (mut full, mut out) = self.ui_pass(raw);
+        let ui_ms = frame_start.elapsed().as_secs_f64() * 1e3;
         if self.explorer.layout.is_some() && self.explorer.layout == self.last_layout {
             self.stable_layout = self.stable_layout.saturating_add(1);
         } else {
             self.stable_layout = 0;
             self.last_layout = self.explorer.layout;
         }
+        let changed_by_input = self.document_changed();
+        let t_render = Instant::now();
+        let rendered = self.render_if_needed()?;
+        let render_ms = t_render.elapsed().as_secs_f64() * 1e3;
+        let mut ui2_ms = 0.0;
+        if rendered {
+            // The view image changed: lay out again (no new input) so the frame shows it.
+            let t = Instant::now();
+            let (mut second, out2) = self.ui_pass(again);
+            let mut delta = std::mem::take(&mut full.textures_delta);
+            delta.append(std::mem::take(&mut second.textures_delta));
+            let mut platform = std::mem::take(&mut full.platform_output);
+            platform.append(std::mem::take(&mut second.platform_output));
+            let save = out.save;
+            let quit = out.quit;
+            full = second;
+            full.textures_delta = delta;
+            full.platform_output = platform;
+            out = out2;
+            out.save |= save;
+            out.quit |= quit;
+            ui2_ms = t.elapsed().as_secs_f64() * 1e3;
+        }
         if let Some(state) = self.egui_state.as_mut() {
-            state.handle_platform_output(&window, full.platform_output);
+            state.handle_platform_output(&window, std::mem::take(&mut full.platform_output));
         }
         if out.save {
             self.save();
         }
-        let mut delta = full.textures_delta;
-        let primitives = self.egui_ctx.tessellate(full.shapes, full.pixels_per_point);
+        let t_tess = Instant::now();
+        let mut delta = std::mem::take(&mut full.textures_delta);
+        let primitives = self
+            .egui_ctx
+            .tessellate(std::mem::take(&mut full.shapes), full.pixels_per_point);
+        let tess_ms = t_tess.elapsed().as_secs_f64() * 1e3;
         let ready_for_shot = self.screenshot.is_some()
             && self.player.as_ref().map_or(true, Player::done)
             && self.frames_since_event >= 3
@@ -463,6 +520,7 @@ impl App<'_> {
             && !rendered
             && !self.document_changed();
         let ppp = full.pixels_per_point;
+        let t_draw = Instant::now();
         let painter = self.painter.as_mut().context("no painter")?;
         let set = painter.set_textures(&mut delta);
         let outcome = match set {
@@ -478,24 +536,31 @@ impl App<'_> {
         delta.clear();
         let outcome = outcome.map_err(gpu_line)?;
         freed.map_err(gpu_line)?;
+        let draw_ms = t_draw.elapsed().as_secs_f64() * 1e3;
         self.recreate |= outcome.recreate;
         self.frames_since_event = self.frames_since_event.saturating_add(1);
-        let frame_ms = frame_start.elapsed().as_secs_f64() * 1e3;
+        let now = Instant::now();
+        let frame_ms = (now - frame_start).as_secs_f64() * 1e3;
+        // Input to screen: from the input that changed the document (its arrival, or a
+        // scripted event's due time) to the present of the frame that shows its rendering.
+        if changed_by_input && input_at.is_some() {
+            self.pending_input = self.pending_input.or(input_at);
+        }
         let latency = if rendered {
-            self.pending_since
+            self.pending_input
                 .take()
-                .map(|t| t.elapsed().as_secs_f64() * 1e3)
+                .map(|t| (now - t).as_secs_f64() * 1e3)
         } else {
             None
         };
-        if self.document_changed() && self.pending_since.is_none() {
-            self.pending_since = Some(Instant::now());
-        }
         let t_ms = self.started.elapsed().as_secs_f64() * 1e3;
         self.trace(serde_json::json!({
             "t_ms": t_ms, "kind": "frame", "frame_ms": frame_ms, "rendered": rendered,
-            "extent": [extent[0], extent[1]], "input_to_screen_ms": latency,
+            "ui_ms": ui_ms + ui2_ms, "render_ms": render_ms, "tessellate_ms": tess_ms,
+            "draw_ms": draw_ms, "extent": [extent[0], extent[1]],
+            "input_to_screen_ms": latency,
             "downscale": self.view.map(|v| v.downscale),
+            "interacting": self.explorer.interacting(),
         }));
         if let Some((w, h, px)) = outcome.screenshot {
             self.write_screenshot(w, h, px)?;
@@ -663,6 +728,15 @@ impl ApplicationHandler for App<'_> {
         let Some(window) = self.window.clone() else {
             return;
         };
+        if matches!(
+            event,
+            WindowEvent::CursorMoved { .. }
+                | WindowEvent::MouseInput { .. }
+                | WindowEvent::MouseWheel { .. }
+                | WindowEvent::KeyboardInput { .. }
+        ) {
+            self.input_at.get_or_insert_with(Instant::now);
+        }
         if let Some(state) = self.egui_state.as_mut() {
             let r = state.on_window_event(&window, &event);
             if r.repaint {
@@ -843,7 +917,8 @@ pub(crate) fn run(cli: &Global, a: &ViewArgs) -> Result<()> {
         error: None,
         trace,
         started: Instant::now(),
-        pending_since: None,
+        input_at: None,
+        pending_input: None,
         wake_at: None,
         last_layout: None,
         stable_layout: 0,

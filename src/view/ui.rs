@@ -6,7 +6,7 @@
 //!
 //! Keys (also in the F1 overlay): Ctrl+S save, Ctrl+Z undo, Ctrl+Shift+Z / Ctrl+Y redo,
 //! Delete remove, arrows nudge (Shift ×5, Alt ×0.2), Tab next ETF, Esc deselect, V toggle
-//! visibility, D duplicate, B subdivide, R reset camera, X/Y/Z views along the axes, F1 help,
+//! visibility, D duplicate, B subdivide, H hide the background, R reset camera, X/Y/Z views along the axes, F1 help,
 //! Ctrl+Q quit.
 
 use std::path::PathBuf;
@@ -272,6 +272,31 @@ impl Explorer {
             .map(|i| component_name(self.history.model(), i))
     }
 
+    /// Hides the background ETFs (what `voxmix fit --hide-background` hides), one visibility
+    /// edit each so that undo restores them one by one.
+    pub fn hide_background(&mut self) {
+        let mut m = self.history.model().clone();
+        let hidden = crate::explore::ops::hide_background(&mut m, &self.hist)
+            .map(|(_, names)| names)
+            .unwrap_or_default();
+        let visible: Vec<String> = hidden
+            .into_iter()
+            .filter(|n| {
+                crate::explore::find_component(self.history.model(), n)
+                    .is_some_and(|i| self.history.model().components[i].visible)
+            })
+            .collect();
+        if visible.is_empty() {
+            self.status.work = "no visible background ETF".into();
+        }
+        for name in visible {
+            self.apply(Edit::SetVisibility {
+                component: name,
+                visible: false,
+            });
+        }
+    }
+
     fn reset_camera(&mut self) {
         let (w, h) = (self.camera.width, self.camera.height);
         self.camera = Camera::default_for_box(self.extent, w, h);
@@ -372,6 +397,9 @@ impl Explorer {
         if pressed(Key::R) {
             self.reset_camera();
         }
+        if pressed(Key::H) {
+            self.hide_background();
+        }
         for (key, axis) in [(Key::X, 0), (Key::Y, 1), (Key::Z, 2)] {
             if pressed(key) {
                 let sign = if mods.shift { -1.0 } else { 1.0 };
@@ -440,6 +468,14 @@ impl Explorer {
                 .clicked()
             {
                 out.save = true;
+            }
+            ui.separator();
+            if ui
+                .button("Hide background")
+                .on_hover_text("hide the ETFs that explain the fullest histogram bin (H)")
+                .clicked()
+            {
+                self.hide_background();
             }
             ui.separator();
             if ui.button("Reset view").on_hover_text("R").clicked() {
@@ -937,7 +973,8 @@ pub const HELP: &[(&str, &str)] = &[
     ("arrows", "nudge one bin (Shift ×5, Alt ×0.2)"),
     ("Tab / Esc", "next ETF / deselect"),
     ("V / D / B", "toggle visibility / duplicate / subdivide"),
-    ("Ctrl+Z / Ctrl+Shift+Z", "undo / redo"),
+    ("H", "hide the background ETFs"),
+    ("Ctrl+Z / Ctrl+Shift+Z, Ctrl+Y", "undo / redo"),
     ("Ctrl+S", "save the session"),
     ("drag in view", "orbit (Shift or middle button: pan)"),
     ("wheel", "zoom"),

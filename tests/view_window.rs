@@ -1,13 +1,18 @@
 //! The explorer end to end under Xvfb on lavapipe with the validation layer: a scripted drag
 //! of an ETF's centre, Ctrl+S, and a screenshot once the view has refined; then the saved
 //! session is checked against `voxmix edit` (same model) and `voxmix render --session` (same
-//! 3D-view pixels within 2/255). Also a damaged session (opens with a message) and a resize
-//! plus minimize/restore by real X events (xdotool).
+//! 3D-view pixels within 2/255). Also a damaged session (opens with a message) and a resize,
+//! a minimize/restore and Ctrl+S by real X events (xdotool, through XTEST).
 //!
-//! Each test starts its own Xvfb and FAILS when none can be started (install `xvfb`).
+//! Each test starts its own Xvfb (`-displayfd`: the server picks a free display) and FAILS
+//! when none can be started (install `xvfb` and `xdotool`, see `tools/setup-debian.sh`). The
+//! tests hold one process-wide lock while a window is open, so their windows never run at the
+//! same time (cargo runs a file's tests on parallel threads).
 
+use std::io::BufRead as _;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use voxmix::explore::edits::{Edit, EditList};
@@ -16,11 +21,22 @@ use voxmix::view::session::Session;
 
 const HEAD: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/headsq.nrrd");
 
+/// The summary line `voxmix --validation view` prints at a clean exit.
+const CLEAN: &str = "0 validation message(s), 0 leaked allocation(s)";
+
 fn voxmix() -> Command {
     Command::new(env!("CARGO_BIN_EXE_voxmix"))
 }
 
-/// An Xvfb server on a free display, killed on drop.
+/// One window test at a time (module docs); a failed test does not block the others.
+fn serial() -> MutexGuard<'static, ()> {
+    static WINDOWS: Mutex<()> = Mutex::new(());
+    WINDOWS
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// An Xvfb server on a display it chose itself, killed on drop.
 struct Xvfb {
     child: Child,
     display: String,
@@ -28,36 +44,58 @@ struct Xvfb {
 
 impl Xvfb {
     fn start() -> Self {
-        for n in 0..50 {
-            let num = 120 + (std::process::id() % 500) + n * 7;
-            if Path::new(&format!("/tmp/.X11-unix/X{num}")).exists()
-                || Path::new(&format!("/tmp/.X{num}-lock")).exists()
-            {
-                continue;
+        let mut child = Command::new("Xvfb")
+            .args([
+                "-displayfd",
+                "1",
+                "-screen",
+                "0",
+                "1280x800x24",
+                "-nolisten",
+                "tcp",
+            ])
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap_or_else(|e| {
+                panic!("cannot start Xvfb ({e}): install it (apt-get install xvfb)")
+            });
+        // Xvfb writes the display number once it accepts connections.
+        let stdout = child.stdout.take().expect("piped stdout");
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let mut line = String::new();
+            let _ = std::io::BufReader::new(stdout).read_line(&mut line);
+            let _ = tx.send(line);
+        });
+        let line = rx.recv_timeout(Duration::from_secs(30)).unwrap_or_default();
+        match line.trim().parse::<u32>() {
+            Ok(n) => Xvfb {
+                child,
+                display: format!(":{n}"),
+            },
+            Err(_) => {
+                let _ = child.kill();
+                let _ = child.wait();
+                panic!("Xvfb started but reported no display within 30 s (got {line:?})");
             }
-            let display = format!(":{num}");
-            let child = Command::new("Xvfb")
-                .args([&display, "-screen", "0", "1280x800x24", "-nolisten", "tcp"])
-                .stdout(Stdio::null())
-                .stderr(Stdio::null())
-                .spawn()
-                .unwrap_or_else(|e| {
-                    panic!("cannot start Xvfb ({e}): install it (apt-get install xvfb)")
-                });
-            let mut x = Xvfb { child, display };
-            let t = Instant::now();
-            while t.elapsed() < Duration::from_secs(20) {
-                if Path::new(&format!("/tmp/.X11-unix/X{num}")).exists() {
-                    return x;
-                }
-                if let Ok(Some(_)) = x.child.try_wait() {
-                    break;
-                }
-                std::thread::sleep(Duration::from_millis(50));
-            }
-            let _ = x.child.kill();
         }
-        panic!("no Xvfb display could be started");
+    }
+
+    /// `xdotool ARGS` on this display; panics when xdotool is missing or fails.
+    fn xdo(&self, args: &[&str]) -> String {
+        let out = Command::new("xdotool")
+            .env("DISPLAY", &self.display)
+            .args(args)
+            .output()
+            .unwrap_or_else(|e| panic!("cannot run xdotool ({e}): apt-get install xdotool"));
+        assert!(
+            out.status.success(),
+            "xdotool {args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8_lossy(&out.stdout).into_owned()
     }
 }
 
@@ -101,10 +139,7 @@ fn view(display: &str, args: &[&std::ffi::OsStr]) -> String {
         "view failed: {}\n{stdout}",
         String::from_utf8_lossy(&out.stderr)
     );
-    assert!(
-        stdout.contains("0 validation message(s), 0 leaked allocation(s)"),
-        "{stdout}"
-    );
+    assert!(stdout.contains(CLEAN), "{stdout}");
     stdout
 }
 
@@ -124,6 +159,7 @@ fn numbers_after(text: &str, key: &str) -> Vec<f64> {
 
 #[test]
 fn scripted_drag_saves_a_session_that_replays_and_renders_identically() {
+    let _one_window = serial();
     let x = Xvfb::start();
     let d = tempfile::tempdir().expect("tempdir");
     let model = fit_model(d.path());
@@ -139,7 +175,8 @@ fn scripted_drag_saves_a_session_that_replays_and_renders_identically() {
           {"kind": "move", "at_ms": 300, "target": "etf:c1:centre", "offset": [20, -10]},
           {"kind": "move", "at_ms": 400, "target": "etf:c1:centre", "offset": [30, -15]},
           {"kind": "release", "at_ms": 600, "button": "left"},
-          {"kind": "key", "at_ms": 800, "key": "S", "ctrl": true}
+          {"kind": "key", "at_ms": 800, "key": "S", "ctrl": true},
+          {"kind": "key", "at_ms": 900, "key": "Escape"}
         ]}"#,
     )
     .expect("write script");
@@ -184,7 +221,8 @@ fn scripted_drag_saves_a_session_that_replays_and_renders_identically() {
     );
     let by_cli = Model::load(&edited).expect("edited model");
     assert_eq!(by_cli.components, s.model.components);
-    // (b) The histogram shows the moved ellipse: its centre dot at the new mean.
+    // (b) The histogram shows the moved ellipse: its centre dot at the new mean (Esc has
+    // deselected it, so no handle covers the dot of a small ellipse).
     let img = image::open(&shot).expect("screenshot").to_rgb8();
     let hist_min = numbers_after(&stdout, "histogram at");
     let hist_size = numbers_after(&stdout, "histogram size");
@@ -242,6 +280,7 @@ fn scripted_drag_saves_a_session_that_replays_and_renders_identically() {
 
 #[test]
 fn a_damaged_session_opens_with_a_message_and_nothing_is_overwritten() {
+    let _one_window = serial();
     let x = Xvfb::start();
     let d = tempfile::tempdir().expect("tempdir");
     let model = fit_model(d.path());
@@ -254,6 +293,7 @@ fn a_damaged_session_opens_with_a_message_and_nothing_is_overwritten() {
     let shot = d.path().join("shot.png");
     let out = voxmix()
         .env("DISPLAY", &x.display)
+        .env_remove("WAYLAND_DISPLAY")
         .args([
             "--validation",
             "view",
@@ -270,7 +310,9 @@ fn a_damaged_session_opens_with_a_message_and_nothing_is_overwritten() {
         .output()
         .expect("run view");
     let stderr = String::from_utf8_lossy(&out.stderr);
+    let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stderr}");
+    assert!(stdout.contains(CLEAN), "{stdout}");
     assert!(
         stderr.contains("s.json") && stderr.contains("damaged"),
         "{stderr}"
@@ -283,15 +325,46 @@ fn a_damaged_session_opens_with_a_message_and_nothing_is_overwritten() {
     );
 }
 
+/// Waits for `path` to exist with a modification time after `since` (a session save).
+fn wait_for_write(path: &Path, since: std::time::SystemTime, child: &mut Child) {
+    let t = Instant::now();
+    loop {
+        let written = std::fs::metadata(path)
+            .and_then(|m| m.modified())
+            .is_ok_and(|m| m > since);
+        if written {
+            return;
+        }
+        if let Ok(Some(s)) = child.try_wait() {
+            panic!("view exited ({s}) before writing {}", path.display());
+        }
+        assert!(
+            t.elapsed() < Duration::from_secs(60),
+            "Ctrl+S by a real X event did not write {}",
+            path.display()
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
 #[test]
 fn real_x_events_resize_minimize_restore_and_save() {
+    let _one_window = serial();
     let x = Xvfb::start();
     let d = tempfile::tempdir().expect("tempdir");
     let model = fit_model(d.path());
     let session = d.path().join("s.json");
     let mut child = voxmix()
         .env("DISPLAY", &x.display)
-        .args(["--validation", "view", HEAD, "--model"])
+        .env_remove("WAYLAND_DISPLAY")
+        .args([
+            "--validation",
+            "view",
+            HEAD,
+            "--window",
+            "640x400",
+            "--model",
+        ])
         .arg(&model)
         .arg("--session")
         .arg(&session)
@@ -299,42 +372,55 @@ fn real_x_events_resize_minimize_restore_and_save() {
         .stderr(Stdio::piped())
         .spawn()
         .expect("start view");
-    let xdo = |args: &[&str]| {
-        Command::new("xdotool")
-            .env("DISPLAY", &x.display)
-            .args(args)
-            .output()
-            .expect("xdotool (apt-get install xdotool)")
-    };
-    // Wait for the window.
+    // The window, by its title.
     let t = Instant::now();
     let id = loop {
-        let o = xdo(&["search", "--name", "voxmix"]);
+        let o = Command::new("xdotool")
+            .env("DISPLAY", &x.display)
+            .args(["search", "--name", "voxmix"])
+            .output()
+            .expect("xdotool (apt-get install xdotool)");
         let s = String::from_utf8_lossy(&o.stdout).trim().to_string();
         if let Some(first) = s.lines().next() {
             break first.to_string();
         }
+        if let Ok(Some(s)) = child.try_wait() {
+            let out = child.wait_with_output().expect("output");
+            panic!(
+                "view exited ({s}) before its window appeared: {}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
         assert!(t.elapsed() < Duration::from_secs(120), "no voxmix window");
         std::thread::sleep(Duration::from_millis(200));
     };
-    std::thread::sleep(Duration::from_secs(3));
-    xdo(&["windowsize", &id, "900", "640"]);
-    std::thread::sleep(Duration::from_secs(2));
-    xdo(&["windowminimize", &id]);
-    std::thread::sleep(Duration::from_secs(1));
-    xdo(&["windowmap", &id]);
-    std::thread::sleep(Duration::from_secs(2));
     // Input through XTEST, as from a real keyboard and mouse: the pointer over the window and
-    // keyboard focus on it (not XSendEvent to a named window).
-    xdo(&["mousemove", "--window", &id, "200", "200"]);
-    xdo(&["windowfocus", &id]);
-    xdo(&["key", "ctrl+s"]);
-    let t = Instant::now();
-    while !session.exists() && t.elapsed() < Duration::from_secs(30) {
-        std::thread::sleep(Duration::from_millis(200));
-    }
-    xdo(&["windowfocus", &id]);
-    xdo(&["key", "ctrl+q"]);
+    // keyboard focus on it (no window manager runs, so focus is set directly).
+    let ctrl_s = |x: &Xvfb| {
+        x.xdo(&["mousemove", "--window", &id, "100", "100"]);
+        x.xdo(&["windowfocus", "--sync", &id]);
+        x.xdo(&["key", "ctrl+s"]);
+    };
+    std::thread::sleep(Duration::from_secs(2));
+    let since = std::time::SystemTime::now();
+    std::thread::sleep(Duration::from_millis(20));
+    ctrl_s(&x);
+    wait_for_write(&session, since, &mut child);
+    let before = Session::load(&session).expect("first save");
+    // Resize, then minimize (unmap: iconifying without a window manager) and restore.
+    x.xdo(&["windowsize", &id, "900", "600"]);
+    std::thread::sleep(Duration::from_secs(2));
+    x.xdo(&["windowunmap", "--sync", &id]);
+    std::thread::sleep(Duration::from_secs(1));
+    x.xdo(&["windowmap", "--sync", &id]);
+    std::thread::sleep(Duration::from_secs(2));
+    let since = std::time::SystemTime::now();
+    std::thread::sleep(Duration::from_millis(20));
+    ctrl_s(&x);
+    wait_for_write(&session, since, &mut child);
+    let after = Session::load(&session).expect("second save");
+    x.xdo(&["windowfocus", "--sync", &id]);
+    x.xdo(&["key", "ctrl+q"]);
     let t = Instant::now();
     let status = loop {
         if let Some(s) = child.try_wait().expect("wait") {
@@ -349,14 +435,21 @@ fn real_x_events_resize_minimize_restore_and_save() {
     let out = child.wait_with_output().expect("output");
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains(CLEAN), "{stdout}");
+    assert!(before.edits.edits.is_empty() && after.edits.edits.is_empty());
+    let (b, a) = (&before.camera, &after.camera);
     assert!(
-        stdout.contains("0 validation message(s), 0 leaked allocation(s)"),
-        "{stdout}"
+        b.width < 640 && b.height < 400,
+        "the view is a part of the 640x400 window: {}x{}",
+        b.width,
+        b.height
     );
-    let s = Session::load(&session).expect("Ctrl+S from a real X event saved the session");
-    assert!(s.edits.edits.is_empty());
     assert!(
-        s.camera.width < 900 && s.camera.height < 640,
-        "the view followed the resize"
+        a.width > b.width && a.height > b.height && a.width < 900 && a.height < 600,
+        "the view followed the resize to 900x600: {}x{} -> {}x{}",
+        b.width,
+        b.height,
+        a.width,
+        a.height
     );
 }
