@@ -28,6 +28,7 @@ mod series_fit;
 mod shader_layout;
 mod tf_erf;
 mod tf_segment;
+mod view_window;
 mod volume_corpus;
 mod volume_fuzz;
 mod volume_readers;
