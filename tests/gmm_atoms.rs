@@ -38,8 +38,8 @@ fn spiky(n: usize, seed: u64) -> (Vec<[f64; 2]>, [f64; 2]) {
     // Bin (100, 0) at B = 256 also holds gradient 0.0035 ∈ [0, 1/256), which the blob
     // covers too, as on real uint8 volumes: the bin's scatter then hides the spike.
     let other = [spike[0], f64::from(0.0035f32)];
-    pts.extend(std::iter::repeat(spike).take(n / 2));
-    pts.extend(std::iter::repeat(other).take(n / 20));
+    pts.extend(std::iter::repeat_n(spike, n / 2));
+    pts.extend(std::iter::repeat_n(other, n / 20));
     (pts, spike)
 }
 

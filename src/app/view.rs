@@ -220,7 +220,7 @@ impl App<'_> {
         let stale = self
             .shown
             .as_ref()
-            .map_or(true, |s| s.model != *model || s.settings != settings);
+            .is_none_or(|s| s.model != *model || s.settings != settings);
         let refine = self
             .shown
             .as_ref()
@@ -456,7 +456,7 @@ impl App<'_> {
         let mut delta = full.textures_delta;
         let primitives = self.egui_ctx.tessellate(full.shapes, full.pixels_per_point);
         let ready_for_shot = self.screenshot.is_some()
-            && self.player.as_ref().map_or(true, Player::done)
+            && self.player.as_ref().is_none_or(Player::done)
             && self.frames_since_event >= 3
             && self.view.is_some_and(|v| v.downscale == 1)
             && !self.explorer.interacting()
@@ -517,7 +517,7 @@ impl App<'_> {
         if repaint.is_zero()
             || self.document_changed()
             || (refine_pending && !self.explorer.interacting())
-            || (shot_pending && self.player.as_ref().map_or(true, Player::done))
+            || (shot_pending && self.player.as_ref().is_none_or(Player::done))
             || self.player.as_ref().is_some_and(|p| p.key_up.is_some())
         {
             window.request_redraw();

@@ -144,7 +144,7 @@ pub fn classify(
                 Dominance::Extinction => log_tau,
                 Dominance::Posterior => s.log_prior - 0.5 * d2,
             };
-            if score > f64::NEG_INFINITY && best.map_or(true, |(b, _)| score > b) {
+            if score > f64::NEG_INFINITY && best.is_none_or(|(b, _)| score > b) {
                 best = Some((score, s.index));
             }
         }
@@ -176,7 +176,7 @@ pub fn classify_etfs(features: &[[f32; 2]], etfs: &[Etf], min_extinction: f64) -
                     continue;
                 }
                 let s = e.opacity.ln() - 0.5 * e.quad_form(x);
-                if s > f64::NEG_INFINITY && best.map_or(true, |(b, _)| s > b) {
+                if s > f64::NEG_INFINITY && best.is_none_or(|(b, _)| s > b) {
                     best = Some((s, i));
                 }
             }
@@ -392,7 +392,7 @@ pub fn balanced_accuracy_many_to_one(
         let mut best: Option<(usize, f64)> = None;
         for &i in &present {
             let r = rec(i, c);
-            if r > 0.0 && best.map_or(true, |(_, b)| r > b) {
+            if r > 0.0 && best.is_none_or(|(_, b)| r > b) {
                 best = Some((i, r));
             }
         }

@@ -435,7 +435,7 @@ pub fn otsu_value_threshold(hist: &crate::features::histogram::Histogram2D) -> O
         // Between-class variance p·q·(μ₀ − μ₁)², from the running sums.
         let d = m / w - (first - m) / (total - w);
         let sb = p * q * d * d;
-        if best.map_or(true, |b| sb > b.0) {
+        if best.is_none_or(|b| sb > b.0) {
             best = Some((sb, 0.5 * (pair[0].0 + pair[1].0)));
         }
     }

@@ -145,7 +145,7 @@ pub fn compute_features_f64(
     let h = unit_spacing(vol);
     let inv = 1.0 / (hi - lo);
     let valid = vol.validity();
-    let ok = |idx: usize| valid.as_ref().map_or(true, |m| m[idx]);
+    let ok = |idx: usize| valid.as_ref().is_none_or(|m| m[idx]);
     // value' of voxel (i, j, k) when it exists and is valid.
     let v = |i: usize, j: usize, k: usize| {
         let idx = vol.index(i, j, k);
@@ -222,7 +222,7 @@ impl Features64 {
     /// True when voxel `i` is valid (finite in the volume).
     #[inline]
     pub fn is_valid(&self, i: usize) -> bool {
-        self.valid.as_ref().map_or(true, |m| m[i])
+        self.valid.as_ref().is_none_or(|m| m[i])
     }
     /// Number of missing (masked) voxels.
     pub fn invalid_count(&self) -> usize {

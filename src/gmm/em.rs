@@ -659,7 +659,7 @@ pub fn fit(
         total += res.iterations;
         if best
             .as_ref()
-            .map_or(true, |b| res.mean_loglik > b.mean_loglik)
+            .is_none_or(|b| res.mean_loglik > b.mean_loglik)
         {
             best = Some(res);
         }

@@ -330,7 +330,7 @@ fn insert_one(
     }
     let mut best: Option<usize> = None;
     for c in 0..cands.len() {
-        if alive[c] && score[c].is_finite() && best.map_or(true, |b| score[c] > score[b]) {
+        if alive[c] && score[c].is_finite() && best.is_none_or(|b| score[c] > score[b]) {
             best = Some(c);
         }
     }

@@ -530,7 +530,7 @@ mod tests {
         // and the penalized objective must not decrease.
         let truth = mix_at(&[[0.5, 0.6], [0.8, 0.3]], 0.004);
         let (mut x, _) = sample_mixture(&truth, 3000, 11);
-        x.extend(std::iter::repeat([0.0, 0.0]).take(2000));
+        x.extend(std::iter::repeat_n([0.0, 0.0], 2000));
         let p = params(1e-13, 1.0);
         let mut d = PointData::new(&x, None).unwrap();
         let start = mix_at(&[[0.01, 0.01], [0.5, 0.6], [0.8, 0.3]], 0.004);

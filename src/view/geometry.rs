@@ -199,7 +199,7 @@ pub fn hit_test(
             ];
             for (q, part) in cands {
                 let d = dist(p, q);
-                if d <= HANDLE_RADIUS_PX && best.map_or(true, |(b, _)| d < b) {
+                if d <= HANDLE_RADIUS_PX && best.is_none_or(|(b, _)| d < b) {
                     best = Some((d, part));
                 }
             }

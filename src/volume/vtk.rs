@@ -253,7 +253,7 @@ pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
                     } else {
                         before
                     };
-                    if is_point && comps == 1 && want.map_or(true, |w| w == fname) {
+                    if is_point && comps == 1 && want.is_none_or(|w| w == fname) {
                         let (_, ty) = vtk_type(tname).ok_or_else(|| {
                             v.err(format!("SCALARS `{fname}`: unknown data type `{tname}`"))
                         })?;
