@@ -10,6 +10,7 @@
 //! adds components to a given model), then evaluates the exact mean log p(x) over all voxels
 //! (on the GPU when there is one), which is what the model file records (`docs/model.md`).
 
+use std::borrow::Cow;
 use std::ops::ControlFlow;
 use std::time::Instant;
 
@@ -79,12 +80,50 @@ pub struct Prepared<'c> {
     pub seconds: f64,
     /// GPU milliseconds of the feature passes.
     pub gpu_ms: f64,
+    /// Which voxels are valid (x fastest); `None` when all are. Missing voxels hold (0, 0) in
+    /// `host` and take no part in the histogram, the atoms, the fit or the log-likelihood.
+    pub valid: Option<Vec<bool>>,
+    /// The valid voxels' features, compacted, on the GPU (GPU path with missing voxels only):
+    /// voxel EM and the GPU log-likelihood run on these.
+    pub gpu_valid: Option<GpuFeatures>,
 }
 
 impl Prepared<'_> {
     /// Takes the GPU features out (e.g. to build a render scene); `None` on the CPU path.
     pub fn take_gpu(&mut self) -> Option<GpuFeatures> {
         self.gpu.take()
+    }
+    /// Number of missing voxels (NaN/Inf or outside the mask).
+    pub fn masked(&self) -> usize {
+        self.valid
+            .as_ref()
+            .map_or(0, |m| m.iter().filter(|&&ok| !ok).count())
+    }
+    /// Number of voxels the fit uses.
+    pub fn used(&self) -> usize {
+        self.host.len() - self.masked()
+    }
+    /// The features of the valid voxels, in voxel order: what fits and log-likelihoods use.
+    pub fn points(&self) -> Cow<'_, [[f32; 2]]> {
+        match &self.valid {
+            None => Cow::Borrowed(&self.host),
+            Some(m) => Cow::Owned(
+                self.host
+                    .iter()
+                    .zip(m)
+                    .filter(|(_, &ok)| ok)
+                    .map(|(x, _)| *x)
+                    .collect(),
+            ),
+        }
+    }
+    /// The GPU features voxel EM runs on: the compacted valid ones when voxels are missing.
+    pub fn em_features(&self) -> Option<&GpuFeatures> {
+        if self.valid.is_some() {
+            self.gpu_valid.as_ref()
+        } else {
+            self.gpu.as_ref()
+        }
     }
 }
 
@@ -147,7 +186,8 @@ pub fn prepare<'c>(
                 .clone()
                 .unwrap_or_else(|| Histogram2D::new(o.bins));
             let gpu_ms = g.timings.total_ms();
-            Ok(Prepared {
+            let valid = vol.validity();
+            let mut p = Prepared {
                 norm: g.norm,
                 hist,
                 host,
@@ -155,7 +195,17 @@ pub fn prepare<'c>(
                 ctx: Some(c),
                 seconds: t.elapsed().as_secs_f64(),
                 gpu_ms,
-            })
+                valid,
+                gpu_valid: None,
+            };
+            if p.valid.is_some() {
+                let pts = p.points();
+                let g = GpuFeatures::from_points(c, vol, p.norm, &pts)?;
+                drop(pts);
+                p.gpu_valid = Some(g);
+            }
+            p.seconds = t.elapsed().as_secs_f64();
+            Ok(p)
         }
         None => {
             let f = compute_features_f64(vol, o.value_range, o.gradient_max)?;
@@ -169,6 +219,8 @@ pub fn prepare<'c>(
                 ctx: None,
                 seconds: t.elapsed().as_secs_f64(),
                 gpu_ms: 0.0,
+                valid: f.valid,
+                gpu_valid: None,
             })
         }
     }
@@ -180,15 +232,12 @@ pub fn prepare<'c>(
 /// voxel.
 pub const ATOM_MIN_SHARE: f64 = 1e-3;
 
-/// The atoms of grouped EM on `prep`'s histogram: [`find_atoms`] over the host features at the
-/// histogram's bins, each holding at least [`ATOM_MIN_SHARE`] of the voxels (two passes over
-/// the voxels).
+/// The atoms of grouped EM on `prep`'s histogram: [`find_atoms`] over the valid voxels'
+/// features at the histogram's bins, each holding at least [`ATOM_MIN_SHARE`] of the valid
+/// voxels (two passes over the voxels).
 pub fn atoms(prep: &Prepared<'_>) -> Vec<Atom> {
-    find_atoms(
-        &prep.host,
-        prep.hist.bins,
-        ATOM_MIN_SHARE * prep.host.len() as f64,
-    )
+    let pts = prep.points();
+    find_atoms(&pts, prep.hist.bins, ATOM_MIN_SHARE * pts.len() as f64)
 }
 
 /// How to fit.
@@ -226,13 +275,13 @@ pub struct FitOutcome {
     pub gpu_passes: u64,
 }
 
-/// Exact mean log p(x) over all voxels: one GPU pass when there are GPU features, else the
-/// f64 CPU sum.
+/// Exact mean log p(x) over the valid voxels: one GPU pass when there are GPU features, else
+/// the f64 CPU sum.
 ///
 /// # Errors
 /// GPU and data errors.
 pub fn exact_loglik(prep: &Prepared<'_>, mix: &Mixture) -> Result<(f64, f64)> {
-    if let (Some(ctx), Some(g)) = (prep.ctx, prep.gpu.as_ref()) {
+    if let (Some(ctx), Some(g)) = (prep.ctx, prep.em_features()) {
         if mix.k() <= crate::gmm::gpu::MAX_GPU_COMPONENTS {
             let mut d = GpuEmData::from_features(ctx, g, 256)?;
             let r = d.pass(&PassComponent::from_mixture(mix));
@@ -242,7 +291,10 @@ pub fn exact_loglik(prep: &Prepared<'_>, mix: &Mixture) -> Result<(f64, f64)> {
             return Ok((st.loglik / total, ms));
         }
     }
-    Ok((crate::gmm::exact_loglik_per_voxel(&prep.host, mix)?, 0.0))
+    Ok((
+        crate::gmm::exact_loglik_per_voxel(&prep.points(), mix)?,
+        0.0,
+    ))
 }
 
 fn run_greedy(
@@ -292,10 +344,15 @@ pub fn fit(
     let atoms_seconds = ta.elapsed().as_secs_f64();
     let atoms = &split[..];
     let coarse = (!levels.is_empty()).then_some((&levels[..], atoms));
-    let (greedy, gpu_ms, gpu_passes) = match (spec.method, prep.ctx, prep.gpu.as_ref()) {
+    let points = if spec.method == Method::Voxels {
+        prep.points()
+    } else {
+        Cow::Borrowed(&[][..])
+    };
+    let (greedy, gpu_ms, gpu_passes) = match (spec.method, prep.ctx, prep.em_features()) {
         (Method::Voxels, Some(ctx), Some(g)) => {
             let gd = GpuEmData::from_features(ctx, g, spec.workgroups)?;
-            let mut d = GpuEm::new(gd, PointData::new(&prep.host, None)?);
+            let mut d = GpuEm::new(gd, PointData::new(&points, None)?);
             let r = run_greedy(&mut d, spec, coarse, progress);
             let (ms, n) = (d.gpu.timings.total_ms(), d.gpu.passes);
             (r?, ms, n)
@@ -309,7 +366,7 @@ pub fn fit(
             (r?, ms, n)
         }
         (Method::Voxels, _, _) => (
-            run_greedy(&mut PointData::new(&prep.host, None)?, spec, None, progress)?,
+            run_greedy(&mut PointData::new(&points, None)?, spec, None, progress)?,
             0.0,
             0,
         ),
@@ -327,6 +384,7 @@ pub fn fit(
     let fit_seconds = t.elapsed().as_secs_f64();
     let mix = &greedy.fit.mixture;
     let (exact, ll_ms) = exact_loglik(prep, mix)?;
+    drop(points);
     let mut extra = serde_json::Map::new();
     extra.insert("bins".into(), serde_json::json!(prep.hist.bins));
     if spec.method == Method::Histogram {
@@ -395,6 +453,8 @@ pub fn fit(
         converged: greedy.fit.converged,
         log_likelihood_per_voxel: exact,
         seconds: fit_seconds,
+        voxels_used: Some(prep.used() as u64),
+        voxels_masked: Some(prep.masked() as u64),
         extra,
     };
     let fs = FeatureSpace {

@@ -1,8 +1,9 @@
 // SPDX-License-Identifier: MIT OR Apache-2.0
 // The feature space (docs/features.md) over one z-slab of a volume.
 // Input: value' (already min-max normalized on the host in f64) for the slab's layers plus
-// one halo layer on each side where they exist. Gradient: numpy.gradient semantics in units
-// of the smallest spacing (central differences inside, one-sided on border faces).
+// one halo layer on each side where they exist; NaN marks a missing voxel. Gradient:
+// numpy.gradient semantics in units of the smallest spacing (central differences inside,
+// one-sided on border faces and next to missing voxels).
 // MODE VX_FEATURES_MODE_GRADIENT_MAX: per-workgroup max |∇value'| (a partial for the global
 // max).
 // MODE VX_FEATURES_MODE_CLASSIFY: features (value', |∇value'|·g_scale clamped to [0,1]) written as vec2 per voxel,
@@ -41,25 +42,32 @@ float val(uint i, uint j, uint k) {
     return values[i + pc.nx * (j + pc.ny * (k - pc.buf_z0))];
 }
 
-// One axis of numpy.gradient: central inside, one-sided at the faces, 0 if the axis has one sample.
-float deriv(float fm, float f0, float fp, uint idx, uint n, float inv_h) {
-    if (n < 2u) return 0.0;
-    if (idx == 0u) return (fp - f0) * inv_h;
-    if (idx == n - 1u) return (f0 - fm) * inv_h;
-    return (fp - fm) * (0.5 * inv_h);
+// Missing voxels (NaN/Inf in the input, features::voxel_valid) carry exponent bits all
+// ones; the bit test survives any floating-point optimization.
+bool present(float x) {
+    return (floatBitsToUint(x) & 0x7f800000u) != 0x7f800000u;
 }
 
-float grad_mag(uint i, uint j, uint k) {
-    float f0 = val(i, j, k);
+// One axis of numpy.gradient (features::deriv): central with both neighbours present,
+// one-sided with one (a border face or a missing neighbour), 0 with neither.
+float deriv(float fm, bool hm, float f0, float fp, bool hp, float inv_h) {
+    if (hm && hp) return (fp - fm) * (0.5 * inv_h);
+    if (hp) return (fp - f0) * inv_h;
+    if (hm) return (f0 - fm) * inv_h;
+    return 0.0;
+}
+
+// |∇value'| at a present voxel.
+float grad_mag(uint i, uint j, uint k, float f0) {
     float fxm = i > 0u ? val(i - 1u, j, k) : f0;
     float fxp = i + 1u < pc.nx ? val(i + 1u, j, k) : f0;
     float fym = j > 0u ? val(i, j - 1u, k) : f0;
     float fyp = j + 1u < pc.ny ? val(i, j + 1u, k) : f0;
     float fzm = k > 0u ? val(i, j, k - 1u) : f0;
     float fzp = k + 1u < pc.nz ? val(i, j, k + 1u) : f0;
-    vec3 g = vec3(deriv(fxm, f0, fxp, i, pc.nx, pc.inv_hx),
-                  deriv(fym, f0, fyp, j, pc.ny, pc.inv_hy),
-                  deriv(fzm, f0, fzp, k, pc.nz, pc.inv_hz));
+    vec3 g = vec3(deriv(fxm, i > 0u && present(fxm), f0, fxp, i + 1u < pc.nx && present(fxp), pc.inv_hx),
+                  deriv(fym, j > 0u && present(fym), f0, fyp, j + 1u < pc.ny && present(fyp), pc.inv_hy),
+                  deriv(fzm, k > 0u && present(fzm), f0, fzp, k + 1u < pc.nz && present(fzp), pc.inv_hz));
     return length(g);
 }
 
@@ -76,11 +84,20 @@ void main() {
         uint i = t % pc.nx;
         uint j = (t / pc.nx) % pc.ny;
         uint k = pc.z_begin + t / layer;
-        float g = grad_mag(i, j, k);
+        float f0 = val(i, j, k);
+        if (!present(f0)) {
+            // A missing voxel: features (0, 0), no part in the max or the histogram.
+            if (MODE != VX_FEATURES_MODE_GRADIENT_MAX) {
+                features[t] = vec2(0.0);
+                if (WRITE_PACKED) packed_uv[t] = 0u;
+            }
+            continue;
+        }
+        float g = grad_mag(i, j, k, f0);
         if (MODE == VX_FEATURES_MODE_GRADIENT_MAX) {
             local_max = max(local_max, g);
         } else {
-            float v = clamp(val(i, j, k), 0.0, 1.0);
+            float v = clamp(f0, 0.0, 1.0);
             float gn = clamp(g * pc.g_scale, 0.0, 1.0);
             features[t] = vec2(v, gn);
             if (WRITE_PACKED) packed_uv[t] = packUnorm2x16(vec2(v, gn));

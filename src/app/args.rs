@@ -8,7 +8,7 @@ use clap::{Args, ValueEnum};
 
 use voxmix::fitting::Method;
 use voxmix::gmm::{EmParams, RegCovar};
-use voxmix::volume::{self, Endian, OpenOptions, RawSpec, Volume};
+use voxmix::volume::{self, Endian, InvalidPolicy, OpenOptions, RawSpec, Volume};
 
 /// How to read a volume: the file, the raw layout of headerless files, a field, a memory cap.
 #[derive(Args, Debug, Clone, Default)]
@@ -27,6 +27,43 @@ pub struct VolumeArgs {
     /// DICOM folder with several series: the SeriesInstanceUID to read.
     #[arg(long, value_name = "UID")]
     pub series_uid: Option<String>,
+    #[command(flatten)]
+    pub invalid: InvalidArgs,
+}
+
+/// What to do with missing voxels: NaN/Inf voxels and voxels outside a mask volume.
+#[derive(Args, Debug, Clone, Default)]
+pub struct InvalidArgs {
+    /// NaN/Inf voxels: `mask` leaves them out of the normalization, histogram, fit and
+    /// log-likelihood and renders them transparent; `error` refuses the file.
+    #[arg(long, value_enum, default_value = "mask")]
+    pub invalid: InvalidArg,
+    /// Mask volume on the same grid (non-zero = inside): voxels outside are left out like
+    /// NaN voxels. A series uses one mask for every step.
+    #[arg(long, value_name = "FILE")]
+    pub mask: Option<PathBuf>,
+}
+
+/// `--invalid` values.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum)]
+pub enum InvalidArg {
+    /// Leave NaN/Inf voxels out (missing voxels).
+    #[default]
+    Mask,
+    /// Refuse files holding NaN/Inf voxels.
+    Error,
+}
+
+impl InvalidArgs {
+    /// Sets the policy and mask of `o`. The library's own default is
+    /// [`InvalidPolicy::Error`]; the command line passes its `mask` default explicitly.
+    pub fn apply(&self, o: &mut OpenOptions) {
+        o.invalid = match self.invalid {
+            InvalidArg::Mask => InvalidPolicy::Mask,
+            InvalidArg::Error => InvalidPolicy::Error,
+        };
+        o.mask.clone_from(&self.mask);
+    }
 }
 
 /// The layout of headerless (raw) volumes, and a spacing override for any volume.
@@ -153,6 +190,7 @@ impl VolumeArgs {
         }
         o.field.clone_from(&self.field);
         o.series_uid.clone_from(&self.series_uid);
+        self.invalid.apply(&mut o);
         Ok(o)
     }
 

@@ -108,7 +108,12 @@ fn gpu_line(e: GpuError) -> anyhow::Error {
 /// A damaged session, a volume that does not match it, GPU failures.
 pub(crate) fn render_session(cli: &Global, session: &Path, output: &Path) -> Result<()> {
     let s = Session::load(session)?;
-    let vol = voxmix::volume::open(&s.volume, &voxmix::volume::OpenOptions::default())
+    // NaN/Inf voxels are left out, as under the command line's `--invalid mask` default.
+    let opts = voxmix::volume::OpenOptions {
+        invalid: voxmix::volume::InvalidPolicy::Mask,
+        ..Default::default()
+    };
+    let vol = voxmix::volume::open(&s.volume, &opts)
         .with_context(|| format!("opening the session's volume {}", s.volume.display()))?;
     let ctx = gpu_context(cli)?;
     let etfs = voxmix::tf::etfs_from_model(&s.model)?;

@@ -92,6 +92,54 @@ pub struct GpuFeatures {
 }
 
 impl GpuFeatures {
+    /// Uploads host feature vectors (e.g. the valid voxels only, compacted) as per-voxel
+    /// chunks, each within one storage binding; no image, no histogram. `vol` gives dims and
+    /// spacing for messages and bookkeeping.
+    ///
+    /// # Errors
+    /// GPU failures; an empty point set.
+    pub fn from_points(
+        ctx: &Context,
+        vol: &Volume,
+        norm: Normalization,
+        points: &[[f32; 2]],
+    ) -> Result<Self, FeatureError> {
+        if points.is_empty() {
+            return Err(FeatureError::TooLarge(format!(
+                "{}: every voxel is missing (NaN/Inf or outside the mask); nothing to fit",
+                vol.source
+            )));
+        }
+        let info = ctx.info();
+        let range = info
+            .max_storage_buffer_range
+            .min(info.max_memory_allocation_size);
+        let per = ((range / 8) as usize).max(1);
+        let mut chunks = Vec::new();
+        for (c, part) in points.chunks(per).enumerate() {
+            let mut buffer = ctx.create_buffer(
+                BufferDesc::gpu_only(8 * part.len() as u64),
+                &format!("features: valid voxels {c}"),
+            )?;
+            ctx.write_buffer(&mut buffer, 0, bytemuck::cast_slice(part))?;
+            chunks.push(FeatureChunk {
+                buffer,
+                first_voxel: (c * per) as u64,
+                voxels: part.len() as u64,
+            });
+        }
+        Ok(Self {
+            dims: vol.dims,
+            spacing: vol.spacing,
+            norm,
+            slabs: chunks.len(),
+            chunks,
+            image: None,
+            histogram: None,
+            timings: Timings::default(),
+        })
+    }
+
     /// Reads the kept per-voxel features back (tests and CPU fallbacks).
     ///
     /// # Errors

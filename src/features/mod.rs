@@ -31,6 +31,9 @@ pub enum FeatureError {
     /// The volume has one value only, so value' is undefined.
     #[error("{file}: every voxel has the value {value}; a constant volume has no feature space (docs/features.md) — pick another volume or field")]
     Constant { file: String, value: f64 },
+    /// Every voxel is missing (NaN/Inf or outside the mask).
+    #[error("{file}: every voxel is missing (NaN/Inf or outside the mask); there is nothing to normalize or fit — check the file or the mask")]
+    AllMissing { file: String },
     /// A given value range is unusable.
     #[error("{file}: value range [{lo}, {hi}] is empty or not finite; pass vmin < vmax")]
     BadRange { file: String, lo: f64, hi: f64 },
@@ -73,6 +76,11 @@ pub fn value_range(vol: &Volume, given: Option<(f64, f64)>) -> Result<(f64, f64)
         Some(r) => r,
         None => vol.value_range(),
     };
+    if given.is_none() && lo > hi {
+        return Err(FeatureError::AllMissing {
+            file: vol.source.clone(),
+        });
+    }
     if !(lo.is_finite() && hi.is_finite()) || hi < lo {
         return Err(FeatureError::BadRange {
             file: vol.source.clone(),
@@ -95,20 +103,43 @@ pub fn unit_spacing(vol: &Volume) -> [f64; 3] {
     [vol.spacing[0] / m, vol.spacing[1] / m, vol.spacing[2] / m]
 }
 
-/// value' of voxels in the half-open z-range, as f32 (computed in f64, then rounded once).
+/// value' of voxels in the half-open z-range, as f32 (computed in f64, then rounded once);
+/// NaN for missing voxels ([`voxel_valid`]), the marker `glsl/features/features.comp` tests.
 pub fn normalized_layers(vol: &Volume, lo: f64, hi: f64, z0: usize, z1: usize) -> Vec<f32> {
     let layer = vol.dims[0] * vol.dims[1];
     let inv = 1.0 / (hi - lo);
     (z0 * layer..z1 * layer)
-        .map(|i| ((vol.value_f64(i) - lo) * inv) as f32)
+        .map(|i| {
+            if voxel_valid(vol, i) {
+                ((vol.value_f64(i) - lo) * inv) as f32
+            } else {
+                f32::NAN
+            }
+        })
         .collect()
+}
+
+/// The validity predicate of the feature space: voxel `idx` takes part in the normalization,
+/// the gradients of its neighbours, the histogram and the fits when its value is finite.
+/// A mask volume makes the voxels outside it NaN on load ([`crate::volume::apply_mask`]), so
+/// this one predicate covers both.
+#[inline]
+pub fn voxel_valid(vol: &Volume, idx: usize) -> bool {
+    vol.is_valid(idx)
+}
+
+/// The f32 marker test of the GPU twin: a value' is missing when its exponent bits are all
+/// ones (NaN or ±Inf), a test no floating-point optimization can remove.
+#[inline]
+pub fn marker_missing(x: f32) -> bool {
+    x.to_bits() & 0x7f80_0000 == 0x7f80_0000
 }
 
 /// One axis of numpy.gradient at a sample whose lower / upper neighbour may be absent
 /// (border, or a missing voxel): central difference with both, one-sided with one, 0 with
-/// neither.
+/// neither. `glsl/features/features.comp` has the same rule (`deriv`).
 #[inline]
-fn deriv(fm: Option<f64>, f0: f64, fp: Option<f64>, h: f64) -> f64 {
+pub fn deriv(fm: Option<f64>, f0: f64, fp: Option<f64>, h: f64) -> f64 {
     match (fm, fp) {
         (Some(m), Some(p)) => (p - m) / (2.0 * h),
         (None, Some(p)) => (p - f0) / h,

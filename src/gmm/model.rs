@@ -57,10 +57,16 @@ pub struct FitInfo {
     pub iterations: u64,
     /// Whether the last EM run met its tolerance.
     pub converged: bool,
-    /// Mean over ALL voxels of log p(x), natural log, normalized coordinates.
+    /// Mean over all valid voxels of log p(x), natural log, normalized coordinates.
     pub log_likelihood_per_voxel: f64,
     /// Wall-clock seconds of the fit.
     pub seconds: f64,
+    /// Voxels the fit and the log-likelihood used (absent in older model files).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub voxels_used: Option<u64>,
+    /// Voxels left out as missing: NaN/Inf or outside the mask (absent in older model files).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub voxels_masked: Option<u64>,
     /// Everything else a fit wants to record (bins, reg_covar, lower bound, device, …).
     #[serde(flatten)]
     pub extra: serde_json::Map<String, serde_json::Value>,
@@ -158,6 +164,8 @@ impl FitInfo {
             converged: fit.converged,
             log_likelihood_per_voxel,
             seconds,
+            voxels_used: None,
+            voxels_masked: None,
             extra,
         }
     }

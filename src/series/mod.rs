@@ -360,7 +360,9 @@ impl Series {
                     SeriesError::Invalid(format!("step {t} is outside the series of {}", f.len()))
                 })?;
                 let v = volume::open(p, &self.opts)?;
-                if v.dims != self.dims || v.data.voxel_type() != self.voxel_type {
+                // A mask stores the steps as floats (volume::apply_mask).
+                let retyped = self.opts.mask.is_some();
+                if v.dims != self.dims || (!retyped && v.data.voxel_type() != self.voxel_type) {
                     return Err(SeriesError::Invalid(format!(
                         "{}: step {t} changed dims or type since the series was opened",
                         p.display()
@@ -544,10 +546,10 @@ fn with_em_data<T>(
     workgroups: u32,
     f: impl FnOnce(&mut dyn EmData) -> Result<T, GmmError>,
 ) -> Result<T> {
-    Ok(match (method, prep.ctx, prep.gpu.as_ref()) {
+    Ok(match (method, prep.ctx, prep.em_features()) {
         (Method::Voxels, Some(ctx), Some(g)) => {
             let gd = GpuEmData::from_features(ctx, g, workgroups).map_err(FittingError::from)?;
-            f(&mut GpuEm::new(gd, PointData::new(&prep.host, None)?))?
+            f(&mut GpuEm::new(gd, PointData::new(&prep.points(), None)?))?
         }
         // Histogram EM with the atoms split out (exact feature vectors many voxels share, e.g.
         // a constant background), as `voxmix fit` does; the GPU pass reads the twin's groups.
@@ -557,7 +559,7 @@ fn with_em_data<T>(
                 .map_err(FittingError::from)?;
             f(&mut GpuEm::new(gd, twin))?
         }
-        (Method::Voxels, _, _) => f(&mut PointData::new(&prep.host, None)?)?,
+        (Method::Voxels, _, _) => f(&mut PointData::new(&prep.points(), None)?)?,
         (Method::Histogram, _, _) => f(&mut GroupedData::from_histogram_atoms(
             &prep.hist,
             &fitting::atoms(prep),
@@ -804,6 +806,8 @@ fn fit_step(
         converged,
         log_likelihood_per_voxel: loglik,
         seconds: fit_seconds,
+        voxels_used: Some(prep.used() as u64),
+        voxels_masked: Some(prep.masked() as u64),
         extra,
     };
     let mut model = Model::from_mixture(&mix, feature_space(norm), Some(info));

@@ -52,8 +52,8 @@ pub enum VolumeError {
     /// NaN or infinite voxels (rejected by policy, see the module docs of [`super`]).
     #[error(
         "{path}: {count} {} NaN or infinite (first at voxel (x, y, z) = ({}, {}, {}){step}); \
-         voxmix needs finite values: replace them in the source (e.g. numpy.nan_to_num) \
-         or mask them to a finite value",
+         leave them out with `--invalid mask` (InvalidPolicy::Mask) or replace them in the \
+         source (e.g. numpy.nan_to_num)",
         if *count == 1 { "voxel is" } else { "voxels are" },
         first[0], first[1], first[2], step = match step { Some(t) => format!(", step {t}"), None => String::new() }
     )]

@@ -317,6 +317,9 @@ pub struct OpenOptions {
     pub series_uid: Option<String>,
     /// What to do with NaN / infinite voxels.
     pub invalid: InvalidPolicy,
+    /// A mask volume on the same grid (non-zero = inside): voxels outside become missing
+    /// voxels, exactly like NaN voxels under [`InvalidPolicy::Mask`] ([`super::apply_mask`]).
+    pub mask: Option<std::path::PathBuf>,
 }
 
 /// What a load does with NaN or infinite voxels.
@@ -363,6 +366,7 @@ impl Default for OpenOptions {
             field: None,
             series_uid: None,
             invalid: InvalidPolicy::default(),
+            mask: None,
         }
     }
 }

@@ -25,6 +25,10 @@
 //!   of the first; [`InvalidPolicy::Mask`] keeps them as missing voxels:
 //!   [`Volume::value_range`] skips them, [`Volume::invalid_count`] counts them and
 //!   [`Volume::validity`] is the mask the features and fits use to leave them out.
+//! - **Mask volumes** ([`OpenOptions::mask`], non-zero = inside) turn the voxels outside into
+//!   missing voxels: [`apply_mask`] stores the volume as floats (F32 for types up to 16 bits,
+//!   F64 for 32-bit integers, both exact) with NaN outside, so a mask and NaN voxels take one
+//!   code path everywhere after the load.
 //! - **NIfTI scaling** (`scl_slope` ≠ 0, (slope, inter) ≠ (1, 0)) is applied on load; the
 //!   volume is then F32 (8/16-bit and float32 sources) or F64 (32-bit integer and float64
 //!   sources). See [`nifti`].
@@ -42,6 +46,7 @@ pub mod dicom;
 pub mod error;
 mod header;
 mod load;
+mod mask;
 pub mod metaimage;
 pub mod nifti;
 pub mod nrrd;
@@ -57,6 +62,7 @@ pub use header::{
     default_max_bytes, DataSource, Encoding, Endian, FileFormat, InvalidPolicy, OpenOptions,
     RawSpec, TimeSpacing, VolumeHeader,
 };
+pub use mask::{apply_mask, open_mask};
 pub use open::{detect, load, open, open_4d, probe};
 pub use raw::{parse_dims_arg, parse_endian, parse_spacing_arg, parse_voxel_type};
 pub use resample::resample;

@@ -152,8 +152,13 @@ pub fn open(path: &Path, opts: &OpenOptions) -> Result<Volume> {
         ));
     }
     let mut v = loader::load(&h, opts)?;
-    v.pop()
-        .ok_or_else(|| VolumeError::format(path.display().to_string(), "holds no volume"))
+    let mut v = v
+        .pop()
+        .ok_or_else(|| VolumeError::format(path.display().to_string(), "holds no volume"))?;
+    if let Some(m) = &opts.mask {
+        super::mask::apply_mask_file(&mut v, m, opts)?;
+    }
+    Ok(v)
 }
 
 /// Opens a 4D file (NIfTI `dim[4]`, NRRD `dimension: 4`, MetaImage `NDims = 4`) as a
@@ -163,7 +168,14 @@ pub fn open(path: &Path, opts: &OpenOptions) -> Result<Volume> {
 /// As [`open`].
 pub fn open_4d(path: &Path, opts: &OpenOptions) -> Result<Vec<Volume>> {
     let h = probe(path, opts)?;
-    loader::load(&h, opts)
+    let mut vols = loader::load(&h, opts)?;
+    if let Some(m) = &opts.mask {
+        let mask = super::mask::open_mask(m, opts)?;
+        for v in &mut vols {
+            super::mask::apply_mask(v, &mask)?;
+        }
+    }
+    Ok(vols)
 }
 
 #[cfg(test)]

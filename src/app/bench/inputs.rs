@@ -36,7 +36,11 @@ pub(super) fn parse_size(s: &str) -> Result<(u32, u32)> {
     }
 }
 
-/// Opens a benchmark volume with default options.
+/// Opens a benchmark volume with default options, NaN/Inf voxels left out (`--invalid mask`).
 pub(super) fn open(p: &Path) -> Result<Volume> {
-    Ok(volume::open(p, &OpenOptions::default())?)
+    let o = OpenOptions {
+        invalid: volume::InvalidPolicy::Mask,
+        ..OpenOptions::default()
+    };
+    Ok(volume::open(p, &o)?)
 }

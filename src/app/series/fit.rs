@@ -17,7 +17,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Context as _, Result};
 use clap::Args;
 
-use crate::app::args::{EmArgs, RawArgs};
+use crate::app::args::{EmArgs, InvalidArgs, RawArgs};
 use crate::app::common::{finish_gpu, maybe_gpu, peak_rss_bytes, Global};
 use voxmix::gmm::model::Model;
 use voxmix::series::{self, Init, Series, SeriesFitOptions, DEFAULT_GAP_THRESHOLD};
@@ -31,6 +31,9 @@ pub struct SeriesFitArgs {
     /// Layout of raw steps and a spacing override.
     #[command(flatten)]
     pub raw: RawArgs,
+    /// NaN/Inf voxels and the mask (one for every step).
+    #[command(flatten)]
+    pub invalid: InvalidArgs,
     /// Steps to fit: A..B (half-open), A..=B, A.. or ..B (default: all).
     #[arg(long, value_name = "A..B")]
     pub interval: Option<String>,
@@ -116,7 +119,8 @@ fn bar(len: usize, prefix: &str) -> indicatif::ProgressBar {
 
 /// `voxmix series fit`.
 pub(crate) fn run(cli: &Global, a: &SeriesFitArgs) -> Result<()> {
-    let opts = a.raw.options()?;
+    let mut opts = a.raw.options()?;
+    a.invalid.apply(&mut opts);
     let s = Series::open(&a.series, &opts)?;
     let n = s.len();
     let interval = match &a.interval {
