@@ -7,7 +7,7 @@
 // MODE VX_FEATURES_MODE_GRADIENT_MAX: per-workgroup max |∇value'| (a partial for the global
 // max).
 // MODE VX_FEATURES_MODE_CLASSIFY: features (value', |∇value'|·g_scale clamped to [0,1]) written as vec2 per voxel,
-//         optionally packed to unorm16x2 for the sampled 3D image, and a 2D histogram with
+//         optionally packed to unorm16x2 (unorm16x4 with a validity channel when WRITE_VALID) for the sampled 3D image, and a 2D histogram with
 //         per-bin count and moments about the bin centre in 64-bit fixed point.
 // Spaces: voxel index (i, j, k), k global; buffers hold slab-local voxel indices.
 #version 460
@@ -19,6 +19,8 @@ layout(local_size_x_id = VX_FEATURES_SPEC_LOCAL) in;               // VX_FEATURE
 layout(constant_id = VX_FEATURES_SPEC_MODE) const uint MODE = 0;   // VX_FEATURES_MODE_*
 layout(constant_id = VX_FEATURES_SPEC_WRITE_PACKED) const bool WRITE_PACKED = false;
 layout(constant_id = VX_FEATURES_SPEC_WRITE_HISTOGRAM) const bool WRITE_HISTOGRAM = true;
+// Packed texels are unorm16x4 (value', gradient', valid, 0), two words per voxel.
+layout(constant_id = VX_FEATURES_SPEC_WRITE_VALID) const bool WRITE_VALID = false;
 
 layout(std430, binding = 0) readonly buffer Values { float values[]; };
 layout(std430, binding = 1) writeonly buffer Features { vec2 features[]; };
@@ -89,7 +91,12 @@ void main() {
             // A missing voxel: features (0, 0), no part in the max or the histogram.
             if (MODE != VX_FEATURES_MODE_GRADIENT_MAX) {
                 features[t] = vec2(0.0);
-                if (WRITE_PACKED) packed_uv[t] = 0u;
+                if (WRITE_PACKED && WRITE_VALID) {
+                    packed_uv[2u * t] = 0u;
+                    packed_uv[2u * t + 1u] = 0u;
+                } else if (WRITE_PACKED) {
+                    packed_uv[t] = 0u;
+                }
             }
             continue;
         }
@@ -100,7 +107,12 @@ void main() {
             float v = clamp(f0, 0.0, 1.0);
             float gn = clamp(g * pc.g_scale, 0.0, 1.0);
             features[t] = vec2(v, gn);
-            if (WRITE_PACKED) packed_uv[t] = packUnorm2x16(vec2(v, gn));
+            if (WRITE_PACKED && WRITE_VALID) {
+                packed_uv[2u * t] = packUnorm2x16(vec2(v, gn));
+                packed_uv[2u * t + 1u] = packUnorm2x16(vec2(1.0, 0.0));
+            } else if (WRITE_PACKED) {
+                packed_uv[t] = packUnorm2x16(vec2(v, gn));
+            }
             if (WRITE_HISTOGRAM) {
                 uint bx = axis_bin(v, pc.bins_x);
                 uint by = axis_bin(gn, pc.bins_y);

@@ -28,6 +28,11 @@ layout(constant_id = VX_RAYCAST_SPEC_CULL) const bool CULL = false;    // per-br
 // Diagnostics: write per-ray counters instead of the colour, vec4(segments integrated, steps
 // skipped, ETF segment evaluations, terminated early ? 1 : 0); w = −1 for rays missing the box.
 layout(constant_id = VX_RAYCAST_SPEC_COUNTERS) const bool COUNTERS = false;
+// Missing voxels (docs/image-model.md#missing-voxels): the image holds (value', gradient',
+// valid, 0) with 0 everywhere for a missing voxel. A sample's features are the trilinear mix
+// of its valid corners only (xy / z) and its extinction is scaled by z, the trilinear weight
+// of those corners; a segment takes the mean of its two samples' weights.
+layout(constant_id = VX_RAYCAST_SPEC_MASKED) const bool MASKED = false;
 
 layout(binding = 0) uniform sampler3D features;
 layout(std430, binding = 1) readonly buffer Etfs { Etf etfs[]; };
@@ -46,8 +51,12 @@ layout(std430, binding = 4) readonly buffer FrameBlock {
 
 // Texture coordinates of a world point (the box maps onto [0, 1]³).
 vec3 g_inv_box;
+float g_valid;  // MASKED: the valid-corner weight of the last sample
 vec2 sample_features(vec3 p) {
-    return textureLod(features, p * g_inv_box, 0.0).xy;
+    vec4 s = textureLod(features, p * g_inv_box, 0.0);
+    if (!MASKED) return s.xy;
+    g_valid = s.z;
+    return s.z > 0.0 ? s.xy / s.z : vec2(0.0);
 }
 
 float hash(uvec2 p, float seed) {
@@ -126,6 +135,7 @@ void main() {
         float t_prev = t;
         uint mask_prev = mask;
         vec2 xf = vec2(0.0);
+        float vf = 0.0;                           // MASKED: valid weight of the front sample
         vec2 zf[NUM_ETF > 0u ? NUM_ETF : 1u];
         // ---- march
         while (true) {
@@ -146,6 +156,7 @@ void main() {
                 }
                 if (open_seg) {
                     float d = (t - t_prev) / unit;    // segment length in length units
+                    if (MASKED) d *= (MODE == VX_RAYCAST_MODE_ANALYTIC) ? 0.5 * (vf + g_valid) : vf;
                     // classify (ETFs culled for this brick add nothing: their bound is part
                     // of the skip tolerance; see render::gpu)
                     float depth = 0.0;
@@ -177,6 +188,7 @@ void main() {
                     }
                 }
                 xf = xb;
+                if (MASKED) vf = g_valid;
                 for (uint j = 0u; j < NUM_ETF; ++j) zf[j] = zb[j];
             }
             if (last) break;

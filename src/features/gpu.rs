@@ -240,7 +240,9 @@ fn plan(ctx: &Context, vol: &Volume, opts: &FeatureOptions) -> Result<Plan, Feat
     let slabs = vol.dims[2].div_ceil(lps);
     // Memory: kept features (8 B/voxel) + image + one value slab + one feature slab + histogram.
     let n = vol.len() as u64;
-    let image_bytes = opts.image.map(|f| f.texel_size() * n).unwrap_or(0);
+    let image_bytes = feature_image_format(vol, opts.image)
+        .map(|f| f.texel_size() * n)
+        .unwrap_or(0);
     let kept = if opts.keep_features {
         8 * n
     } else {
@@ -269,11 +271,22 @@ fn plan(ctx: &Context, vol: &Volume, opts: &FeatureOptions) -> Result<Plan, Feat
     })
 }
 
+/// The format of the sampled feature image: the asked one, or [`Format::Rgba16Unorm`] with a
+/// validity channel (value', gradient', valid, 0) when `vol` has missing voxels, so that the
+/// ray caster can leave them out (docs/image-model.md#missing-voxels).
+pub fn feature_image_format(vol: &Volume, asked: Option<Format>) -> Option<Format> {
+    match asked {
+        Some(_) if vol.invalid_count() > 0 => Some(Format::Rgba16Unorm),
+        a => a,
+    }
+}
+
 fn make_pipeline(
     ctx: &Context,
     mode: u32,
     packed: bool,
     hist: bool,
+    valid: bool,
 ) -> gpu::Result<ComputePipeline> {
     ctx.create_pipeline(&PipelineDesc {
         name: if mode == ids::FEATURES_MODE_GRADIENT_MAX {
@@ -292,6 +305,7 @@ fn make_pipeline(
             (ids::FEATURES_SPEC_MODE, SpecValue::U32(mode)),
             (ids::FEATURES_SPEC_WRITE_PACKED, SpecValue::Bool(packed)),
             (ids::FEATURES_SPEC_WRITE_HISTOGRAM, SpecValue::Bool(hist)),
+            (ids::FEATURES_SPEC_WRITE_VALID, SpecValue::Bool(valid)),
         ],
     })
 }
@@ -321,6 +335,7 @@ fn run(
     let [nx, ny, nz] = vol.dims;
     let layer = nx * ny;
     let h = unit_spacing(vol);
+    let image_format = feature_image_format(vol, opts.image);
     let groups = opts
         .workgroups
         .clamp(1, ctx.info().max_compute_workgroup_count[0]);
@@ -364,7 +379,8 @@ fn run(
     let gmax = match opts.gradient_max {
         Some(g) => g,
         None => {
-            let pipeline = make_pipeline(ctx, ids::FEATURES_MODE_GRADIENT_MAX, false, false)?;
+            let pipeline =
+                make_pipeline(ctx, ids::FEATURES_MODE_GRADIENT_MAX, false, false, false)?;
             let mut m = 0.0f64;
             for s in 0..p.slabs {
                 let (z0, z1, bz0, bz1) = slab(s);
@@ -403,24 +419,27 @@ fn run(
     let g_scale = norm.gradient_scale();
 
     // Pass 2: classify, pack, histogram.
-    let want_packed = opts.image == Some(Format::Rg16Unorm);
+    let want_packed = image_format == Some(Format::Rg16Unorm);
+    let with_valid = image_format == Some(Format::Rgba16Unorm);
     let pipeline = make_pipeline(
         ctx,
         ids::FEATURES_MODE_CLASSIFY,
-        want_packed,
+        want_packed || with_valid,
         opts.bins.is_some(),
+        with_valid,
     )?;
     let hist_words = (bins[0] * bins[1] * 12) as u64;
     let hist = ctx.create_buffer(BufferDesc::gpu_only(4 * hist_words), "features: histogram")?;
-    let packed = if want_packed {
+    let packed = if want_packed || with_valid {
+        let words = if with_valid { 2 } else { 1 };
         Some(ctx.create_buffer(
-            BufferDesc::gpu_only(4 * (p.layers_per_slab * layer) as u64),
-            "features: packed unorm16x2 slab",
+            BufferDesc::gpu_only(4 * words * (p.layers_per_slab * layer) as u64),
+            "features: packed unorm16 slab",
         )?)
     } else {
         None
     };
-    let image = match opts.image {
+    let image = match image_format {
         Some(f) => Some(ctx.create_image(
             ImageDesc {
                 extent: [nx as u32, ny as u32, nz as u32],
@@ -486,7 +505,11 @@ fn run(
         rec.end_pass();
         if let Some(img) = &out.image {
             rec.begin_pass("features: copy to 3D image");
-            let src = if want_packed { packed } else { &feat };
+            let src = if want_packed || with_valid {
+                packed
+            } else {
+                &feat
+            };
             rec.copy_buffer_to_image(src, 0, img, z0 as u32, (z1 - z0) as u32);
             rec.end_pass();
         }

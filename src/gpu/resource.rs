@@ -131,6 +131,8 @@ pub enum Format {
     Rg16Unorm,
     /// Two 32-bit float channels.
     Rg32Float,
+    /// Four 16-bit unsigned normalized channels (features with a validity channel).
+    Rgba16Unorm,
     /// Four 32-bit float channels (render targets).
     Rgba32Float,
     /// One 32-bit float channel.
@@ -142,6 +144,7 @@ impl Format {
         match self {
             Self::Rg16Unorm => vk::Format::R16G16_UNORM,
             Self::Rg32Float => vk::Format::R32G32_SFLOAT,
+            Self::Rgba16Unorm => vk::Format::R16G16B16A16_UNORM,
             Self::Rgba32Float => vk::Format::R32G32B32A32_SFLOAT,
             Self::R32Float => vk::Format::R32_SFLOAT,
         }
@@ -150,7 +153,7 @@ impl Format {
     pub fn texel_size(self) -> u64 {
         match self {
             Self::Rg16Unorm | Self::R32Float => 4,
-            Self::Rg32Float => 8,
+            Self::Rg32Float | Self::Rgba16Unorm => 8,
             Self::Rgba32Float => 16,
         }
     }

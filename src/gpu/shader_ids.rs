@@ -15,6 +15,9 @@ pub const FEATURES_SPEC_MODE: u32 = 1;
 pub const FEATURES_SPEC_WRITE_PACKED: u32 = 2;
 /// Specialization constant: `WRITE_HISTOGRAM`.
 pub const FEATURES_SPEC_WRITE_HISTOGRAM: u32 = 3;
+/// Specialization constant: `WRITE_VALID` (the packed image gets a validity channel:
+/// unorm16x4 texels (value', gradient', valid, 0), all 0 for missing voxels).
+pub const FEATURES_SPEC_WRITE_VALID: u32 = 4;
 /// `MODE`: per-workgroup max |∇value'|.
 pub const FEATURES_MODE_GRADIENT_MAX: u32 = 0;
 /// `MODE`: features, packed slab and histogram.
@@ -62,6 +65,8 @@ pub const RAYCAST_SPEC_CULL: u32 = 5;
 pub const RAYCAST_SPEC_COUNTERS: u32 = 6;
 /// Specialization constant: workgroup width (`local_size_x_id`).
 pub const RAYCAST_SPEC_WORKGROUP_X: u32 = 7;
+/// Specialization constant: `MASKED` (the feature image carries a validity channel).
+pub const RAYCAST_SPEC_MASKED: u32 = 9;
 /// Specialization constant: workgroup height (`local_size_y_id`).
 pub const RAYCAST_SPEC_WORKGROUP_Y: u32 = 8;
 /// `MODE`: segments integrated analytically.

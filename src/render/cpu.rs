@@ -54,6 +54,7 @@ pub struct FeatureVolume<'a> {
     dims: [usize; 3],
     spacing: [f64; 3],
     features: &'a [[f32; 2]],
+    valid: Option<&'a [bool]>,
 }
 
 impl<'a> FeatureVolume<'a> {
@@ -99,7 +100,27 @@ impl<'a> FeatureVolume<'a> {
             dims,
             spacing,
             features,
+            valid: None,
         })
+    }
+
+    /// Marks missing voxels (`false`, x fastest): [`FeatureVolume::sample_valid`] leaves them
+    /// out (docs/image-model.md#missing-voxels); `None` keeps every voxel.
+    ///
+    /// # Errors
+    /// [`RenderError::Volume`] when the mask length is not nx·ny·nz.
+    pub fn with_validity(mut self, valid: Option<&'a [bool]>) -> Result<Self, RenderError> {
+        if let Some(v) = valid {
+            if v.len() != self.features.len() {
+                return Err(RenderError::Volume(format!(
+                    "{} validity flags for {} voxels",
+                    v.len(),
+                    self.features.len()
+                )));
+            }
+        }
+        self.valid = valid;
+        Ok(self)
     }
 
     /// Grid dimensions.
@@ -123,8 +144,48 @@ impl<'a> FeatureVolume<'a> {
     }
 
     /// Trilinear interpolation of the features at world point `p`, clamped to the edge
-    /// outside the box of voxel centres (docs/image-model.md#emission-absorption).
+    /// outside the box of voxel centres (docs/image-model.md#emission-absorption). Missing
+    /// voxels count as features (0, 0) here; [`FeatureVolume::sample_valid`] leaves them out.
     pub fn sample(&self, p: [f64; 3]) -> [f64; 2] {
+        let mut out = [0.0f64; 2];
+        self.corners(p, |w, idx| {
+            let f = self.features[idx];
+            out[0] += w * f64::from(f[0]);
+            out[1] += w * f64::from(f[1]);
+        });
+        out
+    }
+
+    /// The missing-voxel rule (docs/image-model.md#missing-voxels): (features, weight) at `p`,
+    /// where weight = Σ wᵢ over the valid corners of the trilinear cell (wᵢ the trilinear
+    /// weights) and features = Σ wᵢ fᵢ / weight over those corners; ((0, 0), 0) when no corner
+    /// is valid. Extinction at `p` is scaled by the weight, so a cell whose corners are all
+    /// valid is ordinary trilinear interpolation, a missing voxel's centre has zero extinction,
+    /// and the change between them is continuous. Without validity flags: (sample, 1).
+    pub fn sample_valid(&self, p: [f64; 3]) -> ([f64; 2], f64) {
+        let Some(valid) = self.valid else {
+            return (self.sample(p), 1.0);
+        };
+        let mut out = [0.0f64; 2];
+        let mut wsum = 0.0;
+        self.corners(p, |w, idx| {
+            if valid[idx] {
+                let f = self.features[idx];
+                out[0] += w * f64::from(f[0]);
+                out[1] += w * f64::from(f[1]);
+                wsum += w;
+            }
+        });
+        if wsum > 0.0 {
+            ([out[0] / wsum, out[1] / wsum], wsum)
+        } else {
+            ([0.0, 0.0], 0.0)
+        }
+    }
+
+    /// Calls `f(weight, index)` for the corners of the trilinear cell at `p` with non-zero
+    /// weight.
+    fn corners(&self, p: [f64; 3], mut f: impl FnMut(f64, usize)) {
         let mut i0 = [0usize; 3];
         let mut fr = [0.0f64; 3];
         for a in 0..3 {
@@ -141,7 +202,6 @@ impl<'a> FeatureVolume<'a> {
             nx * ny * usize::from(self.dims[2] > 1),
         ];
         let base = i0[0] + nx * (i0[1] + ny * i0[2]);
-        let mut out = [0.0f64; 2];
         for corner in 0..8 {
             let mut w = 1.0;
             let mut idx = base;
@@ -154,12 +214,9 @@ impl<'a> FeatureVolume<'a> {
                 }
             }
             if w != 0.0 {
-                let f = self.features[idx];
-                out[0] += w * f64::from(f[0]);
-                out[1] += w * f64::from(f[1]);
+                f(w, idx);
             }
         }
-        out
     }
 }
 
@@ -263,13 +320,14 @@ pub fn render_ray(vol: &FeatureVolume<'_>, etfs: &[Etf], ray: &Ray, p: &CpuParam
     };
     let unit = vol.unit();
     let len = (t1 - t0) / unit; // length units (the smallest spacing)
-    let at = |s: f64| vol.sample(point(ray, t0 + s * unit));
+                                // Features and valid-corner weight (1 without missing voxels) at s.
+    let at = |s: f64| vol.sample_valid(point(ray, t0 + s * unit));
     let mut e = [0.0f64; 3];
     let mut trans = 1.0f64;
     let n = (len / p.step).ceil().max(1.0) as usize;
     match p.integration {
         Integration::Analytic => {
-            let mut xf = at(0.0);
+            let (mut xf, mut vf) = at(0.0);
             let mut s = 0.0;
             for k in 0..n {
                 let s_next = if k + 1 == n {
@@ -277,8 +335,9 @@ pub fn render_ray(vol: &FeatureVolume<'_>, etfs: &[Etf], ray: &Ray, p: &CpuParam
                 } else {
                     (k + 1) as f64 * p.step
                 };
-                let xb = at(s_next);
-                let seg = segment(etfs, xf, xb, s_next - s); // skips invisible ETFs
+                let (xb, vb) = at(s_next);
+                // Extinction scaled by the segment's mean valid weight (missing voxels).
+                let seg = segment(etfs, xf, xb, (s_next - s) * (0.5 * (vf + vb))); // skips invisible ETFs
                 for (acc, em) in e.iter_mut().zip(seg.emission) {
                     *acc += trans * em;
                 }
@@ -287,6 +346,7 @@ pub fn render_ray(vol: &FeatureVolume<'_>, etfs: &[Etf], ray: &Ray, p: &CpuParam
                     break;
                 }
                 xf = xb;
+                vf = vb;
                 s = s_next;
             }
         }
@@ -297,11 +357,11 @@ pub fn render_ray(vol: &FeatureVolume<'_>, etfs: &[Etf], ray: &Ray, p: &CpuParam
                 if d.is_nan() || d <= 0.0 {
                     break;
                 }
-                let x = at(s);
+                let (x, v) = at(s);
                 let mut tau = 0.0;
                 let mut tc = [0.0; 3];
                 for etf in etfs.iter().filter(|e| e.visible) {
-                    let tj = etf.extinction(x);
+                    let tj = v * etf.extinction(x);
                     tau += tj;
                     for (acc, col) in tc.iter_mut().zip(etf.color) {
                         *acc += tj * col;
@@ -374,11 +434,11 @@ pub fn reference_ray(
     let visible: Vec<&Etf> = etfs.iter().filter(|e| e.visible).collect();
     // f(t_world, Θ) = (τ, e^{−Θ} Σ τⱼ cⱼ), derivatives with respect to s = t/unit.
     let f = |t: f64, theta: f64| -> [f64; 4] {
-        let x = vol.sample(point(ray, t));
+        let (x, v) = vol.sample_valid(point(ray, t));
         let mut tau = 0.0;
         let mut tc = [0.0; 3];
         for etf in &visible {
-            let tj = etf.extinction(x);
+            let tj = v * etf.extinction(x);
             tau += tj;
             for (acc, col) in tc.iter_mut().zip(etf.color) {
                 *acc += tj * col;

@@ -233,6 +233,12 @@ impl GpuScene {
         Ok(())
     }
 
+    /// True when the feature image carries a validity channel (the volume has missing
+    /// voxels; `features::gpu::feature_image_format`).
+    pub fn masked(&self) -> bool {
+        self.image.desc().format == crate::gpu::Format::Rgba16Unorm
+    }
+
     /// Box diagonal in length units (`docs/formats.md#length-unit`).
     pub fn diagonal_units(&self) -> f64 {
         (self.extent.iter().map(|e| e * e).sum::<f64>()).sqrt() / self.unit
@@ -337,6 +343,7 @@ struct Key {
     cull: bool,
     counters: bool,
     workgroup: [u32; 2],
+    masked: bool,
 }
 
 /// Statistics of one rendered frame.
@@ -434,6 +441,7 @@ impl GpuRenderer {
                         ids::RAYCAST_SPEC_WORKGROUP_Y,
                         SpecValue::U32(key.workgroup[1]),
                     ),
+                    (ids::RAYCAST_SPEC_MASKED, SpecValue::Bool(key.masked)),
                 ],
             })?;
             slot.insert(p);
@@ -550,6 +558,7 @@ impl GpuRenderer {
             cull,
             counters: s.counters,
             workgroup: WORKGROUP,
+            masked: scene.masked(),
         };
         self.pipeline(ctx, key)?;
         let p = &self.pipelines[&key];
