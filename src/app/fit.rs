@@ -165,6 +165,13 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
     if let Some(s) = &out.greedy.stopped_early {
         eprintln!("voxmix: note: {s}");
     }
+    if prep.masked() > 0 {
+        eprintln!(
+            "voxmix: {} missing voxels (NaN/Inf or outside --mask) left out; the fit used {}",
+            prep.masked(),
+            prep.used()
+        );
+    }
     if let Some(p) = &a.picture {
         let name = a
             .vol
