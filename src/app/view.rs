@@ -108,7 +108,12 @@ fn gpu_line(e: GpuError) -> anyhow::Error {
 /// A damaged session, a volume that does not match it, GPU failures.
 pub(crate) fn render_session(cli: &Global, session: &Path, output: &Path) -> Result<()> {
     let s = Session::load(session)?;
-    let vol = voxmix::volume::open(&s.volume, &voxmix::volume::OpenOptions::default())
+    // NaN/Inf voxels are left out, as under the command line's `--invalid mask` default.
+    let opts = voxmix::volume::OpenOptions {
+        invalid: voxmix::volume::InvalidPolicy::Mask,
+        ..Default::default()
+    };
+    let vol = voxmix::volume::open(&s.volume, &opts)
         .with_context(|| format!("opening the session's volume {}", s.volume.display()))?;
     let ctx = gpu_context(cli)?;
     let etfs = voxmix::tf::etfs_from_model(&s.model)?;
@@ -223,7 +228,7 @@ impl App<'_> {
         let stale = self
             .shown
             .as_ref()
-            .map_or(true, |s| s.model != *model || s.settings != settings);
+            .is_none_or(|s| s.model != *model || s.settings != settings);
         let refine = self
             .shown
             .as_ref()
@@ -513,7 +518,7 @@ impl App<'_> {
             .tessellate(std::mem::take(&mut full.shapes), full.pixels_per_point);
         let tess_ms = t_tess.elapsed().as_secs_f64() * 1e3;
         let ready_for_shot = self.screenshot.is_some()
-            && self.player.as_ref().map_or(true, Player::done)
+            && self.player.as_ref().is_none_or(Player::done)
             && self.frames_since_event >= 3
             && self.view.is_some_and(|v| v.downscale == 1)
             && !self.explorer.interacting()
@@ -582,7 +587,7 @@ impl App<'_> {
         if repaint.is_zero()
             || self.document_changed()
             || (refine_pending && !self.explorer.interacting())
-            || (shot_pending && self.player.as_ref().map_or(true, Player::done))
+            || (shot_pending && self.player.as_ref().is_none_or(Player::done))
             || self.player.as_ref().is_some_and(|p| p.key_up.is_some())
         {
             window.request_redraw();

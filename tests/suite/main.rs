@@ -21,6 +21,7 @@ mod gpu_failures;
 mod gpu_features;
 mod gpu_flow;
 mod gpu_render;
+mod invalid_voxels;
 mod render_cpu;
 mod render_cpu_camera;
 mod render_cpu_image;
