@@ -10,6 +10,37 @@ use crate::app::common::{finish_gpu, maybe_gpu, progress_bar, report, write_png,
 use voxmix::fitting::{self, FitOutcome, FitSpec, PrepareOptions, Prepared};
 use voxmix::gmm::model::Model;
 use voxmix::gmm::{Criterion, GreedyTarget};
+use voxmix::tf::opacity::{self, OpacityRule};
+
+/// The initial-opacity rule on the command line.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum OpacityArg {
+    /// From the optical depth each ETF adds along a typical ray (the default).
+    Auto,
+    /// opacity = mixture weight.
+    Weight,
+}
+
+impl OpacityArg {
+    /// The library rule.
+    pub fn rule(self) -> OpacityRule {
+        match self {
+            OpacityArg::Auto => OpacityRule::default(),
+            OpacityArg::Weight => OpacityRule::Weight,
+        }
+    }
+}
+
+/// Sets the opacities of `model` (fitted to `hist` of `vol`) by `rule`.
+pub(crate) fn apply_opacity(
+    model: &mut Model,
+    hist: &voxmix::features::histogram::Histogram2D,
+    vol: &voxmix::volume::Volume,
+    rule: OpacityArg,
+) {
+    let chord = opacity::mean_chord(vol.dims, vol.spacing);
+    opacity::apply_opacity_rule(model, hist, chord, rule.rule());
+}
 
 /// `voxmix fit`.
 #[derive(Args, Debug, Clone)]
@@ -51,6 +82,11 @@ pub struct FitArgs {
     /// its log-likelihood are unchanged.
     #[arg(long)]
     pub hide_background: bool,
+    /// Initial ETF opacities: `auto` from the optical depth each ETF adds along a typical ray
+    /// (docs/image-model.md#initial-opacity), or `weight` (opacity = mixture weight, the
+    /// paper's choice).
+    #[arg(long, value_enum, default_value = "auto")]
+    pub opacity: OpacityArg,
     /// Output model file.
     #[arg(short, long, value_name = "MODEL.json")]
     pub output: PathBuf,
@@ -151,6 +187,7 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
             );
         }
     }
+    apply_opacity(&mut out.model, &picture_data.0, &vol, a.opacity);
     out.model.save(&a.output)?;
     let f = out.model.fit.as_ref().context("fit info")?;
     for e in &out.greedy.fit.events {
@@ -205,11 +242,13 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
     Ok(())
 }
 
-/// The default fit of `render` and `view` without `--model`: histogram greedy EM with K components, or up to 8 by BIC.
+/// The default fit of `render` and `view` without `--model`: histogram greedy EM with K
+/// components, or up to 8 by BIC, opacities by `opacity`.
 pub(crate) fn fit_default(
     ctx: &voxmix::gpu::Context,
     vol: &voxmix::volume::Volume,
     k: Option<usize>,
+    opacity: OpacityArg,
 ) -> Result<Model> {
     use voxmix::gmm::EmParams;
     let prep = fitting::prepare(Some(ctx), vol, &PrepareOptions::default())?;
@@ -228,7 +267,8 @@ pub(crate) fn fit_default(
         coarse_to_fine: false,
     };
     let out = fit_prepared(&prep, &spec);
-    let out = out?;
+    let mut out = out?;
+    apply_opacity(&mut out.model, &prep.hist, vol, opacity);
     eprintln!(
         "voxmix: fitted k = {} (log-likelihood {:.5} nats/voxel)",
         out.model.components.len(),

@@ -7,7 +7,7 @@ use anyhow::{bail, Context as _, Result};
 use clap::{Args, ValueEnum};
 
 use super::args::VolumeArgs;
-use super::fit::fit_default;
+use super::fit::{apply_opacity, fit_default, OpacityArg};
 use crate::app::common::{finish_gpu, gpu_context, DeviceChoice, Global};
 use voxmix::gmm::model::Model;
 use voxmix::gpu::Format;
@@ -37,6 +37,10 @@ pub struct RenderArgs {
     /// Without --model: fit this many components first (histogram greedy EM).
     #[arg(short = 'k', long = "components", value_name = "K")]
     pub k: Option<usize>,
+    /// Initial ETF opacities: `auto` (docs/image-model.md#initial-opacity) or `weight`.
+    /// Default: the model file's opacities with --model, `auto` for a fit made on the spot.
+    #[arg(long, value_enum)]
+    pub opacity: Option<OpacityArg>,
     /// Camera file (`docs/camera.md`); default: looking along +z at the box centre.
     #[arg(long, value_name = "CAMERA.json")]
     pub camera: Option<PathBuf>,
@@ -146,8 +150,25 @@ pub(crate) fn run(cli: &Global, a: &RenderArgs) -> Result<()> {
     let ctx = gpu_context(cli)?;
     // The model: given, or fitted now with the fit command's defaults.
     let model = match (&a.model, a.k) {
-        (Some(m), _) => Model::load(m)?,
-        (None, k) => fit_default(&ctx, &vol, k)?,
+        (Some(m), _) => {
+            let mut model = Model::load(m)?;
+            if let Some(rule) = a.opacity {
+                // The rule reads the histogram in the model's own feature normalization.
+                let fs = &model.feature_space;
+                let prep = voxmix::fitting::prepare(
+                    Some(&ctx),
+                    &vol,
+                    &voxmix::fitting::PrepareOptions {
+                        value_range: Some((fs.value_range[0], fs.value_range[1])),
+                        gradient_max: Some(fs.gradient_max),
+                        ..Default::default()
+                    },
+                )?;
+                apply_opacity(&mut model, &prep.hist, &vol, rule);
+            }
+            model
+        }
+        (None, k) => fit_default(&ctx, &vol, k, a.opacity.unwrap_or(OpacityArg::Auto))?,
     };
     let etfs = voxmix::tf::etfs_from_model(&model)?;
     let fs = &model.feature_space;

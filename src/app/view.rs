@@ -760,7 +760,7 @@ pub(crate) fn run(cli: &Global, a: &ViewArgs) -> Result<()> {
     let fitted_model = match (&session, &a.model) {
         (Some(s), _) => s.fitted.clone(),
         (None, Some(m)) => Model::load(m)?,
-        (None, None) => fit_default(&ctx, &vol, a.k)?,
+        (None, None) => fit_default(&ctx, &vol, a.k, crate::app::fit::OpacityArg::Auto)?,
     };
     let fs = fitted_model.feature_space.clone();
     let mut prep = fitting::prepare(

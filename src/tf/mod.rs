@@ -6,6 +6,8 @@
 //!   (the paper's eqs. 10–11) in three stable branches, and the segment colour.
 //! * [`shader`]: the same algorithms in f32 arithmetic exactly as `glsl/common/erf.glsl` and
 //!   `glsl/common/etf.glsl` run them, plus [`EtfGpu`], the std430 record the shaders read.
+//! * [`opacity`]: the initial opacity of fitted ETFs (opacity = weight, or from the optical
+//!   depth each ETF adds along a typical ray).
 //! * [`quad`]: adaptive Gauss–Kronrod quadrature, the f64 reference integrator.
 //! * [`mod@reference`]: double-double arithmetic and references computed with it.
 //!
@@ -15,6 +17,7 @@
 
 pub mod erf;
 pub mod etf;
+pub mod opacity;
 pub mod quad;
 pub mod reference;
 pub mod shader;

@@ -108,6 +108,12 @@ pub fn narrowed(m: &Model, radius: f64) -> Model {
 }
 
 fn quick_model(ctx: &Context, vol: &Volume, k: usize) -> Result<Model> {
+    Ok(quick_models(ctx, vol, k)?.0)
+}
+
+/// [`quick_model`] (opacity = weight) and the same model with the default initial-opacity
+/// rule (`voxmix fit`'s `--opacity auto`).
+fn quick_models(ctx: &Context, vol: &Volume, k: usize) -> Result<(Model, Model)> {
     let prep = fitting::prepare(
         Some(ctx),
         vol,
@@ -135,7 +141,14 @@ fn quick_model(ctx: &Context, vol: &Volume, k: usize) -> Result<Model> {
     // benchmark scene hides the background as `voxmix fit --hide-background` does (the
     // exact-zero spike and the air noise of CT included), so rays see the structures.
     voxmix::explore::ops::hide_background(&mut m, &hist);
-    Ok(m)
+    let mut auto = m.clone();
+    voxmix::tf::opacity::apply_opacity_rule(
+        &mut auto,
+        &hist,
+        voxmix::tf::opacity::mean_chord(vol.dims, vol.spacing),
+        voxmix::tf::opacity::OpacityRule::default(),
+    );
+    Ok((m, auto))
 }
 
 /// The render job of a benchmark scene: `vol`'s feature image normalized as `fs`.
@@ -209,10 +222,13 @@ pub(crate) fn run(cli: &Global, a: &BenchRenderArgs) -> Result<()> {
             .file_name()
             .map(|s| s.to_string_lossy().into_owned())
             .unwrap_or_default();
-        let model = quick_model(&ctx, &vol, 4)?;
+        let (model, auto) = quick_models(&ctx, &vol, 4)?;
         let mut sc = scene_job(&ctx, &vol, &model.feature_space)?;
+        // `fitted`: opacity = weight (the paper's); `auto`: the same ETFs with the default
+        // initial-opacity rule, the first view `voxmix fit` gives.
         let scenes = [
             ("fitted", model.clone()),
+            ("auto", auto),
             ("narrow", narrowed(&model, NARROW)),
             ("value", value_only(&model, NARROW)),
         ];

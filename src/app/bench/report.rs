@@ -221,7 +221,7 @@ pub(super) fn write_render_outputs(rows: &[RenderRow], dir: &Path, device: &str)
     vols.dedup();
     for (i, v) in vols.iter().enumerate() {
         let mut series: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
-        for scene in ["fitted", "narrow", "value"] {
+        for scene in ["fitted", "auto", "narrow", "value"] {
             for m in ["analytic", "numeric"] {
                 let pts: Vec<(f64, f64)> = rows
                     .iter()
