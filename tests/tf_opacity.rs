@@ -41,7 +41,10 @@ fn scene() -> (Model, Histogram2D) {
         }
     };
     push([0.05, 0.02], 700);
-    for (i, x) in [[0.2, 0.2], [0.3, 0.3], [0.4, 0.4], [0.3, 0.5]].iter().enumerate() {
+    for (i, x) in [[0.2, 0.2], [0.3, 0.3], [0.4, 0.4], [0.3, 0.5]]
+        .iter()
+        .enumerate()
+    {
         push(*x, 50 + i);
     }
     push([0.8, 0.1], 100);
@@ -90,7 +93,10 @@ fn auto_rule_caps_the_haze_and_hits_the_own_depth() {
         .filter(|(c, _)| c.visible)
         .map(|(c, (_, leak))| c.opacity * leak)
         .sum();
-    assert!(fog > 1.0, "opacity = weight is not foggy in this scene: {fog}");
+    assert!(
+        fog > 1.0,
+        "opacity = weight is not foggy in this scene: {fog}"
+    );
     apply_opacity_rule(&mut m, &h, l, OpacityRule::default());
     let n_vis = 2.0;
     let mut haze = 0.0;
@@ -127,7 +133,11 @@ fn auto_rule_caps_the_haze_and_hits_the_own_depth() {
             e.extinction(air)
         })
         .sum();
-    assert!(tau_air * l * 0.7 <= DEFAULT_HAZE_DEPTH, "air depth {}", tau_air * l * 0.7);
+    assert!(
+        tau_air * l * 0.7 <= DEFAULT_HAZE_DEPTH,
+        "air depth {}",
+        tau_air * l * 0.7
+    );
 }
 
 /// The own-depth rule scales with the box: twice the chord, half the opacity.
@@ -139,7 +149,12 @@ fn auto_rule_scales_with_the_ray_length() {
     apply_opacity_rule(&mut b, &h, 100.0, OpacityRule::default());
     for (x, y) in a.components.iter().zip(&b.components) {
         if x.opacity < DEFAULT_MAX_OPACITY {
-            assert!((x.opacity / y.opacity - 2.0).abs() < 1e-9, "{} vs {}", x.opacity, y.opacity);
+            assert!(
+                (x.opacity / y.opacity - 2.0).abs() < 1e-9,
+                "{} vs {}",
+                x.opacity,
+                y.opacity
+            );
         }
     }
 }
@@ -150,8 +165,14 @@ fn auto_rule_degenerate_inputs() {
     let (mut m, _) = scene();
     let empty = Histogram2D::new([16, 16]);
     apply_opacity_rule(&mut m, &empty, 100.0, OpacityRule::default());
-    assert!(m.components.iter().all(|c| c.opacity == DEFAULT_MAX_OPACITY));
+    assert!(m
+        .components
+        .iter()
+        .all(|c| c.opacity == DEFAULT_MAX_OPACITY));
     let (mut m, h) = scene();
     apply_opacity_rule(&mut m, &h, 0.0, OpacityRule::default());
-    assert!(m.components.iter().all(|c| c.opacity == DEFAULT_MAX_OPACITY));
+    assert!(m
+        .components
+        .iter()
+        .all(|c| c.opacity == DEFAULT_MAX_OPACITY));
 }

@@ -80,7 +80,7 @@ pub fn depth_per_opacity(model: &Model, hist: &Histogram2D, chord: f64) -> Vec<(
     let k = model.components.len();
     let mut out = vec![(0.0, 0.0); k];
     let total = hist.total();
-    if k == 0 || !(total > 0.0) || !(chord > 0.0) {
+    if k == 0 || !(total > 0.0 && chord > 0.0) {
         return out;
     }
     // Per component: precision (p00, p01, p11) and log(w / √det Σ), or None.
@@ -115,12 +115,12 @@ pub fn depth_per_opacity(model: &Model, hist: &Histogram2D, chord: f64) -> Vec<(
             }
         }
         let share = chord * n / total;
-        for j in 0..k {
-            let g = (-0.5 * q[j]).exp();
+        for (j, (o, &qj)) in out.iter_mut().zip(&q).enumerate() {
+            let g = (-0.5 * qj).exp();
             if best == Some(j) {
-                out[j].0 += share * g;
+                o.0 += share * g;
             } else {
-                out[j].1 += share * g;
+                o.1 += share * g;
             }
         }
     }
