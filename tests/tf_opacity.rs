@@ -61,7 +61,8 @@ fn mean_chord_is_cauchys_4v_over_s() {
     // Cube of edge a: 4a³ / 6a² = 2a/3; anisotropic spacing counts in the smallest spacing.
     assert!((mean_chord([30, 30, 30], [1.0; 3]) - 20.0).abs() < 1e-12);
     let c = mean_chord([10, 20, 40], [2.0, 1.0, 0.5]);
-    assert!((c - 4.0 * 80.0f64.powi(3) / (6.0 * 80.0 * 80.0)).abs() < 1e-9);
+    // Extents 20 world units each, i.e. 40 units of the smallest spacing 0.5.
+    assert!((c - 4.0 * 40.0f64.powi(3) / (6.0 * 40.0 * 40.0)).abs() < 1e-9);
     assert_eq!(mean_chord([0, 4, 4], [1.0; 3]), 0.0);
 }
 
