@@ -28,6 +28,7 @@ mod render_cpu_image;
 mod series_fit;
 mod shader_layout;
 mod tf_erf;
+mod tf_opacity;
 mod tf_segment;
 mod view_window;
 mod volume_corpus;
