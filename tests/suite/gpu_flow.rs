@@ -32,7 +32,7 @@ fn random_field(seed: u64, dims: [usize; 3], spacing: [f64; 3]) -> VectorField {
                 rng.random_range(-1.0..1.0),
                 rng.random_range(-1.0..1.0),
             ];
-            (k, a, rng.random_range(0.0..6.28))
+            (k, a, rng.random_range(0.0..std::f64::consts::TAU))
         })
         .collect();
     VectorField::from_fn(dims, spacing, "random", |x| {

@@ -130,7 +130,7 @@ fn auto_rule_caps_the_haze_and_hits_the_own_depth() {
         .iter()
         .filter(|c| c.visible)
         .map(|c| {
-            let e = voxmix::tf::Etf::from_component(c).unwrap();
+            let e = voxmix::tf::Etf::from_component(c).expect("fitted components make ETFs");
             e.extinction(air)
         })
         .sum();
