@@ -240,6 +240,41 @@ pub fn live_devices() -> u64 {
     LIVE_DEVICES.load(Ordering::SeqCst)
 }
 
+/// Per creating thread: (instances, devices) alive. Tests that run beside other GPU tests in
+/// one process check their own thread's count; the process-wide one also counts the others'.
+static LIVE_BY_THREAD: std::sync::Mutex<Vec<(std::thread::ThreadId, u64, u64)>> =
+    std::sync::Mutex::new(Vec::new());
+
+fn count_for_thread(t: std::thread::ThreadId, instances: i64, devices: i64) {
+    let mut v = LIVE_BY_THREAD
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    let i = match v.iter().position(|e| e.0 == t) {
+        Some(i) => i,
+        None => {
+            v.push((t, 0, 0));
+            v.len() - 1
+        }
+    };
+    v[i].1 = v[i].1.saturating_add_signed(instances);
+    v[i].2 = v[i].2.saturating_add_signed(devices);
+    if v[i].1 == 0 && v[i].2 == 0 {
+        v.swap_remove(i);
+    }
+}
+
+/// (instances, devices) created on the calling thread and not yet destroyed (wherever they
+/// are dropped): [`live_instances`] and [`live_devices`] for this thread's own contexts.
+pub fn live_on_this_thread() -> (u64, u64) {
+    let t = std::thread::current().id();
+    LIVE_BY_THREAD
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+        .iter()
+        .find(|e| e.0 == t)
+        .map_or((0, 0), |e| (e.1, e.2))
+}
+
 /// The instance, its loader and its debug messenger. Destroyed after the device: the
 /// device's owner [`DeviceCore`] holds it as a field, so it drops after the device.
 struct InstanceCore {
@@ -248,6 +283,8 @@ struct InstanceCore {
     debug: Option<(ash::ext::debug_utils::Instance, vk::DebugUtilsMessengerEXT)>,
     /// The messenger's user data points into this counter; it outlives the messenger.
     validation: Arc<ValidationCounter>,
+    /// The thread that created it (per-thread live counts).
+    creator: std::thread::ThreadId,
 }
 
 impl InstanceCore {
@@ -255,11 +292,14 @@ impl InstanceCore {
         let entry = load_entry()?;
         let instance = create_instance(&entry, validation, extensions)?;
         LIVE_INSTANCES.fetch_add(1, Ordering::SeqCst);
+        let creator = std::thread::current().id();
+        count_for_thread(creator, 1, 0);
         Ok(Self {
             entry,
             instance,
             debug: None,
             validation: Arc::new(ValidationCounter::default()),
+            creator,
         })
     }
 
@@ -299,6 +339,7 @@ impl Drop for InstanceCore {
             self.instance.destroy_instance(None);
         }
         LIVE_INSTANCES.fetch_sub(1, Ordering::SeqCst);
+        count_for_thread(self.creator, -1, 0);
     }
 }
 
@@ -306,6 +347,8 @@ impl Drop for InstanceCore {
 struct DeviceCore {
     device: ash::Device,
     instance: InstanceCore,
+    /// The thread that created it (per-thread live counts).
+    creator: std::thread::ThreadId,
 }
 
 impl Drop for DeviceCore {
@@ -317,6 +360,7 @@ impl Drop for DeviceCore {
             self.device.destroy_device(None);
         }
         LIVE_DEVICES.fetch_sub(1, Ordering::SeqCst);
+        count_for_thread(self.creator, 0, -1);
     }
 }
 
@@ -681,6 +725,8 @@ impl Context {
         let (device, queue_family, queue) =
             create_device(&inst.instance, physical, &info, present)?;
         LIVE_DEVICES.fetch_add(1, Ordering::SeqCst);
+        let creator = std::thread::current().id();
+        count_for_thread(creator, 0, 1);
         let debug_device = inst
             .debug
             .is_some()
@@ -688,6 +734,7 @@ impl Context {
         let dev = DeviceCore {
             device,
             instance: inst,
+            creator,
         };
         fail.check("allocator")?;
         let mut debug_settings = gpu_allocator::AllocatorDebugSettings::default();

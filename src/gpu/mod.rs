@@ -25,8 +25,8 @@ pub mod shader_ids;
 
 pub use commands::{Bind, Recorder, Timings};
 pub use context::{
-    list_devices, live_devices, live_instances, Context, DeviceInfo, DeviceKind, GpuOptions,
-    ValidationCounter,
+    list_devices, live_devices, live_instances, live_on_this_thread, Context, DeviceInfo,
+    DeviceKind, GpuOptions, ValidationCounter,
 };
 pub use error::{GpuError, Result};
 pub use pipeline::{BindingKind, ComputePipeline, PipelineDesc, SpecValue};

@@ -415,13 +415,14 @@ fn dropped_recorder_keeps_image_layouts_in_step() {
 fn failed_context_creation_destroys_what_it_created() {
     let _serial = serial();
     let _ = env_logger::builder().is_test(true).try_init();
-    let before = (gpu::live_instances(), gpu::live_devices());
+    // This thread's own contexts: other modules of the suite create theirs concurrently.
+    let before = gpu::live_on_this_thread();
     for n in 0..MAX_STEPS {
         match Context::new_failing_after(&GpuOptions::for_tests(), n) {
             Err(e) => {
                 assert!(e.to_string().contains("injected failure"), "{e}");
                 assert_eq!(
-                    (gpu::live_instances(), gpu::live_devices()),
+                    gpu::live_on_this_thread(),
                     before,
                     "Context::new failing at creation {n} left an instance or a device alive"
                 );
@@ -430,7 +431,7 @@ fn failed_context_creation_destroys_what_it_created() {
                 assert!(ctx.clear_failure(), "creation {n} failed but new succeeded");
                 assert!(n >= 4, "messenger, device, allocator, pool, sampler: {n}");
                 close(ctx);
-                assert_eq!((gpu::live_instances(), gpu::live_devices()), before);
+                assert_eq!(gpu::live_on_this_thread(), before);
                 return;
             }
         }
