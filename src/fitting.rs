@@ -13,18 +13,23 @@
 use std::ops::ControlFlow;
 use std::time::Instant;
 
-use crate::features::gpu::{compute_features_gpu, FeatureOptions, GpuFeatures};
+use crate::features::gpu::{compute_features_gpu, slab_layers, FeatureOptions, GpuFeatures};
 use crate::features::{
     compute_features_f64, find_atoms, Atom, FeatureError, Histogram2D, Normalization,
 };
-use crate::gmm::gpu::{GpuEm, GpuEmData, PassComponent};
+use crate::features::gpu::stream_features_gpu;
+use crate::gmm::gpu::{GpuEm, GpuEmData, PassComponent, MAX_GPU_COMPONENTS};
 use crate::gmm::model::{FeatureSpace, FitInfo, Model};
 use crate::gmm::{
     add_components, greedy_em, EmData, EmValidParams, GmmError, GreedyResult, GreedyTarget,
     GroupedData, Mixture, PointData, Progress,
 };
 use crate::gpu::{Context, Format};
-use crate::volume::Volume;
+use crate::features::stream::{stream_histogram, Streamed,
+    cpu_slab_layers, cpu_slabs, gpu_opts, read_slab, slab_features, to_f32, StreamOptions, Timed,
+};
+use crate::gpu::Buffer;
+use crate::volume::{MemorySource, SlabSource, Volume};
 
 /// Errors of fitting a volume.
 #[derive(Debug, thiserror::Error)]
@@ -79,6 +84,9 @@ pub struct Prepared<'c> {
     pub seconds: f64,
     /// GPU milliseconds of the feature passes.
     pub gpu_ms: f64,
+    /// Voxels per feature slab on the GPU (the chunks voxel EM streams when the features
+    /// stay on the host); 0 on the CPU.
+    pub chunk_voxels: usize,
 }
 
 impl Prepared<'_> {
@@ -124,24 +132,52 @@ pub fn prepare<'c>(
     let t = Instant::now();
     match ctx {
         Some(c) => {
-            let g = compute_features_gpu(
-                c,
-                vol,
-                &FeatureOptions {
-                    bins: Some(o.bins),
-                    image: o.image,
-                    keep_features: true,
-                    value_range: o.value_range,
-                    gradient_max: o.gradient_max,
-                    ..Default::default()
-                },
-            )?;
-            let host = match g.read_features(c) {
-                Ok(h) => h,
-                Err(e) => {
-                    return Err(e.into());
-                }
+            let fo = FeatureOptions {
+                bins: Some(o.bins),
+                image: o.image,
+                keep_features: true,
+                value_range: o.value_range,
+                gradient_max: o.gradient_max,
+                ..Default::default()
             };
+            let chunk_voxels = slab_layers(c, vol.dims, &fo)? * vol.dims[0] * vol.dims[1];
+            let g = match compute_features_gpu(c, vol, &fo) {
+                Ok(g) => g,
+                // Features beyond the device: computed slab by slab and kept on the host only;
+                // voxel EM then streams them through the device every iteration.
+                Err(FeatureError::TooLarge(_)) if o.image.is_none() => {
+                    let (lo, hi) = crate::features::value_range(vol, o.value_range)?;
+                    let mut host: Vec<[f32; 2]> = Vec::with_capacity(vol.len());
+                    let mut keep = |ctx: &Context, b: &Buffer, _first: u64, n: u64| {
+                        host.extend(read_slab(ctx, b, n)?);
+                        Ok(())
+                    };
+                    let g = stream_features_gpu(
+                        c,
+                        &mut MemorySource(vol),
+                        &FeatureOptions {
+                            keep_features: false,
+                            ..fo
+                        },
+                        lo,
+                        hi,
+                        Some(&mut keep),
+                    )?;
+                    let gpu_ms = g.timings.total_ms();
+                    return Ok(Prepared {
+                        norm: g.norm,
+                        hist: g.histogram.unwrap_or_else(|| Histogram2D::new(o.bins)),
+                        host,
+                        gpu: None,
+                        ctx: Some(c),
+                        seconds: t.elapsed().as_secs_f64(),
+                        gpu_ms,
+                        chunk_voxels,
+                    });
+                }
+                Err(e) => return Err(e.into()),
+            };
+            let host = g.read_features(c)?;
             let hist = g
                 .histogram
                 .clone()
@@ -155,6 +191,7 @@ pub fn prepare<'c>(
                 ctx: Some(c),
                 seconds: t.elapsed().as_secs_f64(),
                 gpu_ms,
+                chunk_voxels,
             })
         }
         None => {
@@ -169,6 +206,7 @@ pub fn prepare<'c>(
                 ctx: None,
                 seconds: t.elapsed().as_secs_f64(),
                 gpu_ms: 0.0,
+                chunk_voxels: 0,
             })
         }
     }
@@ -224,6 +262,40 @@ pub struct FitOutcome {
     pub gpu_ms: f64,
     /// EM passes on the GPU.
     pub gpu_passes: u64,
+    /// Where the time went (the caller adds `read` and the features of an in-core prepare).
+    pub times: FitTimes,
+}
+
+/// Wall seconds of a fit's parts; `fit.seconds` of the model file is their sum, the
+/// command's end-to-end time, with the parts in `fit.seconds_parts` (docs/model.md).
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct FitTimes {
+    /// Reading the volume (a load, or the reads of every streamed pass).
+    pub read: f64,
+    /// Normalization and features (value range, gradient maximum).
+    pub features: f64,
+    /// Histogram with per-bin moments.
+    pub histogram: f64,
+    /// Atoms of grouped EM.
+    pub atoms: f64,
+    /// Greedy EM.
+    pub em: f64,
+    /// Exact log-likelihood.
+    pub loglik: f64,
+}
+
+impl FitTimes {
+    /// The end-to-end seconds.
+    pub fn total(&self) -> f64 {
+        self.read + self.features + self.histogram + self.atoms + self.em + self.loglik
+    }
+    /// One-line summary, e.g. `read 1.20 s, features 0.31 s, …`.
+    pub fn summary(&self) -> String {
+        format!(
+            "read {:.2} s, features {:.2} s, histogram {:.2} s, atoms {:.2} s, EM {:.2} s, log-likelihood {:.2} s",
+            self.read, self.features, self.histogram, self.atoms, self.em, self.loglik
+        )
+    }
 }
 
 /// Exact mean log p(x) over all voxels: one GPU pass when there are GPU features, else the
@@ -232,8 +304,24 @@ pub struct FitOutcome {
 /// # Errors
 /// GPU and data errors.
 pub fn exact_loglik(prep: &Prepared<'_>, mix: &Mixture) -> Result<(f64, f64)> {
+    if let (Some(ctx), None) = (prep.ctx, prep.gpu.as_ref()) {
+        if mix.k() <= MAX_GPU_COMPONENTS && prep.chunk_voxels > 0 && !prep.host.is_empty() {
+            let mut d = GpuEmData::from_host_points(
+                ctx,
+                &prep.host,
+                prep.chunk_voxels,
+                resident_budget(ctx),
+                256,
+            )?;
+            let r = d.pass(&PassComponent::from_mixture(mix));
+            let ms = d.timings.total_ms();
+            let total = d.total_weight();
+            let st = r?;
+            return Ok((st.loglik / total, ms));
+        }
+    }
     if let (Some(ctx), Some(g)) = (prep.ctx, prep.gpu.as_ref()) {
-        if mix.k() <= crate::gmm::gpu::MAX_GPU_COMPONENTS {
+        if mix.k() <= MAX_GPU_COMPONENTS {
             let mut d = GpuEmData::from_features(ctx, g, 256)?;
             let r = d.pass(&PassComponent::from_mixture(mix));
             let ms = d.timings.total_ms();
@@ -243,6 +331,12 @@ pub fn exact_loglik(prep: &Prepared<'_>, mix: &Mixture) -> Result<(f64, f64)> {
         }
     }
     Ok((crate::gmm::exact_loglik_per_voxel(&prep.host, mix)?, 0.0))
+}
+
+/// Device bytes voxel EM keeps resident when it streams host features: half the device
+/// heap, the rest left to the streamed chunk, the partials and other users.
+pub fn resident_budget(ctx: &Context) -> u64 {
+    ctx.info().device_local_heap / 2
 }
 
 fn run_greedy(
@@ -275,12 +369,6 @@ pub fn fit(
     axes: [&str; 2],
     progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>,
 ) -> Result<FitOutcome> {
-    let t = Instant::now();
-    let levels = if spec.coarse_to_fine && spec.method == Method::Histogram {
-        crate::gmm::coarse::coarse_levels(&prep.hist)
-    } else {
-        Vec::new()
-    };
     // Atoms split out of their bins on either device: the GPU grouped pass reads exactly the
     // groups of its CPU twin.
     let ta = Instant::now();
@@ -290,32 +378,154 @@ pub fn fit(
         Vec::new()
     };
     let atoms_seconds = ta.elapsed().as_secs_f64();
+    let data = FitData {
+        hist: &prep.hist,
+        norm: prep.norm,
+        ctx: prep.ctx,
+        host: &prep.host,
+        gpu: prep.gpu.as_ref(),
+        atoms: split,
+        chunk_voxels: prep.chunk_voxels,
+    };
+    let mut ll = |mix: &Mixture| exact_loglik(prep, mix);
+    let mut out = fit_core(&data, spec, axes, progress, &mut ll)?;
+    out.times.atoms = atoms_seconds;
+    out.times.features = prep.seconds;
+    Ok(out)
+}
+
+/// A histogram fit on streamed passes ([`prepare_streamed`]): greedy EM on the histogram and
+/// its atoms, then one more streamed pass over `src` for the exact log-likelihood. Memory is
+/// that of the histogram, whatever the volume size.
+///
+/// # Errors
+/// Voxel EM asked (it needs per-voxel features: use [`prepare`]), fitting, read and GPU
+/// errors.
+pub fn fit_streamed(
+    ctx: Option<&Context>,
+    st: &Streamed,
+    src: &mut dyn SlabSource,
+    o: &StreamOptions,
+    spec: &FitSpec,
+    axes: [&str; 2],
+    progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>,
+) -> Result<FitOutcome> {
+    if spec.method != Method::Histogram {
+        return Err(FittingError::Gmm(GmmError::InvalidData(
+            "a streamed fit runs on the histogram; voxel EM needs per-voxel features (fitting::prepare)".into(),
+        )));
+    }
+    let data = FitData {
+        hist: &st.hist,
+        norm: st.norm,
+        ctx,
+        host: &[],
+        gpu: None,
+        atoms: st.atoms.clone(),
+        chunk_voxels: 0,
+    };
+    let mut read = 0.0;
+    let mut ll = |mix: &Mixture| {
+        let (l, r, ms) = stream_loglik(ctx, src, &st.norm, mix, o)?;
+        read += r;
+        Ok((l, ms))
+    };
+    let mut out = fit_core(&data, spec, axes, progress, &mut ll)?;
+    let t = &st.times;
+    out.times.read = t.read + read;
+    out.times.loglik = (out.times.loglik - read).max(0.0);
+    out.times.features = t.features;
+    out.times.histogram = t.histogram;
+    out.times.atoms = t.atoms;
+    out.gpu_ms += t.gpu_ms;
+    Ok(out)
+}
+
+/// The streamed normalization, histogram and atoms of `src` (`features::stream`), with the
+/// bins and shared normalization of `o`.
+///
+/// # Errors
+/// Read, feature and GPU errors.
+pub fn prepare_streamed(
+    ctx: Option<&Context>,
+    src: &mut dyn SlabSource,
+    o: &StreamOptions,
+) -> Result<Streamed> {
+    Ok(stream_histogram(ctx, src, o)?)
+}
+
+/// What [`fit_core`] fits on.
+struct FitData<'p, 'c> {
+    hist: &'p Histogram2D,
+    norm: Normalization,
+    ctx: Option<&'c Context>,
+    /// Per-voxel features on the host (voxel EM; empty for histogram-only data).
+    host: &'p [[f32; 2]],
+    /// Device-resident features (voxel EM in core on the GPU).
+    gpu: Option<&'p GpuFeatures>,
+    atoms: Vec<Atom>,
+    /// Voxels per streamed chunk of voxel EM from host features.
+    chunk_voxels: usize,
+}
+
+fn fit_core(
+    d: &FitData<'_, '_>,
+    spec: &FitSpec,
+    axes: [&str; 2],
+    progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>,
+    loglik: &mut dyn FnMut(&Mixture) -> Result<(f64, f64)>,
+) -> Result<FitOutcome> {
+    let t = Instant::now();
+    let levels = if spec.coarse_to_fine && spec.method == Method::Histogram {
+        crate::gmm::coarse::coarse_levels(d.hist)
+    } else {
+        Vec::new()
+    };
+    let split = &d.atoms;
     let atoms = &split[..];
     let coarse = (!levels.is_empty()).then_some((&levels[..], atoms));
-    let (greedy, gpu_ms, gpu_passes) = match (spec.method, prep.ctx, prep.gpu.as_ref()) {
+    if spec.method == Method::Voxels && d.host.is_empty() {
+        return Err(FittingError::Gmm(GmmError::InvalidData(
+            "voxel EM needs per-voxel features".into(),
+        )));
+    }
+    let (greedy, gpu_ms, gpu_passes) = match (spec.method, d.ctx, d.gpu) {
         (Method::Voxels, Some(ctx), Some(g)) => {
             let gd = GpuEmData::from_features(ctx, g, spec.workgroups)?;
-            let mut d = GpuEm::new(gd, PointData::new(&prep.host, None)?);
-            let r = run_greedy(&mut d, spec, coarse, progress);
-            let (ms, n) = (d.gpu.timings.total_ms(), d.gpu.passes);
+            let mut em = GpuEm::new(gd, PointData::new(d.host, None)?);
+            let r = run_greedy(&mut em, spec, coarse, progress);
+            let (ms, n) = (em.gpu.timings.total_ms(), em.gpu.passes);
+            (r?, ms, n)
+        }
+        (Method::Voxels, Some(ctx), None) => {
+            let gd = GpuEmData::from_host_points(
+                ctx,
+                d.host,
+                d.chunk_voxels,
+                resident_budget(ctx),
+                spec.workgroups,
+            )?;
+            let mut em = GpuEm::new(gd, PointData::new(d.host, None)?);
+            let r = run_greedy(&mut em, spec, coarse, progress);
+            let (ms, n) = (em.gpu.timings.total_ms(), em.gpu.passes);
             (r?, ms, n)
         }
         (Method::Histogram, Some(ctx), _) => {
-            let twin = GroupedData::from_histogram_atoms(&prep.hist, atoms)?;
+            let twin = GroupedData::from_histogram_atoms(d.hist, atoms)?;
             let gd = GpuEmData::from_groups(ctx, twin.groups(), spec.workgroups)?;
-            let mut d = GpuEm::new(gd, twin);
-            let r = run_greedy(&mut d, spec, coarse, progress);
-            let (ms, n) = (d.gpu.timings.total_ms(), d.gpu.passes);
+            let mut em = GpuEm::new(gd, twin);
+            let r = run_greedy(&mut em, spec, coarse, progress);
+            let (ms, n) = (em.gpu.timings.total_ms(), em.gpu.passes);
             (r?, ms, n)
         }
         (Method::Voxels, _, _) => (
-            run_greedy(&mut PointData::new(&prep.host, None)?, spec, None, progress)?,
+            run_greedy(&mut PointData::new(d.host, None)?, spec, None, progress)?,
             0.0,
             0,
         ),
         (Method::Histogram, _, _) => (
             run_greedy(
-                &mut GroupedData::from_histogram_atoms(&prep.hist, atoms)?,
+                &mut GroupedData::from_histogram_atoms(d.hist, atoms)?,
                 spec,
                 coarse,
                 progress,
@@ -326,13 +536,14 @@ pub fn fit(
     };
     let fit_seconds = t.elapsed().as_secs_f64();
     let mix = &greedy.fit.mixture;
-    let (exact, ll_ms) = exact_loglik(prep, mix)?;
+    let tl = Instant::now();
+    let (exact, ll_ms) = loglik(mix)?;
+    let ll_seconds = tl.elapsed().as_secs_f64();
+    let prep = d;
     let mut extra = serde_json::Map::new();
     extra.insert("bins".into(), serde_json::json!(prep.hist.bins));
     if spec.method == Method::Histogram {
         extra.insert("atoms".into(), serde_json::json!(split.len()));
-        // Part of `seconds`: the host pass that finds the atoms (often longer than EM).
-        extra.insert("atoms_seconds".into(), serde_json::json!(atoms_seconds));
     }
     extra.insert("reg_covar".into(), serde_json::json!(greedy.fit.reg_covar));
     extra.insert("tol".into(), serde_json::json!(spec.params.tol()));
@@ -394,7 +605,8 @@ pub fn fit(
         iterations: greedy.fit.total_iterations as u64,
         converged: greedy.fit.converged,
         log_likelihood_per_voxel: exact,
-        seconds: fit_seconds,
+        // The caller sets the end-to-end time once it knows the read and feature times.
+        seconds: fit_seconds + ll_seconds,
         extra,
     };
     let fs = FeatureSpace {
@@ -434,5 +646,90 @@ pub fn fit(
         seconds: fit_seconds,
         gpu_ms: gpu_ms + ll_ms,
         gpu_passes,
+        times: FitTimes {
+            em: fit_seconds,
+            loglik: ll_seconds,
+            ..Default::default()
+        },
     })
+}
+
+/// The exact mean log p(x) of `mix` over the valid voxels of `src`, features normalized by
+/// `norm`, in one streamed pass (see `features::stream`). Returns (mean, read seconds, GPU ms).
+///
+/// # Errors
+/// Read errors, a mixture the device cannot evaluate, GPU failures.
+pub fn stream_loglik(
+    ctx: Option<&Context>,
+    src: &mut dyn SlabSource,
+    norm: &Normalization,
+    mix: &Mixture,
+    o: &StreamOptions,
+) -> Result<(f64, f64, f64), FeatureError> {
+    let mut src = Timed {
+        inner: src,
+        seconds: 0.0,
+    };
+    let dims = src.dims();
+    let nz = dims[2];
+    let gmm = |e: crate::gmm::GmmError| FeatureError::TooLarge(e.to_string());
+    match ctx {
+        Some(c) if mix.k() <= MAX_GPU_COMPONENTS => {
+            let mut em = GpuEmData::external(c, 256)?;
+            let mut sums = em.begin_external(&PassComponent::from_mixture(mix))?;
+            let mut add = |_: &Context, b: &Buffer, _first: u64, n: u64| {
+                em.accumulate_chunk(b, n, &mut sums)?;
+                Ok(())
+            };
+            let g = stream_features_gpu(
+                c,
+                &mut src,
+                &gpu_opts(o, None, Some(norm.gmax)),
+                norm.vmin,
+                norm.vmax,
+                Some(&mut add),
+            )?;
+            let total = em.total_weight();
+            let st = em.end_external(&sums);
+            let ms = g.timings.total_ms() + em.timings.total_ms();
+            Ok((st.loglik / total, src.seconds, ms))
+        }
+        Some(c) => {
+            // Beyond the GPU pass's components: the f64 CPU sum over the GPU's features.
+            let (mut sum, mut n) = (0.0, 0u64);
+            let mut add = |ctx: &Context, b: &Buffer, _first: u64, k: u64| {
+                let pts = read_slab(ctx, b, k)?;
+                sum += PointData::new(&pts, None).map_err(gmm)?.set_fixed(mix).map_err(gmm)?
+                    * pts.len() as f64;
+                n += k;
+                Ok(())
+            };
+            let g = stream_features_gpu(
+                c,
+                &mut src,
+                &gpu_opts(o, None, Some(norm.gmax)),
+                norm.vmin,
+                norm.vmax,
+                Some(&mut add),
+            )?;
+            Ok((sum / n as f64, src.seconds, g.timings.total_ms()))
+        }
+        None => {
+            let layers = cpu_slab_layers(dims, o.slab_layers);
+            let (mut sum, mut n) = (0.0, 0u64);
+            cpu_slabs(&mut src, layers, |s, v, bz0, z0, z1| {
+                let pts = to_f32(&slab_features(s, v, bz0, z0, z1, nz, norm));
+                if !pts.is_empty() {
+                    sum += PointData::new(&pts, None)
+                        .map_err(gmm)?
+                        .set_fixed(mix)
+                        .map_err(gmm)?
+                        * pts.len() as f64;
+                    n += pts.len() as u64;
+                }
+                Ok(())
+            })?;
+            Ok((sum / n as f64, src.seconds, 0.0))
+        }
+    }
 }

@@ -6,7 +6,13 @@ use anyhow::{bail, Context as _, Result};
 use clap::Args;
 
 use super::args::{EmArgs, VolumeArgs};
-use crate::app::common::{finish_gpu, maybe_gpu, progress_bar, report, write_png, Global};
+use std::time::Instant;
+
+use crate::app::common::{
+    finish_gpu, maybe_gpu, peak_rss_bytes, progress_bar, report, write_png, DeviceChoice, Global,
+};
+use voxmix::features::stream::StreamOptions;
+use voxmix::volume;
 use voxmix::fitting::{self, FitOutcome, FitSpec, PrepareOptions, Prepared};
 use voxmix::gmm::model::Model;
 use voxmix::gmm::{Criterion, GreedyTarget};
@@ -118,28 +124,126 @@ pub(crate) fn fit_prepared(prep: &Prepared<'_>, spec: &FitSpec) -> Result<FitOut
     Ok(out?)
 }
 
+/// Host bytes voxel EM holds for `n` voxels of `voxel_bytes` each: the volume, the f32
+/// features and the CPU twin's per-voxel log-likelihoods (8 bytes), plus, on the CPU, the
+/// f64 features (16 bytes).
+pub(crate) fn voxel_em_host_bytes(n: u64, voxel_bytes: u64, gpu: bool) -> u64 {
+    n * (voxel_bytes + 8 + 8 + if gpu { 0 } else { 16 })
+}
+
+/// Bytes of memory the kernel reports available (`MemAvailable`), if it does.
+pub(crate) fn available_memory() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = s.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kb: u64 = line
+        .trim_start_matches("MemAvailable:")
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()?;
+    Some(kb * 1024)
+}
+
 /// `voxmix fit`.
 ///
 /// # Errors
 /// Any failure, with the file named.
 pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
+    let t_start = Instant::now();
     let spec = a.spec()?;
     let bins = a.em.bins()?;
-    let vol = a.vol.open()?;
+    let opts = a.vol.options()?;
+    let gpu = cli.device_choice()? != DeviceChoice::Cpu;
+    if spec.method == fitting::Method::Voxels {
+        let h = volume::probe(&a.vol.volume, &opts)?;
+        let need = voxel_em_host_bytes(
+            h.voxels_per_step(),
+            h.voxel_type.size() as u64,
+            gpu,
+        );
+        if let Some(avail) = available_memory() {
+            if need > avail {
+                bail!(
+                    "{}: voxel EM on {} voxels holds every voxel's features on the host: about {} here, {} available; fit on the histogram instead (--method histogram, the default), which streams the volume in slabs with bounded memory",
+                    a.vol.volume.display(),
+                    h.voxels_per_step(),
+                    volume::human_bytes(need),
+                    volume::human_bytes(avail)
+                );
+            }
+        }
+    }
     let ctx = maybe_gpu(cli)?;
-    let prep = fitting::prepare(
-        ctx.as_ref(),
-        &vol,
-        &PrepareOptions {
-            bins,
-            ..Default::default()
-        },
-    )?;
-    let out = fit_prepared(&prep, &spec);
-    let picture_data = (prep.hist.clone(), prep.norm);
-    let mut out = out?;
+    let t_device = t_start.elapsed().as_secs_f64();
+    let (mut out, hist, norm, source_kind) = match spec.method {
+        fitting::Method::Histogram => {
+            let tr = Instant::now();
+            let mut src = volume::open_slabs(&a.vol.volume, &opts)?;
+            let open_s = tr.elapsed().as_secs_f64();
+            let o = StreamOptions {
+                bins,
+                ..Default::default()
+            };
+            let st = fitting::prepare_streamed(ctx.as_ref(), src.as_mut(), &o)?;
+            let pb = progress_bar("fit");
+            let mut cb = report(&pb);
+            let r = fitting::fit_streamed(
+                ctx.as_ref(),
+                &st,
+                src.as_mut(),
+                &o,
+                &spec,
+                ["value", "gradient_magnitude"],
+                &mut cb,
+            );
+            pb.finish_and_clear();
+            let mut out = r?;
+            out.times.read += open_s;
+            (out, st.hist, st.norm, src.kind())
+        }
+        fitting::Method::Voxels => {
+            let tr = Instant::now();
+            let vol = volume::open(&a.vol.volume, &opts)?;
+            let read_s = tr.elapsed().as_secs_f64();
+            let prep = fitting::prepare(
+                ctx.as_ref(),
+                &vol,
+                &PrepareOptions {
+                    bins,
+                    ..Default::default()
+                },
+            )?;
+            drop(vol);
+            let mut out = fit_prepared(&prep, &spec)?;
+            out.times.read = read_s;
+            (out, prep.hist.clone(), prep.norm, "loaded in core")
+        }
+    };
     if let Some(c) = &ctx {
         finish_gpu(c)?;
+    }
+    let picture_data = (hist, norm);
+    // End-to-end: everything from the start of the command to the model file, with its parts.
+    let total = t_start.elapsed().as_secs_f64();
+    let parts = out.times;
+    let other = (total - parts.total()).max(0.0);
+    if let Some(f) = out.model.fit.as_mut() {
+        f.seconds = total;
+        let mut j = serde_json::to_value(parts)?;
+        j["device_setup"] = serde_json::json!(t_device);
+        j["other"] = serde_json::json!((other - t_device).max(0.0));
+        f.extra.insert("seconds_parts".into(), j);
+        f.extra.insert("input".into(), serde_json::json!(source_kind));
+        if let Some(r) = peak_rss_bytes() {
+            f.extra.insert("peak_rss_bytes".into(), serde_json::json!(r));
+        }
+        if let Some(c) = &ctx {
+            f.extra.insert(
+                "peak_device_bytes".into(),
+                serde_json::json!(c.peak_device_bytes()),
+            );
+        }
     }
     if a.hide_background {
         if let Some((mode, hide)) =
@@ -181,7 +285,7 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
         write_png(&pic, p)?;
     }
     println!(
-        "{}: k = {}, {} on {} ({}), {} EM iterations, {}, log-likelihood {:.6} nats/voxel, {:.3} s{} -> {}",
+        "{}: k = {}, {} on {} ({}), {} EM iterations, {}, log-likelihood {:.6} nats/voxel, {:.3} s end to end ({}, device setup {:.2} s{}), peak RSS {} -> {}",
         a.vol.volume.display(),
         out.model.components.len(),
         f.method,
@@ -191,15 +295,10 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
         if f.converged { "converged" } else { "NOT converged (raise --max-iter or --tol)" },
         f.log_likelihood_per_voxel,
         f.seconds,
-        {
-            let atoms = f.extra.get("atoms_seconds").and_then(|v| v.as_f64());
-            match (out.gpu_ms > 0.0, atoms) {
-                (true, Some(t)) => format!(" (atoms {:.0} ms, {:.1} ms GPU)", t * 1e3, out.gpu_ms),
-                (true, None) => format!(" ({:.1} ms GPU)", out.gpu_ms),
-                (false, Some(t)) => format!(" (atoms {:.0} ms)", t * 1e3),
-                (false, None) => String::new(),
-            }
-        },
+        parts.summary(),
+        t_device,
+        if out.gpu_ms > 0.0 { format!(", {:.1} ms GPU", out.gpu_ms) } else { String::new() },
+        peak_rss_bytes().map(volume::human_bytes).unwrap_or_else(|| "unknown".into()),
         a.output.display()
     );
     Ok(())

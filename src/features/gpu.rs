@@ -16,13 +16,13 @@
 //! in one bin.
 
 use super::{
-    normalized_layers, unit_spacing, value_range, FeatureError, Histogram2D, Normalization,
+    normalized_layers, unit_spacing_of, value_range, FeatureError, Histogram2D, Normalization,
 };
 use crate::gpu::{
     self, shaders, Bind, BindingKind, Buffer, BufferDesc, ComputePipeline, Context, Format, Image,
     ImageDesc, ImageUsage, PipelineDesc, SpecValue, Timings,
 };
-use crate::volume::Volume;
+use crate::volume::{MemorySource, SlabSource, Volume};
 
 use crate::gpu::shader_ids as ids;
 
@@ -166,9 +166,14 @@ struct Plan {
     slabs: usize,
 }
 
-fn plan(ctx: &Context, vol: &Volume, opts: &FeatureOptions) -> Result<Plan, FeatureError> {
+fn plan(
+    ctx: &Context,
+    dims: [usize; 3],
+    source: &str,
+    opts: &FeatureOptions,
+) -> Result<Plan, FeatureError> {
     let info = ctx.info();
-    let layer = (vol.dims[0] * vol.dims[1]) as u64;
+    let layer = (dims[0] * dims[1]) as u64;
     let mut range = info
         .max_storage_buffer_range
         .min(info.max_memory_allocation_size);
@@ -180,7 +185,7 @@ fn plan(ctx: &Context, vol: &Volume, opts: &FeatureOptions) -> Result<Plan, Feat
     if per_layer > range || 4 * 3 * layer > range {
         return Err(FeatureError::TooLarge(format!(
             "{}: one z-layer of {}×{} voxels needs {} bytes of features, more than one storage binding ({} bytes) on `{}`",
-            vol.source, vol.dims[0], vol.dims[1], per_layer, range, info.name
+            source, dims[0], dims[1], per_layer, range, info.name
         )));
     }
     let mut lps = (range / per_layer) as usize;
@@ -188,10 +193,10 @@ fn plan(ctx: &Context, vol: &Volume, opts: &FeatureOptions) -> Result<Plan, Feat
     while lps > 1 && 4 * (lps as u64 + 2) * layer > range {
         lps -= 1;
     }
-    let lps = lps.min(vol.dims[2]).max(1);
-    let slabs = vol.dims[2].div_ceil(lps);
+    let lps = lps.min(dims[2]).max(1);
+    let slabs = dims[2].div_ceil(lps);
     // Memory: kept features (8 B/voxel) + image + one value slab + one feature slab + histogram.
-    let n = vol.len() as u64;
+    let n = (dims[0] * dims[1] * dims[2]) as u64;
     let image_bytes = opts.image.map(|f| f.texel_size() * n).unwrap_or(0);
     let kept = if opts.keep_features {
         8 * n
@@ -203,13 +208,13 @@ fn plan(ctx: &Context, vol: &Volume, opts: &FeatureOptions) -> Result<Plan, Feat
     if need > budget {
         return Err(FeatureError::TooLarge(format!(
             "{}: {} voxels need {} MiB on `{}` whose device heap is {} MiB; {}",
-            vol.source,
+            source,
             n,
             need >> 20,
             info.name,
             info.device_local_heap >> 20,
             if opts.keep_features {
-                "fit on the histogram instead (--method histogram), which streams the volume in slabs"
+                "voxel EM streams the features from the host instead (fitting::fit does so by itself); a histogram fit streams the volume in slabs"
             } else {
                 "render a downsampled copy of the volume"
             }
@@ -258,21 +263,67 @@ pub fn compute_features_gpu(
     opts: &FeatureOptions,
 ) -> Result<GpuFeatures, FeatureError> {
     let (lo, hi) = value_range(vol, opts.value_range)?;
-    let p = plan(ctx, vol, opts)?;
-    run(ctx, vol, opts, lo, hi, &p)
+    let p = plan(ctx, vol.dims, &vol.source, opts)?;
+    run(ctx, &mut MemorySource(vol), opts, lo, hi, &p, None)
+}
+
+/// What a streamed pass hands its caller per slab: the slab's features on the device (`vec2`
+/// per voxel, valid until the callback returns), its first voxel and its voxel count.
+pub type OnSlab<'f> = dyn FnMut(&Context, &Buffer, u64, u64) -> Result<(), FeatureError> + 'f;
+
+/// [`compute_features_gpu`] over a [`SlabSource`] with the value range `[lo, hi]` given (a
+/// streamed caller finds it in a pass of its own): the same slabs, kernels and results as on
+/// the in-memory volume. `on_slab` sees each slab's features after the classify pass.
+/// Per-voxel features are never kept here (`keep_features` must be false).
+///
+/// # Errors
+/// Read errors of the source, data too large for the device, GPU failures.
+pub fn stream_features_gpu(
+    ctx: &Context,
+    src: &mut dyn SlabSource,
+    opts: &FeatureOptions,
+    lo: f64,
+    hi: f64,
+    on_slab: Option<&mut OnSlab<'_>>,
+) -> Result<GpuFeatures, FeatureError> {
+    if opts.keep_features {
+        return Err(FeatureError::TooLarge(
+            "stream_features_gpu keeps no per-voxel features; hand them on through on_slab"
+                .into(),
+        ));
+    }
+    let p = plan(ctx, src.dims(), src.name(), opts)?;
+    run(ctx, src, opts, lo, hi, &p, on_slab)
+}
+
+/// Layers per slab of the GPU passes over a volume of `dims` (the same for in-core and
+/// streamed passes, so their per-slab partial sums agree).
+///
+/// # Errors
+/// A layer too large for one storage binding.
+pub fn slab_layers(ctx: &Context, dims: [usize; 3], opts: &FeatureOptions) -> Result<usize, FeatureError> {
+    let o = FeatureOptions {
+        keep_features: false,
+        image: None,
+        ..opts.clone()
+    };
+    Ok(plan(ctx, dims, "volume", &o)?.layers_per_slab)
 }
 
 fn run(
     ctx: &Context,
-    vol: &Volume,
+    src: &mut dyn SlabSource,
     opts: &FeatureOptions,
     lo: f64,
     hi: f64,
     p: &Plan,
+    mut on_slab: Option<&mut OnSlab<'_>>,
 ) -> Result<GpuFeatures, FeatureError> {
-    let [nx, ny, nz] = vol.dims;
+    let dims = src.dims();
+    let spacing = src.spacing();
+    let [nx, ny, nz] = dims;
     let layer = nx * ny;
-    let h = unit_spacing(vol);
+    let h = unit_spacing_of(spacing);
     let groups = opts
         .workgroups
         .clamp(1, ctx.info().max_compute_workgroup_count[0]);
@@ -320,7 +371,9 @@ fn run(
             let mut m = 0.0f64;
             for s in 0..p.slabs {
                 let (z0, z1, bz0, bz1) = slab(s);
-                let vals = normalized_layers(vol, lo, hi, bz0, bz1);
+                let slab_vol = src.read_layers(bz0, bz1)?;
+                let vals = normalized_layers(&slab_vol, lo, hi, 0, bz1 - bz0);
+                drop(slab_vol);
                 ctx.write_buffer(&mut values, 0, bytemuck::cast_slice(&vals))?;
                 let push = push_for(z0, z1 - z0, bz0, 0.0);
                 let mut rec = ctx.begin()?;
@@ -384,8 +437,8 @@ fn run(
         None => None,
     };
     let mut out = GpuFeatures {
-        dims: vol.dims,
-        spacing: vol.spacing,
+        dims,
+        spacing,
         norm,
         chunks: Vec::new(),
         image,
@@ -403,7 +456,9 @@ fn run(
     for s in 0..p.slabs {
         let (z0, z1, bz0, bz1) = slab(s);
         let nvox = ((z1 - z0) * layer) as u64;
-        let vals = normalized_layers(vol, lo, hi, bz0, bz1);
+        let slab_vol = src.read_layers(bz0, bz1)?;
+        let vals = normalized_layers(&slab_vol, lo, hi, 0, bz1 - bz0);
+        drop(slab_vol);
         ctx.write_buffer(&mut values, 0, bytemuck::cast_slice(&vals))?;
         let feat = if opts.keep_features {
             ctx.create_buffer(
@@ -443,6 +498,9 @@ fn run(
             rec.end_pass();
         }
         out.timings.passes.extend(rec.submit()?.passes);
+        if let Some(f) = on_slab.as_mut() {
+            f(ctx, &feat, (z0 * layer) as u64, nvox)?;
+        }
         if opts.keep_features {
             out.chunks.push(FeatureChunk {
                 buffer: feat,

@@ -208,18 +208,7 @@ pub fn find_atoms(points: &[[f32; 2]], bins: [usize; 2], min_count: f64) -> Vec<
     // Only bins with a kept vector matter (a few thousand at most), so the counts live in a
     // compact list indexed through one shared bin → slot table; dense per-chunk arrays of
     // ATOM_SLOTS·B² entries would cost O(B²) to clear per chunk.
-    let mut first = vec![u32::MAX; nb]; // bin → index of its first kept slot in `kept`
-    let mut kept: Vec<(usize, u64)> = Vec::new(); // (bin, key)
-    for b in 0..nb {
-        for i in ATOM_SLOTS * b..ATOM_SLOTS * (b + 1) {
-            if sum.cnt[i] > 0 {
-                if first[b] == u32::MAX {
-                    first[b] = kept.len() as u32;
-                }
-                kept.push((b, sum.keys[i]));
-            }
-        }
-    }
+    let (first, kept) = kept_slots(&sum, nb);
     let counts: Vec<(Vec<u64>, Vec<u64>)> = std::thread::scope(|s| {
         let (first, kept) = (&first, &kept);
         let hs: Vec<_> = chunks
@@ -228,19 +217,7 @@ pub fn find_atoms(points: &[[f32; 2]], bins: [usize; 2], min_count: f64) -> Vec<
                 s.spawn(move || {
                     let mut exact = vec![0u64; kept.len()];
                     let mut total = vec![0u64; kept.len()];
-                    for (k, b, r) in runs(c, &bin) {
-                        let f = first[b];
-                        if f == u32::MAX {
-                            continue;
-                        }
-                        let f = f as usize;
-                        total[f] += r;
-                        for i in f..(f + ATOM_SLOTS).min(kept.len()) {
-                            if kept[i].0 == b && kept[i].1 == k {
-                                exact[i] += r;
-                            }
-                        }
-                    }
+                    count_kept(c, &bin, first, kept, &mut exact, &mut total);
                     (exact, total)
                 })
             })
@@ -255,6 +232,62 @@ pub fn find_atoms(points: &[[f32; 2]], bins: [usize; 2], min_count: f64) -> Vec<
         exact.iter_mut().zip(e).for_each(|(a, b)| *a += b);
         total.iter_mut().zip(t).for_each(|(a, b)| *a += b);
     }
+    atoms_from(&kept, &first, &exact, &total, min_count)
+}
+
+/// The kept (bin, key) slots of a merged summary and, per bin, the index of its first kept
+/// slot (`u32::MAX`: none). Only bins with a kept vector matter (a few thousand at most), so
+/// the exact counts live in a compact list indexed through one shared bin → slot table;
+/// dense per-chunk arrays of ATOM_SLOTS·B² entries would cost O(B²) to clear per chunk.
+fn kept_slots(sum: &Summary, nb: usize) -> (Vec<u32>, Vec<(usize, u64)>) {
+    let mut first = vec![u32::MAX; nb];
+    let mut kept: Vec<(usize, u64)> = Vec::new();
+    for b in 0..nb {
+        for i in ATOM_SLOTS * b..ATOM_SLOTS * (b + 1) {
+            if sum.cnt[i] > 0 {
+                if first[b] == u32::MAX {
+                    first[b] = kept.len() as u32;
+                }
+                kept.push((b, sum.keys[i]));
+            }
+        }
+    }
+    (first, kept)
+}
+
+/// Adds the exact counts of the kept vectors, and their bins' totals, over `points`.
+fn count_kept(
+    points: &[[f32; 2]],
+    bin: &(impl Fn(&[f32; 2]) -> usize + Sync),
+    first: &[u32],
+    kept: &[(usize, u64)],
+    exact: &mut [u64],
+    total: &mut [u64],
+) {
+    for (k, b, r) in runs(points, bin) {
+        let f = first[b];
+        if f == u32::MAX {
+            continue;
+        }
+        let f = f as usize;
+        total[f] += r;
+        for i in f..(f + ATOM_SLOTS).min(kept.len()) {
+            if kept[i].0 == b && kept[i].1 == k {
+                exact[i] += r;
+            }
+        }
+    }
+}
+
+/// The atoms among the kept vectors: at least `min_count` (and 2) voxels, not alone in
+/// their bin.
+fn atoms_from(
+    kept: &[(usize, u64)],
+    first: &[u32],
+    exact: &[u64],
+    total: &[u64],
+    min_count: f64,
+) -> Vec<Atom> {
     let mut out = Vec::new();
     for (i, &(b, k)) in kept.iter().enumerate() {
         let c = exact[i];
@@ -270,6 +303,141 @@ pub fn find_atoms(points: &[[f32; 2]], bins: [usize; 2], min_count: f64) -> Vec<
         }
     }
     out
+}
+
+/// [`find_atoms`] over vectors that arrive in order, a slab at a time, with memory
+/// independent of their number: the same chunks, sampling and summaries (so the same atoms,
+/// bit for bit), fed sequentially. Two passes over the vectors: [`AtomStream::summarize`]
+/// every slab, [`AtomStream::end_summary`], [`AtomStream::count`] every slab again,
+/// [`AtomStream::finish`]. Memory: two summaries, 32·[`ATOM_SLOTS`] bytes per bin.
+pub struct AtomStream {
+    bins: [usize; 2],
+    n: u64,
+    chunk: u64,
+    stride: u64,
+    at: u64,
+    cur: Summary,
+    merged: Summary,
+    run: Option<(u64, usize, u64)>,
+    first: Vec<u32>,
+    kept: Vec<(usize, u64)>,
+    exact: Vec<u64>,
+    total: Vec<u64>,
+}
+
+impl AtomStream {
+    /// A finder for `n` vectors binned by a `bins` histogram.
+    pub fn new(n: u64, bins: [usize; 2]) -> Self {
+        let nb = bins[0] * bins[1];
+        let nt = n.div_ceil(1 << 20).clamp(1, 8);
+        let stride = if n >= ATOM_SAMPLE_MIN as u64 {
+            ATOM_SAMPLE_STRIDE as u64
+        } else {
+            1
+        };
+        Self {
+            bins,
+            n,
+            chunk: n.div_ceil(nt).max(1),
+            stride,
+            at: 0,
+            cur: Summary::new(nb),
+            merged: Summary::new(nb),
+            run: None,
+            first: Vec::new(),
+            kept: Vec::new(),
+            exact: Vec::new(),
+            total: Vec::new(),
+        }
+    }
+    fn bin(&self, p: &[f32; 2]) -> usize {
+        Histogram2D::axis_bin(f64::from(p[0]), self.bins[0])
+            + self.bins[0] * Histogram2D::axis_bin(f64::from(p[1]), self.bins[1])
+    }
+    fn flush_run(&mut self) {
+        if let Some((k, b, r)) = self.run.take() {
+            self.cur.add(b, k, r);
+        }
+    }
+    fn end_chunk(&mut self) {
+        self.flush_run();
+        self.merged.merge(&self.cur);
+        self.cur.keys.fill(0);
+        self.cur.cnt.fill(0);
+    }
+    /// Pass 1: the next vectors in order.
+    pub fn summarize(&mut self, points: &[[f32; 2]]) {
+        for p in points {
+            let off = self.at % self.chunk;
+            if off == 0 && self.at > 0 {
+                self.end_chunk();
+            }
+            self.at += 1;
+            if off % self.stride != 0 {
+                continue;
+            }
+            if !(p[0].is_finite() && p[1].is_finite()) {
+                // Unsampled runs (stride 1) end at a non-finite vector, sampled ones skip it.
+                if self.stride == 1 {
+                    self.flush_run();
+                }
+                continue;
+            }
+            let k = atom_key(p);
+            match &mut self.run {
+                Some((rk, _, r)) if *rk == k => *r += 1,
+                _ => {
+                    self.flush_run();
+                    self.run = Some((k, self.bin(p), 1));
+                }
+            }
+        }
+    }
+    /// Ends pass 1 (after all `n` vectors).
+    pub fn end_summary(&mut self) {
+        if self.at > 0 {
+            self.end_chunk();
+        }
+        let nb = self.bins[0] * self.bins[1];
+        let (first, kept) = kept_slots(&self.merged, nb);
+        self.exact = vec![0; kept.len()];
+        self.total = vec![0; kept.len()];
+        self.first = first;
+        self.kept = kept;
+        self.cur = Summary::new(0);
+        self.merged = Summary::new(0);
+    }
+    /// Pass 2: the same vectors again, in any cut into slabs.
+    pub fn count(&mut self, points: &[[f32; 2]]) {
+        let bins = self.bins;
+        let bin = move |p: &[f32; 2]| {
+            Histogram2D::axis_bin(f64::from(p[0]), bins[0])
+                + bins[0] * Histogram2D::axis_bin(f64::from(p[1]), bins[1])
+        };
+        count_kept(
+            points,
+            &bin,
+            &self.first,
+            &self.kept,
+            &mut self.exact,
+            &mut self.total,
+        );
+    }
+    /// Number of vectors announced.
+    pub fn len(&self) -> u64 {
+        self.n
+    }
+    /// True when no vector was announced.
+    pub fn is_empty(&self) -> bool {
+        self.n == 0
+    }
+    /// The atoms holding at least `min_count` vectors.
+    pub fn finish(self, min_count: f64) -> Vec<Atom> {
+        if self.n == 0 || self.bins[0] * self.bins[1] == 0 {
+            return Vec::new();
+        }
+        atoms_from(&self.kept, &self.first, &self.exact, &self.total, min_count)
+    }
 }
 
 /// Misra–Gries slots per bin of [`find_atoms`]: a vector holding more than 1/(SLOTS + 1) of

@@ -20,6 +20,7 @@
 
 pub mod gpu;
 pub mod histogram;
+pub mod stream;
 
 pub use histogram::{find_atoms, Atom, Histogram2D};
 
@@ -40,6 +41,9 @@ pub enum FeatureError {
     /// The data does not fit the device.
     #[error("{0}")]
     TooLarge(String),
+    /// Reading a slab of the volume failed.
+    #[error(transparent)]
+    Volume(#[from] crate::volume::VolumeError),
 }
 
 /// The normalization that maps raw values and gradients to [0, 1] (docs/features.md#normalization).
@@ -73,16 +77,24 @@ pub fn value_range(vol: &Volume, given: Option<(f64, f64)>) -> Result<(f64, f64)
         Some(r) => r,
         None => vol.value_range(),
     };
+    check_range(&vol.source, lo, hi)
+}
+
+/// Checks a value range found or given for the volume `file`.
+///
+/// # Errors
+/// A constant volume or an empty/non-finite range.
+pub fn check_range(file: &str, lo: f64, hi: f64) -> Result<(f64, f64), FeatureError> {
     if !(lo.is_finite() && hi.is_finite()) || hi < lo {
         return Err(FeatureError::BadRange {
-            file: vol.source.clone(),
+            file: file.to_string(),
             lo,
             hi,
         });
     }
     if hi == lo {
         return Err(FeatureError::Constant {
-            file: vol.source.clone(),
+            file: file.to_string(),
             value: lo,
         });
     }
@@ -91,8 +103,13 @@ pub fn value_range(vol: &Volume, given: Option<(f64, f64)>) -> Result<(f64, f64)
 
 /// Grid spacing along each axis in units of the smallest spacing (docs/formats.md#length-unit).
 pub fn unit_spacing(vol: &Volume) -> [f64; 3] {
-    let m = vol.unit_length();
-    [vol.spacing[0] / m, vol.spacing[1] / m, vol.spacing[2] / m]
+    unit_spacing_of(vol.spacing)
+}
+
+/// [`unit_spacing`] of a grid spacing.
+pub fn unit_spacing_of(s: [f64; 3]) -> [f64; 3] {
+    let m = s[0].min(s[1]).min(s[2]);
+    [s[0] / m, s[1] / m, s[2] / m]
 }
 
 /// value' of voxels in the half-open z-range, as f32 (computed in f64, then rounded once).
@@ -141,20 +158,65 @@ pub fn compute_features_f64(
     gmax: Option<f64>,
 ) -> Result<Features64, FeatureError> {
     let (lo, hi) = value_range(vol, range)?;
-    let [nx, ny, nz] = vol.dims;
-    let h = unit_spacing(vol);
-    let inv = 1.0 / (hi - lo);
     let valid = vol.validity();
-    let ok = |idx: usize| valid.as_ref().map_or(true, |m| m[idx]);
-    // value' of voxel (i, j, k) when it exists and is valid.
-    let v = |i: usize, j: usize, k: usize| {
-        let idx = vol.index(i, j, k);
-        ok(idx).then(|| (vol.value_f64(idx) - lo) * inv)
+    let nz = vol.dims[2];
+    let (vals, grad, m) = raw_layers_f64(vol, valid.as_deref(), 0, 0, nz, nz, lo, hi);
+    let gmax = gmax.unwrap_or(m);
+    let norm = Normalization {
+        vmin: lo,
+        vmax: hi,
+        gmax,
     };
-    let mut grad = Vec::with_capacity(vol.len());
-    let mut vals = Vec::with_capacity(vol.len());
+    let data = scale_features(&vals, &grad, &norm);
+    Ok(Features64 {
+        dims: vol.dims,
+        norm,
+        data,
+        valid,
+    })
+}
+
+/// (value', gradient') from value' and |∇value'|: both clamped to [0, 1] (only a user-given
+/// range can put value' outside it).
+pub fn scale_features(vals: &[f64], grad: &[f64], norm: &Normalization) -> Vec<[f64; 2]> {
+    let s = norm.gradient_scale();
+    vals.iter()
+        .zip(grad)
+        .map(|(&a, &g)| [a.clamp(0.0, 1.0), (g * s).min(1.0)])
+        .collect()
+}
+
+/// value' and |∇value'| (f64, unclamped, unscaled) of the global layers `[z0, z1)` of a
+/// volume with `nz` layers, from `slab`, which holds the global layers from `bz0` on and must
+/// include layer z0 − 1 and z1 where they exist (the ghost layers of the gradient);
+/// `valid` is the slab's validity mask. Also returns max |∇value'| over the valid voxels.
+/// The whole volume is the slab with `bz0 = 0`; every voxel gets the same arithmetic either
+/// way, so streamed and in-core features are bit-identical.
+#[allow(clippy::too_many_arguments)]
+pub fn raw_layers_f64(
+    slab: &Volume,
+    valid: Option<&[bool]>,
+    bz0: usize,
+    z0: usize,
+    z1: usize,
+    nz: usize,
+    lo: f64,
+    hi: f64,
+) -> (Vec<f64>, Vec<f64>, f64) {
+    let [nx, ny, _] = slab.dims;
+    let h = unit_spacing(slab);
+    let inv = 1.0 / (hi - lo);
+    let ok = |idx: usize| valid.map_or(true, |m| m[idx]);
+    // value' of voxel (i, j, k) (k global) when it exists and is valid.
+    let v = |i: usize, j: usize, k: usize| {
+        let idx = slab.index(i, j, k - bz0);
+        ok(idx).then(|| (slab.value_f64(idx) - lo) * inv)
+    };
+    let n = (z1 - z0) * nx * ny;
+    let mut grad = Vec::with_capacity(n);
+    let mut vals = Vec::with_capacity(n);
     let mut m = 0.0f64;
-    for k in 0..nz {
+    for k in z0..z1 {
         for j in 0..ny {
             for i in 0..nx {
                 let Some(f0) = v(i, j, k) else {
@@ -187,25 +249,7 @@ pub fn compute_features_f64(
             }
         }
     }
-    let gmax = gmax.unwrap_or(m);
-    let norm = Normalization {
-        vmin: lo,
-        vmax: hi,
-        gmax,
-    };
-    let s = norm.gradient_scale();
-    // Both axes are clamped to [0, 1]: only a user-given range can put value' outside it.
-    let data = vals
-        .into_iter()
-        .zip(grad)
-        .map(|(a, g)| [a.clamp(0.0, 1.0), (g * s).min(1.0)])
-        .collect();
-    Ok(Features64 {
-        dims: vol.dims,
-        norm,
-        data,
-        valid,
-    })
+    (vals, grad, m)
 }
 
 impl Features64 {

@@ -142,11 +142,21 @@ impl PassComponent {
     }
 }
 
-enum Source {
+enum Source<'a> {
     /// Borrowed feature chunks: (buffer index into `chunks`, count).
     Points,
     /// Owned group buffer and group count.
     Groups { buffer: Buffer, count: u64 },
+    /// Per-voxel features on the host in chunks of `chunk` voxels: the first
+    /// `resident.len()` chunks uploaded once, the others streamed through `scratch` every pass.
+    Host {
+        points: &'a [[f32; 2]],
+        chunk: usize,
+        resident: Vec<Buffer>,
+        scratch: Option<Buffer>,
+    },
+    /// Feature chunks handed in per call ([`GpuEmData::accumulate_chunk`]).
+    External,
 }
 
 /// EM data resident on the GPU: either the per-voxel features of [`GpuFeatures`] or the
@@ -159,7 +169,7 @@ enum Source {
 pub struct GpuEmData<'a> {
     ctx: &'a Context,
     chunks: Vec<(&'a Buffer, u64)>,
-    source: Source,
+    source: Source<'a>,
     total_weight: f64,
     params: Buffer,
     partials: Buffer,
@@ -257,10 +267,89 @@ impl<'a> GpuEmData<'a> {
         )
     }
 
+    /// EM over per-voxel features held on the host (voxel EM beyond device memory): chunks
+    /// of `chunk_voxels` voxels (even, ≥ 2); as many leading chunks as `resident_bytes`
+    /// allows stay on the device, the rest are uploaded through one scratch buffer in every
+    /// pass. With chunks equal to [`GpuFeatures`]' slabs, every pass gives the same sums as
+    /// [`GpuEmData::from_features`] on device-resident features. Device memory:
+    /// `resident_bytes` plus one chunk (8 bytes per voxel) plus the partial sums.
+    ///
+    /// # Errors
+    /// An empty point set, a chunk larger than one storage binding, GPU failures.
+    pub fn from_host_points(
+        ctx: &'a Context,
+        points: &'a [[f32; 2]],
+        chunk_voxels: usize,
+        resident_bytes: u64,
+        workgroups: u32,
+    ) -> Result<Self, GpuError> {
+        if points.is_empty() {
+            return Err(GpuError::Usage("voxel EM over no voxels".into()));
+        }
+        let chunk = chunk_voxels.max(2).min(points.len());
+        let bytes = 8 * chunk as u64;
+        let info = ctx.info();
+        if bytes > info.max_storage_buffer_range.min(info.max_memory_allocation_size) {
+            return Err(GpuError::Usage(format!(
+                "a feature chunk of {chunk} voxels ({bytes} bytes) exceeds one storage binding"
+            )));
+        }
+        let n_chunks = points.len().div_ceil(chunk);
+        let n_resident = ((resident_bytes / bytes) as usize).min(n_chunks);
+        let mut resident = Vec::with_capacity(n_resident);
+        for c in 0..n_resident {
+            let part = &points[c * chunk..((c + 1) * chunk).min(points.len())];
+            let mut b = ctx.create_buffer(
+                BufferDesc::gpu_only(8 * part.len() as u64),
+                &format!("gmm: resident features {c}"),
+            )?;
+            ctx.write_buffer(&mut b, 0, bytemuck::cast_slice(part))?;
+            resident.push(b);
+        }
+        let scratch = if n_resident < n_chunks {
+            Some(ctx.create_buffer(BufferDesc::gpu_only(bytes), "gmm: streamed features")?)
+        } else {
+            None
+        };
+        let total = points.len() as f64;
+        let mut d = Self::new(
+            ctx,
+            Vec::new(),
+            Source::Host {
+                points,
+                chunk,
+                resident,
+                scratch,
+            },
+            total,
+            workgroups,
+        )?;
+        d.ensure_partials(n_resident.max(1))?;
+        Ok(d)
+    }
+
+    /// EM statistics over feature chunks that the caller hands in one at a time
+    /// ([`GpuEmData::accumulate_chunk`]), e.g. the slabs of a streamed feature pass.
+    ///
+    /// # Errors
+    /// GPU failures.
+    pub fn external(ctx: &'a Context, workgroups: u32) -> Result<Self, GpuError> {
+        Self::new(ctx, Vec::new(), Source::External, 0.0, workgroups)
+    }
+
+    fn ensure_partials(&mut self, dispatches: usize) -> Result<(), GpuError> {
+        let stats = (6 * MAX_GPU_COMPONENTS + 1) as u64;
+        let need = 4 * stats * self.workgroups as u64 * dispatches as u64;
+        if self.partials.size() < need {
+            self.partials = self.ctx.create_buffer(BufferDesc::gpu_only(need), "gmm: partials")?;
+        }
+        Ok(())
+    }
+
     fn new(
         ctx: &'a Context,
         chunks: Vec<(&'a Buffer, u64)>,
-        source: Source,
+        source: Source<'a>,
         total_weight: f64,
         workgroups: u32,
     ) -> Result<Self, GpuError> {
@@ -299,6 +388,8 @@ impl<'a> GpuEmData<'a> {
         match &self.source {
             Source::Points => self.chunks.iter().map(|c| c.1).sum(),
             Source::Groups { count, .. } => *count,
+            Source::Host { points, .. } => points.len() as u64,
+            Source::External => 0,
         }
     }
 
@@ -340,11 +431,8 @@ impl<'a> GpuEmData<'a> {
         Ok(&self.pipelines[&k])
     }
 
-    /// One E-step + statistics pass for the given components (shift = each mean).
-    ///
-    /// # Errors
-    /// More than [`MAX_GPU_COMPONENTS`] components, non-PD covariances, GPU failures.
-    pub fn pass(&mut self, comps: &[PassComponent]) -> Result<PassStats, GpuError> {
+    /// Validates the components and writes their records; returns K.
+    fn load_params(&mut self, comps: &[PassComponent]) -> Result<usize, GpuError> {
         let k = comps.len();
         if k == 0 || k > MAX_GPU_COMPONENTS {
             return Err(GpuError::Usage(format!(
@@ -389,86 +477,211 @@ impl<'a> GpuEmData<'a> {
                 pad1: 0.0,
             });
         }
-        let ctx = self.ctx;
-        ctx.write_buffer(&mut self.params, 0, bytemuck::cast_slice(&rec_params))?;
-        let cap = self.workgroups;
-        let stats = 6 * k + 1;
-        // (chunk, item count, workgroups, first partial slot) per dispatch.
-        let mut dispatches: Vec<(Option<usize>, u64, u32, u32)> = Vec::new();
-        let mut slots = 0u32;
-        let items: Vec<(Option<usize>, u64)> = match &self.source {
-            Source::Points => self
-                .chunks
-                .iter()
-                .enumerate()
-                .map(|(i, c)| (Some(i), c.1))
-                .collect(),
-            Source::Groups { count, .. } => vec![(None, *count)],
-        };
-        for (chunk, count) in items {
-            // Voxels are visited in pairs (estep.comp).
-            let per = if chunk.is_some() { count / 2 } else { count };
-            let g = dispatch_groups(per, cap);
-            dispatches.push((chunk, count, g, slots));
-            slots += g;
-        }
+        self.ctx
+            .write_buffer(&mut self.params, 0, bytemuck::cast_slice(&rec_params))?;
         self.pipeline(k)?;
-        let p = &self.pipelines[&k];
-        let mut rec = ctx.begin()?;
+        Ok(k)
+    }
+
+    /// One E-step + statistics pass for the given components (shift = each mean).
+    ///
+    /// # Errors
+    /// More than [`MAX_GPU_COMPONENTS`] components, non-PD covariances, GPU failures,
+    /// external data (use [`GpuEmData::accumulate_chunk`]).
+    pub fn pass(&mut self, comps: &[PassComponent]) -> Result<PassStats, GpuError> {
+        if matches!(self.source, Source::External) {
+            return Err(GpuError::Usage(
+                "external EM data: hand the chunks in with accumulate_chunk".into(),
+            ));
+        }
+        let k = self.load_params(comps)?;
+        let mut sums = vec![0.0f64; 6 * k + 1];
+        let ctx = self.ctx;
+        let b = Batch {
+            ctx,
+            pipeline: &self.pipelines[&k],
+            params: &self.params,
+            partials: &self.partials,
+            k,
+            cap: self.workgroups,
+        };
+        let timings = &mut self.timings;
+        match &mut self.source {
+            Source::Points => {
+                let items: Vec<Item<'_>> = self
+                    .chunks
+                    .iter()
+                    .map(|&(buf, n)| Item::Points(buf, n))
+                    .collect();
+                b.run(&items, timings, &mut sums)?;
+            }
+            Source::Groups { buffer, count } => {
+                b.run(&[Item::Groups(buffer, *count)], timings, &mut sums)?;
+            }
+            Source::Host {
+                points,
+                chunk,
+                resident,
+                scratch,
+            } => {
+                let items: Vec<Item<'_>> = resident
+                    .iter()
+                    .map(|buf| Item::Points(buf, buf.size() / 8))
+                    .collect();
+                b.run(&items, timings, &mut sums)?;
+                let n_chunks = points.len().div_ceil(*chunk);
+                for c in resident.len()..n_chunks {
+                    let part = &points[c * *chunk..((c + 1) * *chunk).min(points.len())];
+                    let sc = scratch.as_mut().expect("scratch exists when chunks stream");
+                    ctx.write_buffer(sc, 0, bytemuck::cast_slice(part))?;
+                    b.run(&[Item::Points(sc, part.len() as u64)], timings, &mut sums)?;
+                }
+            }
+            Source::External => unreachable!("refused above"),
+        }
+        self.passes += 1;
+        Ok(finish_sums(&sums, k))
+    }
+
+    /// Starts a pass over external chunks ([`GpuEmData::external`]): loads the components
+    /// and returns the zeroed running sums for [`GpuEmData::accumulate_chunk`].
+    ///
+    /// # Errors
+    /// As [`GpuEmData::pass`].
+    pub fn begin_external(&mut self, comps: &[PassComponent]) -> Result<Vec<f64>, GpuError> {
+        let k = self.load_params(comps)?;
+        Ok(vec![0.0; 6 * k + 1])
+    }
+
+    /// Adds the statistics of `voxels` features in `buffer` (`vec2` each) to `sums`.
+    ///
+    /// # Errors
+    /// Sums not from [`GpuEmData::begin_external`], GPU failures.
+    pub fn accumulate_chunk(
+        &mut self,
+        buffer: &Buffer,
+        voxels: u64,
+        sums: &mut [f64],
+    ) -> Result<(), GpuError> {
+        let k = (sums.len().saturating_sub(1)) / 6;
+        if k == 0 || !self.pipelines.contains_key(&k) {
+            return Err(GpuError::Usage(
+                "accumulate_chunk needs the sums of begin_external".into(),
+            ));
+        }
+        let b = Batch {
+            ctx: self.ctx,
+            pipeline: &self.pipelines[&k],
+            params: &self.params,
+            partials: &self.partials,
+            k,
+            cap: self.workgroups,
+        };
+        b.run(&[Item::Points(buffer, voxels)], &mut self.timings, sums)?;
+        self.total_weight += voxels as f64;
+        Ok(())
+    }
+
+    /// Ends a pass over external chunks.
+    pub fn end_external(&mut self, sums: &[f64]) -> PassStats {
+        self.passes += 1;
+        finish_sums(sums, (sums.len().saturating_sub(1)) / 6)
+    }
+}
+
+/// One dispatch's data: feature chunk (`vec2` per voxel, count) or weighted groups.
+enum Item<'b> {
+    Points(&'b Buffer, u64),
+    Groups(&'b Buffer, u64),
+}
+
+/// What the dispatches of one submit share.
+struct Batch<'b> {
+    ctx: &'b Context,
+    pipeline: &'b ComputePipeline,
+    params: &'b Buffer,
+    partials: &'b Buffer,
+    k: usize,
+    cap: u32,
+}
+
+impl Batch<'_> {
+    /// Dispatches `items` in one submit and adds their per-workgroup partials to `sums`, in
+    /// order (so a pass cut into several submits sums exactly as one).
+    fn run(
+        &self,
+        items: &[Item<'_>],
+        timings: &mut Timings,
+        sums: &mut [f64],
+    ) -> Result<(), GpuError> {
+        if items.is_empty() {
+            return Ok(());
+        }
+        let k = self.k;
+        let stats = 6 * k + 1;
+        let mut rec = self.ctx.begin()?;
         rec.begin_pass("gmm: E-step + statistics");
-        for (chunk, count, groups, first) in &dispatches {
-            let push = EstepPush {
-                count: *count as u32,
-                out_base: *first,
+        let mut slots = 0u32;
+        for it in items {
+            let (pts, grp, count, per) = match it {
+                // Voxels are visited in pairs (estep.comp).
+                Item::Points(b, n) => (*b, self.params, *n, *n / 2),
+                Item::Groups(b, n) => (self.params, *b, *n, *n),
             };
-            let (pts, grp) = match (&self.source, chunk) {
-                (Source::Points, Some(i)) => (self.chunks[*i].0, &self.params),
-                (Source::Groups { buffer, .. }, _) => (&self.params, buffer),
-                _ => unreachable!("points always come with a chunk"),
+            let groups = dispatch_groups(per, self.cap);
+            let push = EstepPush {
+                count: count as u32,
+                out_base: slots,
             };
             rec.dispatch(
-                p,
+                self.pipeline,
                 &[
                     Bind::Buffer(pts),
                     Bind::Buffer(grp),
                     Bind::Range(
-                        &self.params,
+                        self.params,
                         0,
                         (std::mem::size_of::<ComponentGpu>() * k) as u64,
                     ),
-                    Bind::Buffer(&self.partials),
+                    Bind::Buffer(self.partials),
                 ],
                 bytemuck::bytes_of(&push),
-                [*groups, 1, 1],
+                [groups, 1, 1],
             )?;
+            slots += groups;
         }
         rec.end_pass();
         let t = rec.submit()?;
-        self.timings.passes.extend(t.passes);
-        self.passes += 1;
-        let bytes = ctx.read_buffer(&self.partials, 0, 4 * stats as u64 * slots as u64)?;
+        timings.passes.extend(t.passes);
+        let bytes = self
+            .ctx
+            .read_buffer(self.partials, 0, 4 * stats as u64 * slots as u64)?;
         let vals: &[f32] = bytemuck::cast_slice(&bytes);
-        let mut sums = vec![0.0f64; stats];
         for slot in vals.chunks_exact(stats) {
             for (acc, v) in sums.iter_mut().zip(slot) {
                 *acc += *v as f64;
             }
         }
-        let mut out = PassStats {
-            n: vec![0.0; k],
-            s: vec![[0.0; 2]; k],
-            m: vec![[0.0; 3]; k],
-            // The shader sums log₂ p(x).
-            loglik: sums[6 * k] * std::f64::consts::LN_2,
-        };
-        for j in 0..k {
-            let o = 6 * j;
-            out.n[j] = sums[o];
-            out.s[j] = [sums[o + 1], sums[o + 2]];
-            out.m[j] = [sums[o + 3], sums[o + 4], sums[o + 5]];
-        }
-        Ok(out)
+        Ok(())
     }
+}
+
+/// Raw sums of `6K + 1` values to [`PassStats`].
+fn finish_sums(sums: &[f64], k: usize) -> PassStats {
+    let mut out = PassStats {
+        n: vec![0.0; k],
+        s: vec![[0.0; 2]; k],
+        m: vec![[0.0; 3]; k],
+        // The shader sums log₂ p(x).
+        loglik: sums[6 * k] * std::f64::consts::LN_2,
+    };
+    for j in 0..k {
+        let o = 6 * j;
+        out.n[j] = sums[o];
+        out.s[j] = [sums[o + 1], sums[o + 2]];
+        out.m[j] = [sums[o + 3], sums[o + 4], sums[o + 5]];
+    }
+    out
 }
 
 /// [`crate::gmm::EmData`] whose E-step and sufficient statistics (every EM iteration) run on

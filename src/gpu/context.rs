@@ -327,6 +327,10 @@ pub(crate) struct Live {
     pub(crate) images: AtomicU64,
     pub(crate) pipelines: AtomicU64,
     pub(crate) command_buffers: AtomicU64,
+    /// Bytes of device memory held by live buffers and images.
+    pub(crate) bytes: AtomicU64,
+    /// Most bytes held at once since creation or the last [`Context::reset_peak_memory`].
+    pub(crate) peak_bytes: AtomicU64,
 }
 
 impl Live {
@@ -823,6 +827,23 @@ impl Context {
     /// Command buffers allocated and not yet freed.
     pub fn live_command_buffers(&self) -> u64 {
         self.core.live.command_buffers.load(Ordering::SeqCst)
+    }
+
+    /// Bytes of device memory the live buffers and images hold now.
+    pub fn device_bytes(&self) -> u64 {
+        self.core.live.bytes.load(Ordering::SeqCst)
+    }
+
+    /// Most bytes of device memory held at once since the context was created or
+    /// [`Context::reset_peak_memory`] last ran.
+    pub fn peak_device_bytes(&self) -> u64 {
+        self.core.live.peak_bytes.load(Ordering::SeqCst)
+    }
+
+    /// Starts a new peak of [`Context::peak_device_bytes`] at what is held now.
+    pub fn reset_peak_memory(&self) {
+        let now = self.device_bytes();
+        self.core.live.peak_bytes.store(now, Ordering::SeqCst);
     }
 
     /// Allocations the allocator still holds (0 once every buffer and image is dropped).

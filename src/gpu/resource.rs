@@ -430,7 +430,8 @@ fn allocate(
     location: MemoryLocation,
     linear: bool,
 ) -> Result<Allocation> {
-    core.allocator()?
+    let a = core
+        .allocator()?
         .allocate(&AllocationCreateDesc {
             name,
             requirements,
@@ -442,11 +443,15 @@ fn allocate(
             name: name.into(),
             bytes: requirements.size,
             source,
-        })
+        })?;
+    let now = core.live.bytes.fetch_add(a.size(), Ordering::SeqCst) + a.size();
+    core.live.peak_bytes.fetch_max(now, Ordering::SeqCst);
+    Ok(a)
 }
 
 /// Returns an allocation to the allocator (logs, never fails: used on teardown paths).
 fn free_allocation(core: &Core, a: Allocation, name: &str) {
+    core.live.bytes.fetch_sub(a.size(), Ordering::SeqCst);
     match core.allocator() {
         Ok(mut al) => {
             if let Err(e) = al.free(a) {

@@ -48,6 +48,14 @@ pub fn describe(path: &Path, opts: &OpenOptions) -> Result<Description> {
         invalid: InvalidPolicy::Mask,
         ..opts.clone()
     };
+    if header.steps == 1 && super::slab::why_not_streamed(&header).is_none() {
+        let values = streamed_values(path, &counting).map_err(|e| e.to_string());
+        return Ok(Description {
+            header,
+            values,
+            commands: VOLUME_COMMANDS.to_vec(),
+        });
+    }
     let values = match super::load(&header, &counting) {
         Ok(vols) => {
             let mut lo = f64::INFINITY;
@@ -79,6 +87,30 @@ pub fn describe(path: &Path, opts: &OpenOptions) -> Result<Description> {
         header,
         values,
         commands,
+    })
+}
+
+/// Value range and invalid voxels of a streamable file, a slab at a time.
+fn streamed_values(path: &Path, opts: &OpenOptions) -> Result<Values> {
+    let mut src = super::open_slabs(path, opts)?;
+    let [nx, ny, nz] = src.dims();
+    let layers = ((1usize << 22) / (nx * ny).max(1)).clamp(1, nz.max(1));
+    let (mut lo, mut hi, mut invalid) = (f64::INFINITY, f64::NEG_INFINITY, 0u64);
+    let mut z0 = 0;
+    while z0 < nz {
+        let z1 = (z0 + layers).min(nz);
+        let s = src.read_layers(z0, z1)?;
+        let (a, b) = s.value_range();
+        lo = lo.min(a);
+        hi = hi.max(b);
+        invalid += s.invalid_count() as u64;
+        z0 = z1;
+    }
+    Ok(Values {
+        range: (lo <= hi).then_some((lo, hi)),
+        invalid,
+        invalid_per_step: vec![invalid],
+        voxels: (nx * ny * nz) as u64,
     })
 }
 

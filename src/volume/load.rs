@@ -199,6 +199,29 @@ fn position(src: &DataSource) -> Result<(BufReader<File>, u64)> {
     Ok((r, len.saturating_sub(pos)))
 }
 
+/// Byte position in `src.path` where its stream starts (after `offset` and `line skip`).
+///
+/// # Errors
+/// Missing files, an offset past the end, too few lines to skip.
+pub(crate) fn stream_start(src: &DataSource) -> Result<u64> {
+    let (mut r, _) = position(src)?;
+    r.stream_position().map_err(|e| io_err(&src.path, e))
+}
+
+/// A forward decoder of the compressed stream of `src`, positioned at its start (`skip`
+/// not yet applied).
+///
+/// # Errors
+/// As [`stream_start`].
+pub(crate) fn decoder(src: &DataSource, enc: Encoding) -> Result<Box<dyn Read>> {
+    let (r, _) = position(src)?;
+    Ok(match enc {
+        Encoding::Gzip => Box::new(MultiGzDecoder::new(r)),
+        Encoding::Bzip2 => Box::new(bzip2::read::MultiBzDecoder::new(r)),
+        _ => Box::new(ZlibDecoder::new(r)),
+    })
+}
+
 /// Appends `share` bytes of voxels from `src` to `out`.
 fn read_source<T: Elem>(
     src: &DataSource,
@@ -403,7 +426,7 @@ fn read_tail<T: Elem>(
     Ok(())
 }
 
-fn corrupt(p: &Path, what: &str, e: std::io::Error) -> VolumeError {
+pub(crate) fn corrupt(p: &Path, what: &str, e: std::io::Error) -> VolumeError {
     if e.kind() == std::io::ErrorKind::InvalidInput || e.kind() == std::io::ErrorKind::InvalidData {
         VolumeError::format(
             p.display().to_string(),
@@ -454,7 +477,7 @@ fn read_bounded<T: Elem>(
 }
 
 /// NIfTI scaling: value = slope · stored + inter, into F32 or F64 (`to`).
-fn scale(data: VoxelData, slope: f64, inter: f64, to: VoxelType) -> VoxelData {
+pub(crate) fn scale(data: VoxelData, slope: f64, inter: f64, to: VoxelType) -> VoxelData {
     fn go<T: Elem>(v: Vec<T>, slope: f64, inter: f64, to: VoxelType) -> VoxelData {
         if to == VoxelType::F32 {
             VoxelData::F32(
@@ -479,7 +502,7 @@ fn scale(data: VoxelData, slope: f64, inter: f64, to: VoxelType) -> VoxelData {
 }
 
 /// Rejects NaN/Inf voxels, naming how many and the first one.
-fn check_finite(name: &str, data: &VoxelData, dims: [usize; 3]) -> Result<()> {
+pub(crate) fn check_finite(name: &str, data: &VoxelData, dims: [usize; 3]) -> Result<()> {
     fn scan<T: Elem>(v: &[T]) -> (u64, Option<usize>) {
         let mut count = 0u64;
         let mut first = None;

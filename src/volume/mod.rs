@@ -48,6 +48,7 @@ pub mod nrrd;
 mod open;
 pub mod raw;
 mod resample;
+pub mod slab;
 mod text;
 pub mod vtk;
 
@@ -60,6 +61,7 @@ pub use header::{
 pub use open::{detect, load, open, open_4d, probe};
 pub use raw::{parse_dims_arg, parse_endian, parse_spacing_arg, parse_voxel_type};
 pub use resample::resample;
+pub use slab::{open_slabs, MemorySource, OwnedSource, SlabSource};
 
 /// Result alias for volume I/O.
 pub type Result<T, E = VolumeError> = std::result::Result<T, E>;

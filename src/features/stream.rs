@@ -1,0 +1,393 @@
+//! Streamed feature passes: the normalization, the histogram with its per-bin moments and
+//! atoms, and the exact log-likelihood of a mixture, computed from a [`SlabSource`] one
+//! z-slab at a time (with the ghost layers the gradient needs), on the GPU or on the CPU,
+//! with memory independent of the volume size.
+//!
+//! How it works: pass 0 reads every slab for the value range and the number of valid voxels;
+//! pass 1 finds max |∇value'| (slabs with one ghost layer on each side); pass 2 computes the
+//! features, accumulates the histogram and summarizes the atom candidates
+//! ([`AtomStream`]); pass 3 counts the candidates exactly. After EM, [`stream_loglik`] streams
+//! once more (`fitting::stream_loglik`). On the GPU the slabs go through `glsl/features/features.comp` exactly as the
+//! in-core path cuts them (`features::gpu`), and the log-likelihood runs the EM kernel on each
+//! slab's features; on the CPU every voxel gets the arithmetic of
+//! [`super::compute_features_f64`]. So counts are identical to the in-core path, and moments
+//! and log-likelihood agree to f64 summation order.
+//!
+//! Validity: a slab's voxels are valid by [`Volume::validity`] (finite values); invalid
+//! voxels are left out of the range, the histogram, the atoms and the log-likelihood, and the
+//! CPU gradient takes the one-sided difference away from them, as in core.
+//!
+//! Memory (host): one slab of raw values plus about 60 bytes per slab voxel of features,
+//! the histogram (48 bytes per bin) and two atom summaries (96 bytes per bin); device: one
+//! value slab, one feature slab (8 bytes per voxel, at most one storage binding), the
+//! histogram and the EM partials. Slabs hold [`SLAB_VOXELS`] voxels on the CPU and one
+//! storage binding of features on the GPU, whatever the volume size.
+
+use std::time::Instant;
+
+use super::gpu::{stream_features_gpu, FeatureOptions};
+use super::histogram::AtomStream;
+use super::{
+    check_range, raw_layers_f64, scale_features, Atom, FeatureError, Histogram2D, Normalization,
+};
+use crate::gpu::{Buffer, Context};
+use crate::volume::{SlabSource, Volume, VoxelType};
+
+/// Voxels per CPU slab (whole layers; at least one layer).
+pub const SLAB_VOXELS: usize = 1 << 22;
+
+/// Share of the voxels an exact feature vector must hold to become an atom (the same rule as
+/// the in-core fit).
+pub const ATOM_MIN_SHARE: f64 = 1e-3;
+
+/// What to stream for.
+#[derive(Clone, Debug)]
+pub struct StreamOptions {
+    /// Histogram bins.
+    pub bins: [usize; 2],
+    /// Shared value range (default: the volume's).
+    pub value_range: Option<(f64, f64)>,
+    /// Shared gradient normalization (default: the volume's max).
+    pub gradient_max: Option<f64>,
+    /// Find the atoms of grouped EM (two more passes).
+    pub atoms: bool,
+    /// Layers per CPU slab (default: [`SLAB_VOXELS`] voxels' worth); tests force it small.
+    pub slab_layers: Option<usize>,
+    /// Upper bound on one GPU slab's feature bytes (as `FeatureOptions::max_slab_bytes`).
+    pub max_slab_bytes: Option<u64>,
+    /// Workgroups of the GPU feature passes.
+    pub workgroups: u32,
+}
+
+impl Default for StreamOptions {
+    fn default() -> Self {
+        Self {
+            bins: [256, 256],
+            value_range: None,
+            gradient_max: None,
+            atoms: true,
+            slab_layers: None,
+            max_slab_bytes: None,
+            workgroups: FeatureOptions::default().workgroups,
+        }
+    }
+}
+
+/// Where the time of the streamed passes went (wall seconds).
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct StreamTimes {
+    /// Reading and decoding slabs (all passes).
+    pub read: f64,
+    /// Value range and gradient maximum (passes 0 and 1, reads excluded).
+    pub features: f64,
+    /// Features and histogram (pass 2, reads and atom summaries excluded).
+    pub histogram: f64,
+    /// Atom summary and exact counts (pass 2's summaries and pass 3, reads excluded).
+    pub atoms: f64,
+    /// GPU milliseconds of the feature passes (timestamp queries; 0 on the CPU).
+    pub gpu_ms: f64,
+    /// Passes over the volume.
+    pub passes: u32,
+}
+
+/// Results of [`stream_histogram`].
+#[derive(Clone, Debug)]
+pub struct Streamed {
+    /// The normalization.
+    pub norm: Normalization,
+    /// The histogram with per-bin moments.
+    pub hist: Histogram2D,
+    /// The atoms (empty unless asked).
+    pub atoms: Vec<Atom>,
+    /// Valid voxels.
+    pub voxels: u64,
+    /// Slabs per pass.
+    pub slabs: usize,
+    /// Where the time went.
+    pub times: StreamTimes,
+}
+
+/// A source that times its reads.
+pub(crate) struct Timed<'s> {
+    pub(crate) inner: &'s mut dyn SlabSource,
+    pub(crate) seconds: f64,
+}
+
+impl SlabSource for Timed<'_> {
+    fn dims(&self) -> [usize; 3] {
+        self.inner.dims()
+    }
+    fn spacing(&self) -> [f64; 3] {
+        self.inner.spacing()
+    }
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+    fn voxel_type(&self) -> VoxelType {
+        self.inner.voxel_type()
+    }
+    fn kind(&self) -> &'static str {
+        self.inner.kind()
+    }
+    fn in_core(&self) -> bool {
+        self.inner.in_core()
+    }
+    fn read_layers(&mut self, z0: usize, z1: usize) -> crate::volume::Result<Volume> {
+        let t = Instant::now();
+        let r = self.inner.read_layers(z0, z1);
+        self.seconds += t.elapsed().as_secs_f64();
+        r
+    }
+}
+
+/// Layers per CPU slab for `dims`.
+pub fn cpu_slab_layers(dims: [usize; 3], forced: Option<usize>) -> usize {
+    let layer = (dims[0] * dims[1]).max(1);
+    forced
+        .unwrap_or(SLAB_VOXELS / layer)
+        .clamp(1, dims[2].max(1))
+}
+
+/// Pass 0: value range over the valid voxels and their number.
+fn range_pass(src: &mut Timed<'_>, layers: usize) -> Result<(f64, f64, u64), FeatureError> {
+    let nz = src.dims()[2];
+    let (mut lo, mut hi, mut valid) = (f64::INFINITY, f64::NEG_INFINITY, 0u64);
+    let mut z0 = 0;
+    while z0 < nz {
+        let z1 = (z0 + layers).min(nz);
+        let s = src.read_layers(z0, z1)?;
+        let (a, b) = s.value_range();
+        lo = lo.min(a);
+        hi = hi.max(b);
+        valid += (s.len() - s.invalid_count()) as u64;
+        z0 = z1;
+    }
+    Ok((lo, hi, valid))
+}
+
+/// Each CPU slab of a pass: (slab volume with ghosts, its validity, bz0, z0, z1).
+pub(crate) fn cpu_slabs(
+    src: &mut Timed<'_>,
+    layers: usize,
+    mut f: impl FnMut(&Volume, Option<&[bool]>, usize, usize, usize) -> Result<(), FeatureError>,
+) -> Result<usize, FeatureError> {
+    let nz = src.dims()[2];
+    let mut z0 = 0;
+    let mut n = 0;
+    while z0 < nz {
+        let z1 = (z0 + layers).min(nz);
+        let (bz0, bz1) = (z0.saturating_sub(1), (z1 + 1).min(nz));
+        let s = src.read_layers(bz0, bz1)?;
+        let valid = s.validity();
+        f(&s, valid.as_deref(), bz0, z0, z1)?;
+        z0 = z1;
+        n += 1;
+    }
+    Ok(n)
+}
+
+/// The valid voxels' features of layers `[z0, z1)` of a slab (see [`raw_layers_f64`]), as f64
+/// and as f32 (the in-core host copy).
+pub(crate) fn slab_features(
+    s: &Volume,
+    valid: Option<&[bool]>,
+    bz0: usize,
+    z0: usize,
+    z1: usize,
+    nz: usize,
+    norm: &Normalization,
+) -> Vec<[f64; 2]> {
+    let (vals, grad, _) = raw_layers_f64(s, valid, bz0, z0, z1, nz, norm.vmin, norm.vmax);
+    let feats = scale_features(&vals, &grad, norm);
+    match valid {
+        None => feats,
+        Some(m) => {
+            let off = (z0 - bz0) * s.dims[0] * s.dims[1];
+            feats
+                .into_iter()
+                .enumerate()
+                .filter(|(i, _)| m[off + i])
+                .map(|(_, x)| x)
+                .collect()
+        }
+    }
+}
+
+pub(crate) fn to_f32(f: &[[f64; 2]]) -> Vec<[f32; 2]> {
+    f.iter().map(|x| [x[0] as f32, x[1] as f32]).collect()
+}
+
+/// Reads a device feature slab back.
+pub(crate) fn read_slab(ctx: &Context, buf: &Buffer, voxels: u64) -> Result<Vec<[f32; 2]>, FeatureError> {
+    let bytes = ctx.read_buffer(buf, 0, 8 * voxels)?;
+    Ok(bytemuck::cast_slice::<u8, f32>(&bytes)
+        .chunks_exact(2)
+        .map(|p| [p[0], p[1]])
+        .collect())
+}
+
+pub(crate) fn gpu_opts(o: &StreamOptions, bins: Option<[usize; 2]>, gmax: Option<f64>) -> FeatureOptions {
+    FeatureOptions {
+        bins,
+        image: None,
+        keep_features: false,
+        value_range: None,
+        gradient_max: gmax,
+        workgroups: o.workgroups,
+        max_slab_bytes: o.max_slab_bytes,
+    }
+}
+
+/// Streams `src` for its normalization, histogram and atoms, on the GPU (`ctx`) or the CPU
+/// (see the module docs).
+///
+/// # Errors
+/// Read errors, a constant volume or bad range, GPU failures.
+pub fn stream_histogram(
+    ctx: Option<&Context>,
+    src: &mut dyn SlabSource,
+    o: &StreamOptions,
+) -> Result<Streamed, FeatureError> {
+    let mut src = Timed {
+        inner: src,
+        seconds: 0.0,
+    };
+    let dims = src.dims();
+    let nz = dims[2];
+    let layers = cpu_slab_layers(dims, o.slab_layers);
+    let mut times = StreamTimes::default();
+    let t0 = Instant::now();
+    let (lo, hi, voxels) = range_pass(&mut src, layers)?;
+    let (lo, hi) = match o.value_range {
+        Some((a, b)) => check_range(src.name(), a, b)?,
+        None => check_range(src.name(), lo, hi)?,
+    };
+    times.passes = 1;
+    let mut atoms = o.atoms.then(|| AtomStream::new(voxels, o.bins));
+    let (norm, hist, slabs);
+    match ctx {
+        Some(c) => {
+            // Pass 1 (gradient max) and pass 2 run in one call; the atom summary reads each
+            // slab's features back.
+            let tp = Instant::now();
+            let mut atom_s = 0.0;
+            let mut sum = |ctx: &Context, b: &Buffer, _first: u64, n: u64| {
+                if let Some(a) = atoms.as_mut() {
+                    let t = Instant::now();
+                    a.summarize(&read_slab(ctx, b, n)?);
+                    atom_s += t.elapsed().as_secs_f64();
+                }
+                Ok(())
+            };
+            let g = stream_features_gpu(
+                c,
+                &mut src,
+                &gpu_opts(o, Some(o.bins), o.gradient_max),
+                lo,
+                hi,
+                Some(&mut sum),
+            )?;
+            times.passes += if o.gradient_max.is_some() { 1 } else { 2 };
+            times.gpu_ms += g.timings.total_ms();
+            times.histogram = tp.elapsed().as_secs_f64() - atom_s;
+            times.atoms = atom_s;
+            norm = g.norm;
+            hist = g.histogram.unwrap_or_else(|| Histogram2D::new(o.bins));
+            slabs = g.slabs;
+            if let Some(a) = atoms.as_mut() {
+                a.end_summary();
+                let t = Instant::now();
+                let mut count = |ctx: &Context, b: &Buffer, _first: u64, n: u64| {
+                    a.count(&read_slab(ctx, b, n)?);
+                    Ok(())
+                };
+                let g2 = stream_features_gpu(
+                    c,
+                    &mut src,
+                    &gpu_opts(o, None, Some(norm.gmax)),
+                    lo,
+                    hi,
+                    Some(&mut count),
+                )?;
+                times.passes += 1;
+                times.gpu_ms += g2.timings.total_ms();
+                times.atoms += t.elapsed().as_secs_f64();
+            }
+        }
+        None => {
+            let gmax = match o.gradient_max {
+                Some(g) => g,
+                None => {
+                    let mut m = 0.0f64;
+                    cpu_slabs(&mut src, layers, |s, v, bz0, z0, z1| {
+                        m = m.max(raw_layers_f64(s, v, bz0, z0, z1, nz, lo, hi).2);
+                        Ok(())
+                    })?;
+                    times.passes += 1;
+                    m
+                }
+            };
+            times.features = t0.elapsed().as_secs_f64();
+            norm = Normalization {
+                vmin: lo,
+                vmax: hi,
+                gmax,
+            };
+            let tp = Instant::now();
+            let mut h = Histogram2D::new(o.bins);
+            let mut atom_s = 0.0;
+            slabs = cpu_slabs(&mut src, layers, |s, v, bz0, z0, z1| {
+                let f = slab_features(s, v, bz0, z0, z1, nz, &norm);
+                for x in &f {
+                    h.add(*x, 1.0);
+                }
+                if let Some(a) = atoms.as_mut() {
+                    let t = Instant::now();
+                    a.summarize(&to_f32(&f));
+                    atom_s += t.elapsed().as_secs_f64();
+                }
+                Ok(())
+            })?;
+            times.passes += 1;
+            times.histogram = tp.elapsed().as_secs_f64() - atom_s;
+            times.atoms = atom_s;
+            hist = h;
+            if let Some(a) = atoms.as_mut() {
+                a.end_summary();
+                let t = Instant::now();
+                cpu_slabs(&mut src, layers, |s, v, bz0, z0, z1| {
+                    a.count(&to_f32(&slab_features(s, v, bz0, z0, z1, nz, &norm)));
+                    Ok(())
+                })?;
+                times.passes += 1;
+                times.atoms += t.elapsed().as_secs_f64();
+            }
+        }
+    }
+    if ctx.is_some() {
+        times.features = (t0.elapsed().as_secs_f64() - times.histogram - times.atoms).max(0.0);
+    }
+    let atoms = atoms
+        .map(|a| a.finish(ATOM_MIN_SHARE * voxels as f64))
+        .unwrap_or_default();
+    // Reads are part of every pass: report them apart.
+    let read = src.seconds;
+    let total = t0.elapsed().as_secs_f64();
+    let busy = times.features + times.histogram + times.atoms;
+    if busy > 0.0 {
+        let f = ((total - read) / busy).max(0.0);
+        times.features *= f;
+        times.histogram *= f;
+        times.atoms *= f;
+    }
+    times.read = read;
+    Ok(Streamed {
+        norm,
+        hist,
+        atoms,
+        voxels,
+        slabs,
+        times,
+    })
+}
+
