@@ -13,22 +13,23 @@
 use std::ops::ControlFlow;
 use std::time::Instant;
 
+use crate::features::gpu::stream_features_gpu;
 use crate::features::gpu::{compute_features_gpu, slab_layers, FeatureOptions, GpuFeatures};
+use crate::features::stream::{
+    cpu_slab_layers, cpu_slabs, gpu_opts, read_slab, slab_features, stream_histogram, to_f32,
+    StreamOptions, Streamed, Timed,
+};
 use crate::features::{
     compute_features_f64, find_atoms, Atom, FeatureError, Histogram2D, Normalization,
 };
-use crate::features::gpu::stream_features_gpu;
 use crate::gmm::gpu::{GpuEm, GpuEmData, PassComponent, MAX_GPU_COMPONENTS};
 use crate::gmm::model::{FeatureSpace, FitInfo, Model};
 use crate::gmm::{
     add_components, greedy_em, EmData, EmValidParams, GmmError, GreedyResult, GreedyTarget,
     GroupedData, Mixture, PointData, Progress,
 };
-use crate::gpu::{Context, Format};
-use crate::features::stream::{stream_histogram, Streamed,
-    cpu_slab_layers, cpu_slabs, gpu_opts, read_slab, slab_features, to_f32, StreamOptions, Timed,
-};
 use crate::gpu::Buffer;
+use crate::gpu::{Context, Format};
 use crate::volume::{MemorySource, SlabSource, Volume};
 
 /// Errors of fitting a volume.
@@ -699,7 +700,10 @@ pub fn stream_loglik(
             let (mut sum, mut n) = (0.0, 0u64);
             let mut add = |ctx: &Context, b: &Buffer, _first: u64, k: u64| {
                 let pts = read_slab(ctx, b, k)?;
-                sum += PointData::new(&pts, None).map_err(gmm)?.set_fixed(mix).map_err(gmm)?
+                sum += PointData::new(&pts, None)
+                    .map_err(gmm)?
+                    .set_fixed(mix)
+                    .map_err(gmm)?
                     * pts.len() as f64;
                 n += k;
                 Ok(())

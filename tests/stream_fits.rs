@@ -1,4 +1,4 @@
-//! Streamed fits against the in-core path (docs/features.md#streaming): normalization,
+//! Streamed fits against the in-core path (docs/formats.md#streaming): normalization,
 //! histogram (counts exact, moments ≤ 1e-9 relative), atoms and the exact log-likelihood
 //! (≤ 1e-9 relative), with slabs forced small so that several slabs and their ghost layers
 //! are exercised, on the CPU and on the GPU; streamed voxel EM against in-core voxel EM; the
@@ -128,12 +128,16 @@ fn cpu_streamed_equals_in_core() {
         assert!(rel(ll, sl) <= 1e-9, "loglik {ll} vs {sl}");
     }
     // The atom volume must actually have atoms, or the comparison above proves little.
-    let vol = atom_volume([40, 33, 29], 1);
-    let s = stream_histogram(None, &mut MemorySource(&vol), &StreamOptions {
-        bins: [32, 24],
-        slab_layers: Some(2),
-        ..Default::default()
-    })
+    let vol = atom_volume([25, 20, 17], 2);
+    let s = stream_histogram(
+        None,
+        &mut MemorySource(&vol),
+        &StreamOptions {
+            bins: [32, 24],
+            slab_layers: Some(1),
+            ..Default::default()
+        },
+    )
     .expect("stream");
     assert!(!s.atoms.is_empty(), "test volume has atoms");
 }
@@ -145,7 +149,10 @@ fn gpu_streamed_equals_in_core() {
     let ctx = support::gpu();
     for (vol, slab_bytes) in [
         (atom_volume([40, 33, 29], 4), 8 * 40 * 33 * 3u64),
-        (random_volume([31, 26, 23], [0.8, 1.0, 1.7], 5), 8 * 31 * 26 * 5),
+        (
+            random_volume([31, 26, 23], [0.8, 1.0, 1.7], 5),
+            8 * 31 * 26 * 5,
+        ),
     ] {
         let bins = [32, 24];
         let g = compute_features_gpu(
@@ -223,8 +230,8 @@ fn gpu_streamed_voxel_em_equals_in_core() {
         .expect("in-core")
         .pass(&comps)
         .expect("pass");
-    let mut sd = GpuEmData::from_host_points(&ctx, &host, chunk, 8 * chunk as u64, 64)
-        .expect("streamed");
+    let mut sd =
+        GpuEmData::from_host_points(&ctx, &host, chunk, 8 * chunk as u64, 64).expect("streamed");
     let b = sd.pass(&comps).expect("streamed pass");
     assert_eq!(a, b, "streamed statistics equal in-core ones bit for bit");
     drop(sd);
@@ -307,16 +314,21 @@ fn slab_sources_equal_full_load() {
             write(dir.path(), &format!("v{tag}.nhdr"), h.as_bytes()),
             "memory-mapped",
         ));
-        let mut attached =
-            (nrrd_header(vol.dims, volume::VoxelType::U16, e, "raw", vol.spacing) + "\n")
-                .into_bytes();
-        attached.extend_from_slice(&raw);
-        cases.push((write(dir.path(), &format!("a{tag}.nrrd"), &attached), "memory-mapped"));
-        let mut gz = (nrrd_header(vol.dims, volume::VoxelType::U16, e, "gzip", vol.spacing)
+        let mut attached = (nrrd_header(vol.dims, volume::VoxelType::U16, e, "raw", vol.spacing)
             + "\n")
             .into_bytes();
+        attached.extend_from_slice(&raw);
+        cases.push((
+            write(dir.path(), &format!("a{tag}.nrrd"), &attached),
+            "memory-mapped",
+        ));
+        let mut gz = (nrrd_header(vol.dims, volume::VoxelType::U16, e, "gzip", vol.spacing) + "\n")
+            .into_bytes();
         gz.extend_from_slice(&gzip(&raw));
-        cases.push((write(dir.path(), &format!("g{tag}.nrrd"), &gz), "gzip stream"));
+        cases.push((
+            write(dir.path(), &format!("g{tag}.nrrd"), &gz),
+            "gzip stream",
+        ));
     }
     let ascii = nrrd_header(
         vol.dims,
@@ -326,7 +338,10 @@ fn slab_sources_equal_full_load() {
         vol.spacing,
     ) + "\n"
         + &support::formats::to_ascii(&vol.data);
-    cases.push((write(dir.path(), "t.nrrd", ascii.as_bytes()), "loaded in core"));
+    cases.push((
+        write(dir.path(), "t.nrrd", ascii.as_bytes()),
+        "loaded in core",
+    ));
     let want: Vec<f64> = (0..vol.len()).map(|i| vol.value_f64(i)).collect();
     for (path, kind) in cases {
         let full = volume::open(&path, &OpenOptions::default()).expect("full load");

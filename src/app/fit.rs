@@ -12,10 +12,10 @@ use crate::app::common::{
     finish_gpu, maybe_gpu, peak_rss_bytes, progress_bar, report, write_png, DeviceChoice, Global,
 };
 use voxmix::features::stream::StreamOptions;
-use voxmix::volume;
 use voxmix::fitting::{self, FitOutcome, FitSpec, PrepareOptions, Prepared};
 use voxmix::gmm::model::Model;
 use voxmix::gmm::{Criterion, GreedyTarget};
+use voxmix::volume;
 
 /// `voxmix fit`.
 #[derive(Args, Debug, Clone)]
@@ -157,11 +157,7 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
     let gpu = cli.device_choice()? != DeviceChoice::Cpu;
     if spec.method == fitting::Method::Voxels {
         let h = volume::probe(&a.vol.volume, &opts)?;
-        let need = voxel_em_host_bytes(
-            h.voxels_per_step(),
-            h.voxel_type.size() as u64,
-            gpu,
-        );
+        let need = voxel_em_host_bytes(h.voxels_per_step(), h.voxel_type.size() as u64, gpu);
         if let Some(avail) = available_memory() {
             if need > avail {
                 bail!(
@@ -234,9 +230,11 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
         j["device_setup"] = serde_json::json!(t_device);
         j["other"] = serde_json::json!((other - t_device).max(0.0));
         f.extra.insert("seconds_parts".into(), j);
-        f.extra.insert("input".into(), serde_json::json!(source_kind));
+        f.extra
+            .insert("input".into(), serde_json::json!(source_kind));
         if let Some(r) = peak_rss_bytes() {
-            f.extra.insert("peak_rss_bytes".into(), serde_json::json!(r));
+            f.extra
+                .insert("peak_rss_bytes".into(), serde_json::json!(r));
         }
         if let Some(c) = &ctx {
             f.extra.insert(

@@ -128,7 +128,10 @@ pub(crate) fn run(a: &InfoArgs) -> Result<()> {
             .map(|b| format!("; {} of host memory available", human_bytes(b)))
             .unwrap_or_default()
     );
-    println!("needs (host / device; GPU slabs of one {} storage binding):", human_bytes(BINDING));
+    println!(
+        "needs (host / device; GPU slabs of one {} storage binding):",
+        human_bytes(BINDING)
+    );
     for x in &needs {
         let over = match avail {
             Some(b) if x.host > b => " — more host memory than available",

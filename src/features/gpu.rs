@@ -288,8 +288,7 @@ pub fn stream_features_gpu(
 ) -> Result<GpuFeatures, FeatureError> {
     if opts.keep_features {
         return Err(FeatureError::TooLarge(
-            "stream_features_gpu keeps no per-voxel features; hand them on through on_slab"
-                .into(),
+            "stream_features_gpu keeps no per-voxel features; hand them on through on_slab".into(),
         ));
     }
     let p = plan(ctx, src.dims(), src.name(), opts)?;
@@ -301,7 +300,11 @@ pub fn stream_features_gpu(
 ///
 /// # Errors
 /// A layer too large for one storage binding.
-pub fn slab_layers(ctx: &Context, dims: [usize; 3], opts: &FeatureOptions) -> Result<usize, FeatureError> {
+pub fn slab_layers(
+    ctx: &Context,
+    dims: [usize; 3],
+    opts: &FeatureOptions,
+) -> Result<usize, FeatureError> {
     let o = FeatureOptions {
         keep_features: false,
         image: None,

@@ -218,7 +218,11 @@ pub(crate) fn to_f32(f: &[[f64; 2]]) -> Vec<[f32; 2]> {
 }
 
 /// Reads a device feature slab back.
-pub(crate) fn read_slab(ctx: &Context, buf: &Buffer, voxels: u64) -> Result<Vec<[f32; 2]>, FeatureError> {
+pub(crate) fn read_slab(
+    ctx: &Context,
+    buf: &Buffer,
+    voxels: u64,
+) -> Result<Vec<[f32; 2]>, FeatureError> {
     let bytes = ctx.read_buffer(buf, 0, 8 * voxels)?;
     Ok(bytemuck::cast_slice::<u8, f32>(&bytes)
         .chunks_exact(2)
@@ -226,7 +230,11 @@ pub(crate) fn read_slab(ctx: &Context, buf: &Buffer, voxels: u64) -> Result<Vec<
         .collect())
 }
 
-pub(crate) fn gpu_opts(o: &StreamOptions, bins: Option<[usize; 2]>, gmax: Option<f64>) -> FeatureOptions {
+pub(crate) fn gpu_opts(
+    o: &StreamOptions,
+    bins: Option<[usize; 2]>,
+    gmax: Option<f64>,
+) -> FeatureOptions {
     FeatureOptions {
         bins,
         image: None,
@@ -390,4 +398,3 @@ pub fn stream_histogram(
         times,
     })
 }
-

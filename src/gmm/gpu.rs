@@ -289,7 +289,11 @@ impl<'a> GpuEmData<'a> {
         let chunk = chunk_voxels.max(2).min(points.len());
         let bytes = 8 * chunk as u64;
         let info = ctx.info();
-        if bytes > info.max_storage_buffer_range.min(info.max_memory_allocation_size) {
+        if bytes
+            > info
+                .max_storage_buffer_range
+                .min(info.max_memory_allocation_size)
+        {
             return Err(GpuError::Usage(format!(
                 "a feature chunk of {chunk} voxels ({bytes} bytes) exceeds one storage binding"
             )));
@@ -341,7 +345,9 @@ impl<'a> GpuEmData<'a> {
         let stats = (6 * MAX_GPU_COMPONENTS + 1) as u64;
         let need = 4 * stats * self.workgroups as u64 * dispatches as u64;
         if self.partials.size() < need {
-            self.partials = self.ctx.create_buffer(BufferDesc::gpu_only(need), "gmm: partials")?;
+            self.partials = self
+                .ctx
+                .create_buffer(BufferDesc::gpu_only(need), "gmm: partials")?;
         }
         Ok(())
     }
