@@ -10,14 +10,15 @@
 //! adds components to a given model), then evaluates the exact mean log p(x) over all voxels
 //! (on the GPU when there is one), which is what the model file records (`docs/model.md`).
 
+use std::borrow::Cow;
 use std::ops::ControlFlow;
 use std::time::Instant;
 
 use crate::features::gpu::stream_features_gpu;
 use crate::features::gpu::{compute_features_gpu, slab_layers, FeatureOptions, GpuFeatures};
 use crate::features::stream::{
-    cpu_slab_layers, cpu_slabs, gpu_opts, read_slab, slab_features, stream_histogram, to_f32,
-    StreamOptions, Streamed, Timed,
+    cpu_slab_layers, cpu_slabs, gpu_opts, keep_valid, read_slab, slab_features, stream_histogram,
+    to_f32, StreamOptions, Streamed, Timed,
 };
 use crate::features::{
     compute_features_f64, find_atoms, Atom, FeatureError, Histogram2D, Normalization,
@@ -88,12 +89,50 @@ pub struct Prepared<'c> {
     /// Voxels per feature slab on the GPU (the chunks voxel EM streams when the features
     /// stay on the host); 0 on the CPU.
     pub chunk_voxels: usize,
+    /// Which voxels are valid (x fastest); `None` when all are. Missing voxels hold (0, 0) in
+    /// `host` and take no part in the histogram, the atoms, the fit or the log-likelihood.
+    pub valid: Option<Vec<bool>>,
+    /// The valid voxels' features, compacted, on the GPU (GPU path with missing voxels only):
+    /// voxel EM and the GPU log-likelihood run on these.
+    pub gpu_valid: Option<GpuFeatures>,
 }
 
 impl Prepared<'_> {
     /// Takes the GPU features out (e.g. to build a render scene); `None` on the CPU path.
     pub fn take_gpu(&mut self) -> Option<GpuFeatures> {
         self.gpu.take()
+    }
+    /// Number of missing voxels (NaN/Inf or outside the mask).
+    pub fn masked(&self) -> usize {
+        self.valid
+            .as_ref()
+            .map_or(0, |m| m.iter().filter(|&&ok| !ok).count())
+    }
+    /// Number of voxels the fit uses.
+    pub fn used(&self) -> usize {
+        self.host.len() - self.masked()
+    }
+    /// The features of the valid voxels, in voxel order: what fits and log-likelihoods use.
+    pub fn points(&self) -> Cow<'_, [[f32; 2]]> {
+        match &self.valid {
+            None => Cow::Borrowed(&self.host),
+            Some(m) => Cow::Owned(
+                self.host
+                    .iter()
+                    .zip(m)
+                    .filter(|(_, &ok)| ok)
+                    .map(|(x, _)| *x)
+                    .collect(),
+            ),
+        }
+    }
+    /// The GPU features voxel EM runs on: the compacted valid ones when voxels are missing.
+    pub fn em_features(&self) -> Option<&GpuFeatures> {
+        if self.valid.is_some() {
+            self.gpu_valid.as_ref()
+        } else {
+            self.gpu.as_ref()
+        }
     }
 }
 
@@ -149,10 +188,12 @@ pub fn prepare<'c>(
                 Err(FeatureError::TooLarge(_)) if o.image.is_none() => {
                     let (lo, hi) = crate::features::value_range(vol, o.value_range)?;
                     let mut host: Vec<[f32; 2]> = Vec::with_capacity(vol.len());
-                    let mut keep = |ctx: &Context, b: &Buffer, _first: u64, n: u64| {
-                        host.extend(read_slab(ctx, b, n)?);
-                        Ok(())
-                    };
+                    // Every voxel, missing ones as (0, 0), like the in-core host copy.
+                    let mut keep =
+                        |ctx: &Context, b: &Buffer, _first: u64, n: u64, _v: Option<&[bool]>| {
+                            host.extend(read_slab(ctx, b, n)?);
+                            Ok(())
+                        };
                     let g = stream_features_gpu(
                         c,
                         &mut MemorySource(vol),
@@ -174,6 +215,9 @@ pub fn prepare<'c>(
                         seconds: t.elapsed().as_secs_f64(),
                         gpu_ms,
                         chunk_voxels,
+                        // Voxel EM streams the compacted valid points (`points`).
+                        valid: vol.validity(),
+                        gpu_valid: None,
                     });
                 }
                 Err(e) => return Err(e.into()),
@@ -184,7 +228,8 @@ pub fn prepare<'c>(
                 .clone()
                 .unwrap_or_else(|| Histogram2D::new(o.bins));
             let gpu_ms = g.timings.total_ms();
-            Ok(Prepared {
+            let valid = vol.validity();
+            let mut p = Prepared {
                 norm: g.norm,
                 hist,
                 host,
@@ -193,7 +238,17 @@ pub fn prepare<'c>(
                 seconds: t.elapsed().as_secs_f64(),
                 gpu_ms,
                 chunk_voxels,
-            })
+                valid,
+                gpu_valid: None,
+            };
+            if p.valid.is_some() {
+                let pts = p.points();
+                let g = GpuFeatures::from_points(c, vol, p.norm, &pts)?;
+                drop(pts);
+                p.gpu_valid = Some(g);
+            }
+            p.seconds = t.elapsed().as_secs_f64();
+            Ok(p)
         }
         None => {
             let f = compute_features_f64(vol, o.value_range, o.gradient_max)?;
@@ -208,6 +263,8 @@ pub fn prepare<'c>(
                 seconds: t.elapsed().as_secs_f64(),
                 gpu_ms: 0.0,
                 chunk_voxels: 0,
+                valid: f.valid,
+                gpu_valid: None,
             })
         }
     }
@@ -219,15 +276,12 @@ pub fn prepare<'c>(
 /// voxel.
 pub const ATOM_MIN_SHARE: f64 = 1e-3;
 
-/// The atoms of grouped EM on `prep`'s histogram: [`find_atoms`] over the host features at the
-/// histogram's bins, each holding at least [`ATOM_MIN_SHARE`] of the voxels (two passes over
-/// the voxels).
+/// The atoms of grouped EM on `prep`'s histogram: [`find_atoms`] over the valid voxels'
+/// features at the histogram's bins, each holding at least [`ATOM_MIN_SHARE`] of the valid
+/// voxels (two passes over the voxels).
 pub fn atoms(prep: &Prepared<'_>) -> Vec<Atom> {
-    find_atoms(
-        &prep.host,
-        prep.hist.bins,
-        ATOM_MIN_SHARE * prep.host.len() as f64,
-    )
+    let pts = prep.points();
+    find_atoms(&pts, prep.hist.bins, ATOM_MIN_SHARE * pts.len() as f64)
 }
 
 /// How to fit.
@@ -299,17 +353,18 @@ impl FitTimes {
     }
 }
 
-/// Exact mean log p(x) over all voxels: one GPU pass when there are GPU features, else the
-/// f64 CPU sum.
+/// Exact mean log p(x) over the valid voxels: one GPU pass when there are GPU features, else
+/// the f64 CPU sum.
 ///
 /// # Errors
 /// GPU and data errors.
 pub fn exact_loglik(prep: &Prepared<'_>, mix: &Mixture) -> Result<(f64, f64)> {
-    if let (Some(ctx), None) = (prep.ctx, prep.gpu.as_ref()) {
-        if mix.k() <= MAX_GPU_COMPONENTS && prep.chunk_voxels > 0 && !prep.host.is_empty() {
+    if let (Some(ctx), None) = (prep.ctx, prep.em_features()) {
+        if mix.k() <= MAX_GPU_COMPONENTS && prep.chunk_voxels > 0 && prep.used() > 0 {
+            let pts = prep.points();
             let mut d = GpuEmData::from_host_points(
                 ctx,
-                &prep.host,
+                &pts,
                 prep.chunk_voxels,
                 resident_budget(ctx),
                 256,
@@ -321,7 +376,7 @@ pub fn exact_loglik(prep: &Prepared<'_>, mix: &Mixture) -> Result<(f64, f64)> {
             return Ok((st.loglik / total, ms));
         }
     }
-    if let (Some(ctx), Some(g)) = (prep.ctx, prep.gpu.as_ref()) {
+    if let (Some(ctx), Some(g)) = (prep.ctx, prep.em_features()) {
         if mix.k() <= MAX_GPU_COMPONENTS {
             let mut d = GpuEmData::from_features(ctx, g, 256)?;
             let r = d.pass(&PassComponent::from_mixture(mix));
@@ -331,7 +386,10 @@ pub fn exact_loglik(prep: &Prepared<'_>, mix: &Mixture) -> Result<(f64, f64)> {
             return Ok((st.loglik / total, ms));
         }
     }
-    Ok((crate::gmm::exact_loglik_per_voxel(&prep.host, mix)?, 0.0))
+    Ok((
+        crate::gmm::exact_loglik_per_voxel(&prep.points(), mix)?,
+        0.0,
+    ))
 }
 
 /// Device bytes voxel EM keeps resident when it streams host features: half the device
@@ -379,14 +437,21 @@ pub fn fit(
         Vec::new()
     };
     let atoms_seconds = ta.elapsed().as_secs_f64();
+    let points = if spec.method == Method::Voxels {
+        prep.points()
+    } else {
+        Cow::Borrowed(&[][..])
+    };
     let data = FitData {
         hist: &prep.hist,
         norm: prep.norm,
         ctx: prep.ctx,
-        host: &prep.host,
-        gpu: prep.gpu.as_ref(),
+        host: &points,
+        gpu: prep.em_features(),
         atoms: split,
         chunk_voxels: prep.chunk_voxels,
+        used: prep.used() as u64,
+        masked: prep.masked() as u64,
     };
     let mut ll = |mix: &Mixture| exact_loglik(prep, mix);
     let mut out = fit_core(&data, spec, axes, progress, &mut ll)?;
@@ -424,6 +489,8 @@ pub fn fit_streamed(
         gpu: None,
         atoms: st.atoms.clone(),
         chunk_voxels: 0,
+        used: st.voxels,
+        masked: (src.len() as u64).saturating_sub(st.voxels),
     };
     let mut read = 0.0;
     let mut ll = |mix: &Mixture| {
@@ -465,6 +532,9 @@ struct FitData<'p, 'c> {
     /// Device-resident features (voxel EM in core on the GPU).
     gpu: Option<&'p GpuFeatures>,
     atoms: Vec<Atom>,
+    /// Voxels the fit and the log-likelihood use, and missing voxels left out.
+    used: u64,
+    masked: u64,
     /// Voxels per streamed chunk of voxel EM from host features.
     chunk_voxels: usize,
 }
@@ -608,6 +678,8 @@ fn fit_core(
         log_likelihood_per_voxel: exact,
         // The caller sets the end-to-end time once it knows the read and feature times.
         seconds: fit_seconds + ll_seconds,
+        voxels_used: Some(d.used),
+        voxels_masked: Some(d.masked),
         extra,
     };
     let fs = FeatureSpace {
@@ -678,8 +750,29 @@ pub fn stream_loglik(
         Some(c) if mix.k() <= MAX_GPU_COMPONENTS => {
             let mut em = GpuEmData::external(c, 256)?;
             let mut sums = em.begin_external(&PassComponent::from_mixture(mix))?;
-            let mut add = |_: &Context, b: &Buffer, _first: u64, n: u64| {
-                em.accumulate_chunk(b, n, &mut sums)?;
+            // A slab with missing voxels goes through a compacted copy of its valid ones.
+            let mut compact: Option<Buffer> = None;
+            let mut add = |ctx: &Context, b: &Buffer, _first: u64, n: u64, v: Option<&[bool]>| {
+                match v {
+                    None => em.accumulate_chunk(b, n, &mut sums)?,
+                    Some(_) => {
+                        let pts = keep_valid(read_slab(ctx, b, n)?, v);
+                        if pts.is_empty() {
+                            return Ok(());
+                        }
+                        let bytes = 8 * pts.len() as u64;
+                        let mut buf = match compact.take() {
+                            Some(c) if c.size() >= bytes => c,
+                            _ => ctx.create_buffer(
+                                crate::gpu::BufferDesc::gpu_only(8 * n),
+                                "log-likelihood: valid voxels of a slab",
+                            )?,
+                        };
+                        ctx.write_buffer(&mut buf, 0, bytemuck::cast_slice(&pts))?;
+                        em.accumulate_chunk(&buf, pts.len() as u64, &mut sums)?;
+                        compact = Some(buf);
+                    }
+                }
                 Ok(())
             };
             let g = stream_features_gpu(
@@ -698,8 +791,12 @@ pub fn stream_loglik(
         Some(c) => {
             // Beyond the GPU pass's components: the f64 CPU sum over the GPU's features.
             let (mut sum, mut n) = (0.0, 0u64);
-            let mut add = |ctx: &Context, b: &Buffer, _first: u64, k: u64| {
-                let pts = read_slab(ctx, b, k)?;
+            let mut add = |ctx: &Context, b: &Buffer, _first: u64, k: u64, v: Option<&[bool]>| {
+                let pts = keep_valid(read_slab(ctx, b, k)?, v);
+                if pts.is_empty() {
+                    return Ok(());
+                }
+                let k = pts.len() as u64;
                 sum += PointData::new(&pts, None)
                     .map_err(gmm)?
                     .set_fixed(mix)

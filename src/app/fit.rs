@@ -15,7 +15,49 @@ use voxmix::features::stream::StreamOptions;
 use voxmix::fitting::{self, FitOutcome, FitSpec, PrepareOptions, Prepared};
 use voxmix::gmm::model::Model;
 use voxmix::gmm::{Criterion, GreedyTarget};
+use voxmix::tf::opacity::{self, OpacityRule};
 use voxmix::volume;
+
+/// The initial-opacity rule on the command line.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum OpacityArg {
+    /// From the optical depth each ETF adds along a typical ray (the default).
+    Auto,
+    /// opacity = mixture weight.
+    Weight,
+}
+
+impl OpacityArg {
+    /// The library rule.
+    pub fn rule(self) -> OpacityRule {
+        match self {
+            OpacityArg::Auto => OpacityRule::default(),
+            OpacityArg::Weight => OpacityRule::Weight,
+        }
+    }
+}
+
+/// Sets the opacities of `model` (fitted to `hist` of `vol`) by `rule`.
+pub(crate) fn apply_opacity(
+    model: &mut Model,
+    hist: &voxmix::features::histogram::Histogram2D,
+    vol: &voxmix::volume::Volume,
+    rule: OpacityArg,
+) {
+    apply_opacity_grid(model, hist, vol.dims, vol.spacing, rule);
+}
+
+/// [`apply_opacity`] for a grid of `dims` voxels of `spacing` (a streamed volume).
+pub(crate) fn apply_opacity_grid(
+    model: &mut Model,
+    hist: &voxmix::features::histogram::Histogram2D,
+    dims: [usize; 3],
+    spacing: [f64; 3],
+    rule: OpacityArg,
+) {
+    let chord = opacity::mean_chord(dims, spacing);
+    opacity::apply_opacity_rule(model, hist, chord, rule.rule());
+}
 
 /// `voxmix fit`.
 #[derive(Args, Debug, Clone)]
@@ -57,6 +99,11 @@ pub struct FitArgs {
     /// its log-likelihood are unchanged.
     #[arg(long)]
     pub hide_background: bool,
+    /// Initial ETF opacities: `auto` from the optical depth each ETF adds along a typical ray
+    /// (docs/image-model.md#initial-opacity), or `weight` (opacity = mixture weight, the
+    /// paper's choice).
+    #[arg(long, value_enum, default_value = "auto")]
+    pub opacity: OpacityArg,
     /// Output model file.
     #[arg(short, long, value_name = "MODEL.json")]
     pub output: PathBuf,
@@ -172,49 +219,50 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
     }
     let ctx = maybe_gpu(cli)?;
     let t_device = t_start.elapsed().as_secs_f64();
-    let (mut out, hist, norm, source_kind) = match spec.method {
-        fitting::Method::Histogram => {
-            let tr = Instant::now();
-            let mut src = volume::open_slabs(&a.vol.volume, &opts)?;
-            let open_s = tr.elapsed().as_secs_f64();
-            let o = StreamOptions {
+    // Histogram fits stream the volume in slabs; a mask file needs the whole volume in core.
+    let streamed = spec.method == fitting::Method::Histogram && opts.mask.is_none();
+    let (mut out, hist, norm, source_kind, grid) = if streamed {
+        let tr = Instant::now();
+        let mut src = volume::open_slabs(&a.vol.volume, &opts)?;
+        let open_s = tr.elapsed().as_secs_f64();
+        let o = StreamOptions {
+            bins,
+            ..Default::default()
+        };
+        let st = fitting::prepare_streamed(ctx.as_ref(), src.as_mut(), &o)?;
+        let pb = progress_bar("fit");
+        let mut cb = report(&pb);
+        let r = fitting::fit_streamed(
+            ctx.as_ref(),
+            &st,
+            src.as_mut(),
+            &o,
+            &spec,
+            ["value", "gradient_magnitude"],
+            &mut cb,
+        );
+        pb.finish_and_clear();
+        let mut out = r?;
+        out.times.read += open_s;
+        let grid = (src.dims(), src.spacing());
+        (out, st.hist, st.norm, src.kind(), grid)
+    } else {
+        let tr = Instant::now();
+        let vol = volume::open(&a.vol.volume, &opts)?;
+        let read_s = tr.elapsed().as_secs_f64();
+        let prep = fitting::prepare(
+            ctx.as_ref(),
+            &vol,
+            &PrepareOptions {
                 bins,
                 ..Default::default()
-            };
-            let st = fitting::prepare_streamed(ctx.as_ref(), src.as_mut(), &o)?;
-            let pb = progress_bar("fit");
-            let mut cb = report(&pb);
-            let r = fitting::fit_streamed(
-                ctx.as_ref(),
-                &st,
-                src.as_mut(),
-                &o,
-                &spec,
-                ["value", "gradient_magnitude"],
-                &mut cb,
-            );
-            pb.finish_and_clear();
-            let mut out = r?;
-            out.times.read += open_s;
-            (out, st.hist, st.norm, src.kind())
-        }
-        fitting::Method::Voxels => {
-            let tr = Instant::now();
-            let vol = volume::open(&a.vol.volume, &opts)?;
-            let read_s = tr.elapsed().as_secs_f64();
-            let prep = fitting::prepare(
-                ctx.as_ref(),
-                &vol,
-                &PrepareOptions {
-                    bins,
-                    ..Default::default()
-                },
-            )?;
-            drop(vol);
-            let mut out = fit_prepared(&prep, &spec)?;
-            out.times.read = read_s;
-            (out, prep.hist.clone(), prep.norm, "loaded in core")
-        }
+            },
+        )?;
+        let grid = (vol.dims, vol.spacing);
+        drop(vol);
+        let mut out = fit_prepared(&prep, &spec)?;
+        out.times.read = read_s;
+        (out, prep.hist.clone(), prep.norm, "loaded in core", grid)
     };
     if let Some(c) = &ctx {
         finish_gpu(c)?;
@@ -253,6 +301,7 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
             );
         }
     }
+    apply_opacity_grid(&mut out.model, &picture_data.0, grid.0, grid.1, a.opacity);
     out.model.save(&a.output)?;
     let f = out.model.fit.as_ref().context("fit info")?;
     for e in &out.greedy.fit.events {
@@ -266,6 +315,13 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
     }
     if let Some(s) = &out.greedy.stopped_early {
         eprintln!("voxmix: note: {s}");
+    }
+    if let (Some(masked), Some(used)) = (f.voxels_masked, f.voxels_used) {
+        if masked > 0 {
+            eprintln!(
+                "voxmix: {masked} missing voxels (NaN/Inf or outside --mask) left out; the fit used {used}"
+            );
+        }
     }
     if let Some(p) = &a.picture {
         let name = a
@@ -302,11 +358,13 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
     Ok(())
 }
 
-/// The default fit of `render` and `view` without `--model`: histogram greedy EM with K components, or up to 8 by BIC.
+/// The default fit of `render` and `view` without `--model`: histogram greedy EM with K
+/// components, or up to 8 by BIC, opacities by `opacity`.
 pub(crate) fn fit_default(
     ctx: &voxmix::gpu::Context,
     vol: &voxmix::volume::Volume,
     k: Option<usize>,
+    opacity: OpacityArg,
 ) -> Result<Model> {
     use voxmix::gmm::EmParams;
     let prep = fitting::prepare(Some(ctx), vol, &PrepareOptions::default())?;
@@ -325,7 +383,8 @@ pub(crate) fn fit_default(
         coarse_to_fine: false,
     };
     let out = fit_prepared(&prep, &spec);
-    let out = out?;
+    let mut out = out?;
+    apply_opacity(&mut out.model, &prep.hist, vol, opacity);
     eprintln!(
         "voxmix: fitted k = {} (log-likelihood {:.5} nats/voxel)",
         out.model.components.len(),

@@ -92,6 +92,54 @@ pub struct GpuFeatures {
 }
 
 impl GpuFeatures {
+    /// Uploads host feature vectors (e.g. the valid voxels only, compacted) as per-voxel
+    /// chunks, each within one storage binding; no image, no histogram. `vol` gives dims and
+    /// spacing for messages and bookkeeping.
+    ///
+    /// # Errors
+    /// GPU failures; an empty point set.
+    pub fn from_points(
+        ctx: &Context,
+        vol: &Volume,
+        norm: Normalization,
+        points: &[[f32; 2]],
+    ) -> Result<Self, FeatureError> {
+        if points.is_empty() {
+            return Err(FeatureError::TooLarge(format!(
+                "{}: every voxel is missing (NaN/Inf or outside the mask); nothing to fit",
+                vol.source
+            )));
+        }
+        let info = ctx.info();
+        let range = info
+            .max_storage_buffer_range
+            .min(info.max_memory_allocation_size);
+        let per = ((range / 8) as usize).max(1);
+        let mut chunks = Vec::new();
+        for (c, part) in points.chunks(per).enumerate() {
+            let mut buffer = ctx.create_buffer(
+                BufferDesc::gpu_only(8 * part.len() as u64),
+                &format!("features: valid voxels {c}"),
+            )?;
+            ctx.write_buffer(&mut buffer, 0, bytemuck::cast_slice(part))?;
+            chunks.push(FeatureChunk {
+                buffer,
+                first_voxel: (c * per) as u64,
+                voxels: part.len() as u64,
+            });
+        }
+        Ok(Self {
+            dims: vol.dims,
+            spacing: vol.spacing,
+            norm,
+            slabs: chunks.len(),
+            chunks,
+            image: None,
+            histogram: None,
+            timings: Timings::default(),
+        })
+    }
+
     /// Reads the kept per-voxel features back (tests and CPU fallbacks).
     ///
     /// # Errors
@@ -226,11 +274,22 @@ fn plan(
     })
 }
 
+/// The format of the sampled feature image: the asked one, or [`Format::Rgba16Unorm`] with a
+/// validity channel (value', gradient', valid, 0) when `vol` has missing voxels, so that the
+/// ray caster can leave them out (docs/image-model.md#missing-voxels).
+pub fn feature_image_format(vol: &Volume, asked: Option<Format>) -> Option<Format> {
+    match asked {
+        Some(_) if vol.invalid_count() > 0 => Some(Format::Rgba16Unorm),
+        a => a,
+    }
+}
+
 fn make_pipeline(
     ctx: &Context,
     mode: u32,
     packed: bool,
     hist: bool,
+    valid: bool,
 ) -> gpu::Result<ComputePipeline> {
     ctx.create_pipeline(&PipelineDesc {
         name: if mode == ids::FEATURES_MODE_GRADIENT_MAX {
@@ -249,6 +308,7 @@ fn make_pipeline(
             (ids::FEATURES_SPEC_MODE, SpecValue::U32(mode)),
             (ids::FEATURES_SPEC_WRITE_PACKED, SpecValue::Bool(packed)),
             (ids::FEATURES_SPEC_WRITE_HISTOGRAM, SpecValue::Bool(hist)),
+            (ids::FEATURES_SPEC_WRITE_VALID, SpecValue::Bool(valid)),
         ],
     })
 }
@@ -263,13 +323,20 @@ pub fn compute_features_gpu(
     opts: &FeatureOptions,
 ) -> Result<GpuFeatures, FeatureError> {
     let (lo, hi) = value_range(vol, opts.value_range)?;
+    let opts = &FeatureOptions {
+        image: feature_image_format(vol, opts.image),
+        ..opts.clone()
+    };
     let p = plan(ctx, vol.dims, &vol.source, opts)?;
     run(ctx, &mut MemorySource(vol), opts, lo, hi, &p, None)
 }
 
 /// What a streamed pass hands its caller per slab: the slab's features on the device (`vec2`
-/// per voxel, valid until the callback returns), its first voxel and its voxel count.
-pub type OnSlab<'f> = dyn FnMut(&Context, &Buffer, u64, u64) -> Result<(), FeatureError> + 'f;
+/// per voxel, valid until the callback returns), its first voxel, its voxel count, and which
+/// of its voxels are valid (`None` when all are; missing voxels hold (0, 0) in the buffer and
+/// take no part in histograms, atoms or likelihoods).
+pub type OnSlab<'f> =
+    dyn FnMut(&Context, &Buffer, u64, u64, Option<&[bool]>) -> Result<(), FeatureError> + 'f;
 
 /// [`compute_features_gpu`] over a [`SlabSource`] with the value range `[lo, hi]` given (a
 /// streamed caller finds it in a pass of its own): the same slabs, kernels and results as on
@@ -327,6 +394,8 @@ fn run(
     let [nx, ny, nz] = dims;
     let layer = nx * ny;
     let h = unit_spacing_of(spacing);
+    // The caller resolved the image format (feature_image_format).
+    let image_format = opts.image;
     let groups = opts
         .workgroups
         .clamp(1, ctx.info().max_compute_workgroup_count[0]);
@@ -370,7 +439,8 @@ fn run(
     let gmax = match opts.gradient_max {
         Some(g) => g,
         None => {
-            let pipeline = make_pipeline(ctx, ids::FEATURES_MODE_GRADIENT_MAX, false, false)?;
+            let pipeline =
+                make_pipeline(ctx, ids::FEATURES_MODE_GRADIENT_MAX, false, false, false)?;
             let mut m = 0.0f64;
             for s in 0..p.slabs {
                 let (z0, z1, bz0, bz1) = slab(s);
@@ -411,24 +481,27 @@ fn run(
     let g_scale = norm.gradient_scale();
 
     // Pass 2: classify, pack, histogram.
-    let want_packed = opts.image == Some(Format::Rg16Unorm);
+    let want_packed = image_format == Some(Format::Rg16Unorm);
+    let with_valid = image_format == Some(Format::Rgba16Unorm);
     let pipeline = make_pipeline(
         ctx,
         ids::FEATURES_MODE_CLASSIFY,
-        want_packed,
+        want_packed || with_valid,
         opts.bins.is_some(),
+        with_valid,
     )?;
     let hist_words = (bins[0] * bins[1] * 12) as u64;
     let hist = ctx.create_buffer(BufferDesc::gpu_only(4 * hist_words), "features: histogram")?;
-    let packed = if want_packed {
+    let packed = if want_packed || with_valid {
+        let words = if with_valid { 2 } else { 1 };
         Some(ctx.create_buffer(
-            BufferDesc::gpu_only(4 * (p.layers_per_slab * layer) as u64),
-            "features: packed unorm16x2 slab",
+            BufferDesc::gpu_only(4 * words * (p.layers_per_slab * layer) as u64),
+            "features: packed unorm16 slab",
         )?)
     } else {
         None
     };
-    let image = match opts.image {
+    let image = match image_format {
         Some(f) => Some(ctx.create_image(
             ImageDesc {
                 extent: [nx as u32, ny as u32, nz as u32],
@@ -461,6 +534,18 @@ fn run(
         let nvox = ((z1 - z0) * layer) as u64;
         let slab_vol = src.read_layers(bz0, bz1)?;
         let vals = normalized_layers(&slab_vol, lo, hi, 0, bz1 - bz0);
+        // The validity of the slab's own layers, for the per-slab callback.
+        let own_valid = match (&on_slab, slab_vol.invalid_count()) {
+            (Some(_), n) if n > 0 => {
+                let off = (z0 - bz0) * layer;
+                Some(
+                    (off..off + nvox as usize)
+                        .map(|i| crate::features::voxel_valid(&slab_vol, i))
+                        .collect::<Vec<bool>>(),
+                )
+            }
+            _ => None,
+        };
         drop(slab_vol);
         ctx.write_buffer(&mut values, 0, bytemuck::cast_slice(&vals))?;
         let feat = if opts.keep_features {
@@ -496,13 +581,17 @@ fn run(
         rec.end_pass();
         if let Some(img) = &out.image {
             rec.begin_pass("features: copy to 3D image");
-            let src = if want_packed { packed } else { &feat };
+            let src = if want_packed || with_valid {
+                packed
+            } else {
+                &feat
+            };
             rec.copy_buffer_to_image(src, 0, img, z0 as u32, (z1 - z0) as u32);
             rec.end_pass();
         }
         out.timings.passes.extend(rec.submit()?.passes);
         if let Some(f) = on_slab.as_mut() {
-            f(ctx, &feat, (z0 * layer) as u64, nvox)?;
+            f(ctx, &feat, (z0 * layer) as u64, nvox, own_valid.as_deref())?;
         }
         if opts.keep_features {
             out.chunks.push(FeatureChunk {

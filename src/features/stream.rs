@@ -213,6 +213,19 @@ pub(crate) fn slab_features(
     }
 }
 
+/// The points of a read-back slab whose voxel is valid (`valid`: per voxel, `None` = all).
+pub(crate) fn keep_valid(points: Vec<[f32; 2]>, valid: Option<&[bool]>) -> Vec<[f32; 2]> {
+    match valid {
+        None => points,
+        Some(m) => points
+            .into_iter()
+            .zip(m)
+            .filter(|(_, &ok)| ok)
+            .map(|(p, _)| p)
+            .collect(),
+    }
+}
+
 pub(crate) fn to_f32(f: &[[f64; 2]]) -> Vec<[f32; 2]> {
     f.iter().map(|x| [x[0] as f32, x[1] as f32]).collect()
 }
@@ -268,6 +281,11 @@ pub fn stream_histogram(
     let (lo, hi, voxels) = range_pass(&mut src, layers)?;
     let (lo, hi) = match o.value_range {
         Some((a, b)) => check_range(src.name(), a, b)?,
+        None if voxels == 0 => {
+            return Err(FeatureError::AllMissing {
+                file: src.name().to_string(),
+            })
+        }
         None => check_range(src.name(), lo, hi)?,
     };
     times.passes = 1;
@@ -279,10 +297,10 @@ pub fn stream_histogram(
             // slab's features back.
             let tp = Instant::now();
             let mut atom_s = 0.0;
-            let mut sum = |ctx: &Context, b: &Buffer, _first: u64, n: u64| {
+            let mut sum = |ctx: &Context, b: &Buffer, _first: u64, n: u64, v: Option<&[bool]>| {
                 if let Some(a) = atoms.as_mut() {
                     let t = Instant::now();
-                    a.summarize(&read_slab(ctx, b, n)?);
+                    a.summarize(&keep_valid(read_slab(ctx, b, n)?, v));
                     atom_s += t.elapsed().as_secs_f64();
                 }
                 Ok(())
@@ -305,10 +323,11 @@ pub fn stream_histogram(
             if let Some(a) = atoms.as_mut() {
                 a.end_summary();
                 let t = Instant::now();
-                let mut count = |ctx: &Context, b: &Buffer, _first: u64, n: u64| {
-                    a.count(&read_slab(ctx, b, n)?);
-                    Ok(())
-                };
+                let mut count =
+                    |ctx: &Context, b: &Buffer, _first: u64, n: u64, v: Option<&[bool]>| {
+                        a.count(&keep_valid(read_slab(ctx, b, n)?, v));
+                        Ok(())
+                    };
                 let g2 = stream_features_gpu(
                     c,
                     &mut src,

@@ -15,10 +15,29 @@ pub const FEATURES_SPEC_MODE: u32 = 1;
 pub const FEATURES_SPEC_WRITE_PACKED: u32 = 2;
 /// Specialization constant: `WRITE_HISTOGRAM`.
 pub const FEATURES_SPEC_WRITE_HISTOGRAM: u32 = 3;
+/// Specialization constant: `WRITE_VALID` (the packed image gets a validity channel:
+/// unorm16x4 texels (value', gradient', valid, 0), all 0 for missing voxels).
+pub const FEATURES_SPEC_WRITE_VALID: u32 = 4;
 /// `MODE`: per-workgroup max |∇value'|.
 pub const FEATURES_MODE_GRADIENT_MAX: u32 = 0;
 /// `MODE`: features, packed slab and histogram.
 pub const FEATURES_MODE_CLASSIFY: u32 = 1;
+
+// glsl/features/flow.comp
+/// Workgroup width of the flow-quantity kernel.
+pub const FLOW_LOCAL: u32 = 64;
+/// Specialization constant: workgroup width (`local_size_x_id`).
+pub const FLOW_SPEC_LOCAL: u32 = 0;
+/// Specialization constant: `QUANTITY`, one of `FLOW_QUANTITY_*`.
+pub const FLOW_SPEC_QUANTITY: u32 = 1;
+/// `QUANTITY`: |u|.
+pub const FLOW_QUANTITY_MAGNITUDE: u32 = 0;
+/// `QUANTITY`: |∇ × u|.
+pub const FLOW_QUANTITY_VORTICITY: u32 = 1;
+/// `QUANTITY`: the Q-criterion.
+pub const FLOW_QUANTITY_Q: u32 = 2;
+/// `QUANTITY`: λ2.
+pub const FLOW_QUANTITY_LAMBDA2: u32 = 3;
 
 // glsl/gmm/estep.comp
 /// Workgroup width of the EM pass.
@@ -62,6 +81,8 @@ pub const RAYCAST_SPEC_CULL: u32 = 5;
 pub const RAYCAST_SPEC_COUNTERS: u32 = 6;
 /// Specialization constant: workgroup width (`local_size_x_id`).
 pub const RAYCAST_SPEC_WORKGROUP_X: u32 = 7;
+/// Specialization constant: `MASKED` (the feature image carries a validity channel).
+pub const RAYCAST_SPEC_MASKED: u32 = 9;
 /// Specialization constant: workgroup height (`local_size_y_id`).
 pub const RAYCAST_SPEC_WORKGROUP_Y: u32 = 8;
 /// `MODE`: segments integrated analytically.
