@@ -6,11 +6,17 @@ use anyhow::{bail, Context as _, Result};
 use clap::Args;
 
 use super::args::{EmArgs, VolumeArgs};
-use crate::app::common::{finish_gpu, maybe_gpu, progress_bar, report, write_png, Global};
+use std::time::Instant;
+
+use crate::app::common::{
+    finish_gpu, maybe_gpu, peak_rss_bytes, progress_bar, report, write_png, DeviceChoice, Global,
+};
+use voxmix::features::stream::StreamOptions;
 use voxmix::fitting::{self, FitOutcome, FitSpec, PrepareOptions, Prepared};
 use voxmix::gmm::model::Model;
 use voxmix::gmm::{Criterion, GreedyTarget};
 use voxmix::tf::opacity::{self, OpacityRule};
+use voxmix::volume;
 
 /// The initial-opacity rule on the command line.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -38,7 +44,18 @@ pub(crate) fn apply_opacity(
     vol: &voxmix::volume::Volume,
     rule: OpacityArg,
 ) {
-    let chord = opacity::mean_chord(vol.dims, vol.spacing);
+    apply_opacity_grid(model, hist, vol.dims, vol.spacing, rule);
+}
+
+/// [`apply_opacity`] for a grid of `dims` voxels of `spacing` (a streamed volume).
+pub(crate) fn apply_opacity_grid(
+    model: &mut Model,
+    hist: &voxmix::features::histogram::Histogram2D,
+    dims: [usize; 3],
+    spacing: [f64; 3],
+    rule: OpacityArg,
+) {
+    let chord = opacity::mean_chord(dims, spacing);
     opacity::apply_opacity_rule(model, hist, chord, rule.rule());
 }
 
@@ -154,28 +171,125 @@ pub(crate) fn fit_prepared(prep: &Prepared<'_>, spec: &FitSpec) -> Result<FitOut
     Ok(out?)
 }
 
+/// Host bytes voxel EM holds for `n` voxels of `voxel_bytes` each: the volume, the f32
+/// features and the CPU twin's per-voxel log-likelihoods (8 bytes), plus, on the CPU, the
+/// f64 features (16 bytes).
+pub(crate) fn voxel_em_host_bytes(n: u64, voxel_bytes: u64, gpu: bool) -> u64 {
+    n * (voxel_bytes + 8 + 8 + if gpu { 0 } else { 16 })
+}
+
+/// Bytes of memory the kernel reports available (`MemAvailable`), if it does.
+pub(crate) fn available_memory() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = s.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kb: u64 = line
+        .trim_start_matches("MemAvailable:")
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()?;
+    Some(kb * 1024)
+}
+
 /// `voxmix fit`.
 ///
 /// # Errors
 /// Any failure, with the file named.
 pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
+    let t_start = Instant::now();
     let spec = a.spec()?;
     let bins = a.em.bins()?;
-    let vol = a.vol.open()?;
+    let opts = a.vol.options()?;
+    let gpu = cli.device_choice()? != DeviceChoice::Cpu;
+    if spec.method == fitting::Method::Voxels {
+        let h = volume::probe(&a.vol.volume, &opts)?;
+        let need = voxel_em_host_bytes(h.voxels_per_step(), h.voxel_type.size() as u64, gpu);
+        if let Some(avail) = available_memory() {
+            if need > avail {
+                bail!(
+                    "{}: voxel EM on {} voxels holds every voxel's features on the host: about {} here, {} available; fit on the histogram instead (--method histogram, the default), which streams the volume in slabs with bounded memory",
+                    a.vol.volume.display(),
+                    h.voxels_per_step(),
+                    volume::human_bytes(need),
+                    volume::human_bytes(avail)
+                );
+            }
+        }
+    }
     let ctx = maybe_gpu(cli)?;
-    let prep = fitting::prepare(
-        ctx.as_ref(),
-        &vol,
-        &PrepareOptions {
+    let t_device = t_start.elapsed().as_secs_f64();
+    // Histogram fits stream the volume in slabs; a mask file needs the whole volume in core.
+    let streamed = spec.method == fitting::Method::Histogram && opts.mask.is_none();
+    let (mut out, hist, norm, source_kind, grid) = if streamed {
+        let tr = Instant::now();
+        let mut src = volume::open_slabs(&a.vol.volume, &opts)?;
+        let open_s = tr.elapsed().as_secs_f64();
+        let o = StreamOptions {
             bins,
             ..Default::default()
-        },
-    )?;
-    let out = fit_prepared(&prep, &spec);
-    let picture_data = (prep.hist.clone(), prep.norm);
-    let mut out = out?;
+        };
+        let st = fitting::prepare_streamed(ctx.as_ref(), src.as_mut(), &o)?;
+        let pb = progress_bar("fit");
+        let mut cb = report(&pb);
+        let r = fitting::fit_streamed(
+            ctx.as_ref(),
+            &st,
+            src.as_mut(),
+            &o,
+            &spec,
+            ["value", "gradient_magnitude"],
+            &mut cb,
+        );
+        pb.finish_and_clear();
+        let mut out = r?;
+        out.times.read += open_s;
+        let grid = (src.dims(), src.spacing());
+        (out, st.hist, st.norm, src.kind(), grid)
+    } else {
+        let tr = Instant::now();
+        let vol = volume::open(&a.vol.volume, &opts)?;
+        let read_s = tr.elapsed().as_secs_f64();
+        let prep = fitting::prepare(
+            ctx.as_ref(),
+            &vol,
+            &PrepareOptions {
+                bins,
+                ..Default::default()
+            },
+        )?;
+        let grid = (vol.dims, vol.spacing);
+        drop(vol);
+        let mut out = fit_prepared(&prep, &spec)?;
+        out.times.read = read_s;
+        (out, prep.hist.clone(), prep.norm, "loaded in core", grid)
+    };
     if let Some(c) = &ctx {
         finish_gpu(c)?;
+    }
+    let picture_data = (hist, norm);
+    // End-to-end: everything from the start of the command to the model file, with its parts.
+    let total = t_start.elapsed().as_secs_f64();
+    let parts = out.times;
+    let other = (total - parts.total()).max(0.0);
+    if let Some(f) = out.model.fit.as_mut() {
+        f.seconds = total;
+        let mut j = serde_json::to_value(parts)?;
+        j["device_setup"] = serde_json::json!(t_device);
+        j["other"] = serde_json::json!((other - t_device).max(0.0));
+        f.extra.insert("seconds_parts".into(), j);
+        f.extra
+            .insert("input".into(), serde_json::json!(source_kind));
+        if let Some(r) = peak_rss_bytes() {
+            f.extra
+                .insert("peak_rss_bytes".into(), serde_json::json!(r));
+        }
+        if let Some(c) = &ctx {
+            f.extra.insert(
+                "peak_device_bytes".into(),
+                serde_json::json!(c.peak_device_bytes()),
+            );
+        }
     }
     if a.hide_background {
         if let Some((mode, hide)) =
@@ -187,7 +301,7 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
             );
         }
     }
-    apply_opacity(&mut out.model, &picture_data.0, &vol, a.opacity);
+    apply_opacity_grid(&mut out.model, &picture_data.0, grid.0, grid.1, a.opacity);
     out.model.save(&a.output)?;
     let f = out.model.fit.as_ref().context("fit info")?;
     for e in &out.greedy.fit.events {
@@ -202,12 +316,12 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
     if let Some(s) = &out.greedy.stopped_early {
         eprintln!("voxmix: note: {s}");
     }
-    if prep.masked() > 0 {
-        eprintln!(
-            "voxmix: {} missing voxels (NaN/Inf or outside --mask) left out; the fit used {}",
-            prep.masked(),
-            prep.used()
-        );
+    if let (Some(masked), Some(used)) = (f.voxels_masked, f.voxels_used) {
+        if masked > 0 {
+            eprintln!(
+                "voxmix: {masked} missing voxels (NaN/Inf or outside --mask) left out; the fit used {used}"
+            );
+        }
     }
     if let Some(p) = &a.picture {
         let name = a
@@ -225,7 +339,7 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
         write_png(&pic, p)?;
     }
     println!(
-        "{}: k = {}, {} on {} ({}), {} EM iterations, {}, log-likelihood {:.6} nats/voxel, {:.3} s{} -> {}",
+        "{}: k = {}, {} on {} ({}), {} EM iterations, {}, log-likelihood {:.6} nats/voxel, {:.3} s end to end ({}, device setup {:.2} s{}), peak RSS {} -> {}",
         a.vol.volume.display(),
         out.model.components.len(),
         f.method,
@@ -235,15 +349,10 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
         if f.converged { "converged" } else { "NOT converged (raise --max-iter or --tol)" },
         f.log_likelihood_per_voxel,
         f.seconds,
-        {
-            let atoms = f.extra.get("atoms_seconds").and_then(|v| v.as_f64());
-            match (out.gpu_ms > 0.0, atoms) {
-                (true, Some(t)) => format!(" (atoms {:.0} ms, {:.1} ms GPU)", t * 1e3, out.gpu_ms),
-                (true, None) => format!(" ({:.1} ms GPU)", out.gpu_ms),
-                (false, Some(t)) => format!(" (atoms {:.0} ms)", t * 1e3),
-                (false, None) => String::new(),
-            }
-        },
+        parts.summary(),
+        t_device,
+        if out.gpu_ms > 0.0 { format!(", {:.1} ms GPU", out.gpu_ms) } else { String::new() },
+        peak_rss_bytes().map(volume::human_bytes).unwrap_or_else(|| "unknown".into()),
         a.output.display()
     );
     Ok(())

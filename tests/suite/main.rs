@@ -27,6 +27,7 @@ mod render_cpu_camera;
 mod render_cpu_image;
 mod series_fit;
 mod shader_layout;
+mod stream_fits;
 mod tf_erf;
 mod tf_opacity;
 mod tf_segment;
