@@ -11,6 +11,24 @@
 - `broken/two_series/`: 2 + 2 slices from two SeriesInstanceUIDs (choose with --series-uid).
 - `broken/jpeg2000.dcm`: one slice whose transfer syntax is JPEG 2000 with a fragment that
   is not a JPEG 2000 code stream, to check the message that names the syntax.
+- `dynamic/`: a 4D MR series, 3 time steps of 4 single-frame slices of 8 columns x 6 rows,
+  uint16 stored values with RescaleSlope 0.5 and RescaleIntercept -100, PixelSpacing 1.25
+  (rows) x 1.0 (columns), slices 3 apart. Every slice carries TemporalPositionIdentifier
+  (1..3), NumberOfTemporalPositions 3 and TriggerTime (0, 400, 800 ms); file names are
+  shuffled across steps and positions.
+- `dynamic_acqtime/`: 2 steps of 3 slices like `dynamic/` but with only AcquisitionTime to
+  tell the steps apart: each slice has its own time (0.2 s between the slices of a step, the
+  steps 2.5 s apart), as a dynamic scan acquires them.
+- `dynamic_enhanced.dcm`: the volumes of `dynamic/` as one Enhanced MR object of 12 frames in
+  shuffled order; per-frame FrameContentSequence > TemporalPositionIndex and
+  FrameAcquisitionDateTime, per-frame PlanePositionSequence, shared orientation, pixel
+  measures and rescale.
+- `broken/dynamic_missing_slice/`: 2 steps of 3 slices with the middle slice of step 2 missing.
+- `broken/dynamic_wrong_count/`: 2 steps of 3 slices that say NumberOfTemporalPositions 3.
+
+For the 4D files the script prints, per step, the reference statistics that
+tests/suite/dicom_series.rs checks: min, max, sum = sum(v) and wsum = sum(v * ((i mod 1009) + 1))
+of the rescaled values over the x-fastest linear index i, slices in position order.
 
 Voxel values are a fixed function of the voxel index and all UIDs are fixed, so every run
 writes the same bytes.
@@ -27,7 +45,14 @@ import shutil
 import numpy as np
 from pydicom.dataset import Dataset, FileMetaDataset
 from pydicom.encaps import encapsulate
-from pydicom.uid import CTImageStorage, ExplicitVRLittleEndian, JPEG2000Lossless
+from pydicom.sequence import Sequence
+from pydicom.uid import (
+    CTImageStorage,
+    EnhancedMRImageStorage,
+    ExplicitVRLittleEndian,
+    JPEG2000Lossless,
+    MRImageStorage,
+)
 
 ROOT = os.path.join(os.path.dirname(__file__), "..", "tests", "data", "dicom")
 BASE = "1.2.826.0.1.3680043.8.498.7311"  # fixed UID root for these synthetic files
@@ -81,6 +106,145 @@ def phantom(rows, cols, k):
     return (v + (x * 3 + y * 5 + k * 11) % 17).astype(np.int16)
 
 
+DYN_ROWS, DYN_COLS = 6, 8
+DYN_SLOPE, DYN_INTERCEPT = 0.5, -100.0
+
+
+def dyn_pixels(k, t):
+    """Stored uint16 values of slice k at step t: a brighter block in a background, both
+    rising with t, plus a small pattern."""
+    y, x = np.mgrid[0:DYN_ROWS, 0:DYN_COLS]
+    inside = (x >= 2) & (x < 6) & (y >= 1) & (y < 5) & (k >= 1) & (k < 3)
+    base = np.where(inside, 1200 + 60 * t, 300 + 20 * t)
+    return (base + (x * 7 + y * 5 + k * 3 + t * 11) % 13).astype(np.uint16)
+
+
+def dyn_slice(series, index, k, t, z, acq_time=None, temporal=True):
+    meta = FileMetaDataset()
+    meta.MediaStorageSOPClassUID = MRImageStorage
+    meta.MediaStorageSOPInstanceUID = f"{BASE}.{series}.{index + 1}"
+    meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    ds = Dataset()
+    ds.file_meta = meta
+    ds.SOPClassUID = MRImageStorage
+    ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
+    ds.Modality = "MR"
+    ds.PatientName = "Synthetic^Phantom"
+    ds.PatientID = "voxmix-test"
+    ds.StudyInstanceUID = f"{BASE}.1"
+    ds.SeriesInstanceUID = f"{BASE}.{series}"
+    ds.SeriesNumber = series
+    ds.InstanceNumber = index + 1
+    ds.ImagePositionPatient = ["-4.000000", "-3.750000", f"{z:.6f}"]
+    ds.ImageOrientationPatient = ["1", "0", "0", "0", "1", "0"]
+    ds.PixelSpacing = ["1.25", "1.0"]
+    ds.SliceThickness = "3"
+    if temporal:
+        ds.TemporalPositionIdentifier = t + 1
+        ds.NumberOfTemporalPositions = 3
+        ds.TriggerTime = f"{400 * t}"
+    if acq_time is not None:
+        ds.AcquisitionTime = acq_time
+    ds.Rows, ds.Columns = DYN_ROWS, DYN_COLS
+    ds.SamplesPerPixel = 1
+    ds.PhotometricInterpretation = "MONOCHROME2"
+    ds.BitsAllocated = 16
+    ds.BitsStored = 16
+    ds.HighBit = 15
+    ds.PixelRepresentation = 0
+    ds.RescaleIntercept = f"{DYN_INTERCEPT:g}"
+    ds.RescaleSlope = f"{DYN_SLOPE:g}"
+    ds.PixelData = dyn_pixels(k, t).astype("<u2").tobytes()
+    return ds
+
+
+def tm(seconds):
+    """DICOM TM for `seconds` after 12:00:00."""
+    s = 12 * 3600 + seconds
+    return f"{int(s // 3600):02d}{int(s % 3600 // 60):02d}{s % 60:09.6f}"
+
+
+def report_steps(name, steps, slices):
+    """Prints the reference statistics of each step (rescaled, x fastest, z in position order)."""
+    for t in range(steps):
+        v = np.stack([dyn_pixels(k, t) for k in range(slices)]).astype(np.float64)
+        v = (v * DYN_SLOPE + DYN_INTERCEPT).ravel()
+        w = (np.arange(v.size) % 1009 + 1).astype(np.float64)
+        print(f"{name} step {t}: min {float(v.min())!r} max {float(v.max())!r} sum {float(v.sum())!r} wsum {float((v * w).sum())!r}")
+
+
+def write_dynamic(sub, series, steps, slices, shuffle, skip=(), count=None, acq=False):
+    cells = [(t, k) for t in range(steps) for k in range(slices) if (t, k) not in skip]
+    rng = np.random.RandomState(series)
+    names = rng.permutation(len(cells)) if shuffle else range(len(cells))
+    for i, ((t, k), n) in enumerate(zip(cells, names)):
+        ds = dyn_slice(series, i, k, t, 3.0 * k + 10.0,
+                       acq_time=tm(2.5 * t + 0.2 * k) if acq else None, temporal=not acq)
+        if count is not None:
+            ds.NumberOfTemporalPositions = count
+        save(ds, os.path.join(ROOT, sub, f"MR{n:04d}.dcm"))
+
+
+def write_enhanced(path, series, steps, slices):
+    meta = FileMetaDataset()
+    meta.MediaStorageSOPClassUID = EnhancedMRImageStorage
+    meta.MediaStorageSOPInstanceUID = f"{BASE}.{series}.1"
+    meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    ds = Dataset()
+    ds.file_meta = meta
+    ds.SOPClassUID = EnhancedMRImageStorage
+    ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
+    ds.Modality = "MR"
+    ds.PatientName = "Synthetic^Phantom"
+    ds.PatientID = "voxmix-test"
+    ds.StudyInstanceUID = f"{BASE}.1"
+    ds.SeriesInstanceUID = f"{BASE}.{series}"
+    ds.SeriesNumber = series
+    ds.InstanceNumber = 1
+    ds.Rows, ds.Columns = DYN_ROWS, DYN_COLS
+    ds.NumberOfFrames = steps * slices
+    ds.SamplesPerPixel = 1
+    ds.PhotometricInterpretation = "MONOCHROME2"
+    ds.BitsAllocated = 16
+    ds.BitsStored = 16
+    ds.HighBit = 15
+    ds.PixelRepresentation = 0
+    measures = Dataset()
+    measures.PixelSpacing = ["1.25", "1.0"]
+    measures.SliceThickness = "3"
+    orient = Dataset()
+    orient.ImageOrientationPatient = ["1", "0", "0", "0", "1", "0"]
+    rescale = Dataset()
+    rescale.RescaleIntercept = f"{DYN_INTERCEPT:g}"
+    rescale.RescaleSlope = f"{DYN_SLOPE:g}"
+    rescale.RescaleType = "US"
+    shared = Dataset()
+    shared.PixelMeasuresSequence = Sequence([measures])
+    shared.PlaneOrientationSequence = Sequence([orient])
+    shared.PixelValueTransformationSequence = Sequence([rescale])
+    ds.SharedFunctionalGroupsSequence = Sequence([shared])
+    cells = [(t, k) for t in range(steps) for k in range(slices)]
+    order = np.random.RandomState(series).permutation(len(cells))
+    frames, pixels = [], []
+    for j in order:
+        t, k = cells[j]
+        content = Dataset()
+        content.StackID = "1"
+        content.InStackPositionNumber = k + 1
+        content.TemporalPositionIndex = t + 1
+        content.FrameAcquisitionDateTime = "20000101" + tm(0.4 * t)
+        pos = Dataset()
+        pos.ImagePositionPatient = ["-4.000000", "-3.750000", f"{3.0 * k + 10.0:.6f}"]
+        f = Dataset()
+        f.FrameContentSequence = Sequence([content])
+        f.PlanePositionSequence = Sequence([pos])
+        frames.append(f)
+        pixels.append(dyn_pixels(k, t).astype("<u2").tobytes())
+    ds.PerFrameFunctionalGroupsSequence = Sequence(frames)
+    ds.PixelData = b"".join(pixels)
+    save(ds, path)
+
+
 def oblique(theta_deg):
     t = math.radians(theta_deg)
     row = (1.0, 0.0, 0.0)
@@ -90,7 +254,7 @@ def oblique(theta_deg):
 
 
 def main():
-    for sub in ("ct_series", "broken"):
+    for sub in ("ct_series", "broken", "dynamic", "dynamic_acqtime"):
         if os.path.isdir(os.path.join(ROOT, sub)):
             shutil.rmtree(os.path.join(ROOT, sub))
     # The CT series.
@@ -121,6 +285,16 @@ def main():
     ds.PixelData = encapsulate([b"\xff\x4f\xff\x51" + bytes(60)])
     ds["PixelData"].VR = "OB"
     save(ds, os.path.join(ROOT, "broken", "jpeg2000.dcm"))
+    # 4D: 3 steps of 4 slices, the same as one Enhanced object, an AcquisitionTime-only
+    # series, and two broken ones.
+    write_dynamic("dynamic", 8, 3, 4, shuffle=True)
+    report_steps("dynamic", 3, 4)
+    write_enhanced(os.path.join(ROOT, "dynamic_enhanced.dcm"), 9, 3, 4)
+    report_steps("dynamic_enhanced.dcm", 3, 4)
+    write_dynamic("dynamic_acqtime", 10, 2, 3, shuffle=True, acq=True)
+    report_steps("dynamic_acqtime", 2, 3)
+    write_dynamic(os.path.join("broken", "dynamic_missing_slice"), 11, 2, 3, shuffle=False, skip={(1, 1)})
+    write_dynamic(os.path.join("broken", "dynamic_wrong_count"), 12, 2, 3, shuffle=False, count=3)
     print(f"wrote {os.path.normpath(ROOT)}")
 
 
