@@ -3,8 +3,9 @@
 //!
 //! - [`Series`]: an ordered list of steps of equal dims and voxel type — a folder (every
 //!   volume file in it, in natural order of the file names: `t2` before `t10`), a glob pattern
-//!   (`*` and `?` in the last path component, [`glob_match`]), or one 4D NIfTI/NRRD/MetaImage
-//!   file. Files are probed when the series is opened (dims and type are checked there, and
+//!   (`*` and `?` in the last path component, [`glob_match`]), one 4D NIfTI/NRRD/MetaImage
+//!   file or DICOM object, or a folder holding one 4D DICOM series (slices that repeat their
+//!   positions over time, docs/formats.md#dicom) and no other volume files. Files are probed when the series is opened (dims and type are checked there, and
 //!   an error names the offending step's file) and loaded one step at a time by
 //!   [`Series::load`]. A 4D file is decoded once and held in memory as a whole (its format
 //!   does not allow reading one step alone cheaply); [`Series::load`] then copies one step.
@@ -193,6 +194,13 @@ impl Series {
                 })
                 .map(|(_, p)| p)
                 .collect();
+            // A folder of DICOM files (and no other volumes) is one DICOM series: a time
+            // series when its slices repeat positions (volume::dicom), else a series of one.
+            if files.is_empty()
+                && volume::detect(spec, opts).ok() == Some(volume::FileFormat::Dicom)
+            {
+                return Self::open_file(spec, opts);
+            }
             if files.is_empty() {
                 return Err(SeriesError::Invalid(format!(
                     "{}: the folder holds no volume files ({}); give a glob pattern such as '{}/*.raw' instead",
@@ -227,6 +235,11 @@ impl Series {
             }
             return Self::from_files(files, opts);
         }
+        Self::open_file(spec, opts)
+    }
+
+    /// A series from one source: a 4D file or DICOM folder, else a 3D volume as a series of one.
+    fn open_file(spec: &Path, opts: &OpenOptions) -> Result<Self> {
         let h = volume::probe(spec, opts)?;
         if h.steps > 1 {
             let volumes = volume::open_4d(spec, opts)?;

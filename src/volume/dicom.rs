@@ -23,6 +23,29 @@
 //! PixelSpacing and SpacingBetweenSlices / SliceThickness at the top level; 1 where none
 //! is given. A single-frame object alone is a volume one voxel thick.
 //!
+//! # Time series (4D)
+//! A folder whose slices repeat positions is a time series when the slices tell their time
+//! steps apart; each step is then one volume, ordered by position as above, and
+//! [`VolumeHeader::steps`] counts the steps. What tells the steps apart, first found on every
+//! slice: TemporalPositionIdentifier (0020,0100) or TriggerTime (0018,1060), whose equal
+//! values make one step; else AcquisitionTime (0008,0032) or ContentTime (0008,0033), which
+//! differ between the slices of one step too, so the k-th earliest slice at each position
+//! belongs to step k. Steps are ordered by identifier or time. Every step needs exactly one
+//! slice at each position; a step that lacks one or holds two, and NumberOfTemporalPositions
+//! (0020,0105) other than the number of steps, are refused with a one-line error naming the
+//! step and the position. A folder whose positions do not repeat is one volume as before,
+//! whatever its time fields say.
+//!
+//! A multi-frame object is a time series the same way: its per-frame functional groups carry
+//! FrameContentSequence > TemporalPositionIndex (0020,9128) with several values, or its
+//! per-frame positions repeat; then the k-th frame at each position (by
+//! NominalCardiacTriggerDelayTime, else FrameAcquisitionDateTime, else file order) belongs to
+//! step k. Without per-frame positions the frames of one step stay in file order.
+//!
+//! The time between steps ([`VolumeHeader::time_spacing`], seconds) is the mean difference
+//! of the step times, each the earliest trigger time, else acquisition time, else content
+//! time of its slices or frames; it is left out where the times do not rise.
+//!
 //! # Values
 //! RescaleSlope / RescaleIntercept (top level or per frame) are applied. Without rescaling
 //! the stored type is kept (8/16/32-bit, signed per PixelRepresentation); with it the
@@ -51,7 +74,7 @@ use dicom_transfer_syntax_registry::{TransferSyntaxIndex, TransferSyntaxRegistry
 
 use super::header::{
     check_spacing, checked_bytes, DataSource, Encoding, Endian, FileFormat, OpenOptions,
-    VolumeHeader,
+    TimeSpacing, VolumeHeader,
 };
 use super::{Result, VolumeError, VoxelData, VoxelType};
 
@@ -222,7 +245,43 @@ struct Slice {
     rescaled: bool,
     transfer_syntax: String,
     modality: String,
+    /// What the slice tells about its time step.
+    time: TimeTags,
+    /// NumberOfTemporalPositions (0020,0105), when present and positive.
+    temporal_positions: Option<u32>,
 }
+
+/// What one slice or frame tells about its time step (module docs, "Time series").
+#[derive(Clone, Copy, Debug, Default)]
+struct TimeTags {
+    /// Index of the step: TemporalPositionIdentifier of a slice, TemporalPositionIndex of a
+    /// frame.
+    index: Option<i64>,
+    /// Trigger delay, seconds: TriggerTime of a slice, NominalCardiacTriggerDelayTime of a
+    /// frame.
+    trigger: Option<f64>,
+    /// Acquisition clock time, seconds: AcquisitionTime of a slice (since midnight),
+    /// FrameAcquisitionDateTime of a frame.
+    acquired: Option<f64>,
+    /// ContentTime of a slice, seconds since midnight.
+    content: Option<f64>,
+}
+
+/// Names of the [`TimeTags`] fields of slices, in field order.
+const SLICE_TIME_FIELDS: [&str; 4] = [
+    "TemporalPositionIdentifier (0020,0100)",
+    "TriggerTime (0018,1060)",
+    "AcquisitionTime (0008,0032)",
+    "ContentTime (0008,0033)",
+];
+
+/// Names of the [`TimeTags`] fields of frames, in field order.
+const FRAME_TIME_FIELDS: [&str; 4] = [
+    "TemporalPositionIndex (0020,9128)",
+    "NominalCardiacTriggerDelayTime (0020,9153)",
+    "FrameAcquisitionDateTime (0018,9074)",
+    "ContentTime (0008,0033)",
+];
 
 /// Reads the file into memory (bounded by `max_bytes`), checks its lengths, parses it.
 fn read_object(
@@ -269,6 +328,98 @@ fn first_item(obj: &InMemDicomObject, seq: Tag) -> Option<&InMemDicomObject> {
 
 fn floats(obj: &InMemDicomObject, tag: Tag) -> Option<Vec<f64>> {
     obj.get(tag)?.to_multi_float64().ok()
+}
+
+/// The first value of `tag`, when it is a finite number.
+fn float(obj: &InMemDicomObject, tag: Tag) -> Option<f64> {
+    floats(obj, tag)?.first().copied().filter(|v| v.is_finite())
+}
+
+/// The text of `tag` without padding, when present and not empty.
+fn text(obj: &InMemDicomObject, tag: Tag) -> Option<String> {
+    let s = obj.get(tag)?.to_str().ok()?;
+    let s = s.trim_matches(['\0', ' ']);
+    (!s.is_empty()).then(|| s.to_string())
+}
+
+/// Seconds since midnight of a DICOM TM value (`HHMMSS.FFFFFF`, minutes and seconds
+/// optional; the old `HH:MM:SS` form too).
+fn parse_tm(s: &str) -> Option<f64> {
+    let s: String = s.trim().chars().filter(|&c| c != ':').collect();
+    let (whole, frac) = s.split_once('.').unwrap_or((s.as_str(), ""));
+    if !(2..=6).contains(&whole.len())
+        || whole.len() % 2 != 0
+        || !whole.bytes().all(|b| b.is_ascii_digit())
+        || !frac.bytes().all(|b| b.is_ascii_digit())
+    {
+        return None;
+    }
+    let part = |k: usize| -> f64 {
+        whole
+            .get(2 * k..2 * k + 2)
+            .and_then(|p| p.parse::<f64>().ok())
+            .unwrap_or(0.0)
+    };
+    let (h, m, sec) = (part(0), part(1), part(2));
+    if h >= 24.0 || m >= 60.0 || sec >= 61.0 {
+        return None;
+    }
+    let frac = if frac.is_empty() {
+        0.0
+    } else {
+        format!("0.{frac}").parse::<f64>().ok()?
+    };
+    Some(h * 3600.0 + m * 60.0 + sec + frac)
+}
+
+/// Seconds since 1970-01-01 of a DICOM DT value (`YYYYMMDDHHMMSS.FFFFFF&ZZXX`; the time and
+/// the UTC offset are optional, the offset is ignored).
+fn parse_dt(s: &str) -> Option<f64> {
+    let s = s.trim();
+    let s = s.split(['+', '-']).next().unwrap_or("");
+    let (date, time) = (s.get(..8)?, s.get(8..).unwrap_or(""));
+    if !date.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    let num = |r: std::ops::Range<usize>| date.get(r).and_then(|p| p.parse::<i64>().ok());
+    let (y, m, d) = (num(0..4)?, num(4..6)?, num(6..8)?);
+    if !(1..=12).contains(&m) || !(1..=31).contains(&d) {
+        return None;
+    }
+    let t = if time.is_empty() {
+        0.0
+    } else {
+        parse_tm(time)?
+    };
+    Some(days_from_civil(y, m, d) as f64 * 86400.0 + t)
+}
+
+/// Days from 1970-01-01 to a date of the proleptic Gregorian calendar.
+fn days_from_civil(y: i64, m: i64, d: i64) -> i64 {
+    let y = if m <= 2 { y - 1 } else { y };
+    let era = y.div_euclid(400);
+    let yoe = y - era * 400;
+    let mp = (m + 9) % 12;
+    let doy = (153 * mp + 2) / 5 + d - 1;
+    let doe = yoe * 365 + yoe / 4 - yoe / 100 + doy;
+    era * 146_097 + doe - 719_468
+}
+
+/// What the per-frame functional groups item of one frame tells about its time step.
+fn frame_time(item: &InMemDicomObject) -> TimeTags {
+    let content = first_item(item, tags::FRAME_CONTENT_SEQUENCE);
+    TimeTags {
+        index: content
+            .and_then(|c| c.get(tags::TEMPORAL_POSITION_INDEX))
+            .and_then(|e| e.to_int::<i64>().ok()),
+        trigger: first_item(item, tags::CARDIAC_SYNCHRONIZATION_SEQUENCE)
+            .and_then(|c| float(c, tags::NOMINAL_CARDIAC_TRIGGER_DELAY_TIME))
+            .map(|ms| ms / 1000.0),
+        acquired: content
+            .and_then(|c| text(c, tags::FRAME_ACQUISITION_DATE_TIME))
+            .and_then(|s| parse_dt(&s)),
+        content: None,
+    }
 }
 
 /// `tag` from the top level, else from `seq` in the shared, else the first per-frame,
@@ -395,6 +546,18 @@ fn slice_of(path: &Path, opts: &OpenOptions) -> Result<Slice> {
             .and_then(|e| e.to_str().ok())
             .map(|s| s.trim().to_string())
             .unwrap_or_default(),
+        time: TimeTags {
+            index: obj
+                .get(tags::TEMPORAL_POSITION_IDENTIFIER)
+                .and_then(|e| e.to_int::<i64>().ok()),
+            trigger: float(&obj, tags::TRIGGER_TIME).map(|ms| ms / 1000.0),
+            acquired: text(&obj, tags::ACQUISITION_TIME).and_then(|s| parse_tm(&s)),
+            content: text(&obj, tags::CONTENT_TIME).and_then(|s| parse_tm(&s)),
+        },
+        temporal_positions: obj
+            .get(tags::NUMBER_OF_TEMPORAL_POSITIONS)
+            .and_then(|e| e.to_int::<u32>().ok())
+            .filter(|&n| n > 0),
     })
 }
 
@@ -523,6 +686,320 @@ fn normal_of(o: [f64; 6]) -> [f64; 3] {
     } else {
         [0.0, 0.0, 1.0]
     }
+}
+
+fn dot(p: [f64; 3], n: [f64; 3]) -> f64 {
+    p[0] * n[0] + p[1] * n[1] + p[2] * n[2]
+}
+
+/// The slices or frames of a series, for [`time_steps`].
+struct StepInput<'a> {
+    tags: &'a [TimeTags],
+    /// Projection of each item's position on the slice normal, when every item has one.
+    along: Option<&'a [f64]>,
+    /// Names of the [`TimeTags`] fields for messages.
+    fields: [&'static str; 4],
+    /// `slice` or `frame`.
+    unit: &'static str,
+    /// True when file order is meaningful (the frames of one object): it then orders the
+    /// items at one position where no time field does.
+    file_order: bool,
+    names: &'a dyn Fn(usize) -> String,
+    path: &'a Path,
+}
+
+/// The time steps of a 4D series.
+struct Steps {
+    /// Items of each step, in step order, not yet ordered by position.
+    members: Vec<Vec<usize>>,
+    /// The field that tells the steps apart.
+    key: &'static str,
+    /// Seconds between steps, where the items carry times that rise step by step.
+    spacing: Option<f64>,
+}
+
+/// Groups projections on the slice normal into positions: the position of each item
+/// (0 = lowest) and the projection of each position.
+fn positions_of(along: &[f64]) -> (Vec<usize>, Vec<f64>) {
+    let mut order: Vec<usize> = (0..along.len()).collect();
+    order.sort_by(|&a, &b| along[a].total_cmp(&along[b]));
+    let max_gap = order
+        .windows(2)
+        .map(|w| along[w[1]] - along[w[0]])
+        .fold(0.0, f64::max);
+    // Slices of one position in different steps carry the same written position; the
+    // tolerance only absorbs rounding of the decimal strings.
+    let eps = (max_gap * 1e-3).max(1e-4);
+    let mut id = vec![0; along.len()];
+    let mut centres: Vec<f64> = Vec::new();
+    let mut last = f64::NEG_INFINITY;
+    for &i in &order {
+        if centres.is_empty() || along[i] - last > eps {
+            centres.push(along[i]);
+        }
+        last = along[i];
+        id[i] = centres.len() - 1;
+    }
+    (id, centres)
+}
+
+/// The most common of `sizes` (the larger on a tie); 0 for none.
+fn mode(sizes: &[usize]) -> usize {
+    let mut count: BTreeMap<usize, usize> = BTreeMap::new();
+    for &n in sizes {
+        *count.entry(n).or_default() += 1;
+    }
+    count
+        .iter()
+        .max_by_key(|&(n, c)| (*c, *n))
+        .map_or(0, |(n, _)| *n)
+}
+
+/// Splits a series into time steps (module docs, "Time series"); `None` for one volume:
+/// positions that do not repeat, or (without positions) fewer than two step indices.
+fn time_steps(inp: &StepInput) -> Result<Option<Steps>> {
+    let n = inp.tags.len();
+    let tags = inp.tags;
+    let pos = inp.along.map(positions_of);
+    let by_index = tags.iter().all(|t| t.index.is_some());
+    match &pos {
+        Some((_, centres)) if centres.len() == n => return Ok(None),
+        Some(_) => {}
+        None => {
+            let distinct: std::collections::BTreeSet<i64> =
+                tags.iter().filter_map(|t| t.index).collect();
+            if !by_index || distinct.len() < 2 {
+                return Ok(None);
+            }
+        }
+    }
+    let unit = inp.unit;
+    let (members, key, labels): (Vec<Vec<usize>>, &'static str, Vec<String>) = if by_index {
+        let mut m: BTreeMap<i64, Vec<usize>> = BTreeMap::new();
+        for (i, t) in tags.iter().enumerate() {
+            m.entry(t.index.unwrap_or_default()).or_default().push(i);
+        }
+        let key = inp.fields[0];
+        let short = key.split(' ').next().unwrap_or(key);
+        let labels = m.keys().map(|v| format!("{short} {v}")).collect();
+        (m.into_values().collect(), key, labels)
+    } else if tags.iter().all(|t| t.trigger.is_some()) {
+        let trig = |i: usize| tags[i].trigger.unwrap_or_default();
+        let mut order: Vec<usize> = (0..n).collect();
+        order.sort_by(|&a, &b| trig(a).total_cmp(&trig(b)).then(a.cmp(&b)));
+        let mut members: Vec<Vec<usize>> = Vec::new();
+        let mut labels = Vec::new();
+        let key = inp.fields[1];
+        let short = key.split(' ').next().unwrap_or(key);
+        for &i in &order {
+            match members.last_mut() {
+                Some(g) if (trig(i) - trig(g[0])).abs() <= 1e-6 => g.push(i),
+                _ => {
+                    members.push(vec![i]);
+                    labels.push(format!("{short} {} ms", trig(i) * 1000.0));
+                }
+            }
+        }
+        (members, key, labels)
+    } else if let Some((id, centres)) = &pos {
+        // Times that differ within a step too: the k-th item at each position is step k.
+        let clock: Option<(fn(&TimeTags) -> Option<f64>, &'static str)> =
+            if tags.iter().all(|t| t.acquired.is_some()) {
+                Some((|t| t.acquired, inp.fields[2]))
+            } else if tags.iter().all(|t| t.content.is_some()) {
+                Some((|t| t.content, inp.fields[3]))
+            } else if inp.file_order {
+                Some((|_| None, "file order"))
+            } else {
+                None
+            };
+        let Some((clock, key)) = clock else {
+            let (a, b) = (0..n)
+                .flat_map(|a| (a + 1..n).map(move |b| (a, b)))
+                .find(|&(a, b)| id[a] == id[b])
+                .unwrap_or((0, 0));
+            return Err(fmt_err(
+                inp.path,
+                format!(
+                    "{} and {} are at the same position ({:.4} along the slice normal) and no field \
+                        tells time steps apart ({}, {}, {} or {} on every {unit}); the folder holds \
+                        duplicates or several volumes: keep one volume per folder",
+                    (inp.names)(a),
+                    (inp.names)(b),
+                    centres[id[a]],
+                    inp.fields[0],
+                    inp.fields[1],
+                    inp.fields[2],
+                    inp.fields[3],
+                ),
+            ));
+        };
+        let mut at: Vec<Vec<usize>> = vec![Vec::new(); centres.len()];
+        for i in 0..n {
+            at[id[i]].push(i);
+        }
+        for v in &mut at {
+            v.sort_by(|&a, &b| {
+                let (x, y) = (clock(&tags[a]), clock(&tags[b]));
+                x.unwrap_or_default()
+                    .total_cmp(&y.unwrap_or_default())
+                    .then(a.cmp(&b))
+            });
+        }
+        let sizes: Vec<usize> = at.iter().map(Vec::len).collect();
+        let m = mode(&sizes);
+        if let Some(c) = (0..at.len()).find(|&c| sizes[c] != m) {
+            let names: Vec<String> = at[c].iter().map(|&i| (inp.names)(i)).collect();
+            return Err(fmt_err(
+                inp.path,
+                format!(
+                    "the position {:.4} along the slice normal has {} {unit}s ({}), the others {m}; \
+                        with only {key} to tell the time steps apart every position needs one {unit} per \
+                        step: add the missing {unit}s or remove the extra ones",
+                    centres[c],
+                    sizes[c],
+                    names.join(", ")
+                ),
+            ));
+        }
+        let members = (0..m).map(|t| at.iter().map(|v| v[t]).collect()).collect();
+        let short = key.split(' ').next().unwrap_or(key);
+        let labels = (0..m)
+            .map(|t| format!("number {} by {short}", t + 1))
+            .collect();
+        (members, key, labels)
+    } else {
+        return Ok(None);
+    };
+    // Every step: one item at each position (with positions), else as many items.
+    let sizes: Vec<usize> = members.iter().map(Vec::len).collect();
+    let m = mode(&sizes);
+    let mut bad: Option<(usize, String)> = None;
+    for (t, g) in members.iter().enumerate() {
+        let what = match &pos {
+            Some((id, centres)) => {
+                let mut count = vec![0usize; centres.len()];
+                for &i in g {
+                    count[id[i]] += 1;
+                }
+                let mut what = Vec::new();
+                let missing: Vec<usize> = (0..centres.len()).filter(|&c| count[c] == 0).collect();
+                if let Some(&c) = missing.first() {
+                    let there = members
+                        .iter()
+                        .enumerate()
+                        .find_map(|(u, h)| Some((u, *h.iter().find(|&&i| id[i] == c)?)))
+                        .map(|(u, i)| format!(" (step {u} has {} there)", (inp.names)(i)))
+                        .unwrap_or_default();
+                    what.push(format!(
+                        "none at {:.4} along the slice normal{there}{}",
+                        centres[c],
+                        if missing.len() > 1 {
+                            format!(" (and {} more positions)", missing.len() - 1)
+                        } else {
+                            String::new()
+                        }
+                    ));
+                }
+                if let Some(c) = (0..centres.len()).find(|&c| count[c] > 1) {
+                    let names: Vec<String> = g
+                        .iter()
+                        .filter(|&&i| id[i] == c)
+                        .map(|&i| (inp.names)(i))
+                        .collect();
+                    what.push(format!(
+                        "{} at {:.4} ({})",
+                        count[c],
+                        centres[c],
+                        names.join(", ")
+                    ));
+                }
+                what.join(", ")
+            }
+            None if g.len() != m => "not as many".to_string(),
+            None => String::new(),
+        };
+        let worse = match &bad {
+            None => true,
+            Some((b, _)) => sizes[*b] == m && sizes[t] != m,
+        };
+        if !what.is_empty() && worse {
+            bad = Some((t, what));
+        }
+    }
+    if let Some((t, what)) = bad {
+        let need = match &pos {
+            Some((_, centres)) => format!("one {unit} at each of the {} positions", centres.len()),
+            None => format!("as many {unit}s"),
+        };
+        return Err(fmt_err(
+            inp.path,
+            format!(
+                "time step {t} ({}) has {} {unit}s, the others {m}: {what}; every time step needs \
+                    {need} (steps told apart by {key}): add the missing {unit}s or remove the extra ones",
+                labels[t],
+                sizes[t]
+            ),
+        ));
+    }
+    // Step times: the earliest time of each step, from the first field that rises.
+    let fields: [fn(&TimeTags) -> Option<f64>; 3] = [|t| t.trigger, |t| t.acquired, |t| t.content];
+    let spacing = fields.iter().find_map(|f| {
+        let times: Option<Vec<f64>> = members
+            .iter()
+            .map(|g| {
+                g.iter()
+                    .map(|&i| f(&tags[i]))
+                    .collect::<Option<Vec<f64>>>()
+                    .map(|v| v.into_iter().fold(f64::INFINITY, f64::min))
+            })
+            .collect();
+        let times = times?;
+        let (first, last) = (times.first()?, times.last()?);
+        let rising = times.windows(2).all(|w| w[1] > w[0]);
+        // DICOM times resolve microseconds; rounding drops the f64 noise of clock times.
+        let s = ((last - first) / (times.len() - 1).max(1) as f64 * 1e6).round() / 1e6;
+        (rising && s.is_finite() && s > 0.0).then_some(s)
+    });
+    Ok(Some(Steps {
+        members,
+        key,
+        spacing,
+    }))
+}
+
+/// Checks NumberOfTemporalPositions (`declared`: item name and value, where given) against
+/// the steps found.
+fn check_declared_steps(
+    declared: &[(String, u32)],
+    steps: usize,
+    key: &str,
+    unit: &str,
+    path: &Path,
+) -> Result<()> {
+    let Some((a, na)) = declared.first() else {
+        return Ok(());
+    };
+    if let Some((b, nb)) = declared.iter().find(|(_, n)| n != na) {
+        return Err(fmt_err(
+            path,
+            format!(
+                "the {unit}s disagree on NumberOfTemporalPositions (0020,0105): {a} says {na}, {b} \
+                    says {nb}; the folder mixes acquisitions: keep one per folder"
+            ),
+        ));
+    }
+    if *na as usize != steps {
+        return Err(fmt_err(
+            path,
+            format!(
+                "NumberOfTemporalPositions (0020,0105) is {na}, but the {unit}s hold {steps} time \
+                    steps (told apart by {key}); time steps are missing or the field is wrong: add the \
+                    missing {unit}s"
+            ),
+        ));
+    }
+    Ok(())
 }
 
 fn file_name(p: &Path) -> String {
@@ -684,7 +1161,49 @@ fn plan_series(dir: &Path, opts: &OpenOptions) -> Result<Plan> {
         })?);
     }
     let names = |i: usize| file_name(&slices[i].path);
-    let (order, dz) = order_positions(&pos, normal_of(ref_o), &names, dir)?;
+    let normal = normal_of(ref_o);
+    let along: Vec<f64> = pos.iter().map(|&p| dot(p, normal)).collect();
+    let time: Vec<TimeTags> = slices.iter().map(|s| s.time).collect();
+    let steps = time_steps(&StepInput {
+        tags: &time,
+        along: Some(&along),
+        fields: SLICE_TIME_FIELDS,
+        unit: "slice",
+        file_order: false,
+        names: &names,
+        path: dir,
+    })?;
+    if let Some(st) = &steps {
+        let declared: Vec<(String, u32)> = slices
+            .iter()
+            .filter_map(|s| Some((file_name(&s.path), s.temporal_positions?)))
+            .collect();
+        check_declared_steps(&declared, st.members.len(), st.key, "slice", dir)?;
+    }
+    let groups: Vec<Vec<usize>> = match &steps {
+        Some(st) => st.members.clone(),
+        None => vec![(0..slices.len()).collect()],
+    };
+    let mut ordered: Vec<PathBuf> = Vec::with_capacity(slices.len());
+    let mut dz = f64::NAN;
+    for (t, g) in groups.iter().enumerate() {
+        let gpos: Vec<[f64; 3]> = g.iter().map(|&i| pos[i]).collect();
+        let gnames = |k: usize| names(g[k]);
+        let (order, d) = order_positions(&gpos, normal, &gnames, dir)?;
+        if t == 0 {
+            dz = d;
+        }
+        ordered.extend(order.iter().map(|&k| slices[g[k]].path.clone()));
+    }
+    let nz = groups.first().map_or(0, Vec::len);
+    let dz = if dz.is_finite() {
+        dz
+    } else {
+        first
+            .slice_gap
+            .filter(|g| g.is_finite() && *g > 0.0)
+            .unwrap_or(1.0)
+    };
     let ps = first.pixel_spacing.unwrap_or([1.0, 1.0]);
     let rescaled = slices.iter().any(|s| s.rescaled);
     let mem = match (rescaled, first.bits) {
@@ -692,26 +1211,33 @@ fn plan_series(dir: &Path, opts: &OpenOptions) -> Result<Plan> {
         (true, 32) => VoxelType::F64,
         (true, _) => VoxelType::F32,
     };
-    let ordered: Vec<PathBuf> = order.iter().map(|&i| slices[i].path.clone()).collect();
+    let shape = match &steps {
+        Some(st) => format!(
+            "{nz} slices × {} time steps (by {})",
+            st.members.len(),
+            st.key
+        ),
+        None => format!("{nz} slices"),
+    };
     let header = make_header(
         dir,
         opts,
-        [first.cols, first.rows, ordered.len()],
+        [first.cols, first.rows, nz],
         [ps[1], ps[0], dz],
         (stored, mem),
         &ordered,
         format!(
-            "{} series {}, {} slices, {}",
+            "{} series {}, {shape}, {}",
             if first.modality.is_empty() {
                 "DICOM"
             } else {
                 first.modality.as_str()
             },
             first.series,
-            ordered.len(),
             transfer_syntax(&first.transfer_syntax).0
         ),
         rescaled,
+        steps.as_ref().map(|st| (st.members.len(), st.spacing)),
     )?;
     Ok(Plan {
         header,
@@ -737,8 +1263,15 @@ fn make_header(
     files: &[PathBuf],
     detail: String,
     rescaled: bool,
+    time: Option<(usize, Option<f64>)>,
 ) -> Result<VolumeHeader> {
-    checked_bytes(path, "Rows/Columns/frames", &dims, stored.size())?;
+    let steps = time.map_or(1, |(t, _)| t);
+    checked_bytes(
+        path,
+        "Rows/Columns/frames",
+        &[dims[0], dims[1], dims[2], steps],
+        stored.size(),
+    )?;
     let spacing = match opts.spacing {
         Some(s) => check_spacing(path, "spacing (options)", s)?,
         None => check_spacing(path, "PixelSpacing / slice positions", spacing)?,
@@ -747,7 +1280,7 @@ fn make_header(
         path: path.to_path_buf(),
         format: FileFormat::Dicom,
         dims,
-        steps: 1,
+        steps,
         spacing,
         stored_type: stored,
         voxel_type: mem,
@@ -756,7 +1289,10 @@ fn make_header(
         sources: files.iter().map(|f| DataSource::at(f, 0)).collect(),
         scaling: None,
         field: None,
-        time_spacing: None,
+        time_spacing: time.and_then(|(_, s)| s).map(|s| TimeSpacing {
+            value: s,
+            seconds: Some(s),
+        }),
         detail: Some(detail + if rescaled { ", rescaled" } else { "" }),
     })
 }
@@ -766,31 +1302,76 @@ fn plan_object(path: &Path, opts: &OpenOptions) -> Result<Plan> {
     check_decodable(&s)?;
     let types = voxel_types(&s)?;
     let obj = read_object(path, opts, true)?;
-    // Per-frame positions, when every frame has one.
-    let per_frame: Option<Vec<[f64; 3]>> = obj
+    let items = obj
         .get(tags::PER_FRAME_FUNCTIONAL_GROUPS_SEQUENCE)
         .and_then(|e| e.items())
-        .filter(|items| items.len() == s.frames)
-        .and_then(|items| {
-            items
-                .iter()
-                .map(|it| {
-                    floats(
-                        first_item(it, tags::PLANE_POSITION_SEQUENCE)?,
-                        tags::IMAGE_POSITION_PATIENT,
-                    )
-                    .filter(|v| v.len() == 3 && v.iter().all(|x| x.is_finite()))
-                    .map(|v| [v[0], v[1], v[2]])
-                })
-                .collect()
-        });
-    let (order, dz) = match (&per_frame, s.orientation) {
-        (Some(pos), Some(o)) if s.frames > 1 => {
-            let names = |i: usize| format!("frame {}", i + 1);
-            order_positions(pos, normal_of(o), &names, path)?
-        }
-        _ => ((0..s.frames).collect(), f64::NAN),
+        .filter(|items| items.len() == s.frames);
+    // Per-frame positions, when every frame has one.
+    let per_frame: Option<Vec<[f64; 3]>> = items.and_then(|items| {
+        items
+            .iter()
+            .map(|it| {
+                floats(
+                    first_item(it, tags::PLANE_POSITION_SEQUENCE)?,
+                    tags::IMAGE_POSITION_PATIENT,
+                )
+                .filter(|v| v.len() == 3 && v.iter().all(|x| x.is_finite()))
+                .map(|v| [v[0], v[1], v[2]])
+            })
+            .collect()
+    });
+    let names = |i: usize| format!("frame {}", i + 1);
+    let placed = match (&per_frame, s.orientation) {
+        (Some(pos), Some(o)) if s.frames > 1 => Some((pos, normal_of(o))),
+        _ => None,
     };
+    let time: Vec<TimeTags> = match items {
+        Some(items) => items.iter().map(frame_time).collect(),
+        None => vec![TimeTags::default(); s.frames],
+    };
+    let along: Option<Vec<f64>> = placed.map(|(pos, n)| pos.iter().map(|&p| dot(p, n)).collect());
+    let steps = if s.frames > 1 {
+        time_steps(&StepInput {
+            tags: &time,
+            along: along.as_deref(),
+            fields: FRAME_TIME_FIELDS,
+            unit: "frame",
+            file_order: true,
+            names: &names,
+            path,
+        })?
+    } else {
+        None
+    };
+    if let Some(st) = &steps {
+        let declared: Vec<(String, u32)> = s
+            .temporal_positions
+            .map(|n| ("the object".to_string(), n))
+            .into_iter()
+            .collect();
+        check_declared_steps(&declared, st.members.len(), st.key, "frame", path)?;
+    }
+    let groups: Vec<Vec<usize>> = match &steps {
+        Some(st) => st.members.clone(),
+        None => vec![(0..s.frames).collect()],
+    };
+    let mut order: Vec<usize> = Vec::with_capacity(s.frames);
+    let mut dz = f64::NAN;
+    for (t, g) in groups.iter().enumerate() {
+        match placed {
+            Some((pos, n)) => {
+                let gpos: Vec<[f64; 3]> = g.iter().map(|&i| pos[i]).collect();
+                let gnames = |k: usize| names(g[k]);
+                let (o, d) = order_positions(&gpos, n, &gnames, path)?;
+                if t == 0 {
+                    dz = d;
+                }
+                order.extend(o.iter().map(|&k| g[k]));
+            }
+            None => order.extend_from_slice(g),
+        }
+    }
+    let nz = groups.first().map_or(0, Vec::len);
     let dz = if dz.is_finite() {
         dz
     } else {
@@ -802,18 +1383,22 @@ fn plan_object(path: &Path, opts: &OpenOptions) -> Result<Plan> {
     let header = make_header(
         path,
         opts,
-        [s.cols, s.rows, s.frames],
+        [s.cols, s.rows, nz],
         [ps[1], ps[0], dz],
         types,
         &[path.to_path_buf()],
         format!(
-            "{} object, {} frame(s){}, {}",
+            "{} object, {} frame(s){}{}, {}",
             if s.modality.is_empty() {
                 "DICOM"
             } else {
                 s.modality.as_str()
             },
             s.frames,
+            match &steps {
+                Some(st) => format!(" = {nz} × {} time steps (by {})", st.members.len(), st.key),
+                None => String::new(),
+            },
             if per_frame.is_some() {
                 " ordered by position"
             } else {
@@ -822,6 +1407,7 @@ fn plan_object(path: &Path, opts: &OpenOptions) -> Result<Plan> {
             transfer_syntax(&s.transfer_syntax).0
         ),
         s.rescaled,
+        steps.as_ref().map(|st| (st.members.len(), st.spacing)),
     )?;
     Ok(Plan {
         header,
@@ -840,6 +1426,8 @@ pub(crate) fn load(h: &VolumeHeader, opts: &OpenOptions) -> Result<VoxelData> {
     let p = plan(&h.path, opts)?;
     let [nx, ny, nz] = p.header.dims;
     let per = nx * ny;
+    // Slices of all steps, step after step.
+    let nz = nz * p.header.steps;
     // Decoded values are gathered as f64, then converted: both copies count.
     let peak = (per as u64)
         .saturating_mul(nz as u64)
@@ -872,7 +1460,7 @@ pub(crate) fn load(h: &VolumeHeader, opts: &OpenOptions) -> Result<VoxelData> {
                 ),
             )
         })?;
-        let frames = if p.frame_order.is_some() { nz } else { 1 };
+        let frames = p.frame_order.as_ref().map_or(1, Vec::len);
         if v.len() != per * frames {
             return Err(fmt_err(
                 f,

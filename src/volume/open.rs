@@ -27,7 +27,8 @@ pub fn detect(path: &Path, opts: &OpenOptions) -> Result<FileFormat> {
         }
         return Err(VolumeError::format(
             path.display().to_string(),
-            "is a folder without DICOM files (none has `DICM` at byte 128);              give a volume file, or a folder holding one DICOM series",
+            "is a folder without DICOM files (none has `DICM` at byte 128); \
+                give a volume file, or a folder holding one DICOM series",
         ));
     }
     let lower = path
@@ -161,8 +162,9 @@ pub fn open(path: &Path, opts: &OpenOptions) -> Result<Volume> {
     Ok(v)
 }
 
-/// Opens a 4D file (NIfTI `dim[4]`, NRRD `dimension: 4`, MetaImage `NDims = 4`) as a
-/// series of equal 3D volumes, in file order; a 3D file gives a series of one.
+/// Opens a 4D file (NIfTI `dim[4]`, NRRD `dimension: 4`, MetaImage `NDims = 4`, a DICOM
+/// folder or multi-frame object with temporal positions) as a series of equal 3D volumes, in
+/// time order; a 3D file gives a series of one.
 ///
 /// # Errors
 /// As [`open`].

@@ -9,6 +9,7 @@
 mod support;
 
 mod cli_main;
+mod dicom_series;
 mod explore_classify;
 mod explore_ops;
 mod explore_propagate;
