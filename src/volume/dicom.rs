@@ -692,6 +692,9 @@ fn dot(p: [f64; 3], n: [f64; 3]) -> f64 {
     p[0] * n[0] + p[1] * n[1] + p[2] * n[2]
 }
 
+/// One time field of [`TimeTags`], seconds.
+type TimeOf = fn(&TimeTags) -> Option<f64>;
+
 /// The slices or frames of a series, for [`time_steps`].
 struct StepInput<'a> {
     tags: &'a [TimeTags],
@@ -803,16 +806,15 @@ fn time_steps(inp: &StepInput) -> Result<Option<Steps>> {
         (members, key, labels)
     } else if let Some((id, centres)) = &pos {
         // Times that differ within a step too: the k-th item at each position is step k.
-        let clock: Option<(fn(&TimeTags) -> Option<f64>, &'static str)> =
-            if tags.iter().all(|t| t.acquired.is_some()) {
-                Some((|t| t.acquired, inp.fields[2]))
-            } else if tags.iter().all(|t| t.content.is_some()) {
-                Some((|t| t.content, inp.fields[3]))
-            } else if inp.file_order {
-                Some((|_| None, "file order"))
-            } else {
-                None
-            };
+        let clock: Option<(TimeOf, &'static str)> = if tags.iter().all(|t| t.acquired.is_some()) {
+            Some((|t| t.acquired, inp.fields[2]))
+        } else if tags.iter().all(|t| t.content.is_some()) {
+            Some((|t| t.content, inp.fields[3]))
+        } else if inp.file_order {
+            Some((|_| None, "file order"))
+        } else {
+            None
+        };
         let Some((clock, key)) = clock else {
             let (a, b) = (0..n)
                 .flat_map(|a| (a + 1..n).map(move |b| (a, b)))
@@ -845,6 +847,25 @@ fn time_steps(inp: &StepInput) -> Result<Option<Steps>> {
                     .total_cmp(&y.unwrap_or_default())
                     .then(a.cmp(&b))
             });
+        }
+        // Equal clock times at one position are one slice twice, not two steps.
+        let twice = at.iter().find_map(|v| {
+            v.windows(2).find_map(|w| {
+                let (x, y) = (clock(&tags[w[0]])?, clock(&tags[w[1]])?);
+                ((y - x).abs() <= 1e-6).then_some((w[0], w[1]))
+            })
+        });
+        if let Some((a, b)) = twice {
+            return Err(fmt_err(
+                inp.path,
+                format!(
+                    "{} and {} are at the same position ({:.4} along the slice normal) with the same \
+                     {key}; the folder holds duplicates: remove one of them",
+                    (inp.names)(a),
+                    (inp.names)(b),
+                    centres[id[a]],
+                ),
+            ));
         }
         let sizes: Vec<usize> = at.iter().map(Vec::len).collect();
         let m = mode(&sizes);
@@ -943,7 +964,7 @@ fn time_steps(inp: &StepInput) -> Result<Option<Steps>> {
         ));
     }
     // Step times: the earliest time of each step, from the first field that rises.
-    let fields: [fn(&TimeTags) -> Option<f64>; 3] = [|t| t.trigger, |t| t.acquired, |t| t.content];
+    let fields: [TimeOf; 3] = [|t| t.trigger, |t| t.acquired, |t| t.content];
     let spacing = fields.iter().find_map(|f| {
         let times: Option<Vec<f64>> = members
             .iter()
@@ -1549,6 +1570,33 @@ mod tests {
         let e = check_lengths(&bad).err().unwrap_or_default();
         assert!(e.contains("(7FE0,0010)") && e.contains("declares"), "{e}");
         assert!(check_lengths(b"short").is_err());
+    }
+
+    #[test]
+    fn dicom_times() {
+        assert_eq!(parse_tm("120000"), Some(43200.0));
+        assert_eq!(parse_tm("120000.250000 "), Some(43200.25));
+        assert_eq!(parse_tm("1201"), Some(43260.0));
+        assert_eq!(parse_tm("12:01:02.5"), Some(43262.5));
+        for bad in ["", "1", "12x000", "250000", "126000", "120000.5a"] {
+            assert_eq!(parse_tm(bad), None, "{bad}");
+        }
+        assert_eq!(parse_dt("19700102"), Some(86400.0));
+        assert_eq!(parse_dt("20000101120000.4+0100"), Some(946_728_000.4));
+        assert_eq!(parse_dt("2000130112"), None);
+        assert_eq!(
+            days_from_civil(2000, 3, 1) - days_from_civil(2000, 2, 28),
+            2
+        );
+    }
+
+    #[test]
+    fn repeated_positions_group() {
+        let (id, centres) = positions_of(&[6.0, 0.0, 3.0, 0.0, 6.0, 3.0 + 1e-6]);
+        assert_eq!(id, vec![2, 0, 1, 0, 2, 1]);
+        assert_eq!(centres, vec![0.0, 3.0, 6.0]);
+        assert_eq!(mode(&[3, 2, 3]), 3);
+        assert_eq!(mode(&[2, 3]), 3);
     }
 
     #[test]

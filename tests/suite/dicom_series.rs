@@ -188,6 +188,38 @@ fn broken_4d_folders_give_one_clear_line() {
     }
 }
 
+#[test]
+fn repeated_positions_without_time_steps_are_duplicates() {
+    // A slice twice under another name: with AcquisitionTime, and without any time field.
+    for (src, file, want) in [
+        (
+            "dicom/dynamic_acqtime",
+            "MR0003.dcm",
+            "with the same AcquisitionTime (0008,0032); the folder holds duplicates",
+        ),
+        (
+            "dicom/ct_series",
+            "IM0004.dcm",
+            "no field tells time steps apart",
+        ),
+    ] {
+        let from = support::data(src);
+        let names: Vec<String> = std::fs::read_dir(&from)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        let refs: Vec<&str> = names.iter().map(String::as_str).collect();
+        let (_keep, p) = copy_into(&from, &refs);
+        std::fs::copy(from.join(file), p.join(format!("copy_of_{file}"))).unwrap();
+        let e = err_4d(&p);
+        assert!(
+            e.contains(want) && e.contains(&format!("copy_of_{file}")),
+            "{e}"
+        );
+        one_line(&e, &p);
+    }
+}
+
 /// Copies `files` of `from` into a fresh temporary folder.
 fn copy_into(from: &Path, files: &[&str]) -> (tempfile::TempDir, PathBuf) {
     let dir = tempfile::tempdir().unwrap();
