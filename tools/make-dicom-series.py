@@ -23,6 +23,9 @@
   shuffled order; per-frame FrameContentSequence > TemporalPositionIndex and
   FrameAcquisitionDateTime, per-frame PlanePositionSequence, shared orientation, pixel
   measures and rescale.
+- `dynamic_enhanced_stacks.dcm`: the same without TemporalPositionIndex: the 4 stack positions
+  repeat, and FrameAcquisitionDateTime (0.05 s between the frames of a step, the steps 0.4 s
+  apart) orders the frames at each position.
 - `broken/dynamic_missing_slice/`: 2 steps of 3 slices with the middle slice of step 2 missing.
 - `broken/dynamic_wrong_count/`: 2 steps of 3 slices that say NumberOfTemporalPositions 3.
 
@@ -185,7 +188,7 @@ def write_dynamic(sub, series, steps, slices, shuffle, skip=(), count=None, acq=
         save(ds, os.path.join(ROOT, sub, f"MR{n:04d}.dcm"))
 
 
-def write_enhanced(path, series, steps, slices):
+def write_enhanced(path, series, steps, slices, index=True):
     meta = FileMetaDataset()
     meta.MediaStorageSOPClassUID = EnhancedMRImageStorage
     meta.MediaStorageSOPInstanceUID = f"{BASE}.{series}.1"
@@ -231,8 +234,12 @@ def write_enhanced(path, series, steps, slices):
         content = Dataset()
         content.StackID = "1"
         content.InStackPositionNumber = k + 1
-        content.TemporalPositionIndex = t + 1
-        content.FrameAcquisitionDateTime = "20000101" + tm(0.4 * t)
+        if index:
+            content.TemporalPositionIndex = t + 1
+            content.FrameAcquisitionDateTime = "20000101" + tm(0.4 * t)
+        else:
+            # Without an index the frames of one step differ in time too.
+            content.FrameAcquisitionDateTime = "20000101" + tm(0.4 * t + 0.05 * k)
         pos = Dataset()
         pos.ImagePositionPatient = ["-4.000000", "-3.750000", f"{3.0 * k + 10.0:.6f}"]
         f = Dataset()
@@ -291,6 +298,8 @@ def main():
     report_steps("dynamic", 3, 4)
     write_enhanced(os.path.join(ROOT, "dynamic_enhanced.dcm"), 9, 3, 4)
     report_steps("dynamic_enhanced.dcm", 3, 4)
+    write_enhanced(os.path.join(ROOT, "dynamic_enhanced_stacks.dcm"), 13, 3, 4, index=False)
+    report_steps("dynamic_enhanced_stacks.dcm", 3, 4)
     write_dynamic("dynamic_acqtime", 10, 2, 3, shuffle=True, acq=True)
     report_steps("dynamic_acqtime", 2, 3)
     write_dynamic(os.path.join("broken", "dynamic_missing_slice"), 11, 2, 3, shuffle=False, skip={(1, 1)})

@@ -1,6 +1,7 @@
 //! 4D DICOM read as time series: a folder of single-frame slices that repeat their positions
 //! over time (steps told apart by TemporalPositionIdentifier, or by AcquisitionTime alone), the
-//! same volumes as one Enhanced MR object with TemporalPositionIndex, and broken folders. The
+//! same volumes as one Enhanced MR object (with TemporalPositionIndex, and with repeated stack
+//! positions only), and broken folders. The
 //! files are `tests/data/dicom/dynamic*` and `broken/dynamic_*`, written by
 //! `tools/make-dicom-series.py`; the expected statistics below are what that script prints,
 //! and every voxel is checked against the script's formula. Only the CPU device is used.
@@ -154,6 +155,21 @@ fn enhanced_object_with_temporal_position_index() {
     // The folder and the object are the same series.
     let s = Series::open(&p, &OpenOptions::default()).unwrap_or_else(|e| panic!("{e}"));
     assert_eq!((s.len(), s.dims()), (3, [8, 6, 4]));
+}
+
+#[test]
+fn enhanced_object_with_repeated_stack_positions() {
+    // No TemporalPositionIndex: the 4 positions repeat, FrameAcquisitionDateTime orders the
+    // frames at each position (they differ within a step too).
+    let p = support::data("dicom/dynamic_enhanced_stacks.dcm");
+    let h = volume::probe(&p, &OpenOptions::default()).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!((h.dims, h.steps), ([8, 6, 4], 3));
+    assert_eq!(h.time_spacing.unwrap().value, 0.4);
+    assert!(h
+        .detail
+        .unwrap_or_default()
+        .contains("by FrameAcquisitionDateTime (0018,9074)"));
+    check_steps(&open_4d(&p), 4, &DYNAMIC);
 }
 
 #[test]
