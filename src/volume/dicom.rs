@@ -36,11 +36,13 @@
 //! step and the position. A folder whose positions do not repeat is one volume as before,
 //! whatever its time fields say.
 //!
-//! A multi-frame object is a time series the same way: its per-frame functional groups carry
-//! FrameContentSequence > TemporalPositionIndex (0020,9128) with several values, or its
-//! per-frame positions repeat; then the k-th frame at each position (by
-//! NominalCardiacTriggerDelayTime, else FrameAcquisitionDateTime, else file order) belongs to
-//! step k. Without per-frame positions the frames of one step stay in file order.
+//! A multi-frame object is a time series the same way when its per-frame positions
+//! (PlanePositionSequence) repeat, or, without per-frame positions, when its per-frame
+//! FrameContentSequence > TemporalPositionIndex (0020,9128) takes several values. Equal
+//! TemporalPositionIndex values (else equal NominalCardiacTriggerDelayTime) make one step;
+//! without either, the k-th frame at each position (by FrameAcquisitionDateTime, else file
+//! order) belongs to step k. Without per-frame positions the frames of one step stay in file
+//! order.
 //!
 //! The time between steps ([`VolumeHeader::time_spacing`], seconds) is the mean difference
 //! of the step times, each the earliest trigger time, else acquisition time, else content
@@ -799,7 +801,7 @@ fn time_steps(inp: &StepInput) -> Result<Option<Steps>> {
                 Some(g) if (trig(i) - trig(g[0])).abs() <= 1e-6 => g.push(i),
                 _ => {
                     members.push(vec![i]);
-                    labels.push(format!("{short} {} ms", trig(i) * 1000.0));
+                    labels.push(format!("{short} {} ms", (trig(i) * 1e6).round() / 1e3));
                 }
             }
         }
@@ -816,9 +818,9 @@ fn time_steps(inp: &StepInput) -> Result<Option<Steps>> {
             None
         };
         let Some((clock, key)) = clock else {
+            let mut seen: Vec<Option<usize>> = vec![None; centres.len()];
             let (a, b) = (0..n)
-                .flat_map(|a| (a + 1..n).map(move |b| (a, b)))
-                .find(|&(a, b)| id[a] == id[b])
+                .find_map(|i| seen[id[i]].replace(i).map(|a| (a, i)))
                 .unwrap_or((0, 0));
             return Err(fmt_err(
                 inp.path,
