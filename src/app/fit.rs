@@ -358,17 +358,43 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
     Ok(())
 }
 
-/// The default fit of `render` and `view` without `--model`: histogram greedy EM with K
-/// components, or up to 8 by BIC, opacities by `opacity`.
-pub(crate) fn fit_default(
+/// [`fit_default`] on a streamed volume (a render at a level of detail): the same fit on
+/// the streamed histogram.
+pub(crate) fn fit_default_streamed(
     ctx: &voxmix::gpu::Context,
-    vol: &voxmix::volume::Volume,
+    src: &mut dyn voxmix::volume::SlabSource,
     k: Option<usize>,
     opacity: OpacityArg,
 ) -> Result<Model> {
+    let spec = default_spec(k)?;
+    let o = StreamOptions::default();
+    let st = fitting::prepare_streamed(Some(ctx), src, &o)?;
+    let pb = progress_bar("fit");
+    let mut cb = report(&pb);
+    let r = fitting::fit_streamed(
+        Some(ctx),
+        &st,
+        src,
+        &o,
+        &spec,
+        ["value", "gradient_magnitude"],
+        &mut cb,
+    );
+    pb.finish_and_clear();
+    let mut out = r?;
+    apply_opacity_grid(&mut out.model, &st.hist, src.dims(), src.spacing(), opacity);
+    eprintln!(
+        "voxmix: fitted k = {} on the streamed histogram (log-likelihood {:.5} nats/voxel)",
+        out.model.components.len(),
+        out.exact_loglik
+    );
+    Ok(out.model)
+}
+
+/// The spec of the default fit: histogram greedy EM with K components, or up to 8 by BIC.
+fn default_spec(k: Option<usize>) -> Result<fitting::FitSpec> {
     use voxmix::gmm::EmParams;
-    let prep = fitting::prepare(Some(ctx), vol, &PrepareOptions::default())?;
-    let spec = fitting::FitSpec {
+    Ok(fitting::FitSpec {
         method: fitting::Method::Histogram,
         target: match k {
             Some(k) => GreedyTarget::K(k),
@@ -381,7 +407,19 @@ pub(crate) fn fit_default(
         add_to: None,
         workgroups: 256,
         coarse_to_fine: false,
-    };
+    })
+}
+
+/// The default fit of `render` and `view` without `--model`: histogram greedy EM with K
+/// components, or up to 8 by BIC, opacities by `opacity`.
+pub(crate) fn fit_default(
+    ctx: &voxmix::gpu::Context,
+    vol: &voxmix::volume::Volume,
+    k: Option<usize>,
+    opacity: OpacityArg,
+) -> Result<Model> {
+    let prep = fitting::prepare(Some(ctx), vol, &PrepareOptions::default())?;
+    let spec = default_spec(k)?;
     let out = fit_prepared(&prep, &spec);
     let mut out = out?;
     apply_opacity(&mut out.model, &prep.hist, vol, opacity);

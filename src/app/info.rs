@@ -85,10 +85,11 @@ fn needs(h: &VolumeHeader) -> Vec<Need> {
         },
         Need {
             command: "render / view",
-            host: h.memory_bytes() + 8 * n,
-            device: 12 * n,
-            note: "per-voxel features (8 B/voxel) and the unorm16x2 feature image (4 B/voxel) \
-                   on the device; a volume beyond the device heap needs a downsampled copy"
+            host: h.memory_bytes(),
+            device: 4 * n + (gpu_slab + 2 * layer) * 4 + gpu_slab * 8,
+            note: "the volume on the host, the unorm16x2 feature image (4 B/voxel) and one \
+                   feature slab on the device; beyond the device heap, `render` streams the \
+                   volume into a level-of-detail image that fits (docs/image-model.md#level-of-detail)"
                 .into(),
         },
     ]

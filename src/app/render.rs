@@ -7,7 +7,9 @@ use anyhow::{bail, Context as _, Result};
 use clap::{Args, ValueEnum};
 
 use super::args::VolumeArgs;
-use super::fit::{apply_opacity, fit_default, OpacityArg};
+use super::fit::{
+    apply_opacity, apply_opacity_grid, fit_default, fit_default_streamed, OpacityArg,
+};
 use crate::app::common::{finish_gpu, gpu_context, DeviceChoice, Global};
 use voxmix::gmm::model::Model;
 use voxmix::gpu::Format;
@@ -87,6 +89,56 @@ pub struct RenderArgs {
     /// Render a session saved by `voxmix view` (its volume, model, camera and settings).
     #[arg(long, value_name = "S.json")]
     pub session: Option<PathBuf>,
+    /// Level of detail: `auto` renders the full-resolution feature image when it fits the
+    /// device and otherwise the level the screen needs that fits; N streams the volume and
+    /// box-filters its features by N (docs/image-model.md#level-of-detail).
+    #[arg(long, value_name = "auto|N")]
+    pub lod: Option<String>,
+}
+
+/// The level of detail `voxmix render` uses for a volume of `header` on `ctx`: `None` for
+/// the in-core full-resolution image, `Some(f)` for a streamed image box-filtered by f.
+fn lod_choice(
+    ctx: &voxmix::gpu::Context,
+    header: &voxmix::volume::VolumeHeader,
+    format: Format,
+    asked: Option<&str>,
+    screen: [u32; 2],
+) -> Result<Option<usize>> {
+    let dims = header.dims;
+    match asked {
+        None | Some("auto") => {
+            if voxmix::features::gpu::image_fits(ctx, dims, format) {
+                return Ok(None);
+            }
+            let info = ctx.info();
+            let texel = if voxmix::render::lod::may_have_missing(header.voxel_type) {
+                Format::Rgba16Unorm.texel_size()
+            } else {
+                format.texel_size()
+            };
+            Ok(Some(voxmix::render::lod::lod_factor(
+                dims,
+                screen,
+                texel,
+                info.device_local_heap / 2,
+                info.max_image_dimension_3d,
+            )))
+        }
+        Some(n) => match n.parse::<usize>() {
+            Ok(f) if f >= 1 => Ok(Some(f)),
+            _ => bail!("--lod: expected `auto` or a factor N ≥ 1, got `{n}`"),
+        },
+    }
+}
+
+fn format_name(f: Format) -> &'static str {
+    match f {
+        Format::Rg16Unorm => "unorm16",
+        Format::Rg32Float => "float32",
+        Format::Rgba16Unorm => "unorm16 with validity",
+        _ => "other",
+    }
 }
 
 fn parse_background(s: &str) -> Result<[f64; 4]> {
@@ -146,39 +198,122 @@ pub(crate) fn run(cli: &Global, a: &RenderArgs) -> Result<()> {
         "float32" => Format::Rg32Float,
         other => bail!("--features: expected unorm16 or float32, got `{other}`"),
     };
-    let vol = a.vol.open()?;
     let ctx = gpu_context(cli)?;
-    // The model: given, or fitted now with the fit command's defaults.
-    let model = match (&a.model, a.k) {
-        (Some(m), _) => {
-            let mut model = Model::load(m)?;
-            if let Some(rule) = a.opacity {
-                // The rule reads the histogram in the model's own feature normalization.
-                let fs = &model.feature_space;
-                let prep = voxmix::fitting::prepare(
-                    Some(&ctx),
-                    &vol,
-                    &voxmix::fitting::PrepareOptions {
-                        value_range: Some((fs.value_range[0], fs.value_range[1])),
-                        gradient_max: Some(fs.gradient_max),
-                        ..Default::default()
-                    },
-                )?;
-                apply_opacity(&mut model, &prep.hist, &vol, rule);
-            }
-            model
+    let opts = a.vol.options()?;
+    let header = voxmix::volume::probe(&a.vol.volume, &opts)?;
+    let screen = [a.width.unwrap_or(512), a.height.unwrap_or(512)];
+    let factor = lod_choice(&ctx, &header, format, a.lod.as_deref(), screen)?;
+    let (model, mut job) = match factor {
+        None => {
+            let vol = a.vol.open()?;
+            // The model: given, or fitted now with the fit command's defaults.
+            let model = match (&a.model, a.k) {
+                (Some(m), _) => {
+                    let mut model = Model::load(m)?;
+                    if let Some(rule) = a.opacity {
+                        // The rule reads the histogram in the model's own feature normalization.
+                        let fs = &model.feature_space;
+                        let prep = voxmix::fitting::prepare(
+                            Some(&ctx),
+                            &vol,
+                            &voxmix::fitting::PrepareOptions {
+                                value_range: Some((fs.value_range[0], fs.value_range[1])),
+                                gradient_max: Some(fs.gradient_max),
+                                ..Default::default()
+                            },
+                        )?;
+                        apply_opacity(&mut model, &prep.hist, &vol, rule);
+                    }
+                    model
+                }
+                (None, k) => fit_default(&ctx, &vol, k, a.opacity.unwrap_or(OpacityArg::Auto))?,
+            };
+            let fs = &model.feature_space;
+            let job = RenderJob::new(
+                &ctx,
+                &vol,
+                format,
+                Some((fs.value_range[0], fs.value_range[1], fs.gradient_max)),
+            )?;
+            (model, job)
         }
-        (None, k) => fit_default(&ctx, &vol, k, a.opacity.unwrap_or(OpacityArg::Auto))?,
+        Some(f) => {
+            if opts.mask.is_some() {
+                bail!(
+                    "{}: --mask needs the whole volume in memory, and this render streams it at a level of detail; render without --mask, or apply the mask to the file first",
+                    a.vol.volume.display()
+                );
+            }
+            let mut src = voxmix::volume::open_slabs(&a.vol.volume, &opts)?;
+            let (dims, spacing) = (src.dims(), src.spacing());
+            let model = match (&a.model, a.k) {
+                (Some(m), _) => {
+                    let mut model = Model::load(m)?;
+                    if let Some(rule) = a.opacity {
+                        let fs = &model.feature_space;
+                        let o = voxmix::features::stream::StreamOptions {
+                            value_range: Some((fs.value_range[0], fs.value_range[1])),
+                            gradient_max: Some(fs.gradient_max),
+                            atoms: false,
+                            ..Default::default()
+                        };
+                        let st = voxmix::fitting::prepare_streamed(Some(&ctx), src.as_mut(), &o)?;
+                        apply_opacity_grid(&mut model, &st.hist, dims, spacing, rule);
+                    }
+                    model
+                }
+                (None, k) => fit_default_streamed(
+                    &ctx,
+                    src.as_mut(),
+                    k,
+                    a.opacity.unwrap_or(OpacityArg::Auto),
+                )?,
+            };
+            let fs = &model.feature_space;
+            let norm = voxmix::features::Normalization {
+                vmin: fs.value_range[0],
+                vmax: fs.value_range[1],
+                gmax: fs.gradient_max,
+            };
+            let pb = indicatif::ProgressBar::new(dims[2] as u64);
+            pb.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "{prefix} [{elapsed}] {bar:40} {pos}/{len} layers",
+                )
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            );
+            pb.set_prefix("level of detail");
+            let tl = Instant::now();
+            let lod = voxmix::render::lod::build_lod_scene(
+                &ctx,
+                src.as_mut(),
+                format,
+                norm,
+                f,
+                &mut |done, _| pb.set_position(done as u64),
+            );
+            pb.finish_and_clear();
+            let lod = lod?;
+            let c = lod.scene.dims;
+            eprintln!(
+                "voxmix: {}: {}×{}×{} voxels rendered at level of detail {f}: a {}×{}×{} feature image ({}, {}), built in {:.2} s ({:.1} ms GPU)",
+                a.vol.volume.display(),
+                dims[0],
+                dims[1],
+                dims[2],
+                c[0],
+                c[1],
+                c[2],
+                format_name(lod.scene.image.desc().format),
+                voxmix::volume::human_bytes(lod.scene.image_bytes()),
+                tl.elapsed().as_secs_f64(),
+                lod.timings.total_ms()
+            );
+            (model, RenderJob::from_scene(&ctx, lod.scene))
+        }
     };
     let etfs = voxmix::tf::etfs_from_model(&model)?;
-    let fs = &model.feature_space;
     let t = Instant::now();
-    let mut job = RenderJob::new(
-        &ctx,
-        &vol,
-        format,
-        Some((fs.value_range[0], fs.value_range[1], fs.gradient_max)),
-    )?;
     {
         let mut cam = match &a.camera {
             Some(p) => Camera::load(p)?,

@@ -274,6 +274,18 @@ fn plan(
     })
 }
 
+/// Whether the in-core feature image of a `dims` volume in `format` fits `ctx` (the plan
+/// of [`compute_features_gpu`] for a render: image, one value slab and one feature slab).
+pub fn image_fits(ctx: &Context, dims: [usize; 3], format: Format) -> bool {
+    let o = FeatureOptions {
+        bins: None,
+        image: Some(format),
+        keep_features: false,
+        ..Default::default()
+    };
+    plan(ctx, dims, "volume", &o).is_ok()
+}
+
 /// The format of the sampled feature image: the asked one, or [`Format::Rgba16Unorm`] with a
 /// validity channel (value', gradient', valid, 0) when `vol` has missing voxels, so that the
 /// ray caster can leave them out (docs/image-model.md#missing-voxels).

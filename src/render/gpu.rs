@@ -172,6 +172,26 @@ impl GpuScene {
         let dims = features.dims;
         let spacing = features.spacing;
         drop(features);
+        Self::from_image(ctx, image, dims, spacing)
+    }
+
+    /// A scene on a sampled feature image of `dims` texels with `spacing` (the formats of
+    /// [`GpuScene::from_features`]), with its brick bounds computed.
+    ///
+    /// # Errors
+    /// An image whose extent is not `dims`, GPU failures.
+    pub fn from_image(
+        ctx: &Context,
+        image: Image,
+        dims: [usize; 3],
+        spacing: [f64; 3],
+    ) -> Result<Self, GpuError> {
+        let e = image.desc().extent;
+        if [e[0] as usize, e[1] as usize, e[2] as usize] != dims {
+            return Err(GpuError::Usage(format!(
+                "feature image extent {e:?} is not the scene dims {dims:?}"
+            )));
+        }
         let grid = [
             (dims[0] as u32).div_ceil(BRICK),
             (dims[1] as u32).div_ceil(BRICK),
@@ -231,6 +251,12 @@ impl GpuScene {
         let bytes = ctx.read_buffer(&self.bounds_buffer, 0, 16 * nb)?;
         self.bounds = bytemuck::cast_slice::<u8, [f32; 4]>(&bytes).to_vec();
         Ok(())
+    }
+
+    /// Bytes of the feature image.
+    pub fn image_bytes(&self) -> u64 {
+        let d = self.image.desc();
+        d.format.texel_size() * d.extent.iter().map(|&x| x as u64).product::<u64>()
     }
 
     /// True when the feature image carries a validity channel (the volume has missing

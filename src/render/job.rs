@@ -54,6 +54,15 @@ impl<'c> RenderJob<'c> {
         })
     }
 
+    /// A job on a scene built elsewhere (e.g. a level-of-detail image, [`crate::render::lod`]).
+    pub fn from_scene(ctx: &'c Context, scene: GpuScene) -> Self {
+        Self {
+            ctx,
+            scene,
+            renderer: GpuRenderer::new(),
+        }
+    }
+
     /// Renders one frame: linear premultiplied RGBA pixels, row 0 at the top.
     ///
     /// # Errors

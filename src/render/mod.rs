@@ -15,3 +15,4 @@ pub mod cpu;
 pub mod gpu;
 pub mod image;
 pub mod job;
+pub mod lod;

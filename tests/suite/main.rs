@@ -25,6 +25,7 @@ mod invalid_voxels;
 mod render_cpu;
 mod render_cpu_camera;
 mod render_cpu_image;
+mod render_lod;
 mod series_fit;
 mod shader_layout;
 mod stream_fits;
