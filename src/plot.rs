@@ -152,6 +152,18 @@ pub fn histogram_picture(
     title: &str,
     ellipses: &[Ellipse],
 ) -> Canvas {
+    histogram_picture_of(h, norm, title, ellipses, "value")
+}
+
+/// [`histogram_picture`] of a feature space whose x axis is the quantity `x` (`value`, or a
+/// derived quantity such as `q-criterion:velocity`); the y axis is its gradient magnitude.
+pub fn histogram_picture_of(
+    h: &Histogram2D,
+    norm: &Normalization,
+    title: &str,
+    ellipses: &[Ellipse],
+    x: &str,
+) -> Canvas {
     let [bx, by] = h.bins;
     // Each bin is at least 1 pixel; small histograms are magnified to ~512 px.
     let sx = (512 / bx).max(1);
@@ -222,7 +234,8 @@ pub fn histogram_picture(
             1,
         );
     }
-    let xl = "value (raw units)";
+    let xl = format!("{x} (raw units)");
+    let xl = xl.as_str();
     c.text(
         (left + pw / 2) as i64 - Canvas::text_width(xl, 1) / 2,
         (top + ph + 26) as i64,
@@ -230,7 +243,8 @@ pub fn histogram_picture(
         black,
         1,
     );
-    c.text(4, 8, "|grad value'|", black, 1);
+    let short = x.split(':').next().unwrap_or(x);
+    c.text(4, 8, &format!("|grad {short}'|"), black, 1);
     c.text(4, 20, "per unit length", black, 1);
     c.text(
         (left + pw / 2) as i64 - Canvas::text_width(title, 1) / 2,

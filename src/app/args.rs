@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Context as _, Result};
 use clap::{Args, ValueEnum};
 
+use voxmix::features::flow::{FlowQuantity, VectorField};
 use voxmix::fitting::Method;
 use voxmix::gmm::{EmParams, RegCovar};
 use voxmix::volume::{self, Endian, InvalidPolicy, OpenOptions, RawSpec, Volume};
@@ -246,5 +247,137 @@ impl RawArgs {
             }
         }
         Ok(o)
+    }
+}
+
+/// The axes of the feature space (docs/features.md#axis-specifications).
+#[derive(Args, Debug, Clone, Default)]
+pub struct AxisArgs {
+    /// The x axis: `value` (the volume's values, the default) or a quantity of a 3-vector
+    /// field of the input (legacy VTK `VECTORS`): `magnitude`, `vorticity`, `q-criterion` or
+    /// `lambda2`, optionally naming the field (`q-criterion:velocity`). With `--model`, the
+    /// model's axis is used unless given.
+    #[arg(long = "x", value_name = "SPEC")]
+    pub x: Option<String>,
+    /// The y axis: `gradient`, the gradient magnitude of the x axis's quantity (the default
+    /// and, for now, the only choice).
+    #[arg(long = "y", value_name = "SPEC")]
+    pub y: Option<String>,
+}
+
+/// The x axis of a feature space.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum XAxis {
+    /// The volume's own values.
+    Value,
+    /// A quantity of a vector field of the input: the quantity and the field (`None`: the
+    /// file's first `VECTORS`).
+    Flow(FlowQuantity, Option<String>),
+}
+
+impl XAxis {
+    /// Parses an x SPEC.
+    ///
+    /// # Errors
+    /// Unknown quantities, and two-variable specs (`value:FILE`) that voxmix does not build yet.
+    pub fn parse(s: &str) -> Result<XAxis> {
+        let (q, src) = match s.split_once(':') {
+            Some((q, f)) => (q.trim(), Some(f.trim())),
+            None => (s.trim(), None),
+        };
+        if q == "value" {
+            return match src {
+                None | Some("") => Ok(XAxis::Value),
+                Some(f) => bail!(
+                    "--x value:{f}: axes from another file are not supported yet; the x axis is the input's values or a flow quantity of its VECTORS"
+                ),
+            };
+        }
+        let Some(fq) = FlowQuantity::from_name(q) else {
+            bail!(
+                "--x: unknown quantity `{q}`; use value, {}",
+                FlowQuantity::ALL
+                    .iter()
+                    .map(|q| q.name())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+        };
+        Ok(XAxis::Flow(
+            fq,
+            src.filter(|f| !f.is_empty()).map(str::to_string),
+        ))
+    }
+}
+
+impl AxisArgs {
+    /// The x axis from the flags, else the model's (`axes[0]` of its feature space), else
+    /// `value`; a flag that disagrees with the model is an error naming both.
+    ///
+    /// # Errors
+    /// Bad specs, a y axis other than `gradient`, a flag that contradicts the model.
+    pub fn resolve(&self, model_axes: Option<&[String; 2]>) -> Result<XAxis> {
+        if let Some(y) = &self.y {
+            let y = y.trim();
+            if y != "gradient" && y != "gradient_magnitude" {
+                bail!(
+                    "--y {y}: only `gradient` (the gradient magnitude of the x axis's quantity) is supported yet; two-variable spaces are not built"
+                );
+            }
+        }
+        let from_model = match model_axes {
+            Some(a) => Some(XAxis::parse(&a[0]).map_err(|e| {
+                anyhow::anyhow!("the model's x axis `{}` is not one voxmix reads: {e}", a[0])
+            })?),
+            None => None,
+        };
+        match (self.x.as_deref().map(XAxis::parse).transpose()?, from_model) {
+            (Some(x), Some(m)) if !same_axis(&x, &m) => bail!(
+                "--x {} contradicts the model, which was fitted on `{}`; leave --x out to use the model's axis",
+                self.x.as_deref().unwrap_or_default(),
+                model_axes.map(|a| a[0].as_str()).unwrap_or_default()
+            ),
+            (Some(x), _) => Ok(x),
+            (None, Some(m)) => Ok(m),
+            (None, None) => Ok(XAxis::Value),
+        }
+    }
+}
+
+/// Two x axes name the same quantity (a field left out matches any field name).
+fn same_axis(a: &XAxis, b: &XAxis) -> bool {
+    match (a, b) {
+        (XAxis::Value, XAxis::Value) => true,
+        (XAxis::Flow(q, f), XAxis::Flow(r, g)) => q == r && (f.is_none() || g.is_none() || f == g),
+        _ => false,
+    }
+}
+
+impl VolumeArgs {
+    /// The scalar volume of the x axis and the model file's axis names: the file's values, or
+    /// the flow quantity of its vector field (computed in f64).
+    ///
+    /// # Errors
+    /// Reader errors; a file without the vector field.
+    pub fn open_axis(&self, x: &XAxis) -> Result<(Volume, [String; 2])> {
+        match x {
+            XAxis::Value => Ok((self.open()?, ["value".into(), "gradient_magnitude".into()])),
+            XAxis::Flow(q, field) => {
+                let mut o = self.options()?;
+                if field.is_some() {
+                    o.field.clone_from(field);
+                }
+                let d = volume::open_vectors(&self.volume, &o)?;
+                let name = d.field.clone();
+                let mut vol = VectorField::from_data(d)?.quantity_volume(*q);
+                if let Some(m) = &o.mask {
+                    volume::apply_mask(&mut vol, &volume::open_mask(m, &o)?)?;
+                }
+                Ok((
+                    vol,
+                    [format!("{}:{name}", q.name()), "gradient_magnitude".into()],
+                ))
+            }
+        }
     }
 }

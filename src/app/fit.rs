@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Context as _, Result};
 use clap::Args;
 
-use super::args::{EmArgs, VolumeArgs};
+use super::args::{AxisArgs, EmArgs, VolumeArgs, XAxis};
 use std::time::Instant;
 
 use crate::app::common::{
@@ -64,6 +64,8 @@ pub(crate) fn apply_opacity_grid(
 pub struct FitArgs {
     #[command(flatten)]
     pub vol: VolumeArgs,
+    #[command(flatten)]
+    pub axes: AxisArgs,
     /// Exactly K components (default: automatic, see --max-components).
     #[arg(
         short = 'k',
@@ -163,10 +165,14 @@ fn parse_criterion(s: &str) -> Result<Criterion> {
 }
 
 /// Prepares features and fits; shared by `fit` and `render -k`.
-pub(crate) fn fit_prepared(prep: &Prepared<'_>, spec: &FitSpec) -> Result<FitOutcome> {
+pub(crate) fn fit_prepared(
+    prep: &Prepared<'_>,
+    spec: &FitSpec,
+    axes: [&str; 2],
+) -> Result<FitOutcome> {
     let pb = progress_bar("fit");
     let mut cb = report(&pb);
-    let out = fitting::fit(prep, spec, ["value", "gradient_magnitude"], &mut cb);
+    let out = fitting::fit(prep, spec, axes, &mut cb);
     pb.finish_and_clear();
     Ok(out?)
 }
@@ -219,8 +225,16 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
     }
     let ctx = maybe_gpu(cli)?;
     let t_device = t_start.elapsed().as_secs_f64();
-    // Histogram fits stream the volume in slabs; a mask file needs the whole volume in core.
-    let streamed = spec.method == fitting::Method::Histogram && opts.mask.is_none();
+    let add_axes = match &a.model {
+        Some(m) if a.add.is_some() => Some(Model::load(m)?.feature_space.axes),
+        _ => None,
+    };
+    let x = a.axes.resolve(add_axes.as_ref())?;
+    // Histogram fits of the volume's values stream it in slabs; a mask file or a derived
+    // quantity needs the whole volume in core.
+    let streamed =
+        spec.method == fitting::Method::Histogram && opts.mask.is_none() && x == XAxis::Value;
+    let mut axes: [String; 2] = ["value".into(), "gradient_magnitude".into()];
     let (mut out, hist, norm, source_kind, grid) = if streamed {
         let tr = Instant::now();
         let mut src = volume::open_slabs(&a.vol.volume, &opts)?;
@@ -248,7 +262,13 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
         (out, st.hist, st.norm, src.kind(), grid)
     } else {
         let tr = Instant::now();
-        let vol = volume::open(&a.vol.volume, &opts)?;
+        let vol = if x == XAxis::Value {
+            volume::open(&a.vol.volume, &opts)?
+        } else {
+            let (v, names) = a.vol.open_axis(&x)?;
+            axes = names;
+            v
+        };
         let read_s = tr.elapsed().as_secs_f64();
         let prep = fitting::prepare(
             ctx.as_ref(),
@@ -260,7 +280,7 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
         )?;
         let grid = (vol.dims, vol.spacing);
         drop(vol);
-        let mut out = fit_prepared(&prep, &spec)?;
+        let mut out = fit_prepared(&prep, &spec, [&axes[0], &axes[1]])?;
         out.times.read = read_s;
         (out, prep.hist.clone(), prep.norm, "loaded in core", grid)
     };
@@ -330,11 +350,12 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
             .file_name()
             .map(|s| s.to_string_lossy().into_owned())
             .unwrap_or_default();
-        let pic = voxmix::plot::histogram_picture(
+        let pic = voxmix::plot::histogram_picture_of(
             &picture_data.0,
             &picture_data.1,
             &name,
             &voxmix::plot::model_ellipses(&out.model, &picture_data.1),
+            &axes[0],
         );
         write_png(&pic, p)?;
     }
@@ -420,7 +441,7 @@ pub(crate) fn fit_default(
 ) -> Result<Model> {
     let prep = fitting::prepare(Some(ctx), vol, &PrepareOptions::default())?;
     let spec = default_spec(k)?;
-    let out = fit_prepared(&prep, &spec);
+    let out = fit_prepared(&prep, &spec, ["value", "gradient_magnitude"]);
     let mut out = out?;
     apply_opacity(&mut out.model, &prep.hist, vol, opacity);
     eprintln!(

@@ -6,7 +6,7 @@ use std::time::Instant;
 use anyhow::{Context as _, Result};
 use clap::Args;
 
-use super::args::{parse_bins, VolumeArgs};
+use super::args::{parse_bins, AxisArgs, VolumeArgs};
 use crate::app::common::{finish_gpu, gpu_context, write_png, DeviceChoice, Global};
 use voxmix::features::{self, Histogram2D, Normalization};
 use voxmix::volume::Volume;
@@ -16,6 +16,8 @@ use voxmix::volume::Volume;
 pub struct HistogramArgs {
     #[command(flatten)]
     pub vol: VolumeArgs,
+    #[command(flatten)]
+    pub axes: AxisArgs,
     /// Output PNG.
     #[arg(short, long)]
     pub output: PathBuf,
@@ -72,7 +74,15 @@ pub(crate) fn volume_histogram(
 /// `voxmix histogram`.
 pub(crate) fn run(cli: &Global, a: &HistogramArgs) -> Result<()> {
     let bins = parse_bins(&a.bins)?;
-    let vol = a.vol.open()?;
+    let model = a
+        .model
+        .as_deref()
+        .map(voxmix::gmm::model::Model::load)
+        .transpose()?;
+    let x = a
+        .axes
+        .resolve(model.as_ref().map(|m| &m.feature_space.axes))?;
+    let (vol, axes) = a.vol.open_axis(&x)?;
     let cpu = a.cpu || cli.device_choice()? == DeviceChoice::Cpu;
     let (h, norm, secs) = volume_histogram(cli, &vol, bins, cpu)?;
     let name = a
@@ -81,11 +91,11 @@ pub(crate) fn run(cli: &Global, a: &HistogramArgs) -> Result<()> {
         .file_name()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_default();
-    let ellipses = match &a.model {
-        Some(m) => voxmix::plot::model_ellipses(&voxmix::gmm::model::Model::load(m)?, &norm),
+    let ellipses = match &model {
+        Some(m) => voxmix::plot::model_ellipses(m, &norm),
         None => Vec::new(),
     };
-    let pic = voxmix::plot::histogram_picture(&h, &norm, &name, &ellipses);
+    let pic = voxmix::plot::histogram_picture_of(&h, &norm, &name, &ellipses, &axes[0]);
     write_png(&pic, &a.output)?;
     if let Some(j) = &a.json {
         let doc = serde_json::json!({"normalization": norm, "histogram": h});
@@ -93,9 +103,10 @@ pub(crate) fn run(cli: &Global, a: &HistogramArgs) -> Result<()> {
             .with_context(|| format!("writing {}", j.display()))?;
     }
     println!(
-        "{}: {} voxels, value [{}, {}], max |grad| {:.4} per unit length, {}x{} bins, {:.3} s -> {}",
+        "{}: {} voxels, {} [{}, {}], max |grad| {:.4} per unit length, {}x{} bins, {:.3} s -> {}",
         name,
         vol.len(),
+        axes[0],
         norm.vmin,
         norm.vmax,
         norm.gmax,

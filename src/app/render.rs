@@ -6,7 +6,7 @@ use std::time::Instant;
 use anyhow::{bail, Context as _, Result};
 use clap::{Args, ValueEnum};
 
-use super::args::VolumeArgs;
+use super::args::{AxisArgs, VolumeArgs, XAxis};
 use super::fit::{
     apply_opacity, apply_opacity_grid, fit_default, fit_default_streamed, OpacityArg,
 };
@@ -33,6 +33,8 @@ pub enum IntegrationArg {
 pub struct RenderArgs {
     #[command(flatten)]
     pub vol: VolumeArgs,
+    #[command(flatten)]
+    pub axes: AxisArgs,
     /// The model whose ETFs classify the volume.
     #[arg(long, value_name = "MODEL.json")]
     pub model: Option<PathBuf>,
@@ -202,14 +204,28 @@ pub(crate) fn run(cli: &Global, a: &RenderArgs) -> Result<()> {
     let opts = a.vol.options()?;
     let header = voxmix::volume::probe(&a.vol.volume, &opts)?;
     let screen = [a.width.unwrap_or(512), a.height.unwrap_or(512)];
-    let factor = lod_choice(&ctx, &header, format, a.lod.as_deref(), screen)?;
+    let given = a.model.as_deref().map(Model::load).transpose()?;
+    let x = a
+        .axes
+        .resolve(given.as_ref().map(|m| &m.feature_space.axes))?;
+    let factor = if x == XAxis::Value {
+        lod_choice(&ctx, &header, format, a.lod.as_deref(), screen)?
+    } else if a.lod.as_deref().is_some_and(|l| l != "auto") {
+        bail!("--lod: a derived x axis is computed in core; render it without --lod");
+    } else {
+        None
+    };
+    let mut given = given;
     let (model, mut job) = match factor {
         None => {
-            let vol = a.vol.open()?;
+            let vol = match &x {
+                XAxis::Value => a.vol.open()?,
+                _ => a.vol.open_axis(&x)?.0,
+            };
             // The model: given, or fitted now with the fit command's defaults.
             let model = match (&a.model, a.k) {
-                (Some(m), _) => {
-                    let mut model = Model::load(m)?;
+                (Some(_), _) => {
+                    let mut model = given.take().context("the model was loaded above")?;
                     if let Some(rule) = a.opacity {
                         // The rule reads the histogram in the model's own feature normalization.
                         let fs = &model.feature_space;
@@ -247,8 +263,8 @@ pub(crate) fn run(cli: &Global, a: &RenderArgs) -> Result<()> {
             let mut src = voxmix::volume::open_slabs(&a.vol.volume, &opts)?;
             let (dims, spacing) = (src.dims(), src.spacing());
             let model = match (&a.model, a.k) {
-                (Some(m), _) => {
-                    let mut model = Model::load(m)?;
+                (Some(_), _) => {
+                    let mut model = given.take().context("the model was loaded above")?;
                     if let Some(rule) = a.opacity {
                         let fs = &model.feature_space;
                         let o = voxmix::features::stream::StreamOptions {

@@ -162,6 +162,52 @@ pub fn open(path: &Path, opts: &OpenOptions) -> Result<Volume> {
     Ok(v)
 }
 
+/// A 3-vector field read from a file: `values` holds the three components of each grid
+/// point, x fastest (`3·nx·ny·nz` numbers, as f64).
+#[derive(Clone, Debug)]
+pub struct VectorData {
+    /// Grid points along x, y, z.
+    pub dims: [usize; 3],
+    /// Grid spacing (world units).
+    pub spacing: [f64; 3],
+    /// The components, point by point.
+    pub values: Vec<f64>,
+    /// The field's name in the file.
+    pub field: String,
+    /// The file, for messages.
+    pub source: String,
+}
+
+/// Opens the 3-vector field of a legacy VTK file's `POINT_DATA VECTORS` (the one named by
+/// `opts.field`, else the first), the input of the flow quantities (docs/features.md#flow-quantities).
+///
+/// # Errors
+/// Files of another format (vector fields are read from legacy VTK), a missing field, and
+/// everything [`open`] reports.
+pub fn open_vectors(path: &Path, opts: &OpenOptions) -> Result<VectorData> {
+    if detect(path, opts)? != FileFormat::Vtk {
+        return Err(VolumeError::format(
+            path.display().to_string(),
+            "vector fields are read from legacy VTK files (`POINT_DATA` `VECTORS`); convert the \
+             velocity field to .vtk structured points",
+        ));
+    }
+    let h = vtk::probe_vectors(path, opts)?;
+    let field = h.field.clone().unwrap_or_default();
+    let mut v = loader::load(&h, opts)?;
+    let v = v
+        .pop()
+        .ok_or_else(|| VolumeError::format(path.display().to_string(), "holds no vectors"))?;
+    let values = (0..v.len()).map(|i| v.value_f64(i)).collect();
+    Ok(VectorData {
+        dims: [h.dims[0] / 3, h.dims[1], h.dims[2]],
+        spacing: h.spacing,
+        values,
+        field,
+        source: path.display().to_string(),
+    })
+}
+
 /// Opens a 4D file (NIfTI `dim[4]`, NRRD `dimension: 4`, MetaImage `NDims = 4`, a DICOM
 /// folder or multi-frame object with temporal positions) as a series of equal 3D volumes, in
 /// time order; a 3D file gives a series of one.

@@ -100,6 +100,18 @@ fn ints(v: &Vtk, toks: &[&str], n: usize, what: &str) -> Result<Vec<u64>> {
 
 /// Reads the header of a legacy VTK file up to the wanted scalars.
 pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
+    probe_kind(path, opts, false)
+}
+
+/// Reads the header of a legacy VTK file up to the wanted `VECTORS` (`opts.field`, else the
+/// first) of `POINT_DATA`. The header describes the interleaved components as a grid of
+/// 3·nx × ny × nz values (x fastest, the three components of a point adjacent), which the
+/// ordinary loader decodes; [`super::open_vectors`] splits them.
+pub(crate) fn probe_vectors(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
+    probe_kind(path, opts, true)
+}
+
+fn probe_kind(path: &Path, opts: &OpenOptions, vectors: bool) -> Result<VolumeHeader> {
     let name = path.display().to_string();
     let lines = HeaderLines::open(path)?;
     let mut v = Vtk {
@@ -152,10 +164,18 @@ pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
             } else {
                 seen.join(", ")
             };
-            return Err(v.err(match want {
-                Some(w) => format!("no POINT_DATA SCALARS named `{w}`; available: {avail}"),
-                None => "no single-component POINT_DATA SCALARS found; voxmix reads scalar fields"
-                    .into(),
+            return Err(v.err(match (vectors, want) {
+                (true, Some(w)) => format!("no POINT_DATA VECTORS named `{w}`; available: {avail}"),
+                (true, None) => format!(
+                    "no POINT_DATA VECTORS found (a flow quantity needs a 3-vector field); fields: {avail}"
+                ),
+                (false, Some(w)) => {
+                    format!("no POINT_DATA SCALARS named `{w}`; available: {avail}")
+                }
+                (false, None) => {
+                    "no single-component POINT_DATA SCALARS found; voxmix reads scalar fields"
+                        .into()
+                }
             }));
         };
         let toks: Vec<&str> = line.split_whitespace().collect();
@@ -253,7 +273,7 @@ pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
                     } else {
                         before
                     };
-                    if is_point && comps == 1 && want.is_none_or(|w| w == fname) {
+                    if !vectors && is_point && comps == 1 && want.is_none_or(|w| w == fname) {
                         let (_, ty) = vtk_type(tname).ok_or_else(|| {
                             v.err(format!("SCALARS `{fname}`: unknown data type `{tname}`"))
                         })?;
@@ -315,6 +335,58 @@ pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
                         .ok_or_else(|| v.err("SCALARS: size overflows".into()))?;
                     v.skip_values(total, tname, &format!("SCALARS `{fname}`"))?;
                 } else {
+                    if key == "VECTORS" && is_point {
+                        let fname = toks.get(1).copied().unwrap_or("");
+                        if vectors && want.is_none_or(|w| w == fname) {
+                            let tname = toks.get(2).copied().ok_or_else(|| {
+                                v.err(format!("`{line}`: expected `VECTORS name type`"))
+                            })?;
+                            let (_, ty) = vtk_type(tname).ok_or_else(|| {
+                                v.err(format!("VECTORS `{fname}`: unknown data type `{tname}`"))
+                            })?;
+                            let ty = ty.ok_or_else(|| {
+                                v.err(format!(
+                                    "VECTORS `{fname}`: type `{tname}` (64-bit) is not supported; save as int or double"
+                                ))
+                            })?;
+                            let d = dims
+                                .ok_or_else(|| v.err("VECTORS appear before DIMENSIONS".into()))?;
+                            let wide = [
+                                d[0].checked_mul(3)
+                                    .ok_or_else(|| v.err("`DIMENSIONS`: too large".into()))?,
+                                d[1],
+                                d[2],
+                            ];
+                            checked_bytes(path, "DIMENSIONS", &wide, ty.size())?;
+                            let spacing = match opts.spacing {
+                                Some(s) => check_spacing(path, "spacing (options)", s)?,
+                                None => check_spacing(path, spacing_field, spacing)?,
+                            };
+                            return Ok(VolumeHeader {
+                                path: path.to_path_buf(),
+                                format: FileFormat::Vtk,
+                                dims: wide,
+                                steps: 1,
+                                spacing,
+                                stored_type: ty,
+                                voxel_type: ty,
+                                endian: Endian::Big,
+                                encoding: if v.binary {
+                                    Encoding::Raw
+                                } else {
+                                    Encoding::Ascii
+                                },
+                                sources: vec![DataSource::at(path, v.lines.pos())],
+                                scaling: None,
+                                field: Some(fname.to_string()),
+                                time_spacing: None,
+                                detail: None,
+                            });
+                        }
+                        if vectors {
+                            seen.push(format!("{fname} (vectors)"));
+                        }
+                    }
                     let (count, tname) = match key.as_str() {
                         "VECTORS" | "NORMALS" => (n.checked_mul(3), toks.get(2).copied()),
                         "TENSORS" => (n.checked_mul(9), toks.get(2).copied()),

@@ -13,6 +13,7 @@ mod dicom_series;
 mod explore_classify;
 mod explore_ops;
 mod explore_propagate;
+mod feature_axes;
 mod gmm_atoms;
 mod gmm_em;
 mod gmm_model;

@@ -25,6 +25,9 @@
 
 pub mod gpu;
 
+use super::FeatureError;
+use crate::volume::{VectorData, Volume, VoxelData};
+
 /// A quantity derived from a 3-vector field.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -181,6 +184,50 @@ impl VectorField {
             }
         }
         out
+    }
+}
+
+impl VectorField {
+    /// The field read by [`crate::volume::open_vectors`].
+    ///
+    /// # Errors
+    /// [`FeatureError::TooLarge`] when the component count is not 3 per grid point.
+    pub fn from_data(d: VectorData) -> Result<VectorField, FeatureError> {
+        let n = d.dims[0] * d.dims[1] * d.dims[2];
+        if d.values.len() != 3 * n {
+            return Err(FeatureError::TooLarge(format!(
+                "{}: VECTORS `{}` holds {} numbers, not 3 per grid point of {}×{}×{}",
+                d.source,
+                d.field,
+                d.values.len(),
+                d.dims[0],
+                d.dims[1],
+                d.dims[2]
+            )));
+        }
+        Ok(VectorField {
+            dims: d.dims,
+            spacing: d.spacing,
+            data: d
+                .values
+                .chunks_exact(3)
+                .map(|c| [c[0], c[1], c[2]])
+                .collect(),
+            source: format!("`{}` in {}", d.field, d.source),
+        })
+    }
+
+    /// The scalar volume of quantity `q` (f64 voxels, the field's grid and spacing): the x axis
+    /// of a feature space such as Q × |∇Q|, which the value × gradient pipeline then takes as
+    /// its value. A grid point whose quantity is not finite (a NaN velocity nearby) is a
+    /// missing voxel.
+    pub fn quantity_volume(&self, q: FlowQuantity) -> Volume {
+        Volume {
+            dims: self.dims,
+            spacing: self.spacing,
+            data: VoxelData::F64(self.quantity(q)),
+            source: format!("{} of {}", q.name(), self.source),
+        }
     }
 }
 

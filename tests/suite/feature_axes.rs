@@ -1,0 +1,292 @@
+//! Feature spaces with a derived x axis (docs/features.md#axis-specifications): legacy VTK
+//! `VECTORS` read as written (ASCII and big-endian binary), flow-quantity volumes of a
+//! closed-form field, and `fit --x q-criterion:FIELD` → model → `render`/`histogram` that
+//! re-derive the same feature space from the model, with the flag errors.
+//! Guards: `volume::open_vectors`, `features::flow::VectorField::{from_data, quantity_volume}`,
+//! `app::args::{AxisArgs, XAxis}`.
+
+use crate::support;
+
+use std::path::Path;
+use std::process::Command;
+
+use voxmix::features::flow::{FlowQuantity, VectorField};
+use voxmix::volume::{self, OpenOptions};
+
+fn voxmix() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_voxmix"))
+}
+
+const CAROTID: &str = "tests/data/carotid_z20-24.vtk";
+
+/// Solid-body rotation about z at rate `w`: u = ω × r = (−w·y, w·x, 0) at grid point (i, j, k)
+/// with spacing `s`.
+fn rotation(dims: [usize; 3], s: [f64; 3], w: f64) -> Vec<[f64; 3]> {
+    let mut v = Vec::new();
+    for _k in 0..dims[2] {
+        for j in 0..dims[1] {
+            for i in 0..dims[0] {
+                v.push([-w * j as f64 * s[1], w * i as f64 * s[0], 0.0]);
+            }
+        }
+    }
+    v
+}
+
+fn vtk_header(dims: [usize; 3], s: [f64; 3], binary: bool) -> String {
+    format!(
+        "# vtk DataFile Version 3.0\ntest field\n{}\nDATASET STRUCTURED_POINTS\nDIMENSIONS {} {} {}\nSPACING {} {} {}\nORIGIN 0 0 0\nPOINT_DATA {}\n",
+        if binary { "BINARY" } else { "ASCII" },
+        dims[0],
+        dims[1],
+        dims[2],
+        s[0],
+        s[1],
+        s[2],
+        dims[0] * dims[1] * dims[2]
+    )
+}
+
+/// An ASCII file with a scalar field before the vectors, and a big-endian binary one.
+fn write_fields(
+    dir: &Path,
+    dims: [usize; 3],
+    s: [f64; 3],
+    u: &[[f64; 3]],
+) -> [std::path::PathBuf; 2] {
+    let n = dims[0] * dims[1] * dims[2];
+    let mut a = vtk_header(dims, s, false);
+    a.push_str("SCALARS p float\nLOOKUP_TABLE default\n");
+    for i in 0..n {
+        a.push_str(&format!("{}\n", i as f32 * 0.5));
+    }
+    a.push_str("VECTORS velocity double\n");
+    for p in u {
+        a.push_str(&format!("{:e} {:e} {:e}\n", p[0], p[1], p[2]));
+    }
+    let ascii = dir.join("field_ascii.vtk");
+    std::fs::write(&ascii, a).expect("write");
+    let mut b = vtk_header(dims, s, true).into_bytes();
+    b.extend_from_slice(b"VECTORS velocity float\n");
+    for p in u {
+        for c in p {
+            b.extend_from_slice(&(*c as f32).to_be_bytes());
+        }
+    }
+    b.push(b'\n');
+    let binary = dir.join("field_binary.vtk");
+    std::fs::write(&binary, b).expect("write");
+    [ascii, binary]
+}
+
+/// `open_vectors` returns the components as written, in both encodings, by name or as the
+/// first VECTORS; a scalar name or a non-VTK file is a one-line error.
+#[test]
+fn vtk_vectors_read_as_written() {
+    let d = tempfile::tempdir().expect("tempdir");
+    let (dims, s) = ([5, 4, 3], [0.5, 0.25, 2.0]);
+    let u = rotation(dims, s, 1.5);
+    let [ascii, binary] = write_fields(d.path(), dims, s, &u);
+    for (path, exact) in [(&ascii, true), (&binary, false)] {
+        for field in [None, Some("velocity".to_string())] {
+            let o = OpenOptions {
+                field: field.clone(),
+                ..Default::default()
+            };
+            let v = volume::open_vectors(path, &o).expect("vectors");
+            assert_eq!(v.dims, dims);
+            assert_eq!(v.spacing, s);
+            assert_eq!(v.field, "velocity");
+            assert_eq!(v.values.len(), 3 * u.len());
+            for (got, want) in v.values.chunks_exact(3).zip(&u) {
+                for c in 0..3 {
+                    let w = if exact {
+                        want[c]
+                    } else {
+                        want[c] as f32 as f64
+                    };
+                    assert_eq!(got[c], w, "{}", path.display());
+                }
+            }
+        }
+    }
+    let o = OpenOptions {
+        field: Some("p".into()),
+        ..Default::default()
+    };
+    let e = volume::open_vectors(&ascii, &o)
+        .expect_err("p is a scalar field")
+        .to_string();
+    assert!(
+        e.contains("no POINT_DATA VECTORS named `p`") && e.contains("velocity (vectors)"),
+        "{e}"
+    );
+    assert!(!e.contains('\n'), "one line: {e}");
+    // The scalar reader still finds the scalars of the same file.
+    let p = volume::open(&ascii, &OpenOptions::default()).expect("scalars");
+    assert_eq!(p.dims, dims);
+    let e = volume::open_vectors(Path::new(support::HEADSQ), &OpenOptions::default())
+        .expect_err("NRRD has no VECTORS")
+        .to_string();
+    assert!(e.contains("legacy VTK"), "{e}");
+}
+
+/// Rigid rotation read back from the file: Q = ω², |∇×u| = 2ω, λ2 = −ω², |u| = ω·r at every
+/// grid point (a linear field is differentiated exactly, faces included).
+#[test]
+fn flow_quantity_volumes_of_a_rotation() {
+    let d = tempfile::tempdir().expect("tempdir");
+    let (dims, s, w) = ([6, 5, 4], [0.5, 0.25, 2.0], 1.5);
+    let u = rotation(dims, s, w);
+    let [ascii, _] = write_fields(d.path(), dims, s, &u);
+    let f =
+        VectorField::from_data(volume::open_vectors(&ascii, &OpenOptions::default()).expect("v"))
+            .expect("field");
+    for (q, want) in [
+        (FlowQuantity::QCriterion, w * w),
+        (FlowQuantity::Vorticity, 2.0 * w),
+        (FlowQuantity::Lambda2, -w * w),
+    ] {
+        let v = f.quantity_volume(q);
+        assert_eq!(v.dims, dims);
+        assert!(v.source.starts_with(q.name()), "{}", v.source);
+        let err = (0..v.len())
+            .map(|i| (v.value_f64(i) - want).abs())
+            .fold(0.0, f64::max);
+        assert!(err < 1e-12 * want.abs().max(1.0), "{q:?}: off by {err}");
+    }
+    let m = f.quantity_volume(FlowQuantity::Magnitude);
+    let i = 3 + dims[0] * (2 + dims[1]);
+    let r = ((3.0 * s[0]).powi(2) + (2.0 * s[1]).powi(2)).sqrt();
+    assert!((m.value_f64(i) - w * r).abs() < 1e-12);
+}
+
+fn ok(out: &std::process::Output) -> String {
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "{err}");
+    err
+}
+
+fn fails_with(out: &std::process::Output, needle: &str) {
+    assert!(!out.status.success(), "should fail");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains(needle), "expected `{needle}` in: {err}");
+    assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
+}
+
+/// Q × |∇Q| of the carotid velocity: the model records the axis and Q's range, its
+/// log-likelihood is the exact mean over the derived features, and `render`/`histogram` with
+/// `--model` re-derive the same normalization; contradicting or malformed axis flags fail
+/// with one line.
+#[test]
+fn fit_render_histogram_on_q_criterion() {
+    let d = tempfile::tempdir().expect("tempdir");
+    let model = d.path().join("q.json");
+    let out = voxmix()
+        .args([
+            "--validation",
+            "fit",
+            CAROTID,
+            "--x",
+            "q-criterion:vectors",
+            "-k",
+            "3",
+            "-o",
+        ])
+        .arg(&model)
+        .output()
+        .expect("run");
+    ok(&out);
+    let m = voxmix::gmm::model::Model::load(&model).expect("model");
+    assert_eq!(m.feature_space.axes[0], "q-criterion:vectors");
+    // The range is Q's, computed independently here.
+    let f = VectorField::from_data(
+        volume::open_vectors(Path::new(CAROTID), &OpenOptions::default()).expect("vectors"),
+    )
+    .expect("field");
+    let qv = f.quantity_volume(FlowQuantity::QCriterion);
+    let (lo, hi) = qv.value_range();
+    assert!(
+        lo < 0.0 && hi > 0.0,
+        "Q takes both signs in a flow: [{lo}, {hi}]"
+    );
+    assert_eq!(m.feature_space.value_range, [lo, hi]);
+    let feats = voxmix::features::compute_features_f64(&qv, None, None).expect("features");
+    let ll = voxmix::gmm::exact_loglik_per_voxel(&feats.data, &m.mixture().expect("mixture"))
+        .expect("ll");
+    let reported = m.fit.as_ref().expect("fit").log_likelihood_per_voxel;
+    assert!(
+        (ll - reported).abs() < 1e-4,
+        "file {reported}, recomputed {ll}"
+    );
+
+    // render and histogram take the axis from the model.
+    let png = d.path().join("q.png");
+    let out = voxmix()
+        .args(["--validation", "render", CAROTID, "--model"])
+        .arg(&model)
+        .args(["--width", "96", "--height", "64", "-o"])
+        .arg(&png)
+        .output()
+        .expect("run");
+    ok(&out);
+    assert!(png.exists());
+    let hpng = d.path().join("h.png");
+    let hjson = d.path().join("h.json");
+    let out = voxmix()
+        .args(["histogram", CAROTID, "--model"])
+        .arg(&model)
+        .arg("-o")
+        .arg(&hpng)
+        .arg("--json")
+        .arg(&hjson)
+        .output()
+        .expect("run");
+    ok(&out);
+    assert!(String::from_utf8_lossy(&out.stdout).contains("q-criterion:vectors ["));
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&hjson).expect("json")).expect("parse");
+    assert_eq!(j["normalization"]["vmin"].as_f64(), Some(lo));
+    assert_eq!(j["normalization"]["vmax"].as_f64(), Some(hi));
+    assert_eq!(
+        j["normalization"]["gmax"].as_f64(),
+        Some(m.feature_space.gradient_max),
+        "histogram re-derives the model's gradient normalization bit for bit"
+    );
+
+    let bad = d.path().join("bad.png");
+    let run = |args: &[&str]| {
+        voxmix()
+            .args(args)
+            .arg("-o")
+            .arg(&bad)
+            .output()
+            .expect("run")
+    };
+    let m_s = model.to_str().expect("utf-8 path");
+    fails_with(
+        &run(&["render", CAROTID, "--model", m_s, "--x", "value"]),
+        "contradicts the model",
+    );
+    fails_with(
+        &run(&["fit", CAROTID, "--x", "bogus"]),
+        "unknown quantity `bogus`",
+    );
+    fails_with(
+        &run(&["fit", CAROTID, "--y", "value:other.nii"]),
+        "only `gradient`",
+    );
+    fails_with(
+        &run(&["fit", CAROTID, "--x", "value:other.nii"]),
+        "not supported yet",
+    );
+    fails_with(
+        &run(&["fit", CAROTID, "--x", "vorticity:nope"]),
+        "no POINT_DATA VECTORS named `nope`",
+    );
+    fails_with(
+        &run(&["fit", support::HEADSQ, "--x", "vorticity"]),
+        "legacy VTK",
+    );
+    assert!(!bad.exists(), "no output file on error");
+}
