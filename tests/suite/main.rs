@@ -24,6 +24,7 @@ mod gpu_features;
 mod gpu_flow;
 mod gpu_render;
 mod invalid_voxels;
+mod real_inputs;
 mod render_cpu;
 mod render_cpu_camera;
 mod render_cpu_image;
