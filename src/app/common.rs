@@ -120,20 +120,31 @@ pub(crate) fn write_png(c: &voxmix::plot::Canvas, path: &Path) -> Result<()> {
         .with_context(|| format!("writing {}", path.display()))
 }
 
-/// The peak resident set size of this process so far (`VmHWM` of `/proc/self/status`), in
-/// bytes; `None` where the kernel does not report it (not Linux). The series commands record it
-/// after every step so that a run shows its memory stays O(one step) as the series grows.
-pub(crate) fn peak_rss_bytes() -> Option<u64> {
-    let s = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+/// The kB value of the line `key:` of a `/proc` status file, in bytes.
+fn proc_kb(file: &str, key: &str) -> Option<u64> {
+    let s = std::fs::read_to_string(file).ok()?;
+    let line = s.lines().find(|l| l.starts_with(key))?;
     let kb: u64 = line
-        .trim_start_matches("VmHWM:")
+        .trim_start_matches(key)
+        .trim_start_matches(':')
         .trim()
         .trim_end_matches("kB")
         .trim()
         .parse()
         .ok()?;
     Some(kb * 1024)
+}
+
+/// The peak resident set size of this process so far (`VmHWM` of `/proc/self/status`), in
+/// bytes; `None` where the kernel does not report it (not Linux). The series commands record it
+/// after every step so that a run shows its memory stays O(one step) as the series grows.
+pub(crate) fn peak_rss_bytes() -> Option<u64> {
+    proc_kb("/proc/self/status", "VmHWM")
+}
+
+/// Bytes of memory the kernel reports available (`MemAvailable`), if it does.
+pub(crate) fn available_memory() -> Option<u64> {
+    proc_kb("/proc/meminfo", "MemAvailable")
 }
 
 #[cfg(test)]

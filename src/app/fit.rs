@@ -9,7 +9,8 @@ use super::args::{AxisArgs, EmArgs, VolumeArgs, XAxis};
 use std::time::Instant;
 
 use crate::app::common::{
-    finish_gpu, maybe_gpu, peak_rss_bytes, progress_bar, report, write_png, DeviceChoice, Global,
+    available_memory, finish_gpu, maybe_gpu, peak_rss_bytes, progress_bar, report, write_png,
+    DeviceChoice, Global,
 };
 use voxmix::features::stream::StreamOptions;
 use voxmix::fitting::{self, FitOutcome, FitSpec, PrepareOptions, Prepared};
@@ -184,20 +185,6 @@ pub(crate) fn voxel_em_host_bytes(n: u64, voxel_bytes: u64, gpu: bool) -> u64 {
     n * (voxel_bytes + 8 + 8 + if gpu { 0 } else { 16 })
 }
 
-/// Bytes of memory the kernel reports available (`MemAvailable`), if it does.
-pub(crate) fn available_memory() -> Option<u64> {
-    let s = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let line = s.lines().find(|l| l.starts_with("MemAvailable:"))?;
-    let kb: u64 = line
-        .trim_start_matches("MemAvailable:")
-        .trim()
-        .trim_end_matches("kB")
-        .trim()
-        .parse()
-        .ok()?;
-    Some(kb * 1024)
-}
-
 /// `voxmix fit`.
 ///
 /// # Errors
@@ -243,20 +230,7 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
             bins,
             ..Default::default()
         };
-        let st = fitting::prepare_streamed(ctx.as_ref(), src.as_mut(), &o)?;
-        let pb = progress_bar("fit");
-        let mut cb = report(&pb);
-        let r = fitting::fit_streamed(
-            ctx.as_ref(),
-            &st,
-            src.as_mut(),
-            &o,
-            &spec,
-            ["value", "gradient_magnitude"],
-            &mut cb,
-        );
-        pb.finish_and_clear();
-        let mut out = r?;
+        let (mut out, st) = fit_on_stream(ctx.as_ref(), src.as_mut(), &o, &spec)?;
         out.times.read += open_s;
         let grid = (src.dims(), src.spacing());
         (out, st.hist, st.norm, src.kind(), grid)
@@ -379,6 +353,30 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
     Ok(())
 }
 
+/// The streamed histogram of `src` and the value × gradient fit of `spec` on it, with a
+/// progress spinner.
+fn fit_on_stream(
+    ctx: Option<&voxmix::gpu::Context>,
+    src: &mut dyn voxmix::volume::SlabSource,
+    o: &StreamOptions,
+    spec: &FitSpec,
+) -> Result<(FitOutcome, voxmix::features::stream::Streamed)> {
+    let st = fitting::prepare_streamed(ctx, src, o)?;
+    let pb = progress_bar("fit");
+    let mut cb = report(&pb);
+    let r = fitting::fit_streamed(
+        ctx,
+        &st,
+        src,
+        o,
+        spec,
+        ["value", "gradient_magnitude"],
+        &mut cb,
+    );
+    pb.finish_and_clear();
+    Ok((r?, st))
+}
+
 /// [`fit_default`] on a streamed volume (a render at a level of detail): the same fit on
 /// the streamed histogram.
 pub(crate) fn fit_default_streamed(
@@ -389,20 +387,7 @@ pub(crate) fn fit_default_streamed(
 ) -> Result<Model> {
     let spec = default_spec(k)?;
     let o = StreamOptions::default();
-    let st = fitting::prepare_streamed(Some(ctx), src, &o)?;
-    let pb = progress_bar("fit");
-    let mut cb = report(&pb);
-    let r = fitting::fit_streamed(
-        Some(ctx),
-        &st,
-        src,
-        &o,
-        &spec,
-        ["value", "gradient_magnitude"],
-        &mut cb,
-    );
-    pb.finish_and_clear();
-    let mut out = r?;
+    let (mut out, st) = fit_on_stream(Some(ctx), src, &o, &spec)?;
     apply_opacity_grid(&mut out.model, &st.hist, src.dims(), src.spacing(), opacity);
     eprintln!(
         "voxmix: fitted k = {} on the streamed histogram (log-likelihood {:.5} nats/voxel)",

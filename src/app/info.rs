@@ -5,7 +5,8 @@ use anyhow::Result;
 use clap::Args;
 
 use super::args::VolumeArgs;
-use super::fit::{available_memory, voxel_em_host_bytes};
+use super::common::available_memory;
+use super::fit::voxel_em_host_bytes;
 use voxmix::features::stream::SLAB_VOXELS;
 use voxmix::volume::{self, human_bytes, VolumeHeader};
 

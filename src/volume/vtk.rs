@@ -98,6 +98,44 @@ fn ints(v: &Vtk, toks: &[&str], n: usize, what: &str) -> Result<Vec<u64>> {
         .collect()
 }
 
+/// The header of a point-data field of `dims` values of type `ty` at byte `data_at`.
+#[allow(clippy::too_many_arguments)]
+fn field_header(
+    v: &Vtk,
+    path: &Path,
+    opts: &OpenOptions,
+    dims: [usize; 3],
+    spacing: ([f64; 3], &str),
+    ty: VoxelType,
+    data_at: u64,
+    field: &str,
+) -> Result<VolumeHeader> {
+    let spacing = match opts.spacing {
+        Some(s) => check_spacing(path, "spacing (options)", s)?,
+        None => check_spacing(path, spacing.1, spacing.0)?,
+    };
+    Ok(VolumeHeader {
+        path: path.to_path_buf(),
+        format: FileFormat::Vtk,
+        dims,
+        steps: 1,
+        spacing,
+        stored_type: ty,
+        voxel_type: ty,
+        endian: Endian::Big,
+        encoding: if v.binary {
+            Encoding::Raw
+        } else {
+            Encoding::Ascii
+        },
+        sources: vec![DataSource::at(path, data_at)],
+        scaling: None,
+        field: Some(field.to_string()),
+        time_spacing: None,
+        detail: None,
+    })
+}
+
 /// Reads the header of a legacy VTK file up to the wanted scalars.
 pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
     probe_kind(path, opts, false)
@@ -294,30 +332,16 @@ fn probe_kind(path: &Path, opts: &OpenOptions, vectors: bool) -> Result<VolumeHe
                                 total / ty.size() as u64
                             )));
                         }
-                        let spacing = match opts.spacing {
-                            Some(s) => check_spacing(path, "spacing (options)", s)?,
-                            None => check_spacing(path, spacing_field, spacing)?,
-                        };
-                        return Ok(VolumeHeader {
-                            path: path.to_path_buf(),
-                            format: FileFormat::Vtk,
-                            dims: d,
-                            steps: 1,
-                            spacing,
-                            stored_type: ty,
-                            voxel_type: ty,
-                            endian: Endian::Big,
-                            encoding: if v.binary {
-                                Encoding::Raw
-                            } else {
-                                Encoding::Ascii
-                            },
-                            sources: vec![DataSource::at(path, data_at)],
-                            scaling: None,
-                            field: Some(fname.to_string()),
-                            time_spacing: None,
-                            detail: None,
-                        });
+                        return field_header(
+                            &v,
+                            path,
+                            opts,
+                            d,
+                            (spacing, spacing_field),
+                            ty,
+                            data_at,
+                            fname,
+                        );
                     }
                     if is_point {
                         seen.push(if comps == 1 {
@@ -358,30 +382,17 @@ fn probe_kind(path: &Path, opts: &OpenOptions, vectors: bool) -> Result<VolumeHe
                                 d[2],
                             ];
                             checked_bytes(path, "DIMENSIONS", &wide, ty.size())?;
-                            let spacing = match opts.spacing {
-                                Some(s) => check_spacing(path, "spacing (options)", s)?,
-                                None => check_spacing(path, spacing_field, spacing)?,
-                            };
-                            return Ok(VolumeHeader {
-                                path: path.to_path_buf(),
-                                format: FileFormat::Vtk,
-                                dims: wide,
-                                steps: 1,
-                                spacing,
-                                stored_type: ty,
-                                voxel_type: ty,
-                                endian: Endian::Big,
-                                encoding: if v.binary {
-                                    Encoding::Raw
-                                } else {
-                                    Encoding::Ascii
-                                },
-                                sources: vec![DataSource::at(path, v.lines.pos())],
-                                scaling: None,
-                                field: Some(fname.to_string()),
-                                time_spacing: None,
-                                detail: None,
-                            });
+                            let at = v.lines.pos();
+                            return field_header(
+                                &v,
+                                path,
+                                opts,
+                                wide,
+                                (spacing, spacing_field),
+                                ty,
+                                at,
+                                fname,
+                            );
                         }
                         if vectors {
                             seen.push(format!("{fname} (vectors)"));

@@ -22,25 +22,7 @@ use voxmix::tf::Etf;
 use voxmix::volume::{MemorySource, Volume, VoxelData};
 
 fn etfs() -> Vec<Etf> {
-    vec![
-        Etf::new(
-            [0.25, 0.3],
-            [0.004, 0.001, 0.01],
-            [1.0, 0.4, 0.2],
-            0.08,
-            true,
-        )
-        .expect("etf"),
-        Etf::new(
-            [0.55, 0.5],
-            [0.003, -0.0015, 0.02],
-            [0.2, 0.9, 0.3],
-            0.15,
-            true,
-        )
-        .expect("etf"),
-        Etf::new([0.85, 0.2], [0.002, 0.0, 0.004], [0.3, 0.4, 1.0], 0.6, true).expect("etf"),
-    ]
+    support::models::test_etfs()
 }
 
 /// The blob volume quantized to uint16 (integer types have no missing voxels, so the LOD

@@ -92,3 +92,28 @@ pub fn mat_rel_diff(a: [[f64; 2]; 2], b: [[f64; 2]; 2]) -> f64 {
     ];
     mat_norm(d) / mat_norm(b)
 }
+
+/// Three visible ETFs of different widths and one invisible, the ray-casting tests' scene.
+pub fn test_etfs() -> Vec<voxmix::tf::Etf> {
+    use voxmix::tf::Etf;
+    vec![
+        Etf::new(
+            [0.25, 0.3],
+            [0.004, 0.001, 0.01],
+            [1.0, 0.4, 0.2],
+            0.08,
+            true,
+        )
+        .expect("etf"),
+        Etf::new(
+            [0.55, 0.5],
+            [0.003, -0.0015, 0.02],
+            [0.2, 0.9, 0.3],
+            0.15,
+            true,
+        )
+        .expect("etf"),
+        Etf::new([0.85, 0.2], [0.002, 0.0, 0.004], [0.3, 0.4, 1.0], 0.6, true).expect("etf"),
+        Etf::new([0.5, 0.5], [0.01, 0.0, 0.01], [1.0, 1.0, 1.0], 5.0, false).expect("etf"), // invisible
+    ]
+}
