@@ -842,6 +842,14 @@ pub(crate) fn run(cli: &Global, a: &ViewArgs) -> Result<()> {
         (None, None) => fit_default(&ctx, &vol, a.k, crate::app::fit::OpacityArg::Auto)?,
     };
     let fs = fitted_model.feature_space.clone();
+    // A model of a derived x axis (docs/features.md#axis-specifications) explores that axis.
+    let vol = if fs.axes[0] == "value" {
+        vol
+    } else {
+        a.vol
+            .open_axis(&crate::app::args::XAxis::parse(&fs.axes[0])?)?
+            .0
+    };
     let mut prep = fitting::prepare(
         Some(&ctx),
         &vol,
