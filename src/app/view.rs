@@ -744,7 +744,10 @@ impl ApplicationHandler for App<'_> {
         }
         if let Some(state) = self.egui_state.as_mut() {
             let r = state.on_window_event(&window, &event);
-            if r.repaint {
+            // egui-winit asks for a repaint on RedrawRequested itself; this frame is that
+            // repaint, and `redraw` decides whether another follows. Passing it on would redraw
+            // forever and keep an idle explorer at full CPU.
+            if r.repaint && !matches!(event, WindowEvent::RedrawRequested) {
                 window.request_redraw();
             }
         }
