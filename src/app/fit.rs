@@ -19,6 +19,17 @@ use voxmix::gmm::{Criterion, GreedyTarget};
 use voxmix::tf::opacity::{self, OpacityRule};
 use voxmix::volume;
 
+/// `fit --read`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ReadArg {
+    /// In core when it fits, else streamed.
+    Auto,
+    /// Load the volume, keep the features.
+    InCore,
+    /// Stream the volume in slabs.
+    Streamed,
+}
+
 /// The initial-opacity rule on the command line.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum OpacityArg {
@@ -102,6 +113,11 @@ pub struct FitArgs {
     /// its log-likelihood are unchanged.
     #[arg(long)]
     pub hide_background: bool,
+    /// How a histogram fit reads the volume: `auto` loads it and keeps every voxel's
+    /// features when they fit the device (or, with --device cpu, half the available host
+    /// memory) and streams it in slabs otherwise; `in-core` and `streamed` force one path.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub read: ReadArg,
     /// Initial ETF opacities: `auto` from the optical depth each ETF adds along a typical ray
     /// (docs/image-model.md#initial-opacity), or `weight` (opacity = mixture weight, the
     /// paper's choice).
@@ -185,6 +201,27 @@ pub(crate) fn voxel_em_host_bytes(n: u64, voxel_bytes: u64, gpu: bool) -> u64 {
     n * (voxel_bytes + 8 + 8 + if gpu { 0 } else { 16 })
 }
 
+/// Whether an in-core histogram fit of the volume fits: every voxel's features on the device
+/// (the feature kernels' plan), or on the CPU path the volume and its f64 + f32 features in
+/// half the available host memory. The in-core path reads the volume once; streaming reads it
+/// once per pass.
+fn in_core_fits(
+    ctx: Option<&voxmix::gpu::Context>,
+    vol: &VolumeArgs,
+    opts: &volume::OpenOptions,
+) -> Result<bool> {
+    let h = volume::probe(&vol.volume, opts)?;
+    let n = h.voxels_per_step();
+    let host = voxel_em_host_bytes(n, h.voxel_type.size() as u64, ctx.is_some());
+    if available_memory().is_some_and(|avail| host > avail / 2) {
+        return Ok(false);
+    }
+    Ok(match ctx {
+        Some(c) => voxmix::features::gpu::features_fit(c, h.dims),
+        None => true,
+    })
+}
+
 /// `voxmix fit`.
 ///
 /// # Errors
@@ -219,8 +256,14 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
     let x = a.axes.resolve(add_axes.as_ref())?;
     // Histogram fits of the volume's values stream it in slabs; a mask file or a derived
     // quantity needs the whole volume in core.
-    let streamed =
+    let can_stream =
         spec.method == fitting::Method::Histogram && opts.mask.is_none() && x == XAxis::Value;
+    let streamed = can_stream
+        && match a.read {
+            ReadArg::Streamed => true,
+            ReadArg::InCore => false,
+            ReadArg::Auto => !in_core_fits(ctx.as_ref(), &a.vol, &opts)?,
+        };
     let mut axes: [String; 2] = ["value".into(), "gradient_magnitude".into()];
     let (mut out, hist, norm, source_kind, grid) = if streamed {
         let tr = Instant::now();

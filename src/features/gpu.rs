@@ -274,6 +274,18 @@ fn plan(
     })
 }
 
+/// Whether every voxel's features of a `dims` volume fit `ctx` together with the histogram
+/// and one value slab (the plan of [`compute_features_gpu`] with `keep_features`).
+pub fn features_fit(ctx: &Context, dims: [usize; 3]) -> bool {
+    let o = FeatureOptions {
+        bins: Some([256, 256]),
+        image: None,
+        keep_features: true,
+        ..Default::default()
+    };
+    plan(ctx, dims, "volume", &o).is_ok()
+}
+
 /// Whether the in-core feature image of a `dims` volume in `format` fits `ctx` (the plan
 /// of [`compute_features_gpu`] for a render: image, one value slab and one feature slab).
 pub fn image_fits(ctx: &Context, dims: [usize; 3], format: Format) -> bool {
