@@ -361,3 +361,53 @@ fn slab_sources_equal_full_load() {
         .to_string();
     assert!(e.contains("s_13x11x17_uint8.raw"), "{e}");
 }
+
+/// `voxmix fit --read streamed` and `--read in-core` on the shipped volume write the same model
+/// (weights, means, covariances and log-likelihood within 1e-9), and record which path read it;
+/// `--read auto` takes the in-core path for a volume this small.
+#[test]
+fn fit_read_paths_give_the_same_model() {
+    let d = tempfile::tempdir().expect("tempdir");
+    let fit = |read: &str| {
+        let m = d.path().join(format!("{read}.json"));
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_voxmix"))
+            .args(["fit", support::HEADSQ, "-k", "3", "--read", read, "-o"])
+            .arg(&m)
+            .output()
+            .expect("run");
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        voxmix::gmm::model::Model::load(&m).expect("model")
+    };
+    let (s, c, auto) = (fit("streamed"), fit("in-core"), fit("auto"));
+    let input = |m: &voxmix::gmm::model::Model| {
+        m.fit.as_ref().expect("fit").extra["input"]
+            .as_str()
+            .unwrap_or_default()
+            .to_string()
+    };
+    assert_eq!(input(&c), "loaded in core");
+    assert_eq!(input(&auto), "loaded in core");
+    assert_ne!(input(&s), "loaded in core", "streamed path: {}", input(&s));
+    let ls = s.fit.as_ref().expect("fit").log_likelihood_per_voxel;
+    let lc = c.fit.as_ref().expect("fit").log_likelihood_per_voxel;
+    assert!((ls - lc).abs() <= 1e-9 * lc.abs().max(1.0), "{ls} vs {lc}");
+    assert_eq!(s.components.len(), c.components.len());
+    for (a, b) in s.components.iter().zip(&c.components) {
+        assert!(
+            (a.weight - b.weight).abs() < 1e-9,
+            "{} vs {}",
+            a.weight,
+            b.weight
+        );
+        for i in 0..2 {
+            assert!((a.mean[i] - b.mean[i]).abs() < 1e-9);
+            for j in 0..2 {
+                assert!((a.covariance[i][j] - b.covariance[i][j]).abs() < 1e-9);
+            }
+        }
+    }
+}
