@@ -40,11 +40,6 @@ pub fn coarse_dims(dims: [usize; 3], f: usize) -> [usize; 3] {
     ]
 }
 
-/// Bytes per texel of a feature image format.
-fn texel_bytes(format: Format) -> u64 {
-    format.texel_size()
-}
-
 /// The level of detail for `dims` on a `screen` (width, height) of pixels: the smallest
 /// factor `f ≥ max(1, ⌊longest axis / longest screen side⌋)` whose image of `texel` bytes
 /// per voxel fits `budget` bytes with every coarse axis ≤ `max_dim`.
@@ -192,7 +187,7 @@ impl BoxFilter {
 /// A format that is not a feature image format.
 pub fn pack_texels(texels: &[[f32; 3]], format: Format) -> Result<Vec<u8>, FeatureError> {
     let u16_of = |x: f32| (x.clamp(0.0, 1.0) * 65535.0).round() as u16;
-    let mut out = Vec::with_capacity(texels.len() * texel_bytes(format) as usize);
+    let mut out = Vec::with_capacity(texels.len() * format.texel_size() as usize);
     match format {
         Format::Rg32Float => {
             for t in texels {
@@ -273,7 +268,7 @@ pub fn build_lod_scene(
         },
         "render: level-of-detail feature image",
     )?;
-    let layer_bytes = cd[0] as u64 * cd[1] as u64 * texel_bytes(format);
+    let layer_bytes = cd[0] as u64 * cd[1] as u64 * format.texel_size();
     // Coarse layers go up in batches of up to 16 MiB (at least one layer).
     let batch_layers = ((16u64 << 20) / layer_bytes.max(1)).clamp(1, cd[2] as u64) as usize;
     let mut staging: Option<Buffer> = None;
