@@ -14,11 +14,11 @@ use std::borrow::Cow;
 use std::ops::ControlFlow;
 use std::time::Instant;
 
-use crate::features::gpu::stream_features_gpu;
 use crate::features::gpu::{compute_features_gpu, slab_layers, FeatureOptions, GpuFeatures};
+use crate::features::gpu::{stream_features_gpu, stream_features_gpu_layers};
 use crate::features::stream::{
     cpu_slab_layers, cpu_slabs, gpu_opts, keep_valid, read_slab, slab_features, stream_histogram,
-    to_f32, StreamOptions, Streamed, Timed,
+    stream_histogram_reduced, to_f32, Local, Reduce, StreamOptions, Streamed, Timed, SPLIT_LAYERS,
 };
 use crate::features::{
     compute_features_f64, find_atoms, Atom, FeatureError, Histogram2D, Normalization,
@@ -476,6 +476,30 @@ pub fn fit_streamed(
     axes: [&str; 2],
     progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>,
 ) -> Result<FitOutcome> {
+    fit_streamed_reduced(ctx, st, src, o, spec, axes, progress, &Local, &mut |_| {
+        Ok(())
+    })
+}
+
+/// [`fit_streamed`] for the process that fits in a distributed run: EM runs here on the
+/// whole volume's histogram (`st`, from [`prepare_streamed_reduced`]); `announce` hands each
+/// mixture whose exact log-likelihood is needed to the other processes before this one
+/// streams its own layers for it and `r` sums the parts.
+///
+/// # Errors
+/// As [`fit_streamed`]; failed exchanges.
+#[allow(clippy::too_many_arguments)]
+pub fn fit_streamed_reduced(
+    ctx: Option<&Context>,
+    st: &Streamed,
+    src: &mut dyn SlabSource,
+    o: &StreamOptions,
+    spec: &FitSpec,
+    axes: [&str; 2],
+    progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>,
+    r: &dyn Reduce,
+    announce: &mut dyn FnMut(&Mixture) -> std::result::Result<(), FeatureError>,
+) -> Result<FitOutcome> {
     if spec.method != Method::Histogram {
         return Err(FittingError::Gmm(GmmError::InvalidData(
             "a streamed fit runs on the histogram; voxel EM needs per-voxel features (fitting::prepare)".into(),
@@ -494,8 +518,9 @@ pub fn fit_streamed(
     };
     let mut read = 0.0;
     let mut ll = |mix: &Mixture| {
-        let (l, r, ms) = stream_loglik(ctx, src, &st.norm, mix, o)?;
-        read += r;
+        announce(mix)?;
+        let (l, secs, ms) = stream_loglik_reduced(ctx, src, &st.norm, mix, o, r)?;
+        read += secs;
         Ok((l, ms))
     };
     let mut out = fit_core(&data, spec, axes, progress, &mut ll)?;
@@ -520,6 +545,20 @@ pub fn prepare_streamed(
     o: &StreamOptions,
 ) -> Result<Streamed> {
     Ok(stream_histogram(ctx, src, o)?)
+}
+
+/// [`prepare_streamed`] over the layers `r` owns, combined across processes
+/// (`features::stream::stream_histogram_reduced`).
+///
+/// # Errors
+/// Read, feature, GPU and exchange errors.
+pub fn prepare_streamed_reduced(
+    ctx: Option<&Context>,
+    src: &mut dyn SlabSource,
+    o: &StreamOptions,
+    r: &dyn Reduce,
+) -> Result<Streamed> {
+    Ok(stream_histogram_reduced(ctx, src, o, r)?)
 }
 
 /// What [`fit_core`] fits on.
@@ -739,6 +778,50 @@ pub fn stream_loglik(
     mix: &Mixture,
     o: &StreamOptions,
 ) -> Result<(f64, f64, f64), FeatureError> {
+    stream_loglik_reduced(ctx, src, norm, mix, o, &Local)
+}
+
+/// [`stream_loglik`] over the layers `r` owns, the sums combined across processes by `r`
+/// (`features::stream::Reduce`): every process returns the whole volume's mean.
+///
+/// # Errors
+/// As [`stream_loglik`]; failed exchanges.
+pub fn stream_loglik_reduced(
+    ctx: Option<&Context>,
+    src: &mut dyn SlabSource,
+    norm: &Normalization,
+    mix: &Mixture,
+    o: &StreamOptions,
+    r: &dyn Reduce,
+) -> Result<(f64, f64, f64), FeatureError> {
+    let own = r.layers(src.dims()[2]);
+    let (sum, n, read, ms) = stream_loglik_parts(ctx, src, norm, mix, o, own)?;
+    let mut v = [sum, n];
+    r.sum_f64(&mut v)?;
+    Ok((v[0] / v[1], read, ms))
+}
+
+/// The GPU options of a log-likelihood pass: slabs of [`SPLIT_LAYERS`] layers at most, so
+/// that the per-slab f32 partial sums of the E-step kernel are the same whether one process
+/// streams the whole volume or several stream slabs cut on multiples of that many layers
+/// (`dist::own_layers`); the f64 sums of those partials then agree to rounding.
+fn loglik_opts(o: &StreamOptions, norm: &Normalization, dims: [usize; 3]) -> FeatureOptions {
+    let mut g = gpu_opts(o, None, Some(norm.gmax));
+    let cap = 8 * (SPLIT_LAYERS * dims[0] * dims[1]) as u64;
+    g.max_slab_bytes = Some(g.max_slab_bytes.map_or(cap, |m| m.min(cap)));
+    g
+}
+
+/// The sum of log p(x) over the valid voxels of layers `own` (`None`: all) and their number,
+/// with the read seconds and GPU milliseconds.
+fn stream_loglik_parts(
+    ctx: Option<&Context>,
+    src: &mut dyn SlabSource,
+    norm: &Normalization,
+    mix: &Mixture,
+    o: &StreamOptions,
+    own: Option<(usize, usize)>,
+) -> Result<(f64, f64, f64, f64), FeatureError> {
     let mut src = Timed {
         inner: src,
         seconds: 0.0,
@@ -775,18 +858,19 @@ pub fn stream_loglik(
                 }
                 Ok(())
             };
-            let g = stream_features_gpu(
+            let g = stream_features_gpu_layers(
                 c,
                 &mut src,
-                &gpu_opts(o, None, Some(norm.gmax)),
+                &loglik_opts(o, norm, dims),
                 norm.vmin,
                 norm.vmax,
+                own,
                 Some(&mut add),
             )?;
             let total = em.total_weight();
             let st = em.end_external(&sums);
             let ms = g.timings.total_ms() + em.timings.total_ms();
-            Ok((st.loglik / total, src.seconds, ms))
+            Ok((st.loglik, total, src.seconds, ms))
         }
         Some(c) => {
             // Beyond the GPU pass's components: the f64 CPU sum over the GPU's features.
@@ -805,32 +889,38 @@ pub fn stream_loglik(
                 n += k;
                 Ok(())
             };
-            let g = stream_features_gpu(
+            let g = stream_features_gpu_layers(
                 c,
                 &mut src,
-                &gpu_opts(o, None, Some(norm.gmax)),
+                &loglik_opts(o, norm, dims),
                 norm.vmin,
                 norm.vmax,
+                own,
                 Some(&mut add),
             )?;
-            Ok((sum / n as f64, src.seconds, g.timings.total_ms()))
+            Ok((sum, n as f64, src.seconds, g.timings.total_ms()))
         }
         None => {
             let layers = cpu_slab_layers(dims, o.slab_layers);
             let (mut sum, mut n) = (0.0, 0u64);
-            cpu_slabs(&mut src, layers, |s, v, bz0, z0, z1| {
-                let pts = to_f32(&slab_features(s, v, bz0, z0, z1, nz, norm));
-                if !pts.is_empty() {
-                    sum += PointData::new(&pts, None)
-                        .map_err(gmm)?
-                        .set_fixed(mix)
-                        .map_err(gmm)?
-                        * pts.len() as f64;
-                    n += pts.len() as u64;
-                }
-                Ok(())
-            })?;
-            Ok((sum / n as f64, src.seconds, 0.0))
+            cpu_slabs(
+                &mut src,
+                layers,
+                own.unwrap_or((0, nz)),
+                |s, v, bz0, z0, z1| {
+                    let pts = to_f32(&slab_features(s, v, bz0, z0, z1, nz, norm));
+                    if !pts.is_empty() {
+                        sum += PointData::new(&pts, None)
+                            .map_err(gmm)?
+                            .set_fixed(mix)
+                            .map_err(gmm)?
+                            * pts.len() as f64;
+                        n += pts.len() as u64;
+                    }
+                    Ok(())
+                },
+            )?;
+            Ok((sum, n as f64, src.seconds, 0.0))
         }
     }
 }

@@ -14,12 +14,13 @@
 //! ```
 //!
 //! Layers only look down: `volume → features → gmm → tf → fitting / plot → render /
-//! explore / series`, with [`gpu`] and [`io`] beneath them all. The command line (argument
+//! explore / series / dist`, with [`gpu`] and [`io`] beneath them all. The command line (argument
 //! parsing, printing, timing, peers) is the binary's `app` module and is not part of this
 //! library. Every module but [`gpu`] is free of Vulkan; GPU kernels live next to their f64
 //! CPU twins (`features::gpu`, `gmm::gpu`, `render::gpu`) and reach the device only through
 //! [`gpu`].
 
+pub mod dist;
 pub mod explore;
 pub mod features;
 pub mod fitting;

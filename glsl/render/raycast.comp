@@ -47,13 +47,18 @@ layout(std430, binding = 4) readonly buffer FrameBlock {
     vec4 march;        // x: step (units), y: T threshold, z: jitter seed, w: shading ambient
     uvec4 grid;        // bricks along x, y, z; brick edge in voxels
     vec4 dims;         // volume dims (float), w unused
+    // The feature image's world corner and extent (a slab of a distributed frame, or the
+    // box); w of each: the z range [lo, hi) whose segments this frame integrates
+    // (±3e38: all). The step grid is the whole box's, so slabs' images composite exactly.
+    vec4 image_origin;
+    vec4 image_extent;
 } frame;
 
-// Texture coordinates of a world point (the box maps onto [0, 1]³).
-vec3 g_inv_box;
+// Texture coordinates of a world point (the image's extent maps onto [0, 1]³).
+vec3 g_inv_img;
 float g_valid;  // MASKED: the valid-corner weight of the last sample
 vec2 sample_features(vec3 p) {
-    vec4 s = textureLod(features, p * g_inv_box, 0.0);
+    vec4 s = textureLod(features, (p - frame.image_origin.xyz) * g_inv_img, 0.0);
     if (!MASKED) return s.xy;
     g_valid = s.z;
     return s.z > 0.0 ? s.xy / s.z : vec2(0.0);
@@ -79,12 +84,19 @@ uint brick_at(vec3 v, vec3 ov, vec3 inv_dv, bvec3 pos, out float t_exit) {
     return u.x + frame.grid.x * (u.y + frame.grid.y * u.z);
 }
 
+// The first point at or after x of the step grid t0, t1, t1 + dt, t1 + 2·dt, …
+float grid_at(float x, float t0, float t1, float dt) {
+    return x <= t0 ? t0 : (x <= t1 ? t1 : t1 + ceil((x - t1) / dt) * dt);
+}
+
 vec3 shade(vec3 p, vec3 dir, vec3 c) {
-    vec3 h = frame.box.xyz / frame.dims.xyz;
+    vec3 ext = frame.image_extent.xyz;
+    vec3 h = ext / frame.dims.xyz;
+    p -= frame.image_origin.xyz;
     vec3 g = vec3(
-        texture(features, (p + vec3(h.x, 0, 0)) / frame.box.xyz).x - texture(features, (p - vec3(h.x, 0, 0)) / frame.box.xyz).x,
-        texture(features, (p + vec3(0, h.y, 0)) / frame.box.xyz).x - texture(features, (p - vec3(0, h.y, 0)) / frame.box.xyz).x,
-        texture(features, (p + vec3(0, 0, h.z)) / frame.box.xyz).x - texture(features, (p - vec3(0, 0, h.z)) / frame.box.xyz).x);
+        texture(features, (p + vec3(h.x, 0, 0)) / ext).x - texture(features, (p - vec3(h.x, 0, 0)) / ext).x,
+        texture(features, (p + vec3(0, h.y, 0)) / ext).x - texture(features, (p - vec3(0, h.y, 0)) / ext).x,
+        texture(features, (p + vec3(0, 0, h.z)) / ext).x - texture(features, (p - vec3(0, 0, h.z)) / ext).x);
     float len = length(g);
     if (len < 1e-8) return c;
     float diffuse = abs(dot(g / len, dir)); // headlight, two-sided
@@ -107,19 +119,41 @@ void main() {
     vec4 counters = vec4(0.0, 0.0, 0.0, -1.0);
     if (span.x < span.y) {
         if (COUNTERS) counters.w = 0.0;
-        g_inv_box = 1.0 / frame.box.xyz;
+        g_inv_img = 1.0 / frame.image_extent.xyz;
         float unit = frame.box.w;
         float dt = frame.march.x * unit;          // world length of one step
         float t_end = span.y;
         float t = span.x;
         float t_next = span.x + (JITTER ? hash(pix, frame.march.z) * dt : dt);
+        if (frame.image_origin.w > -1.0e38 || frame.image_extent.w < 1.0e38) {
+            // A slab of a distributed frame: the segments of the box's step grid (points
+            // span.x, t1 = t_next, t1 + k·dt) whose start lies in z ∈ [lo, hi).
+            float ta = -3.0e38, tb = 3.0e38;
+            if (dir.z != 0.0) {
+                float a = (frame.image_origin.w - o.z) / dir.z;
+                float b = (frame.image_extent.w - o.z) / dir.z;
+                ta = min(a, b);
+                tb = max(a, b);
+            } else if (o.z < frame.image_origin.w || o.z >= frame.image_extent.w) {
+                ta = 3.0e38;
+            }
+            float t1 = t_next;
+            float a = grid_at(max(ta, span.x), span.x, t1, dt);
+            t_end = min(span.y, grid_at(min(tb, span.y), span.x, t1, dt));
+            t = a;
+            t_next = a == span.x ? t1 : a + dt;
+            if (!(a < t_end)) {
+                t = t_end;                        // nothing of this ray is ours
+                t_next = t_end;
+            }
+        }
         // The ETFs in registers: llvmpipe would otherwise reload them from the buffer at
         // every sample.
         Etf E[NUM_ETF > 0u ? NUM_ETF : 1u];
         for (uint j = 0u; j < NUM_ETF; ++j) E[j] = etfs[j];
         // The ray in voxel space (for the brick lookup).
-        vec3 to_vox = frame.dims.xyz * g_inv_box;
-        vec3 ov = o * to_vox, dv = dir * to_vox;
+        vec3 to_vox = frame.dims.xyz * g_inv_img;
+        vec3 ov = (o - frame.image_origin.xyz) * to_vox, dv = dir * to_vox;
         bvec3 pos = greaterThan(dv, vec3(0.0));
         vec3 inv_dv = vec3(dv.x != 0.0 ? 1.0 / dv.x : 3.0e38,
                            dv.y != 0.0 ? 1.0 / dv.y : 3.0e38,

@@ -265,7 +265,7 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
             ReadArg::Auto => !in_core_fits(ctx.as_ref(), &a.vol, &opts)?,
         };
     let mut axes: [String; 2] = ["value".into(), "gradient_magnitude".into()];
-    let (mut out, hist, norm, source_kind, grid) = if streamed {
+    let (out, hist, norm, source_kind, grid) = if streamed {
         let tr = Instant::now();
         let mut src = volume::open_slabs(&a.vol.volume, &opts)?;
         let open_s = tr.elapsed().as_secs_f64();
@@ -304,6 +304,52 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
     if let Some(c) = &ctx {
         finish_gpu(c)?;
     }
+    let done = Fitted {
+        out,
+        hist,
+        norm,
+        source_kind,
+        grid,
+        axes,
+        t_start,
+        t_device,
+        processes: 1,
+    };
+    write_fit(a, ctx.as_ref(), done)
+}
+
+/// A finished fit on its way to the model file.
+pub(crate) struct Fitted {
+    pub out: FitOutcome,
+    pub hist: voxmix::features::histogram::Histogram2D,
+    pub norm: voxmix::features::Normalization,
+    pub source_kind: &'static str,
+    pub grid: ([usize; 3], [f64; 3]),
+    pub axes: [String; 2],
+    pub t_start: Instant,
+    pub t_device: f64,
+    /// Processes of a distributed fit (1: one process).
+    pub processes: usize,
+}
+
+/// Records the times, applies --hide-background and the opacity rule, writes the model
+/// (and the picture) and prints the summary line.
+pub(crate) fn write_fit(
+    a: &FitArgs,
+    ctx: Option<&voxmix::gpu::Context>,
+    done: Fitted,
+) -> Result<()> {
+    let Fitted {
+        mut out,
+        hist,
+        norm,
+        source_kind,
+        grid,
+        axes,
+        t_start,
+        t_device,
+        processes,
+    } = done;
     let picture_data = (hist, norm);
     // End-to-end: everything from the start of the command to the model file, with its parts.
     let total = t_start.elapsed().as_secs_f64();
@@ -317,11 +363,15 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
         f.extra.insert("seconds_parts".into(), j);
         f.extra
             .insert("input".into(), serde_json::json!(source_kind));
+        if processes > 1 {
+            f.extra
+                .insert("processes".into(), serde_json::json!(processes));
+        }
         if let Some(r) = peak_rss_bytes() {
             f.extra
                 .insert("peak_rss_bytes".into(), serde_json::json!(r));
         }
-        if let Some(c) = &ctx {
+        if let Some(c) = ctx {
             f.extra.insert(
                 "peak_device_bytes".into(),
                 serde_json::json!(c.peak_device_bytes()),
@@ -376,13 +426,16 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
         );
         write_png(&pic, p)?;
     }
+    let device = ctx
+        .map(|c| c.info().name.clone())
+        .unwrap_or_else(|| "cpu".into());
     println!(
         "{}: k = {}, {} on {} ({}), {} EM iterations, {}, log-likelihood {:.6} nats/voxel, {:.3} s end to end ({}, device setup {:.2} s{}), peak RSS {} -> {}",
         a.vol.volume.display(),
         out.model.components.len(),
         f.method,
         f.data,
-        ctx.as_ref().map(|c| c.info().name.clone()).unwrap_or_else(|| "cpu".into()),
+        if processes > 1 { format!("{processes} processes, {device} each") } else { device },
         f.iterations,
         if f.converged { "converged" } else { "NOT converged (raise --max-iter or --tol)" },
         f.log_likelihood_per_voxel,
@@ -441,7 +494,7 @@ pub(crate) fn fit_default_streamed(
 }
 
 /// The spec of the default fit: histogram greedy EM with K components, or up to 8 by BIC.
-fn default_spec(k: Option<usize>) -> Result<fitting::FitSpec> {
+pub(crate) fn default_spec(k: Option<usize>) -> Result<fitting::FitSpec> {
     use voxmix::gmm::EmParams;
     Ok(fitting::FitSpec {
         method: fitting::Method::Histogram,

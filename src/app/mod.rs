@@ -9,6 +9,7 @@ mod args;
 mod bench;
 mod common;
 mod devices;
+mod dist;
 mod edit;
 mod fit;
 mod histogram;
@@ -81,6 +82,36 @@ pub(crate) fn main() -> i32 {
     if let Err(e) = cli.global.device_choice() {
         eprintln!("voxmix: error: {}", one_line(&e));
         return 1;
+    }
+    let world = match dist::World::start() {
+        Ok(w) => w,
+        Err(e) => {
+            eprintln!("voxmix: error: {}", one_line(&e));
+            return 1;
+        }
+    };
+    let comm = world.comm();
+    if comm.size() > 1 {
+        let r = match &cli.command {
+            Command::Fit(a) => dist::fit(&cli.global, a, comm),
+            Command::Render(a) => dist::render(&cli.global, a, comm),
+            _ => Err(anyhow::anyhow!(
+                "only `fit` and `render` run distributed; run this command without mpirun"
+            )),
+        };
+        return match r {
+            Ok(()) => 0,
+            Err(e) => {
+                eprintln!(
+                    "voxmix: error (rank {} of {}): {}",
+                    comm.rank(),
+                    comm.size(),
+                    one_line(&e)
+                );
+                world.abort(1);
+                1
+            }
+        };
     }
     let r = match &cli.command {
         Command::Devices => devices::run(),

@@ -134,7 +134,7 @@ fn lod_choice(
     }
 }
 
-fn format_name(f: Format) -> &'static str {
+pub(crate) fn format_name(f: Format) -> &'static str {
     match f {
         Format::Rg16Unorm => "unorm16",
         Format::Rg32Float => "float32",
@@ -143,7 +143,7 @@ fn format_name(f: Format) -> &'static str {
     }
 }
 
-fn parse_background(s: &str) -> Result<[f64; 4]> {
+pub(crate) fn parse_background(s: &str) -> Result<[f64; 4]> {
     let v: Vec<f64> = s
         .split(',')
         .map(|x| x.trim().parse::<f64>())
@@ -162,13 +162,13 @@ fn parse_background(s: &str) -> Result<[f64; 4]> {
     Ok(out)
 }
 
-fn float_image(px: Vec<[f32; 4]>, w: u32, h: u32) -> FloatImage {
+pub(crate) fn float_image(px: Vec<[f32; 4]>, w: u32, h: u32) -> FloatImage {
     let mut img = FloatImage::new(w, h, [0.0; 4]);
     img.rgba = px;
     img
 }
 
-fn write_outputs(img: &FloatImage, png: &Path, float: Option<&Path>) -> Result<()> {
+pub(crate) fn write_outputs(img: &FloatImage, png: &Path, float: Option<&Path>) -> Result<()> {
     img.write_png(png, false)
         .with_context(|| format!("writing {}", png.display()))?;
     if let Some(f) = float {
@@ -331,42 +331,7 @@ pub(crate) fn run(cli: &Global, a: &RenderArgs) -> Result<()> {
     let etfs = voxmix::tf::etfs_from_model(&model)?;
     let t = Instant::now();
     {
-        let mut cam = match &a.camera {
-            Some(p) => Camera::load(p)?,
-            None => Camera::default_for_box(
-                job.scene.extent,
-                a.width.unwrap_or(512),
-                a.height.unwrap_or(512),
-            ),
-        };
-        if let Some(w) = a.width {
-            cam.width = w;
-        }
-        if let Some(h) = a.height {
-            cam.height = h;
-        }
-        let mut st = RenderSettings::new(cam.clone());
-        st.step = a.step;
-        st.integration = match a.integration {
-            IntegrationArg::Analytic => Integration::Analytic,
-            IntegrationArg::Numeric => Integration::Numeric,
-        };
-        st.shading = a.shading;
-        st.jitter = a.jitter;
-        st.min_transmittance = a.min_transmittance;
-        st.skip_tolerance = (a.skip_tolerance > 0.0).then_some(a.skip_tolerance);
-        if let Some(b) = &a.background {
-            st.background = parse_background(b)?;
-        }
-        let cams = match a.orbit {
-            Some(n) if n > 0 => {
-                std::fs::create_dir_all(&a.output)
-                    .with_context(|| format!("creating {}", a.output.display()))?;
-                cam.orbit(n)
-            }
-            Some(_) => bail!("--orbit needs N ≥ 1"),
-            None => vec![cam],
-        };
+        let (mut st, cams) = frame_settings(a, job.scene.extent)?;
         let pb = indicatif::ProgressBar::new(cams.len() as u64);
         let mut gpu_ms = 0.0;
         for (i, c) in cams.iter().enumerate() {
@@ -407,4 +372,45 @@ pub(crate) fn run(cli: &Global, a: &RenderArgs) -> Result<()> {
         }
     }
     finish_gpu(&ctx)
+}
+
+/// The frame settings of the flags and the cameras to render (one, or the --orbit ring;
+/// the orbit's output folder is created), for a box of `extent`.
+pub(crate) fn frame_settings(
+    a: &RenderArgs,
+    extent: [f64; 3],
+) -> Result<(RenderSettings, Vec<Camera>)> {
+    let mut cam = match &a.camera {
+        Some(p) => Camera::load(p)?,
+        None => Camera::default_for_box(extent, a.width.unwrap_or(512), a.height.unwrap_or(512)),
+    };
+    if let Some(w) = a.width {
+        cam.width = w;
+    }
+    if let Some(h) = a.height {
+        cam.height = h;
+    }
+    let mut st = RenderSettings::new(cam.clone());
+    st.step = a.step;
+    st.integration = match a.integration {
+        IntegrationArg::Analytic => Integration::Analytic,
+        IntegrationArg::Numeric => Integration::Numeric,
+    };
+    st.shading = a.shading;
+    st.jitter = a.jitter;
+    st.min_transmittance = a.min_transmittance;
+    st.skip_tolerance = (a.skip_tolerance > 0.0).then_some(a.skip_tolerance);
+    if let Some(b) = &a.background {
+        st.background = parse_background(b)?;
+    }
+    let cams = match a.orbit {
+        Some(n) if n > 0 => {
+            std::fs::create_dir_all(&a.output)
+                .with_context(|| format!("creating {}", a.output.display()))?;
+            cam.orbit(n)
+        }
+        Some(_) => bail!("--orbit needs N ≥ 1"),
+        None => vec![cam],
+    };
+    Ok((st, cams))
 }

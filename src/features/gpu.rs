@@ -85,6 +85,10 @@ pub struct GpuFeatures {
     pub image: Option<Image>,
     /// The histogram (if asked).
     pub histogram: Option<Histogram2D>,
+    /// The histogram's raw words (12 u32 per bin: six 64-bit fixed-point sums; if asked).
+    /// Exact integers, so partial histograms of disjoint layer ranges add to the whole
+    /// volume's bit for bit ([`decode_histogram`] after summing).
+    pub histogram_words: Option<Vec<u32>>,
     /// Number of z-slabs processed.
     pub slabs: usize,
     /// GPU time per pass, summed over slabs.
@@ -136,6 +140,7 @@ impl GpuFeatures {
             chunks,
             image: None,
             histogram: None,
+            histogram_words: None,
             timings: Timings::default(),
         })
     }
@@ -211,7 +216,6 @@ pub fn decode_histogram(words: &[u32], bins: [usize; 2]) -> Histogram2D {
 
 struct Plan {
     layers_per_slab: usize,
-    slabs: usize,
 }
 
 fn plan(
@@ -242,7 +246,6 @@ fn plan(
         lps -= 1;
     }
     let lps = lps.min(dims[2]).max(1);
-    let slabs = dims[2].div_ceil(lps);
     // Memory: kept features (8 B/voxel) + image + one value slab + one feature slab + histogram.
     let n = (dims[0] * dims[1] * dims[2]) as u64;
     let image_bytes = opts.image.map(|f| f.texel_size() * n).unwrap_or(0);
@@ -270,7 +273,6 @@ fn plan(
     }
     Ok(Plan {
         layers_per_slab: lps,
-        slabs,
     })
 }
 
@@ -352,7 +354,7 @@ pub fn compute_features_gpu(
         ..opts.clone()
     };
     let p = plan(ctx, vol.dims, &vol.source, opts)?;
-    run(ctx, &mut MemorySource(vol), opts, lo, hi, &p, None)
+    run(ctx, &mut MemorySource(vol), opts, lo, hi, &p, None, None)
 }
 
 /// What a streamed pass hands its caller per slab: the slab's features on the device (`vec2`
@@ -377,13 +379,42 @@ pub fn stream_features_gpu(
     hi: f64,
     on_slab: Option<&mut OnSlab<'_>>,
 ) -> Result<GpuFeatures, FeatureError> {
+    stream_features_gpu_layers(ctx, src, opts, lo, hi, None, on_slab)
+}
+
+/// [`stream_features_gpu`] over the layers `[z0, z1)` of `src` only (a rank's own domain in
+/// a distributed run): the features of those voxels, with their real neighbours as ghost
+/// layers, so that passes over disjoint layer ranges together see every voxel exactly once
+/// with the features of the whole-volume pass. `None` = every layer. With neither
+/// histogram, image nor callback asked, only the gradient-maximum pass runs.
+///
+/// # Errors
+/// As [`stream_features_gpu`]; an empty or out-of-range layer range.
+pub fn stream_features_gpu_layers(
+    ctx: &Context,
+    src: &mut dyn SlabSource,
+    opts: &FeatureOptions,
+    lo: f64,
+    hi: f64,
+    layers: Option<(usize, usize)>,
+    on_slab: Option<&mut OnSlab<'_>>,
+) -> Result<GpuFeatures, FeatureError> {
     if opts.keep_features {
         return Err(FeatureError::TooLarge(
             "stream_features_gpu keeps no per-voxel features; hand them on through on_slab".into(),
         ));
     }
+    let nz = src.dims()[2];
+    if let Some((z0, z1)) = layers {
+        if z0 >= z1 || z1 > nz {
+            return Err(FeatureError::TooLarge(format!(
+                "{}: layer range [{z0}, {z1}) is empty or outside the volume's {nz} layers",
+                src.name()
+            )));
+        }
+    }
     let p = plan(ctx, src.dims(), src.name(), opts)?;
-    run(ctx, src, opts, lo, hi, &p, on_slab)
+    run(ctx, src, opts, lo, hi, &p, layers, on_slab)
 }
 
 /// Layers per slab of the GPU passes over a volume of `dims` (the same for in-core and
@@ -411,6 +442,7 @@ fn run(
     lo: f64,
     hi: f64,
     p: &Plan,
+    layers: Option<(usize, usize)>,
     mut on_slab: Option<&mut OnSlab<'_>>,
 ) -> Result<GpuFeatures, FeatureError> {
     let dims = src.dims();
@@ -451,9 +483,12 @@ fn run(
         bins_x: bins[0] as u32,
         bins_y: bins[1] as u32,
     };
+    // The slabs cut the layer range as the whole-volume pass cuts the volume.
+    let (za, zb) = layers.unwrap_or((0, nz));
+    let slabs = (zb - za).div_ceil(p.layers_per_slab);
     let slab = |s: usize| {
-        let z0 = s * p.layers_per_slab;
-        let z1 = (z0 + p.layers_per_slab).min(nz);
+        let z0 = za + s * p.layers_per_slab;
+        let z1 = (z0 + p.layers_per_slab).min(zb);
         let bz0 = z0.saturating_sub(1);
         let bz1 = (z1 + 1).min(nz);
         (z0, z1, bz0, bz1)
@@ -466,7 +501,7 @@ fn run(
             let pipeline =
                 make_pipeline(ctx, ids::FEATURES_MODE_GRADIENT_MAX, false, false, false)?;
             let mut m = 0.0f64;
-            for s in 0..p.slabs {
+            for s in 0..slabs {
                 let (z0, z1, bz0, bz1) = slab(s);
                 let slab_vol = src.read_layers(bz0, bz1)?;
                 let vals = normalized_layers(&slab_vol, lo, hi, 0, bz1 - bz0);
@@ -503,6 +538,20 @@ fn run(
         gmax,
     };
     let g_scale = norm.gradient_scale();
+    if opts.bins.is_none() && image_format.is_none() && on_slab.is_none() {
+        // Only the gradient maximum was asked for.
+        return Ok(GpuFeatures {
+            dims,
+            spacing,
+            norm,
+            chunks: Vec::new(),
+            image: None,
+            histogram: None,
+            histogram_words: None,
+            slabs,
+            timings,
+        });
+    }
 
     // Pass 2: classify, pack, histogram.
     let want_packed = image_format == Some(Format::Rg16Unorm);
@@ -543,7 +592,8 @@ fn run(
         chunks: Vec::new(),
         image,
         histogram: None,
-        slabs: p.slabs,
+        histogram_words: None,
+        slabs,
         timings,
     };
     {
@@ -553,7 +603,7 @@ fn run(
     }
     // Without kept features, one scratch slab serves every slab in turn.
     let mut scratch: Option<Buffer> = None;
-    for s in 0..p.slabs {
+    for s in 0..slabs {
         let (z0, z1, bz0, bz1) = slab(s);
         let nvox = ((z1 - z0) * layer) as u64;
         let slab_vol = src.read_layers(bz0, bz1)?;
@@ -629,7 +679,9 @@ fn run(
     }
     if let Some(b) = opts.bins {
         let bytes = ctx.read_buffer(&hist, 0, 4 * hist_words)?;
-        out.histogram = Some(decode_histogram(bytemuck::cast_slice(&bytes), b));
+        let words: Vec<u32> = bytemuck::cast_slice(&bytes).to_vec();
+        out.histogram = Some(decode_histogram(&words, b));
+        out.histogram_words = Some(words);
     }
     Ok(out)
 }

@@ -149,6 +149,52 @@ impl Histogram2D {
     }
 }
 
+/// A [`Histogram2D`] accumulated in the 64-bit fixed point of the GPU histogram kernel
+/// (`glsl/features/features.comp`): per bin the count and, in units of 2^-31 bin widths,
+/// the rounded deviations from the bin centre and their products. Integer sums are exact,
+/// so histograms of disjoint parts of a volume add up to the whole volume's bit for bit,
+/// in any order (the CPU path of a distributed fit); [`FixedHistogram::words`] has the GPU
+/// kernel's layout for `features::gpu::decode_histogram`.
+#[derive(Clone, Debug)]
+pub struct FixedHistogram {
+    bins: [usize; 2],
+    q: Vec<u64>,
+}
+
+impl FixedHistogram {
+    /// An empty histogram.
+    pub fn new(bins: [usize; 2]) -> Self {
+        Self {
+            bins,
+            q: vec![0; 6 * bins[0] * bins[1]],
+        }
+    }
+    /// Adds one feature vector.
+    pub fn add(&mut self, x: [f64; 2]) {
+        const S: f64 = 2147483648.0;
+        let bx = Histogram2D::axis_bin(x[0], self.bins[0]);
+        let by = Histogram2D::axis_bin(x[1], self.bins[1]);
+        let dx = x[0].clamp(0.0, 1.0) * self.bins[0] as f64 - (bx as f64 + 0.5);
+        let dy = x[1].clamp(0.0, 1.0) * self.bins[1] as f64 - (by as f64 + 0.5);
+        let q = &mut self.q[6 * (bx + self.bins[0] * by)..][..6];
+        let v = [1.0, dx * S, dy * S, dx * dx * S, dx * dy * S, dy * dy * S];
+        for (acc, x) in q.iter_mut().zip(v) {
+            *acc = acc.wrapping_add(x.round() as i64 as u64);
+        }
+    }
+    /// The sums as 64-bit words (count, Σdx, Σdy, Σdx², Σdxdy, Σdy² per bin).
+    pub fn sums_mut(&mut self) -> &mut [u64] {
+        &mut self.q
+    }
+    /// The GPU kernel's words: 12 u32 per bin, low word first.
+    pub fn words(&self) -> Vec<u32> {
+        self.q
+            .iter()
+            .flat_map(|&x| [x as u32, (x >> 32) as u32])
+            .collect()
+    }
+}
+
 /// An exact feature vector shared by `count` voxels.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Atom {
@@ -240,19 +286,28 @@ pub fn find_atoms(points: &[[f32; 2]], bins: [usize; 2], min_count: f64) -> Vec<
 /// the exact counts live in a compact list indexed through one shared bin → slot table;
 /// dense per-chunk arrays of ATOM_SLOTS·B² entries would cost O(B²) to clear per chunk.
 fn kept_slots(sum: &Summary, nb: usize) -> (Vec<u32>, Vec<(usize, u64)>) {
-    let mut first = vec![u32::MAX; nb];
     let mut kept: Vec<(usize, u64)> = Vec::new();
     for b in 0..nb {
+        let at = kept.len();
         for i in ATOM_SLOTS * b..ATOM_SLOTS * (b + 1) {
             if sum.cnt[i] > 0 {
-                if first[b] == u32::MAX {
-                    first[b] = kept.len() as u32;
-                }
                 kept.push((b, sum.keys[i]));
             }
         }
+        // Within a bin by key, so that the atoms' order does not depend on the slots'.
+        kept[at..].sort_unstable();
     }
+    let first = first_of(&kept, nb);
     (first, kept)
+}
+
+/// Index of each bin's first entry in `kept` (sorted by bin; `u32::MAX` for none).
+fn first_of(kept: &[(usize, u64)], nb: usize) -> Vec<u32> {
+    let mut first = vec![u32::MAX; nb];
+    for (i, &(b, _)) in kept.iter().enumerate().rev() {
+        first[b] = i as u32;
+    }
+    first
 }
 
 /// Adds the exact counts of the kept vectors, and their bins' totals, over `points`.
@@ -271,8 +326,11 @@ fn count_kept(
         }
         let f = f as usize;
         total[f] += r;
-        for i in f..(f + ATOM_SLOTS).min(kept.len()) {
-            if kept[i].0 == b && kept[i].1 == k {
+        for i in f..kept.len() {
+            if kept[i].0 != b {
+                break;
+            }
+            if kept[i].1 == k {
                 exact[i] += r;
             }
         }
@@ -423,6 +481,28 @@ impl AtomStream {
             &mut self.total,
         );
     }
+    /// The candidates nominated by pass 1, as (bin, key) pairs (after
+    /// [`AtomStream::end_summary`]).
+    pub fn candidates(&self) -> &[(usize, u64)] {
+        &self.kept
+    }
+    /// Replaces the candidates (e.g. by the union of every process's in a distributed run)
+    /// before pass 2; duplicates are dropped.
+    pub fn set_candidates(&mut self, mut kept: Vec<(usize, u64)>) {
+        kept.sort_unstable();
+        kept.dedup();
+        let nb = self.bins[0] * self.bins[1];
+        kept.retain(|&(b, _)| b < nb);
+        self.first = first_of(&kept, nb);
+        self.exact = vec![0; kept.len()];
+        self.total = vec![0; kept.len()];
+        self.kept = kept;
+    }
+    /// The exact counts of pass 2 so far: per candidate, and per candidate's bin (at the
+    /// bin's first candidate), for summing across processes before [`AtomStream::finish`].
+    pub fn counts_mut(&mut self) -> (&mut [u64], &mut [u64]) {
+        (&mut self.exact, &mut self.total)
+    }
     /// Number of vectors announced.
     pub fn len(&self) -> u64 {
         self.n
@@ -433,7 +513,9 @@ impl AtomStream {
     }
     /// The atoms holding at least `min_count` vectors.
     pub fn finish(self, min_count: f64) -> Vec<Atom> {
-        if self.n == 0 || self.bins[0] * self.bins[1] == 0 {
+        // A process of a distributed run may hold no vectors itself but count the united
+        // candidates; with no candidates there is nothing to find.
+        if self.kept.is_empty() || self.bins[0] * self.bins[1] == 0 {
             return Vec::new();
         }
         atoms_from(&self.kept, &self.first, &self.exact, &self.total, min_count)

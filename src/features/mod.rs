@@ -48,6 +48,9 @@ pub enum FeatureError {
     /// Reading a slab of the volume failed.
     #[error(transparent)]
     Volume(#[from] crate::volume::VolumeError),
+    /// Exchanging partial results with the other processes of a distributed run failed.
+    #[error("distributed run: {0}")]
+    Comm(String),
 }
 
 /// The normalization that maps raw values and gradients to [0, 1] (docs/features.md#normalization).

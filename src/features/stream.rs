@@ -10,8 +10,11 @@
 //! once more (`fitting::stream_loglik`). On the GPU the slabs go through `glsl/features/features.comp` exactly as the
 //! in-core path cuts them (`features::gpu`), and the log-likelihood runs the EM kernel on each
 //! slab's features; on the CPU every voxel gets the arithmetic of
-//! [`super::compute_features_f64`]. So counts are identical to the in-core path, and moments
-//! and log-likelihood agree to f64 summation order.
+//! [`super::compute_features_f64`] and the histogram is accumulated in the GPU kernel's
+//! exact fixed point ([`FixedHistogram`]). So counts are identical to the in-core path,
+//! moments agree to the fixed point's 2^-31 bin widths per voxel, and the log-likelihood
+//! to summation order. Every pass can run over a part of the layers and be combined across
+//! processes ([`Reduce`], [`stream_histogram_reduced`]): a distributed fit.
 //!
 //! Validity: a slab's voxels are valid by [`Volume::validity`] (finite values); invalid
 //! voxels are left out of the range, the histogram, the atoms and the log-likelihood, and the
@@ -25,13 +28,18 @@
 
 use std::time::Instant;
 
-use super::gpu::{stream_features_gpu, FeatureOptions};
-use super::histogram::AtomStream;
+use super::gpu::{stream_features_gpu_layers, FeatureOptions};
+use super::histogram::{AtomStream, FixedHistogram};
 use super::{
     check_range, raw_layers_f64, scale_features, Atom, FeatureError, Histogram2D, Normalization,
 };
 use crate::gpu::{Buffer, Context};
 use crate::volume::{SlabSource, Volume, VoxelType};
+
+/// Layers on whose multiples a distributed run cuts the volume into its processes' slabs
+/// (when every slab gets at least this many), and the most layers per GPU slab of an exact
+/// log-likelihood pass, so that partial sums agree however the volume is split.
+pub const SPLIT_LAYERS: usize = 8;
 
 /// Voxels per CPU slab (whole layers; at least one layer).
 pub const SLAB_VOXELS: usize = 1 << 22;
@@ -71,6 +79,129 @@ impl Default for StreamOptions {
             workgroups: FeatureOptions::default().workgroups,
         }
     }
+}
+
+/// How the partial results of passes over disjoint layer ranges become the whole volume's:
+/// the seam between the streamed passes and a distributed run (`dist`), where each process
+/// streams only the layers it owns and the partial sums, minima and maxima are combined
+/// across processes. [`Local`] is one process that owns every layer.
+///
+/// Exact integer sums (the histograms' fixed-point words, voxel and atom counts) make the
+/// combined results independent of how the layers are split; f64 sums (log-likelihoods)
+/// are combined in a fixed order, deterministic for a given split.
+pub trait Reduce {
+    /// The layers `[z0, z1)` of an `nz`-layer volume that this process owns (`None`: all).
+    fn layers(&self, nz: usize) -> Option<(usize, usize)>;
+    /// Number of processes taking part.
+    fn processes(&self) -> usize;
+    /// Element-wise wrapping sums across processes (exact for integers and for 64-bit
+    /// two's-complement fixed point).
+    fn sum_u64(&self, v: &mut [u64]) -> Result<(), FeatureError>;
+    /// Element-wise f64 sums across processes, in a fixed order.
+    fn sum_f64(&self, v: &mut [f64]) -> Result<(), FeatureError>;
+    /// Element-wise minima across processes.
+    fn min_f64(&self, v: &mut [f64]) -> Result<(), FeatureError>;
+    /// Element-wise maxima across processes.
+    fn max_f64(&self, v: &mut [f64]) -> Result<(), FeatureError>;
+    /// Every process's bytes, in process order.
+    fn all_gather(&self, mine: Vec<u8>) -> Result<Vec<Vec<u8>>, FeatureError>;
+}
+
+/// One process owning the whole volume: every reduction is the identity.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Local;
+
+impl Reduce for Local {
+    fn layers(&self, _nz: usize) -> Option<(usize, usize)> {
+        None
+    }
+    fn processes(&self) -> usize {
+        1
+    }
+    fn sum_u64(&self, _v: &mut [u64]) -> Result<(), FeatureError> {
+        Ok(())
+    }
+    fn sum_f64(&self, _v: &mut [f64]) -> Result<(), FeatureError> {
+        Ok(())
+    }
+    fn min_f64(&self, _v: &mut [f64]) -> Result<(), FeatureError> {
+        Ok(())
+    }
+    fn max_f64(&self, _v: &mut [f64]) -> Result<(), FeatureError> {
+        Ok(())
+    }
+    fn all_gather(&self, mine: Vec<u8>) -> Result<Vec<Vec<u8>>, FeatureError> {
+        Ok(vec![mine])
+    }
+}
+
+/// Sums histograms across processes: fixed-point words exactly (both paths accumulate
+/// them), or f64 moments in a fixed order.
+fn reduce_histogram(
+    r: &dyn Reduce,
+    words: Option<Vec<u32>>,
+    hist: Histogram2D,
+) -> Result<Histogram2D, FeatureError> {
+    if r.processes() == 1 {
+        return Ok(hist);
+    }
+    let bins = hist.bins;
+    match words {
+        Some(w) => {
+            let mut q: Vec<u64> = w
+                .chunks_exact(2)
+                .map(|p| u64::from(p[0]) | (u64::from(p[1]) << 32))
+                .collect();
+            r.sum_u64(&mut q)?;
+            let w: Vec<u32> = q
+                .iter()
+                .flat_map(|&x| [x as u32, (x >> 32) as u32])
+                .collect();
+            Ok(super::gpu::decode_histogram(&w, bins))
+        }
+        None => {
+            let n = hist.len();
+            let mut v = Vec::with_capacity(6 * n);
+            v.extend_from_slice(&hist.count);
+            v.extend(hist.sum.iter().flatten());
+            v.extend(hist.m2.iter().flatten());
+            r.sum_f64(&mut v)?;
+            let mut h = Histogram2D::new(bins);
+            h.count.copy_from_slice(&v[..n]);
+            for b in 0..n {
+                h.sum[b] = [v[n + 2 * b], v[n + 2 * b + 1]];
+                h.m2[b] = [v[3 * n + 3 * b], v[3 * n + 3 * b + 1], v[3 * n + 3 * b + 2]];
+            }
+            Ok(h)
+        }
+    }
+}
+
+/// Replaces the candidates of `a` by the union of every process's (identity for one).
+fn unite_candidates(r: &dyn Reduce, a: &mut AtomStream) -> Result<(), FeatureError> {
+    if r.processes() == 1 {
+        return Ok(());
+    }
+    let mine: Vec<u8> = a
+        .candidates()
+        .iter()
+        .flat_map(|&(b, k)| {
+            let mut e = (b as u64).to_le_bytes().to_vec();
+            e.extend_from_slice(&k.to_le_bytes());
+            e
+        })
+        .collect();
+    let all = r.all_gather(mine)?;
+    let mut union = Vec::new();
+    for part in &all {
+        for e in part.chunks_exact(16) {
+            let b = u64::from_le_bytes(e[..8].try_into().expect("8 bytes")) as usize;
+            let k = u64::from_le_bytes(e[8..].try_into().expect("8 bytes"));
+            union.push((b, k));
+        }
+    }
+    a.set_candidates(union);
+    Ok(())
 }
 
 /// Where the time of the streamed passes went (wall seconds).
@@ -148,13 +279,16 @@ pub fn cpu_slab_layers(dims: [usize; 3], forced: Option<usize>) -> usize {
         .clamp(1, dims[2].max(1))
 }
 
-/// Pass 0: value range over the valid voxels and their number.
-fn range_pass(src: &mut Timed<'_>, layers: usize) -> Result<(f64, f64, u64), FeatureError> {
-    let nz = src.dims()[2];
+/// Pass 0: value range over the valid voxels of layers `[za, zb)` and their number.
+fn range_pass(
+    src: &mut Timed<'_>,
+    layers: usize,
+    (za, zb): (usize, usize),
+) -> Result<(f64, f64, u64), FeatureError> {
     let (mut lo, mut hi, mut valid) = (f64::INFINITY, f64::NEG_INFINITY, 0u64);
-    let mut z0 = 0;
-    while z0 < nz {
-        let z1 = (z0 + layers).min(nz);
+    let mut z0 = za;
+    while z0 < zb {
+        let z1 = (z0 + layers).min(zb);
         let s = src.read_layers(z0, z1)?;
         let (a, b) = s.value_range();
         lo = lo.min(a);
@@ -165,17 +299,19 @@ fn range_pass(src: &mut Timed<'_>, layers: usize) -> Result<(f64, f64, u64), Fea
     Ok((lo, hi, valid))
 }
 
-/// Each CPU slab of a pass: (slab volume with ghosts, its validity, bz0, z0, z1).
+/// Each CPU slab of a pass over layers `[za, zb)`: (slab volume with ghosts, its validity,
+/// bz0, z0, z1).
 pub(crate) fn cpu_slabs(
     src: &mut Timed<'_>,
     layers: usize,
+    (za, zb): (usize, usize),
     mut f: impl FnMut(&Volume, Option<&[bool]>, usize, usize, usize) -> Result<(), FeatureError>,
 ) -> Result<usize, FeatureError> {
     let nz = src.dims()[2];
-    let mut z0 = 0;
+    let mut z0 = za;
     let mut n = 0;
-    while z0 < nz {
-        let z1 = (z0 + layers).min(nz);
+    while z0 < zb {
+        let z1 = (z0 + layers).min(zb);
         let (bz0, bz1) = (z0.saturating_sub(1), (z1 + 1).min(nz));
         let s = src.read_layers(bz0, bz1)?;
         let valid = s.validity();
@@ -269,16 +405,41 @@ pub fn stream_histogram(
     src: &mut dyn SlabSource,
     o: &StreamOptions,
 ) -> Result<Streamed, FeatureError> {
+    stream_histogram_reduced(ctx, src, o, &Local)
+}
+
+/// [`stream_histogram`] over the layers `r` owns, with every partial result combined across
+/// processes by `r` (a distributed run): each pass ends in one reduction, so every process
+/// returns the whole volume's normalization, histogram and atoms. With exact integer sums
+/// (the GPU histogram, counts) the results do not depend on the split; atom candidates are
+/// the union of every process's nominations, counted exactly over the whole volume.
+///
+/// # Errors
+/// As [`stream_histogram`]; failed exchanges.
+pub fn stream_histogram_reduced(
+    ctx: Option<&Context>,
+    src: &mut dyn SlabSource,
+    o: &StreamOptions,
+    r: &dyn Reduce,
+) -> Result<Streamed, FeatureError> {
     let mut src = Timed {
         inner: src,
         seconds: 0.0,
     };
     let dims = src.dims();
     let nz = dims[2];
+    let own = r.layers(nz);
+    let span = own.unwrap_or((0, nz));
     let layers = cpu_slab_layers(dims, o.slab_layers);
     let mut times = StreamTimes::default();
     let t0 = Instant::now();
-    let (lo, hi, voxels) = range_pass(&mut src, layers)?;
+    let (lo, hi, local_voxels) = range_pass(&mut src, layers, span)?;
+    let mut ext = [lo, -hi];
+    r.min_f64(&mut ext)?;
+    let (lo, hi) = (ext[0], -ext[1]);
+    let mut count = [local_voxels];
+    r.sum_u64(&mut count)?;
+    let voxels = count[0];
     let (lo, hi) = match o.value_range {
         Some((a, b)) => check_range(src.name(), a, b)?,
         None if voxels == 0 => {
@@ -289,12 +450,31 @@ pub fn stream_histogram(
         None => check_range(src.name(), lo, hi)?,
     };
     times.passes = 1;
-    let mut atoms = o.atoms.then(|| AtomStream::new(voxels, o.bins));
+    // Each process summarizes its own vectors; the candidates are united before counting.
+    let mut atoms = o.atoms.then(|| AtomStream::new(local_voxels, o.bins));
     let (norm, hist, slabs);
     match ctx {
         Some(c) => {
-            // Pass 1 (gradient max) and pass 2 run in one call; the atom summary reads each
-            // slab's features back.
+            let gmax = match o.gradient_max {
+                Some(g) => g,
+                None => {
+                    let g = stream_features_gpu_layers(
+                        c,
+                        &mut src,
+                        &gpu_opts(o, None, None),
+                        lo,
+                        hi,
+                        own,
+                        None,
+                    )?;
+                    times.passes += 1;
+                    times.gpu_ms += g.timings.total_ms();
+                    let mut m = [g.norm.gmax];
+                    r.max_f64(&mut m)?;
+                    m[0]
+                }
+            };
+            // The atom summary reads each slab's features back.
             let tp = Instant::now();
             let mut atom_s = 0.0;
             let mut sum = |ctx: &Context, b: &Buffer, _first: u64, n: u64, v: Option<&[bool]>| {
@@ -305,35 +485,42 @@ pub fn stream_histogram(
                 }
                 Ok(())
             };
-            let g = stream_features_gpu(
+            let g = stream_features_gpu_layers(
                 c,
                 &mut src,
-                &gpu_opts(o, Some(o.bins), o.gradient_max),
+                &gpu_opts(o, Some(o.bins), Some(gmax)),
                 lo,
                 hi,
+                own,
                 Some(&mut sum),
             )?;
-            times.passes += if o.gradient_max.is_some() { 1 } else { 2 };
+            times.passes += 1;
             times.gpu_ms += g.timings.total_ms();
             times.histogram = tp.elapsed().as_secs_f64() - atom_s;
             times.atoms = atom_s;
             norm = g.norm;
-            hist = g.histogram.unwrap_or_else(|| Histogram2D::new(o.bins));
+            hist = reduce_histogram(
+                r,
+                g.histogram_words,
+                g.histogram.unwrap_or_else(|| Histogram2D::new(o.bins)),
+            )?;
             slabs = g.slabs;
             if let Some(a) = atoms.as_mut() {
                 a.end_summary();
+                unite_candidates(r, a)?;
                 let t = Instant::now();
                 let mut count =
                     |ctx: &Context, b: &Buffer, _first: u64, n: u64, v: Option<&[bool]>| {
                         a.count(&keep_valid(read_slab(ctx, b, n)?, v));
                         Ok(())
                     };
-                let g2 = stream_features_gpu(
+                let g2 = stream_features_gpu_layers(
                     c,
                     &mut src,
                     &gpu_opts(o, None, Some(norm.gmax)),
                     lo,
                     hi,
+                    own,
                     Some(&mut count),
                 )?;
                 times.passes += 1;
@@ -346,12 +533,14 @@ pub fn stream_histogram(
                 Some(g) => g,
                 None => {
                     let mut m = 0.0f64;
-                    cpu_slabs(&mut src, layers, |s, v, bz0, z0, z1| {
+                    cpu_slabs(&mut src, layers, span, |s, v, bz0, z0, z1| {
                         m = m.max(raw_layers_f64(s, v, bz0, z0, z1, nz, lo, hi).2);
                         Ok(())
                     })?;
                     times.passes += 1;
-                    m
+                    let mut g = [m];
+                    r.max_f64(&mut g)?;
+                    g[0]
                 }
             };
             times.features = t0.elapsed().as_secs_f64();
@@ -361,12 +550,12 @@ pub fn stream_histogram(
                 gmax,
             };
             let tp = Instant::now();
-            let mut h = Histogram2D::new(o.bins);
+            let mut h = FixedHistogram::new(o.bins);
             let mut atom_s = 0.0;
-            slabs = cpu_slabs(&mut src, layers, |s, v, bz0, z0, z1| {
+            slabs = cpu_slabs(&mut src, layers, span, |s, v, bz0, z0, z1| {
                 let f = slab_features(s, v, bz0, z0, z1, nz, &norm);
                 for x in &f {
-                    h.add(*x, 1.0);
+                    h.add(*x);
                 }
                 if let Some(a) = atoms.as_mut() {
                     let t = Instant::now();
@@ -378,11 +567,14 @@ pub fn stream_histogram(
             times.passes += 1;
             times.histogram = tp.elapsed().as_secs_f64() - atom_s;
             times.atoms = atom_s;
-            hist = h;
+            let words = h.words();
+            let whole = super::gpu::decode_histogram(&words, o.bins);
+            hist = reduce_histogram(r, Some(words), whole)?;
             if let Some(a) = atoms.as_mut() {
                 a.end_summary();
+                unite_candidates(r, a)?;
                 let t = Instant::now();
-                cpu_slabs(&mut src, layers, |s, v, bz0, z0, z1| {
+                cpu_slabs(&mut src, layers, span, |s, v, bz0, z0, z1| {
                     a.count(&to_f32(&slab_features(s, v, bz0, z0, z1, nz, &norm)));
                     Ok(())
                 })?;
@@ -393,6 +585,13 @@ pub fn stream_histogram(
     }
     if ctx.is_some() {
         times.features = (t0.elapsed().as_secs_f64() - times.histogram - times.atoms).max(0.0);
+    }
+    if let Some(a) = atoms.as_mut() {
+        let (exact, total) = a.counts_mut();
+        if r.processes() > 1 {
+            r.sum_u64(exact)?;
+            r.sum_u64(total)?;
+        }
     }
     let atoms = atoms
         .map(|a| a.finish(ATOM_MIN_SHARE * voxels as f64))

@@ -315,19 +315,69 @@ fn point(ray: &Ray, t: f64) -> [f64; 3] {
 
 /// Integrates one ray with [`render`]'s method; returns premultiplied RGBA.
 pub fn render_ray(vol: &FeatureVolume<'_>, etfs: &[Etf], ray: &Ray, p: &CpuParams) -> [f64; 4] {
-    let Some((t0, t1)) = intersect_box(ray.origin, ray.direction, [0.0; 3], vol.extent()) else {
+    march(vol, etfs, ray, p, None)
+}
+
+/// A slab of a distributed frame (the twin of `render::gpu::SlabDomain`): `vol` holds the
+/// features of layers starting at world z `image_z0`, rays and their step grid are those of
+/// the whole box `box_extent`, and only the segments whose start lies in z ∈ `own` =
+/// [lo, hi) are integrated. The background is `p.background` (transparent for a slab that
+/// is composited later).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CpuSlab {
+    /// The whole volume's box extent (world).
+    pub box_extent: [f64; 3],
+    /// World z of `vol`'s first layer's lower face.
+    pub image_z0: f64,
+    /// The own z range (world).
+    pub own: [f64; 2],
+}
+
+/// [`render_ray`] for a slab of a distributed frame.
+pub fn render_ray_slab(
+    vol: &FeatureVolume<'_>,
+    etfs: &[Etf],
+    ray: &Ray,
+    p: &CpuParams,
+    slab: &CpuSlab,
+) -> [f64; 4] {
+    march(vol, etfs, ray, p, Some(slab))
+}
+
+fn march(
+    vol: &FeatureVolume<'_>,
+    etfs: &[Etf],
+    ray: &Ray,
+    p: &CpuParams,
+    slab: Option<&CpuSlab>,
+) -> [f64; 4] {
+    let extent = slab.map(|s| s.box_extent).unwrap_or_else(|| vol.extent());
+    let Some((t0, t1)) = intersect_box(ray.origin, ray.direction, [0.0; 3], extent) else {
         return finish([0.0; 3], 1.0, p.background);
     };
+    let z0 = slab.map(|s| s.image_z0).unwrap_or(0.0);
     let unit = vol.unit();
     let len = (t1 - t0) / unit; // length units (the smallest spacing)
                                 // Features and valid-corner weight (1 without missing voxels) at s.
-    let at = |s: f64| vol.sample_valid(point(ray, t0 + s * unit));
+    let at = |s: f64| {
+        let mut x = point(ray, t0 + s * unit);
+        x[2] -= z0;
+        vol.sample_valid(x)
+    };
+    // Whether the segment starting at s is this frame's.
+    let own = |s: f64| match slab {
+        None => true,
+        Some(sl) => {
+            let z = point(ray, t0 + s * unit)[2];
+            z >= sl.own[0] && z < sl.own[1]
+        }
+    };
     let mut e = [0.0f64; 3];
     let mut trans = 1.0f64;
     let n = (len / p.step).ceil().max(1.0) as usize;
     match p.integration {
         Integration::Analytic => {
-            let (mut xf, mut vf) = at(0.0);
+            let mut front: Option<([f64; 2], f64)> = None;
             let mut s = 0.0;
             for k in 0..n {
                 let s_next = if k + 1 == n {
@@ -335,6 +385,12 @@ pub fn render_ray(vol: &FeatureVolume<'_>, etfs: &[Etf], ray: &Ray, p: &CpuParam
                 } else {
                     (k + 1) as f64 * p.step
                 };
+                if !own(s) {
+                    front = None;
+                    s = s_next;
+                    continue;
+                }
+                let (xf, vf) = front.unwrap_or_else(|| at(s));
                 let (xb, vb) = at(s_next);
                 // Extinction scaled by the segment's mean valid weight (missing voxels).
                 let seg = segment(etfs, xf, xb, (s_next - s) * (0.5 * (vf + vb))); // skips invisible ETFs
@@ -345,8 +401,7 @@ pub fn render_ray(vol: &FeatureVolume<'_>, etfs: &[Etf], ray: &Ray, p: &CpuParam
                 if trans < p.termination {
                     break;
                 }
-                xf = xb;
-                vf = vb;
+                front = Some((xb, vb));
                 s = s_next;
             }
         }
@@ -356,6 +411,9 @@ pub fn render_ray(vol: &FeatureVolume<'_>, etfs: &[Etf], ray: &Ray, p: &CpuParam
                 let d = p.step.min(len - s);
                 if d.is_nan() || d <= 0.0 {
                     break;
+                }
+                if !own(s) {
+                    continue;
                 }
                 let (x, v) = at(s);
                 let mut tau = 0.0;
@@ -381,6 +439,23 @@ pub fn render_ray(vol: &FeatureVolume<'_>, etfs: &[Etf], ray: &Ray, p: &CpuParam
         }
     }
     finish(e, trans, p.background)
+}
+
+/// [`render`] of a slab of a distributed frame ([`CpuSlab`]).
+///
+/// # Errors
+/// [`RenderError::Param`] for an out-of-range parameter.
+pub fn render_slab(
+    vol: &FeatureVolume<'_>,
+    etfs: &[Etf],
+    camera: &Camera,
+    p: &CpuParams,
+    slab: &CpuSlab,
+) -> Result<FloatImage, RenderError> {
+    p.check()?;
+    Ok(par_image(camera.width, camera.height, |u, v| {
+        render_ray_slab(vol, etfs, &camera.ray(u, v), p, slab)
+    }))
 }
 
 /// Renders an image with the camera's size.

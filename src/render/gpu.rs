@@ -92,7 +92,29 @@ pub struct FrameGpu {
     pub grid: [u32; 4],
     /// Volume dims (float); w: 0.
     pub dims: [f32; 4],
+    /// xyz: world position of the feature image's corner (0 unless a slab of a distributed
+    /// frame); w: start of the z range whose segments this frame integrates (world).
+    pub image_origin: [f32; 4],
+    /// xyz: world extent of the feature image; w: end of that z range.
+    pub image_extent: [f32; 4],
 }
+
+/// The part of a frame one process of a distributed render draws (sort-last, `dist`): its
+/// feature image covers a z-slab of the volume with ghost layers, and it integrates only
+/// the segments of the whole volume's step grid whose start lies in its own z range, so
+/// that the slabs' images composite to the whole frame.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SlabDomain {
+    /// The whole volume's box extent (world): rays, the step grid and the skip budget.
+    pub box_extent: [f64; 3],
+    /// World z of the feature image's first layer's lower face.
+    pub image_z0: f64,
+    /// The own z range `[lo, hi)` (world).
+    pub own: [f64; 2],
+}
+
+/// An own range that covers everything.
+const UNBOUNDED: f32 = 3.0e38;
 
 /// Everything that changes the picture besides volume and ETFs.
 #[derive(Clone, Debug, PartialEq)]
@@ -119,6 +141,8 @@ pub struct RenderSettings {
     /// `[segments integrated, steps skipped, ETF segment evaluations, terminated early]`
     /// (the last is −1 for a ray that misses the box). See [`RayCounters`].
     pub counters: bool,
+    /// Render only a slab of a distributed frame (`None`: the whole scene).
+    pub domain: Option<SlabDomain>,
 }
 
 impl RenderSettings {
@@ -136,6 +160,7 @@ impl RenderSettings {
             background: [0.0, 0.0, 0.0, 1.0],
             skip_tolerance: Some(DEFAULT_SKIP_TOLERANCE),
             counters: false,
+            domain: None,
         }
     }
 }
@@ -343,6 +368,18 @@ pub fn skip_epsilon(tolerance: f64, scene: &GpuScene) -> f64 {
     tolerance / scene.diagonal_units()
 }
 
+/// [`skip_epsilon`] of a frame: a slab of a distributed frame takes the whole box's
+/// diagonal, so that every slab culls as the whole scene does.
+fn frame_epsilon(tolerance: f64, scene: &GpuScene, domain: Option<&SlabDomain>) -> f64 {
+    match domain {
+        Some(d) => {
+            let diag = d.box_extent.iter().map(|e| e * e).sum::<f64>().sqrt() / scene.unit;
+            tolerance / diag
+        }
+        None => skip_epsilon(tolerance, scene),
+    }
+}
+
 /// Squared whitened distance beyond which an ETF of peak extinction `opacity`, one of `n`
 /// sharing the budget `eps`, stays below eps/n: 2 ln(opacity·n/eps), capped at the f32
 /// underflow cut-off (negative when the ETF never reaches eps/n: always culled).
@@ -500,7 +537,7 @@ impl GpuRenderer {
         let nb = scene.bounds.len();
         let (active, skip) = match s.skip_tolerance {
             Some(tol) if !visible.is_empty() => {
-                let eps = skip_epsilon(tol, scene);
+                let eps = frame_epsilon(tol, scene, s.domain.as_ref());
                 for (g, e) in visible.iter_mut().zip(etfs.iter().filter(|e| e.visible)) {
                     g.cull_q = cull_q(e.opacity, visible_len(etfs), eps);
                 }
@@ -540,7 +577,20 @@ impl GpuRenderer {
         } else {
             bytemuck::cast_slice(&visible).to_vec()
         };
-        let [ex, ey, ez] = scene.extent.map(|x| x as f32);
+        let [ix, iy, iz] = scene.extent.map(|x| x as f32);
+        let (box_extent, image_origin, image_extent) = match &s.domain {
+            None => (
+                [ix, iy, iz],
+                [0.0, 0.0, 0.0, -UNBOUNDED],
+                [ix, iy, iz, UNBOUNDED],
+            ),
+            Some(d) => (
+                d.box_extent.map(|x| x as f32),
+                [0.0, 0.0, d.image_z0 as f32, d.own[0] as f32],
+                [ix, iy, iz, d.own[1] as f32],
+            ),
+        };
+        let [ex, ey, ez] = box_extent;
         let frame = FrameGpu {
             camera: CameraGpu::from_camera(&s.camera),
             box_extent: [ex, ey, ez, scene.unit as f32],
@@ -558,6 +608,8 @@ impl GpuRenderer {
                 scene.dims[2] as f32,
                 0.0,
             ],
+            image_origin,
+            image_extent,
         };
         let mk = |ctx: &Context, bytes: &[u8], name: &str| -> Result<Buffer, GpuError> {
             let mut b = ctx.create_buffer(BufferDesc::gpu_only(bytes.len() as u64), name)?;
