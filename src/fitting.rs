@@ -252,7 +252,7 @@ pub fn prepare<'c>(
         }
         None => {
             let f = compute_features_f64(vol, o.value_range, o.gradient_max)?;
-            let hist = f.histogram(o.bins);
+            let hist = f.fixed_histogram(o.bins);
             let host: Vec<[f32; 2]> = f.data.iter().map(|x| [x[0] as f32, x[1] as f32]).collect();
             Ok(Prepared {
                 norm: f.norm,

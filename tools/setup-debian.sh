@@ -3,11 +3,13 @@
 # the Vulkan loader, Mesa's lavapipe (a software Vulkan device, so everything works without
 # a GPU), the Khronos validation layer, and Debian's static shaderc/glslang/SPIRV-Tools that
 # tools/build.rs links, and for the explorer's tests an X server (Xvfb), xdotool and the X
-# libraries winit loads at run time. Idempotent: does nothing when everything is present.
+# libraries winit loads at run time, and Open MPI with libclang for the `mpi` feature's
+# distributed runs and their tests (docs/distributed.md). Idempotent: does nothing when everything is present.
 set -euo pipefail
 PKGS=(mesa-vulkan-drivers libvulkan1 libvulkan-dev vulkan-validationlayers vulkan-tools
       libshaderc-dev glslang-dev glslang-tools spirv-tools pkg-config
-      xvfb xdotool libx11-6 libxcursor1 libxi6 libxrandr2 libxkbcommon-x11-0)
+      xvfb xdotool libx11-6 libxcursor1 libxi6 libxrandr2 libxkbcommon-x11-0
+      openmpi-bin libopenmpi-dev libclang-dev)
 missing=()
 for p in "${PKGS[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

@@ -49,7 +49,7 @@ pub(crate) fn volume_histogram(
     let t = Instant::now();
     if cpu {
         let f = features::compute_features_f64(vol, None, None)?;
-        let h = f.histogram(bins);
+        let h = f.fixed_histogram(bins);
         return Ok((h, f.norm, t.elapsed().as_secs_f64()));
     }
     let ctx = gpu_context(cli)?;

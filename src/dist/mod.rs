@@ -146,7 +146,7 @@ pub fn broadcast(c: &dyn Comm, root: usize, data: Vec<u8>) -> Result<Vec<u8>> {
 /// Combines every process's `v` into process 0's with `op(lower, upper)`, where `lower` holds
 /// the partial result of a contiguous range of ranks just below `upper`'s: a fixed order for
 /// a given number of processes. Other processes' `v` is left partial.
-fn reduce_to_root(c: &dyn Comm, v: &mut Vec<u8>, op: &dyn Fn(&mut [u8], &[u8])) -> Result<()> {
+fn reduce_to_root(c: &dyn Comm, v: &mut [u8], op: &dyn Fn(&mut [u8], &[u8])) -> Result<()> {
     let (n, r) = (c.size(), c.rank());
     let mut m = 1;
     while m < n {

@@ -216,6 +216,8 @@ pub fn decode_histogram(words: &[u32], bins: [usize; 2]) -> Histogram2D {
 
 struct Plan {
     layers_per_slab: usize,
+    /// The layers to process (`None`: all).
+    layers: Option<(usize, usize)>,
 }
 
 fn plan(
@@ -273,6 +275,7 @@ fn plan(
     }
     Ok(Plan {
         layers_per_slab: lps,
+        layers: None,
     })
 }
 
@@ -354,7 +357,7 @@ pub fn compute_features_gpu(
         ..opts.clone()
     };
     let p = plan(ctx, vol.dims, &vol.source, opts)?;
-    run(ctx, &mut MemorySource(vol), opts, lo, hi, &p, None, None)
+    run(ctx, &mut MemorySource(vol), opts, lo, hi, &p, None)
 }
 
 /// What a streamed pass hands its caller per slab: the slab's features on the device (`vec2`
@@ -413,8 +416,11 @@ pub fn stream_features_gpu_layers(
             )));
         }
     }
-    let p = plan(ctx, src.dims(), src.name(), opts)?;
-    run(ctx, src, opts, lo, hi, &p, layers, on_slab)
+    let p = Plan {
+        layers,
+        ..plan(ctx, src.dims(), src.name(), opts)?
+    };
+    run(ctx, src, opts, lo, hi, &p, on_slab)
 }
 
 /// Layers per slab of the GPU passes over a volume of `dims` (the same for in-core and
@@ -442,7 +448,6 @@ fn run(
     lo: f64,
     hi: f64,
     p: &Plan,
-    layers: Option<(usize, usize)>,
     mut on_slab: Option<&mut OnSlab<'_>>,
 ) -> Result<GpuFeatures, FeatureError> {
     let dims = src.dims();
@@ -484,7 +489,7 @@ fn run(
         bins_y: bins[1] as u32,
     };
     // The slabs cut the layer range as the whole-volume pass cuts the volume.
-    let (za, zb) = layers.unwrap_or((0, nz));
+    let (za, zb) = p.layers.unwrap_or((0, nz));
     let slabs = (zb - za).div_ceil(p.layers_per_slab);
     let slab = |s: usize| {
         let z0 = za + s * p.layers_per_slab;
@@ -538,7 +543,7 @@ fn run(
         gmax,
     };
     let g_scale = norm.gradient_scale();
-    if opts.bins.is_none() && image_format.is_none() && on_slab.is_none() {
+    if opts.bins.is_none() && image_format.is_none() && on_slab.is_none() && !opts.keep_features {
         // Only the gradient maximum was asked for.
         return Ok(GpuFeatures {
             dims,

@@ -298,6 +298,18 @@ impl Features64 {
         }
         h
     }
+    /// The histogram of these features accumulated in the GPU kernel's exact fixed point
+    /// ([`histogram::FixedHistogram`]): what the CPU path fits on, in core and streamed
+    /// alike, so that both (and a distributed fit) see the same histogram bit for bit.
+    pub fn fixed_histogram(&self, bins: [usize; 2]) -> Histogram2D {
+        let mut h = histogram::FixedHistogram::new(bins);
+        for (i, x) in self.data.iter().enumerate() {
+            if self.is_valid(i) {
+                h.add(*x);
+            }
+        }
+        gpu::decode_histogram(&h.words(), bins)
+    }
     /// True when voxel `i` is valid (finite in the volume).
     #[inline]
     pub fn is_valid(&self, i: usize) -> bool {

@@ -10,6 +10,7 @@ mod support;
 
 mod cli_main;
 mod dicom_series;
+mod dist;
 mod explore_classify;
 mod explore_ops;
 mod explore_propagate;
@@ -24,6 +25,8 @@ mod gpu_features;
 mod gpu_flow;
 mod gpu_render;
 mod invalid_voxels;
+#[cfg(feature = "mpi")]
+mod mpi_runs;
 mod real_inputs;
 mod render_cpu;
 mod render_cpu_camera;

@@ -251,7 +251,17 @@ fn raycast_frame_block_matches_its_mirror() {
         "raycast FrameBlock",
         &m,
         size,
-        &rust_layout!(FrameGpu, camera, box_extent, background, march, grid, dims),
+        &rust_layout!(
+            FrameGpu,
+            camera,
+            box_extent,
+            background,
+            march,
+            grid,
+            dims,
+            image_origin,
+            image_extent
+        ),
         std::mem::size_of::<FrameGpu>(),
     );
 }

@@ -18,39 +18,7 @@ use voxmix::features::{compute_features_f64, find_atoms, Histogram2D};
 use voxmix::fitting::stream_loglik;
 use voxmix::gmm::gpu::{GpuEmData, PassComponent};
 use voxmix::gmm::{exact_loglik_per_voxel, Mixture};
-use voxmix::volume::{
-    self, open_slabs, Endian, MemorySource, OpenOptions, SlabSource, Volume, VoxelData,
-};
-
-/// A uint8 volume with a flat background block (atoms: many voxels share (0, 0) and one
-/// plateau level), a ramp and seeded noise.
-fn atom_volume(dims: [usize; 3], seed: u64) -> Volume {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    let mut data = Vec::new();
-    for k in 0..dims[2] {
-        for j in 0..dims[1] {
-            for i in 0..dims[0] {
-                s ^= s << 13;
-                s ^= s >> 7;
-                s ^= s << 17;
-                let v = if i < dims[0] / 3 {
-                    0
-                } else if k < dims[2] / 3 {
-                    200
-                } else {
-                    (40 + (i + 2 * j) % 90 + (s % 7) as usize) as u8 as usize
-                };
-                data.push(v as u8);
-            }
-        }
-    }
-    Volume {
-        dims,
-        spacing: [1.0, 1.2, 0.9],
-        data: VoxelData::U8(data),
-        source: format!("atom volume seed {seed}"),
-    }
-}
+use voxmix::volume::{self, open_slabs, Endian, MemorySource, OpenOptions, SlabSource, VoxelData};
 
 fn rel(a: f64, b: f64) -> f64 {
     if a == b {
@@ -90,12 +58,13 @@ fn mixture() -> Mixture {
 }
 
 /// CPU: normalization, histogram, atoms and log-likelihood of the streamed passes equal the
-/// in-core f64 path, with 1-, 2- and 5-layer slabs.
+/// in-core path (the histogram bit for bit, and within 1e-6 of the f64 moments), with 1-,
+/// 2- and 5-layer slabs.
 #[test]
 fn cpu_streamed_equals_in_core() {
     for (vol, layers) in [
-        (atom_volume([40, 33, 29], 1), 2usize),
-        (atom_volume([25, 20, 17], 2), 1),
+        (support::volumes::atom_volume([40, 33, 29], 1), 2usize),
+        (support::volumes::atom_volume([25, 20, 17], 2), 1),
         (random_volume([31, 26, 23], [0.8, 1.0, 1.7], 3), 5),
     ] {
         let bins = [32, 24];
@@ -112,7 +81,14 @@ fn cpu_streamed_equals_in_core() {
         assert!(s.slabs > 2, "several slabs: {}", s.slabs);
         assert_eq!(s.norm, f.norm, "normalization (bit for bit)");
         assert_eq!(s.voxels, vol.len() as u64);
-        assert_hist_eq(&s.hist, &hist, 1e-12);
+        // The fit's histogram is the exact fixed-point one, in core and streamed alike;
+        // against the f64 moments it is within the fixed point's 2^-31 bin widths.
+        assert_eq!(
+            s.hist,
+            f.fixed_histogram(bins),
+            "fixed-point histogram (bit for bit)"
+        );
+        assert_hist_eq(&s.hist, &hist, 1e-6);
         assert_eq!(s.atoms, atoms, "atoms");
         let mix = mixture();
         let ll = exact_loglik_per_voxel(&host, &mix).expect("in-core loglik");
@@ -128,7 +104,7 @@ fn cpu_streamed_equals_in_core() {
         assert!(rel(ll, sl) <= 1e-9, "loglik {ll} vs {sl}");
     }
     // The atom volume must actually have atoms, or the comparison above proves little.
-    let vol = atom_volume([25, 20, 17], 2);
+    let vol = support::volumes::atom_volume([25, 20, 17], 2);
     let s = stream_histogram(
         None,
         &mut MemorySource(&vol),
@@ -148,7 +124,10 @@ fn cpu_streamed_equals_in_core() {
 fn gpu_streamed_equals_in_core() {
     let ctx = support::gpu();
     for (vol, slab_bytes) in [
-        (atom_volume([40, 33, 29], 4), 8 * 40 * 33 * 3u64),
+        (
+            support::volumes::atom_volume([40, 33, 29], 4),
+            8 * 40 * 33 * 3u64,
+        ),
         (
             random_volume([31, 26, 23], [0.8, 1.0, 1.7], 5),
             8 * 31 * 26 * 5,
@@ -394,7 +373,10 @@ fn fit_read_paths_give_the_same_model() {
     assert_ne!(input(&s), "loaded in core", "streamed path: {}", input(&s));
     let ls = s.fit.as_ref().expect("fit").log_likelihood_per_voxel;
     let lc = c.fit.as_ref().expect("fit").log_likelihood_per_voxel;
-    assert!((ls - lc).abs() <= 1e-9 * lc.abs().max(1.0), "{ls} vs {lc}");
+    // The GPU log-likelihood sums f32 per-workgroup partials: in core they follow the
+    // resident feature chunks, streamed the 8-layer slabs that make it independent of a
+    // distributed run's split (fitting::loglik_opts), so the two agree to f32 summation.
+    assert!((ls - lc).abs() <= 1e-7 * lc.abs().max(1.0), "{ls} vs {lc}");
     assert_eq!(s.components.len(), c.components.len());
     for (a, b) in s.components.iter().zip(&c.components) {
         assert!(

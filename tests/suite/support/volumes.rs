@@ -75,3 +75,33 @@ pub fn blob_volume(dims: [usize; 3], spacing: [f64; 3], seed: u64) -> Volume {
         source: format!("blobs {seed}"),
     }
 }
+
+/// A uint8 volume with a flat background block (atoms: many voxels share (0, 0) and one
+/// plateau level), a ramp and seeded noise.
+pub fn atom_volume(dims: [usize; 3], seed: u64) -> Volume {
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    let mut data = Vec::new();
+    for k in 0..dims[2] {
+        for j in 0..dims[1] {
+            for i in 0..dims[0] {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                let v = if i < dims[0] / 3 {
+                    0
+                } else if k < dims[2] / 3 {
+                    200
+                } else {
+                    (40 + (i + 2 * j) % 90 + (s % 7) as usize) as u8 as usize
+                };
+                data.push(v as u8);
+            }
+        }
+    }
+    Volume {
+        dims,
+        spacing: [1.0, 1.2, 0.9],
+        data: VoxelData::U8(data),
+        source: format!("atom volume seed {seed}"),
+    }
+}
