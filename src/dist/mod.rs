@@ -78,6 +78,7 @@ mod tags {
     pub const SWAP: u16 = 4;
     pub const FOLD: u16 = 5;
     pub const COLLECT: u16 = 6;
+    pub const HAND_ON: u16 = 7;
 }
 
 /// One process: every collective is the identity.
@@ -372,6 +373,18 @@ impl Reduce for CommReduce<'_> {
     }
     fn all_gather(&self, mine: Vec<u8>) -> std::result::Result<Vec<Vec<u8>>, FeatureError> {
         Ok(all_gather(self.comm, mine)?)
+    }
+    fn rank(&self) -> usize {
+        self.comm.rank()
+    }
+    fn take_over(&self) -> std::result::Result<Vec<u8>, FeatureError> {
+        Ok(self.comm.recv(self.comm.rank() - 1, tags::HAND_ON)?)
+    }
+    fn hand_on(&self, state: Vec<u8>) -> std::result::Result<(), FeatureError> {
+        Ok(self.comm.send(self.comm.rank() + 1, tags::HAND_ON, &state)?)
+    }
+    fn from_last(&self, state: Vec<u8>) -> std::result::Result<Vec<u8>, FeatureError> {
+        Ok(broadcast(self.comm, self.comm.size() - 1, state)?)
     }
 }
 

@@ -451,6 +451,112 @@ impl AtomStream {
             }
         }
     }
+    /// Whether pass 1 reads the vector with index `i` (of the `n` announced): the others
+    /// only advance the position.
+    pub fn is_sampled(&self, i: u64) -> bool {
+        (i % self.chunk) % self.stride == 0
+    }
+    /// Pass 1 for the vectors with indices `[first, first + count)` (the next ones in
+    /// order: a process of a distributed run continuing the summary of the vectors before
+    /// its own), given only the sampled ones ([`AtomStream::is_sampled`]) in order. Equal
+    /// to [`AtomStream::summarize`] of all `count` vectors.
+    ///
+    /// # Panics
+    /// When `sampled` holds fewer vectors than the range samples.
+    pub fn summarize_sampled(&mut self, first: u64, count: u64, sampled: &[[f32; 2]]) {
+        let mut pts = sampled.iter();
+        let end = first + count;
+        let mut i = first;
+        while i < end {
+            let off = i % self.chunk;
+            // The next sampled index at or after i: a multiple of the stride within the
+            // chunk, or the next chunk's start.
+            let next = off.div_ceil(self.stride) * self.stride;
+            if next >= self.chunk {
+                i += self.chunk - off;
+                continue;
+            }
+            i += next - off;
+            if i >= end {
+                break;
+            }
+            if i % self.chunk == 0 && i > 0 {
+                self.end_chunk();
+            }
+            let p = pts.next().expect("a sampled vector for every sampled index");
+            if !(p[0].is_finite() && p[1].is_finite()) {
+                // As in summarize: unsampled runs end here, sampled ones skip it.
+                if self.stride == 1 {
+                    self.flush_run();
+                }
+                i += 1;
+                continue;
+            }
+            let k = atom_key(p);
+            match &mut self.run {
+                Some((rk, _, r)) if *rk == k => *r += 1,
+                _ => {
+                    self.flush_run();
+                    self.run = Some((k, self.bin(p), 1));
+                }
+            }
+            i += 1;
+        }
+        self.at = end;
+    }
+    /// The state of pass 1 as bytes, to hand on to the process holding the next vectors.
+    pub fn state(&self) -> Vec<u8> {
+        let mut out = Vec::new();
+        let mut put = |x: u64| out.extend_from_slice(&x.to_le_bytes());
+        put(self.at);
+        match self.run {
+            Some((k, b, r)) => [1, k, b as u64, r].into_iter().for_each(&mut put),
+            None => [0, 0, 0, 0].into_iter().for_each(&mut put),
+        }
+        for sm in [&self.cur, &self.merged] {
+            let used: Vec<usize> = (0..sm.cnt.len()).filter(|&i| sm.cnt[i] > 0).collect();
+            put(used.len() as u64);
+            for i in used {
+                [i as u64, sm.keys[i], sm.cnt[i]].into_iter().for_each(&mut put);
+            }
+        }
+        out
+    }
+    /// Continues from a [`AtomStream::state`] of a finder for the same `n` and bins.
+    ///
+    /// # Errors
+    /// A malformed state.
+    pub fn load_state(&mut self, b: &[u8]) -> Result<(), String> {
+        let w: Vec<u64> = b
+            .chunks_exact(8)
+            .map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes")))
+            .collect();
+        let bad = || "a malformed atom-summary state".to_string();
+        let mut it = w.into_iter();
+        let mut next = || it.next().ok_or_else(bad);
+        self.at = next()?;
+        let (f, k, bn, r) = (next()?, next()?, next()?, next()?);
+        self.run = (f == 1).then_some((k, bn as usize, r));
+        for which in 0..2 {
+            let n = next()?;
+            let sm = if which == 0 {
+                &mut self.cur
+            } else {
+                &mut self.merged
+            };
+            sm.keys.fill(0);
+            sm.cnt.fill(0);
+            for _ in 0..n {
+                let (i, key, c) = (next()? as usize, next()?, next()?);
+                if i >= sm.cnt.len() {
+                    return Err(bad());
+                }
+                sm.keys[i] = key;
+                sm.cnt[i] = c;
+            }
+        }
+        Ok(())
+    }
     /// Ends pass 1 (after all `n` vectors).
     pub fn end_summary(&mut self) {
         if self.at > 0 {

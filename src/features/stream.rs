@@ -105,6 +105,14 @@ pub trait Reduce {
     fn max_f64(&self, v: &mut [f64]) -> Result<(), FeatureError>;
     /// Every process's bytes, in process order.
     fn all_gather(&self, mine: Vec<u8>) -> Result<Vec<Vec<u8>>, FeatureError>;
+    /// This process's number (0 ..= processes − 1; slabs are in this order).
+    fn rank(&self) -> usize;
+    /// Receives the bytes the previous process handed on ([`Reduce::hand_on`]).
+    fn take_over(&self) -> Result<Vec<u8>, FeatureError>;
+    /// Hands bytes on to the next process.
+    fn hand_on(&self, state: Vec<u8>) -> Result<(), FeatureError>;
+    /// The last process's bytes on every process.
+    fn from_last(&self, state: Vec<u8>) -> Result<Vec<u8>, FeatureError>;
 }
 
 /// One process owning the whole volume: every reduction is the identity.
@@ -132,6 +140,18 @@ impl Reduce for Local {
     }
     fn all_gather(&self, mine: Vec<u8>) -> Result<Vec<Vec<u8>>, FeatureError> {
         Ok(vec![mine])
+    }
+    fn rank(&self) -> usize {
+        0
+    }
+    fn take_over(&self) -> Result<Vec<u8>, FeatureError> {
+        Err(FeatureError::Comm("one process has no previous one".into()))
+    }
+    fn hand_on(&self, _state: Vec<u8>) -> Result<(), FeatureError> {
+        Err(FeatureError::Comm("one process has no next one".into()))
+    }
+    fn from_last(&self, state: Vec<u8>) -> Result<Vec<u8>, FeatureError> {
+        Ok(state)
     }
 }
 
@@ -177,30 +197,53 @@ fn reduce_histogram(
     }
 }
 
-/// Replaces the candidates of `a` by the union of every process's (identity for one).
-fn unite_candidates(r: &dyn Reduce, a: &mut AtomStream) -> Result<(), FeatureError> {
-    if r.processes() == 1 {
-        return Ok(());
+/// Pass 1 of the atom finder in a distributed run, exactly as one process runs it over all
+/// vectors: each process has kept the vectors it owns that the summary samples
+/// (`sampled`, its vectors being the indices `[first, first + count)`), and the summary's
+/// state travels from process to process in slab order; the last one ends the summary and
+/// every process takes its candidates. Memory: the sampled vectors of one slab (8 bytes per
+/// [`crate::features::histogram::ATOM_SAMPLE_STRIDE`]-th voxel on large volumes) and one
+/// summary state; the hand-over is sequential, one summary state (at most 48 bytes per bin)
+/// per process.
+fn pipelined_summary(
+    r: &dyn Reduce,
+    a: &mut AtomStream,
+    first: u64,
+    count: u64,
+    sampled: &[[f32; 2]],
+) -> Result<(), FeatureError> {
+    let (me, n) = (r.rank(), r.processes());
+    if me > 0 {
+        let st = r.take_over()?;
+        a.load_state(&st).map_err(FeatureError::Comm)?;
     }
-    let mine: Vec<u8> = a
-        .candidates()
-        .iter()
-        .flat_map(|&(b, k)| {
-            let mut e = (b as u64).to_le_bytes().to_vec();
-            e.extend_from_slice(&k.to_le_bytes());
-            e
-        })
-        .collect();
-    let all = r.all_gather(mine)?;
-    let mut union = Vec::new();
-    for part in &all {
-        for e in part.chunks_exact(16) {
-            let b = u64::from_le_bytes(e[..8].try_into().expect("8 bytes")) as usize;
-            let k = u64::from_le_bytes(e[8..].try_into().expect("8 bytes"));
-            union.push((b, k));
-        }
+    a.summarize_sampled(first, count, sampled);
+    let last = if me + 1 < n {
+        r.hand_on(a.state())?;
+        Vec::new()
+    } else {
+        a.end_summary();
+        a.candidates()
+            .iter()
+            .flat_map(|&(b, k)| {
+                let mut e = (b as u64).to_le_bytes().to_vec();
+                e.extend_from_slice(&k.to_le_bytes());
+                e
+            })
+            .collect()
+    };
+    let all = r.from_last(last)?;
+    if me + 1 < n {
+        let kept = all
+            .chunks_exact(16)
+            .map(|e| {
+                let b = u64::from_le_bytes(e[..8].try_into().expect("8 bytes")) as usize;
+                (b, u64::from_le_bytes(e[8..].try_into().expect("8 bytes")))
+            })
+            .collect();
+        a.end_summary();
+        a.set_candidates(kept);
     }
-    a.set_candidates(union);
     Ok(())
 }
 
@@ -450,8 +493,34 @@ pub fn stream_histogram_reduced(
         None => check_range(src.name(), lo, hi)?,
     };
     times.passes = 1;
-    // Each process summarizes its own vectors; the candidates are united before counting.
-    let mut atoms = o.atoms.then(|| AtomStream::new(local_voxels, o.bins));
+    // The atom finder sees the whole volume's vectors in order: several processes keep the
+    // sampled vectors of their own layers and run the summary in turn
+    // ([`pipelined_summary`]), starting at their first vector's index.
+    let dist = r.processes() > 1;
+    let first: u64 = if dist && o.atoms {
+        let all = r.all_gather(local_voxels.to_le_bytes().to_vec())?;
+        all[..r.rank()]
+            .iter()
+            .map(|b| u64::from_le_bytes(b[..8].try_into().unwrap_or([0; 8])))
+            .sum()
+    } else {
+        0
+    };
+    let mut sampled: Vec<[f32; 2]> = Vec::new();
+    let mut seen = 0u64;
+    let mut atoms = o.atoms.then(|| AtomStream::new(voxels, o.bins));
+    let mut summarize = |a: &mut AtomStream, pts: &[[f32; 2]]| {
+        if dist {
+            for p in pts {
+                if a.is_sampled(first + seen) {
+                    sampled.push(*p);
+                }
+                seen += 1;
+            }
+        } else {
+            a.summarize(pts);
+        }
+    };
     let (norm, hist, slabs);
     match ctx {
         Some(c) => {
@@ -480,7 +549,7 @@ pub fn stream_histogram_reduced(
             let mut sum = |ctx: &Context, b: &Buffer, _first: u64, n: u64, v: Option<&[bool]>| {
                 if let Some(a) = atoms.as_mut() {
                     let t = Instant::now();
-                    a.summarize(&keep_valid(read_slab(ctx, b, n)?, v));
+                    summarize(a, &keep_valid(read_slab(ctx, b, n)?, v));
                     atom_s += t.elapsed().as_secs_f64();
                 }
                 Ok(())
@@ -506,8 +575,11 @@ pub fn stream_histogram_reduced(
             )?;
             slabs = g.slabs;
             if let Some(a) = atoms.as_mut() {
-                a.end_summary();
-                unite_candidates(r, a)?;
+                if dist {
+                    pipelined_summary(r, a, first, local_voxels, &sampled)?;
+                } else {
+                    a.end_summary();
+                }
                 let t = Instant::now();
                 let mut count =
                     |ctx: &Context, b: &Buffer, _first: u64, n: u64, v: Option<&[bool]>| {
@@ -559,7 +631,7 @@ pub fn stream_histogram_reduced(
                 }
                 if let Some(a) = atoms.as_mut() {
                     let t = Instant::now();
-                    a.summarize(&to_f32(&f));
+                    summarize(a, &to_f32(&f));
                     atom_s += t.elapsed().as_secs_f64();
                 }
                 Ok(())
@@ -571,8 +643,11 @@ pub fn stream_histogram_reduced(
             let whole = super::gpu::decode_histogram(&words, o.bins);
             hist = reduce_histogram(r, Some(words), whole)?;
             if let Some(a) = atoms.as_mut() {
-                a.end_summary();
-                unite_candidates(r, a)?;
+                if dist {
+                    pipelined_summary(r, a, first, local_voxels, &sampled)?;
+                } else {
+                    a.end_summary();
+                }
                 let t = Instant::now();
                 cpu_slabs(&mut src, layers, span, |s, v, bz0, z0, z1| {
                     a.count(&to_f32(&slab_features(s, v, bz0, z0, z1, nz, &norm)));

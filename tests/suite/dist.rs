@@ -156,7 +156,7 @@ fn binary_swap_equals_compositing_in_visibility_order_for_1_to_7_processes() {
 }
 
 #[test]
-fn reduced_streamed_histogram_equals_one_process_bit_for_bit_on_the_cpu_and_keeps_its_atoms() {
+fn reduced_streamed_histogram_and_atoms_equal_one_process_bit_for_bit_on_the_cpu() {
     let vol = support::volumes::atom_volume([25, 20, 17], 2);
     let o = StreamOptions {
         bins: [32, 24],
@@ -174,17 +174,12 @@ fn reduced_streamed_histogram_equals_one_process_bit_for_bit_on_the_cpu_and_keep
             assert_eq!(p.norm, one.norm, "{n} processes, rank {r}");
             assert_eq!(p.voxels, one.voxels);
             assert_eq!(p.hist, one.hist, "histogram, {n} processes, rank {r}");
-            // Atom candidates are the union of the processes' nominations, counted exactly:
-            // every atom of one process is found with its count, and any other atom holds
-            // its share of the voxels (docs/distributed.md#distributed-fit).
-            for b in &one.atoms {
-                assert!(
-                    p.atoms.iter().any(|a| a.at == b.at && a.count == b.count),
-                    "{n} processes miss the atom {b:?}"
-                );
+            // The atom summary runs over the whole volume's vectors in order, its state
+            // handed from process to process: the same atoms, bit for bit.
+            assert_eq!(p.atoms.len(), one.atoms.len(), "atoms, {n} processes");
+            for (a, b) in p.atoms.iter().zip(&one.atoms) {
+                assert_eq!((a.at, a.count), (b.at, b.count), "{n} processes");
             }
-            let min = voxmix::features::stream::ATOM_MIN_SHARE * one.voxels as f64;
-            assert!(p.atoms.iter().all(|a| a.count >= min), "{:?}", p.atoms);
             assert_eq!(p.atoms, parts[0].atoms, "every rank the same atoms");
         }
     }
@@ -518,5 +513,55 @@ fn a_volume_thinner_than_the_process_count_is_refused_with_the_file_named() {
     for r in out {
         let e = r.expect_err("an error");
         assert!(e.contains("thin.nrrd") && e.contains("at most 2"), "{e}");
+    }
+}
+
+#[test]
+fn atom_summary_handed_over_between_parts_equals_one_pass_on_large_sampled_inputs() {
+    use voxmix::features::histogram::{AtomStream, ATOM_SAMPLE_MIN};
+    // Large enough for sampling (stride 7) and 8 chunks; flat runs and noise.
+    let n = ATOM_SAMPLE_MIN + 1_234_567;
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let pts: Vec<[f32; 2]> = (0..n)
+        .map(|i| match (i / 5000) % 4 {
+            0 => [0.0, 0.0],
+            1 => [0.5, 0.0],
+            _ => [rng.random::<f32>(), rng.random::<f32>() * 0.3],
+        })
+        .collect();
+    let bins = [32, 32];
+    let finish = |mut a: AtomStream| {
+        let mut c = a.candidates().to_vec();
+        c.sort_unstable();
+        a.count(&pts);
+        (c, a.finish(1000.0))
+    };
+    let mut one = AtomStream::new(n as u64, bins);
+    one.summarize(&pts);
+    one.end_summary();
+    let (want_c, want) = finish(one);
+    assert!(!want.is_empty(), "the input has atoms");
+    for cuts in [vec![0, n], vec![0, 777_777, 3_000_001, n], vec![0, 1, n / 2, n - 1, n]] {
+        let mut state: Option<Vec<u8>> = None;
+        let mut last = None;
+        for w in cuts.windows(2) {
+            let (a, b) = (w[0], w[1]);
+            let mut part = AtomStream::new(n as u64, bins);
+            if let Some(s) = &state {
+                part.load_state(s).expect("state");
+            }
+            let sampled: Vec<[f32; 2]> = (a..b)
+                .filter(|&i| part.is_sampled(i as u64))
+                .map(|i| pts[i])
+                .collect();
+            part.summarize_sampled(a as u64, (b - a) as u64, &sampled);
+            state = Some(part.state());
+            last = Some(part);
+        }
+        let mut part = last.expect("parts");
+        part.end_summary();
+        let (got_c, got) = finish(part);
+        assert_eq!(got_c, want_c, "candidates, cuts {cuts:?}");
+        assert_eq!(got, want, "atoms, cuts {cuts:?}");
     }
 }
