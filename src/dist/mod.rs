@@ -381,9 +381,11 @@ impl Reduce for CommReduce<'_> {
         Ok(self.comm.recv(self.comm.rank() - 1, tags::HAND_ON)?)
     }
     fn hand_on(&self, state: Vec<u8>) -> std::result::Result<(), FeatureError> {
-        Ok(self.comm.send(self.comm.rank() + 1, tags::HAND_ON, &state)?)
+        Ok(self
+            .comm
+            .send(self.comm.rank() + 1, tags::HAND_ON, &state)?)
     }
-    fn from_last(&self, state: Vec<u8>) -> std::result::Result<Vec<u8>, FeatureError> {
+    fn last_to_all(&self, state: Vec<u8>) -> std::result::Result<Vec<u8>, FeatureError> {
         Ok(broadcast(self.comm, self.comm.size() - 1, state)?)
     }
 }

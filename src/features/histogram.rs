@@ -483,7 +483,9 @@ impl AtomStream {
             if i % self.chunk == 0 && i > 0 {
                 self.end_chunk();
             }
-            let p = pts.next().expect("a sampled vector for every sampled index");
+            let p = pts
+                .next()
+                .expect("a sampled vector for every sampled index");
             if !(p[0].is_finite() && p[1].is_finite()) {
                 // As in summarize: unsampled runs end here, sampled ones skip it.
                 if self.stride == 1 {
@@ -517,7 +519,9 @@ impl AtomStream {
             let used: Vec<usize> = (0..sm.cnt.len()).filter(|&i| sm.cnt[i] > 0).collect();
             put(used.len() as u64);
             for i in used {
-                [i as u64, sm.keys[i], sm.cnt[i]].into_iter().for_each(&mut put);
+                [i as u64, sm.keys[i], sm.cnt[i]]
+                    .into_iter()
+                    .for_each(&mut put);
             }
         }
         out

@@ -112,7 +112,7 @@ pub trait Reduce {
     /// Hands bytes on to the next process.
     fn hand_on(&self, state: Vec<u8>) -> Result<(), FeatureError>;
     /// The last process's bytes on every process.
-    fn from_last(&self, state: Vec<u8>) -> Result<Vec<u8>, FeatureError>;
+    fn last_to_all(&self, state: Vec<u8>) -> Result<Vec<u8>, FeatureError>;
 }
 
 /// One process owning the whole volume: every reduction is the identity.
@@ -150,7 +150,7 @@ impl Reduce for Local {
     fn hand_on(&self, _state: Vec<u8>) -> Result<(), FeatureError> {
         Err(FeatureError::Comm("one process has no next one".into()))
     }
-    fn from_last(&self, state: Vec<u8>) -> Result<Vec<u8>, FeatureError> {
+    fn last_to_all(&self, state: Vec<u8>) -> Result<Vec<u8>, FeatureError> {
         Ok(state)
     }
 }
@@ -232,7 +232,7 @@ fn pipelined_summary(
             })
             .collect()
     };
-    let all = r.from_last(last)?;
+    let all = r.last_to_all(last)?;
     if me + 1 < n {
         let kept = all
             .chunks_exact(16)

@@ -541,7 +541,11 @@ fn atom_summary_handed_over_between_parts_equals_one_pass_on_large_sampled_input
     one.end_summary();
     let (want_c, want) = finish(one);
     assert!(!want.is_empty(), "the input has atoms");
-    for cuts in [vec![0, n], vec![0, 777_777, 3_000_001, n], vec![0, 1, n / 2, n - 1, n]] {
+    for cuts in [
+        vec![0, n],
+        vec![0, 777_777, 3_000_001, n],
+        vec![0, 1, n / 2, n - 1, n],
+    ] {
         let mut state: Option<Vec<u8>> = None;
         let mut last = None;
         for w in cuts.windows(2) {
