@@ -586,6 +586,50 @@ fn fit_core(
     loglik: &mut dyn FnMut(&Mixture) -> Result<(f64, f64)>,
 ) -> Result<FitOutcome> {
     let t = Instant::now();
+    let (greedy, gpu_ms, gpu_passes) = run_on(d, spec, progress)?;
+    finish_core(d, spec, axes, greedy, (gpu_ms, gpu_passes), t, loglik)
+}
+
+/// Voxel or histogram EM on data built elsewhere (a distributed run wraps each process's
+/// voxels, `dist::em::DistData`): greedy EM on `data`, then `loglik` for the exact
+/// log-likelihood, with `hist` and `norm` for the model's feature space and fit record.
+///
+/// # Errors
+/// Fitting errors and those of `loglik`.
+#[allow(clippy::too_many_arguments)]
+pub fn fit_on_data(
+    data: &mut dyn EmData,
+    hist: &Histogram2D,
+    norm: Normalization,
+    ctx: Option<&Context>,
+    (used, masked): (u64, u64),
+    spec: &FitSpec,
+    axes: [&str; 2],
+    progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>,
+    loglik: &mut dyn FnMut(&Mixture) -> Result<(f64, f64)>,
+) -> Result<FitOutcome> {
+    let d = FitData {
+        hist,
+        norm,
+        ctx,
+        host: &[],
+        gpu: None,
+        atoms: Vec::new(),
+        used,
+        masked,
+        chunk_voxels: 0,
+    };
+    let t = Instant::now();
+    let greedy = run_greedy(data, spec, None, progress)?;
+    finish_core(&d, spec, axes, greedy, (0.0, 0), t, loglik)
+}
+
+/// Greedy EM on the data `d` describes: returns the result, GPU milliseconds and passes.
+fn run_on(
+    d: &FitData<'_, '_>,
+    spec: &FitSpec,
+    progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>,
+) -> Result<(GreedyResult, f64, u64)> {
     let levels = if spec.coarse_to_fine && spec.method == Method::Histogram {
         crate::gmm::coarse::coarse_levels(d.hist)
     } else {
@@ -644,6 +688,19 @@ fn fit_core(
             0,
         ),
     };
+    Ok((greedy, gpu_ms, gpu_passes))
+}
+
+fn finish_core(
+    d: &FitData<'_, '_>,
+    spec: &FitSpec,
+    axes: [&str; 2],
+    greedy: GreedyResult,
+    (gpu_ms, gpu_passes): (f64, u64),
+    t: Instant,
+    loglik: &mut dyn FnMut(&Mixture) -> Result<(f64, f64)>,
+) -> Result<FitOutcome> {
+    let split = &d.atoms;
     let fit_seconds = t.elapsed().as_secs_f64();
     let mix = &greedy.fit.mixture;
     let tl = Instant::now();

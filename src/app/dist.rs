@@ -107,16 +107,14 @@ fn spinner(comm: &dyn Comm, what: &str) -> indicatif::ProgressBar {
     }
 }
 
-/// `mpirun -np N voxmix fit …`: the distributed histogram fit.
+/// `mpirun -np N voxmix fit …`: the distributed histogram fit, or voxel EM with one
+/// reduction per E-step (`--method voxels`).
 ///
 /// # Errors
 /// Flags that need the whole volume on one process, and any failure of the fit.
 pub(crate) fn fit(cli: &Global, a: &FitArgs, comm: &dyn Comm) -> Result<()> {
     let t_start = Instant::now();
     let spec = a.spec()?;
-    if spec.method != voxmix::fitting::Method::Histogram {
-        bail!("voxel EM does not run distributed; fit on the histogram (--method histogram, the default), which each process streams from its own slab");
-    }
     let opts = a.vol.options()?;
     if opts.mask.is_some() {
         bail!("--mask is not supported in a distributed fit; apply the mask to the file first");
@@ -135,7 +133,12 @@ pub(crate) fn fit(cli: &Global, a: &FitArgs, comm: &dyn Comm) -> Result<()> {
     };
     let pb = spinner(comm, "fit");
     let mut cb = report(&pb);
-    let r = dist::fit::fit(
+    let fit = if spec.method == voxmix::fitting::Method::Voxels {
+        dist::fit::fit_voxels
+    } else {
+        dist::fit::fit
+    };
+    let r = fit(
         comm,
         ctx.as_ref(),
         src.as_mut(),

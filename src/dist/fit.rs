@@ -101,3 +101,138 @@ pub fn fit(
         }
     }
 }
+
+/// This process's voxels of its own layers: the features of the whole-volume passes (the
+/// GPU kernel, or the CPU path's f64 arithmetic rounded to f32, as in core), valid voxels
+/// only, in voxel order.
+fn own_points(
+    ctx: Option<&Context>,
+    src: &mut dyn SlabSource,
+    norm: &crate::features::Normalization,
+    own: (usize, usize),
+    o: &StreamOptions,
+) -> std::result::Result<Vec<[f32; 2]>, FeatureError> {
+    use crate::features::stream::{cpu_slab_layers, cpu_slabs, gpu_opts, keep_valid, read_slab};
+    use crate::features::stream::{slab_features, to_f32, Timed};
+    let mut pts: Vec<[f32; 2]> = Vec::new();
+    match ctx {
+        Some(c) => {
+            let mut keep =
+                |ctx: &Context, b: &crate::gpu::Buffer, _first: u64, n: u64, v: Option<&[bool]>| {
+                    pts.extend(keep_valid(read_slab(ctx, b, n)?, v));
+                    Ok(())
+                };
+            crate::features::gpu::stream_features_gpu_layers(
+                c,
+                src,
+                &gpu_opts(o, None, Some(norm.gmax)),
+                norm.vmin,
+                norm.vmax,
+                Some(own),
+                Some(&mut keep),
+            )?;
+        }
+        None => {
+            let dims = src.dims();
+            let layers = cpu_slab_layers(dims, o.slab_layers);
+            let mut t = Timed {
+                inner: src,
+                seconds: 0.0,
+            };
+            cpu_slabs(&mut t, layers, own, |s, v, bz0, z0, z1| {
+                pts.extend(to_f32(&slab_features(s, v, bz0, z0, z1, dims[2], norm)));
+                Ok(())
+            })?;
+        }
+    }
+    Ok(pts)
+}
+
+/// The distributed voxel-EM fit of `src`: the normalization and histogram by the reduced
+/// streamed passes, then every process holds its own layers' features and runs greedy EM
+/// in lockstep with the others on [`super::em::DistData`] (one reduction per E-step); the
+/// exact log-likelihood is the f64 mean over every voxel. Rank 0 returns the outcome.
+///
+/// # Errors
+/// Read, feature, fitting and exchange errors; a process without valid voxels.
+pub fn fit_voxels(
+    comm: &dyn Comm,
+    ctx: Option<&Context>,
+    src: &mut dyn SlabSource,
+    o: &StreamOptions,
+    spec: &FitSpec,
+    axes: [&str; 2],
+    progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>,
+) -> Result<Option<(FitOutcome, Streamed)>> {
+    use crate::gmm::gpu::{GpuEm, GpuEmData};
+    use crate::gmm::{EmData, PointData};
+    check_split(comm, src.name(), src.dims()[2]).map_err(FeatureError::from)?;
+    let r = CommReduce { comm };
+    let so = StreamOptions {
+        atoms: false,
+        ..o.clone()
+    };
+    let st = prepare_streamed_reduced(ctx, src, &so, &r)?;
+    let dims = src.dims();
+    let own = super::own_layers(dims[2], comm.size(), comm.rank()).map_err(FeatureError::from)?;
+    let pts = own_points(ctx, src, &st.norm, own, o)?;
+    if pts.is_empty() {
+        return Err(FeatureError::Comm(format!(
+            "{}: rank {} owns layers {}..{} and none of their voxels is valid; run with fewer processes",
+            src.name(),
+            comm.rank(),
+            own.0,
+            own.1
+        ))
+        .into());
+    }
+    let masked = (src.len() as u64).saturating_sub(st.voxels);
+    // The exact log-likelihood: the f64 twin over the same voxels.
+    let mut exact = super::em::DistData::new(PointData::new(&pts, None)?, comm)?;
+    let mut ll = |m: &Mixture| -> Result<(f64, f64)> { Ok((exact.set_fixed(m)?, 0.0)) };
+    let out = match ctx {
+        Some(c) => {
+            let layer = dims[0] * dims[1];
+            let chunk = crate::features::gpu::slab_layers(
+                c,
+                dims,
+                &crate::features::stream::gpu_opts(o, None, None),
+            )? * layer;
+            let gd = GpuEmData::from_host_points(
+                c,
+                &pts,
+                chunk,
+                crate::fitting::resident_budget(c),
+                spec.workgroups,
+            )?;
+            let mut data =
+                super::em::DistData::new(GpuEm::new(gd, PointData::new(&pts, None)?), comm)?;
+            crate::fitting::fit_on_data(
+                &mut data,
+                &st.hist,
+                st.norm,
+                ctx,
+                (st.voxels, masked),
+                spec,
+                axes,
+                progress,
+                &mut ll,
+            )?
+        }
+        None => {
+            let mut data = super::em::DistData::new(PointData::new(&pts, None)?, comm)?;
+            crate::fitting::fit_on_data(
+                &mut data,
+                &st.hist,
+                st.norm,
+                ctx,
+                (st.voxels, masked),
+                spec,
+                axes,
+                progress,
+                &mut ll,
+            )?
+        }
+    };
+    Ok((comm.rank() == 0).then_some((out, st)))
+}

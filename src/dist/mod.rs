@@ -16,6 +16,7 @@
 //! files and prints.
 
 pub mod composite;
+pub mod em;
 pub mod fit;
 #[cfg(feature = "mpi")]
 pub mod mpi;

@@ -777,6 +777,23 @@ impl<C: super::EmData> super::EmData for GpuEm<'_, C> {
     ) -> super::error::Result<Vec<super::SuffStats>> {
         self.cpu.accumulate_candidates(cands)
     }
+    fn d2_total(&mut self, centres: &[[f64; 2]]) -> super::error::Result<f64> {
+        self.cpu.d2_total(centres)
+    }
+    fn d2_pick(
+        &mut self,
+        centres: &[[f64; 2]],
+        target: f64,
+    ) -> super::error::Result<Option<[f64; 2]>> {
+        self.cpu.d2_pick(centres, target)
+    }
+    fn worst_next(
+        &mut self,
+        chosen: &[[f64; 2]],
+        min_sep: f64,
+    ) -> super::error::Result<Option<(f64, [f64; 2])>> {
+        self.cpu.worst_next(chosen, min_sep)
+    }
 }
 
 #[cfg(test)]

@@ -569,3 +569,56 @@ fn atom_summary_handed_over_between_parts_equals_one_pass_on_large_sampled_input
         assert_eq!(got, want, "atoms, cuts {cuts:?}");
     }
 }
+
+#[test]
+fn distributed_voxel_em_on_threads_equals_one_process_to_rounding() {
+    let vol = support::volumes::random_volume([22, 20, 36], [1.0, 1.0, 1.2], 8);
+    let spec = FitSpec {
+        method: Method::Voxels,
+        ..spec(3)
+    };
+    let axes = ["value", "gradient_magnitude"];
+    let prep = fitting::prepare(None, &vol, &fitting::PrepareOptions::default()).expect("prepare");
+    let one = fitting::fit(&prep, &spec, axes, &mut |_| ControlFlow::Continue(())).expect("fit");
+    let o = StreamOptions {
+        slab_layers: Some(5),
+        ..Default::default()
+    };
+    for n in [2usize, 3] {
+        let outs = ThreadComm::run(n, |c| {
+            dist::fit::fit_voxels(
+                c,
+                None,
+                &mut MemorySource(&vol),
+                &o,
+                &spec,
+                axes,
+                &mut |_| ControlFlow::Continue(()),
+            )
+            .expect("distributed voxel EM")
+            .map(|(out, _)| out)
+        });
+        let got = outs[0].as_ref().expect("rank 0");
+        assert_eq!(
+            got.greedy.fit.total_iterations, one.greedy.fit.total_iterations,
+            "{n} processes: the same EM path"
+        );
+        let (a, b) = (&one.model, &got.model);
+        assert_eq!(a.components.len(), b.components.len());
+        let rel = |x: f64, y: f64| (x - y).abs() / x.abs().max(1e-300);
+        for (x, y) in a.components.iter().zip(&b.components) {
+            let mut worst = rel(x.weight, y.weight);
+            for d in 0..2 {
+                worst = worst.max(rel(x.mean[d], y.mean[d]));
+                for e in 0..2 {
+                    worst = worst.max(rel(x.covariance[d][e], y.covariance[d][e]));
+                }
+            }
+            assert!(
+                worst <= 1e-12,
+                "{n} processes: parameters differ by {worst:e}"
+            );
+        }
+        assert!(rel(one.exact_loglik, got.exact_loglik) <= 1e-12);
+    }
+}

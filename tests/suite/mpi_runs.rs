@@ -146,6 +146,67 @@ fn mpirun_fits_write_the_one_process_model() {
     }
 }
 
+#[test]
+fn mpirun_voxel_em_matches_one_process() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let head = support::HEADSQ;
+    // The CPU path sums in f64: the same model to rounding. The GPU E-step sums f32
+    // per-workgroup partials over each process's chunks: the same model to f32 rounding.
+    for (device, tol) in [("cpu", 1e-12), ("gpu", 1e-4)] {
+        let one = dir.path().join(format!("one_{device}.json"));
+        run(&[
+            "--device",
+            device,
+            "fit",
+            head,
+            "-k",
+            "3",
+            "--method",
+            "voxels",
+            "-o",
+            p(&one),
+        ]);
+        let a = Model::load(&one).expect("model");
+        for n in [2usize, 3] {
+            let out = dir.path().join(format!("np{n}_{device}.json"));
+            let o = mpirun(
+                n,
+                &[
+                    "--device",
+                    device,
+                    "fit",
+                    head,
+                    "-k",
+                    "3",
+                    "--method",
+                    "voxels",
+                    "-o",
+                    p(&out),
+                ],
+            );
+            ok(&o, &format!("mpirun -np {n} voxel EM ({device})"));
+            let b = Model::load(&out).expect("model");
+            let worst = params(&a)
+                .iter()
+                .zip(&params(&b))
+                .map(|(x, y)| rel(*x, *y))
+                .fold(0.0, f64::max);
+            assert!(
+                worst <= tol,
+                "np {n} ({device}): parameters differ by {worst:e}"
+            );
+            let (la, lb) = (
+                a.fit.as_ref().expect("fit").log_likelihood_per_voxel,
+                b.fit.as_ref().expect("fit").log_likelihood_per_voxel,
+            );
+            assert!(
+                rel(la, lb) <= tol.max(1e-7),
+                "np {n} ({device}): {lb} vs {la}"
+            );
+        }
+    }
+}
+
 fn write_camera(dir: &Path, name: &str, json: &str) -> PathBuf {
     let f = dir.join(format!("{name}.json"));
     std::fs::write(&f, json).expect("succeeds");

@@ -137,6 +137,46 @@ pub trait EmData {
     /// # Errors
     /// As [`EmData::worst_explained`].
     fn accumulate_candidates(&mut self, cands: &[Candidate]) -> Result<Vec<SuffStats>>;
+    /// Σ_i w_i · min_c |x_i − c|² (Σ_i w_i if `centres` is empty): the total of which
+    /// [`EmData::d2_sample`]'s `u` is a fraction. With [`EmData::d2_pick`], what a
+    /// distributed run combines across processes (`dist::em`).
+    ///
+    /// # Errors
+    /// Data that cannot offer it.
+    fn d2_total(&mut self, _centres: &[[f64; 2]]) -> Result<f64> {
+        Err(GmmError::Device(format!(
+            "{} data has no D² total",
+            self.kind()
+        )))
+    }
+    /// The position of the first item at which the running Σ w_i · min_c |x_i − c|² exceeds
+    /// `target` (the last item of positive weight if none does); `None` if every item sits on
+    /// a centre.
+    ///
+    /// # Errors
+    /// Data that cannot offer it.
+    fn d2_pick(&mut self, _centres: &[[f64; 2]], _target: f64) -> Result<Option<[f64; 2]>> {
+        Err(GmmError::Device(format!(
+            "{} data has no D² pick",
+            self.kind()
+        )))
+    }
+    /// One round of [`EmData::worst_explained`]: the item of positive weight with the lowest
+    /// stored ln p_old (the first such item on ties) at least `min_sep` from every position
+    /// of `chosen`, with its ln p_old.
+    ///
+    /// # Errors
+    /// [`EmData::set_fixed`] not called; data that cannot offer it.
+    fn worst_next(
+        &mut self,
+        _chosen: &[[f64; 2]],
+        _min_sep: f64,
+    ) -> Result<Option<(f64, [f64; 2])>> {
+        Err(GmmError::Device(format!(
+            "{} data has no worst-explained round",
+            self.kind()
+        )))
+    }
 }
 
 /// A feature vector type [`PointData`] can read.
@@ -191,25 +231,38 @@ fn pick_worst(
     pos: impl Fn(usize) -> [f64; 2],
 ) -> Vec<[f64; 2]> {
     let mut chosen: Vec<[f64; 2]> = Vec::new();
-    let sep2 = min_sep * min_sep;
     while chosen.len() < count {
-        let mut best: Option<(usize, f64)> = None;
-        for (i, &l) in lold.iter().enumerate() {
-            if best.is_some_and(|(_, b)| l >= b) || w(i) <= 0.0 {
-                continue;
-            }
-            let p = pos(i);
-            if chosen.iter().any(|c| {
-                (p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2) < sep2.max(f64::MIN_POSITIVE)
-            }) {
-                continue;
-            }
-            best = Some((i, l));
-        }
-        match best {
-            Some((i, _)) => chosen.push(pos(i)),
+        match next_worst(&chosen, min_sep, lold, &w, &pos) {
+            Some((_, p)) => chosen.push(p),
             None => break,
         }
     }
     chosen
+}
+
+/// One round of [`pick_worst`]: the lowest ln p_old of positive weight (the first on ties)
+/// at least `min_sep` from every chosen position.
+fn next_worst(
+    chosen: &[[f64; 2]],
+    min_sep: f64,
+    lold: &[f64],
+    w: impl Fn(usize) -> f64,
+    pos: impl Fn(usize) -> [f64; 2],
+) -> Option<(f64, [f64; 2])> {
+    let sep2 = min_sep * min_sep;
+    let mut best: Option<(usize, f64)> = None;
+    for (i, &l) in lold.iter().enumerate() {
+        if best.is_some_and(|(_, b)| l >= b) || w(i) <= 0.0 {
+            continue;
+        }
+        let p = pos(i);
+        if chosen
+            .iter()
+            .any(|c| (p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2) < sep2.max(f64::MIN_POSITIVE))
+        {
+            continue;
+        }
+        best = Some((i, l));
+    }
+    best.map(|(i, l)| (l, pos(i)))
 }

@@ -145,27 +145,22 @@ impl<P: FeaturePoint> EmData for PointData<'_, P> {
         Ok(acc)
     }
     fn d2_sample(&mut self, centres: &[[f64; 2]], u: f64) -> Result<Option<[f64; 2]>> {
-        let d = |p: [f64; 2]| {
-            if centres.is_empty() {
-                1.0
-            } else {
-                centres
-                    .iter()
-                    .map(|c| (p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2))
-                    .fold(f64::INFINITY, f64::min)
-            }
-        };
-        let total: f64 = (0..self.len())
-            .map(|i| self.weight(i) * d(self.points[i].xy()))
-            .sum();
+        let total = self.d2_total(centres)?;
         if !(total > 0.0) {
             return Ok(None);
         }
-        let target = u.clamp(0.0, 1.0) * total;
+        self.d2_pick(centres, u.clamp(0.0, 1.0) * total)
+    }
+    fn d2_total(&mut self, centres: &[[f64; 2]]) -> Result<f64> {
+        Ok((0..self.len())
+            .map(|i| self.weight(i) * d2(centres, self.points[i].xy()))
+            .sum())
+    }
+    fn d2_pick(&mut self, centres: &[[f64; 2]], target: f64) -> Result<Option<[f64; 2]>> {
         let mut cum = 0.0;
         let mut last = None;
         for i in 0..self.len() {
-            let v = self.weight(i) * d(self.points[i].xy());
+            let v = self.weight(i) * d2(centres, self.points[i].xy());
             if v > 0.0 {
                 cum += v;
                 last = Some(self.points[i].xy());
@@ -175,6 +170,19 @@ impl<P: FeaturePoint> EmData for PointData<'_, P> {
             }
         }
         Ok(last)
+    }
+    fn worst_next(&mut self, chosen: &[[f64; 2]], min_sep: f64) -> Result<Option<(f64, [f64; 2])>> {
+        let lold = self
+            .lold
+            .as_ref()
+            .ok_or_else(|| GmmError::InvalidData("worst_explained before set_fixed".into()))?;
+        Ok(next_worst(
+            chosen,
+            min_sep,
+            lold,
+            |i| self.weight(i),
+            |i| self.points[i].xy(),
+        ))
     }
     fn set_fixed(&mut self, mix: &Mixture) -> Result<f64> {
         let terms = Terms::of(mix);
@@ -237,5 +245,17 @@ impl<P: FeaturePoint> EmData for PointData<'_, P> {
             check_stats(o)?;
         }
         Ok(out)
+    }
+}
+
+/// min_c |p − c|² (1 when there is no centre): the k-means++ weight of a point.
+fn d2(centres: &[[f64; 2]], p: [f64; 2]) -> f64 {
+    if centres.is_empty() {
+        1.0
+    } else {
+        centres
+            .iter()
+            .map(|c| (p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2))
+            .fold(f64::INFINITY, f64::min)
     }
 }
