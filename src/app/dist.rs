@@ -68,7 +68,7 @@ impl World {
 /// The device of this rank: with `--device gpu` (the default) and several GPUs of the best
 /// kind on the node, the one at the node-local rank (`OMPI_COMM_WORLD_LOCAL_RANK`,
 /// `MPI_LOCALRANKID`, `SLURM_LOCALID`) modulo their number; `--device N` as given.
-fn rank_gpu(cli: &Global) -> Result<Option<Context>> {
+pub(crate) fn rank_gpu(cli: &Global) -> Result<Option<Context>> {
     match cli.device_choice()? {
         DeviceChoice::Cpu => Ok(None),
         DeviceChoice::Gpu(Some(_)) => Ok(Some(gpu_context(cli)?)),

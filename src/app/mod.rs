@@ -95,8 +95,9 @@ pub(crate) fn main() -> i32 {
         let r = match &cli.command {
             Command::Fit(a) => dist::fit(&cli.global, a, comm),
             Command::Render(a) => dist::render(&cli.global, a, comm),
+            Command::Series(a) => series::run_distributed(&cli.global, a, comm),
             _ => Err(anyhow::anyhow!(
-                "only `fit` and `render` run distributed; run this command without mpirun"
+                "only `fit`, `render` and `series fit --individual` run distributed; run this command without mpirun"
             )),
         };
         return match r {

@@ -334,5 +334,74 @@ fn a_rank_with_bad_input_ends_the_job_with_its_message() {
         ],
     );
     assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("only `fit` and `render` run distributed"));
+    assert!(String::from_utf8_lossy(&o.stderr)
+        .contains("run distributed; run this command without mpirun"));
+}
+
+#[test]
+fn mpirun_series_fit_individual_spreads_steps_and_writes_the_one_process_folder() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let d = dir.path();
+    let gen = Command::new(env!("CARGO_BIN_EXE_voxmix-make-shells"))
+        .args(["--size", "16", "--steps", "5", "--seed", "3", "-o"])
+        .arg(d.join("shells"))
+        .output()
+        .expect("make shells");
+    ok(&gen, "voxmix-make-shells");
+    let glob = d.join("shells/shells_t*.nrrd");
+    for device in ["cpu", "gpu"] {
+        let one = d.join(format!("one_{device}"));
+        let args = |out: &Path| -> Vec<String> {
+            [
+                "--device",
+                device,
+                "series",
+                "fit",
+                p(&glob),
+                "-k",
+                "3",
+                "--individual",
+                "--bins",
+                "64",
+                "-o",
+                p(out),
+            ]
+            .iter()
+            .map(|s| s.to_string())
+            .collect()
+        };
+        run(&args(&one).iter().map(String::as_str).collect::<Vec<_>>());
+        for n in [2usize, 3] {
+            let out = d.join(format!("np{n}_{device}"));
+            let o = mpirun(
+                n,
+                &args(&out).iter().map(String::as_str).collect::<Vec<_>>(),
+            );
+            ok(&o, &format!("mpirun -np {n} series fit ({device})"));
+            for t in 0..5 {
+                let name = format!("step_{t:03}.json");
+                let a = Model::load(&one.join(&name)).expect("one-process step");
+                let b = Model::load(&out.join(&name)).expect("distributed step");
+                assert_eq!(params(&a), params(&b), "np {n} ({device}) step {t}");
+            }
+            let index: serde_json::Value =
+                serde_json::from_slice(&std::fs::read(out.join("index.json")).expect("index"))
+                    .expect("json");
+            assert_eq!(index["steps"].as_array().map(Vec::len), Some(5));
+        }
+    }
+    let o = mpirun(
+        2,
+        &[
+            "series",
+            "fit",
+            p(&glob),
+            "-k",
+            "3",
+            "-o",
+            p(&d.join("inc")),
+        ],
+    );
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--individual"));
 }

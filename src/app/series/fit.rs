@@ -117,8 +117,8 @@ fn bar(len: usize, prefix: &str) -> indicatif::ProgressBar {
     pb
 }
 
-/// `voxmix series fit`.
-pub(crate) fn run(cli: &Global, a: &SeriesFitArgs) -> Result<()> {
+/// The series and the fit options of the flags.
+fn options(a: &SeriesFitArgs) -> Result<(Series, SeriesFitOptions)> {
     let mut opts = a.raw.options()?;
     a.invalid.apply(&mut opts);
     let s = Series::open(&a.series, &opts)?;
@@ -148,13 +148,20 @@ pub(crate) fn run(cli: &Global, a: &SeriesFitArgs) -> Result<()> {
         workgroups: a.em.workgroups,
         gap_threshold: a.gap_threshold,
     };
+    Ok((s, o))
+}
+
+/// `voxmix series fit`.
+pub(crate) fn run(cli: &Global, a: &SeriesFitArgs) -> Result<()> {
+    let (s, o) = options(a)?;
+    let n = s.len();
     let ctx = maybe_gpu(cli)?;
     std::fs::create_dir_all(&a.output)
         .with_context(|| format!("{}: cannot create the output folder", a.output.display()))?;
     let pb = bar(2 * n, "normalization");
     let norm = series::shared_normalization(&s, ctx.as_ref(), &mut |_, _| pb.inc(1))?;
     pb.finish_and_clear();
-    let pb = bar(interval.len(), "fit");
+    let pb = bar(o.interval.len(), "fit");
     // Peak RSS after each step: flat after the first steps when memory is O(one step).
     let mut rss: Vec<(usize, Option<u64>)> = Vec::new();
     let mut on_step = |sf: &series::StepFit| {
@@ -179,6 +186,24 @@ pub(crate) fn run(cli: &Global, a: &SeriesFitArgs) -> Result<()> {
     if let Some(c) = &ctx {
         finish_gpu(c)?;
     }
+    let device = ctx
+        .as_ref()
+        .map(|c| c.info().name.clone())
+        .unwrap_or_else(|| "cpu (f64)".into());
+    write_series(a, &s, &o, &fit, &rss, &device)
+}
+
+/// Writes the step models and `index.json` of a finished series fit and prints the steps.
+fn write_series(
+    a: &SeriesFitArgs,
+    s: &Series,
+    o: &SeriesFitOptions,
+    fit: &series::SeriesFit,
+    rss: &[(usize, Option<u64>)],
+    device: &str,
+) -> Result<()> {
+    let n = s.len();
+    let (interval, start) = (o.interval.clone(), o.start);
     let width = format!("{}", n.saturating_sub(1)).len().max(3);
     let mut steps = Vec::new();
     for sf in &fit.steps {
@@ -209,7 +234,7 @@ pub(crate) fn run(cli: &Global, a: &SeriesFitArgs) -> Result<()> {
         "interval": [interval.start, interval.end], "start": start,
         "normalization": {"vmin": fit.norm.vmin, "vmax": fit.norm.vmax, "gmax": fit.norm.gmax},
         "sources": (0..n).map(|t| s.step_name(t)).collect::<Vec<_>>(),
-        "device": ctx.as_ref().map(|c| c.info().name.clone()).unwrap_or_else(|| "cpu (f64)".into()),
+        "device": device,
         "steps": steps,
         "gap_threshold": a.gap_threshold,
         "suggested_boundaries": fit.boundaries,
@@ -274,4 +299,105 @@ mod tests {
         assert!(parse_interval("a..4", 9).is_err());
         assert!(parse_interval("1..=", 9).is_err());
     }
+}
+
+/// `mpirun -np N voxmix series fit --individual …`: the steps' individual fits spread over
+/// the ranks (step t on rank (t − first) mod N), each step fitted as one process fits it;
+/// rank 0 gathers the models and writes the same folder as one process. Every rank computes
+/// the shared normalization itself (identical on all).
+///
+/// # Errors
+/// An incremental fit (sequential in time), and any failure of a step.
+pub(crate) fn run_distributed(
+    cli: &Global,
+    a: &SeriesFitArgs,
+    comm: &dyn voxmix::dist::Comm,
+) -> Result<()> {
+    if !a.individual {
+        bail!("an incremental series fit goes step by step in time and runs on one process; fit the steps independently across ranks with --individual, or run without mpirun");
+    }
+    let (s, o) = options(a)?;
+    let ctx = crate::app::dist::rank_gpu(cli)?;
+    if comm.rank() == 0 {
+        std::fs::create_dir_all(&a.output)
+            .with_context(|| format!("{}: cannot create the output folder", a.output.display()))?;
+    }
+    let norm = series::shared_normalization(&s, ctx.as_ref(), &mut |_, _| {})?;
+    let (first, n) = (o.interval.start, comm.size());
+    let mine: Vec<usize> = o
+        .interval
+        .clone()
+        .filter(|t| (t - first) % n == comm.rank())
+        .collect();
+    let pb = if comm.rank() == 0 {
+        bar(mine.len(), "fit (rank 0)")
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    let mut done = Vec::new();
+    for t in mine {
+        let ot = SeriesFitOptions {
+            interval: t..t + 1,
+            start: t,
+            ..o.clone()
+        };
+        let mut progress = |_: &voxmix::gmm::Progress| std::ops::ControlFlow::Continue(());
+        let f = series::fit_series(
+            &s,
+            ctx.as_ref(),
+            &ot,
+            Some(norm),
+            &mut |_| {},
+            &mut progress,
+        )?;
+        for sf in f.steps {
+            done.push(serde_json::json!({
+                "step": sf.step, "source": sf.source, "model": sf.model,
+                "loglik": sf.loglik, "iterations": sf.iterations, "converged": sf.converged,
+                "seconds": sf.seconds, "peak_rss": peak_rss_bytes(),
+            }));
+        }
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    if let Some(c) = &ctx {
+        finish_gpu(c)?;
+    }
+    let all = voxmix::dist::all_gather(comm, serde_json::to_vec(&done)?)?;
+    if comm.rank() != 0 {
+        return Ok(());
+    }
+    let mut steps = Vec::new();
+    let mut rss = Vec::new();
+    for part in all {
+        let v: Vec<serde_json::Value> = serde_json::from_slice(&part).context("a rank's steps")?;
+        for e in v {
+            let step = e["step"].as_u64().context("step")? as usize;
+            rss.push((step, e["peak_rss"].as_u64()));
+            steps.push(series::StepFit {
+                step,
+                source: e["source"].as_str().unwrap_or_default().to_string(),
+                model: serde_json::from_value(e["model"].clone()).context("a step's model")?,
+                mass: Vec::new(),
+                iterations: e["iterations"].as_u64().unwrap_or(0) as usize,
+                converged: e["converged"].as_bool().unwrap_or(false),
+                loglik: e["loglik"].as_f64().unwrap_or(f64::NAN),
+                from: None,
+                dying: Vec::new(),
+                individual: None,
+                seconds: e["seconds"].as_f64().unwrap_or(0.0),
+            });
+        }
+    }
+    steps.sort_by_key(|s| s.step);
+    let fit = series::SeriesFit {
+        norm,
+        steps,
+        boundaries: Vec::new(),
+    };
+    let device = ctx
+        .as_ref()
+        .map(|c| format!("{} on each of {n} processes", c.info().name))
+        .unwrap_or_else(|| format!("cpu (f64) on each of {n} processes"));
+    write_series(a, &s, &o, &fit, &rss, &device)
 }

@@ -31,6 +31,23 @@ pub enum SeriesCommand {
 ///
 /// # Errors
 /// Any failure, naming the file or flag.
+/// `mpirun -np N voxmix series …`: only `series fit --individual` runs distributed.
+///
+/// # Errors
+/// Other series commands, and any failure.
+pub(crate) fn run_distributed(
+    cli: &Global,
+    a: &SeriesArgs,
+    comm: &dyn voxmix::dist::Comm,
+) -> Result<()> {
+    match &a.command {
+        SeriesCommand::Fit(f) => fit::run_distributed(cli, f, comm),
+        _ => anyhow::bail!(
+            "of the series commands only `series fit --individual` runs distributed; run this one without mpirun"
+        ),
+    }
+}
+
 pub(crate) fn run(cli: &Global, a: &SeriesArgs) -> Result<()> {
     match &a.command {
         SeriesCommand::Fit(f) => fit::run(cli, f),
