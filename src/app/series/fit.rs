@@ -284,23 +284,6 @@ fn init_k(i: &Init) -> usize {
     }
 }
 
-#[cfg(test)]
-#[allow(clippy::unwrap_used)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn intervals() {
-        assert_eq!(parse_interval("2..5", 9).unwrap(), 2..5);
-        assert_eq!(parse_interval("2..=5", 9).unwrap(), 2..6);
-        assert_eq!(parse_interval("3..", 9).unwrap(), 3..9);
-        assert_eq!(parse_interval("..4", 9).unwrap(), 0..4);
-        assert!(parse_interval("3", 9).is_err());
-        assert!(parse_interval("a..4", 9).is_err());
-        assert!(parse_interval("1..=", 9).is_err());
-    }
-}
-
 /// `mpirun -np N voxmix series fit --individual …`: the steps' individual fits spread over
 /// the ranks (step t on rank (t − first) mod N), each step fitted as one process fits it;
 /// rank 0 gathers the models and writes the same folder as one process. Every rank computes
@@ -400,4 +383,21 @@ pub(crate) fn run_distributed(
         .map(|c| format!("{} on each of {n} processes", c.info().name))
         .unwrap_or_else(|| format!("cpu (f64) on each of {n} processes"));
     write_series(a, &s, &o, &fit, &rss, &device)
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn intervals() {
+        assert_eq!(parse_interval("2..5", 9).unwrap(), 2..5);
+        assert_eq!(parse_interval("2..=5", 9).unwrap(), 2..6);
+        assert_eq!(parse_interval("3..", 9).unwrap(), 3..9);
+        assert_eq!(parse_interval("..4", 9).unwrap(), 0..4);
+        assert!(parse_interval("3", 9).is_err());
+        assert!(parse_interval("a..4", 9).is_err());
+        assert!(parse_interval("1..=", 9).is_err());
+    }
 }
