@@ -103,12 +103,14 @@ pub(crate) fn main() -> i32 {
         return match r {
             Ok(()) => 0,
             Err(e) => {
-                eprintln!(
-                    "voxmix: error (rank {} of {}): {}",
+                // One write per line, so that the ranks' lines do not interleave.
+                let line = format!(
+                    "voxmix: error (rank {} of {}): {}\n",
                     comm.rank(),
                     comm.size(),
                     one_line(&e)
                 );
+                let _ = std::io::Write::write_all(&mut std::io::stderr(), line.as_bytes());
                 world.abort(1);
                 1
             }

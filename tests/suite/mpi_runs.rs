@@ -323,6 +323,28 @@ fn a_rank_with_bad_input_ends_the_job_with_its_message() {
         took < Duration::from_secs(60),
         "the job ended after {took:?}"
     );
+    // A device error (no such device) on every rank: each says so on a line of its own.
+    let o = mpirun(
+        2,
+        &[
+            "--device",
+            "9",
+            "fit",
+            support::HEADSQ,
+            "-k",
+            "3",
+            "-o",
+            p(&out),
+        ],
+    );
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.lines()
+            .any(|l| l.starts_with("voxmix: error (rank ") && l.contains("device index 9")),
+        "{err}"
+    );
+    assert!(!out.exists());
     // A command that does not run distributed says so on every rank.
     let o = mpirun(
         2,
