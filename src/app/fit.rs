@@ -513,16 +513,18 @@ pub(crate) fn default_spec(k: Option<usize>) -> Result<fitting::FitSpec> {
 }
 
 /// The default fit of `render` and `view` without `--model`: histogram greedy EM with K
-/// components, or up to 8 by BIC, opacities by `opacity`.
+/// components, or up to 8 by BIC, opacities by `opacity`, the feature space's axes named
+/// `axes` (e.g. a derived x axis, `q-criterion:velocity`).
 pub(crate) fn fit_default(
     ctx: &voxmix::gpu::Context,
     vol: &voxmix::volume::Volume,
     k: Option<usize>,
     opacity: OpacityArg,
+    axes: [&str; 2],
 ) -> Result<Model> {
     let prep = fitting::prepare(Some(ctx), vol, &PrepareOptions::default())?;
     let spec = default_spec(k)?;
-    let out = fit_prepared(&prep, &spec, ["value", "gradient_magnitude"]);
+    let out = fit_prepared(&prep, &spec, axes);
     let mut out = out?;
     apply_opacity(&mut out.model, &prep.hist, vol, opacity);
     eprintln!(

@@ -218,9 +218,9 @@ pub(crate) fn run(cli: &Global, a: &RenderArgs) -> Result<()> {
     let mut given = given;
     let (model, mut job) = match factor {
         None => {
-            let vol = match &x {
-                XAxis::Value => a.vol.open()?,
-                _ => a.vol.open_axis(&x)?.0,
+            let (vol, axes) = match &x {
+                XAxis::Value => (a.vol.open()?, ["value".into(), "gradient_magnitude".into()]),
+                _ => a.vol.open_axis(&x)?,
             };
             // The model: given, or fitted now with the fit command's defaults.
             let model = match (&a.model, a.k) {
@@ -242,7 +242,13 @@ pub(crate) fn run(cli: &Global, a: &RenderArgs) -> Result<()> {
                     }
                     model
                 }
-                (None, k) => fit_default(&ctx, &vol, k, a.opacity.unwrap_or(OpacityArg::Auto))?,
+                (None, k) => fit_default(
+                    &ctx,
+                    &vol,
+                    k,
+                    a.opacity.unwrap_or(OpacityArg::Auto),
+                    [&axes[0], &axes[1]],
+                )?,
             };
             let fs = &model.feature_space;
             let job = RenderJob::new(

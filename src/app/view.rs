@@ -842,7 +842,13 @@ pub(crate) fn run(cli: &Global, a: &ViewArgs) -> Result<()> {
     let fitted_model = match (&session, &a.model) {
         (Some(s), _) => s.fitted.clone(),
         (None, Some(m)) => Model::load(m)?,
-        (None, None) => fit_default(&ctx, &vol, a.k, crate::app::fit::OpacityArg::Auto)?,
+        (None, None) => fit_default(
+            &ctx,
+            &vol,
+            a.k,
+            crate::app::fit::OpacityArg::Auto,
+            ["value", "gradient_magnitude"],
+        )?,
     };
     let fs = fitted_model.feature_space.clone();
     // A model of a derived x axis (docs/features.md#axis-specifications) explores that axis.
