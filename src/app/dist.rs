@@ -107,6 +107,40 @@ fn spinner(comm: &dyn Comm, what: &str) -> indicatif::ProgressBar {
     }
 }
 
+/// The distributed value × gradient fit of `spec` (histogram or voxel EM) with rank 0's
+/// spinner; rank 0 gets the outcome and the reduced histogram.
+fn run_fit(
+    comm: &dyn Comm,
+    ctx: Option<&Context>,
+    src: &mut dyn voxmix::volume::SlabSource,
+    o: &StreamOptions,
+    spec: &voxmix::fitting::FitSpec,
+) -> Result<
+    Option<(
+        voxmix::fitting::FitOutcome,
+        voxmix::features::stream::Streamed,
+    )>,
+> {
+    let pb = spinner(comm, "fit");
+    let mut cb = report(&pb);
+    let fit = if spec.method == voxmix::fitting::Method::Voxels {
+        dist::fit::fit_voxels
+    } else {
+        dist::fit::fit
+    };
+    let r = fit(
+        comm,
+        ctx,
+        src,
+        o,
+        spec,
+        ["value", "gradient_magnitude"],
+        &mut cb,
+    );
+    pb.finish_and_clear();
+    Ok(r?)
+}
+
 /// `mpirun -np N voxmix fit …`: the distributed histogram fit, or voxel EM with one
 /// reduction per E-step (`--method voxels`).
 ///
@@ -131,24 +165,7 @@ pub(crate) fn fit(cli: &Global, a: &FitArgs, comm: &dyn Comm) -> Result<()> {
         bins: a.em.bins()?,
         ..Default::default()
     };
-    let pb = spinner(comm, "fit");
-    let mut cb = report(&pb);
-    let fit = if spec.method == voxmix::fitting::Method::Voxels {
-        dist::fit::fit_voxels
-    } else {
-        dist::fit::fit
-    };
-    let r = fit(
-        comm,
-        ctx.as_ref(),
-        src.as_mut(),
-        &o,
-        &spec,
-        ["value", "gradient_magnitude"],
-        &mut cb,
-    );
-    pb.finish_and_clear();
-    let r = r?;
+    let r = run_fit(comm, ctx.as_ref(), src.as_mut(), &o, &spec)?;
     if let Some(c) = &ctx {
         finish_gpu(c)?;
     }
@@ -217,19 +234,7 @@ pub(crate) fn render(cli: &Global, a: &RenderArgs, comm: &dyn Comm) -> Result<()
             // The fit command's default fit, distributed; rank 0 hands the model on.
             let spec = default_spec(a.k)?;
             let o = StreamOptions::default();
-            let pb = spinner(comm, "fit");
-            let mut cb = report(&pb);
-            let r = dist::fit::fit(
-                comm,
-                Some(&ctx),
-                src.as_mut(),
-                &o,
-                &spec,
-                ["value", "gradient_magnitude"],
-                &mut cb,
-            );
-            pb.finish_and_clear();
-            let json = match r? {
+            let json = match run_fit(comm, Some(&ctx), src.as_mut(), &o, &spec)? {
                 Some((mut out, st)) => {
                     apply_opacity_grid(
                         &mut out.model,

@@ -190,49 +190,33 @@ pub fn fit_voxels(
     // The exact log-likelihood: the f64 twin over the same voxels.
     let mut exact = super::em::DistData::new(PointData::new(&pts, None)?, comm)?;
     let mut ll = |m: &Mixture| -> Result<(f64, f64)> { Ok((exact.set_fixed(m)?, 0.0)) };
+    let mut fit_on = |data: &mut dyn EmData| {
+        crate::fitting::fit_on_data(
+            data,
+            &st.hist,
+            st.norm,
+            ctx,
+            (st.voxels, masked),
+            spec,
+            axes,
+            progress,
+            &mut ll,
+        )
+    };
     let out = match ctx {
         Some(c) => {
             let layer = dims[0] * dims[1];
-            let chunk = crate::features::gpu::slab_layers(
-                c,
-                dims,
-                &crate::features::stream::gpu_opts(o, None, None),
-            )? * layer;
-            let gd = GpuEmData::from_host_points(
-                c,
-                &pts,
-                chunk,
-                crate::fitting::resident_budget(c),
-                spec.workgroups,
-            )?;
-            let mut data =
-                super::em::DistData::new(GpuEm::new(gd, PointData::new(&pts, None)?), comm)?;
-            crate::fitting::fit_on_data(
-                &mut data,
-                &st.hist,
-                st.norm,
-                ctx,
-                (st.voxels, masked),
-                spec,
-                axes,
-                progress,
-                &mut ll,
-            )?
+            let plan = crate::features::stream::gpu_opts(o, None, None);
+            let chunk = crate::features::gpu::slab_layers(c, dims, &plan)? * layer;
+            let budget = crate::fitting::resident_budget(c);
+            let gd = GpuEmData::from_host_points(c, &pts, chunk, budget, spec.workgroups)?;
+            let twin = PointData::new(&pts, None)?;
+            fit_on(&mut super::em::DistData::new(GpuEm::new(gd, twin), comm)?)?
         }
-        None => {
-            let mut data = super::em::DistData::new(PointData::new(&pts, None)?, comm)?;
-            crate::fitting::fit_on_data(
-                &mut data,
-                &st.hist,
-                st.norm,
-                ctx,
-                (st.voxels, masked),
-                spec,
-                axes,
-                progress,
-                &mut ll,
-            )?
-        }
+        None => fit_on(&mut super::em::DistData::new(
+            PointData::new(&pts, None)?,
+            comm,
+        )?)?,
     };
     Ok((comm.rank() == 0).then_some((out, st)))
 }

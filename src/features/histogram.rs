@@ -434,20 +434,25 @@ impl AtomStream {
             if off % self.stride != 0 {
                 continue;
             }
-            if !(p[0].is_finite() && p[1].is_finite()) {
-                // Unsampled runs (stride 1) end at a non-finite vector, sampled ones skip it.
-                if self.stride == 1 {
-                    self.flush_run();
-                }
-                continue;
+            self.visit(p);
+        }
+    }
+    /// Pass 1 at one sampled vector: extends the current run of identical vectors or starts
+    /// a new one.
+    fn visit(&mut self, p: &[f32; 2]) {
+        if !(p[0].is_finite() && p[1].is_finite()) {
+            // Unsampled runs (stride 1) end at a non-finite vector, sampled ones skip it.
+            if self.stride == 1 {
+                self.flush_run();
             }
-            let k = atom_key(p);
-            match &mut self.run {
-                Some((rk, _, r)) if *rk == k => *r += 1,
-                _ => {
-                    self.flush_run();
-                    self.run = Some((k, self.bin(p), 1));
-                }
+            return;
+        }
+        let k = atom_key(p);
+        match &mut self.run {
+            Some((rk, _, r)) if *rk == k => *r += 1,
+            _ => {
+                self.flush_run();
+                self.run = Some((k, self.bin(p), 1));
             }
         }
     }
@@ -486,22 +491,7 @@ impl AtomStream {
             let p = pts
                 .next()
                 .expect("a sampled vector for every sampled index");
-            if !(p[0].is_finite() && p[1].is_finite()) {
-                // As in summarize: unsampled runs end here, sampled ones skip it.
-                if self.stride == 1 {
-                    self.flush_run();
-                }
-                i += 1;
-                continue;
-            }
-            let k = atom_key(p);
-            match &mut self.run {
-                Some((rk, _, r)) if *rk == k => *r += 1,
-                _ => {
-                    self.flush_run();
-                    self.run = Some((k, self.bin(p), 1));
-                }
-            }
+            self.visit(p);
             i += 1;
         }
         self.at = end;
