@@ -97,7 +97,7 @@ pub(crate) fn main() -> i32 {
             Command::Render(a) => dist::render(&cli.global, a, comm),
             Command::Series(a) => series::run_distributed(&cli.global, a, comm),
             _ => Err(anyhow::anyhow!(
-                "only `fit`, `render` and `series fit --individual` run distributed; run this command without mpirun"
+                "only `fit`, `render` and `series fit` run distributed; run this command without mpirun"
             )),
         };
         return match r {

@@ -21,6 +21,7 @@ pub mod fit;
 #[cfg(feature = "mpi")]
 pub mod mpi;
 pub mod render;
+pub mod series;
 mod thread;
 
 pub use thread::ThreadComm;

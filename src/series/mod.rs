@@ -362,6 +362,35 @@ impl Series {
         }
     }
 
+    /// Step `t` as a slab source (a distributed run reads only its own layers): the file
+    /// of a file series, the loaded step of a 4D file.
+    ///
+    /// # Errors
+    /// A step outside the series; a mask (applied in core only); reader errors.
+    pub fn slabs(&self, t: usize) -> Result<Box<dyn volume::SlabSource + '_>> {
+        if self.opts.mask.is_some() {
+            return Err(SeriesError::Invalid(
+                "--mask is applied to whole steps in core; a distributed series fit reads slabs — apply the mask to the files first".into(),
+            ));
+        }
+        match &self.source {
+            Source::Files(f) => {
+                let p = f.get(t).ok_or_else(|| {
+                    SeriesError::Invalid(format!("step {t} is outside the series of {}", f.len()))
+                })?;
+                let src = volume::open_slabs(p, &self.opts)?;
+                if src.dims() != self.dims || src.voxel_type() != self.voxel_type {
+                    return Err(SeriesError::Invalid(format!(
+                        "{}: step {t} changed dims or type since the series was opened",
+                        p.display()
+                    )));
+                }
+                Ok(src)
+            }
+            Source::FourD { .. } => Ok(Box::new(volume::OwnedSource(self.load(t)?.into_owned()))),
+        }
+    }
+
     /// Loads step `t` (borrowed for a held 4D file).
     ///
     /// # Errors
@@ -552,6 +581,69 @@ pub struct SeriesFit {
     pub boundaries: Vec<usize>,
 }
 
+/// What the fit of one step reads: one process's in-core features ([`InCore`]), or the
+/// reduced histogram of a distributed run (`dist::series`). [`fit_step`] sees only this.
+pub trait StepData {
+    /// Runs `f` on the step's EM data for `method`.
+    ///
+    /// # Errors
+    /// Data that does not offer `method`; fitting and GPU errors.
+    fn with_em<T>(
+        &mut self,
+        method: Method,
+        workgroups: u32,
+        f: impl FnOnce(&mut dyn EmData) -> Result<T, GmmError>,
+    ) -> Result<T>;
+    /// The greedy fit of `spec` on the step (value × gradient).
+    ///
+    /// # Errors
+    /// Fitting and GPU errors.
+    fn fit(
+        &mut self,
+        spec: &FitSpec,
+        progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>,
+    ) -> Result<fitting::FitOutcome>;
+    /// The exact mean log p(x) of `mix` over the step's valid voxels.
+    ///
+    /// # Errors
+    /// GPU and exchange errors.
+    fn exact_loglik(&mut self, mix: &Mixture) -> Result<f64>;
+    /// Valid voxels, and voxels left out as missing.
+    fn voxels(&self) -> (u64, u64);
+}
+
+/// A step prepared in core on this process.
+pub struct InCore<'p, 'c>(pub &'p Prepared<'c>);
+
+impl StepData for InCore<'_, '_> {
+    fn with_em<T>(
+        &mut self,
+        method: Method,
+        workgroups: u32,
+        f: impl FnOnce(&mut dyn EmData) -> Result<T, GmmError>,
+    ) -> Result<T> {
+        with_em_data(self.0, method, workgroups, f)
+    }
+    fn fit(
+        &mut self,
+        spec: &FitSpec,
+        progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>,
+    ) -> Result<fitting::FitOutcome> {
+        Ok(fitting::fit(
+            self.0,
+            spec,
+            ["value", "gradient_magnitude"],
+            progress,
+        )?)
+    }
+    fn exact_loglik(&mut self, mix: &Mixture) -> Result<f64> {
+        Ok(fitting::exact_loglik(self.0, mix)?.0)
+    }
+    fn voxels(&self) -> (u64, u64) {
+        (self.0.used() as u64, self.0.masked() as u64)
+    }
+}
+
 /// Runs `f` on the [`EmData`] of a prepared step (GPU or CPU, voxels or histogram).
 fn with_em_data<T>(
     prep: &Prepared<'_>,
@@ -596,8 +688,8 @@ fn dress(model: &mut Model, init: &Init) {
     }
 }
 
-fn individual_fit(
-    prep: &Prepared<'_>,
+fn individual_fit<S: StepData>(
+    prep: &mut S,
     o: &SeriesFitOptions,
     progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>,
 ) -> Result<(Model, IndividualFit)> {
@@ -609,7 +701,7 @@ fn individual_fit(
         workgroups: o.workgroups,
         coarse_to_fine: false,
     };
-    let out = fitting::fit(prep, &spec, ["value", "gradient_magnitude"], progress)?;
+    let out = prep.fit(&spec, progress)?;
     let ind = IndividualFit {
         loglik: out.exact_loglik,
         iterations: out.greedy.fit.total_iterations,
@@ -626,14 +718,15 @@ fn individual_fit(
 ///
 /// # Errors
 /// A bad interval or start, reader, feature, fitting and GPU errors.
-pub fn fit_series(
-    series: &Series,
-    ctx: Option<&Context>,
-    o: &SeriesFitOptions,
-    norm: Option<Normalization>,
-    on_step: &mut dyn FnMut(&StepFit),
-    progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>,
-) -> Result<SeriesFit> {
+/// A step to fit and the step its prior comes from (`None`: the start or an individual fit).
+pub type Visit = (usize, Option<usize>);
+
+/// The order in which a series fit visits its steps, `(step, predecessor)`, and the
+/// incremental parameters, after checking the interval, start and component count.
+///
+/// # Errors
+/// A bad interval, start or component count; bad incremental parameters.
+pub fn schedule(series: &Series, o: &SeriesFitOptions) -> Result<(IncrementalParams, Vec<Visit>)> {
     if o.interval.is_empty() || o.interval.end > series.len() {
         return Err(SeriesError::Invalid(format!(
             "--interval {}..{}: must be a non-empty range inside the series' {} steps (0..{})",
@@ -659,6 +752,39 @@ pub fn fit_series(
         em: o.params.clone(),
     };
     iparams.check()?;
+    let order: Vec<Visit> = if o.individual {
+        o.interval.clone().map(|t| (t, None)).collect()
+    } else {
+        incremental::schedule(o.interval.clone(), o.start)?
+    };
+    Ok((iparams, order))
+}
+
+/// The series fit of `steps` (fitted in any order), sorted, with the suggested boundaries
+/// of `gap_threshold`.
+pub fn collect_fit(norm: Normalization, mut steps: Vec<StepFit>, gap_threshold: f64) -> SeriesFit {
+    steps.sort_by_key(|s| s.step);
+    let boundaries = steps
+        .iter()
+        .filter(|s| s.gap().is_some_and(|g| g > gap_threshold))
+        .map(|s| s.step)
+        .collect();
+    SeriesFit {
+        norm,
+        steps,
+        boundaries,
+    }
+}
+
+pub fn fit_series(
+    series: &Series,
+    ctx: Option<&Context>,
+    o: &SeriesFitOptions,
+    norm: Option<Normalization>,
+    on_step: &mut dyn FnMut(&StepFit),
+    progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>,
+) -> Result<SeriesFit> {
+    let (iparams, order) = schedule(series, o)?;
     let norm = match norm {
         Some(n) => n,
         None => shared_normalization(series, ctx, &mut |_, _| {})?,
@@ -669,11 +795,6 @@ pub fn fit_series(
         value_range: Some((norm.vmin, norm.vmax)),
         gradient_max: Some(norm.gmax),
     };
-    let order: Vec<(usize, Option<usize>)> = if o.individual {
-        o.interval.clone().map(|t| (t, None)).collect()
-    } else {
-        incremental::schedule(o.interval.clone(), o.start)?
-    };
     let mut priors: Vec<Option<Prior>> = vec![None; series.len()];
     let mut fits: Vec<Option<StepFit>> = vec![None; series.len()];
     for (t, pred) in order {
@@ -681,7 +802,16 @@ pub fn fit_series(
         let vol = series.load(t)?;
         let prep = fitting::prepare(ctx, &vol, &popts)?;
         drop(vol);
-        let r = fit_step(&prep, o, &iparams, &norm, t, pred, &priors, progress);
+        let r = fit_step(
+            &mut InCore(&prep),
+            o,
+            &iparams,
+            &norm,
+            t,
+            pred,
+            &priors,
+            progress,
+        );
         // The step's GPU features are freed before the next step loads.
         drop(prep);
         let (mut sf, prior) = r?;
@@ -692,21 +822,16 @@ pub fn fit_series(
         fits[t] = Some(sf);
     }
     let steps: Vec<StepFit> = fits.into_iter().flatten().collect();
-    let boundaries = steps
-        .iter()
-        .filter(|s| s.gap().is_some_and(|g| g > o.gap_threshold))
-        .map(|s| s.step)
-        .collect();
-    Ok(SeriesFit {
-        norm,
-        steps,
-        boundaries,
-    })
+    Ok(collect_fit(norm, steps, o.gap_threshold))
 }
 
+/// The fit of step `t` (from the prior of step `pred`, or the start), on `prep`.
+///
+/// # Errors
+/// Fitting, GPU and exchange errors; a start step with fewer components than asked.
 #[allow(clippy::too_many_arguments)]
-fn fit_step(
-    prep: &Prepared<'_>,
+pub fn fit_step<S: StepData>(
+    prep: &mut S,
     o: &SeriesFitOptions,
     ip: &IncrementalParams,
     norm: &Normalization,
@@ -755,9 +880,8 @@ fn fit_step(
                 }
                 (Init::Model(m0), _) => {
                     let init = m0.mixture()?;
-                    let r = with_em_data(prep, o.method, o.workgroups, |d| {
-                        em(d, init, &o.params, progress)
-                    })?;
+                    let r =
+                        prep.with_em(o.method, o.workgroups, |d| em(d, init, &o.params, progress))?;
                     (r.mixture, r.iterations, r.converged, r.events)
                 }
             };
@@ -768,7 +892,7 @@ fn fit_step(
                     o.init.k()
                 )));
             }
-            let mass = with_em_data(prep, o.method, o.workgroups, |d| {
+            let mass = prep.with_em(o.method, o.workgroups, |d| {
                 incremental::cumulative_posteriors(d, &mix)
             })?;
             (
@@ -784,7 +908,7 @@ fn fit_step(
             let prior = priors[p].as_ref().ok_or_else(|| {
                 SeriesError::Invalid(format!("internal: step {p} has no model before step {t}"))
             })?;
-            let r = with_em_data(prep, o.method, o.workgroups, |d| {
+            let r = prep.with_em(o.method, o.workgroups, |d| {
                 incremental::step(d, prior, ip, progress)
             })?;
             let mut extra = serde_json::Map::new();
@@ -804,7 +928,7 @@ fn fit_step(
         }
     };
     let fit_seconds = ts.elapsed().as_secs_f64();
-    let (loglik, _) = fitting::exact_loglik(prep, &mix)?;
+    let loglik = prep.exact_loglik(&mix)?;
     let mut extra = extra;
     extra.insert("posterior_mass".into(), serde_json::json!(mass));
     extra.insert("step".into(), t.into());
@@ -819,8 +943,8 @@ fn fit_step(
         converged,
         log_likelihood_per_voxel: loglik,
         seconds: fit_seconds,
-        voxels_used: Some(prep.used() as u64),
-        voxels_masked: Some(prep.masked() as u64),
+        voxels_used: Some(prep.voxels().0),
+        voxels_masked: Some(prep.voxels().1),
         extra,
     };
     let mut model = Model::from_mixture(&mix, feature_space(norm), Some(info));

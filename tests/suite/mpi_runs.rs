@@ -361,7 +361,7 @@ fn a_rank_with_bad_input_ends_the_job_with_its_message() {
 }
 
 #[test]
-fn mpirun_series_fit_individual_spreads_steps_and_writes_the_one_process_folder() {
+fn mpirun_series_fits_write_the_one_process_folder() {
     let dir = tempfile::tempdir().expect("tempdir");
     let d = dir.path();
     let gen = Command::new(env!("CARGO_BIN_EXE_voxmix-make-shells"))
@@ -371,59 +371,69 @@ fn mpirun_series_fit_individual_spreads_steps_and_writes_the_one_process_folder(
         .expect("make shells");
     ok(&gen, "voxmix-make-shells");
     let glob = d.join("shells/shells_t*.nrrd");
-    for device in ["cpu", "gpu"] {
-        let one = d.join(format!("one_{device}"));
-        let args = |out: &Path| -> Vec<String> {
-            [
-                "--device",
-                device,
-                "series",
-                "fit",
-                p(&glob),
-                "-k",
-                "3",
-                "--individual",
-                "--bins",
-                "64",
-                "-o",
-                p(out),
-            ]
-            .iter()
-            .map(|s| s.to_string())
-            .collect()
-        };
-        run(&args(&one).iter().map(String::as_str).collect::<Vec<_>>());
-        for n in [2usize, 3] {
-            let out = d.join(format!("np{n}_{device}"));
-            let o = mpirun(
-                n,
-                &args(&out).iter().map(String::as_str).collect::<Vec<_>>(),
-            );
-            ok(&o, &format!("mpirun -np {n} series fit ({device})"));
-            for t in 0..5 {
-                let name = format!("step_{t:03}.json");
-                let a = Model::load(&one.join(&name)).expect("one-process step");
-                let b = Model::load(&out.join(&name)).expect("distributed step");
-                assert_eq!(params(&a), params(&b), "np {n} ({device}) step {t}");
+    // Incremental: each step's fit distributed; --individual: the steps spread over ranks.
+    for mode in ["incremental", "individual"] {
+        for device in ["cpu", "gpu"] {
+            let one = d.join(format!("one_{mode}_{device}"));
+            let args = |out: &Path| -> Vec<String> {
+                let mut v: Vec<String> = [
+                    "--device",
+                    device,
+                    "series",
+                    "fit",
+                    p(&glob),
+                    "-k",
+                    "3",
+                    "--bins",
+                    "64",
+                    "-o",
+                    p(out),
+                ]
+                .iter()
+                .map(|s| s.to_string())
+                .collect();
+                if mode == "individual" {
+                    v.push("--individual".into());
+                }
+                v
+            };
+            run(&args(&one).iter().map(String::as_str).collect::<Vec<_>>());
+            for n in [2usize, 3] {
+                let out = d.join(format!("np{n}_{mode}_{device}"));
+                let o = mpirun(
+                    n,
+                    &args(&out).iter().map(String::as_str).collect::<Vec<_>>(),
+                );
+                ok(&o, &format!("mpirun -np {n} series fit ({mode}, {device})"));
+                for t in 0..5 {
+                    let name = format!("step_{t:03}.json");
+                    let a = Model::load(&one.join(&name)).expect("one-process step");
+                    let b = Model::load(&out.join(&name)).expect("distributed step");
+                    let worst = params(&a)
+                        .iter()
+                        .zip(&params(&b))
+                        .map(|(x, y)| rel(*x, *y))
+                        .fold(0.0, f64::max);
+                    assert!(worst <= 1e-12, "np {n} {mode} {device} step {t}: {worst:e}");
+                    let (la, lb) = (
+                        a.fit.as_ref().expect("fit").log_likelihood_per_voxel,
+                        b.fit.as_ref().expect("fit").log_likelihood_per_voxel,
+                    );
+                    assert!(
+                        rel(la, lb) <= 1e-12,
+                        "np {n} {mode} {device} step {t}: {lb} vs {la}"
+                    );
+                    assert_eq!(
+                        a.fit.as_ref().expect("fit").method,
+                        b.fit.as_ref().expect("fit").method
+                    );
+                }
+                let index: serde_json::Value =
+                    serde_json::from_slice(&std::fs::read(out.join("index.json")).expect("index"))
+                        .expect("json");
+                assert_eq!(index["steps"].as_array().map(Vec::len), Some(5));
+                assert_eq!(index["method"], serde_json::json!(mode));
             }
-            let index: serde_json::Value =
-                serde_json::from_slice(&std::fs::read(out.join("index.json")).expect("index"))
-                    .expect("json");
-            assert_eq!(index["steps"].as_array().map(Vec::len), Some(5));
         }
     }
-    let o = mpirun(
-        2,
-        &[
-            "series",
-            "fit",
-            p(&glob),
-            "-k",
-            "3",
-            "-o",
-            p(&d.join("inc")),
-        ],
-    );
-    assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("--individual"));
 }

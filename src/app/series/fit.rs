@@ -284,21 +284,19 @@ fn init_k(i: &Init) -> usize {
     }
 }
 
-/// `mpirun -np N voxmix series fit --individual …`: the steps' individual fits spread over
-/// the ranks (step t on rank (t − first) mod N), each step fitted as one process fits it;
-/// rank 0 gathers the models and writes the same folder as one process. Every rank computes
-/// the shared normalization itself (identical on all).
+/// `mpirun -np N voxmix series fit …`: incremental fits go step after step with each step's
+/// fit distributed over the ranks (`voxmix::dist::series`); `--individual` fits spread the
+/// steps over the ranks (step t on rank (t − first) mod N), each fitted as one process fits
+/// it. Rank 0 writes the same folder as one process. Every rank computes the shared
+/// normalization itself (identical on all).
 ///
 /// # Errors
-/// An incremental fit (sequential in time), and any failure of a step.
+/// Any failure of a step.
 pub(crate) fn run_distributed(
     cli: &Global,
     a: &SeriesFitArgs,
     comm: &dyn voxmix::dist::Comm,
 ) -> Result<()> {
-    if !a.individual {
-        bail!("an incremental series fit goes step by step in time and runs on one process; fit the steps independently across ranks with --individual, or run without mpirun");
-    }
     let (s, o) = options(a)?;
     let ctx = crate::app::dist::rank_gpu(cli)?;
     if comm.rank() == 0 {
@@ -306,7 +304,44 @@ pub(crate) fn run_distributed(
             .with_context(|| format!("{}: cannot create the output folder", a.output.display()))?;
     }
     let norm = series::shared_normalization(&s, ctx.as_ref(), &mut |_, _| {})?;
-    let (first, n) = (o.interval.start, comm.size());
+    let n = comm.size();
+    let device = ctx
+        .as_ref()
+        .map(|c| format!("{} on each of {n} processes", c.info().name))
+        .unwrap_or_else(|| format!("cpu (f64) on each of {n} processes"));
+    if !a.individual {
+        // Incremental: step after step in time, each step's fit distributed over the ranks.
+        let pb = if comm.rank() == 0 {
+            bar(o.interval.len(), "fit")
+        } else {
+            indicatif::ProgressBar::hidden()
+        };
+        let mut rss: Vec<(usize, Option<u64>)> = Vec::new();
+        let mut on_step = |sf: &series::StepFit| {
+            rss.push((sf.step, peak_rss_bytes()));
+            pb.inc(1);
+        };
+        let mut progress = |_: &voxmix::gmm::Progress| std::ops::ControlFlow::Continue(());
+        let fit = voxmix::dist::series::fit_series(
+            comm,
+            &s,
+            ctx.as_ref(),
+            &o,
+            norm,
+            &mut on_step,
+            &mut progress,
+        );
+        pb.finish_and_clear();
+        let fit = fit?;
+        if let Some(c) = &ctx {
+            finish_gpu(c)?;
+        }
+        return match fit {
+            Some(f) => write_series(a, &s, &o, &f, &rss, &device),
+            None => Ok(()),
+        };
+    }
+    let first = o.interval.start;
     let mine: Vec<usize> = o
         .interval
         .clone()
@@ -378,10 +413,6 @@ pub(crate) fn run_distributed(
         steps,
         boundaries: Vec::new(),
     };
-    let device = ctx
-        .as_ref()
-        .map(|c| format!("{} on each of {n} processes", c.info().name))
-        .unwrap_or_else(|| format!("cpu (f64) on each of {n} processes"));
     write_series(a, &s, &o, &fit, &rss, &device)
 }
 

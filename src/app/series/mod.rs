@@ -31,7 +31,7 @@ pub enum SeriesCommand {
 ///
 /// # Errors
 /// Any failure, naming the file or flag.
-/// `mpirun -np N voxmix series …`: only `series fit --individual` runs distributed.
+/// `mpirun -np N voxmix series …`: only `series fit` runs distributed.
 ///
 /// # Errors
 /// Other series commands, and any failure.
@@ -43,7 +43,7 @@ pub(crate) fn run_distributed(
     match &a.command {
         SeriesCommand::Fit(f) => fit::run_distributed(cli, f, comm),
         _ => anyhow::bail!(
-            "of the series commands only `series fit --individual` runs distributed; run this one without mpirun"
+            "of the series commands only `series fit` runs distributed; run this one without mpirun"
         ),
     }
 }
