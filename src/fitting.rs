@@ -377,6 +377,23 @@ pub fn exact_loglik(prep: &Prepared<'_>, mix: &Mixture) -> Result<(f64, f64)> {
         }
     }
     if let (Some(ctx), Some(g)) = (prep.ctx, prep.em_features()) {
+        if mix.k() <= MAX_GPU_COMPONENTS && prep.valid.is_none() && !prep.host.is_empty() {
+            // The host copy in slabs of SPLIT_LAYERS layers: the dispatches, and so the f32
+            // partial sums, of the streamed pass (`stream_loglik`), which agrees bit for bit.
+            let layer = g.dims[0] * g.dims[1];
+            let mut d = GpuEmData::from_host_points(
+                ctx,
+                &prep.host,
+                SPLIT_LAYERS * layer,
+                resident_budget(ctx),
+                256,
+            )?;
+            let r = d.pass(&PassComponent::from_mixture(mix));
+            let ms = d.timings.total_ms();
+            let total = d.total_weight();
+            let st = r?;
+            return Ok((st.loglik / total, ms));
+        }
         if mix.k() <= MAX_GPU_COMPONENTS {
             let mut d = GpuEmData::from_features(ctx, g, 256)?;
             let r = d.pass(&PassComponent::from_mixture(mix));

@@ -373,10 +373,9 @@ fn fit_read_paths_give_the_same_model() {
     assert_ne!(input(&s), "loaded in core", "streamed path: {}", input(&s));
     let ls = s.fit.as_ref().expect("fit").log_likelihood_per_voxel;
     let lc = c.fit.as_ref().expect("fit").log_likelihood_per_voxel;
-    // The GPU log-likelihood sums f32 per-workgroup partials: in core they follow the
-    // resident feature chunks, streamed the 8-layer slabs that make it independent of a
-    // distributed run's split (fitting::loglik_opts), so the two agree to f32 summation.
-    assert!((ls - lc).abs() <= 1e-7 * lc.abs().max(1.0), "{ls} vs {lc}");
+    // Both GPU log-likelihoods sum the E-step kernel's f32 partials over 8-layer slabs
+    // (fitting::loglik_opts, fitting::exact_loglik), so they agree to f64 summation order.
+    assert!((ls - lc).abs() <= 1e-9 * lc.abs().max(1.0), "{ls} vs {lc}");
     assert_eq!(s.components.len(), c.components.len());
     for (a, b) in s.components.iter().zip(&c.components) {
         assert!(
