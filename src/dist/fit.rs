@@ -187,9 +187,35 @@ pub fn fit_voxels(
         .into());
     }
     let masked = (src.len() as u64).saturating_sub(st.voxels);
-    // The exact log-likelihood: the f64 twin over the same voxels.
-    let mut exact = super::em::DistData::new(PointData::new(&pts, None)?, comm)?;
-    let mut ll = |m: &Mixture| -> Result<(f64, f64)> { Ok((exact.set_fixed(m)?, 0.0)) };
+    // The exact log-likelihood as one process computes it (`fitting::exact_loglik`): on the
+    // GPU one E-step pass over SPLIT_LAYERS-layer pieces with 256 workgroups, on the CPU the
+    // f64 mean.
+    let piece = crate::features::stream::SPLIT_LAYERS * dims[0] * dims[1];
+    let mut exact: Box<dyn EmData + '_> = match ctx {
+        Some(c) if pts.len() >= 2 => {
+            let gd = GpuEmData::from_host_points(
+                c,
+                &pts,
+                piece,
+                crate::fitting::resident_budget(c),
+                256,
+            )?;
+            Box::new(super::em::DistData::new(
+                GpuEm::new(gd, PointData::new(&pts, None)?),
+                comm,
+            )?)
+        }
+        _ => Box::new(super::em::DistData::new(PointData::new(&pts, None)?, comm)?),
+    };
+    let on_gpu = ctx.is_some() && pts.len() >= 2;
+    let mut ll = |m: &Mixture| -> Result<(f64, f64)> {
+        if on_gpu && m.k() <= crate::gmm::gpu::MAX_GPU_COMPONENTS {
+            let st = exact.accumulate(m, &m.means())?;
+            Ok((st.loglik / st.weight, 0.0))
+        } else {
+            Ok((exact.set_fixed(m)?, 0.0))
+        }
+    };
     let mut fit_on = |data: &mut dyn EmData| {
         crate::fitting::fit_on_data(
             data,
@@ -205,11 +231,10 @@ pub fn fit_voxels(
     };
     let out = match ctx {
         Some(c) => {
-            let layer = dims[0] * dims[1];
-            let plan = crate::features::stream::gpu_opts(o, None, None);
-            let chunk = crate::features::gpu::slab_layers(c, dims, &plan)? * layer;
+            // Pieces of SPLIT_LAYERS layers: the E-step dispatches of the one-process pass
+            // (`GpuEmData::from_features`), so the f32 partial sums are the same.
             let budget = crate::fitting::resident_budget(c);
-            let gd = GpuEmData::from_host_points(c, &pts, chunk, budget, spec.workgroups)?;
+            let gd = GpuEmData::from_host_points(c, &pts, piece, budget, spec.workgroups)?;
             let twin = PointData::new(&pts, None)?;
             fit_on(&mut super::em::DistData::new(GpuEm::new(gd, twin), comm)?)?
         }

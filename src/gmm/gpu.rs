@@ -168,7 +168,7 @@ enum Source<'a> {
 /// pairs or groups to visit.
 pub struct GpuEmData<'a> {
     ctx: &'a Context,
-    chunks: Vec<(&'a Buffer, u64)>,
+    chunks: Vec<(&'a Buffer, u64, u64)>,
     source: Source<'a>,
     total_weight: f64,
     params: Buffer,
@@ -198,12 +198,27 @@ impl<'a> GpuEmData<'a> {
                     .into(),
             ));
         }
-        let chunks: Vec<(&Buffer, u64)> = features
-            .chunks
-            .iter()
-            .map(|c| (&c.buffer, c.voxels))
-            .collect();
-        let total = chunks.iter().map(|c| c.1).sum::<u64>() as f64;
+        // Dispatched in pieces of SPLIT_LAYERS layers when the binding offsets allow: a
+        // distributed run cuts the volume on multiples of that many layers, so its E-step
+        // partial sums are the ones of this pass (`dist::fit::fit_voxels`).
+        let layer = (features.dims[0] * features.dims[1]) as u64;
+        let piece = crate::features::stream::SPLIT_LAYERS as u64 * layer;
+        let align = ctx.info().min_storage_buffer_offset_alignment.max(1);
+        let split = !features.chunks.is_empty() && (8 * piece) % align == 0;
+        let mut chunks: Vec<(&Buffer, u64, u64)> = Vec::new();
+        for c in &features.chunks {
+            if split {
+                let mut at = 0;
+                while at < c.voxels {
+                    let n = piece.min(c.voxels - at);
+                    chunks.push((&c.buffer, at, n));
+                    at += n;
+                }
+            } else {
+                chunks.push((&c.buffer, 0, c.voxels));
+            }
+        }
+        let total = chunks.iter().map(|c| c.2).sum::<u64>() as f64;
         Self::new(ctx, chunks, Source::Points, total, workgroups)
     }
 
@@ -354,7 +369,7 @@ impl<'a> GpuEmData<'a> {
 
     fn new(
         ctx: &'a Context,
-        chunks: Vec<(&'a Buffer, u64)>,
+        chunks: Vec<(&'a Buffer, u64, u64)>,
         source: Source<'a>,
         total_weight: f64,
         workgroups: u32,
@@ -392,7 +407,7 @@ impl<'a> GpuEmData<'a> {
     /// Number of points (voxels or groups) a pass visits.
     pub fn len(&self) -> u64 {
         match &self.source {
-            Source::Points => self.chunks.iter().map(|c| c.1).sum(),
+            Source::Points => self.chunks.iter().map(|c| c.2).sum(),
             Source::Groups { count, .. } => *count,
             Source::Host { points, .. } => points.len() as u64,
             Source::External => 0,
@@ -517,7 +532,7 @@ impl<'a> GpuEmData<'a> {
                 let items: Vec<Item<'_>> = self
                     .chunks
                     .iter()
-                    .map(|&(buf, n)| Item::Points(buf, n))
+                    .map(|&(buf, at, n)| Item::Points(buf, at, n))
                     .collect();
                 b.run(&items, timings, &mut sums)?;
             }
@@ -532,7 +547,7 @@ impl<'a> GpuEmData<'a> {
             } => {
                 let items: Vec<Item<'_>> = resident
                     .iter()
-                    .map(|buf| Item::Points(buf, buf.size() / 8))
+                    .map(|buf| Item::Points(buf, 0, buf.size() / 8))
                     .collect();
                 b.run(&items, timings, &mut sums)?;
                 let n_chunks = points.len().div_ceil(*chunk);
@@ -540,7 +555,11 @@ impl<'a> GpuEmData<'a> {
                     let part = &points[c * *chunk..((c + 1) * *chunk).min(points.len())];
                     let sc = scratch.as_mut().expect("scratch exists when chunks stream");
                     ctx.write_buffer(sc, 0, bytemuck::cast_slice(part))?;
-                    b.run(&[Item::Points(sc, part.len() as u64)], timings, &mut sums)?;
+                    b.run(
+                        &[Item::Points(sc, 0, part.len() as u64)],
+                        timings,
+                        &mut sums,
+                    )?;
                 }
             }
             Source::External => unreachable!("refused above"),
@@ -583,7 +602,7 @@ impl<'a> GpuEmData<'a> {
             k,
             cap: self.workgroups,
         };
-        b.run(&[Item::Points(buffer, voxels)], &mut self.timings, sums)?;
+        b.run(&[Item::Points(buffer, 0, voxels)], &mut self.timings, sums)?;
         self.total_weight += voxels as f64;
         Ok(())
     }
@@ -597,7 +616,8 @@ impl<'a> GpuEmData<'a> {
 
 /// One dispatch's data: feature chunk (`vec2` per voxel, count) or weighted groups.
 enum Item<'b> {
-    Points(&'b Buffer, u64),
+    /// Voxels `[offset, offset + count)` of a buffer of vec2.
+    Points(&'b Buffer, u64, u64),
     Groups(&'b Buffer, u64),
 }
 
@@ -629,20 +649,24 @@ impl Batch<'_> {
         rec.begin_pass("gmm: E-step + statistics");
         let mut slots = 0u32;
         for it in items {
-            let (pts, grp, count, per) = match it {
+            let (pts, grp, count, per, at) = match it {
                 // Voxels are visited in pairs (estep.comp).
-                Item::Points(b, n) => (*b, self.params, *n, *n / 2),
-                Item::Groups(b, n) => (self.params, *b, *n, *n),
+                Item::Points(b, at, n) => (*b, self.params, *n, *n / 2, *at),
+                Item::Groups(b, n) => (self.params, *b, *n, *n, 0),
             };
             let groups = dispatch_groups(per, self.cap);
             let push = EstepPush {
                 count: count as u32,
                 out_base: slots,
             };
+            let points = match it {
+                Item::Points(..) => Bind::Range(pts, 8 * at, pts.size() - 8 * at),
+                Item::Groups(..) => Bind::Buffer(pts),
+            };
             rec.dispatch(
                 self.pipeline,
                 &[
-                    Bind::Buffer(pts),
+                    points,
                     Bind::Buffer(grp),
                     Bind::Range(
                         self.params,

@@ -97,6 +97,8 @@ pub struct DeviceInfo {
     pub subgroup_arithmetic: bool,
     /// Largest range of one storage-buffer binding, bytes.
     pub max_storage_buffer_range: u64,
+    /// Alignment of a storage-buffer binding's offset, bytes.
+    pub min_storage_buffer_offset_alignment: u64,
     /// Largest single memory allocation, bytes.
     pub max_memory_allocation_size: u64,
     /// Largest 3D image extent per axis.
@@ -611,6 +613,7 @@ fn query_info(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) ->
                 .supported_operations
                 .contains(vk::SubgroupFeatureFlags::ARITHMETIC),
         max_storage_buffer_range: l.max_storage_buffer_range as u64,
+        min_storage_buffer_offset_alignment: l.min_storage_buffer_offset_alignment,
         max_memory_allocation_size: max_alloc.max_memory_allocation_size,
         max_image_dimension_3d: l.max_image_dimension3_d,
         max_image_dimension_2d: l.max_image_dimension2_d,

@@ -150,9 +150,9 @@ fn mpirun_fits_write_the_one_process_model() {
 fn mpirun_voxel_em_matches_one_process() {
     let dir = tempfile::tempdir().expect("tempdir");
     let head = support::HEADSQ;
-    // The CPU path sums in f64: the same model to rounding. The GPU E-step sums f32
-    // per-workgroup partials over each process's chunks: the same model to f32 rounding.
-    for (device, tol) in [("cpu", 1e-12), ("gpu", 1e-4)] {
+    // The CPU path sums in f64; the GPU E-step's f32 partials come from the same 8-layer
+    // pieces on one process and on several: the same model to f64 rounding either way.
+    for (device, tol) in [("cpu", 1e-12), ("gpu", 1e-12)] {
         let one = dir.path().join(format!("one_{device}.json"));
         run(&[
             "--device",
