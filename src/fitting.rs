@@ -354,48 +354,32 @@ impl FitTimes {
 }
 
 /// Exact mean log p(x) over the valid voxels: one GPU pass when there are GPU features, else
-/// the f64 CPU sum.
+/// the f64 CPU sum. The resident features are dispatched in pieces of [`SPLIT_LAYERS`]
+/// layers (`GpuEmData::from_features`), the slabs of the streamed pass (`stream_loglik`),
+/// so the two agree bit for bit on volumes without missing voxels.
 ///
 /// # Errors
 /// GPU and data errors.
 pub fn exact_loglik(prep: &Prepared<'_>, mix: &Mixture) -> Result<(f64, f64)> {
-    if let (Some(ctx), None) = (prep.ctx, prep.em_features()) {
-        if mix.k() <= MAX_GPU_COMPONENTS && prep.chunk_voxels > 0 && prep.used() > 0 {
-            let pts = prep.points();
-            let mut d = GpuEmData::from_host_points(
+    if let (Some(ctx), true) = (prep.ctx, mix.k() <= MAX_GPU_COMPONENTS) {
+        // The host copy only when the features stay on the host.
+        let pts = if prep.em_features().is_none() {
+            prep.points()
+        } else {
+            Cow::Borrowed(&[][..])
+        };
+        let data = match prep.em_features() {
+            Some(g) => Some(GpuEmData::from_features(ctx, g, 256)?),
+            None if prep.chunk_voxels > 0 && prep.used() > 0 => Some(GpuEmData::from_host_points(
                 ctx,
                 &pts,
                 prep.chunk_voxels,
                 resident_budget(ctx),
                 256,
-            )?;
-            let r = d.pass(&PassComponent::from_mixture(mix));
-            let ms = d.timings.total_ms();
-            let total = d.total_weight();
-            let st = r?;
-            return Ok((st.loglik / total, ms));
-        }
-    }
-    if let (Some(ctx), Some(g)) = (prep.ctx, prep.em_features()) {
-        if mix.k() <= MAX_GPU_COMPONENTS && prep.valid.is_none() && !prep.host.is_empty() {
-            // The host copy in slabs of SPLIT_LAYERS layers: the dispatches, and so the f32
-            // partial sums, of the streamed pass (`stream_loglik`), which agrees bit for bit.
-            let layer = g.dims[0] * g.dims[1];
-            let mut d = GpuEmData::from_host_points(
-                ctx,
-                &prep.host,
-                SPLIT_LAYERS * layer,
-                resident_budget(ctx),
-                256,
-            )?;
-            let r = d.pass(&PassComponent::from_mixture(mix));
-            let ms = d.timings.total_ms();
-            let total = d.total_weight();
-            let st = r?;
-            return Ok((st.loglik / total, ms));
-        }
-        if mix.k() <= MAX_GPU_COMPONENTS {
-            let mut d = GpuEmData::from_features(ctx, g, 256)?;
+            )?),
+            None => None,
+        };
+        if let Some(mut d) = data {
             let r = d.pass(&PassComponent::from_mixture(mix));
             let ms = d.timings.total_ms();
             let total = d.total_weight();

@@ -41,7 +41,7 @@ impl World {
         if dist::launched() && !cfg!(feature = "mpi") && dist::launcher_size() > 1 {
             bail!("launched by mpirun with {} processes, but this voxmix was built without MPI; rebuild with `cargo build --release --features mpi` (docs/distributed.md)", dist::launcher_size());
         }
-        Ok(World::Solo(dist::Solo::default()))
+        Ok(World::Solo(dist::Solo))
     }
 
     /// The communicator.
@@ -318,6 +318,5 @@ pub(crate) fn render(cli: &Global, a: &RenderArgs, comm: &dyn Comm) -> Result<()
         }
     }
     finish_gpu(&ctx)?;
-    dist::barrier(comm)?;
     Ok(())
 }

@@ -47,11 +47,6 @@ impl<'c, D: EmData> DistData<'c, D> {
         })
     }
 
-    /// The wrapped data.
-    pub fn inner(&self) -> &D {
-        &self.inner
-    }
-
     fn sum(&self, v: &mut [f64]) -> Result<(), GmmError> {
         all_reduce_f64(self.comm, v, |a, b| a + b).map_err(comm_err)
     }

@@ -26,8 +26,6 @@ mod thread;
 
 pub use thread::ThreadComm;
 
-use std::cell::Cell;
-
 use crate::features::stream::Reduce;
 use crate::features::FeatureError;
 
@@ -85,9 +83,7 @@ mod tags {
 
 /// One process: every collective is the identity.
 #[derive(Debug, Default)]
-pub struct Solo {
-    sent: Cell<u64>,
-}
+pub struct Solo;
 
 impl Comm for Solo {
     fn rank(&self) -> usize {
@@ -110,7 +106,7 @@ impl Comm for Solo {
         Err(CommError(format!("one process has no partner {partner}")))
     }
     fn bytes_sent(&self) -> u64 {
-        self.sent.get()
+        0
     }
 }
 
@@ -308,15 +304,6 @@ pub fn all_gather(c: &dyn Comm, mine: Vec<u8>) -> Result<Vec<Vec<u8>>> {
         )));
     }
     Ok(out)
-}
-
-/// Waits until every process has arrived.
-///
-/// # Errors
-/// Failed exchanges.
-pub fn barrier(c: &dyn Comm) -> Result<()> {
-    let mut v = [0u64];
-    all_reduce_u64(c, &mut v)
 }
 
 /// The layers `[z0, z1)` process `rank` of `size` owns in an `nz`-layer volume: balanced

@@ -182,10 +182,6 @@ impl FixedHistogram {
             *acc = acc.wrapping_add(x.round() as i64 as u64);
         }
     }
-    /// The sums as 64-bit words (count, Σdx, Σdy, Σdx², Σdxdy, Σdy² per bin).
-    pub fn sums_mut(&mut self) -> &mut [u64] {
-        &mut self.q
-    }
     /// The GPU kernel's words: 12 u32 per bin, low word first.
     pub fn words(&self) -> Vec<u32> {
         self.q

@@ -88,7 +88,7 @@ impl Default for StreamOptions {
 ///
 /// Exact integer sums (the histograms' fixed-point words, voxel and atom counts) make the
 /// combined results independent of how the layers are split; f64 sums (log-likelihoods)
-/// are combined in a fixed order, deterministic for a given split.
+/// are combined in a fixed order, deterministic for a given number of processes.
 pub trait Reduce {
     /// The layers `[z0, z1)` of an `nz`-layer volume that this process owns (`None`: all).
     fn layers(&self, nz: usize) -> Option<(usize, usize)>;
@@ -155,46 +155,26 @@ impl Reduce for Local {
     }
 }
 
-/// Sums histograms across processes: fixed-point words exactly (both paths accumulate
-/// them), or f64 moments in a fixed order.
+/// The whole volume's histogram from this process's fixed-point words (12 u32 per bin, the
+/// GPU kernel's layout, which the CPU path's `FixedHistogram` shares): summed exactly
+/// across processes, then decoded.
 fn reduce_histogram(
     r: &dyn Reduce,
-    words: Option<Vec<u32>>,
-    hist: Histogram2D,
+    mut words: Vec<u32>,
+    bins: [usize; 2],
 ) -> Result<Histogram2D, FeatureError> {
-    if r.processes() == 1 {
-        return Ok(hist);
+    if r.processes() > 1 {
+        let mut q: Vec<u64> = words
+            .chunks_exact(2)
+            .map(|p| u64::from(p[0]) | (u64::from(p[1]) << 32))
+            .collect();
+        r.sum_u64(&mut q)?;
+        words = q
+            .iter()
+            .flat_map(|&x| [x as u32, (x >> 32) as u32])
+            .collect();
     }
-    let bins = hist.bins;
-    match words {
-        Some(w) => {
-            let mut q: Vec<u64> = w
-                .chunks_exact(2)
-                .map(|p| u64::from(p[0]) | (u64::from(p[1]) << 32))
-                .collect();
-            r.sum_u64(&mut q)?;
-            let w: Vec<u32> = q
-                .iter()
-                .flat_map(|&x| [x as u32, (x >> 32) as u32])
-                .collect();
-            Ok(super::gpu::decode_histogram(&w, bins))
-        }
-        None => {
-            let n = hist.len();
-            let mut v = Vec::with_capacity(6 * n);
-            v.extend_from_slice(&hist.count);
-            v.extend(hist.sum.iter().flatten());
-            v.extend(hist.m2.iter().flatten());
-            r.sum_f64(&mut v)?;
-            let mut h = Histogram2D::new(bins);
-            h.count.copy_from_slice(&v[..n]);
-            for b in 0..n {
-                h.sum[b] = [v[n + 2 * b], v[n + 2 * b + 1]];
-                h.m2[b] = [v[3 * n + 3 * b], v[3 * n + 3 * b + 1], v[3 * n + 3 * b + 2]];
-            }
-            Ok(h)
-        }
-    }
+    Ok(super::gpu::decode_histogram(&words, bins))
 }
 
 /// Pass 1 of the atom finder in a distributed run, exactly as one process runs it over all
@@ -568,11 +548,10 @@ pub fn stream_histogram_reduced(
             times.histogram = tp.elapsed().as_secs_f64() - atom_s;
             times.atoms = atom_s;
             norm = g.norm;
-            hist = reduce_histogram(
-                r,
-                g.histogram_words,
-                g.histogram.unwrap_or_else(|| Histogram2D::new(o.bins)),
-            )?;
+            let words = g
+                .histogram_words
+                .unwrap_or_else(|| vec![0; 12 * o.bins[0] * o.bins[1]]);
+            hist = reduce_histogram(r, words, o.bins)?;
             slabs = g.slabs;
             if let Some(a) = atoms.as_mut() {
                 if dist {
@@ -639,9 +618,7 @@ pub fn stream_histogram_reduced(
             times.passes += 1;
             times.histogram = tp.elapsed().as_secs_f64() - atom_s;
             times.atoms = atom_s;
-            let words = h.words();
-            let whole = super::gpu::decode_histogram(&words, o.bins);
-            hist = reduce_histogram(r, Some(words), whole)?;
+            hist = reduce_histogram(r, h.words(), o.bins)?;
             if let Some(a) = atoms.as_mut() {
                 if dist {
                     pipelined_summary(r, a, first, local_voxels, &sampled)?;
