@@ -21,7 +21,7 @@ use crate::features::stream::{
     stream_histogram_reduced, to_f32, Local, Reduce, StreamOptions, Streamed, Timed, SPLIT_LAYERS,
 };
 use crate::features::{
-    compute_features_f64, find_atoms, Atom, FeatureError, Histogram2D, Normalization,
+    compute_features_f64, find_atoms, Atom, FeatureError, Features64, Histogram2D, Normalization,
 };
 use crate::gmm::gpu::{GpuEm, GpuEmData, PassComponent, MAX_GPU_COMPONENTS};
 use crate::gmm::model::{FeatureSpace, FitInfo, Model};
@@ -268,6 +268,48 @@ pub fn prepare<'c>(
             })
         }
     }
+}
+
+/// [`Prepared`] features of a space computed elsewhere in f64 (a two-variable space,
+/// [`crate::features::pair`]) on a grid of `spacing` named `source`: the histogram in the
+/// exact fixed point of the GPU kernel, the host copy rounded once to float32 and, on the
+/// GPU, the valid voxels' features uploaded for voxel EM and the log-likelihood.
+///
+/// # Errors
+/// GPU failures; no valid voxel.
+pub fn prepare_from_features<'c>(
+    ctx: Option<&'c Context>,
+    f: Features64,
+    spacing: [f64; 3],
+    source: &str,
+    bins: [usize; 2],
+) -> Result<Prepared<'c>> {
+    let t = Instant::now();
+    let hist = f.fixed_histogram(bins);
+    let host: Vec<[f32; 2]> = f.data.iter().map(|x| [x[0] as f32, x[1] as f32]).collect();
+    let mut p = Prepared {
+        norm: f.norm,
+        hist,
+        host,
+        gpu: None,
+        ctx,
+        seconds: 0.0,
+        gpu_ms: 0.0,
+        chunk_voxels: 0,
+        valid: f.valid,
+        gpu_valid: None,
+    };
+    if let Some(c) = ctx {
+        let g = GpuFeatures::from_points_on(c, (f.dims, spacing, source), p.norm, &p.points())?;
+        p.chunk_voxels = SPLIT_LAYERS * f.dims[0] * f.dims[1];
+        if p.valid.is_some() {
+            p.gpu_valid = Some(g);
+        } else {
+            p.gpu = Some(g);
+        }
+    }
+    p.seconds = t.elapsed().as_secs_f64();
+    Ok(p)
 }
 
 /// Share of the voxels an exact feature vector must hold to become an [`Atom`] of grouped EM.
@@ -779,11 +821,7 @@ fn finish_core(
         voxels_masked: Some(d.masked),
         extra,
     };
-    let fs = FeatureSpace {
-        axes: [axes[0].to_string(), axes[1].to_string()],
-        value_range: [prep.norm.vmin, prep.norm.vmax],
-        gradient_max: prep.norm.gmax,
-    };
+    let fs = FeatureSpace::of(axes, &prep.norm);
     let mut model = Model::from_mixture(mix, fs, Some(info));
     // Keep the user's colours, opacities, names and visibility of the components a
     // multi-round fit started from.

@@ -152,18 +152,21 @@ pub fn histogram_picture(
     title: &str,
     ellipses: &[Ellipse],
 ) -> Canvas {
-    histogram_picture_of(h, norm, title, ellipses, "value")
+    histogram_picture_of(h, norm, title, ellipses, ["value", "gradient_magnitude"])
 }
 
-/// [`histogram_picture`] of a feature space whose x axis is the quantity `x` (`value`, or a
-/// derived quantity such as `q-criterion:velocity`); the y axis is its gradient magnitude.
+/// [`histogram_picture`] of a feature space with the model file's axis names `axes`: x is
+/// `value` or another quantity (`q-criterion:velocity`, `value:B.nii.gz`); y is the gradient
+/// magnitude of x, or in a two-variable space (`norm.y_range` set) a second quantity, whose
+/// ticks are then its raw values.
 pub fn histogram_picture_of(
     h: &Histogram2D,
     norm: &Normalization,
     title: &str,
     ellipses: &[Ellipse],
-    x: &str,
+    axes: [&str; 2],
 ) -> Canvas {
+    let x = axes[0];
     let [bx, by] = h.bins;
     // Each bin is at least 1 pixel; small histograms are magnified to ~512 px.
     let sx = (512 / bx).max(1);
@@ -225,7 +228,10 @@ pub fn histogram_picture_of(
         );
         let y = (top + ph) as f64 - t * ph as f64;
         c.line(left as f64 - 6.0, y, left as f64 - 1.0, y, black, 1);
-        let g = fmt_num(t * norm.gmax);
+        let g = fmt_num(match norm.y_range {
+            Some((lo, hi)) => lo + t * (hi - lo),
+            None => t * norm.gmax,
+        });
         c.text(
             left as i64 - 8 - Canvas::text_width(&g, 1),
             y as i64 - 4,
@@ -244,8 +250,13 @@ pub fn histogram_picture_of(
         1,
     );
     let short = x.split(':').next().unwrap_or(x);
-    c.text(4, 8, &format!("|grad {short}'|"), black, 1);
-    c.text(4, 20, "per unit length", black, 1);
+    if norm.y_range.is_some() {
+        c.text(4, 8, axes[1], black, 1);
+        c.text(4, 20, "(raw units)", black, 1);
+    } else {
+        c.text(4, 8, &format!("|grad {short}'|"), black, 1);
+        c.text(4, 20, "per unit length", black, 1);
+    }
     c.text(
         (left + pw / 2) as i64 - Canvas::text_width(title, 1) / 2,
         14,

@@ -253,60 +253,117 @@ impl RawArgs {
 /// The axes of the feature space (docs/features.md#axis-specifications).
 #[derive(Args, Debug, Clone, Default)]
 pub struct AxisArgs {
-    /// The x axis: `value` (the volume's values, the default) or a quantity of a 3-vector
-    /// field of the input (legacy VTK `VECTORS`): `magnitude`, `vorticity`, `q-criterion` or
-    /// `lambda2`, optionally naming the field (`q-criterion:velocity`). With `--model`, the
-    /// model's axis is used unless given.
+    /// The x axis: `value` (the volume's values, the default), `value:SRC` (the values of
+    /// another file on the same grid, or of the input's field SRC, e.g. a VTK `SCALARS`
+    /// name), or a quantity of a 3-vector field of the input (legacy VTK `VECTORS`):
+    /// `magnitude`, `vorticity`, `q-criterion` or `lambda2`, optionally naming the field
+    /// (`q-criterion:velocity`). With `--model`, the model's axis is used unless given.
     #[arg(long = "x", value_name = "SPEC")]
     pub x: Option<String>,
-    /// The y axis: `gradient`, the gradient magnitude of the x axis's quantity (the default
-    /// and, for now, the only choice).
+    /// The y axis: `gradient` (the gradient magnitude of the x axis's quantity, the
+    /// default), or any x SPEC for a two-variable space (`--y value:B.nii.gz`,
+    /// `--y magnitude:velocity`). With `--model`, the model's axis is used unless given.
     #[arg(long = "y", value_name = "SPEC")]
     pub y: Option<String>,
 }
 
-/// The x axis of a feature space.
+/// A scalar quantity on the input's grid: an axis of a feature space.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum XAxis {
     /// The volume's own values.
     Value,
+    /// The values of another file on the same grid, or of a named field of the input (the
+    /// source as given: an existing file's path, else a field name).
+    Other(String),
     /// A quantity of a vector field of the input: the quantity and the field (`None`: the
     /// file's first `VECTORS`).
     Flow(FlowQuantity, Option<String>),
 }
 
+/// The y axis of a feature space.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum YAxis {
+    /// The gradient magnitude of the x axis's quantity.
+    Gradient,
+    /// A second quantity: a two-variable space.
+    Of(XAxis),
+}
+
+/// The model file's name of the gradient axis.
+const GRADIENT_NAME: &str = "gradient_magnitude";
+
 impl XAxis {
-    /// Parses an x SPEC.
+    /// Parses a SPEC (`flag` names the flag in messages).
     ///
     /// # Errors
-    /// Unknown quantities, and two-variable specs (`value:FILE`) that voxmix does not build yet.
-    pub fn parse(s: &str) -> Result<XAxis> {
+    /// Unknown quantities.
+    pub fn parse_for(s: &str, flag: &str) -> Result<XAxis> {
         let (q, src) = match s.split_once(':') {
-            Some((q, f)) => (q.trim(), Some(f.trim())),
+            Some((q, f)) => (q.trim(), Some(f.trim()).filter(|f| !f.is_empty())),
             None => (s.trim(), None),
         };
         if q == "value" {
-            return match src {
-                None | Some("") => Ok(XAxis::Value),
-                Some(f) => bail!(
-                    "--x value:{f}: axes from another file are not supported yet; the x axis is the input's values or a flow quantity of its VECTORS"
-                ),
-            };
+            return Ok(match src {
+                None => XAxis::Value,
+                Some(f) => XAxis::Other(f.to_string()),
+            });
         }
         let Some(fq) = FlowQuantity::from_name(q) else {
             bail!(
-                "--x: unknown quantity `{q}`; use value, {}",
+                "{flag}: unknown quantity `{q}`; use value, value:FILE, {}{}",
                 FlowQuantity::ALL
                     .iter()
                     .map(|q| q.name())
                     .collect::<Vec<_>>()
-                    .join(", ")
+                    .join(", "),
+                if flag == "--y" { " or gradient" } else { "" }
             );
         };
-        Ok(XAxis::Flow(
-            fq,
-            src.filter(|f| !f.is_empty()).map(str::to_string),
-        ))
+        Ok(XAxis::Flow(fq, src.map(str::to_string)))
+    }
+
+    /// Parses an x SPEC.
+    ///
+    /// # Errors
+    /// Unknown quantities.
+    pub fn parse(s: &str) -> Result<XAxis> {
+        Self::parse_for(s, "--x")
+    }
+
+    /// How this quantity is normalized as the y axis of a two-variable space: magnitudes
+    /// (vector magnitude, vorticity) keep their zero.
+    pub fn scale(&self) -> voxmix::features::pair::AxisScale {
+        use voxmix::features::pair::AxisScale;
+        match self {
+            XAxis::Flow(FlowQuantity::Magnitude | FlowQuantity::Vorticity, _) => {
+                AxisScale::Magnitude
+            }
+            _ => AxisScale::MinMax,
+        }
+    }
+}
+
+impl YAxis {
+    /// Parses a y SPEC.
+    ///
+    /// # Errors
+    /// Unknown quantities.
+    pub fn parse(s: &str) -> Result<YAxis> {
+        let t = s.trim();
+        if t == "gradient" || t == GRADIENT_NAME {
+            return Ok(YAxis::Gradient);
+        }
+        Ok(YAxis::Of(XAxis::parse_for(t, "--y")?))
+    }
+}
+
+/// Two axes name the same quantity (a source left out matches any field name).
+fn same_axis(a: &XAxis, b: &XAxis) -> bool {
+    match (a, b) {
+        (XAxis::Value, XAxis::Value) => true,
+        (XAxis::Other(f), XAxis::Other(g)) => f == g,
+        (XAxis::Flow(q, f), XAxis::Flow(r, g)) => q == r && (f.is_none() || g.is_none() || f == g),
+        _ => false,
     }
 }
 
@@ -315,16 +372,8 @@ impl AxisArgs {
     /// `value`; a flag that disagrees with the model is an error naming both.
     ///
     /// # Errors
-    /// Bad specs, a y axis other than `gradient`, a flag that contradicts the model.
+    /// Bad specs, a flag that contradicts the model.
     pub fn resolve(&self, model_axes: Option<&[String; 2]>) -> Result<XAxis> {
-        if let Some(y) = &self.y {
-            let y = y.trim();
-            if y != "gradient" && y != "gradient_magnitude" {
-                bail!(
-                    "--y {y}: only `gradient` (the gradient magnitude of the x axis's quantity) is supported yet; two-variable spaces are not built"
-                );
-            }
-        }
         let from_model = match model_axes {
             Some(a) => Some(XAxis::parse(&a[0]).map_err(|e| {
                 anyhow::anyhow!("the model's x axis `{}` is not one voxmix reads: {e}", a[0])
@@ -342,26 +391,99 @@ impl AxisArgs {
             (None, None) => Ok(XAxis::Value),
         }
     }
+
+    /// The y axis from the flags, else the model's (`axes[1]`), else `gradient`; a flag that
+    /// disagrees with the model is an error naming both.
+    ///
+    /// # Errors
+    /// Bad specs, a flag that contradicts the model.
+    pub fn resolve_y(&self, model_axes: Option<&[String; 2]>) -> Result<YAxis> {
+        let from_model = match model_axes {
+            Some(a) => Some(YAxis::parse(&a[1]).map_err(|e| {
+                anyhow::anyhow!("the model's y axis `{}` is not one voxmix reads: {e}", a[1])
+            })?),
+            None => None,
+        };
+        let same = |a: &YAxis, b: &YAxis| match (a, b) {
+            (YAxis::Gradient, YAxis::Gradient) => true,
+            (YAxis::Of(p), YAxis::Of(q)) => same_axis(p, q),
+            _ => false,
+        };
+        match (self.y.as_deref().map(YAxis::parse).transpose()?, from_model) {
+            (Some(y), Some(m)) if !same(&y, &m) => bail!(
+                "--y {} contradicts the model, which was fitted on `{}`; leave --y out to use the model's axis",
+                self.y.as_deref().unwrap_or_default(),
+                model_axes.map(|a| a[1].as_str()).unwrap_or_default()
+            ),
+            (Some(y), _) => Ok(y),
+            (None, Some(m)) => Ok(m),
+            (None, None) => Ok(YAxis::Gradient),
+        }
+    }
 }
 
-/// Two x axes name the same quantity (a field left out matches any field name).
-fn same_axis(a: &XAxis, b: &XAxis) -> bool {
-    match (a, b) {
-        (XAxis::Value, XAxis::Value) => true,
-        (XAxis::Flow(q, f), XAxis::Flow(r, g)) => q == r && (f.is_none() || g.is_none() || f == g),
-        _ => false,
+/// The inputs of a two-variable space: the x and y volumes on one grid, the y axis's
+/// scale and the model file's axis names.
+pub struct PairInput {
+    /// The x axis's quantity.
+    pub x: Volume,
+    /// The y axis's quantity.
+    pub y: Volume,
+    /// How y is normalized.
+    pub y_scale: voxmix::features::pair::AxisScale,
+    /// Axis names for the model file.
+    pub names: [String; 2],
+}
+
+impl PairInput {
+    /// The pair features, normalized by `norm` (a model's feature space) or by the volumes.
+    ///
+    /// # Errors
+    /// Different grids, constant axes, bad ranges.
+    pub fn features(
+        &self,
+        norm: Option<&voxmix::features::Normalization>,
+    ) -> Result<voxmix::features::Features64> {
+        Ok(voxmix::features::pair::compute_pair_f64(
+            &self.x,
+            &self.y,
+            norm.map(|n| (n.vmin, n.vmax)),
+            norm.and_then(|n| n.y_range),
+            self.y_scale,
+        )?)
     }
 }
 
 impl VolumeArgs {
-    /// The scalar volume of the x axis and the model file's axis names: the file's values, or
-    /// the flow quantity of its vector field (computed in f64).
+    /// The scalar volume of an axis and its model file name: the file's values, another
+    /// file's or field's values, or the flow quantity of its vector field (computed in f64).
     ///
     /// # Errors
-    /// Reader errors; a file without the vector field.
-    pub fn open_axis(&self, x: &XAxis) -> Result<(Volume, [String; 2])> {
+    /// Reader errors; a file without the field.
+    pub fn open_quantity(&self, x: &XAxis) -> Result<(Volume, String)> {
         match x {
-            XAxis::Value => Ok((self.open()?, ["value".into(), "gradient_magnitude".into()])),
+            XAxis::Value => Ok((self.open()?, "value".into())),
+            XAxis::Other(src) => {
+                let mut o = self.options()?;
+                let path = std::path::Path::new(src);
+                let vol = if path.exists() {
+                    o.field = None;
+                    volume::open(path, &o)?
+                } else {
+                    if !volume::probe(&self.volume, &self.options()?)
+                        .map(|h| h.field.is_some())
+                        .unwrap_or(false)
+                    {
+                        bail!(
+                            "value:{src}: no such file, and {} has no named fields to read `{src}` from; give the path of a volume on the same grid",
+                            self.volume.display()
+                        );
+                    }
+                    o.field = Some(src.clone());
+                    volume::open(&self.volume, &o)?
+                };
+                Ok((vol, format!("value:{src}")))
+            }
             XAxis::Flow(q, field) => {
                 let mut o = self.options()?;
                 if field.is_some() {
@@ -373,11 +495,34 @@ impl VolumeArgs {
                 if let Some(m) = &o.mask {
                     volume::apply_mask(&mut vol, &volume::open_mask(m, &o)?)?;
                 }
-                Ok((
-                    vol,
-                    [format!("{}:{name}", q.name()), "gradient_magnitude".into()],
-                ))
+                Ok((vol, format!("{}:{name}", q.name())))
             }
         }
+    }
+
+    /// The scalar volume of the x axis of a value × gradient space and the model file's
+    /// axis names.
+    ///
+    /// # Errors
+    /// Reader errors; a file without the vector field.
+    pub fn open_axis(&self, x: &XAxis) -> Result<(Volume, [String; 2])> {
+        let (vol, name) = self.open_quantity(x)?;
+        Ok((vol, [name, GRADIENT_NAME.into()]))
+    }
+
+    /// The two volumes of a two-variable space.
+    ///
+    /// # Errors
+    /// Reader errors; volumes on different grids (naming both files).
+    pub fn open_pair(&self, x: &XAxis, y: &XAxis) -> Result<PairInput> {
+        let (xv, xn) = self.open_quantity(x)?;
+        let (yv, yn) = self.open_quantity(y)?;
+        voxmix::features::pair::check_same_grid(&xv, &yv)?;
+        Ok(PairInput {
+            x: xv,
+            y: yv,
+            y_scale: y.scale(),
+            names: [xn, yn],
+        })
     }
 }

@@ -258,11 +258,7 @@ pub(crate) fn render(cli: &Global, a: &RenderArgs, comm: &dyn Comm) -> Result<()
         }
     };
     let fs = model.feature_space.clone();
-    let norm = voxmix::features::Normalization {
-        vmin: fs.value_range[0],
-        vmax: fs.value_range[1],
-        gmax: fs.gradient_max,
-    };
+    let norm = fs.normalization();
     if let (Some(rule), true) = (a.opacity, a.model.is_some()) {
         let o = StreamOptions {
             value_range: Some((norm.vmin, norm.vmax)),

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Context as _, Result};
 use clap::Args;
 
-use super::args::{AxisArgs, EmArgs, VolumeArgs, XAxis};
+use super::args::{AxisArgs, EmArgs, VolumeArgs, XAxis, YAxis};
 use std::time::Instant;
 
 use crate::app::common::{
@@ -254,10 +254,13 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
         _ => None,
     };
     let x = a.axes.resolve(add_axes.as_ref())?;
-    // Histogram fits of the volume's values stream it in slabs; a mask file or a derived
-    // quantity needs the whole volume in core.
-    let can_stream =
-        spec.method == fitting::Method::Histogram && opts.mask.is_none() && x == XAxis::Value;
+    let y = a.axes.resolve_y(add_axes.as_ref())?;
+    // Histogram fits of the volume's values stream it in slabs; a mask file, a derived
+    // quantity or a two-variable space needs the whole volume in core.
+    let can_stream = spec.method == fitting::Method::Histogram
+        && opts.mask.is_none()
+        && x == XAxis::Value
+        && y == YAxis::Gradient;
     let streamed = can_stream
         && match a.read {
             ReadArg::Streamed => true,
@@ -279,24 +282,35 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
         (out, st.hist, st.norm, src.kind(), grid)
     } else {
         let tr = Instant::now();
-        let vol = if x == XAxis::Value {
-            volume::open(&a.vol.volume, &opts)?
+        let (prep, grid, read_s) = if let YAxis::Of(yq) = &y {
+            let pair = a.vol.open_pair(&x, yq)?;
+            let read_s = tr.elapsed().as_secs_f64();
+            axes.clone_from(&pair.names);
+            let grid = (pair.x.dims, pair.x.spacing);
+            let f = pair.features(None)?;
+            let source = pair.x.source.clone();
+            drop(pair);
+            let prep = fitting::prepare_from_features(ctx.as_ref(), f, grid.1, &source, bins)?;
+            (prep, grid, read_s)
         } else {
-            let (v, names) = a.vol.open_axis(&x)?;
-            axes = names;
-            v
+            let vol = if x == XAxis::Value {
+                volume::open(&a.vol.volume, &opts)?
+            } else {
+                let (v, names) = a.vol.open_axis(&x)?;
+                axes = names;
+                v
+            };
+            let read_s = tr.elapsed().as_secs_f64();
+            let prep = fitting::prepare(
+                ctx.as_ref(),
+                &vol,
+                &PrepareOptions {
+                    bins,
+                    ..Default::default()
+                },
+            )?;
+            (prep, (vol.dims, vol.spacing), read_s)
         };
-        let read_s = tr.elapsed().as_secs_f64();
-        let prep = fitting::prepare(
-            ctx.as_ref(),
-            &vol,
-            &PrepareOptions {
-                bins,
-                ..Default::default()
-            },
-        )?;
-        let grid = (vol.dims, vol.spacing);
-        drop(vol);
         let mut out = fit_prepared(&prep, &spec, [&axes[0], &axes[1]])?;
         out.times.read = read_s;
         (out, prep.hist.clone(), prep.norm, "loaded in core", grid)
@@ -422,7 +436,7 @@ pub(crate) fn write_fit(
             &picture_data.1,
             &name,
             &voxmix::plot::model_ellipses(&out.model, &picture_data.1),
-            &axes[0],
+            [&axes[0], &axes[1]],
         );
         write_png(&pic, p)?;
     }
@@ -523,10 +537,21 @@ pub(crate) fn fit_default(
     axes: [&str; 2],
 ) -> Result<Model> {
     let prep = fitting::prepare(Some(ctx), vol, &PrepareOptions::default())?;
+    fit_default_prepared(&prep, (vol.dims, vol.spacing), k, opacity, axes)
+}
+
+/// [`fit_default`] on prepared features of a (dims, spacing) grid.
+pub(crate) fn fit_default_prepared(
+    prep: &fitting::Prepared<'_>,
+    grid: ([usize; 3], [f64; 3]),
+    k: Option<usize>,
+    opacity: OpacityArg,
+    axes: [&str; 2],
+) -> Result<Model> {
     let spec = default_spec(k)?;
-    let out = fit_prepared(&prep, &spec, axes);
+    let out = fit_prepared(prep, &spec, axes);
     let mut out = out?;
-    apply_opacity(&mut out.model, &prep.hist, vol, opacity);
+    apply_opacity_grid(&mut out.model, &prep.hist, grid.0, grid.1, opacity);
     eprintln!(
         "voxmix: fitted k = {} (log-likelihood {:.5} nats/voxel)",
         out.model.components.len(),

@@ -6,7 +6,7 @@ use std::time::Instant;
 use anyhow::{Context as _, Result};
 use clap::Args;
 
-use super::args::{parse_bins, AxisArgs, VolumeArgs};
+use super::args::{parse_bins, AxisArgs, VolumeArgs, YAxis};
 use crate::app::common::{finish_gpu, gpu_context, write_png, DeviceChoice, Global};
 use voxmix::features::{self, Histogram2D, Normalization};
 use voxmix::volume::Volume;
@@ -79,12 +79,30 @@ pub(crate) fn run(cli: &Global, a: &HistogramArgs) -> Result<()> {
         .as_deref()
         .map(voxmix::gmm::model::Model::load)
         .transpose()?;
-    let x = a
-        .axes
-        .resolve(model.as_ref().map(|m| &m.feature_space.axes))?;
-    let (vol, axes) = a.vol.open_axis(&x)?;
-    let cpu = a.cpu || cli.device_choice()? == DeviceChoice::Cpu;
-    let (h, norm, secs) = volume_histogram(cli, &vol, bins, cpu)?;
+    let model_axes = model.as_ref().map(|m| &m.feature_space.axes);
+    let x = a.axes.resolve(model_axes)?;
+    let y = a.axes.resolve_y(model_axes)?;
+    let (voxels, axes, (h, norm, secs)) = match &y {
+        YAxis::Gradient => {
+            let (vol, axes) = a.vol.open_axis(&x)?;
+            let cpu = a.cpu || cli.device_choice()? == DeviceChoice::Cpu;
+            (vol.len(), axes, volume_histogram(cli, &vol, bins, cpu)?)
+        }
+        YAxis::Of(yq) => {
+            // The pair features are formed on the host in f64 (docs/features.md); with a
+            // model, in its normalization, so the histogram is the one it was fitted on.
+            let pair = a.vol.open_pair(&x, yq)?;
+            let t = Instant::now();
+            let model_norm = model.as_ref().map(|m| m.feature_space.normalization());
+            let f = pair.features(model_norm.as_ref())?;
+            let h = f.fixed_histogram(bins);
+            (
+                pair.x.len(),
+                pair.names.clone(),
+                (h, f.norm, t.elapsed().as_secs_f64()),
+            )
+        }
+    };
     let name = a
         .vol
         .volume
@@ -95,21 +113,25 @@ pub(crate) fn run(cli: &Global, a: &HistogramArgs) -> Result<()> {
         Some(m) => voxmix::plot::model_ellipses(m, &norm),
         None => Vec::new(),
     };
-    let pic = voxmix::plot::histogram_picture_of(&h, &norm, &name, &ellipses, &axes[0]);
+    let pic = voxmix::plot::histogram_picture_of(&h, &norm, &name, &ellipses, [&axes[0], &axes[1]]);
     write_png(&pic, &a.output)?;
     if let Some(j) = &a.json {
         let doc = serde_json::json!({"normalization": norm, "histogram": h});
         voxmix::io::write_atomic(j, serde_json::to_string(&doc)?.as_bytes())
             .with_context(|| format!("writing {}", j.display()))?;
     }
+    let y_text = match norm.y_range {
+        Some((lo, hi)) => format!("{} [{lo}, {hi}]", axes[1]),
+        None => format!("max |grad| {:.4} per unit length", norm.gmax),
+    };
     println!(
-        "{}: {} voxels, {} [{}, {}], max |grad| {:.4} per unit length, {}x{} bins, {:.3} s -> {}",
+        "{}: {} voxels, {} [{}, {}], {}, {}x{} bins, {:.3} s -> {}",
         name,
-        vol.len(),
+        voxels,
         axes[0],
         norm.vmin,
         norm.vmax,
-        norm.gmax,
+        y_text,
         bins[0],
         bins[1],
         secs,

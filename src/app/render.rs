@@ -6,7 +6,7 @@ use std::time::Instant;
 use anyhow::{bail, Context as _, Result};
 use clap::{Args, ValueEnum};
 
-use super::args::{AxisArgs, VolumeArgs, XAxis};
+use super::args::{AxisArgs, VolumeArgs, XAxis, YAxis};
 use super::fit::{
     apply_opacity, apply_opacity_grid, fit_default, fit_default_streamed, OpacityArg,
 };
@@ -205,9 +205,16 @@ pub(crate) fn run(cli: &Global, a: &RenderArgs) -> Result<()> {
     let header = voxmix::volume::probe(&a.vol.volume, &opts)?;
     let screen = [a.width.unwrap_or(512), a.height.unwrap_or(512)];
     let given = a.model.as_deref().map(Model::load).transpose()?;
-    let x = a
-        .axes
-        .resolve(given.as_ref().map(|m| &m.feature_space.axes))?;
+    let model_axes = given.as_ref().map(|m| &m.feature_space.axes);
+    let x = a.axes.resolve(model_axes)?;
+    let y = a.axes.resolve_y(model_axes)?;
+    if let YAxis::Of(yq) = &y {
+        if a.lod.as_deref().is_some_and(|l| l != "auto") {
+            bail!("--lod: a two-variable space is formed in core; render it without --lod");
+        }
+        let (model, job) = pair_job(&ctx, a, given, &x, yq, format)?;
+        return render_frames(&ctx, a, &model, job);
+    }
     let factor = if x == XAxis::Value {
         lod_choice(&ctx, &header, format, a.lod.as_deref(), screen)?
     } else if a.lod.as_deref().is_some_and(|l| l != "auto") {
@@ -216,7 +223,7 @@ pub(crate) fn run(cli: &Global, a: &RenderArgs) -> Result<()> {
         None
     };
     let mut given = given;
-    let (model, mut job) = match factor {
+    let (model, job) = match factor {
         None => {
             let (vol, axes) = match &x {
                 XAxis::Value => (a.vol.open()?, ["value".into(), "gradient_magnitude".into()]),
@@ -292,11 +299,7 @@ pub(crate) fn run(cli: &Global, a: &RenderArgs) -> Result<()> {
                 )?,
             };
             let fs = &model.feature_space;
-            let norm = voxmix::features::Normalization {
-                vmin: fs.value_range[0],
-                vmax: fs.value_range[1],
-                gmax: fs.gradient_max,
-            };
+            let norm = fs.normalization();
             let pb = indicatif::ProgressBar::new(dims[2] as u64);
             pb.set_style(
                 indicatif::ProgressStyle::with_template(
@@ -334,7 +337,68 @@ pub(crate) fn run(cli: &Global, a: &RenderArgs) -> Result<()> {
             (model, RenderJob::from_scene(&ctx, lod.scene))
         }
     };
-    let etfs = voxmix::tf::etfs_from_model(&model)?;
+    render_frames(&ctx, a, &model, job)
+}
+
+/// The model (given, or fitted now) and the render job of a two-variable space: the pair
+/// features in the model's normalization, formed on the host and uploaded as the feature
+/// image.
+fn pair_job<'c>(
+    ctx: &'c voxmix::gpu::Context,
+    a: &RenderArgs,
+    given: Option<Model>,
+    x: &XAxis,
+    y: &XAxis,
+    format: Format,
+) -> Result<(Model, RenderJob<'c>)> {
+    let pair = a.vol.open_pair(x, y)?;
+    let grid = (pair.x.dims, pair.x.spacing);
+    let mut model = match given {
+        Some(m) => m,
+        None => {
+            let f = pair.features(None)?;
+            let prep = voxmix::fitting::prepare_from_features(
+                Some(ctx),
+                f,
+                grid.1,
+                &pair.x.source,
+                [256, 256],
+            )?;
+            let names = [pair.names[0].as_str(), pair.names[1].as_str()];
+            super::fit::fit_default_prepared(
+                &prep,
+                grid,
+                a.k,
+                a.opacity.unwrap_or(OpacityArg::Auto),
+                names,
+            )?
+        }
+    };
+    let norm = model.feature_space.normalization();
+    let f = pair.features(Some(&norm))?;
+    if let (Some(rule), true) = (a.opacity, a.model.is_some()) {
+        apply_opacity_grid(
+            &mut model,
+            &f.fixed_histogram([256, 256]),
+            grid.0,
+            grid.1,
+            rule,
+        );
+    }
+    let texels = voxmix::features::pair::texels(&f);
+    drop(f);
+    let job = RenderJob::from_texels(ctx, grid.0, grid.1, &texels, format)?;
+    Ok((model, job))
+}
+
+/// Renders the frames of the flags (one image, or the --orbit ring) and reports them.
+fn render_frames(
+    ctx: &voxmix::gpu::Context,
+    a: &RenderArgs,
+    model: &Model,
+    mut job: RenderJob<'_>,
+) -> Result<()> {
+    let etfs = voxmix::tf::etfs_from_model(model)?;
     let t = Instant::now();
     {
         let (mut st, cams) = frame_settings(a, job.scene.extent)?;
@@ -377,7 +441,7 @@ pub(crate) fn run(cli: &Global, a: &RenderArgs) -> Result<()> {
             );
         }
     }
-    finish_gpu(&ctx)
+    finish_gpu(ctx)
 }
 
 /// The frame settings of the flags and the cameras to render (one, or the --orbit ring;

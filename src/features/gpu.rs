@@ -108,10 +108,23 @@ impl GpuFeatures {
         norm: Normalization,
         points: &[[f32; 2]],
     ) -> Result<Self, FeatureError> {
+        Self::from_points_on(ctx, (vol.dims, vol.spacing, &vol.source), norm, points)
+    }
+
+    /// [`GpuFeatures::from_points`] on a grid given by (dims, spacing, source name).
+    ///
+    /// # Errors
+    /// GPU failures; an empty point set.
+    pub fn from_points_on(
+        ctx: &Context,
+        grid: ([usize; 3], [f64; 3], &str),
+        norm: Normalization,
+        points: &[[f32; 2]],
+    ) -> Result<Self, FeatureError> {
+        let (dims, spacing, source) = grid;
         if points.is_empty() {
             return Err(FeatureError::TooLarge(format!(
-                "{}: every voxel is missing (NaN/Inf or outside the mask); nothing to fit",
-                vol.source
+                "{source}: every voxel is missing (NaN/Inf or outside the mask); nothing to fit"
             )));
         }
         let info = ctx.info();
@@ -133,8 +146,8 @@ impl GpuFeatures {
             });
         }
         Ok(Self {
-            dims: vol.dims,
-            spacing: vol.spacing,
+            dims,
+            spacing,
             norm,
             slabs: chunks.len(),
             chunks,
@@ -541,6 +554,7 @@ fn run(
         vmin: lo,
         vmax: hi,
         gmax,
+        y_range: None,
     };
     let g_scale = norm.gradient_scale();
     if opts.bins.is_none() && image_format.is_none() && on_slab.is_none() && !opts.keep_features {

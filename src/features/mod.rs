@@ -21,6 +21,7 @@
 pub mod flow;
 pub mod gpu;
 pub mod histogram;
+pub mod pair;
 pub mod stream;
 
 pub use histogram::{find_atoms, Atom, Histogram2D};
@@ -39,6 +40,9 @@ pub enum FeatureError {
     /// A given value range is unusable.
     #[error("{file}: value range [{lo}, {hi}] is empty or not finite; pass vmin < vmax")]
     BadRange { file: String, lo: f64, hi: f64 },
+    /// The two volumes of a two-variable space are on different grids.
+    #[error("{x} and {y}: a two-variable feature space needs both on one grid, but they have {what}; resample one onto the other's grid")]
+    GridMismatch { x: String, y: String, what: String },
     /// GPU failure.
     #[error(transparent)]
     Gpu(#[from] crate::gpu::GpuError),
@@ -62,6 +66,10 @@ pub struct Normalization {
     pub vmax: f64,
     /// max |∇value'| (per unit length, docs/formats.md#length-unit) mapped to gradient' = 1; 0 for flat data.
     pub gmax: f64,
+    /// Two-variable spaces ([`pair`]): the raw range of the y axis's quantity mapped to
+    /// y' = 0 and 1 (`gmax` is then 0); `None` when y is the gradient magnitude of x.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub y_range: Option<(f64, f64)>,
 }
 
 impl Normalization {
@@ -201,6 +209,7 @@ pub fn compute_features_f64(
         vmin: lo,
         vmax: hi,
         gmax,
+        y_range: None,
     };
     let data = scale_features(&vals, &grad, &norm);
     Ok(Features64 {

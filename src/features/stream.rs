@@ -599,6 +599,7 @@ pub fn stream_histogram_reduced(
                 vmin: lo,
                 vmax: hi,
                 gmax,
+                y_range: None,
             };
             let tp = Instant::now();
             let mut h = FixedHistogram::new(o.bins);

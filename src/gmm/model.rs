@@ -19,6 +19,10 @@ pub struct FeatureSpace {
     pub value_range: [f64; 2],
     /// max |∇ value'| (per unit length, docs/formats.md#length-unit) that maps to gradient' = 1.
     pub gradient_max: f64,
+    /// Two-variable spaces (docs/features.md#two-variable-spaces): the raw range of the y
+    /// axis's quantity mapped to y' = 0 and 1; absent when y is the gradient magnitude of x.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub y_range: Option<[f64; 2]>,
 }
 
 /// One mixture component and its ETF.
@@ -178,6 +182,27 @@ impl FeatureSpace {
             axes: ["value".into(), "gradient_magnitude".into()],
             value_range,
             gradient_max,
+            y_range: None,
+        }
+    }
+
+    /// The feature space of `norm` with axes named `axes`.
+    pub fn of(axes: [&str; 2], norm: &crate::features::Normalization) -> Self {
+        Self {
+            axes: [axes[0].to_string(), axes[1].to_string()],
+            value_range: [norm.vmin, norm.vmax],
+            gradient_max: norm.gmax,
+            y_range: norm.y_range.map(|(a, b)| [a, b]),
+        }
+    }
+
+    /// The normalization this feature space was built with.
+    pub fn normalization(&self) -> crate::features::Normalization {
+        crate::features::Normalization {
+            vmin: self.value_range[0],
+            vmax: self.value_range[1],
+            gmax: self.gradient_max,
+            y_range: self.y_range.map(|r| (r[0], r[1])),
         }
     }
 }
@@ -297,6 +322,14 @@ impl Model {
                 "feature_space.gradient_max".into(),
                 format!("is {}; need a finite value ≥ 0", fs.gradient_max),
             );
+        }
+        if let Some(r) = fs.y_range {
+            if !(r.iter().all(|v| v.is_finite()) && r[0] < r[1]) {
+                return err(
+                    "feature_space.y_range".into(),
+                    format!("is {r:?}; need finite [ymin, ymax] with ymin < ymax"),
+                );
+            }
         }
         if self.components.is_empty() {
             return err(

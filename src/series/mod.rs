@@ -476,6 +476,7 @@ pub fn shared_normalization(
         vmin: lo,
         vmax: hi,
         gmax,
+        y_range: None,
     })
 }
 

@@ -374,11 +374,7 @@ mod tests {
     fn feature_space_mismatch_is_named() {
         let s = session();
         let fs = &s.model.feature_space;
-        let same = Normalization {
-            vmin: fs.value_range[0],
-            vmax: fs.value_range[1],
-            gmax: fs.gradient_max,
-        };
+        let same = fs.normalization();
         assert!(s.check_feature_space(&same, Path::new("s.json")).is_ok());
         let other = Normalization {
             vmax: 4095.0,

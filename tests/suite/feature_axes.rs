@@ -274,11 +274,11 @@ fn fit_render_histogram_on_q_criterion() {
     );
     fails_with(
         &run(&["fit", CAROTID, "--y", "value:other.nii"]),
-        "only `gradient`",
+        "other.nii",
     );
     fails_with(
-        &run(&["fit", CAROTID, "--x", "value:other.nii"]),
-        "not supported yet",
+        &run(&["fit", CAROTID, "--y", "bogus"]),
+        "unknown quantity `bogus`",
     );
     fails_with(
         &run(&["fit", CAROTID, "--x", "vorticity:nope"]),

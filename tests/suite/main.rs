@@ -27,6 +27,7 @@ mod gpu_render;
 mod invalid_voxels;
 #[cfg(feature = "mpi")]
 mod mpi_runs;
+mod pair_spaces;
 mod real_inputs;
 mod render_cpu;
 mod render_cpu_camera;

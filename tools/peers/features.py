@@ -8,7 +8,10 @@ sklearn_gmm.py reads (N = nx·ny·nz, x fastest, as in the raw file):
     python3 tools/peers/features.py --raw VOL.raw --dims X,Y,Z --type int16 \
         [--spacing sx,sy,sz] [--endian little|big] --out F.npy
 
-and prints one JSON line (vmin, vmax, gradient_max, n) on stdout.
+and prints one JSON line (vmin, vmax, gradient_max, n) on stdout. With `--y-raw B.raw` (same
+dims and type) it writes the two-variable space of docs/features.md#two-variable-spaces
+instead: x' = value' of VOL, y' = (b − bmin)/(bmax − bmin) of B (`--y-scale magnitude`:
+b / bmax), and prints (vmin, vmax, ymin, ymax, n).
 
 value' = (v − vmin)/(vmax − vmin); gradient = numpy.gradient of value' with respect to world
 coordinates in units of the smallest spacing (second-order central differences inside,
@@ -76,7 +79,29 @@ def main():
     p.add_argument("--spacing", default="1,1,1")
     p.add_argument("--endian", default="little", choices=["little", "big"])
     p.add_argument("--out", required=True)
+    p.add_argument("--y-raw", help="second volume (same dims/type): a two-variable space")
+    p.add_argument("--y-scale", default="minmax", choices=["minmax", "magnitude"])
     a = p.parse_args()
+    if a.y_raw:
+        try:
+            dims = parse_triple(a.dims, "--dims", int)
+            x = read_raw(a.raw, dims, a.type, a.endian).astype(np.float64)
+            y = read_raw(a.y_raw, dims, a.type, a.endian).astype(np.float64)
+        except (ValueError, OSError) as e:
+            print(f"features.py: error: {e}", file=sys.stderr)
+            sys.exit(2)
+        vmin, vmax = float(x.min()), float(x.max())
+        ymin = 0.0 if a.y_scale == "magnitude" else float(y.min())
+        ymax = float(y.max())
+        xs = np.clip((x - vmin) / (vmax - vmin), 0.0, 1.0)
+        ys = np.clip((y - ymin) / (ymax - ymin), 0.0, 1.0)
+        f = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float32)
+        tmp = a.out + ".tmp.npy"
+        np.save(tmp, f)
+        os.replace(tmp, a.out)
+        print(json.dumps({"vmin": vmin, "vmax": vmax, "ymin": ymin, "ymax": ymax,
+                          "n": int(f.shape[0])}))
+        return
     try:
         dims = parse_triple(a.dims, "--dims", int)
         spacing = parse_triple(a.spacing, "--spacing", float)

@@ -20,6 +20,7 @@ pub fn model(components: Vec<Component>) -> Model {
             axes: ["value".into(), "gradient_magnitude".into()],
             value_range: [0.0, 1.0],
             gradient_max: 1.0,
+            y_range: None,
         },
         components,
         fit: None,

@@ -1,0 +1,310 @@
+//! Two-variable feature spaces (docs/features.md#two-variable-spaces): the host feature image
+//! of pair features ray-cast on the GPU against the f64 CPU renderer on the same features;
+//! `fit A --y value:B` → model → `histogram --model` and `render --model` re-deriving the same
+//! features (bit-identical histogram), its log-likelihood the exact mean over the pair space;
+//! vorticity × |u| of a VTK vector field; and the errors (grids, constant axis, flags).
+//! Guards: `features::pair`, `fitting::prepare_from_features`, `render::job::RenderJob::from_texels`,
+//! `app::args::{YAxis, VolumeArgs::open_pair}`, `app::{fit, histogram, render}`.
+
+use crate::support;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use support::volumes::blob_volume;
+use voxmix::features::pair::{compute_pair_f64, texels, AxisScale};
+use voxmix::gpu::Format;
+use voxmix::render::camera::Camera;
+use voxmix::render::cpu::{self, CpuParams, FeatureVolume, Integration};
+use voxmix::render::gpu::RenderSettings;
+use voxmix::render::job::RenderJob;
+use voxmix::volume::{Endian, Volume, VoxelData, VoxelType};
+
+fn voxmix() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_voxmix"))
+}
+
+fn max_diff(a: &[[f32; 4]], b: &[[f32; 4]]) -> f64 {
+    assert!(
+        a.iter().chain(b).flatten().all(|v| v.is_finite()),
+        "non-finite pixel"
+    );
+    a.iter()
+        .zip(b)
+        .flat_map(|(p, q)| (0..4).map(move |c| (p[c] as f64 - q[c] as f64).abs()))
+        .fold(0.0, f64::max)
+}
+
+/// A second variable on the blob volume's grid: a smooth function of position and of the
+/// first volume's value, so the two are related but not functions of each other.
+fn companion(a: &Volume) -> Volume {
+    let [nx, ny, _] = a.dims;
+    let data = (0..a.len())
+        .map(|i| {
+            let (x, y) = (
+                (i % nx) as f64 / nx as f64,
+                ((i / nx) % ny) as f64 / ny as f64,
+            );
+            (0.6 * a.value_f64(i) + 0.4 * (6.0 * x).sin() * (4.0 * y).cos()) as f32
+        })
+        .collect();
+    Volume {
+        dims: a.dims,
+        spacing: a.spacing,
+        data: VoxelData::F32(data),
+        source: "companion".into(),
+    }
+}
+
+/// The pair features' host feature image, ray cast on the GPU, against the f64 CPU renderer
+/// on the same features (2/255, the GPU/CPU tolerance of every renderer test), complete and
+/// with missing voxels (which switch the image to RGBA16 with a validity channel).
+#[test]
+fn host_pair_image_matches_the_cpu_twin() {
+    let ctx = support::gpu();
+    let e = support::models::test_etfs();
+    let a = blob_volume([30, 26, 22], [1.0, 1.25, 1.5], 5);
+    let b = companion(&a);
+    let f = compute_pair_f64(&a, &b, None, None, AxisScale::MinMax).expect("pair");
+    let pts: Vec<[f32; 2]> = f.data.iter().map(|p| [p[0] as f32, p[1] as f32]).collect();
+    let fv = FeatureVolume::new(a.dims, a.spacing, &pts).expect("feature volume");
+    let mut job = RenderJob::from_texels(&ctx, a.dims, a.spacing, &texels(&f), Format::Rg32Float)
+        .expect("job");
+    assert!(!job.scene.masked());
+    for integration in [Integration::Analytic, Integration::Numeric] {
+        let cam = Camera::default_for_box(job.scene.extent, 64, 48);
+        let mut st = RenderSettings::new(cam.clone());
+        st.integration = integration;
+        st.skip_tolerance = None;
+        let (px, _) = job.render(&e, &st).expect("render");
+        let p = CpuParams {
+            integration,
+            ..CpuParams::default()
+        };
+        let reference = cpu::render(&fv, &e, &cam, &p).expect("cpu");
+        let bright = px
+            .iter()
+            .map(|p| p[0].max(p[1]).max(p[2]))
+            .fold(0.0f32, f32::max);
+        assert!(bright > 0.05, "the test scene must not be black");
+        let err = max_diff(&px, &reference.rgba);
+        eprintln!("pair image {integration:?}: max |gpu − cpu| {err:.2e}");
+        assert!(err <= 2.0 / 255.0, "GPU vs CPU twin differ by {err}");
+    }
+    drop(job);
+
+    // Missing voxels in either volume: the validity channel, and the same pixels as a
+    // masked render of the same features through the kernel's image path.
+    let mut holes = b.clone();
+    if let VoxelData::F32(v) = &mut holes.data {
+        for i in (0..v.len()).step_by(7) {
+            v[i] = f32::NAN;
+        }
+    }
+    let g = compute_pair_f64(&a, &holes, None, None, AxisScale::MinMax).expect("pair");
+    assert!(g.invalid_count() > 0);
+    let t = texels(&g);
+    let job =
+        RenderJob::from_texels(&ctx, a.dims, a.spacing, &t, Format::Rg32Float).expect("masked job");
+    assert!(
+        job.scene.masked(),
+        "missing voxels need the validity channel"
+    );
+    drop(job);
+    // A texel count that is not the grid's is refused.
+    assert!(RenderJob::from_texels(&ctx, a.dims, a.spacing, &t[1..], Format::Rg32Float).is_err());
+    support::assert_clean(&ctx);
+}
+
+fn nrrd(dir: &Path, name: &str, vol: &Volume) -> PathBuf {
+    let mut bytes =
+        support::formats::nrrd_header(vol.dims, VoxelType::F32, Endian::Little, "raw", vol.spacing)
+            .into_bytes();
+    bytes.push(b'\n');
+    bytes.extend(support::formats::to_bytes(&vol.data, Endian::Little));
+    support::formats::write(dir, name, &bytes)
+}
+
+fn ok(out: &std::process::Output) -> String {
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "{err}");
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn fails_with(out: &std::process::Output, needles: &[&str]) {
+    assert!(!out.status.success(), "should fail");
+    let err = String::from_utf8_lossy(&out.stderr);
+    for n in needles {
+        assert!(err.contains(n), "expected `{n}` in: {err}");
+    }
+    assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
+}
+
+/// `fit A --y value:B` on the GPU and the CPU: the model records both axes and both ranges,
+/// its log-likelihood is the exact per-voxel mean over the pair space (recomputed here in
+/// f64), `histogram --model` re-derives the fitted histogram bit for bit, `render --model`
+/// draws it; mismatched grids, a constant second volume and contradicting flags fail in one
+/// line without output files.
+#[test]
+fn fit_histogram_render_on_two_files() {
+    let d = tempfile::tempdir().expect("tempdir");
+    let a = blob_volume([28, 24, 20], [1.0, 1.0, 1.5], 9);
+    let b = companion(&a);
+    let pa = nrrd(d.path(), "A.nrrd", &a);
+    let pb = nrrd(d.path(), "B.nrrd", &b);
+    let yspec = format!("value:{}", pb.display());
+    let f = compute_pair_f64(&a, &b, None, None, AxisScale::MinMax).expect("pair");
+    let pts: Vec<[f64; 2]> = f
+        .data
+        .iter()
+        .map(|p| [p[0] as f32 as f64, p[1] as f32 as f64])
+        .collect();
+    for (device, tol) in [("gpu", 1e-5), ("cpu", 1e-9)] {
+        let model = d.path().join(format!("m_{device}.json"));
+        let mut cmd = voxmix();
+        if device == "gpu" {
+            cmd.arg("--validation");
+        }
+        let out = cmd
+            .args(["--device", device, "fit"])
+            .arg(&pa)
+            .args(["--y", &yspec, "-k", "3", "-o"])
+            .arg(&model)
+            .output()
+            .expect("run");
+        ok(&out);
+        let m = voxmix::gmm::model::Model::load(&model).expect("model");
+        let fs = &m.feature_space;
+        assert_eq!(fs.axes, ["value".to_string(), yspec.clone()]);
+        assert_eq!(fs.value_range, [f.norm.vmin, f.norm.vmax]);
+        assert_eq!(fs.y_range.map(|r| (r[0], r[1])), f.norm.y_range);
+        assert_eq!(m.components.len(), 3);
+        let ll =
+            voxmix::gmm::exact_loglik_per_voxel(&pts, &m.mixture().expect("mixture")).expect("ll");
+        let reported = m.fit.as_ref().expect("fit").log_likelihood_per_voxel;
+        eprintln!("{device}: file {reported}, recomputed {ll}");
+        assert!(
+            (ll - reported).abs() < tol,
+            "file {reported}, recomputed {ll}"
+        );
+    }
+    let model = d.path().join("m_gpu.json");
+
+    // histogram --model: the fitted feature space, bit for bit.
+    let hjson = d.path().join("h.json");
+    let out = voxmix()
+        .arg("histogram")
+        .arg(&pa)
+        .arg("--model")
+        .arg(&model)
+        .arg("-o")
+        .arg(d.path().join("h.png"))
+        .arg("--json")
+        .arg(&hjson)
+        .output()
+        .expect("run");
+    assert!(ok(&out).contains(&format!("{yspec} [")));
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&hjson).expect("json")).expect("parse");
+    let want = serde_json::to_value(f.fixed_histogram([256, 256])).expect("to json");
+    assert_eq!(
+        j["histogram"], want,
+        "histogram --model re-derives the fit's histogram"
+    );
+
+    // render --model.
+    let png = d.path().join("r.png");
+    let out = voxmix()
+        .args(["--validation", "render"])
+        .arg(&pa)
+        .arg("--model")
+        .arg(&model)
+        .args(["--width", "64", "--height", "48", "-o"])
+        .arg(&png)
+        .output()
+        .expect("run");
+    ok(&out);
+    assert!(png.exists());
+
+    // Errors.
+    let small = blob_volume([28, 24, 10], [1.0, 1.0, 1.5], 9);
+    let pc = nrrd(d.path(), "C.nrrd", &small);
+    let flat = Volume {
+        data: VoxelData::F32(vec![3.0; a.len()]),
+        ..a.clone()
+    };
+    let pk = nrrd(d.path(), "K.nrrd", &flat);
+    let bad = d.path().join("bad.json");
+    let run = |args: &[&str]| {
+        voxmix()
+            .args(args)
+            .arg("-o")
+            .arg(&bad)
+            .output()
+            .expect("run")
+    };
+    let (sa, sm) = (pa.to_str().expect("utf-8"), model.to_str().expect("utf-8"));
+    let yc = format!("value:{}", pc.display());
+    fails_with(
+        &run(&["fit", sa, "--y", &yc]),
+        &["A.nrrd", "C.nrrd", "dims"],
+    );
+    let yk = format!("value:{}", pk.display());
+    fails_with(&run(&["fit", sa, "--y", &yk]), &["K.nrrd", "constant"]);
+    fails_with(
+        &run(&["fit", sa, "--y", "value:no_such_file.nii"]),
+        &["no_such_file.nii"],
+    );
+    fails_with(
+        &run(&["render", sa, "--model", sm, "--y", "gradient"]),
+        &["contradicts the model"],
+    );
+    fails_with(
+        &run(&["fit", sa, "--y", "bogus"]),
+        &["unknown quantity `bogus`"],
+    );
+    assert!(!bad.exists(), "no output file on error");
+}
+
+/// Vorticity × |u| of the shipped carotid slab (legacy VTK `VECTORS`): |u| is a magnitude
+/// axis, normalized by its maximum (y_range starts at 0); the model renders.
+#[test]
+fn vorticity_against_speed() {
+    let d = tempfile::tempdir().expect("tempdir");
+    let model = d.path().join("wu.json");
+    let carotid = "tests/data/carotid_z20-24.vtk";
+    let out = voxmix()
+        .args(["--validation", "fit", carotid])
+        .args([
+            "--x",
+            "vorticity:vectors",
+            "--y",
+            "magnitude",
+            "-k",
+            "3",
+            "-o",
+        ])
+        .arg(&model)
+        .output()
+        .expect("run");
+    ok(&out);
+    let m = voxmix::gmm::model::Model::load(&model).expect("model");
+    let fs = &m.feature_space;
+    assert_eq!(fs.axes, ["vorticity:vectors", "magnitude:vectors"]);
+    let f = voxmix::features::flow::VectorField::from_data(
+        voxmix::volume::open_vectors(Path::new(carotid), &Default::default()).expect("vectors"),
+    )
+    .expect("field");
+    let speed = f.quantity_volume(voxmix::features::flow::FlowQuantity::Magnitude);
+    assert_eq!(fs.y_range, Some([0.0, speed.value_range().1]));
+    let png = d.path().join("wu.png");
+    let out = voxmix()
+        .args(["--validation", "render", carotid, "--model"])
+        .arg(&model)
+        .args(["--width", "64", "--height", "48", "-o"])
+        .arg(&png)
+        .output()
+        .expect("run");
+    ok(&out);
+    assert!(png.exists());
+}
