@@ -217,8 +217,7 @@ pub fn histogram_picture_of(
         let t = q as f64 / 4.0;
         let x = left as f64 + t * pw as f64;
         c.line(x, (top + ph) as f64, x, (top + ph + 5) as f64, black, 1);
-        let raw = norm.vmin + t * (norm.vmax - norm.vmin);
-        let s = fmt_num(raw);
+        let s = fmt_num(norm.raw_x(t));
         c.text(
             x as i64 - Canvas::text_width(&s, 1) / 2,
             (top + ph + 9) as i64,
@@ -228,10 +227,7 @@ pub fn histogram_picture_of(
         );
         let y = (top + ph) as f64 - t * ph as f64;
         c.line(left as f64 - 6.0, y, left as f64 - 1.0, y, black, 1);
-        let g = fmt_num(match norm.y_range {
-            Some((lo, hi)) => lo + t * (hi - lo),
-            None => t * norm.gmax,
-        });
+        let g = fmt_num(norm.raw_y(t));
         c.text(
             left as i64 - 8 - Canvas::text_width(&g, 1),
             y as i64 - 4,
@@ -240,7 +236,7 @@ pub fn histogram_picture_of(
             1,
         );
     }
-    let xl = format!("{x} (raw units)");
+    let xl = format!("{} (raw units)", axis_label(x));
     let xl = xl.as_str();
     c.text(
         (left + pw / 2) as i64 - Canvas::text_width(xl, 1) / 2,
@@ -251,7 +247,7 @@ pub fn histogram_picture_of(
     );
     let short = x.split(':').next().unwrap_or(x);
     if norm.y_range.is_some() {
-        c.text(4, 8, axes[1], black, 1);
+        c.text(4, 8, &axis_label(axes[1]), black, 1);
         c.text(4, 20, "(raw units)", black, 1);
     } else {
         c.text(4, 8, &format!("|grad {short}'|"), black, 1);
@@ -351,6 +347,24 @@ pub fn model_ellipses(m: &crate::gmm::model::Model, norm: &Normalization) -> Vec
             label: c.name.clone(),
         })
         .collect()
+}
+
+/// A model file's axis name as a label: file sources by their file name
+/// (`value:/data/B.nii.gz` → `value:B.nii.gz`), the gradient axis as `|grad|`.
+pub fn axis_label(name: &str) -> String {
+    if name == "gradient_magnitude" {
+        return "|grad|".into();
+    }
+    match name.split_once(':') {
+        Some((q, src)) => {
+            let file = std::path::Path::new(src)
+                .file_name()
+                .map(|f| f.to_string_lossy().into_owned())
+                .unwrap_or_else(|| src.to_string());
+            format!("{q}:{file}")
+        }
+        None => name.to_string(),
+    }
 }
 
 /// Compact number formatting for axis labels.

@@ -9,7 +9,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context as _, Result};
 
-use super::args::XAxis;
+use super::args::{XAxis, YAxis};
 use super::common::{finish_gpu, gpu_context, progress_bar, report, DeviceChoice, Global};
 use super::fit::{apply_opacity_grid, default_spec, write_fit, FitArgs, Fitted, OpacityArg};
 use super::render::{float_image, frame_settings, write_outputs, RenderArgs};
@@ -153,8 +153,8 @@ pub(crate) fn fit(cli: &Global, a: &FitArgs, comm: &dyn Comm) -> Result<()> {
     if opts.mask.is_some() {
         bail!("--mask is not supported in a distributed fit; apply the mask to the file first");
     }
-    if a.axes.resolve(None)? != XAxis::Value {
-        bail!("a distributed fit takes value × gradient features (--x value); derived axes are computed in core");
+    if a.axes.resolve(None)? != XAxis::Value || a.axes.resolve_y(None)? != YAxis::Gradient {
+        bail!("a distributed fit takes value × gradient features (--x value --y gradient); derived axes and two-variable spaces are computed in core");
     }
     let ctx = rank_gpu(cli)?;
     let t_device = t_start.elapsed().as_secs_f64();
@@ -218,11 +218,11 @@ pub(crate) fn render(cli: &Global, a: &RenderArgs, comm: &dyn Comm) -> Result<()
         bail!("--mask is not supported in a distributed render; apply the mask to the file first");
     }
     let given = a.model.as_deref().map(Model::load).transpose()?;
-    if a.axes
-        .resolve(given.as_ref().map(|m| &m.feature_space.axes))?
-        != XAxis::Value
+    let model_axes = given.as_ref().map(|m| &m.feature_space.axes);
+    if a.axes.resolve(model_axes)? != XAxis::Value
+        || a.axes.resolve_y(model_axes)? != YAxis::Gradient
     {
-        bail!("a distributed render takes value × gradient features; derived axes are computed in core");
+        bail!("a distributed render takes value × gradient features; derived axes and two-variable spaces are computed in core");
     }
     let ctx = rank_gpu(cli)?.context("the GPU context")?;
     let mut src = voxmix::volume::open_slabs(&a.vol.volume, &opts)?;

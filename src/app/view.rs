@@ -22,9 +22,9 @@ use winit::event_loop::{ActiveEventLoop, ControlFlow, EventLoop};
 use winit::raw_window_handle::{HasDisplayHandle, HasWindowHandle};
 use winit::window::{Window, WindowId};
 
-use crate::app::args::{parse_bins, VolumeArgs};
+use crate::app::args::{parse_bins, AxisArgs, VolumeArgs, YAxis};
 use crate::app::common::{finish_gpu, gpu_context, DeviceChoice, Global};
-use crate::app::fit::fit_default;
+use crate::app::fit::{fit_default, fit_default_prepared};
 use voxmix::fitting::{self, PrepareOptions};
 use voxmix::gmm::model::Model;
 use voxmix::gpu::egui::{window_allocator, EguiPainter};
@@ -45,6 +45,8 @@ use voxmix::view::ui::{Explorer, ViewImage};
 pub struct ViewArgs {
     #[command(flatten)]
     pub vol: VolumeArgs,
+    #[command(flatten)]
+    pub axes: AxisArgs,
     /// The model whose ETFs the explorer starts from.
     #[arg(long, value_name = "MODEL.json", conflicts_with = "k")]
     pub model: Option<PathBuf>,
@@ -826,7 +828,6 @@ pub(crate) fn run(cli: &Global, a: &ViewArgs) -> Result<()> {
         },
         _ => None,
     };
-    let vol = a.vol.open()?;
     let event_loop = EventLoop::new().map_err(|e| {
         anyhow::anyhow!(
             "cannot open a window ({e}); set DISPLAY to a running X server or run under xvfb-run"
@@ -838,47 +839,89 @@ pub(crate) fn run(cli: &Global, a: &ViewArgs) -> Result<()> {
         .as_raw();
     let exts = required_extensions(display)?;
     let ctx = Arc::new(presenting_context(cli, &exts)?);
-    // The model: the session's, else given, else fitted now.
-    let fitted_model = match (&session, &a.model) {
-        (Some(s), _) => s.fitted.clone(),
-        (None, Some(m)) => Model::load(m)?,
-        (None, None) => fit_default(
-            &ctx,
-            &vol,
-            a.k,
-            crate::app::fit::OpacityArg::Auto,
-            ["value", "gradient_magnitude"],
-        )?,
+    // The model: the session's, else given, else fitted now (on the feature space of the
+    // flags, or of the given model).
+    let given = match (&session, &a.model) {
+        (Some(s), _) => Some(s.fitted.clone()),
+        (None, Some(m)) => Some(Model::load(m)?),
+        (None, None) => None,
     };
-    let fs = fitted_model.feature_space.clone();
-    // A model of a derived x axis (docs/features.md#axis-specifications) explores that axis.
-    let vol = if fs.axes[0] == "value" {
-        vol
-    } else {
-        a.vol
-            .open_axis(&crate::app::args::XAxis::parse(&fs.axes[0])?)?
-            .0
+    let model_axes = given.as_ref().map(|m| &m.feature_space.axes);
+    let x = a.axes.resolve(model_axes)?;
+    let y = a.axes.resolve_y(model_axes)?;
+    let (fitted_model, hist, norm, job) = match &y {
+        YAxis::Of(yq) => {
+            // A two-variable space (docs/features.md#two-variable-spaces): the pair features
+            // formed on the host in the model's normalization, uploaded as the feature image.
+            let pair = a.vol.open_pair(&x, yq)?;
+            let grid = (pair.x.dims, pair.x.spacing);
+            let model = match given {
+                Some(m) => m,
+                None => {
+                    let prep = fitting::prepare_from_features(
+                        Some(&ctx),
+                        pair.features(None)?,
+                        grid.1,
+                        &pair.x.source,
+                        [256, 256],
+                    )?;
+                    let names = [pair.names[0].as_str(), pair.names[1].as_str()];
+                    fit_default_prepared(
+                        &prep,
+                        grid,
+                        a.k,
+                        crate::app::fit::OpacityArg::Auto,
+                        names,
+                    )?
+                }
+            };
+            let f = pair.features(Some(&model.feature_space.normalization()))?;
+            let hist = f.fixed_histogram(bins);
+            let norm = f.norm;
+            let texels = voxmix::features::pair::texels(&f);
+            drop(f);
+            drop(pair);
+            let job = RenderJob::from_texels(&ctx, grid.0, grid.1, &texels, Format::Rg16Unorm)?;
+            (model, hist, norm, job)
+        }
+        YAxis::Gradient => {
+            // A derived x axis (docs/features.md#axis-specifications) explores that axis.
+            let (vol, names) = a.vol.open_axis(&x)?;
+            let model = match given {
+                Some(m) => m,
+                None => fit_default(
+                    &ctx,
+                    &vol,
+                    a.k,
+                    crate::app::fit::OpacityArg::Auto,
+                    [&names[0], &names[1]],
+                )?,
+            };
+            let fs = model.feature_space.clone();
+            let mut prep = fitting::prepare(
+                Some(&ctx),
+                &vol,
+                &PrepareOptions {
+                    bins,
+                    image: None,
+                    value_range: Some((fs.value_range[0], fs.value_range[1])),
+                    gradient_max: Some(fs.gradient_max),
+                },
+            )?;
+            let hist =
+                std::mem::replace(&mut prep.hist, voxmix::features::Histogram2D::new([1, 1]));
+            let norm = prep.norm;
+            // The per-voxel features are not needed in the window; free them before it opens.
+            drop(prep);
+            let job = RenderJob::new(
+                &ctx,
+                &vol,
+                Format::Rg16Unorm,
+                Some((fs.value_range[0], fs.value_range[1], fs.gradient_max)),
+            )?;
+            (model, hist, norm, job)
+        }
     };
-    let mut prep = fitting::prepare(
-        Some(&ctx),
-        &vol,
-        &PrepareOptions {
-            bins,
-            image: None,
-            value_range: Some((fs.value_range[0], fs.value_range[1])),
-            gradient_max: Some(fs.gradient_max),
-        },
-    )?;
-    let hist = std::mem::replace(&mut prep.hist, voxmix::features::Histogram2D::new([1, 1]));
-    let norm = prep.norm;
-    // The per-voxel features are not needed in the window; free them before it opens.
-    drop(prep);
-    let job = RenderJob::new(
-        &ctx,
-        &vol,
-        Format::Rg16Unorm,
-        Some((fs.value_range[0], fs.value_range[1], fs.gradient_max)),
-    )?;
     let extent = job.scene.extent;
     let mut explorer = Explorer::new(&fitted_model, hist, norm, a.vol.volume.clone(), extent);
     explorer.session_path = a.session.clone();

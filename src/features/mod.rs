@@ -73,6 +73,18 @@ pub struct Normalization {
 }
 
 impl Normalization {
+    /// The raw x quantity at x' = `t`.
+    pub fn raw_x(&self, t: f64) -> f64 {
+        self.vmin + t * (self.vmax - self.vmin)
+    }
+    /// The raw y quantity at y' = `t`: the gradient magnitude per unit length, or the second
+    /// quantity of a two-variable space.
+    pub fn raw_y(&self, t: f64) -> f64 {
+        match self.y_range {
+            Some((lo, hi)) => lo + t * (hi - lo),
+            None => t * self.gmax,
+        }
+    }
     /// Factor turning |∇value'| into gradient' (0 when the volume has no gradient at all).
     pub fn gradient_scale(&self) -> f64 {
         if self.gmax > 0.0 {

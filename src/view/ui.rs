@@ -610,7 +610,7 @@ impl Explorer {
         for k in 0..=4 {
             let t = k as f32 / 4.0;
             let x = rect.min.x + t * rect.width();
-            let v = n.vmin + f64::from(t) * (n.vmax - n.vmin);
+            let v = n.raw_x(f64::from(t));
             painter.line_segment(
                 [Pos2::new(x, rect.max.y), Pos2::new(x, rect.max.y + 4.0)],
                 Stroke::new(1.0, text),
@@ -628,7 +628,7 @@ impl Explorer {
                 text,
             );
             let y = rect.max.y - t * rect.height();
-            let g = f64::from(t) * n.gmax;
+            let g = n.raw_y(f64::from(t));
             painter.line_segment(
                 [Pos2::new(rect.min.x - 4.0, y), Pos2::new(rect.min.x, y)],
                 Stroke::new(1.0, text),
@@ -641,17 +641,18 @@ impl Explorer {
                 text,
             );
         }
+        let axes = &self.history.model().feature_space.axes;
         painter.text(
             Pos2::new(rect.center().x, rect.max.y + 17.0),
             egui::Align2::CENTER_TOP,
-            "value",
+            crate::plot::axis_label(&axes[0]),
             font.clone(),
             text,
         );
         painter.text(
             Pos2::new(rect.min.x + 4.0, rect.min.y + 2.0),
             egui::Align2::LEFT_TOP,
-            "|grad|",
+            crate::plot::axis_label(&axes[1]),
             font,
             text,
         );
@@ -859,10 +860,8 @@ impl Explorer {
                     ui.label(format!(
                         "w {:.3}  μ ({}, {})",
                         c.weight,
-                        crate::plot::fmt_num(
-                            self.norm.vmin + c.mean[0] * (self.norm.vmax - self.norm.vmin)
-                        ),
-                        crate::plot::fmt_num(c.mean[1] * self.norm.gmax)
+                        crate::plot::fmt_num(self.norm.raw_x(c.mean[0])),
+                        crate::plot::fmt_num(self.norm.raw_y(c.mean[1]))
                     ));
                 });
                 if row.response.hovered() {

@@ -116,6 +116,16 @@ fn host_pair_image_matches_the_cpu_twin() {
     support::assert_clean(&ctx);
 }
 
+/// Two co-registered float32 NRRD files on a 28×24×20 grid (spacing 1, 1, 1.5): the blob
+/// volume and its [`companion`]; also used by the window tests.
+pub(crate) fn two_files(dir: &Path) -> (Volume, Volume, PathBuf, PathBuf) {
+    let a = blob_volume([28, 24, 20], [1.0, 1.0, 1.5], 9);
+    let b = companion(&a);
+    let pa = nrrd(dir, "A.nrrd", &a);
+    let pb = nrrd(dir, "B.nrrd", &b);
+    (a, b, pa, pb)
+}
+
 fn nrrd(dir: &Path, name: &str, vol: &Volume) -> PathBuf {
     let mut bytes =
         support::formats::nrrd_header(vol.dims, VoxelType::F32, Endian::Little, "raw", vol.spacing)
@@ -148,10 +158,7 @@ fn fails_with(out: &std::process::Output, needles: &[&str]) {
 #[test]
 fn fit_histogram_render_on_two_files() {
     let d = tempfile::tempdir().expect("tempdir");
-    let a = blob_volume([28, 24, 20], [1.0, 1.0, 1.5], 9);
-    let b = companion(&a);
-    let pa = nrrd(d.path(), "A.nrrd", &a);
-    let pb = nrrd(d.path(), "B.nrrd", &b);
+    let (a, b, pa, pb) = two_files(d.path());
     let yspec = format!("value:{}", pb.display());
     let f = compute_pair_f64(&a, &b, None, None, AxisScale::MinMax).expect("pair");
     let pts: Vec<[f64; 2]> = f

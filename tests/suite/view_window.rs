@@ -453,3 +453,35 @@ fn real_x_events_resize_minimize_restore_and_save() {
         a.height
     );
 }
+
+/// A two-variable space in the window (docs/features.md#two-variable-spaces): `view A --y
+/// value:B` fits on the pair features, opens, refines and writes its screenshot with zero
+/// validation messages.
+#[test]
+fn a_two_variable_space_opens_in_the_window() {
+    let _one_window = serial();
+    let x = Xvfb::start();
+    let d = tempfile::tempdir().expect("tempdir");
+    let (_, _, pa, pb) = crate::pair_spaces::two_files(d.path());
+    let shot = d.path().join("pair.png");
+    let out = voxmix()
+        .env("DISPLAY", &x.display)
+        .env_remove("WAYLAND_DISPLAY")
+        .args(["--validation", "view"])
+        .arg(&pa)
+        .arg("--y")
+        .arg(format!("value:{}", pb.display()))
+        .args(["-k", "3", "--window", "640x400", "--screenshot"])
+        .arg(&shot)
+        .output()
+        .expect("run view");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains(CLEAN), "{stdout}");
+    let img = image::open(&shot).expect("screenshot").to_rgb8();
+    assert_eq!(img.dimensions(), (640, 400));
+}
