@@ -246,16 +246,18 @@ pub fn histogram_picture_of(
         1,
     );
     let short = x.split(':').next().unwrap_or(x);
-    if norm.y_range.is_some() {
-        c.text(4, 8, &axis_label(axes[1]), black, 1);
-        c.text(4, 20, "(raw units)", black, 1);
+    // A two-variable space's y label can be long: it gets its own line under the title.
+    let title_y = if norm.y_range.is_some() {
+        c.text(4, 22, &format!("{} (raw units)", axis_label(axes[1])), black, 1);
+        4
     } else {
         c.text(4, 8, &format!("|grad {short}'|"), black, 1);
         c.text(4, 20, "per unit length", black, 1);
-    }
+        14
+    };
     c.text(
         (left + pw / 2) as i64 - Canvas::text_width(title, 1) / 2,
-        14,
+        title_y,
         title,
         black,
         1,
