@@ -248,7 +248,13 @@ pub fn histogram_picture_of(
     let short = x.split(':').next().unwrap_or(x);
     // A two-variable space's y label can be long: it gets its own line under the title.
     let title_y = if norm.y_range.is_some() {
-        c.text(4, 22, &format!("{} (raw units)", axis_label(axes[1])), black, 1);
+        c.text(
+            4,
+            22,
+            &format!("{} (raw units)", axis_label(axes[1])),
+            black,
+            1,
+        );
         4
     } else {
         c.text(4, 8, &format!("|grad {short}'|"), black, 1);

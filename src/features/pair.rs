@@ -69,6 +69,13 @@ pub fn axis_range(
     valid: Option<&[bool]>,
     scale: AxisScale,
 ) -> Result<(f64, f64), FeatureError> {
+    let (lo, hi) = valid_min_max(vol, valid);
+    finish_range(&vol.source, lo, hi, scale)
+}
+
+/// Minimum and maximum of `vol` over the voxels valid in `valid` (`None`: all);
+/// (+∞, −∞) when none is.
+pub fn valid_min_max(vol: &Volume, valid: Option<&[bool]>) -> (f64, f64) {
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     for i in 0..vol.len() {
         if valid.is_none_or(|m| m[i]) {
@@ -77,22 +84,36 @@ pub fn axis_range(
             hi = hi.max(v);
         }
     }
+    (lo, hi)
+}
+
+/// The normalization range of an axis whose valid values span [lo, hi] (of the source
+/// `file`, or of every step of a series): [`axis_range`]'s checks and the magnitude rule.
+///
+/// # Errors
+/// No valid voxel; a constant axis; a negative magnitude.
+pub fn finish_range(
+    file: &str,
+    mut lo: f64,
+    hi: f64,
+    scale: AxisScale,
+) -> Result<(f64, f64), FeatureError> {
     if lo > hi {
         return Err(FeatureError::AllMissing {
-            file: vol.source.clone(),
+            file: file.to_string(),
         });
     }
     if scale == AxisScale::Magnitude {
         if lo < 0.0 {
             return Err(FeatureError::BadRange {
-                file: format!("{} (a magnitude axis, but it holds {lo})", vol.source),
+                file: format!("{file} (a magnitude axis, but it holds {lo})"),
                 lo,
                 hi,
             });
         }
         lo = 0.0;
     }
-    check_range(&vol.source, lo, hi)
+    check_range(file, lo, hi)
 }
 
 /// The features of the two-variable space (x from `x`, y from `y`) in f64: x' and y' clamped

@@ -39,6 +39,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use crate::features::gpu::{compute_features_gpu, FeatureOptions};
+use crate::features::pair::{self, AxisScale};
 use crate::features::{compute_features_f64, FeatureError, Normalization};
 use crate::fitting::{self, FitSpec, FittingError, Method, PrepareOptions, Prepared};
 use crate::gmm::gpu::{GpuEm, GpuEmData};
@@ -524,6 +525,9 @@ pub struct SeriesFitOptions {
     pub workgroups: u32,
     /// Gap (nats/voxel) above which a step is a suggested boundary.
     pub gap_threshold: f64,
+    /// The model files' axis names (`["value", "gradient_magnitude"]`, or those of a
+    /// two-variable space, [`fit_pair_series`]).
+    pub axes: [String; 2],
 }
 
 /// An individual fit of a step, for comparison.
@@ -673,8 +677,8 @@ fn with_em_data<T>(
     })
 }
 
-fn feature_space(norm: &Normalization) -> FeatureSpace {
-    FeatureSpace::value_gradient([norm.vmin, norm.vmax], norm.gmax)
+fn feature_space(o: &SeriesFitOptions, norm: &Normalization) -> FeatureSpace {
+    FeatureSpace::of([&o.axes[0], &o.axes[1]], norm)
 }
 
 /// Keeps names, colours, opacities and visibility of the init model's components.
@@ -709,6 +713,7 @@ fn individual_fit<S: StepData>(
         converged: out.greedy.fit.converged,
     };
     let mut model = out.model;
+    model.feature_space.axes.clone_from(&o.axes);
     dress(&mut model, &o.init);
     Ok((model, ind))
 }
@@ -785,7 +790,6 @@ pub fn fit_series(
     on_step: &mut dyn FnMut(&StepFit),
     progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>,
 ) -> Result<SeriesFit> {
-    let (iparams, order) = schedule(series, o)?;
     let norm = match norm {
         Some(n) => n,
         None => shared_normalization(series, ctx, &mut |_, _| {})?,
@@ -796,13 +800,106 @@ pub fn fit_series(
         value_range: Some((norm.vmin, norm.vmax)),
         gradient_max: Some(norm.gmax),
     };
+    let mut prepare = |t: usize| -> Result<Prepared<'_>> {
+        let vol = series.load(t)?;
+        Ok(fitting::prepare(ctx, &vol, &popts)?)
+    };
+    fit_series_with(series, o, norm, &mut prepare, on_step, progress)
+}
+
+/// The shared normalization of a two-variable series (docs/features.md#two-variable-spaces):
+/// x over every step of `x`, y over every step of `y` (`y_scale`), each over the voxels valid
+/// in both volumes of a step; `on_step(t)` after each step.
+///
+/// # Errors
+/// Series of different lengths, steps on different grids, a constant axis, reader errors.
+pub fn pair_normalization(
+    x: &Series,
+    y: &Series,
+    y_scale: AxisScale,
+    on_step: &mut dyn FnMut(usize),
+) -> Result<Normalization> {
+    if x.len() != y.len() {
+        return Err(SeriesError::Invalid(format!(
+            "{} has {} steps and {} has {}; a two-variable series needs one y step per x step",
+            x.step_name(0),
+            x.len(),
+            y.step_name(0),
+            y.len()
+        )));
+    }
+    let (mut xr, mut yr) = (
+        (f64::INFINITY, f64::NEG_INFINITY),
+        (f64::INFINITY, f64::NEG_INFINITY),
+    );
+    for t in 0..x.len() {
+        let (a, b) = (x.load(t)?, y.load(t)?);
+        pair::check_same_grid(&a, &b)?;
+        let valid = pair::joint_validity(&a, &b);
+        let (lo, hi) = pair::valid_min_max(&a, valid.as_deref());
+        xr = (xr.0.min(lo), xr.1.max(hi));
+        let (lo, hi) = pair::valid_min_max(&b, valid.as_deref());
+        yr = (yr.0.min(lo), yr.1.max(hi));
+        on_step(t);
+    }
+    let (vmin, vmax) = pair::finish_range(&x.step_name(0), xr.0, xr.1, AxisScale::MinMax)?;
+    let y_range = pair::finish_range(&y.step_name(0), yr.0, yr.1, y_scale)?;
+    Ok(Normalization {
+        vmin,
+        vmax,
+        gmax: 0.0,
+        y_range: Some(y_range),
+    })
+}
+
+/// [`fit_series`] of a two-variable space: step t's features pair step t of `x` with step t
+/// of `y` in `norm` ([`pair_normalization`]), formed on the host in f64.
+///
+/// # Errors
+/// As [`fit_series`]; steps on different grids.
+#[allow(clippy::too_many_arguments)]
+pub fn fit_pair_series(
+    x: &Series,
+    y: &Series,
+    ctx: Option<&Context>,
+    o: &SeriesFitOptions,
+    norm: Normalization,
+    y_scale: AxisScale,
+    on_step: &mut dyn FnMut(&StepFit),
+    progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>,
+) -> Result<SeriesFit> {
+    let y_range = norm.y_range.ok_or_else(|| {
+        SeriesError::Invalid("a two-variable series needs the normalization of its y axis".into())
+    })?;
+    let mut prepare = |t: usize| -> Result<Prepared<'_>> {
+        let (a, b) = (x.load(t)?, y.load(t)?);
+        let f =
+            pair::compute_pair_f64(&a, &b, Some((norm.vmin, norm.vmax)), Some(y_range), y_scale)?;
+        Ok(fitting::prepare_from_features(
+            ctx, f, a.spacing, &a.source, o.bins,
+        )?)
+    };
+    fit_series_with(x, o, norm, &mut prepare, on_step, progress)
+}
+
+/// The series fit of [`fit_series`] on steps that `prepare(t)` prepares.
+///
+/// # Errors
+/// A bad interval or start; preparation, fitting and GPU errors.
+pub fn fit_series_with<'c>(
+    series: &Series,
+    o: &SeriesFitOptions,
+    norm: Normalization,
+    prepare: &mut dyn FnMut(usize) -> Result<Prepared<'c>>,
+    on_step: &mut dyn FnMut(&StepFit),
+    progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>,
+) -> Result<SeriesFit> {
+    let (iparams, order) = schedule(series, o)?;
     let mut priors: Vec<Option<Prior>> = vec![None; series.len()];
     let mut fits: Vec<Option<StepFit>> = vec![None; series.len()];
     for (t, pred) in order {
         let t0 = Instant::now();
-        let vol = series.load(t)?;
-        let prep = fitting::prepare(ctx, &vol, &popts)?;
-        drop(vol);
+        let prep = prepare(t)?;
         let r = fit_step(
             &mut InCore(&prep),
             o,
@@ -948,7 +1045,7 @@ pub fn fit_step<S: StepData>(
         voxels_masked: Some(prep.voxels().1),
         extra,
     };
-    let mut model = Model::from_mixture(&mix, feature_space(norm), Some(info));
+    let mut model = Model::from_mixture(&mix, feature_space(o, norm), Some(info));
     dress(&mut model, &o.init);
     let prior = Prior {
         mixture: mix,

@@ -315,3 +315,100 @@ fn vorticity_against_speed() {
     ok(&out);
     assert!(png.exists());
 }
+
+/// `series fit A_t --y value:'B_t*'` on three co-registered steps: the shared
+/// normalization spans every step of each series, each step's model records both axes and
+/// the shared ranges, and each step's log-likelihood is the exact mean over that step's pair
+/// features in the shared normalization; a y series of another length is refused.
+#[test]
+fn series_fit_of_a_two_variable_series() {
+    let d = tempfile::tempdir().expect("tempdir");
+    let xs = d.path().join("x");
+    let ys = d.path().join("y");
+    std::fs::create_dir_all(&xs).expect("mkdir");
+    std::fs::create_dir_all(&ys).expect("mkdir");
+    let mut steps = Vec::new();
+    for t in 0..3u64 {
+        let a = blob_volume([20, 18, 16], [1.0, 1.0, 1.0], 20 + t);
+        let mut b = companion(&a);
+        if let VoxelData::F32(v) = &mut b.data {
+            for x in v.iter_mut() {
+                *x += 0.1 * t as f32;
+            }
+        }
+        nrrd(&xs, &format!("u_t{t}.nrrd"), &a);
+        nrrd(&ys, &format!("v_t{t}.nrrd"), &b);
+        steps.push((a, b));
+    }
+    let out_dir = d.path().join("models");
+    let out = voxmix()
+        .args(["--validation", "series", "fit"])
+        .arg(&xs)
+        .arg("--y")
+        .arg(format!("value:{}", ys.display()))
+        .args(["-k", "3", "-o"])
+        .arg(&out_dir)
+        .output()
+        .expect("run");
+    ok(&out);
+    let (mut xr, mut yr) = ((f64::MAX, f64::MIN), (f64::MAX, f64::MIN));
+    for (a, b) in &steps {
+        let (lo, hi) = a.value_range();
+        xr = (xr.0.min(lo), xr.1.max(hi));
+        let (lo, hi) = b.value_range();
+        yr = (yr.0.min(lo), yr.1.max(hi));
+    }
+    let index: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out_dir.join("index.json")).expect("index"))
+            .expect("parse");
+    assert_eq!(index["axes"][1], format!("value:{}", ys.display()));
+    for (t, (a, b)) in steps.iter().enumerate() {
+        let m = voxmix::gmm::model::Model::load(&out_dir.join(format!("step_{t:03}.json")))
+            .expect("step model");
+        let fs = &m.feature_space;
+        assert_eq!(fs.value_range, [xr.0, xr.1]);
+        assert_eq!(fs.y_range, Some([yr.0, yr.1]));
+        assert_eq!(fs.axes[1], format!("value:{}", ys.display()));
+        let f = compute_pair_f64(a, b, Some(xr), Some(yr), AxisScale::MinMax).expect("pair");
+        let pts: Vec<[f64; 2]> = f
+            .data
+            .iter()
+            .map(|p| [p[0] as f32 as f64, p[1] as f32 as f64])
+            .collect();
+        let ll =
+            voxmix::gmm::exact_loglik_per_voxel(&pts, &m.mixture().expect("mixture")).expect("ll");
+        let reported = m.fit.as_ref().expect("fit").log_likelihood_per_voxel;
+        eprintln!("step {t}: file {reported}, recomputed {ll}");
+        assert!(
+            (ll - reported).abs() < 1e-5,
+            "step {t}: file {reported}, recomputed {ll}"
+        );
+    }
+    // series render re-derives each step's pair features from the models' y series.
+    let frames = d.path().join("frames");
+    let out = voxmix()
+        .args(["--validation", "series", "render"])
+        .arg(&xs)
+        .arg("--models")
+        .arg(&out_dir)
+        .args(["--width", "48", "--height", "40", "-o"])
+        .arg(&frames)
+        .output()
+        .expect("run");
+    ok(&out);
+    for t in 0..3 {
+        assert!(frames.join(format!("frame_{t:03}.png")).exists());
+    }
+    std::fs::remove_file(ys.join("v_t2.nrrd")).expect("rm");
+    let out = voxmix()
+        .args(["series", "fit"])
+        .arg(&xs)
+        .arg("--y")
+        .arg(format!("value:{}", ys.display()))
+        .args(["-k", "3", "-o"])
+        .arg(d.path().join("bad"))
+        .output()
+        .expect("run");
+    fails_with(&out, &["3 steps", "has 2"]);
+    assert!(!d.path().join("bad").exists(), "nothing written on error");
+}

@@ -184,6 +184,7 @@ fn opts(k: usize, individual: bool, compare: bool, n: usize) -> SeriesFitOptions
         params: EmParams::new(k).tol(1e-6).check().unwrap(),
         workgroups: 64,
         gap_threshold: 0.1,
+        axes: ["value".into(), "gradient_magnitude".into()],
     }
 }
 

@@ -17,8 +17,9 @@ use std::path::PathBuf;
 use anyhow::{bail, Context as _, Result};
 use clap::Args;
 
-use crate::app::args::{EmArgs, InvalidArgs, RawArgs};
+use crate::app::args::{AxisArgs, EmArgs, InvalidArgs, RawArgs, XAxis, YAxis};
 use crate::app::common::{finish_gpu, maybe_gpu, peak_rss_bytes, Global};
+use voxmix::features::pair::AxisScale;
 use voxmix::gmm::model::Model;
 use voxmix::series::{self, Init, Series, SeriesFitOptions, DEFAULT_GAP_THRESHOLD};
 
@@ -34,6 +35,11 @@ pub struct SeriesFitArgs {
     /// NaN/Inf voxels and the mask (one for every step).
     #[command(flatten)]
     pub invalid: InvalidArgs,
+    /// The feature space: `--y value:SERIES` pairs every step with the same step of a
+    /// second series (a folder, a quoted glob or a 4D file) in a two-variable space
+    /// (docs/features.md#two-variable-spaces); the x axis is the series' values.
+    #[command(flatten)]
+    pub axes: AxisArgs,
     /// Steps to fit: A..B (half-open), A..=B, A.. or ..B (default: all).
     #[arg(long, value_name = "A..B")]
     pub interval: Option<String>,
@@ -117,6 +123,39 @@ fn bar(len: usize, prefix: &str) -> indicatif::ProgressBar {
     pb
 }
 
+/// The y series of a two-variable series fit (`--y value:SERIES`), or `None` for value ×
+/// gradient.
+///
+/// # Errors
+/// Axes that series fits do not take; reader errors of the y series.
+fn y_series(
+    a: &SeriesFitArgs,
+    opts: &voxmix::volume::OpenOptions,
+) -> Result<Option<(Series, String)>> {
+    let x = a.axes.resolve(None)?;
+    let y = a.axes.resolve_y(None)?;
+    match (x, y) {
+        (XAxis::Value, YAxis::Gradient) => Ok(None),
+        (XAxis::Value, YAxis::Of(XAxis::Other(spec))) => {
+            let ys = Series::open(std::path::Path::new(&spec), opts)
+                .with_context(|| format!("--y value:{spec}: the y series"))?;
+            let xs = Series::open(&a.series, opts)?;
+            if ys.len() != xs.len() {
+                bail!(
+                    "{} has {} steps and the y series {spec} has {}; a two-variable series needs one y step per x step",
+                    a.series.display(),
+                    xs.len(),
+                    ys.len()
+                );
+            }
+            Ok(Some((ys, format!("value:{spec}"))))
+        }
+        _ => bail!(
+            "series fit takes value × gradient, or value × value:SERIES (a second series); derived axes (flow quantities) are fitted per file with `voxmix fit`"
+        ),
+    }
+}
+
 /// The series and the fit options of the flags.
 fn options(a: &SeriesFitArgs) -> Result<(Series, SeriesFitOptions)> {
     let mut opts = a.raw.options()?;
@@ -147,20 +186,36 @@ fn options(a: &SeriesFitArgs) -> Result<(Series, SeriesFitOptions)> {
         params: p.check()?,
         workgroups: a.em.workgroups,
         gap_threshold: a.gap_threshold,
+        axes: ["value".into(), "gradient_magnitude".into()],
     };
     Ok((s, o))
 }
 
 /// `voxmix series fit`.
 pub(crate) fn run(cli: &Global, a: &SeriesFitArgs) -> Result<()> {
-    let (s, o) = options(a)?;
+    let (s, mut o) = options(a)?;
+    let mut opts = a.raw.options()?;
+    a.invalid.apply(&mut opts);
+    let ys = y_series(a, &opts)?;
     let n = s.len();
     let ctx = maybe_gpu(cli)?;
     std::fs::create_dir_all(&a.output)
         .with_context(|| format!("{}: cannot create the output folder", a.output.display()))?;
-    let pb = bar(2 * n, "normalization");
-    let norm = series::shared_normalization(&s, ctx.as_ref(), &mut |_, _| pb.inc(1))?;
-    pb.finish_and_clear();
+    let norm = match &ys {
+        None => {
+            let pb = bar(2 * n, "normalization");
+            let norm = series::shared_normalization(&s, ctx.as_ref(), &mut |_, _| pb.inc(1))?;
+            pb.finish_and_clear();
+            norm
+        }
+        Some((y, name)) => {
+            o.axes = ["value".into(), name.clone()];
+            let pb = bar(n, "normalization");
+            let norm = series::pair_normalization(&s, y, AxisScale::MinMax, &mut |_| pb.inc(1))?;
+            pb.finish_and_clear();
+            norm
+        }
+    };
     let pb = bar(o.interval.len(), "fit");
     // Peak RSS after each step: flat after the first steps when memory is O(one step).
     let mut rss: Vec<(usize, Option<u64>)> = Vec::new();
@@ -173,14 +228,26 @@ pub(crate) fn run(cli: &Global, a: &SeriesFitArgs) -> Result<()> {
         ));
     };
     let mut progress = |_: &voxmix::gmm::Progress| std::ops::ControlFlow::Continue(());
-    let fit = series::fit_series(
-        &s,
-        ctx.as_ref(),
-        &o,
-        Some(norm),
-        &mut on_step,
-        &mut progress,
-    );
+    let fit = match &ys {
+        None => series::fit_series(
+            &s,
+            ctx.as_ref(),
+            &o,
+            Some(norm),
+            &mut on_step,
+            &mut progress,
+        ),
+        Some((y, _)) => series::fit_pair_series(
+            &s,
+            y,
+            ctx.as_ref(),
+            &o,
+            norm,
+            AxisScale::MinMax,
+            &mut on_step,
+            &mut progress,
+        ),
+    };
     pb.finish_and_clear();
     let fit = fit?;
     if let Some(c) = &ctx {
@@ -232,7 +299,8 @@ fn write_series(
         "memory": if a.individual { serde_json::Value::Null } else { a.memory.into() },
         "data": o.method.name(),
         "interval": [interval.start, interval.end], "start": start,
-        "normalization": {"vmin": fit.norm.vmin, "vmax": fit.norm.vmax, "gmax": fit.norm.gmax},
+        "normalization": fit.norm,
+        "axes": o.axes,
         "sources": (0..n).map(|t| s.step_name(t)).collect::<Vec<_>>(),
         "device": device,
         "steps": steps,
@@ -298,6 +366,9 @@ pub(crate) fn run_distributed(
     comm: &dyn voxmix::dist::Comm,
 ) -> Result<()> {
     let (s, o) = options(a)?;
+    if a.axes.resolve_y(None)? != YAxis::Gradient {
+        bail!("a distributed series fit takes value × gradient features; two-variable series are fitted in one process");
+    }
     let ctx = crate::app::dist::rank_gpu(cli)?;
     if comm.rank() == 0 {
         std::fs::create_dir_all(&a.output)

@@ -198,6 +198,30 @@ pub(crate) fn run(cli: &Global, a: &SeriesRenderArgs) -> Result<()> {
             m.save(&md.join(format!("step_{t:03}.json")))?;
         }
     }
+    // A two-variable series (docs/features.md#two-variable-spaces): its y series is the
+    // source the models name.
+    let fs = &steps[0].1.feature_space;
+    let y_series = match (fs.y_range, fs.axes[1].strip_prefix("value:")) {
+        (None, _) => None,
+        (Some(_), Some(spec)) => {
+            let ys = Series::open(Path::new(spec), &a.vol.options()?)
+                .with_context(|| format!("the models' y series value:{spec}"))?;
+            if ys.len() != series.len() {
+                bail!(
+                    "{} has {} steps and the models' y series {spec} has {}",
+                    a.vol.volume.display(),
+                    series.len(),
+                    ys.len()
+                );
+            }
+            Some(ys)
+        }
+        (Some(_), None) => bail!(
+            "{}: the models' y axis `{}` is not a series voxmix can read per step",
+            a.models.display(),
+            fs.axes[1]
+        ),
+    };
     let ctx = gpu_context(cli)?;
     let pb = indicatif::ProgressBar::new(steps.len() as u64);
     let mut thumbs = Vec::with_capacity(steps.len());
@@ -215,7 +239,22 @@ pub(crate) fn run(cli: &Global, a: &SeriesRenderArgs) -> Result<()> {
         }
         let vol = series.load(*t)?;
         let etfs = voxmix::tf::etfs_from_model(m)?;
-        let mut job = RenderJob::new(&ctx, &vol, Format::Rg16Unorm, Some(norm))?;
+        let mut job = match &y_series {
+            None => RenderJob::new(&ctx, &vol, Format::Rg16Unorm, Some(norm))?,
+            Some(ys) => {
+                let yv = ys.load(*t)?;
+                let n = m.feature_space.normalization();
+                let f = voxmix::features::pair::compute_pair_f64(
+                    &vol,
+                    &yv,
+                    Some((n.vmin, n.vmax)),
+                    n.y_range,
+                    voxmix::features::pair::AxisScale::MinMax,
+                )?;
+                let texels = voxmix::features::pair::texels(&f);
+                RenderJob::from_texels(&ctx, vol.dims, vol.spacing, &texels, Format::Rg16Unorm)?
+            }
+        };
         let cam = camera
             .get_or_insert_with(|| Camera::default_for_box(job.scene.extent, a.width, a.height))
             .clone();
