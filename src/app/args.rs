@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Context as _, Result};
 use clap::{Args, ValueEnum};
 
+use voxmix::features::flow::gpu::flow_quantity_gpu;
 use voxmix::features::flow::{FlowQuantity, VectorField};
 use voxmix::fitting::Method;
 use voxmix::gmm::{EmParams, RegCovar};
@@ -456,11 +457,16 @@ impl PairInput {
 
 impl VolumeArgs {
     /// The scalar volume of an axis and its model file name: the file's values, another
-    /// file's or field's values, or the flow quantity of its vector field (computed in f64).
+    /// file's or field's values, or the flow quantity of its vector field (on `ctx`'s GPU,
+    /// else in f64).
     ///
     /// # Errors
     /// Reader errors; a file without the field.
-    pub fn open_quantity(&self, x: &XAxis) -> Result<(Volume, String)> {
+    pub fn open_quantity(
+        &self,
+        x: &XAxis,
+        ctx: Option<&voxmix::gpu::Context>,
+    ) -> Result<(Volume, String)> {
         match x {
             XAxis::Value => Ok((self.open()?, "value".into())),
             XAxis::Other(src) => {
@@ -491,7 +497,21 @@ impl VolumeArgs {
                 }
                 let d = volume::open_vectors(&self.volume, &o)?;
                 let name = d.field.clone();
-                let mut vol = VectorField::from_data(d)?.quantity_volume(*q);
+                let field = VectorField::from_data(d)?;
+                // On the GPU: `glsl/features/flow.comp`, streamed in z-slabs (f32); else the
+                // f64 twin.
+                let mut vol = match ctx {
+                    Some(c) => {
+                        let (v, _) = flow_quantity_gpu(c, &field, *q, None)?;
+                        Volume {
+                            dims: field.dims,
+                            spacing: field.spacing,
+                            data: voxmix::volume::VoxelData::F32(v),
+                            source: format!("{} of {}", q.name(), field.source),
+                        }
+                    }
+                    None => field.quantity_volume(*q),
+                };
                 if let Some(m) = &o.mask {
                     volume::apply_mask(&mut vol, &volume::open_mask(m, &o)?)?;
                 }
@@ -505,8 +525,12 @@ impl VolumeArgs {
     ///
     /// # Errors
     /// Reader errors; a file without the vector field.
-    pub fn open_axis(&self, x: &XAxis) -> Result<(Volume, [String; 2])> {
-        let (vol, name) = self.open_quantity(x)?;
+    pub fn open_axis(
+        &self,
+        x: &XAxis,
+        ctx: Option<&voxmix::gpu::Context>,
+    ) -> Result<(Volume, [String; 2])> {
+        let (vol, name) = self.open_quantity(x, ctx)?;
         Ok((vol, [name, GRADIENT_NAME.into()]))
     }
 
@@ -514,9 +538,14 @@ impl VolumeArgs {
     ///
     /// # Errors
     /// Reader errors; volumes on different grids (naming both files).
-    pub fn open_pair(&self, x: &XAxis, y: &XAxis) -> Result<PairInput> {
-        let (xv, xn) = self.open_quantity(x)?;
-        let (yv, yn) = self.open_quantity(y)?;
+    pub fn open_pair(
+        &self,
+        x: &XAxis,
+        y: &XAxis,
+        ctx: Option<&voxmix::gpu::Context>,
+    ) -> Result<PairInput> {
+        let (xv, xn) = self.open_quantity(x, ctx)?;
+        let (yv, yn) = self.open_quantity(y, ctx)?;
         voxmix::features::pair::check_same_grid(&xv, &yv)?;
         Ok(PairInput {
             x: xv,

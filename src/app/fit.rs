@@ -283,7 +283,7 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
     } else {
         let tr = Instant::now();
         let (prep, grid, read_s) = if let YAxis::Of(yq) = &y {
-            let pair = a.vol.open_pair(&x, yq)?;
+            let pair = a.vol.open_pair(&x, yq, ctx.as_ref())?;
             let read_s = tr.elapsed().as_secs_f64();
             axes.clone_from(&pair.names);
             let grid = (pair.x.dims, pair.x.spacing);
@@ -296,7 +296,7 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
             let vol = if x == XAxis::Value {
                 volume::open(&a.vol.volume, &opts)?
             } else {
-                let (v, names) = a.vol.open_axis(&x)?;
+                let (v, names) = a.vol.open_axis(&x, ctx.as_ref())?;
                 axes = names;
                 v
             };

@@ -41,24 +41,22 @@ pub struct HistogramArgs {
 /// # Errors
 /// Feature and device errors.
 pub(crate) fn volume_histogram(
-    cli: &Global,
+    ctx: Option<&voxmix::gpu::Context>,
     vol: &Volume,
     bins: [usize; 2],
-    cpu: bool,
 ) -> Result<(Histogram2D, Normalization, f64)> {
     let t = Instant::now();
-    if cpu {
+    let Some(ctx) = ctx else {
         let f = features::compute_features_f64(vol, None, None)?;
         let h = f.fixed_histogram(bins);
         return Ok((h, f.norm, t.elapsed().as_secs_f64()));
-    }
-    let ctx = gpu_context(cli)?;
+    };
     let opts = features::gpu::FeatureOptions {
         bins: Some(bins),
         image: None,
         ..Default::default()
     };
-    let g = features::gpu::compute_features_gpu(&ctx, vol, &opts)?;
+    let g = features::gpu::compute_features_gpu(ctx, vol, &opts)?;
     let norm = g.norm;
     let hist = g.histogram.clone();
     log::info!(
@@ -66,7 +64,6 @@ pub(crate) fn volume_histogram(
         g.timings.total_ms(),
         g.slabs
     );
-    finish_gpu(&ctx)?;
     let h = hist.context("GPU histogram missing")?;
     Ok((h, norm, t.elapsed().as_secs_f64()))
 }
@@ -82,16 +79,17 @@ pub(crate) fn run(cli: &Global, a: &HistogramArgs) -> Result<()> {
     let model_axes = model.as_ref().map(|m| &m.feature_space.axes);
     let x = a.axes.resolve(model_axes)?;
     let y = a.axes.resolve_y(model_axes)?;
+    let cpu = a.cpu || cli.device_choice()? == DeviceChoice::Cpu;
+    let ctx = if cpu { None } else { Some(gpu_context(cli)?) };
     let (voxels, axes, (h, norm, secs)) = match &y {
         YAxis::Gradient => {
-            let (vol, axes) = a.vol.open_axis(&x)?;
-            let cpu = a.cpu || cli.device_choice()? == DeviceChoice::Cpu;
-            (vol.len(), axes, volume_histogram(cli, &vol, bins, cpu)?)
+            let (vol, axes) = a.vol.open_axis(&x, ctx.as_ref())?;
+            (vol.len(), axes, volume_histogram(ctx.as_ref(), &vol, bins)?)
         }
         YAxis::Of(yq) => {
             // The pair features are formed on the host in f64 (docs/features.md); with a
             // model, in its normalization, so the histogram is the one it was fitted on.
-            let pair = a.vol.open_pair(&x, yq)?;
+            let pair = a.vol.open_pair(&x, yq, ctx.as_ref())?;
             let t = Instant::now();
             let model_norm = model.as_ref().map(|m| m.feature_space.normalization());
             let f = pair.features(model_norm.as_ref())?;
@@ -114,6 +112,9 @@ pub(crate) fn run(cli: &Global, a: &HistogramArgs) -> Result<()> {
         None => Vec::new(),
     };
     let pic = voxmix::plot::histogram_picture_of(&h, &norm, &name, &ellipses, [&axes[0], &axes[1]]);
+    if let Some(c) = &ctx {
+        finish_gpu(c)?;
+    }
     write_png(&pic, &a.output)?;
     if let Some(j) = &a.json {
         let doc = serde_json::json!({"normalization": norm, "histogram": h});

@@ -227,7 +227,7 @@ pub(crate) fn run(cli: &Global, a: &RenderArgs) -> Result<()> {
         None => {
             let (vol, axes) = match &x {
                 XAxis::Value => (a.vol.open()?, ["value".into(), "gradient_magnitude".into()]),
-                _ => a.vol.open_axis(&x)?,
+                _ => a.vol.open_axis(&x, Some(&ctx))?,
             };
             // The model: given, or fitted now with the fit command's defaults.
             let model = match (&a.model, a.k) {
@@ -351,7 +351,7 @@ fn pair_job<'c>(
     y: &XAxis,
     format: Format,
 ) -> Result<(Model, RenderJob<'c>)> {
-    let pair = a.vol.open_pair(x, y)?;
+    let pair = a.vol.open_pair(x, y, Some(ctx))?;
     let grid = (pair.x.dims, pair.x.spacing);
     let mut model = match given {
         Some(m) => m,

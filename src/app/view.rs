@@ -853,7 +853,7 @@ pub(crate) fn run(cli: &Global, a: &ViewArgs) -> Result<()> {
         YAxis::Of(yq) => {
             // A two-variable space (docs/features.md#two-variable-spaces): the pair features
             // formed on the host in the model's normalization, uploaded as the feature image.
-            let pair = a.vol.open_pair(&x, yq)?;
+            let pair = a.vol.open_pair(&x, yq, Some(&ctx))?;
             let grid = (pair.x.dims, pair.x.spacing);
             let model = match given {
                 Some(m) => m,
@@ -886,7 +886,7 @@ pub(crate) fn run(cli: &Global, a: &ViewArgs) -> Result<()> {
         }
         YAxis::Gradient => {
             // A derived x axis (docs/features.md#axis-specifications) explores that axis.
-            let (vol, names) = a.vol.open_axis(&x)?;
+            let (vol, names) = a.vol.open_axis(&x, Some(&ctx))?;
             let model = match given {
                 Some(m) => m,
                 None => fit_default(

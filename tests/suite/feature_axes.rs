@@ -210,7 +210,14 @@ fn fit_render_histogram_on_q_criterion() {
         lo < 0.0 && hi > 0.0,
         "Q takes both signs in a flow: [{lo}, {hi}]"
     );
-    assert_eq!(m.feature_space.value_range, [lo, hi]);
+    // The command computes Q with the GPU kernel (f32): its range is the f64 twin's within
+    // f32 rounding of the velocity differences.
+    let [mlo, mhi] = m.feature_space.value_range;
+    let tol = 2e-6 * (hi - lo);
+    assert!(
+        (mlo - lo).abs() <= tol && (mhi - hi).abs() <= tol,
+        "GPU range [{mlo}, {mhi}], f64 [{lo}, {hi}]"
+    );
     let feats = voxmix::features::compute_features_f64(&qv, None, None).expect("features");
     let ll = voxmix::gmm::exact_loglik_per_voxel(&feats.data, &m.mixture().expect("mixture"))
         .expect("ll");
@@ -246,8 +253,8 @@ fn fit_render_histogram_on_q_criterion() {
     assert!(String::from_utf8_lossy(&out.stdout).contains("q-criterion:vectors ["));
     let j: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&hjson).expect("json")).expect("parse");
-    assert_eq!(j["normalization"]["vmin"].as_f64(), Some(lo));
-    assert_eq!(j["normalization"]["vmax"].as_f64(), Some(hi));
+    assert_eq!(j["normalization"]["vmin"].as_f64(), Some(mlo));
+    assert_eq!(j["normalization"]["vmax"].as_f64(), Some(mhi));
     assert_eq!(
         j["normalization"]["gmax"].as_f64(),
         Some(m.feature_space.gradient_max),

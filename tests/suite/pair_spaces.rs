@@ -302,8 +302,31 @@ fn vorticity_against_speed() {
         voxmix::volume::open_vectors(Path::new(carotid), &Default::default()).expect("vectors"),
     )
     .expect("field");
+    // |u| from the GPU kernel (f32) against the f64 twin.
     let speed = f.quantity_volume(voxmix::features::flow::FlowQuantity::Magnitude);
-    assert_eq!(fs.y_range, Some([0.0, speed.value_range().1]));
+    let r = fs.y_range.expect("y range");
+    let top = speed.value_range().1;
+    assert_eq!(r[0], 0.0);
+    assert!((r[1] - top).abs() <= 1e-6 * top, "GPU {} f64 {top}", r[1]);
+    // On the CPU the fit uses the f64 twin: the same range bit for bit.
+    let cpu_model = d.path().join("wu_cpu.json");
+    let out = voxmix()
+        .args(["--device", "cpu", "fit", carotid])
+        .args([
+            "--x",
+            "vorticity:vectors",
+            "--y",
+            "magnitude",
+            "-k",
+            "3",
+            "-o",
+        ])
+        .arg(&cpu_model)
+        .output()
+        .expect("run");
+    ok(&out);
+    let mc = voxmix::gmm::model::Model::load(&cpu_model).expect("model");
+    assert_eq!(mc.feature_space.y_range, Some([0.0, top]));
     let png = d.path().join("wu.png");
     let out = voxmix()
         .args(["--validation", "render", carotid, "--model"])
