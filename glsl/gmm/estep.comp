@@ -30,9 +30,14 @@ layout(std430, binding = 0) readonly buffer Points { vec4 pairs[]; };
 layout(std430, binding = 1) readonly buffer Groups { vec4 groups[]; };
 
 // Per component, prepared on the host in log₂ units:
-//   {c, shift.x, shift.y, pad, a.xx, a.xy, a.yy, pad} with
-//   c = log₂ e · (log π_j − log 2π − ½ log|Σ_j|) and a = −log₂ e · (½ P_xx, P_xy, ½ P_yy),
-//   P = Σ_j⁻¹, so that log₂ π_j N(x) = c + a.xx dx² + a.xy dx dy + a.yy dy².
+//   {c, shift.x, shift.y, r11, m, r22, pad, pad} with
+//   c = log₂ e · (log π_j − log 2π − ½ log|Σ_j|) and the whitening of the Cholesky factor
+//   L of Σ_j = L Lᵀ scaled by σ = √(½ log₂ e): r11 = σ / L_xx, m = L_yx / L_xx = Σ_xy / Σ_xx,
+//   r22 = σ / L_yy, so that with z = (r11 dx, r22 (dy − m dx)) log₂ π_j N(x) = c − |z|².
+//   The whitened form keeps f32 accuracy for nearly singular (strongly correlated)
+//   covariances, where the expanded quadratic form cancels terms of size |P| d² (its error
+//   grows with Σ's condition number; that of the whitened form with its square root).
+//   Groups add −tr(σ² P C) = −(r11² C_xx + r22² (m² C_xx − 2m C_xy + C_yy)).
 layout(std430, binding = 2) readonly buffer Params { vec4 params[]; };
 layout(std430, binding = 3) writeonly buffer Partials { float partials[]; };
 
@@ -69,9 +74,12 @@ void visit(vec2 x, float w, vec3 cv, out float lmax, out float sum) {
     lmax = -3.0e38;
     for (uint j = 0u; j < K; ++j) {
         d[j] = x - g_mu[j];
-        vec3 a = g_a[j];
-        l[j] = g_c[j] + d[j].x * (a.x * d[j].x + a.y * d[j].y) + a.z * d[j].y * d[j].y;
-        if (INPUT == VX_ESTEP_INPUT_GROUPS) l[j] += a.x * cv.x + a.y * cv.y + a.z * cv.z;
+        vec3 a = g_a[j];                    // (r11, m, r22)
+        vec2 z = vec2(a.x * d[j].x, a.z * (d[j].y - a.y * d[j].x));
+        l[j] = g_c[j] - dot(z, z);
+        if (INPUT == VX_ESTEP_INPUT_GROUPS) {
+            l[j] -= a.x * a.x * cv.x + a.z * a.z * (a.y * a.y * cv.x - 2.0 * a.y * cv.y + cv.z);
+        }
         lmax = max(lmax, l[j]);
     }
     sum = 0.0;
@@ -95,7 +103,7 @@ void main() {
         vec4 p0 = params[2u * j];
         g_c[j] = p0.x;
         g_mu[j] = p0.yz;
-        g_a[j] = params[2u * j + 1u].xyz;
+        g_a[j] = vec3(p0.w, params[2u * j + 1u].xy);
         g_n[j] = 0.0;
         g_s[j] = vec2(0.0);
         g_m[j] = vec3(0.0);

@@ -472,16 +472,27 @@ impl VolumeArgs {
             XAxis::Other(src) => {
                 let mut o = self.options()?;
                 let path = std::path::Path::new(src);
+                let steps = volume::probe(&self.volume, &o).map_or(1, |h| h.steps);
                 let vol = if path.exists() {
                     o.field = None;
                     volume::open(path, &o)?
+                } else if let (Ok(i), true) = (src.parse::<usize>(), steps > 1) {
+                    // An index into the 4th dimension of a 4D input (NIfTI, NRRD, MetaImage).
+                    if i >= steps {
+                        bail!(
+                            "value:{i}: {} has {steps} volumes along its 4th dimension (0..{})",
+                            self.volume.display(),
+                            steps - 1
+                        );
+                    }
+                    volume::open_4d(&self.volume, &o)?.swap_remove(i)
                 } else {
                     if !volume::probe(&self.volume, &self.options()?)
                         .map(|h| h.field.is_some())
                         .unwrap_or(false)
                     {
                         bail!(
-                            "value:{src}: no such file, and {} has no named fields to read `{src}` from; give the path of a volume on the same grid",
+                            "value:{src}: no such file, and {} has no named fields or 4th dimension to read `{src}` from; give the path of a volume on the same grid",
                             self.volume.display()
                         );
                     }

@@ -232,7 +232,16 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
     let bins = a.em.bins()?;
     let opts = a.vol.options()?;
     let gpu = cli.device_choice()? != DeviceChoice::Cpu;
-    if spec.method == fitting::Method::Voxels {
+    let add_axes = match &a.model {
+        Some(m) if a.add.is_some() => Some(Model::load(m)?.feature_space.axes),
+        _ => None,
+    };
+    let x = a.axes.resolve(add_axes.as_ref())?;
+    let y = a.axes.resolve_y(add_axes.as_ref())?;
+    // The input's own scalar field: a derived axis reads a vector field (or other files)
+    // instead, which the volume probe does not describe.
+    let plain = x == XAxis::Value && y == YAxis::Gradient;
+    if spec.method == fitting::Method::Voxels && plain {
         let h = volume::probe(&a.vol.volume, &opts)?;
         let need = voxel_em_host_bytes(h.voxels_per_step(), h.voxel_type.size() as u64, gpu);
         if let Some(avail) = available_memory() {
@@ -249,18 +258,9 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
     }
     let ctx = maybe_gpu(cli)?;
     let t_device = t_start.elapsed().as_secs_f64();
-    let add_axes = match &a.model {
-        Some(m) if a.add.is_some() => Some(Model::load(m)?.feature_space.axes),
-        _ => None,
-    };
-    let x = a.axes.resolve(add_axes.as_ref())?;
-    let y = a.axes.resolve_y(add_axes.as_ref())?;
     // Histogram fits of the volume's values stream it in slabs; a mask file, a derived
     // quantity or a two-variable space needs the whole volume in core.
-    let can_stream = spec.method == fitting::Method::Histogram
-        && opts.mask.is_none()
-        && x == XAxis::Value
-        && y == YAxis::Gradient;
+    let can_stream = spec.method == fitting::Method::Histogram && opts.mask.is_none() && plain;
     let streamed = can_stream
         && match a.read {
             ReadArg::Streamed => true,

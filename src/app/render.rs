@@ -202,7 +202,6 @@ pub(crate) fn run(cli: &Global, a: &RenderArgs) -> Result<()> {
     };
     let ctx = gpu_context(cli)?;
     let opts = a.vol.options()?;
-    let header = voxmix::volume::probe(&a.vol.volume, &opts)?;
     let screen = [a.width.unwrap_or(512), a.height.unwrap_or(512)];
     let given = a.model.as_deref().map(Model::load).transpose()?;
     let model_axes = given.as_ref().map(|m| &m.feature_space.axes);
@@ -216,6 +215,7 @@ pub(crate) fn run(cli: &Global, a: &RenderArgs) -> Result<()> {
         return render_frames(&ctx, a, &model, job);
     }
     let factor = if x == XAxis::Value {
+        let header = voxmix::volume::probe(&a.vol.volume, &opts)?;
         lod_choice(&ctx, &header, format, a.lod.as_deref(), screen)?
     } else if a.lod.as_deref().is_some_and(|l| l != "auto") {
         bail!("--lod: a derived x axis is computed in core; render it without --lod");

@@ -68,7 +68,8 @@ pub struct EstepPush {
 }
 
 /// One component as `glsl/gmm/estep.comp` reads it from `Params` (two `vec4`, std430), in
-/// log₂ units: log₂ π_j N(x) = c + a_xx dx² + a_xy dx dy + a_yy dy² with d = x − shift.
+/// log₂ units: log₂ π_j N(x) = c − |z|² with d = x − shift and the whitened offset
+/// z = (r11 d_x, r22 (d_y − m d_x)) (the shader's comment derives it).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct ComponentGpu {
@@ -76,10 +77,10 @@ pub struct ComponentGpu {
     pub c: f32,
     /// The shift (the component mean).
     pub shift: [f32; 2],
-    /// Padding (0).
-    pub pad0: f32,
-    /// a = −log₂ e · (½ P_xx, P_xy, ½ P_yy) with P = Σ_j⁻¹ (the P_xy term carries the sign).
-    pub a: [f32; 3],
+    /// r11 = σ / √Σ_xx with σ = √(½ log₂ e).
+    pub r11: f32,
+    /// (m, r22, 0): m = Σ_xy / Σ_xx, r22 = σ · √(Σ_xx / |Σ|).
+    pub white: [f32; 3],
     /// Padding (0).
     pub pad1: f32,
 }
@@ -486,15 +487,12 @@ impl<'a> GpuEmData<'a> {
             } else {
                 -1e30
             };
+            let sigma = (0.5 * log2e).sqrt();
             rec_params.push(ComponentGpu {
                 c: (log2e * log_norm) as f32,
                 shift: [c.mean[0] as f32, c.mean[1] as f32],
-                pad0: 0.0,
-                a: [
-                    (-0.5 * log2e * d / det) as f32,
-                    (log2e * b / det) as f32,
-                    (-0.5 * log2e * a / det) as f32,
-                ],
+                r11: (sigma / a.sqrt()) as f32,
+                white: [(b / a) as f32, (sigma * (a / det).sqrt()) as f32, 0.0],
                 pad1: 0.0,
             });
         }

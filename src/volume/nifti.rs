@@ -252,6 +252,17 @@ fn time_unit_seconds(units: u8) -> Option<f64> {
 
 /// Reads the header of a NIfTI-1 or NIfTI-2 file.
 pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
+    probe_as(path, opts, false)
+}
+
+/// The header of a NIfTI 3-vector field (docs/formats.md#vector-fields): `dim[5]` = 3 with
+/// `dim[4]` = 1 (the standard vector layout, intent code 1007) or `dim[4]` = 3 with `dim[5]`
+/// = 1; either way the components are three consecutive volumes, read as three steps.
+pub(crate) fn probe_vectors(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
+    probe_as(path, opts, true)
+}
+
+fn probe_as(path: &Path, opts: &OpenOptions, vectors: bool) -> Result<VolumeHeader> {
     let name = path.display().to_string();
     let err = |what: String| VolumeError::format(name.clone(), what);
     let (bytes, gz) = read_header_bytes(path)?;
@@ -281,6 +292,20 @@ pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
             ))
         })?;
     }
+    if vectors {
+        let planar = match (sizes[3], sizes[4], sizes[5..].iter().all(|&n| n == 1)) {
+            (1, 3, true) | (3, 1, true) => true,
+            _ => false,
+        };
+        if !planar {
+            return Err(err(format!(
+                "field `dim`: {:?} is not a 3-vector field; a vector field in NIfTI has dim[5] = 3 (intent vector) or dim[4] = 3, the rest 1",
+                &dim[..=nd]
+            )));
+        }
+        sizes[3] = 3;
+        sizes[4] = 1;
+    }
     if let Some(i) = (4..7).find(|&i| sizes[i] > 1) {
         return Err(err(format!(
             "field `dim[{}]`: {} components per voxel; voxmix reads scalar volumes and series (dim[5..7] = 1)",
@@ -308,7 +333,7 @@ pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
         Some(s) => check_spacing(path, "spacing (options)", s)?,
         None => check_spacing(path, "pixdim[1..3]", sp)?,
     };
-    let time_spacing = if sizes[3] > 1 {
+    let time_spacing = if sizes[3] > 1 && !vectors {
         let dt = rh.pixdim[4].abs();
         (dt.is_finite() && dt > 0.0).then(|| TimeSpacing {
             value: dt,

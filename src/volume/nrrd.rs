@@ -102,6 +102,17 @@ fn parse_directions(path: &Path, value: &str, dim: usize) -> Result<Vec<Option<f
 
 /// Reads the header of a NRRD file.
 pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
+    probe_as(path, opts, false)
+}
+
+/// The header of a NRRD 3-vector field (docs/formats.md#vector-fields): `dimension: 4`,
+/// `sizes: 3 X Y Z`, the components fastest (`kinds` of axis 0 a component kind or absent).
+/// The header's x size is 3·X: the components interleaved as one scalar row per point.
+pub(crate) fn probe_vectors(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
+    probe_as(path, opts, true)
+}
+
+fn probe_as(path: &Path, opts: &OpenOptions, vectors: bool) -> Result<VolumeHeader> {
     let name = path.display().to_string();
     let err = |what: String| VolumeError::format(name.clone(), what);
     let mut lines = HeaderLines::open(path)?;
@@ -169,10 +180,22 @@ pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
     } else {
         "a 4D series needs x y z t"
     };
-    let sizes = parse_dims(path, "sizes", need("sizes")?, dim, hint)?;
+    let mut sizes = parse_dims(path, "sizes", need("sizes")?, dim, hint)?;
+    // A vector field's component axis comes first; the space axes follow.
+    let first_space = usize::from(vectors);
+    if vectors && (dim != 4 || sizes[0] != 3) {
+        return Err(err(format!(
+            "fields `dimension`/`sizes`: {dim} axes of sizes {sizes:?}; a 3-vector field in NRRD has dimension 4 and sizes 3 X Y Z (components fastest)"
+        )));
+    }
     if let Some(kinds) = get("kinds") {
         let ks: Vec<&str> = kinds.split_whitespace().collect();
-        if let Some(k) = ks.iter().take(3).find(|k| is_component_kind(k)) {
+        if let Some(k) = ks
+            .iter()
+            .skip(first_space)
+            .take(3)
+            .find(|k| is_component_kind(k))
+        {
             return Err(err(format!(
                 "field `kinds`: axis kind `{k}` marks a component axis; voxmix reads scalar volumes: \
                  extract one component first (e.g. `unu slice -a 0 -p 0`)"
@@ -215,7 +238,7 @@ pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
     let spacing_raw = if let Some(d) = get("space directions") {
         let norms = parse_directions(path, d, dim)?;
         let mut s = [0.0; 3];
-        for (i, n) in norms.iter().take(3).enumerate() {
+        for (i, n) in norms.iter().skip(first_space).take(3).enumerate() {
             s[i] = n.ok_or_else(|| {
                 err(format!(
                     "field `space directions`: axis {i} is `none`, but x, y, z are space axes"
@@ -225,12 +248,13 @@ pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
         Some((s, "space directions"))
     } else if let Some(sp) = get("spacings") {
         let v = super::text::parse_floats(path, "spacings", sp, dim)?;
-        Some(([v[0], v[1], v[2]], "spacings"))
+        let f = first_space;
+        Some(([v[f], v[f + 1], v[f + 2]], "spacings"))
     } else {
         None
     };
     // The time axis: its `spacings` entry (NaN there means "not given").
-    let time_spacing = if dim == 4 {
+    let time_spacing = if dim == 4 && !vectors {
         get("spacings")
             .and_then(|sp| super::text::parse_floats(path, "spacings", sp, dim).ok())
             .map(|v| v[3].abs())
@@ -305,11 +329,15 @@ pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
             vec![s]
         }
     };
+    if vectors {
+        // Components interleaved along x: one scalar row of 3·X per (y, z).
+        sizes = vec![3 * sizes[1], sizes[2], sizes[3]];
+    }
     Ok(VolumeHeader {
         path: path.to_path_buf(),
         format: FileFormat::Nrrd,
         dims: [sizes[0], sizes[1], sizes[2]],
-        steps: if dim == 4 { sizes[3] } else { 1 },
+        steps: if dim == 4 && !vectors { sizes[3] } else { 1 },
         spacing,
         stored_type,
         voxel_type: stored_type,

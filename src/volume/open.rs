@@ -178,33 +178,75 @@ pub struct VectorData {
     pub source: String,
 }
 
-/// Opens the 3-vector field of a legacy VTK file's `POINT_DATA VECTORS` (the one named by
-/// `opts.field`, else the first), the input of the flow quantities (docs/features.md#flow-quantities).
+/// Opens a 3-vector field, the input of the flow quantities (docs/features.md#flow-quantities,
+/// docs/formats.md#vector-fields): a legacy VTK file's `POINT_DATA VECTORS` (the one named by
+/// `opts.field`, else the first), a NRRD file of sizes 3 X Y Z, or a NIfTI file with three
+/// component volumes (`dim[5]` = 3 or `dim[4]` = 3). NRRD and NIfTI hold one unnamed field,
+/// called `vectors`.
 ///
 /// # Errors
-/// Files of another format (vector fields are read from legacy VTK), a missing field, and
-/// everything [`open`] reports.
+/// Files of another format, files without a 3-vector field, a field name other than
+/// `vectors` for NRRD/NIfTI, and everything [`open`] reports.
 pub fn open_vectors(path: &Path, opts: &OpenOptions) -> Result<VectorData> {
-    if detect(path, opts)? != FileFormat::Vtk {
-        return Err(VolumeError::format(
-            path.display().to_string(),
-            "vector fields are read from legacy VTK files (`POINT_DATA` `VECTORS`); convert the \
-             velocity field to .vtk structured points",
-        ));
-    }
-    let h = vtk::probe_vectors(path, opts)?;
-    let field = h.field.clone().unwrap_or_default();
-    let mut v = loader::load(&h, opts)?;
-    let v = v
-        .pop()
-        .ok_or_else(|| VolumeError::format(path.display().to_string(), "holds no vectors"))?;
-    let values = (0..v.len()).map(|i| v.value_f64(i)).collect();
+    let name = path.display().to_string();
+    let format = detect(path, opts)?;
+    let unnamed = || -> Result<String> {
+        match opts.field.as_deref() {
+            None | Some("vectors") => Ok("vectors".into()),
+            Some(f) => Err(VolumeError::format(
+                name.clone(),
+                format!(
+                    "holds one unnamed vector field (called `vectors`), not `{f}`; leave the field name out"
+                ),
+            )),
+        }
+    };
+    let (dims, spacing, values, field) = match format {
+        FileFormat::Vtk | FileFormat::Nrrd => {
+            let (h, field) = if format == FileFormat::Vtk {
+                let h = vtk::probe_vectors(path, opts)?;
+                let f = h.field.clone().unwrap_or_default();
+                (h, f)
+            } else {
+                (super::nrrd::probe_vectors(path, opts)?, unnamed()?)
+            };
+            let mut v = loader::load(&h, opts)?;
+            let v = v
+                .pop()
+                .ok_or_else(|| VolumeError::format(name.clone(), "holds no vectors"))?;
+            let values = (0..v.len()).map(|i| v.value_f64(i)).collect();
+            ([h.dims[0] / 3, h.dims[1], h.dims[2]], h.spacing, values, field)
+        }
+        FileFormat::Nifti => {
+            let h = super::nifti::probe_vectors(path, opts)?;
+            let field = unnamed()?;
+            let comps = loader::load(&h, opts)?;
+            if comps.len() != 3 {
+                return Err(VolumeError::format(name, "holds no three component volumes"));
+            }
+            let n = comps[0].len();
+            let mut values = Vec::with_capacity(3 * n);
+            for i in 0..n {
+                for c in &comps {
+                    values.push(c.value_f64(i));
+                }
+            }
+            (h.dims, h.spacing, values, field)
+        }
+        _ => {
+            return Err(VolumeError::format(
+                name,
+                "vector fields are read from legacy VTK (`POINT_DATA` `VECTORS`), NRRD (sizes 3 X Y Z) \
+                 and NIfTI (three component volumes); convert the velocity field to one of these",
+            ))
+        }
+    };
     Ok(VectorData {
-        dims: [h.dims[0] / 3, h.dims[1], h.dims[2]],
-        spacing: h.spacing,
+        dims,
+        spacing,
         values,
         field,
-        source: path.display().to_string(),
+        source: name,
     })
 }
 

@@ -126,9 +126,134 @@ fn vtk_vectors_read_as_written() {
     let p = volume::open(&ascii, &OpenOptions::default()).expect("scalars");
     assert_eq!(p.dims, dims);
     let e = volume::open_vectors(Path::new(support::HEADSQ), &OpenOptions::default())
-        .expect_err("NRRD has no VECTORS")
+        .expect_err("a scalar NRRD holds no vector field")
         .to_string();
-    assert!(e.contains("legacy VTK"), "{e}");
+    assert!(
+        e.contains("3-vector field") && e.contains("sizes 3 X Y Z"),
+        "{e}"
+    );
+}
+
+/// The same rotation field as a NRRD of sizes 3 X Y Z (components fastest, spacing of the
+/// space axes) and as NIfTI with three component volumes (dim[5] = 3, and dim[4] = 3): read
+/// as written; a field name other than `vectors` and a NIfTI without three components fail
+/// in one line; `fit --x vorticity` on the NRRD finds the rotation's 2ω.
+#[test]
+fn nrrd_and_nifti_vectors_read_as_written() {
+    use support::formats::{nifti_bytes, nrrd_header, to_bytes, write, NiftiOpts};
+    use voxmix::volume::{Endian, VoxelData, VoxelType};
+    let d = tempfile::tempdir().expect("tempdir");
+    let (dims, s) = ([5, 4, 3], [0.5, 0.25, 2.0]);
+    let w = 1.5;
+    let u = rotation(dims, s, w);
+    let inter: Vec<f32> = u.iter().flat_map(|p| p.map(|c| c as f32)).collect();
+    let mut nrrd = nrrd_header(
+        [3, dims[0], dims[1]],
+        VoxelType::F32,
+        Endian::Little,
+        "raw",
+        s,
+    )
+    .replace(
+        &format!("dimension: 3\nsizes: 3 {} {}\n", dims[0], dims[1]),
+        &format!(
+            "dimension: 4\nsizes: 3 {} {} {}\nkinds: 3-vector domain domain domain\n",
+            dims[0], dims[1], dims[2]
+        ),
+    )
+    .replace(
+        &format!("spacings: {} {} {}\n", s[0], s[1], s[2]),
+        &format!("spacings: nan {} {} {}\n", s[0], s[1], s[2]),
+    );
+    nrrd.push('\n');
+    let mut bytes = nrrd.into_bytes();
+    bytes.extend(to_bytes(&VoxelData::F32(inter), Endian::Little));
+    let pn = write(d.path(), "u.nrrd", &bytes);
+    let n = u.len();
+    let planar: Vec<f32> = (0..3)
+        .flat_map(|c| u.iter().map(move |p| p[c] as f32))
+        .collect();
+    let o = NiftiOpts {
+        pixdim: [s[0] as f32, s[1] as f32, s[2] as f32],
+        ..Default::default()
+    };
+    let data = VoxelData::F32(planar);
+    let p5 = write(
+        d.path(),
+        "u5.nii",
+        &nifti_bytes(&[dims[0], dims[1], dims[2], 1, 3], &data, o),
+    );
+    let p4 = write(
+        d.path(),
+        "u4.nii",
+        &nifti_bytes(&[dims[0], dims[1], dims[2], 3], &data, o),
+    );
+    for path in [&pn, &p5, &p4] {
+        let v = volume::open_vectors(path, &OpenOptions::default()).expect("vectors");
+        assert_eq!(v.dims, dims, "{}", path.display());
+        assert_eq!(v.spacing, s, "{}", path.display());
+        assert_eq!(v.field, "vectors");
+        assert_eq!(v.values.len(), 3 * n);
+        for (got, want) in v.values.chunks_exact(3).zip(&u) {
+            for c in 0..3 {
+                assert_eq!(got[c], want[c] as f32 as f64, "{}", path.display());
+            }
+        }
+        let named = OpenOptions {
+            field: Some("velocity".into()),
+            ..Default::default()
+        };
+        let e = volume::open_vectors(path, &named)
+            .expect_err("unnamed field")
+            .to_string();
+        assert!(
+            e.contains("one unnamed vector field") && !e.contains('\n'),
+            "{e}"
+        );
+    }
+    let two = write(
+        d.path(),
+        "two.nii",
+        &nifti_bytes(
+            &[dims[0], dims[1], dims[2], 2],
+            &VoxelData::F32(vec![0.0; 2 * n]),
+            o,
+        ),
+    );
+    let e = volume::open_vectors(&two, &OpenOptions::default())
+        .expect_err("two components")
+        .to_string();
+    assert!(
+        e.contains("not a 3-vector field") && !e.contains('\n'),
+        "{e}"
+    );
+    let model = d.path().join("w.json");
+    let out = voxmix()
+        .args(["--validation", "fit"])
+        .arg(&pn)
+        .args(["--x", "magnitude", "-k", "2", "-o"])
+        .arg(&model)
+        .output()
+        .expect("run");
+    ok(&out);
+    let m = voxmix::gmm::model::Model::load(&model).expect("model");
+    assert_eq!(m.feature_space.axes[0], "magnitude:vectors");
+    let [lo, hi] = m.feature_space.value_range;
+    // |u| = ω·r: 0 on the axis, largest at the far corner of the grid.
+    let r = ((4.0 * s[0]).powi(2) + (3.0 * s[1]).powi(2)).sqrt();
+    assert!(
+        lo == 0.0 && (hi - w * r).abs() < 1e-5 * w * r,
+        "[{lo}, {hi}]"
+    );
+    // A uniform vorticity (2ω everywhere) is a constant axis: one line naming the file.
+    let out = voxmix()
+        .arg("fit")
+        .arg(&pn)
+        .args(["--x", "vorticity", "-o"])
+        .arg(d.path().join("bad.json"))
+        .output()
+        .expect("run");
+    fails_with(&out, "constant volume");
 }
 
 /// Rigid rotation read back from the file: Q = ω², |∇×u| = 2ω, λ2 = −ω², |u| = ω·r at every
@@ -293,7 +418,7 @@ fn fit_render_histogram_on_q_criterion() {
     );
     fails_with(
         &run(&["fit", support::HEADSQ, "--x", "vorticity"]),
-        "legacy VTK",
+        "sizes 3 X Y Z",
     );
     assert!(!bad.exists(), "no output file on error");
 }

@@ -369,3 +369,69 @@ fn gpu_em_matches_cpu_em_on_real_volume() {
     drop(f);
     support::assert_clean(&ctx);
 }
+
+/// A stiff case: nearly singular covariances (ρ up to 0.99995, condition number ~10⁵) on
+/// points spread along the diagonal with a heavy atom at the origin far out in the tail,
+/// as two co-registered scans with a zero background give. The whitened quadratic form
+/// keeps the pass within the stated tolerances of its f64 twin; the expanded form
+/// (Σ⁻¹ entries ~10⁴ times offsets ~0.3, cancelling) misses the log-likelihood tolerance
+/// from ρ = 0.9999 on.
+#[test]
+fn gpu_em_pass_is_accurate_for_nearly_singular_covariances() {
+    let ctx = support::gpu();
+    let mut rng = ChaCha8Rng::seed_from_u64(17);
+    let n = 60_000usize;
+    let pts: Vec<[f32; 2]> = (0..n)
+        .map(|i| {
+            if i % 5 < 3 {
+                [0.0, 0.0]
+            } else {
+                let t: f32 = rng.random_range(0.05..0.8);
+                [t, t + 0.004 * (rng.random::<f32>() - 0.5) + 0.01]
+            }
+        })
+        .collect();
+    let norm = voxmix::features::Normalization {
+        vmin: 0.0,
+        vmax: 1.0,
+        gmax: 0.0,
+        y_range: Some((0.0, 1.0)),
+    };
+    let g = voxmix::features::gpu::GpuFeatures::from_points_on(
+        &ctx,
+        ([n, 1, 1], [1.0; 3], "stiff"),
+        norm,
+        &pts,
+    )
+    .expect("upload");
+    let host: Vec<([f64; 2], f64, [f64; 3])> = pts
+        .iter()
+        .map(|p| ([p[0] as f64, p[1] as f64], 1.0, [0.0; 3]))
+        .collect();
+    let mut em = GpuEmData::from_features(&ctx, &g, 64).expect("em data");
+    for rho in [0.999, 0.9999, 0.99995] {
+        let (sx, sy) = (0.2f64, 0.2f64);
+        let c = vec![
+            PassComponent {
+                weight: 0.4,
+                mean: [0.42, 0.43],
+                cov: [sx * sx, rho * sx * sy, sy * sy],
+            },
+            PassComponent {
+                weight: 0.6,
+                mean: [1e-6, 1e-6],
+                cov: [1e-7, 0.0, 1e-7],
+            },
+        ];
+        let p = em.pass(&c).expect("pass");
+        compare(
+            &p,
+            &pass_f64(&host, &c),
+            n as f64,
+            &format!("stiff ρ = {rho}"),
+        );
+    }
+    drop(em);
+    drop(g);
+    support::assert_clean(&ctx);
+}

@@ -288,12 +288,12 @@ fn estep_records_are_pairs_of_vec4() {
         &[
             ("c".into(), 0, 4),
             ("shift".into(), 4, 8),
-            ("pad".into(), 12, 4),
-            ("a".into(), 16, 12),
+            ("r11".into(), 12, 4),
+            ("white".into(), 16, 12),
             ("pad".into(), 28, 4),
         ],
         32,
-        &rust_layout!(ComponentGpu, c, shift, pad0, a, pad1),
+        &rust_layout!(ComponentGpu, c, shift, r11, white, pad1),
         std::mem::size_of::<ComponentGpu>(),
     );
     compare(
