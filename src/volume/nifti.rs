@@ -293,10 +293,10 @@ fn probe_as(path: &Path, opts: &OpenOptions, vectors: bool) -> Result<VolumeHead
         })?;
     }
     if vectors {
-        let planar = match (sizes[3], sizes[4], sizes[5..].iter().all(|&n| n == 1)) {
-            (1, 3, true) | (3, 1, true) => true,
-            _ => false,
-        };
+        let planar = matches!(
+            (sizes[3], sizes[4], sizes[5..].iter().all(|&n| n == 1)),
+            (1, 3, true) | (3, 1, true)
+        );
         if !planar {
             return Err(err(format!(
                 "field `dim`: {:?} is not a 3-vector field; a vector field in NIfTI has dim[5] = 3 (intent vector) or dim[4] = 3, the rest 1",
