@@ -38,6 +38,7 @@ use std::ops::{ControlFlow, Range};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use crate::features::flow::{FlowQuantity, VectorField};
 use crate::features::gpu::{compute_features_gpu, FeatureOptions};
 use crate::features::pair::{self, AxisScale};
 use crate::features::{compute_features_f64, FeatureError, Normalization};
@@ -79,7 +80,16 @@ pub type Result<T, E = SeriesError> = std::result::Result<T, E>;
 
 enum Source {
     Files(Vec<PathBuf>),
-    FourD { path: PathBuf, volumes: Vec<Volume> },
+    FourD {
+        path: PathBuf,
+        volumes: Vec<Volume>,
+    },
+    /// A flow quantity of each file's 3-vector field (the one the series' options name, else
+    /// the file's first), computed in f64 when the step is loaded.
+    Flow {
+        files: Vec<PathBuf>,
+        quantity: FlowQuantity,
+    },
 }
 
 /// An ordered series of volumes of equal dims and type (module docs).
@@ -186,6 +196,45 @@ impl Series {
     /// No matching files, unreadable headers, steps of other dims or type than the first
     /// (naming the step's file), a 4D file among the files of a folder or pattern.
     pub fn open(spec: &Path, opts: &OpenOptions) -> Result<Self> {
+        match Self::list(spec, opts)? {
+            Some(files) => Self::from_files(files, opts),
+            None => Self::open_file(spec, opts),
+        }
+    }
+
+    /// A series of a flow quantity (docs/features.md#flow-quantities): `spec` lists files as
+    /// for [`Series::open`] (a folder, a glob or one file), each holding a 3-vector field
+    /// (`volume::open_vectors`, the field `field` or the first); step t is `quantity` of file
+    /// t's field, computed in f64 when the step is loaded. Returns the series and the
+    /// field's name in the first file.
+    ///
+    /// # Errors
+    /// No matching files; a first file without the vector field.
+    pub fn open_flow(
+        spec: &Path,
+        opts: &OpenOptions,
+        quantity: FlowQuantity,
+        field: Option<String>,
+    ) -> Result<(Self, String)> {
+        let files = Self::list(spec, opts)?.unwrap_or_else(|| vec![spec.to_path_buf()]);
+        let mut o = opts.clone();
+        o.field.clone_from(&field);
+        let first = volume::open_vectors(&files[0], &o)?;
+        let name = first.field.clone();
+        let dims = first.dims;
+        Ok((
+            Self {
+                source: Source::Flow { files, quantity },
+                dims,
+                voxel_type: VoxelType::F64,
+                opts: o,
+            },
+            name,
+        ))
+    }
+
+    /// The files of a folder or glob `spec` (`None`: `spec` is one file, or a DICOM folder).
+    fn list(spec: &Path, opts: &OpenOptions) -> Result<Option<Vec<PathBuf>>> {
         if spec.is_dir() {
             let files: Vec<PathBuf> = list_dir(spec)?
                 .into_iter()
@@ -200,7 +249,7 @@ impl Series {
             if files.is_empty()
                 && volume::detect(spec, opts).ok() == Some(volume::FileFormat::Dicom)
             {
-                return Self::open_file(spec, opts);
+                return Ok(None);
             }
             if files.is_empty() {
                 return Err(SeriesError::Invalid(format!(
@@ -210,7 +259,7 @@ impl Series {
                     spec.display()
                 )));
             }
-            return Self::from_files(files, opts);
+            return Ok(Some(files));
         }
         let last = spec
             .file_name()
@@ -234,9 +283,9 @@ impl Series {
                     dir.display()
                 )));
             }
-            return Self::from_files(files, opts);
+            return Ok(Some(files));
         }
-        Self::open_file(spec, opts)
+        Ok(None)
     }
 
     /// A series from one source: a 4D file or DICOM folder, else a 3D volume as a series of one.
@@ -332,7 +381,7 @@ impl Series {
     /// Number of steps.
     pub fn len(&self) -> usize {
         match &self.source {
-            Source::Files(f) => f.len(),
+            Source::Files(f) | Source::Flow { files: f, .. } => f.len(),
             Source::FourD { volumes, .. } => volumes.len(),
         }
     }
@@ -355,7 +404,7 @@ impl Series {
     /// Where step `t` comes from: its file, or `file[t]` for a 4D file.
     pub fn step_name(&self, t: usize) -> String {
         match &self.source {
-            Source::Files(f) => f
+            Source::Files(f) | Source::Flow { files: f, .. } => f
                 .get(t)
                 .map(|p| p.display().to_string())
                 .unwrap_or_default(),
@@ -388,7 +437,9 @@ impl Series {
                 }
                 Ok(src)
             }
-            Source::FourD { .. } => Ok(Box::new(volume::OwnedSource(self.load(t)?.into_owned()))),
+            Source::FourD { .. } | Source::Flow { .. } => {
+                Ok(Box::new(volume::OwnedSource(self.load(t)?.into_owned())))
+            }
         }
     }
 
@@ -410,6 +461,28 @@ impl Series {
                         "{}: step {t} changed dims or type since the series was opened",
                         p.display()
                     )));
+                }
+                Ok(Cow::Owned(v))
+            }
+            Source::Flow { files, quantity } => {
+                let p = files.get(t).ok_or_else(|| {
+                    SeriesError::Invalid(format!(
+                        "step {t} is outside the series of {}",
+                        files.len()
+                    ))
+                })?;
+                let field = VectorField::from_data(volume::open_vectors(p, &self.opts)?)?;
+                if field.dims != self.dims {
+                    return Err(SeriesError::Invalid(format!(
+                        "{}: step {t}'s vector field is {}×{}×{}, but the series started with {}×{}×{}; all steps need equal dims",
+                        p.display(),
+                        field.dims[0], field.dims[1], field.dims[2],
+                        self.dims[0], self.dims[1], self.dims[2]
+                    )));
+                }
+                let mut v = field.quantity_volume(*quantity);
+                if let Some(m) = &self.opts.mask {
+                    volume::apply_mask(&mut v, &volume::open_mask(m, &self.opts)?)?;
                 }
                 Ok(Cow::Owned(v))
             }

@@ -422,3 +422,118 @@ fn fit_render_histogram_on_q_criterion() {
     );
     assert!(!bad.exists(), "no output file on error");
 }
+
+/// A series of vector fields (three rotations at rates 1, 1.5, 2): `series fit DIR --x
+/// magnitude:velocity` normalizes |u| over every step and each step's log-likelihood is the
+/// exact mean over that step's |u| × |∇|u|| in the shared normalization; vorticity × |u| as a
+/// two-variable series spans the three rates on x; `series render` re-derives both.
+#[test]
+fn series_of_vector_fields() {
+    let d = tempfile::tempdir().expect("tempdir");
+    let (dims, s) = ([6, 5, 4], [0.5, 0.25, 2.0]);
+    let rates = [1.0, 1.5, 2.0];
+    let mut fields = Vec::new();
+    for (t, &w) in rates.iter().enumerate() {
+        let sub = d.path().join(format!("t{t}"));
+        std::fs::create_dir_all(&sub).expect("mkdir");
+        let u = rotation(dims, s, w);
+        let [ascii, _] = write_fields(&sub, dims, s, &u);
+        let dst = d.path().join(format!("flow_t{t}.vtk"));
+        std::fs::rename(&ascii, &dst).expect("move");
+        fields.push(
+            VectorField::from_data(
+                volume::open_vectors(&dst, &OpenOptions::default()).expect("vectors"),
+            )
+            .expect("field"),
+        );
+    }
+    let pattern = d.path().join("flow_t*.vtk");
+    let models = d.path().join("m");
+    let out = voxmix()
+        .args(["--validation", "series", "fit"])
+        .arg(&pattern)
+        .args(["--x", "magnitude:velocity", "-k", "2", "-o"])
+        .arg(&models)
+        .output()
+        .expect("run");
+    ok(&out);
+    let speeds: Vec<_> = fields
+        .iter()
+        .map(|f| f.quantity_volume(FlowQuantity::Magnitude))
+        .collect();
+    let hi = speeds
+        .iter()
+        .map(|v| v.value_range().1)
+        .fold(f64::MIN, f64::max);
+    let gmax = speeds
+        .iter()
+        .map(|v| {
+            voxmix::features::compute_features_f64(v, Some((0.0, hi)), None)
+                .expect("features")
+                .norm
+                .gmax
+        })
+        .fold(0.0, f64::max);
+    for (t, v) in speeds.iter().enumerate() {
+        let m = voxmix::gmm::model::Model::load(&models.join(format!("step_{t:03}.json")))
+            .expect("model");
+        let fs = &m.feature_space;
+        assert_eq!(fs.axes[0], "magnitude:velocity");
+        assert_eq!(fs.value_range, [0.0, hi]);
+        // The series' gradient maximum comes from the GPU feature kernel (f32).
+        assert!(
+            (fs.gradient_max - gmax).abs() <= 1e-6 * gmax,
+            "{} vs {gmax}",
+            fs.gradient_max
+        );
+        let f = voxmix::features::compute_features_f64(v, Some((0.0, hi)), Some(fs.gradient_max))
+            .expect("features");
+        let pts: Vec<[f64; 2]> = f
+            .data
+            .iter()
+            .map(|p| [p[0] as f32 as f64, p[1] as f32 as f64])
+            .collect();
+        let ll =
+            voxmix::gmm::exact_loglik_per_voxel(&pts, &m.mixture().expect("mixture")).expect("ll");
+        let reported = m.fit.as_ref().expect("fit").log_likelihood_per_voxel;
+        assert!(
+            (ll - reported).abs() < 1e-5,
+            "step {t}: file {reported}, recomputed {ll}"
+        );
+    }
+    let pair = d.path().join("p");
+    let out = voxmix()
+        .args(["--validation", "series", "fit"])
+        .arg(&pattern)
+        .args(["--x", "vorticity", "--y", "magnitude", "-k", "2", "-o"])
+        .arg(&pair)
+        .output()
+        .expect("run");
+    ok(&out);
+    let m = voxmix::gmm::model::Model::load(&pair.join("step_001.json")).expect("model");
+    assert_eq!(
+        m.feature_space.axes,
+        ["vorticity:velocity", "magnitude:velocity"]
+    );
+    // Vorticity is 2ω at every point of a step: the series' x range runs from 2 to 4.
+    let [lo, xhi] = m.feature_space.value_range;
+    assert!(
+        (lo - 2.0).abs() < 1e-12 && (xhi - 4.0).abs() < 1e-12,
+        "[{lo}, {xhi}]"
+    );
+    assert_eq!(m.feature_space.y_range, Some([0.0, hi]));
+    for (dir, name) in [(&models, "rm"), (&pair, "rp")] {
+        let frames = d.path().join(name);
+        let out = voxmix()
+            .args(["--validation", "series", "render"])
+            .arg(&pattern)
+            .arg("--models")
+            .arg(dir)
+            .args(["--width", "32", "--height", "24", "-o"])
+            .arg(&frames)
+            .output()
+            .expect("run");
+        ok(&out);
+        assert!(frames.join("frame_002.png").exists());
+    }
+}

@@ -123,44 +123,64 @@ fn bar(len: usize, prefix: &str) -> indicatif::ProgressBar {
     pb
 }
 
-/// The y series of a two-variable series fit (`--y value:SERIES`), or `None` for value ×
-/// gradient.
+/// The series of the flags' feature space: the x series (the input's values, or a flow
+/// quantity of each step's vector field), the y series of a two-variable space with its
+/// scale (`None`: y is the gradient magnitude of x), and the model files' axis names.
 ///
 /// # Errors
-/// Axes that series fits do not take; reader errors of the y series.
-fn y_series(
+/// Axes that series fits do not take; reader errors; series of different lengths.
+fn open_series(
     a: &SeriesFitArgs,
     opts: &voxmix::volume::OpenOptions,
-) -> Result<Option<(Series, String)>> {
+) -> Result<(Series, Option<(Series, AxisScale)>, [String; 2])> {
     let x = a.axes.resolve(None)?;
     let y = a.axes.resolve_y(None)?;
-    match (x, y) {
-        (XAxis::Value, YAxis::Gradient) => Ok(None),
-        (XAxis::Value, YAxis::Of(XAxis::Other(spec))) => {
-            let ys = Series::open(std::path::Path::new(&spec), opts)
-                .with_context(|| format!("--y value:{spec}: the y series"))?;
-            let xs = Series::open(&a.series, opts)?;
-            if ys.len() != xs.len() {
-                bail!(
-                    "{} has {} steps and the y series {spec} has {}; a two-variable series needs one y step per x step",
-                    a.series.display(),
-                    xs.len(),
-                    ys.len()
-                );
+    let open = |q: &XAxis| -> Result<(Series, String)> {
+        Ok(match q {
+            XAxis::Value => (Series::open(&a.series, opts)?, "value".to_string()),
+            XAxis::Flow(fq, field) => {
+                let (s, name) = Series::open_flow(&a.series, opts, *fq, field.clone())?;
+                (s, format!("{}:{name}", fq.name()))
             }
-            Ok(Some((ys, format!("value:{spec}"))))
-        }
-        _ => bail!(
-            "series fit takes value × gradient, or value × value:SERIES (a second series); derived axes (flow quantities) are fitted per file with `voxmix fit`"
-        ),
+            XAxis::Other(spec) => {
+                let s = Series::open(std::path::Path::new(spec), opts)
+                    .with_context(|| format!("value:{spec}: the series"))?;
+                (s, format!("value:{spec}"))
+            }
+        })
+    };
+    if matches!(x, XAxis::Other(_)) {
+        bail!("--x value:SERIES: the x axis of a series fit is the series' values or a flow quantity of its steps; give the other series as --y value:SERIES");
     }
+    let (xs, xn) = open(&x)?;
+    let (ys, yn) = match &y {
+        YAxis::Gradient => return Ok((xs, None, [xn, "gradient_magnitude".into()])),
+        YAxis::Of(q) => {
+            let (ys, yn) = open(q)?;
+            (Some((ys, q.scale())), yn)
+        }
+    };
+    if let Some((s, _)) = &ys {
+        if s.len() != xs.len() {
+            bail!(
+                "{} has {} steps and the y series {yn} has {}; a two-variable series needs one y step per x step",
+                a.series.display(),
+                xs.len(),
+                s.len()
+            );
+        }
+    }
+    Ok((xs, ys, [xn, yn]))
 }
 
+/// The series of the flags' feature space ([`open_series`]) and the fit options.
+type Opened = (Series, Option<(Series, AxisScale)>, SeriesFitOptions);
+
 /// The series and the fit options of the flags.
-fn options(a: &SeriesFitArgs) -> Result<(Series, SeriesFitOptions)> {
+fn options(a: &SeriesFitArgs) -> Result<Opened> {
     let mut opts = a.raw.options()?;
     a.invalid.apply(&mut opts);
-    let s = Series::open(&a.series, &opts)?;
+    let (s, ys, axes) = open_series(a, &opts)?;
     let n = s.len();
     let interval = match &a.interval {
         Some(t) => parse_interval(t, n)?,
@@ -186,17 +206,14 @@ fn options(a: &SeriesFitArgs) -> Result<(Series, SeriesFitOptions)> {
         params: p.check()?,
         workgroups: a.em.workgroups,
         gap_threshold: a.gap_threshold,
-        axes: ["value".into(), "gradient_magnitude".into()],
+        axes,
     };
-    Ok((s, o))
+    Ok((s, ys, o))
 }
 
 /// `voxmix series fit`.
 pub(crate) fn run(cli: &Global, a: &SeriesFitArgs) -> Result<()> {
-    let (s, mut o) = options(a)?;
-    let mut opts = a.raw.options()?;
-    a.invalid.apply(&mut opts);
-    let ys = y_series(a, &opts)?;
+    let (s, ys, o) = options(a)?;
     let n = s.len();
     let ctx = maybe_gpu(cli)?;
     std::fs::create_dir_all(&a.output)
@@ -208,10 +225,9 @@ pub(crate) fn run(cli: &Global, a: &SeriesFitArgs) -> Result<()> {
             pb.finish_and_clear();
             norm
         }
-        Some((y, name)) => {
-            o.axes = ["value".into(), name.clone()];
+        Some((y, scale)) => {
             let pb = bar(n, "normalization");
-            let norm = series::pair_normalization(&s, y, AxisScale::MinMax, &mut |_| pb.inc(1))?;
+            let norm = series::pair_normalization(&s, y, *scale, &mut |_| pb.inc(1))?;
             pb.finish_and_clear();
             norm
         }
@@ -237,13 +253,13 @@ pub(crate) fn run(cli: &Global, a: &SeriesFitArgs) -> Result<()> {
             &mut on_step,
             &mut progress,
         ),
-        Some((y, _)) => series::fit_pair_series(
+        Some((y, scale)) => series::fit_pair_series(
             &s,
             y,
             ctx.as_ref(),
             &o,
             norm,
-            AxisScale::MinMax,
+            *scale,
             &mut on_step,
             &mut progress,
         ),
@@ -365,9 +381,9 @@ pub(crate) fn run_distributed(
     a: &SeriesFitArgs,
     comm: &dyn voxmix::dist::Comm,
 ) -> Result<()> {
-    let (s, o) = options(a)?;
-    if a.axes.resolve_y(None)? != YAxis::Gradient {
-        bail!("a distributed series fit takes value × gradient features; two-variable series are fitted in one process");
+    let (s, ys, o) = options(a)?;
+    if ys.is_some() || a.axes.resolve(None)? != XAxis::Value {
+        bail!("a distributed series fit takes value × gradient features; derived axes and two-variable series are fitted in one process");
     }
     let ctx = crate::app::dist::rank_gpu(cli)?;
     if comm.rank() == 0 {

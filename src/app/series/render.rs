@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context as _, Result};
 use clap::{Args, ValueEnum};
 
-use crate::app::args::VolumeArgs;
+use crate::app::args::{VolumeArgs, XAxis};
 use crate::app::common::{finish_gpu, gpu_context, Global};
 use voxmix::explore::edits::{self, EditList};
 use voxmix::explore::propagate::{propagate_edits, Transfer};
@@ -169,8 +169,37 @@ pub fn contact_sheet(thumbs: &[(String, Canvas)], title: &str) -> Canvas {
 /// # Errors
 /// Any failure, with the file named.
 pub(crate) fn run(cli: &Global, a: &SeriesRenderArgs) -> Result<()> {
-    let series = Series::open(&a.vol.volume, &a.vol.options()?)?;
     let (norm, steps) = read_models(&a.models)?;
+    // The models' feature space: a flow quantity of each step's vector field for the x axis,
+    // and for a two-variable series (docs/features.md#two-variable-spaces) the y series the
+    // models name.
+    let fs = &steps[0].1.feature_space;
+    let opts = a.vol.options()?;
+    let open = |name: &str| -> Result<Series> {
+        Ok(match XAxis::parse(name)? {
+            XAxis::Value => Series::open(&a.vol.volume, &opts)?,
+            XAxis::Flow(q, field) => Series::open_flow(&a.vol.volume, &opts, q, field)?.0,
+            XAxis::Other(spec) => Series::open(Path::new(&spec), &opts)
+                .with_context(|| format!("the models' series value:{spec}"))?,
+        })
+    };
+    let series = open(&fs.axes[0])?;
+    let y_series = match fs.y_range {
+        None => None,
+        Some(_) => {
+            let ys = open(&fs.axes[1])?;
+            if ys.len() != series.len() {
+                bail!(
+                    "{} has {} steps and the models' y series {} has {}",
+                    a.vol.volume.display(),
+                    series.len(),
+                    fs.axes[1],
+                    ys.len()
+                );
+            }
+            Some((ys, XAxis::parse(&fs.axes[1])?.scale()))
+        }
+    };
     let suggestive: Vec<Model> = steps.iter().map(|s| s.1.clone()).collect();
     let models = match (&a.edits, a.at) {
         (Some(e), Some(at)) => {
@@ -198,30 +227,6 @@ pub(crate) fn run(cli: &Global, a: &SeriesRenderArgs) -> Result<()> {
             m.save(&md.join(format!("step_{t:03}.json")))?;
         }
     }
-    // A two-variable series (docs/features.md#two-variable-spaces): its y series is the
-    // source the models name.
-    let fs = &steps[0].1.feature_space;
-    let y_series = match (fs.y_range, fs.axes[1].strip_prefix("value:")) {
-        (None, _) => None,
-        (Some(_), Some(spec)) => {
-            let ys = Series::open(Path::new(spec), &a.vol.options()?)
-                .with_context(|| format!("the models' y series value:{spec}"))?;
-            if ys.len() != series.len() {
-                bail!(
-                    "{} has {} steps and the models' y series {spec} has {}",
-                    a.vol.volume.display(),
-                    series.len(),
-                    ys.len()
-                );
-            }
-            Some(ys)
-        }
-        (Some(_), None) => bail!(
-            "{}: the models' y axis `{}` is not a series voxmix can read per step",
-            a.models.display(),
-            fs.axes[1]
-        ),
-    };
     let ctx = gpu_context(cli)?;
     let pb = indicatif::ProgressBar::new(steps.len() as u64);
     let mut thumbs = Vec::with_capacity(steps.len());
@@ -241,7 +246,7 @@ pub(crate) fn run(cli: &Global, a: &SeriesRenderArgs) -> Result<()> {
         let etfs = voxmix::tf::etfs_from_model(m)?;
         let mut job = match &y_series {
             None => RenderJob::new(&ctx, &vol, Format::Rg16Unorm, Some(norm))?,
-            Some(ys) => {
+            Some((ys, scale)) => {
                 let yv = ys.load(*t)?;
                 let n = m.feature_space.normalization();
                 let f = voxmix::features::pair::compute_pair_f64(
@@ -249,7 +254,7 @@ pub(crate) fn run(cli: &Global, a: &SeriesRenderArgs) -> Result<()> {
                     &yv,
                     Some((n.vmin, n.vmax)),
                     n.y_range,
-                    voxmix::features::pair::AxisScale::MinMax,
+                    *scale,
                 )?;
                 let texels = voxmix::features::pair::texels(&f);
                 RenderJob::from_texels(&ctx, vol.dims, vol.spacing, &texels, Format::Rg16Unorm)?
