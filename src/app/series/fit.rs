@@ -123,6 +123,9 @@ fn bar(len: usize, prefix: &str) -> indicatif::ProgressBar {
     pb
 }
 
+/// The y series of a two-variable series fit and its scale (`None`: value × gradient).
+type YSeries = Option<(Series, AxisScale)>;
+
 /// The series of the flags' feature space: the x series (the input's values, or a flow
 /// quantity of each step's vector field), the y series of a two-variable space with its
 /// scale (`None`: y is the gradient magnitude of x), and the model files' axis names.
@@ -132,7 +135,7 @@ fn bar(len: usize, prefix: &str) -> indicatif::ProgressBar {
 fn open_series(
     a: &SeriesFitArgs,
     opts: &voxmix::volume::OpenOptions,
-) -> Result<(Series, Option<(Series, AxisScale)>, [String; 2])> {
+) -> Result<(Series, YSeries, [String; 2])> {
     let x = a.axes.resolve(None)?;
     let y = a.axes.resolve_y(None)?;
     let open = |q: &XAxis| -> Result<(Series, String)> {
@@ -174,7 +177,7 @@ fn open_series(
 }
 
 /// The series of the flags' feature space ([`open_series`]) and the fit options.
-type Opened = (Series, Option<(Series, AxisScale)>, SeriesFitOptions);
+type Opened = (Series, YSeries, SeriesFitOptions);
 
 /// The series and the fit options of the flags.
 fn options(a: &SeriesFitArgs) -> Result<Opened> {
