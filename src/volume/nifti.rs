@@ -308,7 +308,7 @@ fn probe_as(path: &Path, opts: &OpenOptions, vectors: bool) -> Result<VolumeHead
     }
     if let Some(i) = (4..7).find(|&i| sizes[i] > 1) {
         return Err(err(format!(
-            "field `dim[{}]`: {} components per voxel; voxmix reads scalar volumes and series (dim[5..7] = 1)",
+            "field `dim[{}]`: {} components per voxel; voxmix reads scalar volumes and series (dim[5..7] = 1), and 3-vector fields through the flow quantities (--x magnitude, vorticity, q-criterion, lambda2)",
             i + 1,
             sizes[i]
         )));

@@ -197,7 +197,7 @@ fn probe_as(path: &Path, opts: &OpenOptions, vectors: bool) -> Result<VolumeHead
             .find(|k| is_component_kind(k))
         {
             return Err(err(format!(
-                "field `kinds`: axis kind `{k}` marks a component axis; voxmix reads scalar volumes: \
+                "field `kinds`: axis kind `{k}` marks a component axis; voxmix reads scalar volumes, and 3-vector fields of sizes 3 X Y Z through the flow quantities (--x magnitude, vorticity, q-criterion, lambda2): \
                  extract one component first (e.g. `unu slice -a 0 -p 0`)"
             )));
         }
