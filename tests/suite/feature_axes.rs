@@ -353,16 +353,7 @@ fn fit_render_histogram_on_q_criterion() {
     );
 
     // render and histogram take the axis from the model.
-    let png = d.path().join("q.png");
-    let out = voxmix()
-        .args(["--validation", "render", CAROTID, "--model"])
-        .arg(&model)
-        .args(["--width", "96", "--height", "64", "-o"])
-        .arg(&png)
-        .output()
-        .expect("run");
-    ok(&out);
-    assert!(png.exists());
+    support::cli::render_model(CAROTID, &model, [96, 64], &d.path().join("q.png"));
     let hpng = d.path().join("h.png");
     let hjson = d.path().join("h.json");
     let out = voxmix()
@@ -523,17 +514,6 @@ fn series_of_vector_fields() {
     );
     assert_eq!(m.feature_space.y_range, Some([0.0, hi]));
     for (dir, name) in [(&models, "rm"), (&pair, "rp")] {
-        let frames = d.path().join(name);
-        let out = voxmix()
-            .args(["--validation", "series", "render"])
-            .arg(&pattern)
-            .arg("--models")
-            .arg(dir)
-            .args(["--width", "32", "--height", "24", "-o"])
-            .arg(&frames)
-            .output()
-            .expect("run");
-        ok(&out);
-        assert!(frames.join("frame_002.png").exists());
+        support::cli::render_series(&pattern, dir, &d.path().join(name), 2);
     }
 }

@@ -220,18 +220,7 @@ fn fit_histogram_render_on_two_files() {
     );
 
     // render --model.
-    let png = d.path().join("r.png");
-    let out = voxmix()
-        .args(["--validation", "render"])
-        .arg(&pa)
-        .arg("--model")
-        .arg(&model)
-        .args(["--width", "64", "--height", "48", "-o"])
-        .arg(&png)
-        .output()
-        .expect("run");
-    ok(&out);
-    assert!(png.exists());
+    support::cli::render_model(&pa, &model, [64, 48], &d.path().join("r.png"));
 
     // Errors.
     let small = blob_volume([28, 24, 10], [1.0, 1.0, 1.5], 9);
@@ -280,21 +269,24 @@ fn vorticity_against_speed() {
     let d = tempfile::tempdir().expect("tempdir");
     let model = d.path().join("wu.json");
     let carotid = "tests/data/carotid_z20-24.vtk";
-    let out = voxmix()
-        .args(["--validation", "fit", carotid])
-        .args([
-            "--x",
-            "vorticity:vectors",
-            "--y",
-            "magnitude",
-            "-k",
-            "3",
-            "-o",
-        ])
-        .arg(&model)
-        .output()
-        .expect("run");
-    ok(&out);
+    let fit = |device: &str, model: &Path| {
+        let out = voxmix()
+            .args(["--validation", "--device", device, "fit", carotid])
+            .args([
+                "--x",
+                "vorticity:vectors",
+                "--y",
+                "magnitude",
+                "-k",
+                "3",
+                "-o",
+            ])
+            .arg(model)
+            .output()
+            .expect("run");
+        ok(&out);
+    };
+    fit("gpu", &model);
     let m = voxmix::gmm::model::Model::load(&model).expect("model");
     let fs = &m.feature_space;
     assert_eq!(fs.axes, ["vorticity:vectors", "magnitude:vectors"]);
@@ -310,33 +302,10 @@ fn vorticity_against_speed() {
     assert!((r[1] - top).abs() <= 1e-6 * top, "GPU {} f64 {top}", r[1]);
     // On the CPU the fit uses the f64 twin: the same range bit for bit.
     let cpu_model = d.path().join("wu_cpu.json");
-    let out = voxmix()
-        .args(["--device", "cpu", "fit", carotid])
-        .args([
-            "--x",
-            "vorticity:vectors",
-            "--y",
-            "magnitude",
-            "-k",
-            "3",
-            "-o",
-        ])
-        .arg(&cpu_model)
-        .output()
-        .expect("run");
-    ok(&out);
+    fit("cpu", &cpu_model);
     let mc = voxmix::gmm::model::Model::load(&cpu_model).expect("model");
     assert_eq!(mc.feature_space.y_range, Some([0.0, top]));
-    let png = d.path().join("wu.png");
-    let out = voxmix()
-        .args(["--validation", "render", carotid, "--model"])
-        .arg(&model)
-        .args(["--width", "64", "--height", "48", "-o"])
-        .arg(&png)
-        .output()
-        .expect("run");
-    ok(&out);
-    assert!(png.exists());
+    support::cli::render_model(carotid, &model, [64, 48], &d.path().join("wu.png"));
 }
 
 /// `series fit A_t --y value:'B_t*'` on three co-registered steps: the shared
@@ -408,20 +377,7 @@ fn series_fit_of_a_two_variable_series() {
         );
     }
     // series render re-derives each step's pair features from the models' y series.
-    let frames = d.path().join("frames");
-    let out = voxmix()
-        .args(["--validation", "series", "render"])
-        .arg(&xs)
-        .arg("--models")
-        .arg(&out_dir)
-        .args(["--width", "48", "--height", "40", "-o"])
-        .arg(&frames)
-        .output()
-        .expect("run");
-    ok(&out);
-    for t in 0..3 {
-        assert!(frames.join(format!("frame_{t:03}.png")).exists());
-    }
+    support::cli::render_series(&xs, &out_dir, &d.path().join("frames"), 2);
     std::fs::remove_file(ys.join("v_t2.nrrd")).expect("rm");
     let out = voxmix()
         .args(["series", "fit"])

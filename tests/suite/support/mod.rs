@@ -1,10 +1,12 @@
 //! Test support shared by every test file: the GPU with validation ([`gpu`]), writers for
 //! every volume format ([`formats`]), synthetic volumes ([`volumes`]), model and mixture
-//! builders ([`models`]), and the repository's test data ([`data`], [`headsq`]).
+//! builders ([`models`]), runs of the binary ([`cli`]), and the repository's test data
+//! ([`data`], [`headsq`]).
 //!
 //! The suite binary compiles it once; each test module uses a part of it.
 #![allow(dead_code)]
 
+pub mod cli;
 pub mod formats;
 pub mod gpu;
 pub mod models;
