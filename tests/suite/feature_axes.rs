@@ -479,18 +479,7 @@ fn series_of_vector_fields() {
         );
         let f = voxmix::features::compute_features_f64(v, Some((0.0, hi)), Some(fs.gradient_max))
             .expect("features");
-        let pts: Vec<[f64; 2]> = f
-            .data
-            .iter()
-            .map(|p| [p[0] as f32 as f64, p[1] as f32 as f64])
-            .collect();
-        let ll =
-            voxmix::gmm::exact_loglik_per_voxel(&pts, &m.mixture().expect("mixture")).expect("ll");
-        let reported = m.fit.as_ref().expect("fit").log_likelihood_per_voxel;
-        assert!(
-            (ll - reported).abs() < 1e-5,
-            "step {t}: file {reported}, recomputed {ll}"
-        );
+        support::models::assert_model_loglik(&m, &f.data, 1e-5, &format!("step {t}"));
     }
     let pair = d.path().join("p");
     let out = voxmix()

@@ -161,11 +161,6 @@ fn fit_histogram_render_on_two_files() {
     let (a, b, pa, pb) = two_files(d.path());
     let yspec = format!("value:{}", pb.display());
     let f = compute_pair_f64(&a, &b, None, None, AxisScale::MinMax).expect("pair");
-    let pts: Vec<[f64; 2]> = f
-        .data
-        .iter()
-        .map(|p| [p[0] as f32 as f64, p[1] as f32 as f64])
-        .collect();
     for (device, tol) in [("gpu", 1e-5), ("cpu", 1e-9)] {
         let model = d.path().join(format!("m_{device}.json"));
         let mut cmd = voxmix();
@@ -186,14 +181,7 @@ fn fit_histogram_render_on_two_files() {
         assert_eq!(fs.value_range, [f.norm.vmin, f.norm.vmax]);
         assert_eq!(fs.y_range.map(|r| (r[0], r[1])), f.norm.y_range);
         assert_eq!(m.components.len(), 3);
-        let ll =
-            voxmix::gmm::exact_loglik_per_voxel(&pts, &m.mixture().expect("mixture")).expect("ll");
-        let reported = m.fit.as_ref().expect("fit").log_likelihood_per_voxel;
-        eprintln!("{device}: file {reported}, recomputed {ll}");
-        assert!(
-            (ll - reported).abs() < tol,
-            "file {reported}, recomputed {ll}"
-        );
+        support::models::assert_model_loglik(&m, &f.data, tol, device);
     }
     let model = d.path().join("m_gpu.json");
 
@@ -362,19 +350,7 @@ fn series_fit_of_a_two_variable_series() {
         assert_eq!(fs.y_range, Some([yr.0, yr.1]));
         assert_eq!(fs.axes[1], format!("value:{}", ys.display()));
         let f = compute_pair_f64(a, b, Some(xr), Some(yr), AxisScale::MinMax).expect("pair");
-        let pts: Vec<[f64; 2]> = f
-            .data
-            .iter()
-            .map(|p| [p[0] as f32 as f64, p[1] as f32 as f64])
-            .collect();
-        let ll =
-            voxmix::gmm::exact_loglik_per_voxel(&pts, &m.mixture().expect("mixture")).expect("ll");
-        let reported = m.fit.as_ref().expect("fit").log_likelihood_per_voxel;
-        eprintln!("step {t}: file {reported}, recomputed {ll}");
-        assert!(
-            (ll - reported).abs() < 1e-5,
-            "step {t}: file {reported}, recomputed {ll}"
-        );
+        support::models::assert_model_loglik(&m, &f.data, 1e-5, &format!("step {t}"));
     }
     // series render re-derives each step's pair features from the models' y series.
     support::cli::render_series(&xs, &out_dir, &d.path().join("frames"), 2);

@@ -118,3 +118,20 @@ pub fn test_etfs() -> Vec<voxmix::tf::Etf> {
         Etf::new([0.5, 0.5], [0.01, 0.0, 0.01], [1.0, 1.0, 1.0], 5.0, false).expect("etf"), // invisible
     ]
 }
+
+/// Asserts that a model file's `log_likelihood_per_voxel` is the exact mean log-likelihood of
+/// its mixture over `features` rounded once to float32 (what the fit ran on), within `tol`.
+pub fn assert_model_loglik(m: &Model, features: &[[f64; 2]], tol: f64, what: &str) {
+    let pts: Vec<[f64; 2]> = features
+        .iter()
+        .map(|p| [p[0] as f32 as f64, p[1] as f32 as f64])
+        .collect();
+    let ll = voxmix::gmm::exact_loglik_per_voxel(&pts, &m.mixture().expect("mixture"))
+        .expect("log-likelihood");
+    let reported = m.fit.as_ref().expect("fit info").log_likelihood_per_voxel;
+    eprintln!("{what}: file {reported}, recomputed {ll}");
+    assert!(
+        (ll - reported).abs() < tol,
+        "{what}: file {reported}, recomputed {ll}"
+    );
+}
