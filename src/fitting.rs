@@ -30,7 +30,7 @@ use crate::gmm::{
     GroupedData, Mixture, PointData, Progress,
 };
 use crate::gpu::Buffer;
-use crate::gpu::{Context, Format};
+use crate::gpu::{Context, Format, GpuError};
 use crate::volume::{MemorySource, SlabSource, Volume};
 
 /// Errors of fitting a volume.
@@ -300,12 +300,14 @@ pub fn prepare_from_features<'c>(
         gpu_valid: None,
     };
     if let Some(c) = ctx {
-        let g = GpuFeatures::from_points_on(c, (f.dims, spacing, source), p.norm, &p.points())?;
         p.chunk_voxels = SPLIT_LAYERS * f.dims[0] * f.dims[1];
-        if p.valid.is_some() {
-            p.gpu_valid = Some(g);
-        } else {
-            p.gpu = Some(g);
+        match GpuFeatures::from_points_on(c, (f.dims, spacing, source), p.norm, &p.points()) {
+            Ok(g) if p.valid.is_some() => p.gpu_valid = Some(g),
+            Ok(g) => p.gpu = Some(g),
+            // Beyond the device: voxel EM and the log-likelihood stream the host copy through
+            // it in chunks of `chunk_voxels` (as `prepare` does for features too large).
+            Err(FeatureError::Gpu(GpuError::Alloc { .. } | GpuError::Limit { .. })) => {}
+            Err(e) => return Err(e.into()),
         }
     }
     p.seconds = t.elapsed().as_secs_f64();

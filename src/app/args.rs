@@ -472,10 +472,15 @@ impl VolumeArgs {
             XAxis::Other(src) => {
                 let mut o = self.options()?;
                 let path = std::path::Path::new(src);
-                let steps = volume::probe(&self.volume, &o).map_or(1, |h| h.steps);
+                let header = volume::probe(&self.volume, &o);
+                let steps = header.as_ref().map_or(1, |h| h.steps);
+                let nrrd = volume::detect(&self.volume, &o).ok() == Some(volume::FileFormat::Nrrd);
                 let vol = if path.exists() {
                     o.field = None;
                     volume::open(path, &o)?
+                } else if let (Ok(i), true, true) = (src.parse::<usize>(), nrrd, header.is_err()) {
+                    // A component of a multi-component NRRD (sizes C X Y Z).
+                    volume::open_component(&self.volume, &o, i)?
                 } else if let (Ok(i), true) = (src.parse::<usize>(), steps > 1) {
                     // An index into the 4th dimension of a 4D input (NIfTI, NRRD, MetaImage).
                     if i >= steps {
@@ -511,16 +516,22 @@ impl VolumeArgs {
                 let field = VectorField::from_data(d)?;
                 // On the GPU: `glsl/features/flow.comp`, streamed in z-slabs (f32); else the
                 // f64 twin.
-                let mut vol = match ctx {
-                    Some(c) => {
-                        let (v, _) = flow_quantity_gpu(c, &field, *q, None)?;
-                        Volume {
-                            dims: field.dims,
-                            spacing: field.spacing,
-                            data: voxmix::volume::VoxelData::F32(v),
-                            source: format!("{} of {}", q.name(), field.source),
-                        }
-                    }
+                let gpu = match ctx {
+                    Some(c) => match flow_quantity_gpu(c, &field, *q, None) {
+                        Ok((v, _)) => Some(v),
+                        // A layer beyond one storage binding: the f64 twin instead.
+                        Err(voxmix::features::FeatureError::TooLarge(_)) => None,
+                        Err(e) => return Err(e.into()),
+                    },
+                    None => None,
+                };
+                let mut vol = match gpu {
+                    Some(v) => Volume {
+                        dims: field.dims,
+                        spacing: field.spacing,
+                        data: voxmix::volume::VoxelData::F32(v),
+                        source: format!("{} of {}", q.name(), field.source),
+                    },
                     None => field.quantity_volume(*q),
                 };
                 if let Some(m) = &o.mask {
@@ -555,6 +566,11 @@ impl VolumeArgs {
         y: &XAxis,
         ctx: Option<&voxmix::gpu::Context>,
     ) -> Result<PairInput> {
+        if same_axis(x, y) {
+            bail!(
+                "--x and --y name the same quantity ({x:?}); a two-variable space needs two different quantities (or --y gradient)"
+            );
+        }
         let (xv, xn) = self.open_quantity(x, ctx)?;
         let (yv, yn) = self.open_quantity(y, ctx)?;
         voxmix::features::pair::check_same_grid(&xv, &yv)?;

@@ -110,22 +110,23 @@ fn gpu_line(e: GpuError) -> anyhow::Error {
 /// A damaged session, a volume that does not match it, GPU failures.
 pub(crate) fn render_session(cli: &Global, session: &Path, output: &Path) -> Result<()> {
     let s = Session::load(session)?;
-    // NaN/Inf voxels are left out, as under the command line's `--invalid mask` default.
-    let opts = voxmix::volume::OpenOptions {
-        invalid: voxmix::volume::InvalidPolicy::Mask,
-        ..Default::default()
-    };
-    let vol = voxmix::volume::open(&s.volume, &opts)
-        .with_context(|| format!("opening the session's volume {}", s.volume.display()))?;
     let ctx = gpu_context(cli)?;
     let etfs = voxmix::tf::etfs_from_model(&s.model)?;
-    let fs = &s.model.feature_space;
-    let mut job = RenderJob::new(
+    // The explorer's own scene of the session's volume and model (its feature space from the
+    // model's axes); NaN/Inf voxels are left out, as under the `--invalid mask` default.
+    let vargs = VolumeArgs {
+        volume: s.volume.clone(),
+        ..Default::default()
+    };
+    let (_, _, _, mut job) = explore_scene(
         &ctx,
-        &vol,
-        Format::Rg16Unorm,
-        Some((fs.value_range[0], fs.value_range[1], fs.gradient_max)),
-    )?;
+        &vargs,
+        &AxisArgs::default(),
+        Some(s.model.clone()),
+        None,
+        [1, 1],
+    )
+    .with_context(|| format!("opening the session's volume {}", s.volume.display()))?;
     let st = s.render.settings(s.camera.clone());
     let res = job.renderer.render(&ctx, &job.scene, &etfs, &st);
     let (px, stats) = res?;
@@ -801,6 +802,101 @@ fn presenting_context(cli: &Global, exts: &[*const std::ffi::c_char]) -> Result<
     Ok(ctx)
 }
 
+/// What [`explore_scene`] returns: the model, the histogram, its normalization, the job.
+pub(crate) type Scene<'c> = (
+    Model,
+    voxmix::features::Histogram2D,
+    voxmix::features::Normalization,
+    RenderJob<'c>,
+);
+
+/// The explorer's scene of a volume: the model (`given`, else fitted now with `k`
+/// components on the flags' feature space), the histogram of `bins` bins and the
+/// normalization it is drawn in, and the render job. A derived x axis or a two-variable
+/// space (docs/features.md#axis-specifications) comes from the flags or the model's axes.
+///
+/// # Errors
+/// Reader, feature, fitting and GPU errors.
+pub(crate) fn explore_scene<'c>(
+    ctx: &'c Context,
+    vargs: &VolumeArgs,
+    axes: &AxisArgs,
+    given: Option<Model>,
+    k: Option<usize>,
+    bins: [usize; 2],
+) -> Result<Scene<'c>> {
+    let model_axes = given.as_ref().map(|m| &m.feature_space.axes);
+    let x = axes.resolve(model_axes)?;
+    let y = axes.resolve_y(model_axes)?;
+    Ok(match &y {
+        YAxis::Of(yq) => {
+            // A two-variable space (docs/features.md#two-variable-spaces): the pair features
+            // formed on the host in the model's normalization, uploaded as the feature image.
+            let pair = vargs.open_pair(&x, yq, Some(ctx))?;
+            let grid = (pair.x.dims, pair.x.spacing);
+            let model = match given {
+                Some(m) => m,
+                None => {
+                    let prep = fitting::prepare_from_features(
+                        Some(ctx),
+                        pair.features(None)?,
+                        grid.1,
+                        &pair.x.source,
+                        [256, 256],
+                    )?;
+                    let names = [pair.names[0].as_str(), pair.names[1].as_str()];
+                    fit_default_prepared(&prep, grid, k, crate::app::fit::OpacityArg::Auto, names)?
+                }
+            };
+            let f = pair.features(Some(&model.feature_space.normalization()))?;
+            let hist = f.fixed_histogram(bins);
+            let norm = f.norm;
+            let texels = voxmix::features::pair::texels(&f);
+            drop(f);
+            drop(pair);
+            let job = RenderJob::from_texels(ctx, grid.0, grid.1, &texels, Format::Rg16Unorm)?;
+            (model, hist, norm, job)
+        }
+        YAxis::Gradient => {
+            // A derived x axis (docs/features.md#axis-specifications) explores that axis.
+            let (vol, names) = vargs.open_axis(&x, Some(ctx))?;
+            let model = match given {
+                Some(m) => m,
+                None => fit_default(
+                    ctx,
+                    &vol,
+                    k,
+                    crate::app::fit::OpacityArg::Auto,
+                    [&names[0], &names[1]],
+                )?,
+            };
+            let fs = model.feature_space.clone();
+            let mut prep = fitting::prepare(
+                Some(ctx),
+                &vol,
+                &PrepareOptions {
+                    bins,
+                    image: None,
+                    value_range: Some((fs.value_range[0], fs.value_range[1])),
+                    gradient_max: Some(fs.gradient_max),
+                },
+            )?;
+            let hist =
+                std::mem::replace(&mut prep.hist, voxmix::features::Histogram2D::new([1, 1]));
+            let norm = prep.norm;
+            // The per-voxel features are not needed in the window; free them before it opens.
+            drop(prep);
+            let job = RenderJob::new(
+                ctx,
+                &vol,
+                Format::Rg16Unorm,
+                Some((fs.value_range[0], fs.value_range[1], fs.gradient_max)),
+            )?;
+            (model, hist, norm, job)
+        }
+    })
+}
+
 /// `voxmix view`.
 ///
 /// # Errors
@@ -846,82 +942,7 @@ pub(crate) fn run(cli: &Global, a: &ViewArgs) -> Result<()> {
         (None, Some(m)) => Some(Model::load(m)?),
         (None, None) => None,
     };
-    let model_axes = given.as_ref().map(|m| &m.feature_space.axes);
-    let x = a.axes.resolve(model_axes)?;
-    let y = a.axes.resolve_y(model_axes)?;
-    let (fitted_model, hist, norm, job) = match &y {
-        YAxis::Of(yq) => {
-            // A two-variable space (docs/features.md#two-variable-spaces): the pair features
-            // formed on the host in the model's normalization, uploaded as the feature image.
-            let pair = a.vol.open_pair(&x, yq, Some(&ctx))?;
-            let grid = (pair.x.dims, pair.x.spacing);
-            let model = match given {
-                Some(m) => m,
-                None => {
-                    let prep = fitting::prepare_from_features(
-                        Some(&ctx),
-                        pair.features(None)?,
-                        grid.1,
-                        &pair.x.source,
-                        [256, 256],
-                    )?;
-                    let names = [pair.names[0].as_str(), pair.names[1].as_str()];
-                    fit_default_prepared(
-                        &prep,
-                        grid,
-                        a.k,
-                        crate::app::fit::OpacityArg::Auto,
-                        names,
-                    )?
-                }
-            };
-            let f = pair.features(Some(&model.feature_space.normalization()))?;
-            let hist = f.fixed_histogram(bins);
-            let norm = f.norm;
-            let texels = voxmix::features::pair::texels(&f);
-            drop(f);
-            drop(pair);
-            let job = RenderJob::from_texels(&ctx, grid.0, grid.1, &texels, Format::Rg16Unorm)?;
-            (model, hist, norm, job)
-        }
-        YAxis::Gradient => {
-            // A derived x axis (docs/features.md#axis-specifications) explores that axis.
-            let (vol, names) = a.vol.open_axis(&x, Some(&ctx))?;
-            let model = match given {
-                Some(m) => m,
-                None => fit_default(
-                    &ctx,
-                    &vol,
-                    a.k,
-                    crate::app::fit::OpacityArg::Auto,
-                    [&names[0], &names[1]],
-                )?,
-            };
-            let fs = model.feature_space.clone();
-            let mut prep = fitting::prepare(
-                Some(&ctx),
-                &vol,
-                &PrepareOptions {
-                    bins,
-                    image: None,
-                    value_range: Some((fs.value_range[0], fs.value_range[1])),
-                    gradient_max: Some(fs.gradient_max),
-                },
-            )?;
-            let hist =
-                std::mem::replace(&mut prep.hist, voxmix::features::Histogram2D::new([1, 1]));
-            let norm = prep.norm;
-            // The per-voxel features are not needed in the window; free them before it opens.
-            drop(prep);
-            let job = RenderJob::new(
-                &ctx,
-                &vol,
-                Format::Rg16Unorm,
-                Some((fs.value_range[0], fs.value_range[1], fs.gradient_max)),
-            )?;
-            (model, hist, norm, job)
-        }
-    };
+    let (fitted_model, hist, norm, job) = explore_scene(&ctx, &a.vol, &a.axes, given, a.k, bins)?;
     let extent = job.scene.extent;
     let mut explorer = Explorer::new(&fitted_model, hist, norm, a.vol.volume.clone(), extent);
     explorer.session_path = a.session.clone();

@@ -331,6 +331,17 @@ impl Model {
                 );
             }
         }
+        // A two-variable space has both a y quantity and its range; value × gradient neither.
+        if fs.y_range.is_some() == (fs.axes[1] == "gradient_magnitude") {
+            return err(
+                "feature_space.y_range".into(),
+                format!(
+                    "is {} but the y axis is `{}`; a y axis other than gradient_magnitude needs y_range, and gradient_magnitude none",
+                    if fs.y_range.is_some() { "given" } else { "absent" },
+                    fs.axes[1]
+                ),
+            );
+        }
         if self.components.is_empty() {
             return err(
                 "components".into(),

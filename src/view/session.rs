@@ -276,9 +276,15 @@ impl Session {
     ) -> Result<(), SessionError> {
         let fs = &self.model.feature_space;
         let close = |a: f64, b: f64| (a - b).abs() <= 1e-6 * a.abs().max(b.abs()).max(1e-12);
+        let y_same = match (fs.y_range, norm.y_range) {
+            (None, None) => true,
+            (Some(a), Some(b)) => close(a[0], b.0) && close(a[1], b.1),
+            _ => false,
+        };
         if close(fs.value_range[0], norm.vmin)
             && close(fs.value_range[1], norm.vmax)
             && close(fs.gradient_max, norm.gmax)
+            && y_same
         {
             return Ok(());
         }

@@ -64,7 +64,7 @@ pub use header::{
     RawSpec, TimeSpacing, VolumeHeader,
 };
 pub use mask::{apply_mask, open_mask};
-pub use open::{detect, load, open, open_4d, open_vectors, probe, VectorData};
+pub use open::{detect, load, open, open_4d, open_component, open_vectors, probe, VectorData};
 pub use raw::{parse_dims_arg, parse_endian, parse_spacing_arg, parse_voxel_type};
 pub use resample::resample;
 pub use slab::{open_slabs, MemorySource, OwnedSource, SlabSource};

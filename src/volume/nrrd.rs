@@ -109,7 +109,22 @@ pub(crate) fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
 /// `sizes: 3 X Y Z`, the components fastest (`kinds` of axis 0 a component kind or absent).
 /// The header's x size is 3·X: the components interleaved as one scalar row per point.
 pub(crate) fn probe_vectors(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
-    probe_as(path, opts, true)
+    let (h, c) = probe_components(path, opts)?;
+    if c != 3 {
+        return Err(VolumeError::format(
+            path.display().to_string(),
+            format!("holds {c} components per point; a 3-vector field in NRRD has sizes 3 X Y Z (components fastest)"),
+        ));
+    }
+    Ok(h)
+}
+
+/// The header of a multi-component NRRD (`dimension: 4`, `sizes: C X Y Z`, the components
+/// fastest) and C: the header's x size is C·X, the components interleaved.
+pub(crate) fn probe_components(path: &Path, opts: &OpenOptions) -> Result<(VolumeHeader, usize)> {
+    let h = probe_as(path, opts, true)?;
+    let c = h.steps;
+    Ok((VolumeHeader { steps: 1, ..h }, c))
 }
 
 fn probe_as(path: &Path, opts: &OpenOptions, vectors: bool) -> Result<VolumeHeader> {
@@ -183,13 +198,22 @@ fn probe_as(path: &Path, opts: &OpenOptions, vectors: bool) -> Result<VolumeHead
     let mut sizes = parse_dims(path, "sizes", need("sizes")?, dim, hint)?;
     // A vector field's component axis comes first; the space axes follow.
     let first_space = usize::from(vectors);
-    if vectors && (dim != 4 || sizes[0] != 3) {
+    if vectors && dim != 4 {
         return Err(err(format!(
             "fields `dimension`/`sizes`: {dim} axes of sizes {sizes:?}; a 3-vector field in NRRD has dimension 4 and sizes 3 X Y Z (components fastest)"
         )));
     }
+    let components = if vectors { sizes[0] } else { 1 };
     if let Some(kinds) = get("kinds") {
         let ks: Vec<&str> = kinds.split_whitespace().collect();
+        if let (true, Some(k)) = (vectors, ks.first()) {
+            let k0 = k.to_ascii_lowercase();
+            if !(is_component_kind(k) || matches!(k0.as_str(), "none" | "???" | "list")) {
+                return Err(err(format!(
+                    "field `kinds`: axis 0 is `{k}`, not a component axis; a multi-component NRRD has its components on axis 0 (e.g. `kinds: 3-vector domain domain domain`)"
+                )));
+            }
+        }
         if let Some(k) = ks
             .iter()
             .skip(first_space)
@@ -330,14 +354,19 @@ fn probe_as(path: &Path, opts: &OpenOptions, vectors: bool) -> Result<VolumeHead
         }
     };
     if vectors {
-        // Components interleaved along x: one scalar row of 3·X per (y, z).
-        sizes = vec![3 * sizes[1], sizes[2], sizes[3]];
+        // Components interleaved along x: one scalar row of C·X per (y, z).
+        sizes = vec![components * sizes[1], sizes[2], sizes[3]];
     }
     Ok(VolumeHeader {
         path: path.to_path_buf(),
         format: FileFormat::Nrrd,
         dims: [sizes[0], sizes[1], sizes[2]],
-        steps: if dim == 4 && !vectors { sizes[3] } else { 1 },
+        // With components: C, for probe_components (which resets it to 1).
+        steps: match (dim, vectors) {
+            (4, false) => sizes[3],
+            (_, true) => components,
+            _ => 1,
+        },
         spacing,
         stored_type,
         voxel_type: stored_type,

@@ -250,6 +250,50 @@ pub fn open_vectors(path: &Path, opts: &OpenOptions) -> Result<VectorData> {
     })
 }
 
+/// Opens component `n` of a multi-component NRRD (sizes C X Y Z, the components fastest;
+/// docs/formats.md#vector-fields) as a scalar volume: `value:N` of a feature-space axis.
+///
+/// # Errors
+/// Files of another format or without a component axis, `n` ≥ C, and everything [`open`]
+/// reports.
+pub fn open_component(path: &Path, opts: &OpenOptions, n: usize) -> Result<Volume> {
+    let name = path.display().to_string();
+    if detect(path, opts)? != FileFormat::Nrrd {
+        return Err(VolumeError::format(
+            name,
+            "components are read from NRRD files of sizes C X Y Z",
+        ));
+    }
+    let (h, c) = super::nrrd::probe_components(path, opts)?;
+    if n >= c {
+        return Err(VolumeError::format(
+            name,
+            format!(
+                "has {c} components per point (0..{}); component {n} does not exist",
+                c - 1
+            ),
+        ));
+    }
+    let mut v = loader::load(&h, opts)?;
+    let all = v
+        .pop()
+        .ok_or_else(|| VolumeError::format(name.clone(), "holds no data"))?;
+    let dims = [h.dims[0] / c, h.dims[1], h.dims[2]];
+    let values: Vec<f64> = (0..dims[0] * dims[1] * dims[2])
+        .map(|i| all.value_f64(i * c + n))
+        .collect();
+    let mut out = Volume {
+        dims,
+        spacing: h.spacing,
+        data: super::VoxelData::F64(values),
+        source: format!("{name}[component {n}]"),
+    };
+    if let Some(m) = &opts.mask {
+        super::mask::apply_mask(&mut out, &super::mask::open_mask(m, opts)?)?;
+    }
+    Ok(out)
+}
+
 /// Opens a 4D file (NIfTI `dim[4]`, NRRD `dimension: 4`, MetaImage `NDims = 4`, a DICOM
 /// folder or multi-frame object with temporal positions) as a series of equal 3D volumes, in
 /// time order; a 3D file gives a series of one.

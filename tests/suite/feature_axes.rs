@@ -137,7 +137,8 @@ fn vtk_vectors_read_as_written() {
 /// The same rotation field as a NRRD of sizes 3 X Y Z (components fastest, spacing of the
 /// space axes) and as NIfTI with three component volumes (dim[5] = 3, and dim[4] = 3): read
 /// as written; a field name other than `vectors` and a NIfTI without three components fail
-/// in one line; `fit --x vorticity` on the NRRD finds the rotation's 2ω.
+/// in one line; `fit --x magnitude` on the NRRD spans [0, ω·r_max], its components are
+/// scalar axes (`value:N`), and a uniform vorticity is refused as a constant axis.
 #[test]
 fn nrrd_and_nifti_vectors_read_as_written() {
     use support::formats::{nifti_bytes, nrrd_header, to_bytes, write, NiftiOpts};
@@ -245,6 +246,33 @@ fn nrrd_and_nifti_vectors_read_as_written() {
         lo == 0.0 && (hi - w * r).abs() < 1e-5 * w * r,
         "[{lo}, {hi}]"
     );
+    // The NRRD's components as scalar axes (`value:N`, a multi-component NRRD): u_x = −ω y
+    // and u_y = ω x, so x' spans [−ω·3·s_y, 0] and y' [0, ω·4·s_x]; u_z = 0 is a constant axis.
+    let out = voxmix()
+        .args(["--validation", "fit"])
+        .arg(&pn)
+        .args(["--x", "value:0", "--y", "value:1", "-k", "2", "-o"])
+        .arg(&model)
+        .output()
+        .expect("run");
+    ok(&out);
+    let m = voxmix::gmm::model::Model::load(&model).expect("model");
+    assert_eq!(m.feature_space.axes, ["value:0", "value:1"]);
+    assert_eq!(m.feature_space.value_range, [-w * 3.0 * s[1], 0.0]);
+    assert_eq!(m.feature_space.y_range, Some([0.0, w * 4.0 * s[0]]));
+    for (spec, needle) in [
+        ("value:2", "constant volume"),
+        ("value:3", "component 3 does not exist"),
+    ] {
+        let out = voxmix()
+            .arg("fit")
+            .arg(&pn)
+            .args(["--x", "value:0", "--y", spec, "-o"])
+            .arg(d.path().join("bad.json"))
+            .output()
+            .expect("run");
+        fails_with(&out, needle);
+    }
     // A uniform vorticity (2ω everywhere) is a constant axis: one line naming the file.
     let out = voxmix()
         .arg("fit")

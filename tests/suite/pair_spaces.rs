@@ -247,6 +247,21 @@ fn fit_histogram_render_on_two_files() {
         &run(&["fit", sa, "--y", "bogus"]),
         &["unknown quantity `bogus`"],
     );
+    fails_with(&run(&["fit", sa, "--y", "value"]), &["same quantity"]);
+    // A model whose y axis names a quantity but lacks its range is refused on load.
+    let mut j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&model).expect("model")).expect("json");
+    j["feature_space"]
+        .as_object_mut()
+        .expect("feature space")
+        .remove("y_range");
+    let broken = d.path().join("broken.json");
+    std::fs::write(&broken, serde_json::to_string(&j).expect("json")).expect("write");
+    let sb = broken.to_str().expect("utf-8");
+    fails_with(
+        &run(&["render", sa, "--model", sb]),
+        &["broken.json", "feature_space.y_range", "absent"],
+    );
     assert!(!bad.exists(), "no output file on error");
 }
 

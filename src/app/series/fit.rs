@@ -219,8 +219,6 @@ pub(crate) fn run(cli: &Global, a: &SeriesFitArgs) -> Result<()> {
     let (s, ys, o) = options(a)?;
     let n = s.len();
     let ctx = maybe_gpu(cli)?;
-    std::fs::create_dir_all(&a.output)
-        .with_context(|| format!("{}: cannot create the output folder", a.output.display()))?;
     let norm = match &ys {
         None => {
             let pb = bar(2 * n, "normalization");
@@ -235,6 +233,9 @@ pub(crate) fn run(cli: &Global, a: &SeriesFitArgs) -> Result<()> {
             norm
         }
     };
+    // After the normalization pass, which checks every step: a bad series writes nothing.
+    std::fs::create_dir_all(&a.output)
+        .with_context(|| format!("{}: cannot create the output folder", a.output.display()))?;
     let pb = bar(o.interval.len(), "fit");
     // Peak RSS after each step: flat after the first steps when memory is O(one step).
     let mut rss: Vec<(usize, Option<u64>)> = Vec::new();

@@ -131,6 +131,13 @@ fn labels_u8(v: &Volume, what: &str) -> Result<Vec<u8>> {
 /// Balanced accuracy of `model` on one step.
 fn score(v: &Volume, labels: &[u8], model: &Model, a: &SeriesScoreArgs, what: &str) -> Result<f64> {
     let fs = &model.feature_space;
+    if fs.y_range.is_some() || fs.axes[0] != "value" {
+        bail!(
+            "{what}: the model's feature space is {} × {}; series score classifies value × gradient models (fit the series without --x/--y to score it)",
+            fs.axes[0],
+            fs.axes[1]
+        );
+    }
     let feats: Vec<[f32; 2]> = compute_features_f64(
         v,
         Some((fs.value_range[0], fs.value_range[1])),
