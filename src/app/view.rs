@@ -600,7 +600,13 @@ impl App<'_> {
             let w = Instant::now() + repaint;
             wake = Some(wake.map_or(w, |x| x.min(w)));
         }
-        if let Some(left) = self.explorer.wheel_hold_left() {
+        for left in [
+            self.explorer.wheel_hold_left(),
+            self.explorer.hover_dwell_left(),
+        ]
+        .into_iter()
+        .flatten()
+        {
             let w = Instant::now() + left;
             wake = Some(wake.map_or(w, |x| x.min(w)));
         }

@@ -109,6 +109,11 @@ pub struct Explorer {
     pub layout: Option<Layout>,
     /// The hovered component in the histogram or list.
     pub hover: Option<usize>,
+    /// Whether hovering an ETF (for [`HOVER_DWELL`]) shows it alone in the 3D view, the
+    /// others dimmed ([`highlight_model`]); toggled by L and the toolbar.
+    pub highlight: bool,
+    hover_since: Option<(usize, Instant)>,
+    highlighted: Option<Model>,
     gesture: Option<Gesture>,
     preview: Option<Model>,
     camera_drag: bool,
@@ -182,6 +187,9 @@ impl Explorer {
             show_help: false,
             layout: None,
             hover: None,
+            highlight: false,
+            hover_since: None,
+            highlighted: None,
             gesture: None,
             preview: None,
             camera_drag: false,
@@ -216,9 +224,39 @@ impl Explorer {
         }
     }
 
-    /// The model the 3D view should show: the drag preview while a gesture is live.
+    /// The model the 3D view should show: the drag preview while a gesture is live, else the
+    /// hovered ETF highlighted (with [`Explorer::highlight`] on, after [`HOVER_DWELL`]), else
+    /// the document's model.
     pub fn display_model(&self) -> &Model {
-        self.preview.as_ref().unwrap_or(self.history.model())
+        self.preview
+            .as_ref()
+            .or(self.highlighted.as_ref())
+            .unwrap_or(self.history.model())
+    }
+
+    /// Follows the hovered ETF: after it has been hovered for [`HOVER_DWELL`] (and nothing is
+    /// being dragged) the 3D view shows it highlighted; leaving it restores the model.
+    pub fn update_highlight(&mut self, now: Instant) {
+        let hovered = self
+            .hover
+            .filter(|_| self.highlight && self.gesture.is_none());
+        if hovered != self.hover_since.map(|h| h.0) {
+            self.hover_since = hovered.map(|i| (i, now));
+        }
+        self.highlighted = match self.hover_since {
+            Some((i, t0)) if now.duration_since(t0) >= HOVER_DWELL => {
+                Some(highlight_model(self.history.model(), i))
+            }
+            _ => None,
+        };
+    }
+
+    /// Time until a hovered ETF gets highlighted (the loop wakes then).
+    pub fn hover_dwell_left(&self) -> Option<Duration> {
+        match (self.hover_since, &self.highlighted) {
+            (Some((_, t0)), None) => Some(HOVER_DWELL.saturating_sub(t0.elapsed())),
+            _ => None,
+        }
     }
 
     /// Whether the user is dragging a widget or the camera, or just turned the wheel.
@@ -334,6 +372,7 @@ impl Explorer {
                 ),
             });
         }
+        self.update_highlight(Instant::now());
         if self.show_help {
             self.help(ui);
         }
@@ -399,6 +438,9 @@ impl Explorer {
         }
         if pressed(Key::H) {
             self.hide_background();
+        }
+        if pressed(Key::L) {
+            self.highlight = !self.highlight;
         }
         for (key, axis) in [(Key::X, 0), (Key::Y, 1), (Key::Z, 2)] {
             if pressed(key) {
@@ -477,6 +519,10 @@ impl Explorer {
             {
                 self.hide_background();
             }
+            ui.checkbox(&mut self.highlight, "highlight hovered")
+                .on_hover_text(
+                    "hovering an ETF shows it alone in the 3D view, the others dimmed (L)",
+                );
             ui.separator();
             if ui.button("Reset view").on_hover_text("R").clicked() {
                 self.reset_camera();
@@ -960,6 +1006,27 @@ impl Explorer {
     }
 }
 
+/// How long an ETF is hovered before the 3D view highlights it: passing over ETFs on the way
+/// elsewhere does not start a render each.
+pub const HOVER_DWELL: Duration = Duration::from_millis(350);
+
+/// Factor on the opacity of the other ETFs while one is highlighted.
+pub const HIGHLIGHT_DIM: f64 = 0.1;
+
+/// `model` with component `i` highlighted: shown even when hidden, the other visible
+/// components' opacities times [`HIGHLIGHT_DIM`], so the voxels `i` classifies stand out.
+pub fn highlight_model(model: &Model, i: usize) -> Model {
+    let mut m = model.clone();
+    for (j, c) in m.components.iter_mut().enumerate() {
+        if j == i {
+            c.visible = true;
+        } else {
+            c.opacity *= HIGHLIGHT_DIM;
+        }
+    }
+    m
+}
+
 /// The key and mouse bindings, as listed in the help overlay.
 pub const HELP: &[(&str, &str)] = &[
     ("click", "select an ETF in the histogram"),
@@ -973,6 +1040,10 @@ pub const HELP: &[(&str, &str)] = &[
     ("Tab / Esc", "next ETF / deselect"),
     ("V / D / B", "toggle visibility / duplicate / subdivide"),
     ("H", "hide the background ETFs"),
+    (
+        "L",
+        "highlight the hovered ETF in the 3D view (others dimmed)",
+    ),
     ("Ctrl+Z / Ctrl+Shift+Z, Ctrl+Y", "undo / redo"),
     ("Ctrl+S", "save the session"),
     ("drag in view", "orbit (Shift or middle button: pan)"),
@@ -997,5 +1068,89 @@ fn gesture_edit(g: &Gesture, p1: [f64; 2]) -> Option<Edit> {
             drag_edit(*part, name, &start.components[i], *p0, p1)
         }
         Gesture::Insert { start, p0 } => insert_edit(start.components.len(), *p0, p1),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gmm::model::{Component, FeatureSpace};
+
+    fn model() -> Model {
+        let c = |name: &str, mean: [f64; 2], visible: bool| Component {
+            name: name.into(),
+            weight: 1.0 / 3.0,
+            mean,
+            covariance: [[0.01, 0.0], [0.0, 0.01]],
+            color: [0.5, 0.5, 0.5],
+            opacity: 0.4,
+            visible,
+        };
+        Model {
+            format: crate::gmm::model::MODEL_FORMAT.into(),
+            version: crate::gmm::model::MODEL_VERSION,
+            feature_space: FeatureSpace::value_gradient([0.0, 1.0], 1.0),
+            components: vec![
+                c("a", [0.2, 0.2], true),
+                c("b", [0.5, 0.5], true),
+                c("c", [0.8, 0.2], false),
+            ],
+            fit: None,
+        }
+    }
+
+    #[test]
+    fn highlight_shows_one_etf_and_dims_the_others() {
+        let m = model();
+        let h = highlight_model(&m, 2);
+        assert!(
+            h.components[2].visible,
+            "a hidden ETF is shown while highlighted"
+        );
+        assert_eq!(h.components[2].opacity, 0.4);
+        for j in 0..2 {
+            assert_eq!(h.components[j].opacity, 0.4 * HIGHLIGHT_DIM);
+            assert_eq!(h.components[j].visible, m.components[j].visible);
+            assert_eq!(h.components[j].mean, m.components[j].mean);
+        }
+    }
+
+    #[test]
+    fn highlight_follows_the_hover_after_the_dwell_only_when_enabled() {
+        let m = model();
+        let mut e = Explorer::new(
+            &m,
+            Histogram2D::new([8, 8]),
+            Normalization {
+                vmin: 0.0,
+                vmax: 1.0,
+                gmax: 1.0,
+                y_range: None,
+            },
+            PathBuf::from("v.nrrd"),
+            [10.0; 3],
+        );
+        let t0 = Instant::now();
+        e.hover = Some(1);
+        e.update_highlight(t0 + HOVER_DWELL);
+        assert_eq!(*e.display_model(), m, "off by default");
+        e.highlight = true;
+        e.update_highlight(t0);
+        assert_eq!(*e.display_model(), m, "not before the dwell");
+        assert!(e.hover_dwell_left().is_some());
+        e.update_highlight(t0 + HOVER_DWELL);
+        assert_eq!(*e.display_model(), highlight_model(&m, 1));
+        assert_eq!(e.hover_dwell_left(), None);
+        // Another ETF restarts the dwell; leaving restores the model; the session keeps the
+        // document's model throughout.
+        e.hover = Some(0);
+        e.update_highlight(t0 + HOVER_DWELL);
+        assert_eq!(*e.display_model(), m);
+        e.update_highlight(t0 + HOVER_DWELL * 3);
+        assert_eq!(*e.display_model(), highlight_model(&m, 0));
+        assert_eq!(e.session().model, m);
+        e.hover = None;
+        e.update_highlight(t0 + HOVER_DWELL * 4);
+        assert_eq!(*e.display_model(), m);
     }
 }

@@ -485,3 +485,75 @@ fn a_two_variable_space_opens_in_the_window() {
     let img = image::open(&shot).expect("screenshot").to_rgb8();
     assert_eq!(img.dimensions(), (640, 400));
 }
+
+/// Highlighting on hover (L): with one red ETF and the others green, hovering a green one for
+/// longer than the dwell dims the red one tenfold in the 3D view; without L the view keeps it.
+#[test]
+fn hovering_an_etf_with_highlight_on_dims_the_others() {
+    let _one_window = serial();
+    let x = Xvfb::start();
+    let d = tempfile::tempdir().expect("tempdir");
+    let fitted = Model::load(&fit_model(d.path())).expect("model");
+    let mut m = fitted.clone();
+    for (j, c) in m.components.iter_mut().enumerate() {
+        c.visible = true;
+        c.color = if j == 0 {
+            [1.0, 0.0, 0.0]
+        } else {
+            [0.0, 1.0, 0.0]
+        };
+    }
+    let model = d.path().join("rg.json");
+    m.save(&model).expect("save");
+    let mut red = Vec::new();
+    for highlight in [false, true] {
+        let script = d.path().join(format!("hover_{highlight}.json"));
+        let key = if highlight {
+            r#"{"kind": "key", "at_ms": 0, "key": "L"},"#
+        } else {
+            ""
+        };
+        std::fs::write(
+            &script,
+            format!(
+                r#"{{"format": "voxmix-script", "version": 1, "events": [{key}
+                  {{"kind": "move", "at_ms": 100, "target": "etf:c1:centre"}},
+                  {{"kind": "move", "at_ms": 1500, "target": "etf:c1:centre"}}
+                ]}}"#
+            ),
+        )
+        .expect("write script");
+        let shot = d.path().join(format!("hover_{highlight}.png"));
+        let stdout = view(
+            &x.display,
+            &[
+                "--model".as_ref(),
+                model.as_os_str(),
+                "--script".as_ref(),
+                script.as_os_str(),
+                "--screenshot".as_ref(),
+                shot.as_os_str(),
+            ],
+        );
+        let img = image::open(&shot).expect("screenshot").to_rgb8();
+        let at = numbers_after(&stdout, "view at");
+        let size = numbers_after(&stdout, "size");
+        let (mut sum, mut n) = (0.0, 0.0);
+        for y in at[1] as u32..(at[1] + size[1]) as u32 {
+            for x in at[0] as u32..(at[0] + size[0]) as u32 {
+                sum += f64::from(img.get_pixel(x, y).0[0]);
+                n += 1.0;
+            }
+        }
+        red.push(sum / n);
+    }
+    eprintln!(
+        "mean red of the view: plain {:.2}, highlighted {:.2}",
+        red[0], red[1]
+    );
+    assert!(red[0] > 1.0, "the red ETF must show: {red:?}");
+    assert!(
+        red[1] < 0.5 * red[0],
+        "highlight did not dim the red ETF: {red:?}"
+    );
+}
