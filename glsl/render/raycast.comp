@@ -33,6 +33,10 @@ layout(constant_id = VX_RAYCAST_SPEC_COUNTERS) const bool COUNTERS = false;
 // of its valid corners only (xy / z) and its extinction is scaled by z, the trilinear weight
 // of those corners; a segment takes the mean of its two samples' weights.
 layout(constant_id = VX_RAYCAST_SPEC_MASKED) const bool MASKED = false;
+// Visibility (Correa & Ma's visibility histogram, per ETF): each pixel also writes, per
+// visible ETF j, the share of the ray's opacity the ETF gives, Σ_segments T·(1 − e^{−R})·R_j/R
+// (the shares of a pixel sum to its opacity 1 − T_end).
+layout(constant_id = VX_RAYCAST_SPEC_VISIBILITY) const bool VISIBILITY = false;
 
 layout(binding = 0) uniform sampler3D features;
 layout(std430, binding = 1) readonly buffer Etfs { Etf etfs[]; };
@@ -40,6 +44,8 @@ layout(binding = 2, rgba32f) uniform writeonly image2D target;
 // Per brick: bit j set when ETF j may reach its share of the skip bound inside the brick;
 // 0 marks a brick every ETF leaves below it (skipped whole when SKIP).
 layout(std430, binding = 3) readonly buffer Bricks { uint brick_active[]; };
+// VISIBILITY: NUM_ETF floats per pixel, row-major pixels (a 1-float dummy otherwise).
+layout(std430, binding = 5) writeonly buffer Visibility { float vis[]; };
 layout(std430, binding = 4) readonly buffer FrameBlock {
     Camera camera;     // docs/camera.md, packed by render::camera::CameraGpu
     vec4 box;          // xyz extent; w: unit length (smallest spacing)
@@ -117,6 +123,8 @@ void main() {
     vec3 color = vec3(0.0);
     float T = 1.0;
     vec4 counters = vec4(0.0, 0.0, 0.0, -1.0);
+    float V[NUM_ETF > 0u ? NUM_ETF : 1u];
+    for (uint j = 0u; j < NUM_ETF; ++j) V[j] = 0.0;
     if (span.x < span.y) {
         if (COUNTERS) counters.w = 0.0;
         g_inv_img = 1.0 / frame.image_extent.xyz;
@@ -195,6 +203,7 @@ void main() {
                     // of the skip tolerance; see render::gpu)
                     float depth = 0.0;
                     vec3 wc = vec3(0.0);
+                    float R[NUM_ETF > 0u ? NUM_ETF : 1u];
                     if (COUNTERS) {
                         counters.x += 1.0;
                         counters.z += float(bitCount(mask_prev & ((NUM_ETF >= 32u) ? 0xFFFFFFFFu : ((1u << NUM_ETF) - 1u))));
@@ -207,9 +216,14 @@ void main() {
                         }
                         depth += r;
                         wc += r * E[j].color;
+                        if (VISIBILITY) R[j] = r;
                     }
                     // composite
                     if (depth > 0.0) {
+                        if (VISIBILITY) {
+                            float a = T * vx_one_minus_exp_neg_over(depth);
+                            for (uint j = 0u; j < NUM_ETF; ++j) V[j] += a * R[j];
+                        }
                         vec3 e = etf_segment_emission(depth, wc);
                         if (SHADING) e = shade(o + (0.5 * (t_prev + t)) * dir, dir, e);
                         color += T * e;
@@ -251,4 +265,8 @@ void main() {
     vec3 rgb = color + T * frame.background.a * frame.background.rgb;
     float alpha = 1.0 - T * (1.0 - frame.background.a);
     imageStore(target, ivec2(pix), COUNTERS ? counters : vec4(rgb, alpha));
+    if (VISIBILITY) {
+        uint base = (pix.y * uint(frame.camera.image_size.x) + pix.x) * NUM_ETF;
+        for (uint j = 0u; j < NUM_ETF; ++j) vis[base + j] = V[j];
+    }
 }

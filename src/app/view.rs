@@ -226,7 +226,7 @@ impl App<'_> {
         cam.width = self.view_size[0].max(1);
         cam.height = self.view_size[1].max(1);
         self.explorer.camera = cam.clone();
-        let settings = self.explorer.render.settings(cam.clone());
+        let settings = self.view_settings(cam.clone());
         let model = self.explorer.display_model();
         let stale = self
             .shown
@@ -255,6 +255,9 @@ impl App<'_> {
             .render(self.ctx, &job.scene, &etfs, &st)
             .map_err(gpu_line)?;
         let render_ms = t.elapsed().as_secs_f64() * 1e3;
+        if let Some(v) = stats.visibility {
+            self.explorer.visibility = Some((model.clone(), v));
+        }
         let painter = self.painter.as_mut().context("no painter")?;
         let texture = painter.upload_view(&px, [w, h]).map_err(gpu_line)?;
         let ms = t.elapsed().as_secs_f64() * 1e3;
@@ -274,7 +277,7 @@ impl App<'_> {
         self.trace(serde_json::json!({
             "t_ms": t_ms, "kind": "render", "downscale": downscale, "width": w, "height": h,
             "render_ms": render_ms, "upload_ms": ms - render_ms, "gpu_ms": stats.timings.total_ms(),
-            "interacting": interacting,
+            "interacting": interacting, "visibility": self.explorer.visibility.as_ref().filter(|_| st.visibility).map(|v| &v.1),
         }));
         Ok(true)
     }
@@ -628,8 +631,15 @@ impl App<'_> {
         let mut cam = self.explorer.camera.clone();
         cam.width = self.view_size[0].max(1);
         cam.height = self.view_size[1].max(1);
-        s.model != *self.explorer.display_model()
-            || s.settings != self.explorer.render.settings(cam)
+        s.model != *self.explorer.display_model() || s.settings != self.view_settings(cam)
+    }
+
+    /// The renderer's settings for the 3D view (the session's, plus the explorer's
+    /// visibility measurement).
+    fn view_settings(&self, camera: voxmix::render::camera::Camera) -> RenderSettings {
+        let mut s = self.explorer.render.settings(camera);
+        s.visibility = self.explorer.measure_visibility;
+        s
     }
 
     fn save(&mut self) {

@@ -85,6 +85,8 @@ pub const RAYCAST_SPEC_WORKGROUP_X: u32 = 7;
 pub const RAYCAST_SPEC_MASKED: u32 = 9;
 /// Specialization constant: workgroup height (`local_size_y_id`).
 pub const RAYCAST_SPEC_WORKGROUP_Y: u32 = 8;
+/// Specialization constant: `VISIBILITY` (per-pixel, per-ETF shares of the opacity).
+pub const RAYCAST_SPEC_VISIBILITY: u32 = 10;
 /// `MODE`: segments integrated analytically.
 pub const RAYCAST_MODE_ANALYTIC: u32 = 0;
 /// `MODE`: extinction at the segment start times its length.

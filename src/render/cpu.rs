@@ -30,7 +30,7 @@
 
 use super::camera::{intersect_box, Camera, Ray};
 use super::image::FloatImage;
-use crate::tf::etf::{segment, Etf};
+use crate::tf::etf::{one_minus_exp_neg_over, segment, segment_optical_depth, Etf};
 
 /// Errors of the CPU renderer, naming the offending input.
 #[derive(Debug, thiserror::Error)]
@@ -315,7 +315,7 @@ fn point(ray: &Ray, t: f64) -> [f64; 3] {
 
 /// Integrates one ray with [`render`]'s method; returns premultiplied RGBA.
 pub fn render_ray(vol: &FeatureVolume<'_>, etfs: &[Etf], ray: &Ray, p: &CpuParams) -> [f64; 4] {
-    march(vol, etfs, ray, p, None)
+    march(vol, etfs, ray, p, None, None)
 }
 
 /// A slab of a distributed frame (the twin of `render::gpu::SlabDomain`): `vol` holds the
@@ -341,15 +341,18 @@ pub fn render_ray_slab(
     p: &CpuParams,
     slab: &CpuSlab,
 ) -> [f64; 4] {
-    march(vol, etfs, ray, p, Some(slab))
+    march(vol, etfs, ray, p, Some(slab), None)
 }
 
+/// Marches one ray; with `vis` (one entry per ETF of `etfs`) it also adds each visible ETF's
+/// share of the ray's opacity, Σ_segments T·(1 − e^{−R})·R_j/R (the GPU's `VISIBILITY`).
 fn march(
     vol: &FeatureVolume<'_>,
     etfs: &[Etf],
     ray: &Ray,
     p: &CpuParams,
     slab: Option<&CpuSlab>,
+    mut vis: Option<&mut [f64]>,
 ) -> [f64; 4] {
     let extent = slab.map(|s| s.box_extent).unwrap_or_else(|| vol.extent());
     let Some((t0, t1)) = intersect_box(ray.origin, ray.direction, [0.0; 3], extent) else {
@@ -393,9 +396,18 @@ fn march(
                 let (xf, vf) = front.unwrap_or_else(|| at(s));
                 let (xb, vb) = at(s_next);
                 // Extinction scaled by the segment's mean valid weight (missing voxels).
-                let seg = segment(etfs, xf, xb, (s_next - s) * (0.5 * (vf + vb))); // skips invisible ETFs
+                let d = (s_next - s) * (0.5 * (vf + vb));
+                let seg = segment(etfs, xf, xb, d); // skips invisible ETFs
                 for (acc, em) in e.iter_mut().zip(seg.emission) {
                     *acc += trans * em;
+                }
+                if let Some(v) = vis.as_deref_mut() {
+                    let a = trans * one_minus_exp_neg_over(seg.optical_depth);
+                    for (vj, etf) in v.iter_mut().zip(etfs) {
+                        if etf.visible {
+                            *vj += a * segment_optical_depth(etf, xf, xb, d);
+                        }
+                    }
                 }
                 trans *= (-seg.optical_depth).exp();
                 if trans < p.termination {
@@ -430,6 +442,13 @@ fn march(
                     for (acc, w) in e.iter_mut().zip(tc) {
                         *acc += trans * a * w / tau;
                     }
+                    if let Some(vs) = vis.as_deref_mut() {
+                        for (vj, etf) in vs.iter_mut().zip(etfs) {
+                            if etf.visible {
+                                *vj += trans * a * v * etf.extinction(x) / tau;
+                            }
+                        }
+                    }
                     trans *= 1.0 - a;
                 }
                 if trans < p.termination {
@@ -456,6 +475,29 @@ pub fn render_slab(
     Ok(par_image(camera.width, camera.height, |u, v| {
         render_ray_slab(vol, etfs, &camera.ray(u, v), p, slab)
     }))
+}
+
+/// The f64 twin of the GPU's visibility ([`crate::render::gpu::FrameStats::visibility`]):
+/// per ETF of `etfs` (0 for hidden ones), its share of each pixel's opacity summed over the
+/// image and divided by the pixel count.
+///
+/// # Errors
+/// [`RenderError::Param`] for an out-of-range parameter.
+pub fn visibility(
+    vol: &FeatureVolume<'_>,
+    etfs: &[Etf],
+    camera: &Camera,
+    p: &CpuParams,
+) -> Result<Vec<f64>, RenderError> {
+    p.check()?;
+    let mut sums = vec![0.0; etfs.len()];
+    for v in 0..camera.height {
+        for u in 0..camera.width {
+            march(vol, etfs, &camera.ray(u, v), p, None, Some(&mut sums));
+        }
+    }
+    let n = f64::from(camera.width) * f64::from(camera.height);
+    Ok(sums.into_iter().map(|x| x / n).collect())
 }
 
 /// Renders an image with the camera's size.

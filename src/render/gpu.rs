@@ -143,6 +143,9 @@ pub struct RenderSettings {
     pub counters: bool,
     /// Render only a slab of a distributed frame (`None`: the whole scene).
     pub domain: Option<SlabDomain>,
+    /// Also measure each ETF's visibility: its share of the image's opacity
+    /// ([`FrameStats::visibility`], docs/image-model.md#visibility).
+    pub visibility: bool,
 }
 
 impl RenderSettings {
@@ -161,6 +164,7 @@ impl RenderSettings {
             skip_tolerance: Some(DEFAULT_SKIP_TOLERANCE),
             counters: false,
             domain: None,
+            visibility: false,
         }
     }
 }
@@ -407,6 +411,7 @@ struct Key {
     counters: bool,
     workgroup: [u32; 2],
     masked: bool,
+    visibility: bool,
 }
 
 /// Statistics of one rendered frame.
@@ -420,6 +425,10 @@ pub struct FrameStats {
     pub bricks: usize,
     /// ETFs rendered (visible, positive opacity).
     pub etfs: usize,
+    /// With [`RenderSettings::visibility`]: per ETF of the list given to the renderer (0 for
+    /// hidden ones), the sum over the image's pixels of its share of the pixel's opacity,
+    /// divided by the pixel count: the ETFs' values add up to the image's mean opacity.
+    pub visibility: Option<Vec<f64>>,
 }
 
 /// Where a frame's work goes, summed from a [`RenderSettings::counters`] image.
@@ -486,10 +495,15 @@ impl GpuRenderer {
                     BindingKind::StorageImage,
                     BindingKind::StorageBuffer,
                     BindingKind::StorageBuffer,
+                    BindingKind::StorageBuffer,
                 ],
                 push_constant_bytes: 0,
                 spec: &[
                     (ids::RAYCAST_SPEC_NUM_ETF, SpecValue::U32(key.etfs)),
+                    (
+                        ids::RAYCAST_SPEC_VISIBILITY,
+                        SpecValue::Bool(key.visibility),
+                    ),
                     (ids::RAYCAST_SPEC_MODE, SpecValue::U32(key.mode)),
                     (ids::RAYCAST_SPEC_SHADING, SpecValue::Bool(key.shading)),
                     (ids::RAYCAST_SPEC_SKIP, SpecValue::Bool(key.skip)),
@@ -637,6 +651,7 @@ impl GpuRenderer {
             counters: s.counters,
             workgroup: WORKGROUP,
             masked: scene.masked(),
+            visibility: s.visibility && !visible.is_empty() && !s.counters,
         };
         self.pipeline(ctx, key)?;
         let p = &self.pipelines[&key];
@@ -645,6 +660,18 @@ impl GpuRenderer {
             BufferDesc::readback(16 * width as u64 * height as u64),
             "render: readback",
         )?;
+        let vis_bytes = if key.visibility {
+            4 * u64::from(key.etfs) * u64::from(width) * u64::from(height)
+        } else {
+            4
+        };
+        if vis_bytes > ctx.info().max_storage_buffer_range {
+            return Err(GpuError::Usage(format!(
+                "visibility of {} ETFs over {width}×{height} pixels needs {vis_bytes} bytes, more than one storage binding",
+                key.etfs
+            )));
+        }
+        let vis = ctx.create_buffer(BufferDesc::readback(vis_bytes), "render: visibility")?;
         let mut rec = ctx.begin()?;
         rec.begin_pass("render: ray cast");
         rec.dispatch(
@@ -655,6 +682,7 @@ impl GpuRenderer {
                 Bind::StorageImage(target),
                 Bind::Buffer(&self.buffers[1]),
                 Bind::Buffer(&self.buffers[2]),
+                Bind::Buffer(&vis),
             ],
             &[],
             [
@@ -670,6 +698,35 @@ impl GpuRenderer {
             .mapped()
             .map(|m| bytemuck::cast_slice::<u8, [f32; 4]>(m).to_vec())
             .ok_or_else(|| GpuError::Usage("readback buffer is not mapped".into()))?;
+        let visibility = if key.visibility {
+            let m = vis
+                .mapped()
+                .ok_or_else(|| GpuError::Usage("visibility buffer is not mapped".into()))?;
+            let v: &[f32] = bytemuck::cast_slice(m);
+            let k = key.etfs as usize;
+            // Summed in f64 per visible ETF, then spread back onto the given list.
+            let mut sums = vec![0.0f64; k];
+            for px in v.chunks_exact(k) {
+                for (s, &x) in sums.iter_mut().zip(px) {
+                    *s += f64::from(x);
+                }
+            }
+            let n = f64::from(width) * f64::from(height);
+            let mut it = sums.into_iter();
+            Some(
+                etfs.iter()
+                    .map(|e| {
+                        if e.visible {
+                            it.next().unwrap_or(0.0) / n
+                        } else {
+                            0.0
+                        }
+                    })
+                    .collect(),
+            )
+        } else {
+            None
+        };
         Ok((
             px,
             FrameStats {
@@ -677,6 +734,7 @@ impl GpuRenderer {
                 bricks_skipped: skipped,
                 bricks: nb,
                 etfs: visible.len(),
+                visibility,
             },
         ))
     }

@@ -112,6 +112,13 @@ pub struct Explorer {
     /// Whether hovering an ETF (for [`HOVER_DWELL`]) shows it alone in the 3D view, the
     /// others dimmed ([`highlight_model`]); toggled by L and the toolbar.
     pub highlight: bool,
+    /// Whether the renderer measures each ETF's visibility (its share of the image's
+    /// opacity, Correa & Ma's visibility histogram per ETF) for the list's bars; toggled by
+    /// O and the toolbar.
+    pub measure_visibility: bool,
+    /// The last measured visibility: the model it was rendered from and one share per
+    /// component (image-mean opacity contributed by that ETF).
+    pub visibility: Option<(Model, Vec<f64>)>,
     hover_since: Option<(usize, Instant)>,
     highlighted: Option<Model>,
     gesture: Option<Gesture>,
@@ -188,6 +195,8 @@ impl Explorer {
             layout: None,
             hover: None,
             highlight: false,
+            measure_visibility: false,
+            visibility: None,
             hover_since: None,
             highlighted: None,
             gesture: None,
@@ -442,6 +451,9 @@ impl Explorer {
         if pressed(Key::L) {
             self.highlight = !self.highlight;
         }
+        if pressed(Key::O) {
+            self.measure_visibility = !self.measure_visibility;
+        }
         for (key, axis) in [(Key::X, 0), (Key::Y, 1), (Key::Z, 2)] {
             if pressed(key) {
                 let sign = if mods.shift { -1.0 } else { 1.0 };
@@ -522,6 +534,10 @@ impl Explorer {
             ui.checkbox(&mut self.highlight, "highlight hovered")
                 .on_hover_text(
                     "hovering an ETF shows it alone in the 3D view, the others dimmed (L)",
+                );
+            ui.checkbox(&mut self.measure_visibility, "visibility")
+                .on_hover_text(
+                    "measure each ETF's share of what the 3D view shows (its part of the image's opacity) and show it in the ETF list (O)",
                 );
             ui.separator();
             if ui.button("Reset view").on_hover_text("R").clicked() {
@@ -862,6 +878,7 @@ impl Explorer {
     fn etf_list(&mut self, ui: &mut egui::Ui) {
         ui.label("ETFs");
         let model = self.history.model().clone();
+        let shares = self.visibility_shares();
         let mut edits = Vec::new();
         egui::ScrollArea::vertical().show(ui, |ui| {
             for (i, c) in model.components.iter().enumerate() {
@@ -909,6 +926,14 @@ impl Explorer {
                         crate::plot::fmt_num(self.norm.raw_x(c.mean[0])),
                         crate::plot::fmt_num(self.norm.raw_y(c.mean[1]))
                     ));
+                    if let Some(share) = shares.as_ref().map(|v| v[i]) {
+                        ui.add(
+                            egui::ProgressBar::new(share as f32)
+                                .desired_width(60.0)
+                                .text(format!("{:.1}%", 100.0 * share)),
+                        )
+                        .on_hover_text("share of what the 3D view shows (visibility)");
+                    }
                 });
                 if row.response.hovered() {
                     self.hover = Some(i);
@@ -918,6 +943,25 @@ impl Explorer {
         for e in edits {
             self.apply(e);
         }
+    }
+
+    /// Each component's share of the visible image, from the last measured visibility when
+    /// it was rendered from the model on screen: fractions of the summed visibility (0 for
+    /// every ETF of an empty image).
+    pub fn visibility_shares(&self) -> Option<Vec<f64>> {
+        if !self.measure_visibility {
+            return None;
+        }
+        let (m, v) = self.visibility.as_ref()?;
+        if m != self.display_model() || v.len() != m.components.len() {
+            return None;
+        }
+        let total: f64 = v.iter().sum();
+        Some(
+            v.iter()
+                .map(|x| if total > 0.0 { x / total } else { 0.0 })
+                .collect(),
+        )
     }
 
     fn view_panel(
@@ -1040,6 +1084,10 @@ pub const HELP: &[(&str, &str)] = &[
     ("Tab / Esc", "next ETF / deselect"),
     ("V / D / B", "toggle visibility / duplicate / subdivide"),
     ("H", "hide the background ETFs"),
+    (
+        "O",
+        "measure each ETF's share of the 3D view (bars in the ETF list)",
+    ),
     (
         "L",
         "highlight the hovered ETF in the 3D view (others dimmed)",

@@ -382,3 +382,61 @@ fn series_fit_of_a_two_variable_series() {
     fails_with(&out, &["3 steps", "has 2"]);
     assert!(!d.path().join("bad").exists(), "nothing written on error");
 }
+
+/// Per-ETF visibility (the ray caster's `VISIBILITY` variant) against its f64 twin
+/// (`render::cpu::visibility`) on the same features, both integrations: within 1e-6 + 1e-3
+/// relative per ETF (f32 marching against f64); the shares add up to the image's mean opacity; a hidden ETF has none; the colour
+/// image is the one rendered without visibility.
+#[test]
+fn etf_visibility_matches_the_cpu_twin() {
+    let ctx = support::gpu();
+    let e = support::models::test_etfs();
+    assert!(
+        e.iter().any(|x| !x.visible),
+        "the test ETFs include a hidden one"
+    );
+    let a = blob_volume([26, 22, 20], [1.0, 1.25, 1.5], 4);
+    let f = voxmix::features::compute_features_f64(&a, None, None).expect("features");
+    let pts: Vec<[f32; 2]> = f.data.iter().map(|p| [p[0] as f32, p[1] as f32]).collect();
+    let fv = FeatureVolume::new(a.dims, a.spacing, &pts).expect("feature volume");
+    let mut job = RenderJob::from_texels(&ctx, a.dims, a.spacing, &texels(&f), Format::Rg32Float)
+        .expect("job");
+    for integration in [Integration::Analytic, Integration::Numeric] {
+        let cam = Camera::default_for_box(job.scene.extent, 48, 40);
+        let mut st = RenderSettings::new(cam.clone());
+        st.integration = integration;
+        st.skip_tolerance = None;
+        st.background = [0.0; 4];
+        let (plain, _) = job.render(&e, &st).expect("render");
+        st.visibility = true;
+        let (px, stats) = job.render(&e, &st).expect("render with visibility");
+        assert_eq!(px, plain, "visibility does not change the image");
+        let gpu = stats.visibility.expect("visibility");
+        let p = CpuParams {
+            integration,
+            background: [0.0; 4],
+            ..CpuParams::default()
+        };
+        let cpu = cpu::visibility(&fv, &e, &cam, &p).expect("cpu visibility");
+        let alpha = px.iter().map(|q| f64::from(q[3])).sum::<f64>() / px.len() as f64;
+        eprintln!("{integration:?}: gpu {gpu:?} cpu {cpu:?} mean alpha {alpha}");
+        assert_eq!(gpu.len(), e.len());
+        for (j, (g, c)) in gpu.iter().zip(&cpu).enumerate() {
+            if !e[j].visible {
+                assert_eq!((*g, *c), (0.0, 0.0), "hidden ETF {j}");
+            }
+            assert!((g - c).abs() <= 1e-6 + 1e-3 * c, "ETF {j}: gpu {g} cpu {c}");
+        }
+        assert!(
+            gpu.iter().sum::<f64>() > 0.01,
+            "the scene must not be empty"
+        );
+        assert!(
+            (gpu.iter().sum::<f64>() - alpha).abs() <= 1e-4,
+            "shares {} vs mean opacity {alpha}",
+            gpu.iter().sum::<f64>()
+        );
+    }
+    drop(job);
+    support::assert_clean(&ctx);
+}

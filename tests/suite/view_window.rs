@@ -557,3 +557,71 @@ fn hovering_an_etf_with_highlight_on_dims_the_others() {
         "highlight did not dim the red ETF: {red:?}"
     );
 }
+
+/// Per-ETF visibility in the window (O): every frame rendered with it on traces one share
+/// per component; the first frame shows every ETF, and after the red ETF is selected and
+/// hidden (click, V) the last frame gives it none while the others still show; the shares
+/// are fractions of the image's opacity (sum in (0, 1]).
+#[test]
+fn visibility_bars_follow_what_the_view_shows() {
+    let _one_window = serial();
+    let x = Xvfb::start();
+    let d = tempfile::tempdir().expect("tempdir");
+    let mut m = Model::load(&fit_model(d.path())).expect("model");
+    for c in &mut m.components {
+        c.visible = true;
+    }
+    let model = d.path().join("all.json");
+    m.save(&model).expect("save");
+    let script = d.path().join("vis.json");
+    std::fs::write(
+        &script,
+        r#"{"format": "voxmix-script", "version": 1, "events": [
+          {"kind": "key", "at_ms": 0, "key": "O"},
+          {"kind": "move", "at_ms": 600, "target": "etf:c0:centre"},
+          {"kind": "press", "at_ms": 700, "button": "left"},
+          {"kind": "release", "at_ms": 800, "button": "left"},
+          {"kind": "key", "at_ms": 900, "key": "V"}
+        ]}"#,
+    )
+    .expect("write script");
+    let trace = d.path().join("trace.jsonl");
+    let shot = d.path().join("vis.png");
+    view(
+        &x.display,
+        &[
+            "--model".as_ref(),
+            model.as_os_str(),
+            "--script".as_ref(),
+            script.as_os_str(),
+            "--trace".as_ref(),
+            trace.as_os_str(),
+            "--screenshot".as_ref(),
+            shot.as_os_str(),
+        ],
+    );
+    let text = std::fs::read_to_string(&trace).expect("trace");
+    let shares: Vec<Vec<f64>> = text
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|v| v["kind"] == "render")
+        .filter_map(|v| {
+            v["visibility"]
+                .as_array()
+                .map(|a| a.iter().filter_map(serde_json::Value::as_f64).collect())
+        })
+        .collect();
+    let k = m.components.len();
+    assert!(shares.len() >= 2, "frames with visibility: {shares:?}");
+    let (first, last) = (&shares[0], &shares[shares.len() - 1]);
+    eprintln!("visibility: first {first:?}, last {last:?}");
+    for v in [first, last] {
+        assert_eq!(v.len(), k, "one share per component");
+        let sum: f64 = v.iter().sum();
+        assert!(sum > 0.0 && sum <= 1.0 + 1e-9, "shares sum {sum}");
+        assert!(v.iter().all(|x| *x >= 0.0), "{v:?}");
+    }
+    assert!(first[0] > 0.0, "c0 shows before it is hidden: {first:?}");
+    assert_eq!(last[0], 0.0, "hidden c0 has no share: {last:?}");
+    assert!(last[1..].iter().sum::<f64>() > 0.0, "{last:?}");
+}
