@@ -8,6 +8,7 @@
 mod args;
 mod bench;
 mod common;
+mod convert;
 mod devices;
 mod dist;
 mod edit;
@@ -39,6 +40,8 @@ pub enum Command {
     Devices,
     /// Dims, type, spacing, value range and memory needs of a volume.
     Info(info::InfoArgs),
+    /// Write a volume as an OME-Zarr image with a multiscale pyramid (streamed).
+    Convert(convert::ConvertArgs),
     /// The 2D feature histogram (value × gradient magnitude) as a PNG.
     Histogram(histogram::HistogramArgs),
     /// Fit a Gaussian mixture (greedy EM) and write a model file.
@@ -119,6 +122,7 @@ pub(crate) fn main() -> i32 {
     let r = match &cli.command {
         Command::Devices => devices::run(),
         Command::Info(a) => info::run(a),
+        Command::Convert(a) => convert::run(a),
         Command::Histogram(a) => histogram::run(&cli.global, a),
         Command::Fit(a) => fit::run(&cli.global, a),
         Command::Render(a) => render::run(&cli.global, a),

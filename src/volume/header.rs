@@ -43,6 +43,8 @@ pub enum Encoding {
     Bzip2,
     /// DICOM pixel data, decoded per the file's transfer syntax (see [`super::dicom`]).
     Dicom,
+    /// Zarr chunks, decoded per the array's codecs (see [`super::zarr`]).
+    Zarr,
 }
 
 impl Encoding {
@@ -55,6 +57,7 @@ impl Encoding {
             Self::Ascii => "ascii",
             Self::Bzip2 => "bzip2",
             Self::Dicom => "dicom",
+            Self::Zarr => "zarr chunks",
         }
     }
     /// True for streams whose size on disk says nothing about the decoded size.
@@ -81,6 +84,8 @@ pub enum FileFormat {
     Vtk,
     /// DICOM: a folder of single-frame slices, or one multi-frame object.
     Dicom,
+    /// Zarr v3/v2 store, OME-Zarr multiscale image or one of its levels (a folder).
+    Zarr,
 }
 
 impl FileFormat {
@@ -94,6 +99,7 @@ impl FileFormat {
             Self::MetaImage => "MetaImage",
             Self::Vtk => "legacy VTK",
             Self::Dicom => "DICOM",
+            Self::Zarr => "Zarr",
         }
     }
 }

@@ -110,6 +110,7 @@ pub(crate) fn load(h: &VolumeHeader, opts: &OpenOptions) -> Result<Vec<Volume>> 
     }
     let data = match h.stored_type {
         _ if h.format == super::FileFormat::Dicom => super::dicom::load(h, opts)?,
+        _ if h.format == super::FileFormat::Zarr => super::zarr::load(h)?,
         VoxelType::U8 => load_typed::<u8>(h, opts)?,
         VoxelType::I8 => load_typed::<i8>(h, opts)?,
         VoxelType::U16 => load_typed::<u16>(h, opts)?,
@@ -333,11 +334,11 @@ fn read_source<T: Elem>(
                 }
             }
         }
-        Encoding::Dicom => {
-            // DICOM headers are loaded by `dicom::load`, never through data sources.
+        Encoding::Dicom | Encoding::Zarr => {
+            // DICOM and Zarr headers are loaded by their readers, never through data sources.
             return Err(VolumeError::format(
                 name,
-                "DICOM pixel data is read through the DICOM reader, not as a data stream",
+                "DICOM pixel data and Zarr chunks are read by their own readers, not as a data stream",
             ));
         }
         Encoding::Ascii => {

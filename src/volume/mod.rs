@@ -56,6 +56,7 @@ mod resample;
 pub mod slab;
 mod text;
 pub mod vtk;
+pub mod zarr;
 
 pub use describe::{describe, Description, Values, SERIES_COMMANDS, VOLUME_COMMANDS};
 pub use error::{human_bytes, VolumeError};

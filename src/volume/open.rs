@@ -1,6 +1,7 @@
 //! Entry points: [`probe`], [`open`], [`open_4d`], and format detection.
 //!
-//! Detection: an explicit [`OpenOptions::raw`] means raw; a folder is a DICOM series; else
+//! Detection: an explicit [`OpenOptions::raw`] means raw; a folder with Zarr metadata is a
+//! Zarr / OME-Zarr store, another folder a DICOM series; else
 //! the file name decides (`.nrrd`/`.nhdr`, `.nii`/`.nii.gz`/`.hdr`, `.mhd`/`.mha`, `.vtk`,
 //! `.dcm`, `.raw`/`.raw.gz`); else the first bytes (DICOM preamble, NRRD magic, VTK banner,
 //! NIfTI-1/-2 `sizeof_hdr`, gzip holding a NIfTI header, MetaImage `NDims`/`ObjectType`
@@ -11,7 +12,7 @@ use std::path::Path;
 
 use super::header::{FileFormat, OpenOptions, VolumeHeader};
 use super::load as loader;
-use super::{dicom, metaimage, nifti, nrrd, raw, vtk, Result, Volume, VolumeError};
+use super::{dicom, metaimage, nifti, nrrd, raw, vtk, zarr, Result, Volume, VolumeError};
 
 /// Decides the format of `path`.
 ///
@@ -22,13 +23,17 @@ pub fn detect(path: &Path, opts: &OpenOptions) -> Result<FileFormat> {
         return Ok(FileFormat::Raw);
     }
     if path.is_dir() {
+        if zarr::is_zarr(path) {
+            return Ok(FileFormat::Zarr);
+        }
         if dicom::folder_has_dicom(path) {
             return Ok(FileFormat::Dicom);
         }
         return Err(VolumeError::format(
             path.display().to_string(),
-            "is a folder without DICOM files (none has `DICM` at byte 128); \
-                give a volume file, or a folder holding one DICOM series",
+            "is a folder without DICOM files (none has `DICM` at byte 128) and without Zarr \
+                metadata (zarr.json, .zarray); give a volume file, a folder holding one DICOM \
+                series, or a Zarr / OME-Zarr store",
         ));
     }
     let lower = path
@@ -122,6 +127,7 @@ pub fn probe(path: &Path, opts: &OpenOptions) -> Result<VolumeHeader> {
         FileFormat::MetaImage => metaimage::probe(path, opts),
         FileFormat::Vtk => vtk::probe(path, opts),
         FileFormat::Dicom => dicom::probe(path, opts),
+        FileFormat::Zarr => zarr::probe(path, opts),
     }
 }
 

@@ -13,6 +13,7 @@
 //!   has left behind are handed back to the kernel, so resident memory stays at a few slabs.
 //! - [`StreamSource`]: gzip, zlib or bzip2 single-file data decoded forward; a pass that
 //!   starts again reopens the file.
+//! - [`super::zarr::ZarrSource`]: Zarr / OME-Zarr arrays, decoded in bands of whole chunks.
 //! - [`MemorySource`] / [`OwnedSource`]: a volume already in memory (in-core callers, and the
 //!   files that cannot stream: ASCII data, several data files, 4D files, DICOM, compressed
 //!   data read from its end), loaded in core as before.
@@ -481,6 +482,7 @@ pub fn why_not_streamed(h: &VolumeHeader) -> Option<&'static str> {
         }
         Encoding::Ascii => Some("ASCII voxel data"),
         Encoding::Dicom => Some("DICOM pixel data is decoded per file"),
+        Encoding::Zarr => None,
     }
 }
 
@@ -495,6 +497,7 @@ pub fn open_slabs(path: &Path, opts: &OpenOptions) -> Result<Box<dyn SlabSource>
         let src = &h.sources[0];
         return Ok(match h.encoding {
             Encoding::Raw => Box::new(MmapSource::open(&h, src, opts)?),
+            Encoding::Zarr => Box::new(super::zarr::ZarrSource::open(&h, opts)?),
             _ => Box::new(StreamSource::new(&h, src, opts)),
         });
     }

@@ -43,3 +43,4 @@ mod view_window;
 mod volume_corpus;
 mod volume_fuzz;
 mod volume_readers;
+mod zarr_stores;
