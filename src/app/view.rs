@@ -913,6 +913,49 @@ pub(crate) fn explore_scene<'c>(
     })
 }
 
+/// The volume the explorer opens: the one given, except an OME-Zarr image whose full level
+/// does not fit (its volume and features in half the host memory, its features in the
+/// device's plan, its view image on the device), which opens at the finest level that fits
+/// (the coarsest if none does), with a note for the window saying so. The histogram, an
+/// on-the-spot fit and the 3D view are then of that level (docs/formats.md#ome-zarr).
+fn explorer_level(ctx: &Context, v: &VolumeArgs) -> Result<(VolumeArgs, Option<String>)> {
+    let Some(levels) = voxmix::volume::zarr::levels(&v.volume)? else {
+        return Ok((v.clone(), None));
+    };
+    let opts = v.options()?;
+    let vb = voxmix::volume::probe(&v.volume, &opts)?.voxel_type.size() as u64;
+    let avail = crate::app::common::available_memory();
+    let fits = |dims: [usize; 3]| {
+        let n = dims.iter().map(|&d| d as u64).product::<u64>();
+        let host = crate::app::fit::voxel_em_host_bytes(n, vb, true);
+        avail.is_none_or(|a| host <= a / 2)
+            && voxmix::features::gpu::features_fit(ctx, dims)
+            && voxmix::features::gpu::image_fits(ctx, dims, Format::Rg16Unorm)
+    };
+    let Some(first) = levels.first() else {
+        return Ok((v.clone(), None));
+    };
+    if fits(first.dims) {
+        return Ok((v.clone(), None));
+    }
+    let i = levels
+        .iter()
+        .position(|l| fits(l.dims))
+        .unwrap_or(levels.len() - 1);
+    let l = &levels[i];
+    let size = |d: [usize; 3]| format!("{}×{}×{}", d[0], d[1], d[2]);
+    let note = format!(
+        "{}: level 0 ({}) does not fit this device for exploring; showing level {i} ({}, spacing {:?}) — its histogram, fit and rendering; `voxmix render` renders level 0",
+        v.volume.display(),
+        size(first.dims),
+        size(l.dims),
+        l.spacing
+    );
+    let mut out = v.clone();
+    out.volume = l.path.clone();
+    Ok((out, Some(note)))
+}
+
 /// `voxmix view`.
 ///
 /// # Errors
@@ -958,9 +1001,18 @@ pub(crate) fn run(cli: &Global, a: &ViewArgs) -> Result<()> {
         (None, Some(m)) => Some(Model::load(m)?),
         (None, None) => None,
     };
-    let (fitted_model, hist, norm, job) = explore_scene(&ctx, &a.vol, &a.axes, given, a.k, bins)?;
+    let (vol_args, level_note) = explorer_level(&ctx, &a.vol)?;
+    if let Some(n) = &level_note {
+        eprintln!("voxmix: {n}");
+        message = Some(match message {
+            Some(m) => format!("{m}; {n}"),
+            None => n.clone(),
+        });
+    }
+    let (fitted_model, hist, norm, job) =
+        explore_scene(&ctx, &vol_args, &a.axes, given, a.k, bins)?;
     let extent = job.scene.extent;
-    let mut explorer = Explorer::new(&fitted_model, hist, norm, a.vol.volume.clone(), extent);
+    let mut explorer = Explorer::new(&fitted_model, hist, norm, vol_args.volume.clone(), extent);
     explorer.session_path = a.session.clone();
     explorer.status.device = ctx.info().name.clone();
     explorer.message = message;

@@ -370,12 +370,18 @@ fn resolve(path: &Path) -> Result<Resolved> {
     } else {
         format!(", unit {}", units[0])
     };
+    let sizes: Vec<String> = levels(path)?
+        .unwrap_or_default()
+        .iter()
+        .map(|l| format!("{}×{}×{}", l.dims[0], l.dims[1], l.dims[2]))
+        .collect();
     Ok(Resolved {
         detail: format!(
-            "OME-Zarr {} image, level 0 of {} (`{}`), axes {}{unit}",
+            "OME-Zarr {} image, level 0 of {} (`{}`; levels {}), axes {}{unit}",
             ms.version,
             ms.datasets.len(),
             first.path,
+            sizes.join(", "),
             axis_names(&ms.axes)
         ),
         spacing: Some(spatial(&first.scale)),
@@ -390,6 +396,58 @@ fn axis_names(axes: &[(String, Option<String>)]) -> String {
         .map(|(n, _)| n.as_str())
         .collect::<Vec<_>>()
         .join(",")
+}
+
+/// One level of an OME multiscale image.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Level {
+    /// The level's array folder (opens that level alone).
+    pub path: PathBuf,
+    /// Voxels along x, y, z.
+    pub dims: [usize; 3],
+    /// Spacing along x, y, z.
+    pub spacing: [f64; 3],
+}
+
+/// The levels of the OME multiscale image at `path`, finest first; `None` when `path` is not
+/// a multiscale image (a bare array, one level's folder, or not Zarr at all).
+///
+/// # Errors
+/// Malformed metadata of the image or of one of its levels.
+pub fn levels(path: &Path) -> Result<Option<Vec<Level>>> {
+    if !is_zarr(path) {
+        return Ok(None);
+    }
+    let node = read_node(path)?;
+    if node.array.is_some() {
+        return Ok(None);
+    }
+    let Some(ms) = multiscale(&node)? else {
+        return Ok(None);
+    };
+    let mut out = Vec::new();
+    for d in &ms.datasets {
+        let p = path.join(&d.path);
+        let sub = read_node(&p)?;
+        let Some(array) = sub.array else {
+            return Err(VolumeError::format(
+                sub.file.display().to_string(),
+                "is a group, but every dataset of a multiscale must be an array",
+            ));
+        };
+        let (shape, _, _) = array_layout(&array, &sub.file)?;
+        let n = shape.len();
+        out.push(Level {
+            path: p,
+            dims: [
+                shape[n - 1] as usize,
+                shape[n - 2] as usize,
+                shape[n - 3] as usize,
+            ],
+            spacing: spatial(&d.scale),
+        });
+    }
+    Ok(Some(out))
 }
 
 /// The x, y, z spacing of a scale listed t, c, z, y, x.

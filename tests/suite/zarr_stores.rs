@@ -6,7 +6,7 @@
 //! of the converted store equals the fit of the original, in core and streamed; broken
 //! stores fail in one line naming the metadata file and the field, and a failed conversion
 //! leaves nothing behind.
-//! Guards: `volume::zarr`, `app::convert`.
+//! Guards: `volume::zarr`, `app::convert`, the explorer's level choice (`zarr::levels`).
 
 use std::path::Path;
 
@@ -104,6 +104,19 @@ fn convert_round_trips_and_builds_the_box_mean_pyramid() {
         );
     }
     assert!(!store.join("3").exists(), "a fourth level for sides ≤ 32");
+    // The levels as the explorer sees them (it opens the finest that fits the device).
+    let levels = volume::zarr::levels(&store)
+        .expect("levels")
+        .expect("a multiscale");
+    let dims: Vec<[usize; 3]> = levels.iter().map(|l| l.dims).collect();
+    assert_eq!(dims, [[64, 64, 93], [32, 32, 47], [16, 16, 24]]);
+    assert_eq!(levels[2].spacing, [12.8, 12.8, 6.0]);
+    assert_eq!(levels[1].path, store.join("1"));
+    assert_eq!(volume::zarr::levels(&store.join("1")).expect("level"), None);
+    assert_eq!(
+        volume::zarr::levels(&support::headsq()).expect("nrrd"),
+        None
+    );
     let meta: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(store.join("zarr.json")).expect("root"))
             .expect("json");
