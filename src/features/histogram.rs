@@ -427,7 +427,7 @@ impl AtomStream {
                 self.end_chunk();
             }
             self.at += 1;
-            if off % self.stride != 0 {
+            if !off.is_multiple_of(self.stride) {
                 continue;
             }
             self.visit(p);
@@ -455,7 +455,7 @@ impl AtomStream {
     /// Whether pass 1 reads the vector with index `i` (of the `n` announced): the others
     /// only advance the position.
     pub fn is_sampled(&self, i: u64) -> bool {
-        (i % self.chunk) % self.stride == 0
+        (i % self.chunk).is_multiple_of(self.stride)
     }
     /// Pass 1 for the vectors with indices `[first, first + count)` (the next ones in
     /// order: a process of a distributed run continuing the summary of the vectors before
@@ -481,7 +481,7 @@ impl AtomStream {
             if i >= end {
                 break;
             }
-            if i % self.chunk == 0 && i > 0 {
+            if i.is_multiple_of(self.chunk) && i > 0 {
                 self.end_chunk();
             }
             let p = pts

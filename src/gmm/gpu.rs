@@ -205,7 +205,7 @@ impl<'a> GpuEmData<'a> {
         let layer = (features.dims[0] * features.dims[1]) as u64;
         let piece = crate::features::stream::SPLIT_LAYERS as u64 * layer;
         let align = ctx.info().min_storage_buffer_offset_alignment.max(1);
-        let split = !features.chunks.is_empty() && (8 * piece) % align == 0;
+        let split = !features.chunks.is_empty() && (8 * piece).is_multiple_of(align);
         let mut chunks: Vec<(&Buffer, u64, u64)> = Vec::new();
         for c in &features.chunks {
             if split {

@@ -123,7 +123,7 @@ impl BoxFilter {
     ) -> Result<(), FeatureError> {
         let [nx, ny, nz] = self.dims;
         let layer = nx * ny;
-        if layer == 0 || features.len() % layer != 0 || self.z + features.len() / layer > nz {
+        if layer == 0 || !features.len().is_multiple_of(layer) || self.z + features.len() / layer > nz {
             return Err(FeatureError::TooLarge(format!(
                 "box filter: {} feature vectors are not whole layers of {nx}×{ny} within {nz} layers",
                 features.len()
@@ -147,7 +147,7 @@ impl BoxFilter {
                 }
             }
             self.z += 1;
-            if self.z % self.f == 0 || self.z == nz {
+            if self.z.is_multiple_of(self.f) || self.z == nz {
                 let texels = self.flush();
                 emit(self.cz, &texels)?;
                 self.cz += 1;

@@ -134,7 +134,7 @@ pub(crate) fn load(h: &VolumeHeader, opts: &OpenOptions) -> Result<Vec<Volume>> 
 fn load_typed<T: Elem>(h: &VolumeHeader, opts: &OpenOptions) -> Result<VoxelData> {
     let total = h.data_bytes();
     let n_src = h.sources.len() as u64;
-    if n_src == 0 || total % n_src != 0 {
+    if n_src == 0 || !total.is_multiple_of(n_src) {
         return Err(VolumeError::format(
             h.path.display().to_string(),
             format!(

@@ -491,7 +491,7 @@ fn array_layout(m: &Map<String, Value>, file: &Path) -> Result<(Vec<u64>, usize,
             ),
         ));
     }
-    if shape[lead..].iter().any(|&s| s == 0) {
+    if shape[lead..].contains(&0) {
         return Err(bad("shape", format!("is {shape:?}: the array is empty")));
     }
     let chunks = |v: &Value| -> Option<Vec<u64>> {
