@@ -38,7 +38,7 @@ use voxmix::view::schedule::{
 };
 use voxmix::view::script::{Button, Event as ScriptEvent, Script, Target};
 use voxmix::view::session::Session;
-use voxmix::view::ui::{Explorer, ViewImage};
+use voxmix::view::ui::{Explorer, FitRequest, ViewImage};
 
 /// `voxmix view`.
 #[derive(Args, Debug)]
@@ -118,7 +118,7 @@ pub(crate) fn render_session(cli: &Global, session: &Path, output: &Path) -> Res
         volume: s.volume.clone(),
         ..Default::default()
     };
-    let (_, _, _, mut job) = explore_scene(
+    let (_, _, _, mut job, _) = explore_scene(
         &ctx,
         &vargs,
         &AxisArgs::default(),
@@ -202,6 +202,70 @@ struct App<'c> {
     wake_at: Option<Instant>,
     last_layout: Option<voxmix::view::script::Layout>,
     stable_layout: u32,
+    /// What fits from the window run on (`None`: two-variable spaces, which the window does
+    /// not refit).
+    fit_source: Option<FitSource>,
+    /// A fit asked for, run at the start of the next frame (after this one shows "fitting").
+    pending_fit: Option<FitRequest>,
+}
+
+/// The volume (or derived quantity) a value × gradient explorer fits on, and its axis names.
+pub(crate) struct FitSource {
+    vol: voxmix::volume::Volume,
+    axes: [String; 2],
+}
+
+/// Runs a fit asked for from the window on `src` (README.md, "Fitting from the window"):
+/// histogram greedy EM in the current model's normalization, so the histogram and every
+/// other model of the session stay valid. `Components(k)`: k components anew, opacities by the
+/// automatic rule; `Add(n)`: n components added to the current model (its edits included),
+/// whose components keep their names, colours, opacities and visibility, the new ones get
+/// the automatic rule's opacity.
+pub(crate) fn fit_in_window(
+    ctx: &Context,
+    src: &FitSource,
+    current: &Model,
+    req: FitRequest,
+) -> Result<Model> {
+    let fs = &current.feature_space;
+    let prep = fitting::prepare(
+        Some(ctx),
+        &src.vol,
+        &PrepareOptions {
+            value_range: Some((fs.value_range[0], fs.value_range[1])),
+            gradient_max: Some(fs.gradient_max),
+            ..Default::default()
+        },
+    )?;
+    let axes = [src.axes[0].as_str(), src.axes[1].as_str()];
+    let grid = (src.vol.dims, src.vol.spacing);
+    Ok(match req {
+        FitRequest::Components(k) => fit_default_prepared(
+            &prep,
+            grid,
+            Some(k),
+            crate::app::fit::OpacityArg::Auto,
+            axes,
+        )?,
+        FitRequest::Add(n) => {
+            let mut spec = crate::app::fit::default_spec(None)?;
+            spec.add_to = Some((current.clone(), n));
+            let mut m = crate::app::fit::fit_prepared(&prep, &spec, axes)?.model;
+            let mut auto = m.clone();
+            crate::app::fit::apply_opacity_grid(
+                &mut auto,
+                &prep.hist,
+                grid.0,
+                grid.1,
+                crate::app::fit::OpacityArg::Auto,
+            );
+            let kept = current.components.len();
+            for (c, a) in m.components.iter_mut().zip(&auto.components).skip(kept) {
+                c.opacity = a.opacity;
+            }
+            m
+        }
+    })
 }
 
 impl App<'_> {
@@ -456,6 +520,9 @@ impl App<'_> {
         let Some(extent) = self.presenter.as_ref().and_then(Presenter::extent) else {
             return Ok(()); // minimized
         };
+        if let Some(req) = self.pending_fit.take() {
+            self.run_fit(req);
+        }
         let frame_start = Instant::now();
         self.wake_at = None;
         let Some(state) = self.egui_state.as_mut() else {
@@ -503,12 +570,14 @@ impl App<'_> {
             platform.append(std::mem::take(&mut second.platform_output));
             let save = out.save;
             let quit = out.quit;
+            let fit = out.fit;
             full = second;
             full.textures_delta = delta;
             full.platform_output = platform;
             out = out2;
             out.save |= save;
             out.quit |= quit;
+            out.fit = out.fit.or(fit);
             ui2_ms = t.elapsed().as_secs_f64() * 1e3;
         }
         if let Some(state) = self.egui_state.as_mut() {
@@ -516,6 +585,16 @@ impl App<'_> {
         }
         if out.save {
             self.save();
+        }
+        if let Some(req) = out.fit {
+            // Shown as "fitting …" in this frame; run at the start of the next.
+            self.pending_fit = Some(req);
+            self.explorer.fitting = true;
+            self.explorer.status.work = match req {
+                FitRequest::Components(k) => format!("fitting k = {k} …"),
+                FitRequest::Add(n) => format!("adding {n} component(s) …"),
+            };
+            window.request_redraw();
         }
         let t_tess = Instant::now();
         let mut delta = std::mem::take(&mut full.textures_delta);
@@ -640,6 +719,42 @@ impl App<'_> {
         let mut s = self.explorer.render.settings(camera);
         s.visibility = self.explorer.measure_visibility;
         s
+    }
+
+    /// Runs a fit asked for from the window and makes it the document's model; a failure is
+    /// a message in the window.
+    fn run_fit(&mut self, req: FitRequest) {
+        self.explorer.fitting = false;
+        let Some(src) = &self.fit_source else {
+            self.explorer.status.work.clear();
+            self.explorer.message = Some(
+                "fitting from the window works in value (or derived quantity) × gradient spaces; \
+                 fit a two-variable space with `voxmix fit` and open its model"
+                    .into(),
+            );
+            return;
+        };
+        let t = Instant::now();
+        match fit_in_window(self.ctx, src, self.explorer.history.model(), req) {
+            Ok(m) => {
+                let secs = t.elapsed().as_secs_f64();
+                let k = m.components.len();
+                let ll = m.fit.as_ref().map(|f| f.log_likelihood_per_voxel);
+                self.explorer.replace_fit(&m);
+                self.explorer.status.work = format!("fitted k = {k} in {secs:.2} s");
+                self.trace(serde_json::json!({
+                    "kind": "fit",
+                    "request": format!("{req:?}"),
+                    "k": k,
+                    "log_likelihood_per_voxel": ll,
+                    "seconds": secs,
+                }));
+            }
+            Err(e) => {
+                self.explorer.status.work.clear();
+                self.explorer.message = Some(format!("fit: {e:#}"));
+            }
+        }
     }
 
     fn save(&mut self) {
@@ -818,12 +933,14 @@ fn presenting_context(cli: &Global, exts: &[*const std::ffi::c_char]) -> Result<
     Ok(ctx)
 }
 
-/// What [`explore_scene`] returns: the model, the histogram, its normalization, the job.
+/// What [`explore_scene`] returns: the model, the histogram, its normalization, the job, and
+/// what fits from the window run on (value or derived quantity × gradient spaces).
 pub(crate) type Scene<'c> = (
     Model,
     voxmix::features::Histogram2D,
     voxmix::features::Normalization,
     RenderJob<'c>,
+    Option<FitSource>,
 );
 
 /// The explorer's scene of a volume: the model (`given`, else fitted now with `k`
@@ -871,7 +988,7 @@ pub(crate) fn explore_scene<'c>(
             drop(f);
             drop(pair);
             let job = RenderJob::from_texels(ctx, grid.0, grid.1, &texels, Format::Rg16Unorm)?;
-            (model, hist, norm, job)
+            (model, hist, norm, job, None)
         }
         YAxis::Gradient => {
             // A derived x axis (docs/features.md#axis-specifications) explores that axis.
@@ -908,7 +1025,8 @@ pub(crate) fn explore_scene<'c>(
                 Format::Rg16Unorm,
                 Some((fs.value_range[0], fs.value_range[1], fs.gradient_max)),
             )?;
-            (model, hist, norm, job)
+            let axes = [names[0].clone(), names[1].clone()];
+            (model, hist, norm, job, Some(FitSource { vol, axes }))
         }
     })
 }
@@ -1009,7 +1127,7 @@ pub(crate) fn run(cli: &Global, a: &ViewArgs) -> Result<()> {
             None => n.clone(),
         });
     }
-    let (fitted_model, hist, norm, job) =
+    let (fitted_model, hist, norm, job, fit_source) =
         explore_scene(&ctx, &vol_args, &a.axes, given, a.k, bins)?;
     let extent = job.scene.extent;
     let mut explorer = Explorer::new(&fitted_model, hist, norm, vol_args.volume.clone(), extent);
@@ -1076,6 +1194,8 @@ pub(crate) fn run(cli: &Global, a: &ViewArgs) -> Result<()> {
         wake_at: None,
         last_layout: None,
         stable_layout: 0,
+        fit_source,
+        pending_fit: None,
     };
     event_loop.set_control_flow(ControlFlow::Wait);
     let run = event_loop.run_app(&mut app);

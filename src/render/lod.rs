@@ -123,7 +123,10 @@ impl BoxFilter {
     ) -> Result<(), FeatureError> {
         let [nx, ny, nz] = self.dims;
         let layer = nx * ny;
-        if layer == 0 || !features.len().is_multiple_of(layer) || self.z + features.len() / layer > nz {
+        if layer == 0
+            || !features.len().is_multiple_of(layer)
+            || self.z + features.len() / layer > nz
+        {
             return Err(FeatureError::TooLarge(format!(
                 "box filter: {} feature vectors are not whole layers of {nx}×{ny} within {nz} layers",
                 features.len()

@@ -133,6 +133,65 @@ impl History {
     }
 }
 
+/// The histories that fits from the window replaced, so that undo and redo cross a refit:
+/// a refit is one more step of the document's history, undone by restoring the history it
+/// replaced (its model and its edits exactly as they were).
+#[derive(Clone, Debug, Default)]
+pub struct Refits {
+    before: Vec<History>,
+    undone: Vec<History>,
+}
+
+impl Refits {
+    /// Replaces `current` by a new history starting at `fitted`, keeping the old one for undo;
+    /// the old one's undone edits and every undone refit are forgotten (a new step clears redo).
+    pub fn replace(&mut self, current: &mut History, fitted: &Model) {
+        let mut old = std::mem::replace(current, History::new(fitted));
+        old.undone.clear();
+        self.before.push(old);
+        self.undone.clear();
+    }
+
+    /// Whether an undo would restore a history a refit replaced (`current` has no edit left).
+    pub fn can_undo(&self, current: &History) -> bool {
+        !current.can_undo() && !self.before.is_empty()
+    }
+
+    /// Whether a redo would bring back an undone refit (`current` has no edit to redo).
+    pub fn can_redo(&self, current: &History) -> bool {
+        !current.can_redo() && !self.undone.is_empty()
+    }
+
+    /// Undoes the last refit when `current` has no edit left; false otherwise.
+    pub fn undo(&mut self, current: &mut History) -> bool {
+        if !self.can_undo(current) {
+            return false;
+        }
+        let Some(prev) = self.before.pop() else {
+            return false;
+        };
+        self.undone.push(std::mem::replace(current, prev));
+        true
+    }
+
+    /// Redoes the last undone refit when `current` has no edit to redo; false otherwise.
+    pub fn redo(&mut self, current: &mut History) -> bool {
+        if !self.can_redo(current) {
+            return false;
+        }
+        let Some(next) = self.undone.pop() else {
+            return false;
+        };
+        self.before.push(std::mem::replace(current, next));
+        true
+    }
+
+    /// Forgets the undone refits (after a new edit).
+    pub fn forget_redo(&mut self) {
+        self.undone.clear();
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -243,5 +302,51 @@ mod tests {
         assert_eq!(again.model(), &with_names(&base));
         assert!(!again.undo().expect("nothing left"));
         assert!(again.redo().expect("applies"));
+    }
+
+    #[test]
+    fn undo_and_redo_cross_a_refit_exactly() {
+        let m4 = model(vec![
+            comp("c0", [0.3, 0.4], [0.05, 0.02], 0.3),
+            comp("c1", [0.7, 0.2], [0.03, 0.01], -0.2),
+        ]);
+        let m5 = model(vec![comp("c0", [0.5, 0.5], [0.1, 0.05], 0.0)]);
+        let mut h = History::new(&m4);
+        let mut r = Refits::default();
+        let moved = Edit::Translate {
+            component: "c1".into(),
+            delta: [0.05, 0.0],
+        };
+        h.apply(moved.clone()).expect("valid");
+        let removed = Edit::Remove {
+            component: "c0".into(),
+        };
+        h.apply(removed).expect("valid");
+        assert!(h.undo().expect("fits")); // an undone edit the refit forgets
+        let edited = h.model().clone();
+        assert!(!r.can_undo(&h), "edits are undone before refits");
+        r.replace(&mut h, &m5);
+        assert_eq!(h.model(), &with_names(&m5));
+        assert!(h.is_empty() && !r.can_redo(&h));
+        // Undo restores the replaced history as it was, minus its redo stack.
+        assert!(r.undo(&mut h));
+        assert_eq!(h.model(), &edited);
+        assert_eq!(h.edits().edits, vec![moved]);
+        assert!(!h.can_redo(), "the refit cleared the old redo stack");
+        assert!(!r.undo(&mut h), "an edit is left to undo first");
+        // Redo brings the refit back; undo and redo again are exact.
+        assert!(r.redo(&mut h));
+        assert_eq!(h.model(), &with_names(&m5));
+        assert!(r.undo(&mut h) && r.redo(&mut h));
+        assert_eq!(h.model(), &with_names(&m5));
+        // A new edit after an undone refit forgets it.
+        assert!(r.undo(&mut h));
+        h.apply(Edit::Translate {
+            component: "c1".into(),
+            delta: [0.0, 0.01],
+        })
+        .expect("valid");
+        r.forget_redo();
+        assert!(!r.can_redo(&h) && !r.redo(&mut h));
     }
 }

@@ -1,13 +1,13 @@
 //! The explorer's panels in egui: toolbar, 3D view, feature histogram with ETF widgets, ETF
 //! list, status line and help overlay. Everything the user does becomes an [`Edit`] applied
 //! through [`History`], a camera change, or a request in [`UiOutput`] for the window loop
-//! (save, quit). The 3D view shows an `egui::TextureId` the loop provides; this module never
+//! (save, quit, fit). The 3D view shows an `egui::TextureId` the loop provides; this module never
 //! sees the GPU.
 //!
 //! Keys (also in the F1 overlay): Ctrl+S save, Ctrl+Z undo, Ctrl+Shift+Z / Ctrl+Y redo,
 //! Delete remove, arrows nudge (Shift ×5, Alt ×0.2), Tab next ETF, Esc deselect, V toggle
-//! visibility, D duplicate, B subdivide, H hide the background, R reset camera, X/Y/Z views along the axes, F1 help,
-//! Ctrl+Q quit.
+//! visibility, D duplicate, B subdivide, H hide the background, F fit K anew, A add N
+//! components, R reset camera, X/Y/Z views along the axes, F1 help, Ctrl+Q quit.
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -18,7 +18,7 @@ use egui::{Color32, Pos2, Rect, Sense, Stroke, Vec2};
 use super::camera::{along_axis, orbit, pan, zoom};
 use super::drag::{drag_edit, duplicate_edit, insert_edit, nudge_edit};
 use super::geometry::{handles, hit_test, screen_ellipse, HistFrame, Part};
-use super::history::History;
+use super::history::{History, Refits};
 use super::script::Layout;
 use super::session::{IntegrationMode, Session, ViewRender, SESSION_FORMAT, SESSION_VERSION};
 use crate::explore::component_name;
@@ -52,6 +52,17 @@ pub struct UiOutput {
     pub save: bool,
     /// Close the window.
     pub quit: bool,
+    /// Fit anew or add components (the loop runs the fit and calls [`Explorer::replace_fit`]).
+    pub fit: Option<FitRequest>,
+}
+
+/// A fit asked for from the window.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FitRequest {
+    /// Greedy EM with exactly this many components, anew.
+    Components(usize),
+    /// Add this many components to the current model (multi-round greedy EM).
+    Add(usize),
 }
 
 /// Status shown in the bottom line.
@@ -83,6 +94,14 @@ enum Gesture {
 pub struct Explorer {
     /// The model and its edits.
     pub history: History,
+    /// The histories fits from the window replaced (undo crosses a refit).
+    pub refits: Refits,
+    /// Components of a fit anew (toolbar "Fit", key F).
+    pub fit_k: usize,
+    /// Components to add (toolbar "Add", key A).
+    pub add_n: usize,
+    /// A fit is running (the toolbar's fit buttons are off meanwhile).
+    pub fitting: bool,
     /// Selected component.
     pub selected: Option<usize>,
     /// The full-resolution camera of the 3D view.
@@ -181,6 +200,10 @@ impl Explorer {
     ) -> Self {
         Self {
             history: History::new(model),
+            refits: Refits::default(),
+            fit_k: model.components.len().max(1),
+            add_n: 1,
+            fitting: false,
             selected: None,
             camera: Camera::default_for_box(extent, 800, 600),
             render: ViewRender::default(),
@@ -281,10 +304,33 @@ impl Explorer {
             .and_then(|t| WHEEL_HOLD.checked_sub(t.elapsed()))
     }
 
+    /// Makes `fitted` the document's model: a new history from it, the old one kept so that
+    /// undo returns to it exactly ([`Refits`]).
+    pub fn replace_fit(&mut self, fitted: &Model) {
+        self.refits.replace(&mut self.history, fitted);
+        self.selected = None;
+        self.hover = None;
+        self.hover_since = None;
+        self.highlighted = None;
+        self.visibility = None;
+        self.fit_k = fitted.components.len().max(1);
+    }
+
+    /// Whether undo has something to undo (an edit, or a refit).
+    pub fn can_undo(&self) -> bool {
+        self.history.can_undo() || self.refits.can_undo(&self.history)
+    }
+
+    /// Whether redo has something to redo (an edit, or an undone refit).
+    pub fn can_redo(&self) -> bool {
+        self.history.can_redo() || self.refits.can_redo(&self.history)
+    }
+
     fn apply(&mut self, e: Edit) {
         let op = e.op();
-        if let Err(err) = self.history.apply(e) {
-            self.message = Some(format!("{op}: {err}"));
+        match self.history.apply(e) {
+            Ok(()) => self.refits.forget_redo(),
+            Err(err) => self.message = Some(format!("{op}: {err}")),
         }
         let k = self.history.model().components.len();
         if self.selected.is_some_and(|s| s >= k) {
@@ -293,6 +339,10 @@ impl Explorer {
     }
 
     fn undo(&mut self) {
+        if self.refits.undo(&mut self.history) {
+            self.after_refit_step();
+            return;
+        }
         if let Err(e) = self.history.undo() {
             self.message = Some(format!("undo: {e}"));
         }
@@ -300,10 +350,23 @@ impl Explorer {
     }
 
     fn redo(&mut self) {
+        if self.refits.redo(&mut self.history) {
+            self.after_refit_step();
+            return;
+        }
         if let Err(e) = self.history.redo() {
             self.message = Some(format!("redo: {e}"));
         }
         self.clamp_selection();
+    }
+
+    /// After undo or redo crossed a refit: the other model's components.
+    fn after_refit_step(&mut self) {
+        self.selected = None;
+        self.highlighted = None;
+        self.hover_since = None;
+        self.visibility = None;
+        self.fit_k = self.history.model().components.len().max(1);
     }
 
     fn clamp_selection(&mut self) {
@@ -454,6 +517,14 @@ impl Explorer {
         if pressed(Key::O) {
             self.measure_visibility = !self.measure_visibility;
         }
+        if !self.fitting {
+            if pressed(Key::F) {
+                out.fit = Some(FitRequest::Components(self.fit_k));
+            }
+            if pressed(Key::A) {
+                out.fit = Some(FitRequest::Add(self.add_n));
+            }
+        }
         for (key, axis) in [(Key::X, 0), (Key::Y, 1), (Key::Z, 2)] {
             if pressed(key) {
                 let sign = if mods.shift { -1.0 } else { 1.0 };
@@ -503,14 +574,14 @@ impl Explorer {
     fn toolbar(&mut self, ui: &mut egui::Ui, out: &mut UiOutput) {
         ui.horizontal_wrapped(|ui| {
             if ui
-                .add_enabled(self.history.can_undo(), egui::Button::new("Undo"))
+                .add_enabled(self.can_undo(), egui::Button::new("Undo"))
                 .on_hover_text("Ctrl+Z")
                 .clicked()
             {
                 self.undo();
             }
             if ui
-                .add_enabled(self.history.can_redo(), egui::Button::new("Redo"))
+                .add_enabled(self.can_redo(), egui::Button::new("Redo"))
                 .on_hover_text("Ctrl+Shift+Z")
                 .clicked()
             {
@@ -522,6 +593,25 @@ impl Explorer {
                 .clicked()
             {
                 out.save = true;
+            }
+            ui.separator();
+            ui.add(egui::DragValue::new(&mut self.fit_k).range(1..=16).prefix("K "))
+                .on_hover_text("components of a fit anew");
+            if ui
+                .add_enabled(!self.fitting, egui::Button::new("Fit"))
+                .on_hover_text("fit K components anew by greedy EM on this volume's histogram (F); undo returns to the model before")
+                .clicked()
+            {
+                out.fit = Some(FitRequest::Components(self.fit_k));
+            }
+            ui.add(egui::DragValue::new(&mut self.add_n).range(1..=8).prefix("N "))
+                .on_hover_text("components to add");
+            if ui
+                .add_enabled(!self.fitting, egui::Button::new("Add"))
+                .on_hover_text("add N components to the current model by greedy EM, keeping the others' colours and opacities (A)")
+                .clicked()
+            {
+                out.fit = Some(FitRequest::Add(self.add_n));
             }
             ui.separator();
             if ui
@@ -1084,6 +1174,10 @@ pub const HELP: &[(&str, &str)] = &[
     ("Tab / Esc", "next ETF / deselect"),
     ("V / D / B", "toggle visibility / duplicate / subdivide"),
     ("H", "hide the background ETFs"),
+    (
+        "F / A",
+        "fit K components anew / add N components (toolbar K, N; undo returns)",
+    ),
     (
         "O",
         "measure each ETF's share of the 3D view (bars in the ETF list)",
