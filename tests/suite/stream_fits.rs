@@ -9,7 +9,7 @@
 use crate::support;
 
 use support::formats::{gzip, nrrd_header, to_bytes, write};
-use support::models::truth4;
+use support::models::{assert_same_mixture, truth4};
 use support::volumes::random_volume;
 
 use voxmix::features::gpu::{compute_features_gpu, FeatureOptions};
@@ -376,19 +376,5 @@ fn fit_read_paths_give_the_same_model() {
     // Both GPU log-likelihoods sum the E-step kernel's f32 partials over 8-layer slabs
     // (fitting::loglik_opts, fitting::exact_loglik), so they agree to f64 summation order.
     assert!((ls - lc).abs() <= 1e-9 * lc.abs().max(1.0), "{ls} vs {lc}");
-    assert_eq!(s.components.len(), c.components.len());
-    for (a, b) in s.components.iter().zip(&c.components) {
-        assert!(
-            (a.weight - b.weight).abs() < 1e-9,
-            "{} vs {}",
-            a.weight,
-            b.weight
-        );
-        for i in 0..2 {
-            assert!((a.mean[i] - b.mean[i]).abs() < 1e-9);
-            for j in 0..2 {
-                assert!((a.covariance[i][j] - b.covariance[i][j]).abs() < 1e-9);
-            }
-        }
-    }
+    assert_same_mixture(&s, &c, 1e-9, "streamed vs in core");
 }

@@ -19,6 +19,8 @@ use voxmix::explore::edits::{Edit, EditList};
 use voxmix::gmm::model::Model;
 use voxmix::view::session::Session;
 
+use crate::support::models::assert_same_mixture;
+
 const HEAD: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/headsq.nrrd");
 
 /// The summary line `voxmix --validation view` prints at a clean exit.
@@ -636,33 +638,6 @@ fn fit_traces(trace: &Path) -> Vec<serde_json::Value> {
         .collect()
 }
 
-/// Mixtures equal within 1e-9 (weights, means, covariances).
-fn assert_same_mixture(a: &Model, b: &Model, what: &str) {
-    assert_eq!(a.components.len(), b.components.len(), "{what}");
-    for (x, y) in a.components.iter().zip(&b.components) {
-        assert!(
-            (x.weight - y.weight).abs() < 1e-9,
-            "{what}: weight {} vs {}",
-            x.weight,
-            y.weight
-        );
-        for i in 0..2 {
-            assert!(
-                (x.mean[i] - y.mean[i]).abs() < 1e-9,
-                "{what}: mean {:?} vs {:?}",
-                x.mean,
-                y.mean
-            );
-            for j in 0..2 {
-                assert!(
-                    (x.covariance[i][j] - y.covariance[i][j]).abs() < 1e-9,
-                    "{what}: covariance"
-                );
-            }
-        }
-    }
-}
-
 /// Fitting from the window: A adds one component to the shown model, and the saved session's
 /// model is the one `voxmix fit --add 1 --model M` writes (the same mixture within 1e-9; the
 /// old components keep their names, colours and opacities); F fits K anew (the trace's
@@ -690,37 +665,43 @@ fn fit_and_add_from_the_window_with_undo_across_the_refit() {
     );
     let m5 = Model::load(&added).expect("added model");
     assert_eq!(m5.components.len(), 5);
+    // Runs the window on the 4-component model with `events`, saving to NAME.json.
+    let run = |name: &str, events: &str| {
+        let session = d.path().join(format!("{name}.json"));
+        let script = d.path().join(format!("{name}_script.json"));
+        let trace = d.path().join(format!("{name}_trace.jsonl"));
+        let shot = d.path().join(format!("{name}.png"));
+        std::fs::write(
+            &script,
+            format!(r#"{{"format": "voxmix-script", "version": 1, "events": [{events}]}}"#),
+        )
+        .expect("write script");
+        view(
+            &x.display,
+            &[
+                "--model".as_ref(),
+                model.as_os_str(),
+                "--session".as_ref(),
+                session.as_os_str(),
+                "--script".as_ref(),
+                script.as_os_str(),
+                "--trace".as_ref(),
+                trace.as_os_str(),
+                "--screenshot".as_ref(),
+                shot.as_os_str(),
+            ],
+        );
+        let s = Session::load(&session).expect("session saved by Ctrl+S");
+        (s, fit_traces(&trace))
+    };
     // A, then save.
-    let session = d.path().join("add.json");
-    let script = d.path().join("add_script.json");
-    std::fs::write(
-        &script,
-        r#"{"format": "voxmix-script", "version": 1, "events": [
-          {"kind": "key", "at_ms": 0, "key": "A"},
-          {"kind": "key", "at_ms": 1500, "key": "S", "ctrl": true}
-        ]}"#,
-    )
-    .expect("write script");
-    let trace = d.path().join("add_trace.jsonl");
-    let shot = d.path().join("add.png");
-    view(
-        &x.display,
-        &[
-            "--model".as_ref(),
-            model.as_os_str(),
-            "--session".as_ref(),
-            session.as_os_str(),
-            "--script".as_ref(),
-            script.as_os_str(),
-            "--trace".as_ref(),
-            trace.as_os_str(),
-            "--screenshot".as_ref(),
-            shot.as_os_str(),
-        ],
+    let (s, fits) = run(
+        "add",
+        r#"{"kind": "key", "at_ms": 0, "key": "A"},
+           {"kind": "key", "at_ms": 1500, "key": "S", "ctrl": true}"#,
     );
-    let s = Session::load(&session).expect("session saved after the fit");
     assert!(s.edits.edits.is_empty(), "{:?}", s.edits.edits);
-    assert_same_mixture(&s.fitted, &m5, "window add vs fit --add");
+    assert_same_mixture(&s.fitted, &m5, 1e-9, "window add vs fit --add");
     for (c, c0) in s.fitted.components.iter().zip(&m4.components) {
         assert_eq!(
             (c.color, c.opacity, c.visible),
@@ -728,43 +709,19 @@ fn fit_and_add_from_the_window_with_undo_across_the_refit() {
         );
     }
     assert_eq!(s.fitted.components[4].name, "c4");
-    let fits = fit_traces(&trace);
     assert_eq!(fits.len(), 1, "{fits:?}");
     assert_eq!(fits[0]["k"], 5);
     // Select c0, remove it, fit K = 4 anew (F), undo the fit, save.
-    let session = d.path().join("refit.json");
-    let script = d.path().join("refit_script.json");
-    std::fs::write(
-        &script,
-        r#"{"format": "voxmix-script", "version": 1, "events": [
-          {"kind": "move", "at_ms": 0, "target": "etf:c0:centre"},
-          {"kind": "press", "at_ms": 100, "button": "left"},
-          {"kind": "release", "at_ms": 200, "button": "left"},
-          {"kind": "key", "at_ms": 400, "key": "Delete"},
-          {"kind": "key", "at_ms": 700, "key": "F"},
-          {"kind": "key", "at_ms": 2200, "key": "Z", "ctrl": true},
-          {"kind": "key", "at_ms": 2600, "key": "S", "ctrl": true}
-        ]}"#,
-    )
-    .expect("write script");
-    let trace = d.path().join("refit_trace.jsonl");
-    let shot = d.path().join("refit.png");
-    view(
-        &x.display,
-        &[
-            "--model".as_ref(),
-            model.as_os_str(),
-            "--session".as_ref(),
-            session.as_os_str(),
-            "--script".as_ref(),
-            script.as_os_str(),
-            "--trace".as_ref(),
-            trace.as_os_str(),
-            "--screenshot".as_ref(),
-            shot.as_os_str(),
-        ],
+    let (s, fits) = run(
+        "refit",
+        r#"{"kind": "move", "at_ms": 0, "target": "etf:c0:centre"},
+           {"kind": "press", "at_ms": 100, "button": "left"},
+           {"kind": "release", "at_ms": 200, "button": "left"},
+           {"kind": "key", "at_ms": 400, "key": "Delete"},
+           {"kind": "key", "at_ms": 700, "key": "F"},
+           {"kind": "key", "at_ms": 2200, "key": "Z", "ctrl": true},
+           {"kind": "key", "at_ms": 2600, "key": "S", "ctrl": true}"#,
     );
-    let fits = fit_traces(&trace);
     assert_eq!(fits.len(), 1, "{fits:?}");
     assert_eq!(fits[0]["k"], 4);
     let ll = fits[0]["log_likelihood_per_voxel"]
@@ -775,8 +732,7 @@ fn fit_and_add_from_the_window_with_undo_across_the_refit() {
         (ll - ll4).abs() <= 1e-9 * ll4.abs(),
         "refit {ll} vs fit -k 4 {ll4}"
     );
-    let s = Session::load(&session).expect("session saved after the undo");
-    assert_same_mixture(&s.fitted, &m4, "undo restores the model as fitted");
+    assert_same_mixture(&s.fitted, &m4, 1e-9, "undo restores the model as fitted");
     let [Edit::Remove { component }] = s.edits.edits.as_slice() else {
         panic!(
             "expected the removal before the fit, got {:?}",

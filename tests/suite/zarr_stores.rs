@@ -13,6 +13,7 @@ use std::path::Path;
 use crate::support;
 
 use support::cli::{succeeded, voxmix};
+use support::models::assert_same_mixture;
 use voxmix::volume::{self, open_slabs, FileFormat, OpenOptions, VoxelData};
 
 fn convert(input: &Path, out: &Path, extra: &[&str]) {
@@ -202,15 +203,7 @@ fn streamed_store_equals_in_core_and_fits_the_same() {
             (a - b).abs() <= 1e-9 * b.abs().max(1.0),
             "{read}: {a} vs {b}"
         );
-        assert_eq!(m.components.len(), reference.components.len());
-        for (x, y) in m.components.iter().zip(&reference.components) {
-            assert!(
-                (x.weight - y.weight).abs() < 1e-9,
-                "{read}: {} vs {}",
-                x.weight,
-                y.weight
-            );
-        }
+        assert_same_mixture(&m, &reference, 1e-9, read);
         if read == "streamed" {
             let input = info.extra["input"].as_str().unwrap_or_default();
             assert!(input.contains("Zarr"), "streamed input: {input}");

@@ -135,3 +135,33 @@ pub fn assert_model_loglik(m: &Model, features: &[[f64; 2]], tol: f64, what: &st
         "{what}: file {reported}, recomputed {ll}"
     );
 }
+
+/// Asserts that two models hold the same mixture: as many components, weights, means and
+/// covariances within `tol`.
+pub fn assert_same_mixture(a: &Model, b: &Model, tol: f64, what: &str) {
+    assert_eq!(a.components.len(), b.components.len(), "{what}: components");
+    for (i, (x, y)) in a.components.iter().zip(&b.components).enumerate() {
+        assert!(
+            (x.weight - y.weight).abs() < tol,
+            "{what}: component {i} weight {} vs {}",
+            x.weight,
+            y.weight
+        );
+        for r in 0..2 {
+            assert!(
+                (x.mean[r] - y.mean[r]).abs() < tol,
+                "{what}: component {i} mean {:?} vs {:?}",
+                x.mean,
+                y.mean
+            );
+            for c in 0..2 {
+                assert!(
+                    (x.covariance[r][c] - y.covariance[r][c]).abs() < tol,
+                    "{what}: component {i} covariance {:?} vs {:?}",
+                    x.covariance,
+                    y.covariance
+                );
+            }
+        }
+    }
+}
