@@ -486,6 +486,7 @@ impl App<'_> {
                     });
                     p.key_up = Some((key, modifiers));
                 }
+                ScriptEvent::Text { text, .. } => raw.events.push(egui::Event::Text(text)),
             }
             // A button, wheel or key event ends this frame's batch.
             self.wake_at = Some(Instant::now());

@@ -10,7 +10,8 @@
 //!   {"kind": "modifiers", "at_ms": 350, "ctrl": true},
 //!   {"kind": "key", "at_ms": 400, "key": "S", "ctrl": true},
 //!   {"kind": "wheel", "at_ms": 500, "delta": [0, 1]},
-//!   {"kind": "move", "at_ms": 600, "pos": [640, 400]}
+//!   {"kind": "move", "at_ms": 600, "pos": [640, 400]},
+//!   {"kind": "text", "at_ms": 700, "text": "session.json"}
 //! ]}
 //! ```
 //!
@@ -130,6 +131,13 @@ pub enum Event {
         #[serde(default)]
         alt: bool,
     },
+    /// Text typed into the focused field (e.g. a path into the open dialog).
+    Text {
+        /// Time in ms.
+        at_ms: u64,
+        /// The text.
+        text: String,
+    },
 }
 
 impl Event {
@@ -141,7 +149,8 @@ impl Event {
             | Event::Release { at_ms, .. }
             | Event::Wheel { at_ms, .. }
             | Event::Modifiers { at_ms, .. }
-            | Event::Key { at_ms, .. } => *at_ms,
+            | Event::Key { at_ms, .. }
+            | Event::Text { at_ms, .. } => *at_ms,
         }
     }
 }

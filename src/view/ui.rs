@@ -4,12 +4,12 @@
 //! (save, quit, fit). The 3D view shows an `egui::TextureId` the loop provides; this module never
 //! sees the GPU.
 //!
-//! Keys (also in the F1 overlay): Ctrl+S save, Ctrl+Z undo, Ctrl+Shift+Z / Ctrl+Y redo,
+//! Keys (also in the F1 overlay): Ctrl+S save, Ctrl+O open a session, Ctrl+Z undo, Ctrl+Shift+Z / Ctrl+Y redo,
 //! Delete remove, arrows nudge (Shift ×5, Alt ×0.2), Tab next ETF, Esc deselect, V toggle
 //! visibility, D duplicate, B subdivide, H hide the background, F fit K anew, A add N
 //! components, R reset camera, X/Y/Z views along the axes, F1 help, Ctrl+Q quit.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use egui::emath::GuiRounding as _;
@@ -102,6 +102,8 @@ pub struct Explorer {
     pub add_n: usize,
     /// A fit is running (the toolbar's fit buttons are off meanwhile).
     pub fitting: bool,
+    /// The "open session" dialog's path while it is open (Ctrl+O).
+    pub open_dialog: Option<String>,
     /// Selected component.
     pub selected: Option<usize>,
     /// The full-resolution camera of the 3D view.
@@ -204,6 +206,7 @@ impl Explorer {
             fit_k: model.components.len().max(1),
             add_n: 1,
             fitting: false,
+            open_dialog: None,
             selected: None,
             camera: Camera::default_for_box(extent, 800, 600),
             render: ViewRender::default(),
@@ -238,6 +241,42 @@ impl Explorer {
         self.history = History::from_edits(&s.fitted, &s.edits).map_err(|e| e.to_string())?;
         self.camera = s.camera.clone();
         self.render = s.render.clone();
+        Ok(())
+    }
+
+    /// Opens the session at `path` in this window (Ctrl+O): it must be of this window's
+    /// volume and feature space; its model, edits, camera and settings replace the current
+    /// ones, and Ctrl+S saves to `path` from then on. On error nothing changes.
+    ///
+    /// # Errors
+    /// A session that does not load (damaged, other format), of another volume, or of
+    /// another feature space: one line naming the file.
+    pub fn open_session(&mut self, path: &Path) -> Result<(), String> {
+        let s = Session::load(path).map_err(|e| e.to_string())?;
+        let same = |a: &Path, b: &Path| match (a.canonicalize(), b.canonicalize()) {
+            (Ok(x), Ok(y)) => x == y,
+            _ => a == b,
+        };
+        if !same(&s.volume, &self.volume) {
+            return Err(format!(
+                "{}: a session of {}, and this window shows {}; open it with `voxmix view --session {}`",
+                path.display(),
+                s.volume.display(),
+                self.volume.display(),
+                path.display()
+            ));
+        }
+        s.check_feature_space(&self.norm, path)
+            .map_err(|e| e.to_string())?;
+        let history = History::from_edits(&s.fitted, &s.edits)
+            .map_err(|e| format!("{}: its edits do not replay: {e}", path.display()))?;
+        self.history = history;
+        self.refits = Refits::default();
+        self.camera = s.camera.clone();
+        self.render = s.render.clone();
+        self.session_path = Some(path.to_path_buf());
+        self.after_refit_step();
+        self.status.work = format!("opened {}", path.display());
         Ok(())
     }
 
@@ -448,6 +487,7 @@ impl Explorer {
         if self.show_help {
             self.help(ui);
         }
+        self.open_dialog_ui(ui);
         if let Some(m) = self.message.clone() {
             egui::Window::new("voxmix")
                 .collapsible(false)
@@ -463,20 +503,79 @@ impl Explorer {
         out
     }
 
+    fn start_open_dialog(&mut self) {
+        let start = self
+            .session_path
+            .as_ref()
+            .map(|p| p.display().to_string())
+            .unwrap_or_default();
+        self.open_dialog = Some(start);
+    }
+
+    /// The "open session" dialog: a path field (Enter opens, Esc closes) and its buttons.
+    fn open_dialog_ui(&mut self, ui: &egui::Ui) {
+        let Some(mut text) = self.open_dialog.take() else {
+            return;
+        };
+        let mut open = false;
+        let mut keep = true;
+        egui::Window::new("Open session")
+            .collapsible(false)
+            .resizable(false)
+            .anchor(egui::Align2::CENTER_TOP, Vec2::new(0.0, 60.0))
+            .show(ui.ctx(), |ui| {
+                ui.label("session file (JSON, as Ctrl+S writes it):");
+                let field = ui.add(
+                    egui::TextEdit::singleline(&mut text)
+                        .desired_width(420.0)
+                        .id(egui::Id::new("voxmix-open-path")),
+                );
+                if !field.has_focus() && !field.lost_focus() {
+                    field.request_focus();
+                }
+                if field.lost_focus() && ui.input(|i| i.key_pressed(egui::Key::Enter)) {
+                    open = true;
+                }
+                if ui.input(|i| i.key_pressed(egui::Key::Escape)) {
+                    keep = false;
+                }
+                ui.horizontal(|ui| {
+                    open |= ui.button("Open").clicked();
+                    if ui.button("Cancel").clicked() {
+                        keep = false;
+                    }
+                });
+            });
+        if open {
+            let path = PathBuf::from(text.trim());
+            if let Err(e) = self.open_session(&path) {
+                self.message = Some(e);
+            }
+            return;
+        }
+        if keep {
+            self.open_dialog = Some(text);
+        }
+    }
+
     fn keys(&mut self, ui: &egui::Ui, out: &mut UiOutput) {
         use egui::{Key, KeyboardShortcut, Modifiers};
         let text_focus = ui.ctx().egui_wants_keyboard_input();
         // Redo first: Ctrl+Z also matches logically while Shift is held.
-        let (save, redo, undo, quit) = ui.input_mut(|i| {
+        let (save, redo, undo, quit, open) = ui.input_mut(|i| {
             let save = i.consume_shortcut(&KeyboardShortcut::new(Modifiers::COMMAND, Key::S));
+            let open = i.consume_shortcut(&KeyboardShortcut::new(Modifiers::COMMAND, Key::O));
             let redo = i.consume_shortcut(&KeyboardShortcut::new(
                 Modifiers::COMMAND | Modifiers::SHIFT,
                 Key::Z,
             )) || i.consume_shortcut(&KeyboardShortcut::new(Modifiers::COMMAND, Key::Y));
             let undo = i.consume_shortcut(&KeyboardShortcut::new(Modifiers::COMMAND, Key::Z));
             let quit = i.consume_shortcut(&KeyboardShortcut::new(Modifiers::COMMAND, Key::Q));
-            (save, redo, undo, quit)
+            (save, redo, undo, quit, open)
         });
+        if open {
+            self.start_open_dialog();
+        }
         out.save |= save;
         out.quit |= quit;
         if redo {
@@ -488,6 +587,21 @@ impl Explorer {
             return;
         }
         let pressed = |k: Key| ui.input(|i| i.key_pressed(k));
+        // Tab and the arrows are the explorer's keys (next ETF, nudge), not egui's keyboard
+        // focus traversal, which would move focus into a text field and take the next keys.
+        if [
+            Key::Tab,
+            Key::ArrowLeft,
+            Key::ArrowRight,
+            Key::ArrowUp,
+            Key::ArrowDown,
+        ]
+        .into_iter()
+        .any(pressed)
+        {
+            ui.ctx()
+                .memory_mut(|m| m.move_focus(egui::FocusDirection::None));
+        }
         let mods = ui.input(|i| i.modifiers);
         if pressed(Key::F1) {
             self.show_help = !self.show_help;
@@ -589,10 +703,13 @@ impl Explorer {
             }
             if ui
                 .add_enabled(self.session_path.is_some(), egui::Button::new("Save"))
-                .on_hover_text("Ctrl+S (to the --session path)")
+                .on_hover_text("Ctrl+S (to the --session path, or the session last opened)")
                 .clicked()
             {
                 out.save = true;
+            }
+            if ui.button("Open…").on_hover_text("Ctrl+O: open a session of this volume").clicked() {
+                self.start_open_dialog();
             }
             ui.separator();
             ui.add(egui::DragValue::new(&mut self.fit_k).range(1..=16).prefix("K "))
@@ -1188,6 +1305,7 @@ pub const HELP: &[(&str, &str)] = &[
     ),
     ("Ctrl+Z / Ctrl+Shift+Z, Ctrl+Y", "undo / redo"),
     ("Ctrl+S", "save the session"),
+    ("Ctrl+O", "open a session of this volume"),
     ("drag in view", "orbit (Shift or middle button: pan)"),
     ("wheel", "zoom"),
     (
@@ -1294,5 +1412,82 @@ mod tests {
         e.hover = None;
         e.update_highlight(t0 + HOVER_DWELL * 4);
         assert_eq!(*e.display_model(), m);
+    }
+
+    fn explorer(volume: &Path) -> Explorer {
+        let norm = Normalization {
+            vmin: 0.0,
+            vmax: 1.0,
+            gmax: 1.0,
+            y_range: None,
+        };
+        Explorer::new(
+            &model(),
+            Histogram2D::new([8, 8]),
+            norm,
+            volume.to_path_buf(),
+            [1.0; 3],
+        )
+    }
+
+    #[test]
+    fn open_session_takes_a_matching_session_and_refuses_others_unchanged() {
+        let d = tempfile::tempdir().expect("tempdir");
+        let vol = d.path().join("v.nrrd");
+        std::fs::write(&vol, b"x").expect("volume stand-in");
+        // A session with one edit and another camera, as Ctrl+S writes it.
+        let mut a = explorer(&vol);
+        a.apply(Edit::Remove {
+            component: "b".into(),
+        });
+        a.camera.position[2] += 1.5;
+        let good = d.path().join("good.json");
+        a.session().save(&good).expect("save");
+        let mut b = explorer(&vol);
+        b.apply(Edit::Remove {
+            component: "a".into(),
+        });
+        b.open_session(&good).expect("opens");
+        assert_eq!(b.history.model(), a.history.model());
+        assert_eq!(b.history.edits(), a.history.edits());
+        assert_eq!(b.camera, a.camera);
+        assert_eq!(b.session_path.as_deref(), Some(good.as_path()));
+        // Refused, nothing changed: another volume, another feature space, a damaged file.
+        let before = (
+            b.history.model().clone(),
+            b.history.edits(),
+            b.session_path.clone(),
+        );
+        let mut s = a.session();
+        s.volume = d.path().join("other.nrrd");
+        let other = d.path().join("other.json");
+        s.save(&other).expect("save");
+        let e = b.open_session(&other).expect_err("other volume");
+        assert!(
+            e.contains("a session of") && e.contains("other.json"),
+            "{e}"
+        );
+        let mut s = a.session();
+        s.model.feature_space = FeatureSpace::value_gradient([0.0, 2.0], 1.0);
+        s.fitted.feature_space = s.model.feature_space.clone();
+        let space = d.path().join("space.json");
+        s.save(&space).expect("save");
+        let e = b.open_session(&space).expect_err("other feature space");
+        assert!(
+            e.contains("space.json") && e.contains("feature space"),
+            "{e}"
+        );
+        let damaged = d.path().join("damaged.json");
+        std::fs::write(&damaged, b"{\"format\": \"voxmix-session\",").expect("write");
+        let e = b.open_session(&damaged).expect_err("damaged");
+        assert!(e.contains("damaged.json"), "{e}");
+        assert_eq!(
+            (
+                b.history.model().clone(),
+                b.history.edits(),
+                b.session_path.clone()
+            ),
+            before
+        );
     }
 }

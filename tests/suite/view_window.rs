@@ -742,3 +742,71 @@ fn fit_and_add_from_the_window_with_undo_across_the_refit() {
     assert_eq!(component, "c0");
     assert_eq!(s.model.components.len(), 3);
 }
+
+/// Ctrl+O: a window started without a session opens one by its path (typed into the dialog;
+/// a path that does not exist first gives a message and changes nothing), continues its edit
+/// list, and Ctrl+S then saves to the opened file: the saved edits are the opened session's
+/// nudge followed by the one made after opening.
+#[test]
+fn ctrl_o_opens_a_session_and_ctrl_s_saves_to_it() {
+    let _one_window = serial();
+    let x = Xvfb::start();
+    let d = tempfile::tempdir().expect("tempdir");
+    let model = fit_model(d.path());
+    let session = d.path().join("s.json");
+    let run = |name: &str, with_session: bool, events: &str| {
+        let script = d.path().join(format!("{name}.json"));
+        let shot = d.path().join(format!("{name}.png"));
+        std::fs::write(
+            &script,
+            format!(r#"{{"format": "voxmix-script", "version": 1, "events": [{events}]}}"#),
+        )
+        .expect("write script");
+        let mut args: Vec<&std::ffi::OsStr> = vec![
+            "--model".as_ref(),
+            model.as_os_str(),
+            "--script".as_ref(),
+            script.as_os_str(),
+            "--screenshot".as_ref(),
+            shot.as_os_str(),
+        ];
+        if with_session {
+            args.extend(["--session".as_ref(), session.as_os_str()]);
+        }
+        view(&x.display, &args);
+    };
+    // A session with one nudge of c0 (Tab selects c0, ArrowUp nudges it).
+    run(
+        "first",
+        true,
+        r#"{"kind": "key", "at_ms": 0, "key": "Tab"},
+           {"kind": "key", "at_ms": 200, "key": "ArrowUp"},
+           {"kind": "key", "at_ms": 500, "key": "S", "ctrl": true}"#,
+    );
+    let first = Session::load(&session).expect("first session");
+    assert_eq!(first.edits.edits.len(), 1, "{:?}", first.edits.edits);
+    let missing = d.path().join("missing.json");
+    let events = format!(
+        r#"{{"kind": "key", "at_ms": 0, "key": "O", "ctrl": true}},
+           {{"kind": "text", "at_ms": 300, "text": {missing:?}}},
+           {{"kind": "key", "at_ms": 500, "key": "Enter"}},
+           {{"kind": "key", "at_ms": 800, "key": "O", "ctrl": true}},
+           {{"kind": "text", "at_ms": 1100, "text": {good:?}}},
+           {{"kind": "key", "at_ms": 1300, "key": "Enter"}},
+           {{"kind": "key", "at_ms": 1700, "key": "Tab"}},
+           {{"kind": "key", "at_ms": 1900, "key": "ArrowRight"}},
+           {{"kind": "key", "at_ms": 2200, "key": "S", "ctrl": true}}"#,
+        missing = missing.display().to_string(),
+        good = session.display().to_string(),
+    );
+    run("second", false, &events);
+    let s = Session::load(&session).expect("saved to the opened session");
+    assert_eq!(s.edits.edits.len(), 2, "{:?}", s.edits.edits);
+    assert_eq!(s.edits.edits[0], first.edits.edits[0]);
+    let Edit::Translate { component, delta } = &s.edits.edits[1] else {
+        panic!("expected a nudge, got {:?}", s.edits.edits[1])
+    };
+    assert_eq!(component, "c0");
+    assert!(delta[0] > 0.0 && delta[1] == 0.0, "{delta:?}");
+    assert!(!missing.exists());
+}
