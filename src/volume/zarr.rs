@@ -11,7 +11,7 @@
 //! front of them (time, channel) must have size 1. A bare array without OME metadata is
 //! read with spacing 1 unless the caller sets one. The metadata JSON is read here, so errors
 //! name the metadata file and the field; decoding goes through the `zarrs` crate (codecs:
-//! bytes, transpose, gzip, zstd, crc32c, sharding).
+//! bytes, transpose, gzip, zstd, blosc, crc32c, sharding).
 //!
 //! What is written: an OME-Zarr 0.5 image (Zarr v3): one group whose attributes hold the
 //! multiscale, arrays `0`, `1`, … with dimension names z, y, x, sharded (a shard is one chunk
@@ -626,7 +626,7 @@ fn open_array(h: &VolumeHeader) -> Result<Opened> {
             name.clone(),
             format!(
                 "cannot be opened as a Zarr array: {e}; voxmix decodes the bytes, transpose, \
-                 gzip, zstd, crc32c and sharding codecs (re-encode others, e.g. blosc, with one of these)"
+                 gzip, zstd, blosc, crc32c and sharding codecs (re-encode others with one of these)"
             ),
         )
     })?;

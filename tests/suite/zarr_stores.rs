@@ -483,3 +483,75 @@ fn failed_conversion_leaves_nothing() {
     left.sort();
     assert_eq!(left, ["short_16x16x16_uint8.raw", "taken.zarr"]);
 }
+
+/// Stores written by zarr-python (`tools/make_zarr_fixtures.py`, shipped in tests/data/zarr),
+/// the codecs most OME-Zarr files in the wild use: a Zarr v2 / OME 0.4 image with Blosc lz4
+/// (byte shuffle), a channel axis and a chunk never written (the fill value), and a Zarr v3 /
+/// OME 0.5 image sharded with Blosc zstd (bit shuffle) and two levels. Both read exactly, in
+/// core and in bands.
+#[test]
+fn reads_blosc_stores_written_by_zarr_python() {
+    let o = OpenOptions::default();
+    let v2 = support::data("zarr/blosc_v2.ome.zarr");
+    let vol = volume::open(&v2, &o).expect("blosc v2 store");
+    let (nx, ny, nz) = (7usize, 5usize, 4usize);
+    assert_eq!(vol.dims, [nx, ny, nz]);
+    assert_eq!(vol.spacing, [0.25, 0.5, 2.0]);
+    let got = i16s(&vol.data);
+    for z in 0..nz {
+        for y in 0..ny {
+            for x in 0..nx {
+                let want = if z >= 3 && y >= 4 && x < 5 {
+                    -7
+                } else {
+                    value(x, y, z) as i16
+                };
+                assert_eq!(
+                    got[(z * ny + y) * nx + x],
+                    want,
+                    "blosc v2 voxel {x},{y},{z}"
+                );
+            }
+        }
+    }
+    let v3 = support::data("zarr/blosc_v3.ome.zarr");
+    let vol = volume::open(&v3, &o).expect("blosc v3 store");
+    assert_eq!(vol.dims, [nx, ny, nz]);
+    assert_eq!(vol.spacing, [0.75, 0.5, 1.5]);
+    let VoxelData::U16(got) = &vol.data else {
+        panic!("uint16 voxels expected")
+    };
+    for z in 0..nz {
+        for y in 0..ny {
+            for x in 0..nx {
+                let want = (value(x, y, z) + 200.0) as u16;
+                assert_eq!(
+                    got[(z * ny + y) * nx + x],
+                    want,
+                    "blosc v3 voxel {x},{y},{z}"
+                );
+            }
+        }
+    }
+    let mut src = open_slabs(&v3, &o).expect("slabs");
+    for (z0, z1) in [(0, 2), (1, 3), (2, 4), (0, 4)] {
+        let slab = src.read_layers(z0, z1).expect("slab");
+        let want = volume::slab::slice_layers(&vol, z0, z1);
+        assert_eq!(slab.data, want.data, "layers {z0}..{z1}");
+    }
+    let l1 = volume::open(&v3.join("1"), &o).expect("level 1");
+    assert_eq!(l1.dims, [4, 3, 2]);
+    assert_eq!(l1.spacing, [1.5, 1.0, 3.0]);
+    let VoxelData::U16(g1) = &l1.data else {
+        panic!("uint16 voxels expected")
+    };
+    // zarr-python's level 1 is every other voxel of level 0.
+    for z in 0..2 {
+        for y in 0..3 {
+            for x in 0..4 {
+                let want = (value(2 * x, 2 * y, 2 * z) + 200.0) as u16;
+                assert_eq!(g1[(z * 3 + y) * 4 + x], want, "level 1 voxel {x},{y},{z}");
+            }
+        }
+    }
+}
