@@ -268,6 +268,31 @@ fn write_chunks(
     }
 }
 
+/// The v2 stores' volume: 7 × 5 × 4 int16 of [`value`], spacing (0.25, 0.5, 2), and the
+/// fill value −7 where the chunk (0, 1, 1, 0) was never written (z 3.., y 4.., x 0..5).
+fn assert_v2_store(vol: &voxmix::volume::Volume, what: &str) {
+    let (nx, ny, nz) = (7usize, 5usize, 4usize);
+    assert_eq!(vol.dims, [nx, ny, nz], "{what}");
+    assert_eq!(vol.spacing, [0.25, 0.5, 2.0], "{what}");
+    let got = i16s(&vol.data);
+    for z in 0..nz {
+        for y in 0..ny {
+            for x in 0..nx {
+                let want = if z >= 3 && y >= 4 && x < 5 {
+                    -7
+                } else {
+                    value(x, y, z) as i16
+                };
+                assert_eq!(
+                    got[(z * ny + y) * nx + x],
+                    want,
+                    "{what}: voxel {x},{y},{z}"
+                );
+            }
+        }
+    }
+}
+
 /// A Zarr v2 store as OME 0.4 tools write it (axes c, z, y, x with one channel, int16,
 /// uncompressed, `.`-separated chunk keys) and a Zarr v3 one (big-endian float32, `/`
 /// keys, OME 0.5 group), both written here byte by byte, read back exactly, with the
@@ -311,22 +336,7 @@ fn reads_stores_written_by_hand_in_v2_and_v3() {
         |v| (v as i16).to_le_bytes().to_vec(),
     );
     let vol = volume::open(&v2, &OpenOptions::default()).expect("v2 store");
-    assert_eq!(vol.dims, [nx, ny, nz]);
-    assert_eq!(vol.spacing, [0.25, 0.5, 2.0]);
-    let got = i16s(&vol.data);
-    for z in 0..nz {
-        for y in 0..ny {
-            for x in 0..nx {
-                // The skipped chunk [0, 1, 1, 0] covers z 3.., y 4.., x 0..5.
-                let want = if z >= 3 && y >= 4 && x < 5 {
-                    -7
-                } else {
-                    value(x, y, z) as i16
-                };
-                assert_eq!(got[(z * ny + y) * nx + x], want, "v2 voxel {x},{y},{z}");
-            }
-        }
-    }
+    assert_v2_store(&vol, "hand-written v2");
     let h = volume::probe(&v2, &OpenOptions::default()).expect("probe");
     assert!(
         h.detail.as_deref().unwrap_or("").contains("OME-Zarr 0.4"),
@@ -494,26 +504,8 @@ fn reads_blosc_stores_written_by_zarr_python() {
     let o = OpenOptions::default();
     let v2 = support::data("zarr/blosc_v2.ome.zarr");
     let vol = volume::open(&v2, &o).expect("blosc v2 store");
+    assert_v2_store(&vol, "zarr-python v2");
     let (nx, ny, nz) = (7usize, 5usize, 4usize);
-    assert_eq!(vol.dims, [nx, ny, nz]);
-    assert_eq!(vol.spacing, [0.25, 0.5, 2.0]);
-    let got = i16s(&vol.data);
-    for z in 0..nz {
-        for y in 0..ny {
-            for x in 0..nx {
-                let want = if z >= 3 && y >= 4 && x < 5 {
-                    -7
-                } else {
-                    value(x, y, z) as i16
-                };
-                assert_eq!(
-                    got[(z * ny + y) * nx + x],
-                    want,
-                    "blosc v2 voxel {x},{y},{z}"
-                );
-            }
-        }
-    }
     let v3 = support::data("zarr/blosc_v3.ome.zarr");
     let vol = volume::open(&v3, &o).expect("blosc v3 store");
     assert_eq!(vol.dims, [nx, ny, nz]);
