@@ -8,10 +8,13 @@
 //! function of the last frame's time and divisor and of whether the user is interacting.
 
 /// Divisors tried while interacting, finest first.
-pub const DOWNSCALES: [u32; 5] = [1, 2, 3, 4, 6];
+pub const DOWNSCALES: [u32; 7] = [1, 2, 3, 4, 6, 8, 12];
 
-/// Default budget of an interactive frame in milliseconds (about 15 frames per second).
-pub const DEFAULT_BUDGET_MS: f64 = 66.0;
+/// Default budget of an interactive frame's ray cast in milliseconds. An input waits for the
+/// frame in progress and then for its own, so the input-to-screen latency is about two
+/// frames; with the UI pass and present of a frame (~20 ms on lavapipe) a 33 ms cast keeps it
+/// near the 100 ms an interaction should not exceed.
+pub const DEFAULT_BUDGET_MS: f64 = 33.0;
 
 /// What the previous ray-cast frame cost.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -78,7 +81,7 @@ mod tests {
         // 10 ms at d=4 predicts 160 at 1, 40 at 2.
         assert_eq!(at(4, 10.0), 2);
         // Hopelessly slow: the coarsest.
-        assert_eq!(at(1, 1e6), 6);
+        assert_eq!(at(1, 1e6), 12);
         assert_eq!(next_downscale(None, true, 66.0), 2);
         assert_eq!(
             next_downscale(
