@@ -303,7 +303,11 @@ impl App<'_> {
         if !(stale || refine) {
             return Ok(false);
         }
-        let downscale = next_downscale(self.last, interacting, DEFAULT_BUDGET_MS);
+        // While the panel layout is still changing (the first frames, a resize) a full-resolution
+        // cast would be thrown away at the next frame and would delay the input that comes
+        // meanwhile: cast a preview, and refine once the layout holds.
+        let settling = self.stable_layout == 0;
+        let downscale = next_downscale(self.last, interacting || settling, DEFAULT_BUDGET_MS);
         let [w, h] = scaled_size(self.view_size, downscale);
         let mut st = settings.clone();
         st.camera.width = w;
