@@ -41,6 +41,40 @@
 //! - Readers never panic on malformed input (property-tested with random and mutated
 //!   headers); every error names the file, the field and what to do.
 
+/// `$body` for the vector inside any [`VoxelData`] (defined before the submodules so that
+/// they can use it too).
+macro_rules! each_data {
+    ($d:expr, $v:ident => $body:expr) => {
+        match $d {
+            VoxelData::U8($v) => $body,
+            VoxelData::I8($v) => $body,
+            VoxelData::U16($v) => $body,
+            VoxelData::I16($v) => $body,
+            VoxelData::U32($v) => $body,
+            VoxelData::I32($v) => $body,
+            VoxelData::F32($v) => $body,
+            VoxelData::F64($v) => $body,
+        }
+    };
+}
+
+/// `$body` for the vector inside any [`VoxelData`], wrapped back in the same variant (a
+/// type-preserving map).
+macro_rules! map_data {
+    ($d:expr, $v:ident => $body:expr) => {
+        match $d {
+            VoxelData::U8($v) => VoxelData::U8($body),
+            VoxelData::I8($v) => VoxelData::I8($body),
+            VoxelData::U16($v) => VoxelData::U16($body),
+            VoxelData::I16($v) => VoxelData::I16($body),
+            VoxelData::U32($v) => VoxelData::U32($body),
+            VoxelData::I32($v) => VoxelData::I32($body),
+            VoxelData::F32($v) => VoxelData::F32($body),
+            VoxelData::F64($v) => VoxelData::F64($body),
+        }
+    };
+}
+
 mod describe;
 pub mod dicom;
 pub mod error;
@@ -123,21 +157,6 @@ pub enum VoxelData {
     I32(Vec<i32>),
     F32(Vec<f32>),
     F64(Vec<f64>),
-}
-
-macro_rules! each_data {
-    ($d:expr, $v:ident => $body:expr) => {
-        match $d {
-            VoxelData::U8($v) => $body,
-            VoxelData::I8($v) => $body,
-            VoxelData::U16($v) => $body,
-            VoxelData::I16($v) => $body,
-            VoxelData::U32($v) => $body,
-            VoxelData::I32($v) => $body,
-            VoxelData::F32($v) => $body,
-            VoxelData::F64($v) => $body,
-        }
-    };
 }
 
 impl VoxelData {

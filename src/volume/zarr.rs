@@ -1010,16 +1010,7 @@ fn store_band(
         0..dims[1] as u64,
         0..dims[0] as u64,
     ]);
-    let r = match data {
-        VoxelData::U8(v) => a.store_array_subset(&subset, v.as_slice()),
-        VoxelData::I8(v) => a.store_array_subset(&subset, v.as_slice()),
-        VoxelData::U16(v) => a.store_array_subset(&subset, v.as_slice()),
-        VoxelData::I16(v) => a.store_array_subset(&subset, v.as_slice()),
-        VoxelData::U32(v) => a.store_array_subset(&subset, v.as_slice()),
-        VoxelData::I32(v) => a.store_array_subset(&subset, v.as_slice()),
-        VoxelData::F32(v) => a.store_array_subset(&subset, v.as_slice()),
-        VoxelData::F64(v) => a.store_array_subset(&subset, v.as_slice()),
-    };
+    let r = each_data!(data, v => a.store_array_subset(&subset, v.as_slice()));
     r.map_err(|e| zarr_err(out, &format!("cannot write layers {z0}..{}", z0 + nz), e))
 }
 
@@ -1029,16 +1020,7 @@ fn halve<T: Sample>(v: &[T], d: [usize; 3]) -> Vec<T> {
 
 /// The box mean of a band of voxel data.
 fn halve_data(data: &VoxelData, d: [usize; 3]) -> VoxelData {
-    match data {
-        VoxelData::U8(v) => VoxelData::U8(halve(v, d)),
-        VoxelData::I8(v) => VoxelData::I8(halve(v, d)),
-        VoxelData::U16(v) => VoxelData::U16(halve(v, d)),
-        VoxelData::I16(v) => VoxelData::I16(halve(v, d)),
-        VoxelData::U32(v) => VoxelData::U32(halve(v, d)),
-        VoxelData::I32(v) => VoxelData::I32(halve(v, d)),
-        VoxelData::F32(v) => VoxelData::F32(halve(v, d)),
-        VoxelData::F64(v) => VoxelData::F64(halve(v, d)),
-    }
+    map_data!(data, v => halve(v, d))
 }
 
 fn dir_bytes(p: &Path) -> u64 {
