@@ -37,6 +37,11 @@ layout(constant_id = VX_RAYCAST_SPEC_MASKED) const bool MASKED = false;
 // visible ETF j, the share of the ray's opacity the ETF gives, Σ_segments T·(1 − e^{−R})·R_j/R
 // (the shares of a pixel sum to its opacity 1 − T_end).
 layout(constant_id = VX_RAYCAST_SPEC_VISIBILITY) const bool VISIBILITY = false;
+// Constant-extinction bricks (with SKIP): a brick whose mask has VX_RAYCAST_FLAT_BIT keeps every ETF's
+// extinction within its per-brick budget of the constant Σ τ̂_j (w) with colour weight
+// Σ τ̂_j c_j (rgb), so the ray's chord through it is one exactly integrated constant segment
+// (render::gpu::brick_records; the bound is in render::gpu's docs).
+layout(constant_id = VX_RAYCAST_SPEC_FLAT) const bool FLAT = false;
 
 layout(binding = 0) uniform sampler3D features;
 layout(std430, binding = 1) readonly buffer Etfs { Etf etfs[]; };
@@ -46,6 +51,9 @@ layout(binding = 2, rgba32f) uniform writeonly image2D target;
 layout(std430, binding = 3) readonly buffer Bricks { uint brick_active[]; };
 // VISIBILITY: NUM_ETF floats per pixel, row-major pixels (a 1-float dummy otherwise).
 layout(std430, binding = 5) writeonly buffer Visibility { float vis[]; };
+// FLAT: per brick vec4(Σ τ̂_j c_j, Σ τ̂_j) where its mask has VX_RAYCAST_FLAT_BIT (which
+// then is no ETF's bit: FLAT needs fewer than 32 visible ETFs).
+layout(std430, binding = 6) readonly buffer Flat { vec4 brick_flat[]; };
 layout(std430, binding = 4) readonly buffer FrameBlock {
     Camera camera;     // docs/camera.md, packed by render::camera::CameraGpu
     vec4 box;          // xyz extent; w: unit length (smallest spacing)
@@ -168,6 +176,7 @@ void main() {
                            dv.z != 0.0 ? 1.0 / dv.z : 3.0e38);
         float t_brick = -3.0e38;                  // exit of the brick of `mask` (none yet)
         uint mask = 0xFFFFFFFFu;                  // ETF mask of the brick holding t
+        uint brick = 0u;                          // FLAT: index of that brick
         // The march visits sample points t (one fetch at most per visit): each sample is
         // fetched and whitened once and serves as the back of one segment and the front of the
         // next; a point whose neighbouring segments contribute nothing is not fetched.
@@ -184,11 +193,17 @@ void main() {
             bool last = t >= t_end;
             if ((SKIP || CULL) && !last && t >= t_brick) {
                 // Entering a brick: its ETF mask, and where the ray leaves it.
-                mask = brick_active[brick_at(ov + t * dv, ov, inv_dv, pos, t_brick)];
+                // Looked up a thousandth of a step ahead: a point on the face the ray
+                // leaves a brick through (where a constant chord ends) belongs to the next one.
+                uint b = brick_at(ov + (t + 1e-3 * dt) * dv, ov, inv_dv, pos, t_brick);
+                mask = brick_active[b];
+                if (FLAT) brick = b;
             }
             // The segment starting at t adds nothing: it starts in a brick where every ETF is
             // below the skip bound (within the dilated bounds, step ≤ 2).
-            bool culled = last || (CULL && mask == 0u);
+            // A constant brick ahead of t: no fetch at t unless a segment ends there.
+            bool flat_here = FLAT && !last && (mask & VX_RAYCAST_FLAT_BIT) != 0u && t_brick > t;
+            bool culled = last || (CULL && mask == 0u) || flat_here;
             if (open_seg || !culled) {
                 // sample
                 vec2 xb = sample_features(o + t * dir);
@@ -250,6 +265,29 @@ void main() {
                 if (COUNTERS) counters.y += k + 1.0;
                 t = min(t_next + k * dt, t_end);
                 t_next = t + dt;
+                open_seg = false;
+                continue;
+            }
+            if (flat_here) {
+                // A constant brick: the ray's chord from t to the brick's exit (or the end)
+                // is one segment of constant extinction, integrated exactly. Runs of constant
+                // bricks chain chord to chord without a fetch; the march returns to the step
+                // grid (t_next stays a grid point) in the first brick that is not constant.
+                float t2 = min(t_brick, t_end);
+                float d = (t2 - t) / unit;
+                vec4 flat_rec = brick_flat[brick];
+                float depth = flat_rec.w * d;
+                if (COUNTERS) counters.y += d / frame.march.x;
+                if (depth > 0.0) {
+                    color += T * etf_segment_emission(depth, flat_rec.rgb * d);
+                    T *= exp(-depth);
+                }
+                if (T < frame.march.y) {
+                    if (COUNTERS) counters.w = 1.0;
+                    break;
+                }
+                if (t2 >= t_next) t_next += (floor((t2 - t_next) / dt) + 1.0) * dt;
+                t = t2;
                 open_seg = false;
                 continue;
             }

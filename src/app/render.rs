@@ -415,7 +415,7 @@ fn render_frames(
             } else {
                 write_outputs(&img, &a.output, a.float.as_deref())?;
                 println!(
-                    "{}: {}x{} {:?} step {} with {} ETFs, {}/{} bricks skipped, {:.1} ms GPU -> {}",
+                    "{}: {}x{} {:?} step {} with {} ETFs, {}/{} bricks skipped, {} constant, {:.1} ms GPU -> {}",
                     a.vol.volume.display(),
                     c.width,
                     c.height,
@@ -424,6 +424,7 @@ fn render_frames(
                     stats.etfs,
                     stats.bricks_skipped,
                     stats.bricks,
+                    stats.bricks_flat,
                     stats.timings.total_ms(),
                     a.output.display()
                 );

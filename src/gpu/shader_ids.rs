@@ -87,6 +87,11 @@ pub const RAYCAST_SPEC_MASKED: u32 = 9;
 pub const RAYCAST_SPEC_WORKGROUP_Y: u32 = 8;
 /// Specialization constant: `VISIBILITY` (per-pixel, per-ETF shares of the opacity).
 pub const RAYCAST_SPEC_VISIBILITY: u32 = 10;
+/// Specialization constant: `FLAT` (constant-extinction bricks integrated as one chord).
+pub const RAYCAST_SPEC_FLAT: u32 = 11;
+/// The brick-mask bit of a constant-extinction brick (`FLAT` renders at most 31 ETFs, so no
+/// ETF has this bit).
+pub const RAYCAST_FLAT_BIT: u32 = 2147483648;
 /// `MODE`: segments integrated analytically.
 pub const RAYCAST_MODE_ANALYTIC: u32 = 0;
 /// `MODE`: extinction at the segment start times its length.

@@ -40,6 +40,23 @@
 //! by default [`DEFAULT_SKIP_TOLERANCE`] = half an 8-bit level (an 8-bit pixel moves by at
 //! most one level). `tests/suite/gpu_render.rs` checks skipped against unskipped images.
 //!
+//! Constant-extinction bricks. A broad ETF gives the air or a homogeneous material a small
+//! but not negligible extinction (the fog of an as-fitted model), so nothing there is
+//! skippable and every step costs a fetch and an integral. Where a brick's feature box keeps
+//! each ETF's extinction inside [τ_j,min, τ_j,max] (the exact bounds over the box: the
+//! quadratic form's minimum, [`quad_form_min_over_box`], and its maximum at a corner,
+//! [`quad_form_max_over_box`]) with Σ_j (τ_j,max − τ_j,min) ≤ ε_c, the ray caster integrates
+//! the step-grid segments inside the brick as one segment of constant extinction τ̂_j (the
+//! midpoints), with no fetch ([`brick_records`]). The same coupling of exponential clocks
+//! bounds the change: along the chord both the exact and the stepped extinction of ETF j lie
+//! in [τ_j,min, τ_j,max] (the trilinear features, and the linear path between two samples,
+//! stay in the box), so the clocks differ by at most Σ_j (τ_j,max − τ_j,min) per unit length
+//! and a pixel moves by at most ε_c·L. With constant bricks on, ε is split: ε/2 for dropping
+//! ETFs and ε_c = ε/2, so the pixel bound stays `skip_tolerance`. Off for feature images
+//! with missing voxels (their extinction is scaled per sample) and visibility frames (their
+//! shares are per ETF); with shading only bricks whose value' is constant count, where the
+//! shading's gradient is exactly 0.
+//!
 //! # Limitations
 //! Hardware trilinear filtering: lavapipe filters in float, but some GPUs (NVIDIA) quantize
 //! the filter weights to 8 bits, which perturbs features by up to 1/512 of a texel-to-texel
@@ -138,7 +155,8 @@ pub struct RenderSettings {
     /// Empty-space skipping with this maximum pixel error; `None` disables it.
     pub skip_tolerance: Option<f64>,
     /// Diagnostics: instead of the colour, each pixel gets the ray's counters
-    /// `[segments integrated, steps skipped, ETF segment evaluations, terminated early]`
+    /// `[segments integrated, steps skipped (whole bricks, constant-brick chords), ETF
+    /// segment evaluations, terminated early]`
     /// (the last is −1 for a ray that misses the box). See [`RayCounters`].
     pub counters: bool,
     /// Render only a slab of a distributed frame (`None`: the whole scene).
@@ -146,6 +164,9 @@ pub struct RenderSettings {
     /// Also measure each ETF's visibility: its share of the image's opacity
     /// ([`FrameStats::visibility`], docs/image-model.md#visibility).
     pub visibility: bool,
+    /// With skipping: integrate constant-extinction bricks as single chords where the scene
+    /// has enough of them (module docs; the pixel bound stays `skip_tolerance`).
+    pub constant_bricks: bool,
 }
 
 impl RenderSettings {
@@ -165,6 +186,7 @@ impl RenderSettings {
             counters: false,
             domain: None,
             visibility: false,
+            constant_bricks: true,
         }
     }
 }
@@ -335,31 +357,106 @@ pub fn quad_form_min_over_box(mean: [f64; 2], p: [f64; 3], lo: [f64; 2], hi: [f6
 /// number of visible ETFs, so that all culled ETFs together stay below `eps`. A mask of 0 marks
 /// a brick that may be skipped whole. With more than 32 visible ETFs, masks are all-ones or 0.
 pub fn brick_masks(bounds: &[[f32; 4]], etfs: &[Etf], eps: f64) -> Vec<u32> {
-    let prepared: Vec<([f64; 2], [f64; 3], f64)> = etfs
+    brick_records(bounds, etfs, eps, None).0
+}
+
+/// What a constant-extinction brick ([`brick_records`]) may deviate from the true one.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FlatBudget {
+    /// Per-unit-length budget: a brick is constant when Σ_j (τ_j,max − τ_j,min) over its
+    /// feature box stays below it.
+    pub eps: f64,
+    /// Only bricks whose value' range is empty (shading: the gradient the shading takes from
+    /// value' is then exactly 0 in the brick, so the unshaded constant colour is exact).
+    pub exact_value: bool,
+}
+
+/// Constant-extinction bricks are used when at least this share of a scene's bricks is
+/// constant (`voxmix bench render` on lavapipe: below it the march's extra branch costs more
+/// than the chords save).
+pub const FLAT_MIN_SHARE: f64 = 0.1;
+
+/// Marks a brick record that is not constant.
+pub const NOT_FLAT: [f32; 4] = [0.0, 0.0, 0.0, -1.0];
+
+/// Largest of the quadratic form (x − μ)ᵀP(x − μ) over the box [lo, hi]: a convex function
+/// takes its maximum over a box at a corner.
+pub fn quad_form_max_over_box(mean: [f64; 2], p: [f64; 3], lo: [f64; 2], hi: [f64; 2]) -> f64 {
+    let mut best = 0.0f64;
+    for x in [lo[0], hi[0]] {
+        for y in [lo[1], hi[1]] {
+            let (dx, dy) = (x - mean[0], y - mean[1]);
+            best = best.max(p[0] * dx * dx + 2.0 * p[1] * dx * dy + p[2] * dy * dy);
+        }
+    }
+    best
+}
+
+/// Per-brick ETF masks (as [`brick_masks`]) and, with a [`FlatBudget`], constant-extinction
+/// records: a brick whose feature box keeps every visible ETF's extinction τ_j within
+/// [τ_j,min, τ_j,max] with Σ_j (τ_j,max − τ_j,min) ≤ `flat.eps` gets
+/// `[Σ_j τ̂_j c_j, Σ_j τ̂_j]` with τ̂_j the midpoint of each range; the ray caster then
+/// integrates the ray's chord through the brick as one segment of constant extinction and
+/// colour, with no feature fetch (module docs: the error bound); its mask also carries
+/// [`ids::RAYCAST_FLAT_BIT`] (only with fewer than 32 visible ETFs, so the bit is no ETF's).
+/// Other bricks get [`NOT_FLAT`].
+pub fn brick_records(
+    bounds: &[[f32; 4]],
+    etfs: &[Etf],
+    eps: f64,
+    flat: Option<FlatBudget>,
+) -> (Vec<u32>, Vec<[f32; 4]>) {
+    let prepared: Vec<([f64; 2], [f64; 3], f64, [f64; 3])> = etfs
         .iter()
         .filter(|e| e.visible)
-        .map(|e| (e.mean, e.precision(), e.opacity))
+        .map(|e| (e.mean, e.precision(), e.opacity, e.color))
         .collect();
     let n = prepared.len().max(1) as f64;
     let share = eps / n;
-    bounds
-        .iter()
-        .map(|b| {
-            let lo = [b[0] as f64, b[1] as f64];
-            let hi = [b[2] as f64, b[3] as f64];
-            let mut mask = 0u32;
-            for (j, (m, p, a)) in prepared.iter().enumerate() {
-                if *a > 0.0 && a * (-0.5 * quad_form_min_over_box(*m, *p, lo, hi)).exp() >= share {
-                    mask |= if j < 32 { 1 << j } else { u32::MAX };
+    let mut masks = Vec::with_capacity(bounds.len());
+    let mut records = Vec::with_capacity(if flat.is_some() { bounds.len() } else { 0 });
+    for b in bounds {
+        let lo = [b[0] as f64, b[1] as f64];
+        let hi = [b[2] as f64, b[3] as f64];
+        let mut mask = 0u32;
+        let mut spread = 0.0f64;
+        let mut rec = [0.0f64; 4];
+        for (j, (m, p, a, c)) in prepared.iter().enumerate() {
+            if !(*a > 0.0) {
+                continue;
+            }
+            let top = a * (-0.5 * quad_form_min_over_box(*m, *p, lo, hi)).exp();
+            if top >= share {
+                mask |= if j < 32 { 1 << j } else { u32::MAX };
+            }
+            if flat.is_some() {
+                let bottom = a * (-0.5 * quad_form_max_over_box(*m, *p, lo, hi)).exp();
+                spread += top - bottom;
+                let mid = 0.5 * (top + bottom);
+                for (r, ci) in rec.iter_mut().zip(c) {
+                    *r += mid * ci;
                 }
+                rec[3] += mid;
             }
-            if prepared.len() > 32 && mask != 0 {
-                u32::MAX
+        }
+        if prepared.len() > 32 && mask != 0 {
+            mask = u32::MAX;
+        }
+        masks.push(mask);
+        if let Some(f) = flat {
+            let constant = prepared.len() < 32
+                && mask != 0
+                && spread <= f.eps
+                && (!f.exact_value || b[0] == b[2]);
+            if constant {
+                *masks.last_mut().expect("pushed above") |= ids::RAYCAST_FLAT_BIT;
+                records.push(rec.map(|x| x as f32));
             } else {
-                mask
+                records.push(NOT_FLAT);
             }
-        })
-        .collect()
+        }
+    }
+    (masks, records)
 }
 
 fn visible_len(etfs: &[Etf]) -> usize {
@@ -412,6 +509,7 @@ struct Key {
     workgroup: [u32; 2],
     masked: bool,
     visibility: bool,
+    flat: bool,
 }
 
 /// Statistics of one rendered frame.
@@ -421,6 +519,8 @@ pub struct FrameStats {
     pub timings: Timings,
     /// Bricks marked inactive (skipped) out of all bricks.
     pub bricks_skipped: usize,
+    /// Bricks integrated as one constant-extinction chord ([`brick_records`]).
+    pub bricks_flat: usize,
     /// All bricks.
     pub bricks: usize,
     /// ETFs rendered (visible, positive opacity).
@@ -496,6 +596,7 @@ impl GpuRenderer {
                     BindingKind::StorageBuffer,
                     BindingKind::StorageBuffer,
                     BindingKind::StorageBuffer,
+                    BindingKind::StorageBuffer,
                 ],
                 push_constant_bytes: 0,
                 spec: &[
@@ -519,6 +620,7 @@ impl GpuRenderer {
                         SpecValue::U32(key.workgroup[1]),
                     ),
                     (ids::RAYCAST_SPEC_MASKED, SpecValue::Bool(key.masked)),
+                    (ids::RAYCAST_SPEC_FLAT, SpecValue::Bool(key.flat)),
                 ],
             })?;
             slot.insert(p);
@@ -549,15 +651,42 @@ impl GpuRenderer {
         }
         let mut visible: Vec<EtfGpu> = EtfGpu::visible(etfs);
         let nb = scene.bounds.len();
-        let (active, skip) = match s.skip_tolerance {
+        // Constant-extinction bricks: not where the extinction is scaled per sample (missing
+        // voxels) or split per ETF (visibility); with shading only where value' is constant.
+        let flat_on = s.skip_tolerance.is_some()
+            && !scene.masked()
+            && !s.visibility
+            && s.constant_bricks;
+        let (active, flats, skip, flat_bricks) = match s.skip_tolerance {
             Some(tol) if !visible.is_empty() => {
                 let eps = frame_epsilon(tol, scene, s.domain.as_ref());
-                for (g, e) in visible.iter_mut().zip(etfs.iter().filter(|e| e.visible)) {
-                    g.cull_q = cull_q(e.opacity, visible_len(etfs), eps);
+                // Half the budget for dropping ETFs, half for constant bricks; a scene with
+                // few constant bricks leaves them out (the march's extra branch costs more
+                // than they save) and gives dropping the whole budget.
+                let flat = flat_on.then_some(FlatBudget {
+                    eps: 0.5 * eps,
+                    exact_value: s.shading,
+                });
+                let mut drop_eps = 0.5 * eps;
+                let (mut m, mut f) = brick_records(&scene.bounds, etfs, drop_eps, flat);
+                let mut count = f.iter().filter(|r| r[3] >= 0.0).count();
+                if (count as f64) < FLAT_MIN_SHARE * nb as f64 {
+                    drop_eps = eps;
+                    (m, f) = brick_records(&scene.bounds, etfs, drop_eps, None);
+                    count = 0;
                 }
-                (brick_masks(&scene.bounds, etfs, eps), true)
+                for (g, e) in visible.iter_mut().zip(etfs.iter().filter(|e| e.visible)) {
+                    g.cull_q = cull_q(e.opacity, visible_len(etfs), drop_eps);
+                }
+                (m, f, true, count)
             }
-            _ => (vec![u32::MAX; nb.max(1)], false),
+            _ => (vec![u32::MAX; nb.max(1)], Vec::new(), false, 0),
+        };
+        let flat = flat_bricks > 0;
+        let flats = if flats.is_empty() {
+            vec![NOT_FLAT]
+        } else {
+            flats
         };
         // Culling per ETF is exact while a segment's end stays inside the dilated bounds.
         let cull = skip && visible.len() <= 32 && s.step <= f64::from(DILATION - 1);
@@ -638,6 +767,11 @@ impl GpuRenderer {
         )?);
         self.buffers
             .push(mk(ctx, bytemuck::bytes_of(&frame), "render: frame")?);
+        self.buffers.push(mk(
+            ctx,
+            bytemuck::cast_slice(&flats),
+            "render: constant bricks",
+        )?);
         let key = Key {
             etfs: visible.len() as u32,
             mode: match s.integration {
@@ -652,6 +786,7 @@ impl GpuRenderer {
             workgroup: WORKGROUP,
             masked: scene.masked(),
             visibility: s.visibility && !visible.is_empty() && !s.counters,
+            flat,
         };
         self.pipeline(ctx, key)?;
         let p = &self.pipelines[&key];
@@ -683,6 +818,7 @@ impl GpuRenderer {
                 Bind::Buffer(&self.buffers[1]),
                 Bind::Buffer(&self.buffers[2]),
                 Bind::Buffer(&vis),
+                Bind::Buffer(&self.buffers[3]),
             ],
             &[],
             [
@@ -732,6 +868,7 @@ impl GpuRenderer {
             FrameStats {
                 timings: t,
                 bricks_skipped: skipped,
+                bricks_flat: flat_bricks,
                 bricks: nb,
                 etfs: visible.len(),
                 visibility,

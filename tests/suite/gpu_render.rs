@@ -423,3 +423,205 @@ fn cull_q_meets_the_budget_share() {
     );
     assert_eq!(cull_q(1e30, 1, 1e-30), Q_CUTOFF_F32);
 }
+
+/// A ball (value 1 at the centre) in a padding of exactly constant value with a gentle ramp
+/// in one corner: under a broad ETF the padding has a small, non-zero extinction (the fog of
+/// an as-fitted model), so its bricks are constant but not skippable.
+fn padded_ball(n: usize) -> Volume {
+    let mut data = Vec::with_capacity(n * n * n);
+    for k in 0..n {
+        for j in 0..n {
+            for i in 0..n {
+                let p = [i, j, k].map(|x| (x as f64 + 0.5) / n as f64 - 0.5);
+                let r = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+                let ball = if r < 0.3 {
+                    (1.0 - r / 0.3).powf(0.5)
+                } else {
+                    0.0
+                };
+                // The ramp: +0.002 over the corner x, y > 0.25.
+                let ramp = if p[0] > 0.25 && p[1] > 0.25 {
+                    0.002 * (p[0] - 0.25) / 0.25
+                } else {
+                    0.0
+                };
+                data.push((0.2 + 0.8 * ball + ramp) as f32);
+            }
+        }
+    }
+    Volume {
+        dims: [n, n, n],
+        spacing: [1.0; 3],
+        data: voxmix::volume::VoxelData::F32(data),
+        source: "padded ball".into(),
+    }
+}
+
+/// Constant-extinction bricks: the fog-filled padding's bricks are integrated as constant
+/// chords, every pixel stays within the skip tolerance of the unskipped image (steps 0.5, 1
+/// and 3, jitter, shading), fewer segments are integrated, and a looser tolerance makes the
+/// ramp's bricks constant too, still within its bound.
+#[test]
+fn gpu_render_constant_bricks_within_bound() {
+    use voxmix::render::gpu::RayCounters;
+    let ctx = support::gpu();
+    let vol = padded_ball(48);
+    let s = setup(&ctx, &vol, Format::Rg16Unorm);
+    // A broad ETF covering the padding (value' 0) and a narrow one on the ball's core.
+    let e = vec![
+        Etf::new([0.1, 0.05], [0.09, 0.0, 0.09], [0.3, 0.5, 1.0], 0.02, true).expect("etf"),
+        Etf::new([0.85, 0.2], [0.004, 0.0, 0.02], [1.0, 0.7, 0.2], 1.5, true).expect("etf"),
+    ];
+    let mut r = GpuRenderer::new();
+    let cam = Camera::default_for_box(s.scene.extent, 64, 56);
+    let mut flat_at_default = 0;
+    for (tol, step, jitter, shading) in [
+        (
+            voxmix::render::gpu::DEFAULT_SKIP_TOLERANCE,
+            1.0,
+            false,
+            false,
+        ),
+        (
+            voxmix::render::gpu::DEFAULT_SKIP_TOLERANCE,
+            0.5,
+            true,
+            false,
+        ),
+        (
+            voxmix::render::gpu::DEFAULT_SKIP_TOLERANCE,
+            3.0,
+            false,
+            true,
+        ),
+        (2e-2, 1.0, false, false),
+    ] {
+        let mut st = RenderSettings::new(cam.clone());
+        st.step = step;
+        st.jitter = jitter.then_some(7);
+        st.shading = shading;
+        st.skip_tolerance = None;
+        let (full, _) = r.render(&ctx, &s.scene, &e, &st).expect("render");
+        st.skip_tolerance = Some(tol);
+        let (fast, stats) = r.render(&ctx, &s.scene, &e, &st).expect("render");
+        let err = full
+            .iter()
+            .zip(&fast)
+            .flat_map(|(a, b)| (0..4).map(move |c| (a[c] - b[c]).abs() as f64))
+            .fold(0.0, f64::max);
+        let fog = full.iter().map(|p| p[2]).fold(0.0f32, f32::max);
+        eprintln!(
+            "tolerance {tol:.2e} step {step} jitter {jitter} shading {shading}: {} constant of {} bricks, max change {err:.2e}, brightest blue {fog:.3}",
+            stats.bricks_flat, stats.bricks
+        );
+        assert!(fog > 0.05, "the padding's fog must show");
+        assert!(
+            stats.bricks_flat > stats.bricks / 4,
+            "expected the padding's bricks to be constant"
+        );
+        assert_eq!(stats.bricks_skipped, 0, "the fog is not skippable");
+        assert!(
+            err <= tol + 1e-6,
+            "constant bricks changed a pixel by {err} > {tol}"
+        );
+        if tol == voxmix::render::gpu::DEFAULT_SKIP_TOLERANCE && !shading {
+            flat_at_default = stats.bricks_flat;
+        } else if tol > voxmix::render::gpu::DEFAULT_SKIP_TOLERANCE {
+            assert!(
+                stats.bricks_flat > flat_at_default,
+                "a looser tolerance makes the ramp's bricks constant too"
+            );
+        }
+        // Fewer segments integrated than without.
+        st.counters = true;
+        let (cf, _) = r.render(&ctx, &s.scene, &e, &st).expect("render");
+        st.skip_tolerance = None;
+        let (cn, _) = r.render(&ctx, &s.scene, &e, &st).expect("render");
+        let (cf, cn) = (RayCounters::from_pixels(&cf), RayCounters::from_pixels(&cn));
+        assert!(
+            cf.segments < 0.85 * cn.segments,
+            "constant chords: {} segments vs {} without",
+            cf.segments,
+            cn.segments
+        );
+    }
+    drop(s);
+    drop(r);
+    support::assert_clean(&ctx);
+}
+
+/// The constant-brick records: the exact corner maximum of a quadratic form against a grid,
+/// and each record's extinction within half its range of every point of the feature box.
+#[test]
+fn brick_records_bound_the_extinction_over_the_box() {
+    use voxmix::render::gpu::{brick_records, quad_form_max_over_box, FlatBudget, NOT_FLAT};
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let etfs: Vec<Etf> = (0..3)
+        .map(|j| {
+            let s: f64 = rng.random_range(0.05..0.4);
+            Etf::new(
+                [rng.random_range(0.0..1.0), rng.random_range(0.0..1.0)],
+                [s * s, 0.3 * s * s * (j as f64 - 1.0), 0.5 * s * s],
+                [rng.random(), rng.random(), rng.random()],
+                rng.random_range(0.01..0.5),
+                true,
+            )
+            .expect("etf")
+        })
+        .collect();
+    let bounds: Vec<[f32; 4]> = (0..300)
+        .map(|_| {
+            let lo = [
+                rng.random_range(0.0..0.95f32),
+                rng.random_range(0.0..0.95f32),
+            ];
+            let w = if rng.random::<f64>() < 0.3 {
+                0.0
+            } else {
+                rng.random_range(0.0..0.05f32)
+            };
+            [lo[0], lo[1], lo[0] + w, lo[1] + 0.5 * w]
+        })
+        .collect();
+    let budget = FlatBudget {
+        eps: 5e-3,
+        exact_value: false,
+    };
+    let (masks, recs) = brick_records(&bounds, &etfs, 1e-6, Some(budget));
+    let mut constant = 0;
+    for ((b, m), rec) in bounds.iter().zip(&masks).zip(&recs) {
+        let (lo, hi) = ([b[0] as f64, b[1] as f64], [b[2] as f64, b[3] as f64]);
+        let mut worst = 0.0f64;
+        for i in 0..=20 {
+            for j in 0..=20 {
+                let x = [
+                    lo[0] + (hi[0] - lo[0]) * i as f64 / 20.0,
+                    lo[1] + (hi[1] - lo[1]) * j as f64 / 20.0,
+                ];
+                let tau: f64 = etfs.iter().map(|e| e.extinction(x)).sum();
+                worst = worst.max((tau - rec[3] as f64).abs());
+            }
+        }
+        for e in &etfs {
+            let qmax = quad_form_max_over_box(e.mean, e.precision(), lo, hi);
+            for x in [lo, hi, [lo[0], hi[1]], [hi[0], lo[1]]] {
+                let (dx, dy) = (x[0] - e.mean[0], x[1] - e.mean[1]);
+                let p = e.precision();
+                let q = p[0] * dx * dx + 2.0 * p[1] * dx * dy + p[2] * dy * dy;
+                assert!(q <= qmax * (1.0 + 1e-12) + 1e-15);
+            }
+        }
+        if *rec != NOT_FLAT {
+            constant += 1;
+            assert!(m & voxmix::gpu::shader_ids::RAYCAST_FLAT_BIT != 0);
+            // Σ_j |τ_j − τ̂_j| ≤ ½ Σ_j (τ_max − τ_min) ≤ eps/2, plus f32 rounding.
+            assert!(worst <= 0.5 * budget.eps + 1e-6, "record off by {worst}");
+        } else {
+            assert!(m & voxmix::gpu::shader_ids::RAYCAST_FLAT_BIT == 0);
+        }
+    }
+    assert!(
+        constant > 60 && constant < 300,
+        "{constant} constant records"
+    );
+}

@@ -284,6 +284,10 @@ pub(crate) fn run(cli: &Global, a: &BenchRenderArgs) -> Result<()> {
                 let cam = Camera::default_for_box(sc.scene.extent, w, h);
                 let mut st = RenderSettings::new(cam.clone());
                 st.step = 1.0;
+                // Without constant-extinction bricks first, in the same run (the lever's A/B).
+                st.constant_bricks = false;
+                let (ms_plain, _) = time_frames(&mut sc, &etfs, &st, 3)?;
+                st.constant_bricks = true;
                 let (ms, px) = time_frames(&mut sc, &etfs, &st, 3)?;
                 if a.counters {
                     let mut sc_st = st.clone();
@@ -299,23 +303,28 @@ pub(crate) fn run(cli: &Global, a: &BenchRenderArgs) -> Result<()> {
                 img.rgba = px;
                 img.write_png(&a.output.join(format!("{tag}.voxmix.png")), false)?;
                 let ne = etfs.iter().filter(|e| e.visible).count();
-                rows.push(RenderRow {
-                    table: "peer".into(),
-                    scene: scene.clone(),
-                    volume: name.clone(),
-                    dims: vol.dims,
-                    width: w,
-                    height: h,
-                    integration: "analytic".into(),
-                    step: 1.0,
-                    etfs: ne,
-                    renderer: "voxmix".into(),
-                    device: device.clone(),
-                    ms_per_frame: ms,
-                    fps: 1e3 / ms,
-                    rmse: None,
-                    max_err: None,
-                });
+                for (integration, ms) in [
+                    ("analytic, no constant bricks", ms_plain),
+                    ("analytic", ms),
+                ] {
+                    rows.push(RenderRow {
+                        table: "peer".into(),
+                        scene: scene.clone(),
+                        volume: name.clone(),
+                        dims: vol.dims,
+                        width: w,
+                        height: h,
+                        integration: integration.into(),
+                        step: 1.0,
+                        etfs: ne,
+                        renderer: "voxmix".into(),
+                        device: device.clone(),
+                        ms_per_frame: ms,
+                        fps: 1e3 / ms,
+                        rmse: None,
+                        max_err: None,
+                    });
+                }
                 if a.vtk {
                     // `feature`: VTK samples voxmix's own gradient' (the like-for-like scene);
                     // `vtk-gradient`: VTK computes its gradient as a VTK user would set it up.
