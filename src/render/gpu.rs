@@ -653,10 +653,8 @@ impl GpuRenderer {
         let nb = scene.bounds.len();
         // Constant-extinction bricks: not where the extinction is scaled per sample (missing
         // voxels) or split per ETF (visibility); with shading only where value' is constant.
-        let flat_on = s.skip_tolerance.is_some()
-            && !scene.masked()
-            && !s.visibility
-            && s.constant_bricks;
+        let flat_on =
+            s.skip_tolerance.is_some() && !scene.masked() && !s.visibility && s.constant_bricks;
         let (active, flats, skip, flat_bricks) = match s.skip_tolerance {
             Some(tol) if !visible.is_empty() => {
                 let eps = frame_epsilon(tol, scene, s.domain.as_ref());

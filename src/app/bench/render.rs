@@ -38,9 +38,13 @@ pub struct BenchRenderArgs {
     /// Largest cube edge of the volume-size table.
     #[arg(long, default_value_t = 512)]
     pub max_size: usize,
-    /// Run only these tables (comma list of error, peer, etfs, size; default all).
-    #[arg(long, default_value = "error,peer,etfs,size")]
+    /// Run only these tables (comma list of error, equal, peer, etfs, size; default all).
+    #[arg(long, default_value = "error,equal,peer,etfs,size")]
     pub only: String,
+    /// Image size of the equal-error table (voxmix's settings and VTK's step 1 against a
+    /// step-1/32 reference, all rounded to 8 bits as a viewer sees them).
+    #[arg(long, default_value = "512x384")]
+    pub equal_size: String,
     /// Print where the peer frame's work goes (samples, skipped steps, ETF evaluations per ray).
     #[arg(long)]
     pub counters: bool,
@@ -179,6 +183,119 @@ fn time_frames(
     Ok((ms[ms.len() / 2], px))
 }
 
+/// Steps of the equal-error table.
+const EQUAL_STEPS: [f64; 6] = [8.0, 4.0, 2.0, 1.0, 0.5, 0.25];
+
+/// RMSE over the colour channels of an 8-bit image (RGB or RGBA bytes, `channels` per
+/// pixel) against a float reference.
+fn rmse_8bit(img: &[u8], channels: usize, reference: &[[f32; 4]]) -> f64 {
+    let mut se = 0.0;
+    for (p, q) in img.chunks_exact(channels).zip(reference) {
+        for c in 0..3 {
+            let d = f64::from(p[c]) / 255.0 - f64::from(q[c].clamp(0.0, 1.0));
+            se += d * d;
+        }
+    }
+    (se / (3.0 * reference.len() as f64)).sqrt()
+}
+
+/// A float image rounded to 8 bits per channel, as the PNG writer rounds it.
+fn to_8bit(px: &[[f32; 4]]) -> Vec<u8> {
+    px.iter()
+        .flat_map(|p| p.map(|x| (x.clamp(0.0, 1.0) * 255.0).round() as u8))
+        .collect()
+}
+
+/// The equal-error rows of one scene: the step-1/32 reference, voxmix analytic and numeric
+/// at [`EQUAL_STEPS`] with the default skipping and termination, and (with `--vtk`) VTK at
+/// step 1 in its like-for-like mode, each with its GPU (VTK: wall) time and the RMSE of its
+/// 8-bit image against the reference.
+#[allow(clippy::too_many_arguments)]
+fn equal_error_rows(
+    sc: &mut RenderJob<'_>,
+    model: &Model,
+    etfs: &[voxmix::tf::Etf],
+    vol: &Volume,
+    name: &str,
+    scene: &str,
+    a: &BenchRenderArgs,
+    device: &str,
+    rows: &mut Vec<RenderRow>,
+) -> Result<()> {
+    let (w, h) = parse_size(&a.equal_size)?;
+    let cam = Camera::default_for_box(sc.scene.extent, w, h);
+    let mut st = RenderSettings::new(cam.clone());
+    st.step = 1.0 / 32.0;
+    st.skip_tolerance = None;
+    st.min_transmittance = 0.0;
+    let (_, reference) = time_frames(sc, etfs, &st, 1)?;
+    let ne = etfs.iter().filter(|e| e.visible).count();
+    let row =
+        |integration: String, step: f64, renderer: String, dev: String, ms: f64, rmse| RenderRow {
+            table: "equal_error".into(),
+            scene: scene.into(),
+            volume: name.into(),
+            dims: vol.dims,
+            width: w,
+            height: h,
+            integration,
+            step,
+            etfs: ne,
+            renderer,
+            device: dev,
+            ms_per_frame: ms,
+            fps: 1e3 / ms,
+            rmse: Some(rmse),
+            max_err: None,
+        };
+    for integ in [Integration::Analytic, Integration::Numeric] {
+        for &s in &EQUAL_STEPS {
+            let mut st = RenderSettings::new(cam.clone());
+            st.step = s;
+            st.integration = integ;
+            let (ms, px) = time_frames(sc, etfs, &st, 3)?;
+            let rmse = rmse_8bit(&to_8bit(&px), 4, &reference);
+            rows.push(row(
+                format!("{integ:?}").to_lowercase(),
+                s,
+                "voxmix".into(),
+                device.into(),
+                ms,
+                rmse,
+            ));
+        }
+    }
+    if a.vtk {
+        let tag = format!("{name}.{scene}.equal");
+        match vtk_peer(vol, model, &a.output, &tag, w, h, 1.0, &cam, "feature") {
+            Ok(j) => {
+                let png = a.output.join(format!("{tag}.vtk-feature.png"));
+                let img = image::open(&png)
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", png.display()))?
+                    .to_rgb8();
+                if img.dimensions() != (w, h) {
+                    bail!(
+                        "{}: {:?}, expected {w}x{h}",
+                        png.display(),
+                        img.dimensions()
+                    );
+                }
+                let rmse = rmse_8bit(img.as_raw(), 3, &reference);
+                rows.push(row(
+                    "vtk 2D TF (feature)".into(),
+                    1.0,
+                    format!("VTK {}", j["version"].as_str().unwrap_or("?")),
+                    j["renderer"].as_str().unwrap_or("?").to_string(),
+                    j["seconds_per_frame"].as_f64().unwrap_or(f64::NAN) * 1e3,
+                    rmse,
+                ));
+            }
+            Err(e) => log::warn!("{e:#}"),
+        }
+    }
+    Ok(())
+}
+
 fn errors(a: &[[f32; 4]], b: &[[f32; 4]]) -> (f64, f64) {
     let mut se = 0.0;
     let mut mx = 0.0f64;
@@ -209,8 +326,10 @@ pub(crate) fn run(cli: &Global, a: &BenchRenderArgs) -> Result<()> {
     };
     let only: Vec<String> = a.only.split(',').map(|x| x.trim().to_string()).collect();
     for o in &only {
-        if !["error", "peer", "etfs", "size"].contains(&o.as_str()) {
-            bail!("--only: unknown table {o:?} (use a comma list of error, peer, etfs, size)");
+        if !["error", "equal", "peer", "etfs", "size"].contains(&o.as_str()) {
+            bail!(
+                "--only: unknown table {o:?} (use a comma list of error, equal, peer, etfs, size)"
+            );
         }
     }
     let want = |t: &str| only.iter().any(|o| o == t);
@@ -277,7 +396,17 @@ pub(crate) fn run(cli: &Global, a: &BenchRenderArgs) -> Result<()> {
                     }
                 }
                 // The value-only scene is a diagnostic of the error study only.
-                if !want("peer") || scene == "value" {
+                if scene == "value" {
+                    continue;
+                }
+                // (a') at equal error: voxmix's settings with their defaults (skipping, early
+                // termination) and VTK at step 1, against the same reference, in 8 bits.
+                if want("equal") {
+                    equal_error_rows(
+                        &mut sc, model, &etfs, &vol, &name, &scene, a, &device, &mut rows,
+                    )?;
+                }
+                if !want("peer") {
                     continue;
                 }
                 // Full-size frame, step 1, this scene; VTK beside it.
@@ -303,10 +432,9 @@ pub(crate) fn run(cli: &Global, a: &BenchRenderArgs) -> Result<()> {
                 img.rgba = px;
                 img.write_png(&a.output.join(format!("{tag}.voxmix.png")), false)?;
                 let ne = etfs.iter().filter(|e| e.visible).count();
-                for (integration, ms) in [
-                    ("analytic, no constant bricks", ms_plain),
-                    ("analytic", ms),
-                ] {
+                for (integration, ms) in
+                    [("analytic, no constant bricks", ms_plain), ("analytic", ms)]
+                {
                     rows.push(RenderRow {
                         table: "peer".into(),
                         scene: scene.clone(),

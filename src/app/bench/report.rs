@@ -176,13 +176,117 @@ fn t2_summary(rows: &[RenderRow]) -> String {
     out
 }
 
+/// The paper's Fig. 3 claim in the issue's form: analytic at step d against numeric at d/2,
+/// lower RMSE at no more cost.
+fn half_step_summary(rows: &[RenderRow]) -> String {
+    let find = |v: &str, sc: &str, m: &str, step: f64| {
+        rows.iter().find(|r| {
+            r.table == "error_vs_time"
+                && r.volume == v
+                && r.scene == sc
+                && r.integration == m
+                && (r.step - step).abs() < 1e-9
+        })
+    };
+    let mut keys: Vec<(String, String)> = rows
+        .iter()
+        .filter(|r| r.table == "error_vs_time")
+        .map(|r| (r.volume.clone(), r.scene.clone()))
+        .collect();
+    keys.dedup();
+    let mut out = String::from("## Fig. 3 target: analytic at d vs numeric at d/2
+
+Met when RMSE(analytic, d) < RMSE(numeric, d/2) and ms(analytic, d) ≤ ms(numeric, d/2) (same run, skipping and termination off).
+
+| volume | scene | d | RMSE analytic d | RMSE numeric d/2 | ms analytic d | ms numeric d/2 | accuracy | cost | met |
+|---|---|---|---|---|---|---|---|---|---|
+");
+    for (v, sc) in &keys {
+        for d in [2.0, 1.0, 0.5, 0.25] {
+            let (Some(a), Some(n)) = (find(v, sc, "analytic", d), find(v, sc, "numeric", d / 2.0))
+            else {
+                continue;
+            };
+            let (ra, rn) = (a.rmse.unwrap_or(f64::NAN), n.rmse.unwrap_or(f64::NAN));
+            let yes = |b: bool| if b { "yes" } else { "no" };
+            let (acc, cost) = (ra < rn, a.ms_per_frame <= n.ms_per_frame);
+            out.push_str(&format!(
+                "| {v} | {sc} | {d} | {ra:.2e} | {rn:.2e} | {:.1} | {:.1} | {} | {} | {} |
+",
+                a.ms_per_frame,
+                n.ms_per_frame,
+                yes(acc),
+                yes(cost),
+                yes(acc && cost)
+            ));
+        }
+    }
+    out.push('\n');
+    out
+}
+
+/// The equal-error target: per scene, the fastest voxmix setting whose 8-bit RMSE against
+/// the reference is at most VTK's at step 1, and its frame rate against VTK's.
+fn equal_error_summary(rows: &[RenderRow]) -> String {
+    let t: Vec<&RenderRow> = rows.iter().filter(|r| r.table == "equal_error").collect();
+    let mut keys: Vec<(String, String)> = t
+        .iter()
+        .map(|r| (r.volume.clone(), r.scene.clone()))
+        .collect();
+    keys.dedup();
+    let mut out = String::from("## equal-error target: fastest voxmix setting at VTK's step-1 error
+
+RMSE of the 8-bit images against the step-1/32 reference. Met when the fastest voxmix setting with RMSE ≤ VTK's runs at ≥ 5× VTK's frame rate.
+
+| volume | scene | VTK RMSE | VTK ms | fastest voxmix at ≤ VTK RMSE | its RMSE | its ms | speed-up | met |
+|---|---|---|---|---|---|---|---|---|
+");
+    for (v, sc) in &keys {
+        let mine: Vec<&&RenderRow> = t
+            .iter()
+            .filter(|r| &r.volume == v && &r.scene == sc && r.renderer == "voxmix")
+            .collect();
+        let Some(vtk) = t
+            .iter()
+            .find(|r| &r.volume == v && &r.scene == sc && r.renderer != "voxmix")
+        else {
+            continue;
+        };
+        let vr = vtk.rmse.unwrap_or(f64::NAN);
+        let best = mine
+            .iter()
+            .filter(|r| r.rmse.unwrap_or(f64::INFINITY) <= vr)
+            .min_by(|a, b| a.ms_per_frame.total_cmp(&b.ms_per_frame));
+        match best {
+            Some(b) => {
+                let up = vtk.ms_per_frame / b.ms_per_frame;
+                out.push_str(&format!(
+                    "| {v} | {sc} | {vr:.2e} | {:.1} | {} step {} | {:.2e} | {:.1} | {up:.2}× | {} |\n",
+                    vtk.ms_per_frame,
+                    b.integration,
+                    b.step,
+                    b.rmse.unwrap_or(f64::NAN),
+                    b.ms_per_frame,
+                    if up >= 5.0 { "yes" } else { "no" }
+                ));
+            }
+            None => out.push_str(&format!(
+                "| {v} | {sc} | {vr:.2e} | {:.1} | none reaches it | | | | no |\n",
+                vtk.ms_per_frame
+            )),
+        }
+    }
+    out.push('\n');
+    out
+}
+
 pub(super) fn write_render_outputs(rows: &[RenderRow], dir: &Path, device: &str) -> Result<()> {
     voxmix::io::write_atomic(
         &dir.join("render.json"),
         serde_json::to_string_pretty(rows)?.as_bytes(),
     )?;
     let mut md = format!("# voxmix bench render\n\nvoxmix device: {device}. GPU ms per frame from timestamp queries (median of 3 after a warm-up); VTK: wall seconds per frame.\n\n");
-    for table in ["error_vs_time", "peer", "vs_etfs", "vs_size"] {
+    for table in ["error_vs_time", "equal_error", "peer", "vs_etfs", "vs_size"] {
         let t: Vec<&RenderRow> = rows.iter().filter(|r| r.table == table).collect();
         if t.is_empty() {
             continue;
@@ -212,6 +316,8 @@ pub(super) fn write_render_outputs(rows: &[RenderRow], dir: &Path, device: &str)
         md.push('\n');
     }
     md.push_str(&t2_summary(rows));
+    md.push_str(&half_step_summary(rows));
+    md.push_str(&equal_error_summary(rows));
     voxmix::io::write_atomic(&dir.join("render.md"), md.as_bytes())?;
     let mut vols: Vec<String> = rows
         .iter()
