@@ -74,6 +74,82 @@ pub struct ViewArgs {
     /// Histogram bins: B or BXxBY.
     #[arg(long, default_value = "256")]
     pub bins: String,
+    /// Explore a time series: the steps' files (a pattern with `*`, as `voxmix series fit`
+    /// takes), with the step models of --models.
+    #[arg(long, value_name = "GLOB", requires = "models_dir", conflicts_with_all = ["model", "k"])]
+    pub series: Option<PathBuf>,
+    /// With --series: the folder `voxmix series fit` wrote (index.json + step_NNN.json).
+    #[arg(long = "models", value_name = "DIR", requires = "series")]
+    pub models_dir: Option<PathBuf>,
+    /// With --series: how edits made on one step travel to the others.
+    #[arg(long, value_enum, default_value = "coherent")]
+    pub propagate: crate::app::series::render::PropagateArg,
+}
+
+/// A time series in the window: its files, the shared normalization, and the loaded steps.
+struct SeriesData<'c> {
+    series: voxmix::series::Series,
+    /// (vmin, vmax, gmax) of the series' models.
+    norm: (f64, f64, f64),
+    bins: [usize; 2],
+    /// Series step number per position.
+    steps: Vec<usize>,
+    /// Loaded steps other than the shown one (position, job, histogram), least recently
+    /// shown first; their feature images stay within `budget` bytes.
+    cache: Vec<(usize, RenderJob<'c>, voxmix::features::Histogram2D)>,
+    budget: u64,
+}
+
+impl<'c> SeriesData<'c> {
+    /// The feature image and histogram of the step at `pos`, from the cache or computed.
+    fn take(
+        &mut self,
+        ctx: &'c Context,
+        pos: usize,
+    ) -> Result<(RenderJob<'c>, voxmix::features::Histogram2D)> {
+        if let Some(i) = self.cache.iter().position(|c| c.0 == pos) {
+            let (_, job, hist) = self.cache.remove(i);
+            return Ok((job, hist));
+        }
+        series_step_scene(ctx, &self.series, self.steps[pos], self.norm, self.bins)
+    }
+
+    /// Keeps a step's data for later, dropping the least recently shown beyond the budget.
+    fn keep(&mut self, pos: usize, job: RenderJob<'c>, hist: voxmix::features::Histogram2D) {
+        self.cache.push((pos, job, hist));
+        let bytes = |c: &[(usize, RenderJob<'c>, voxmix::features::Histogram2D)]| {
+            c.iter().map(|e| e.1.scene.image_bytes()).sum::<u64>()
+        };
+        while !self.cache.is_empty() && bytes(&self.cache) > self.budget {
+            self.cache.remove(0);
+        }
+    }
+}
+
+/// One step of a value × gradient series as the explorer shows it: the histogram of `bins`
+/// in the series' shared normalization and the render job.
+fn series_step_scene<'c>(
+    ctx: &'c Context,
+    series: &voxmix::series::Series,
+    step: usize,
+    norm: (f64, f64, f64),
+    bins: [usize; 2],
+) -> Result<(RenderJob<'c>, voxmix::features::Histogram2D)> {
+    let vol = series.load(step)?;
+    let mut prep = fitting::prepare(
+        Some(ctx),
+        &vol,
+        &PrepareOptions {
+            bins,
+            image: None,
+            value_range: Some((norm.0, norm.1)),
+            gradient_max: Some(norm.2),
+        },
+    )?;
+    let hist = std::mem::replace(&mut prep.hist, voxmix::features::Histogram2D::new([1, 1]));
+    drop(prep);
+    let job = RenderJob::new(ctx, &vol, Format::Rg16Unorm, Some(norm))?;
+    Ok((job, hist))
 }
 
 fn parse_size(s: &str) -> Result<[u32; 2]> {
@@ -112,21 +188,39 @@ pub(crate) fn render_session(cli: &Global, session: &Path, output: &Path) -> Res
     let s = Session::load(session)?;
     let ctx = gpu_context(cli)?;
     let etfs = voxmix::tf::etfs_from_model(&s.model)?;
-    // The explorer's own scene of the session's volume and model (its feature space from the
-    // model's axes); NaN/Inf voxels are left out, as under the `--invalid mask` default.
     let vargs = VolumeArgs {
         volume: s.volume.clone(),
         ..Default::default()
     };
-    let (_, _, _, mut job, _) = explore_scene(
-        &ctx,
-        &vargs,
-        &AxisArgs::default(),
-        Some(s.model.clone()),
-        None,
-        [1, 1],
-    )
-    .with_context(|| format!("opening the session's volume {}", s.volume.display()))?;
+    let mut job = match (&s.series, s.step) {
+        // A time-series session: its step of the series, in the models' normalization.
+        (Some(_), Some(step)) => {
+            let series = voxmix::series::Series::open(&s.volume, &vargs.options()?)
+                .with_context(|| format!("opening the session's series {}", s.volume.display()))?;
+            let fs = &s.model.feature_space;
+            let norm = (fs.value_range[0], fs.value_range[1], fs.gradient_max);
+            series_step_scene(&ctx, &series, step, norm, [1, 1])?.0
+        }
+        (Some(_), None) => bail!(
+            "{}: a time-series session without `step`; save it again from the explorer",
+            session.display()
+        ),
+        // The explorer's own scene of the session's volume and model (its feature space
+        // from the model's axes); NaN/Inf voxels are left out, as under the `--invalid
+        // mask` default.
+        (None, _) => {
+            explore_scene(
+                &ctx,
+                &vargs,
+                &AxisArgs::default(),
+                Some(s.model.clone()),
+                None,
+                [1, 1],
+            )
+            .with_context(|| format!("opening the session's volume {}", s.volume.display()))?
+            .3
+        }
+    };
     let st = s.render.settings(s.camera.clone());
     let res = job.renderer.render(&ctx, &job.scene, &etfs, &st);
     let (px, stats) = res?;
@@ -207,6 +301,8 @@ struct App<'c> {
     fit_source: Option<FitSource>,
     /// A fit asked for, run at the start of the next frame (after this one shows "fitting").
     pending_fit: Option<FitRequest>,
+    /// A time series (`--series`).
+    series: Option<SeriesData<'c>>,
 }
 
 /// The volume (or derived quantity) a value × gradient explorer fits on, and its axis names.
@@ -528,6 +624,7 @@ impl App<'_> {
         if let Some(req) = self.pending_fit.take() {
             self.run_fit(req);
         }
+        self.step_if_requested();
         let frame_start = Instant::now();
         self.wake_at = None;
         let Some(state) = self.egui_state.as_mut() else {
@@ -613,7 +710,12 @@ impl App<'_> {
             && self.view.is_some_and(|v| v.downscale == 1)
             && !self.explorer.interacting()
             && !rendered
-            && !self.document_changed();
+            && !self.document_changed()
+            && self
+                .explorer
+                .series
+                .as_ref()
+                .is_none_or(|s| s.requested.is_none());
         let ppp = full.pixels_per_point;
         let t_draw = Instant::now();
         let painter = self.painter.as_mut().context("no painter")?;
@@ -687,9 +789,18 @@ impl App<'_> {
             let w = Instant::now() + repaint;
             wake = Some(wake.map_or(w, |x| x.min(w)));
         }
+        if self
+            .explorer
+            .series
+            .as_ref()
+            .is_some_and(|s| s.requested.is_some())
+        {
+            window.request_redraw();
+        }
         for left in [
             self.explorer.wheel_hold_left(),
             self.explorer.hover_dwell_left(),
+            self.explorer.player_wait(Instant::now()),
         ]
         .into_iter()
         .flatten()
@@ -705,6 +816,64 @@ impl App<'_> {
             None => ControlFlow::Wait,
         });
         Ok(())
+    }
+
+    /// Carries out a time-series step change the explorer asked for (slider, keys, player,
+    /// an undo across steps): the step's feature image and histogram (cached or computed),
+    /// then the explorer's document for it. A failure is a message in the window.
+    fn step_if_requested(&mut self) {
+        self.explorer.advance_player(Instant::now());
+        let Some(req) = self
+            .explorer
+            .series
+            .as_mut()
+            .and_then(|s| s.requested.take())
+        else {
+            return;
+        };
+        let Some(data) = self.series.as_mut() else {
+            return;
+        };
+        let current = self.explorer.series.as_ref().map_or(0, |s| s.current);
+        if req.position == current && self.job.is_some() {
+            if req.propagate {
+                return;
+            }
+            let hist = self.explorer.hist.clone();
+            self.explorer.show_step(req.position, hist);
+            return;
+        }
+        let t = Instant::now();
+        match data.take(self.ctx, req.position) {
+            Ok((job, hist)) => {
+                if let Some(old) = self.job.take() {
+                    data.keep(current, old, self.explorer.hist.clone());
+                }
+                self.job = Some(job);
+                if req.propagate {
+                    self.explorer.enter_step(req.position, hist);
+                } else {
+                    self.explorer.show_step(req.position, hist);
+                }
+                self.shown = None;
+                let ms = t.elapsed().as_secs_f64() * 1e3;
+                self.trace(serde_json::json!({
+                    "kind": "step", "position": req.position, "load_ms": ms,
+                }));
+            }
+            Err(e) => {
+                if let Some(s) = self.explorer.series.as_mut() {
+                    s.playing = false;
+                }
+                self.explorer.message = Some(format!(
+                    "step {}: {e:#}",
+                    data.steps
+                        .get(req.position)
+                        .copied()
+                        .unwrap_or(req.position)
+                ));
+            }
+        }
     }
 
     /// Whether the document differs from what the shown image was rendered from.
@@ -1079,6 +1248,83 @@ fn explorer_level(ctx: &Context, v: &VolumeArgs) -> Result<(VolumeArgs, Option<S
     Ok((out, Some(note)))
 }
 
+/// The series view of `voxmix view --series PATTERN --models DIR`: the step models (value ×
+/// gradient only), the step shown first (a series session's, else the first), and that step's
+/// model, histogram, normalization and render job.
+#[allow(clippy::type_complexity)]
+fn open_series_view<'c>(
+    ctx: &'c Context,
+    a: &ViewArgs,
+    pattern: &Path,
+    dir: &Path,
+    session: Option<&Session>,
+    bins: [usize; 2],
+) -> Result<(
+    voxmix::view::ui::SeriesView,
+    SeriesData<'c>,
+    Model,
+    voxmix::features::Histogram2D,
+    voxmix::features::Normalization,
+    RenderJob<'c>,
+)> {
+    let (norm, steps) = crate::app::series::render::read_models(dir)?;
+    let fs = &steps[0].1.feature_space;
+    if fs.y_range.is_some() || fs.axes[0] != "value" || fs.axes[1] != "gradient_magnitude" {
+        bail!(
+            "{}: the models are of a {} × {} space; the window explores value × gradient series (render this one with `voxmix series render`)",
+            dir.display(),
+            fs.axes[0],
+            fs.axes[1]
+        );
+    }
+    let series = voxmix::series::Series::open(pattern, &a.vol.options()?)?;
+    for (t, _) in &steps {
+        if *t >= series.len() {
+            bail!(
+                "{}: step {t} is beyond the {} files of {}",
+                dir.display(),
+                series.len(),
+                pattern.display()
+            );
+        }
+    }
+    let numbers: Vec<usize> = steps.iter().map(|s| s.0).collect();
+    let suggestive: Vec<Model> = steps.into_iter().map(|s| s.1).collect();
+    let mut sv = voxmix::view::ui::SeriesView::new(numbers.clone(), suggestive, dir.to_path_buf());
+    sv.transfer = match a.propagate {
+        crate::app::series::render::PropagateArg::Coherent => {
+            voxmix::explore::propagate::Transfer::Coherent
+        }
+        crate::app::series::render::PropagateArg::Direct => {
+            voxmix::explore::propagate::Transfer::Direct
+        }
+    };
+    sv.current = session
+        .and_then(|s| s.step)
+        .and_then(|t| sv.position_of(t))
+        .unwrap_or(0);
+    let model = match session {
+        Some(s) => s.fitted.clone(),
+        None => sv.suggestive[sv.current].clone(),
+    };
+    let (job, hist) = series_step_scene(ctx, &series, numbers[sv.current], norm, bins)?;
+    let normalization = voxmix::features::Normalization {
+        vmin: norm.0,
+        vmax: norm.1,
+        gmax: norm.2,
+        y_range: None,
+    };
+    let data = SeriesData {
+        series,
+        norm,
+        bins,
+        steps: numbers,
+        cache: Vec::new(),
+        budget: ctx.info().device_local_heap / 4,
+    };
+    Ok((sv, data, model, hist, normalization, job))
+}
+
 /// `voxmix view`.
 ///
 /// # Errors
@@ -1124,18 +1370,36 @@ pub(crate) fn run(cli: &Global, a: &ViewArgs) -> Result<()> {
         (None, Some(m)) => Some(Model::load(m)?),
         (None, None) => None,
     };
-    let (vol_args, level_note) = explorer_level(&ctx, &a.vol)?;
-    if let Some(n) = &level_note {
-        eprintln!("voxmix: {n}");
-        message = Some(match message {
-            Some(m) => format!("{m}; {n}"),
-            None => n.clone(),
-        });
-    }
-    let (fitted_model, hist, norm, job, fit_source) =
-        explore_scene(&ctx, &vol_args, &a.axes, given, a.k, bins)?;
+    let mut series_data = None;
+    let mut series_view = None;
+    let (fitted_model, hist, norm, job, fit_source, volume_path) = match (&a.series, &a.models_dir)
+    {
+        (Some(pattern), Some(dir)) => {
+            let (sv, data, model, hist, norm, job) =
+                open_series_view(&ctx, a, pattern, dir, session.as_ref(), bins)?;
+            series_view = Some(sv);
+            series_data = Some(data);
+            (model, hist, norm, job, None, pattern.clone())
+        }
+        _ => {
+            let (vol_args, level_note) = explorer_level(&ctx, &a.vol)?;
+            if let Some(n) = &level_note {
+                eprintln!("voxmix: {n}");
+                message = Some(match message {
+                    Some(m) => format!("{m}; {n}"),
+                    None => n.clone(),
+                });
+            }
+            let (m, h, n, j, f) = explore_scene(&ctx, &vol_args, &a.axes, given, a.k, bins)?;
+            (m, h, n, j, f, vol_args.volume.clone())
+        }
+    };
     let extent = job.scene.extent;
-    let mut explorer = Explorer::new(&fitted_model, hist, norm, vol_args.volume.clone(), extent);
+    let mut explorer = Explorer::new(&fitted_model, hist, norm, volume_path, extent);
+    if let Some(sv) = series_view {
+        explorer.history.step = sv.current;
+        explorer.series = Some(sv);
+    }
     explorer.session_path = a.session.clone();
     explorer.status.device = ctx.info().name.clone();
     explorer.message = message;
@@ -1149,8 +1413,9 @@ pub(crate) fn run(cli: &Global, a: &ViewArgs) -> Result<()> {
         }
     }
     let name = a
-        .vol
-        .volume
+        .series
+        .as_ref()
+        .unwrap_or(&a.vol.volume)
         .file_name()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_default();
@@ -1201,6 +1466,7 @@ pub(crate) fn run(cli: &Global, a: &ViewArgs) -> Result<()> {
         stable_layout: 0,
         fit_source,
         pending_fit: None,
+        series: series_data,
     };
     event_loop.set_control_flow(ControlFlow::Wait);
     let run = event_loop.run_app(&mut app);
@@ -1215,6 +1481,7 @@ pub(crate) fn run(cli: &Global, a: &ViewArgs) -> Result<()> {
         .map(|a| a.generate_report().allocations.len())
         .unwrap_or(usize::MAX);
     drop(app.job.take());
+    drop(app.series.take());
     if let Some(t) = app.trace.as_mut() {
         use std::io::Write as _;
         let _ = t.flush();

@@ -17,6 +17,12 @@ pub struct History {
     model: Model,
     done: Vec<(Edit, Undo)>,
     undone: Vec<Edit>,
+    /// Time series: the step (position in the series' models) whose document this is.
+    pub step: usize,
+    /// Time series: the edited model (step, model) this history's base was propagated from,
+    /// while it has no edits of its own (a further step change propagates from there again
+    /// instead of chaining propagations).
+    pub origin: Option<(usize, Model)>,
 }
 
 impl History {
@@ -28,6 +34,8 @@ impl History {
             base,
             done: Vec::new(),
             undone: Vec::new(),
+            step: 0,
+            origin: None,
         }
     }
 
@@ -184,6 +192,14 @@ impl Refits {
         };
         self.before.push(std::mem::replace(current, next));
         true
+    }
+
+    /// Replaces `current` by a new history starting at `base` without keeping the old one
+    /// (a time-series step change from a history without edits: the old one is a function of
+    /// what it was propagated from).
+    pub fn replace_unrecorded(&mut self, current: &mut History, base: &Model) {
+        *current = History::new(base);
+        self.undone.clear();
     }
 
     /// Forgets the undone refits (after a new edit).

@@ -13,6 +13,11 @@
 //!  "step": 0}
 //! ```
 //!
+//! A time-series session (`voxmix view --series GLOB --models DIR`) has the series pattern as
+//! `volume`, the shown step's document in `fitted`/`edits`/`model`, that step's number in
+//! `step`, and `"series": {"models": DIR, "transfer": "coherent" | "direct", "steps": [ … ]}`
+//! (docs/series.md#the-explorer).
+//!
 //! `model` must equal `edits` applied to `fitted` (checked on load to 1e-12 relative, so a
 //! hand-edited or truncated file is reported instead of silently diverging); both models are
 //! validated as model files. `volume` is stored as given on the command line (relative paths
@@ -141,9 +146,25 @@ pub struct Session {
     pub camera: Camera,
     /// Render settings.
     pub render: ViewRender,
-    /// Current time step (time series).
+    /// Current time step (time series): the series step number whose document `fitted`,
+    /// `edits` and `model` are.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub step: Option<usize>,
+    /// A time-series session (`voxmix view --series`): `volume` is the series' pattern.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub series: Option<SessionSeries>,
+}
+
+/// What a time-series session records besides the shown step's document.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SessionSeries {
+    /// The models folder `voxmix series fit` wrote.
+    pub models: PathBuf,
+    /// How edits travel between steps.
+    pub transfer: crate::explore::propagate::Transfer,
+    /// The series steps that have models.
+    pub steps: Vec<usize>,
 }
 
 /// Why a session cannot be read or written; one line naming the file, field and remedy.
@@ -332,6 +353,7 @@ mod tests {
             camera: Camera::default_for_box([10.0, 10.0, 10.0], 64, 48),
             render: ViewRender::default(),
             step: None,
+            series: None,
         }
     }
 

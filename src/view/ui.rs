@@ -7,7 +7,8 @@
 //! Keys (also in the F1 overlay): Ctrl+S save, Ctrl+O open a session, Ctrl+Z undo, Ctrl+Shift+Z / Ctrl+Y redo,
 //! Delete remove, arrows nudge (Shift ×5, Alt ×0.2), Tab next ETF, Esc deselect, V toggle
 //! visibility, D duplicate, B subdivide, H hide the background, F fit K anew, A add N
-//! components, R reset camera, X/Y/Z views along the axes, F1 help, Ctrl+Q quit.
+//! components, R reset camera, X/Y/Z views along the axes, `,` `.` Space previous / next step
+//! and play (time series), F1 help, Ctrl+Q quit.
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -20,12 +21,17 @@ use super::drag::{drag_edit, duplicate_edit, insert_edit, nudge_edit};
 use super::geometry::{handles, hit_test, screen_ellipse, HistFrame, Part};
 use super::history::{History, Refits};
 use super::script::Layout;
-use super::session::{IntegrationMode, Session, ViewRender, SESSION_FORMAT, SESSION_VERSION};
+use super::session::{
+    IntegrationMode, Session, SessionSeries, ViewRender, SESSION_FORMAT, SESSION_VERSION,
+};
 use crate::explore::component_name;
 use crate::explore::edits::Edit;
 use crate::features::{Histogram2D, Normalization};
 use crate::gmm::model::{default_color, Model};
 use crate::render::camera::Camera;
+
+mod series;
+pub use series::{SeriesView, StepRequest, DEFAULT_RATE};
 
 /// How long after a wheel notch the view still counts as interacting.
 const WHEEL_HOLD: Duration = Duration::from_millis(250);
@@ -140,6 +146,8 @@ pub struct Explorer {
     /// The last measured visibility: the model it was rendered from and one share per
     /// component (image-mean opacity contributed by that ETF).
     pub visibility: Option<(Model, Vec<f64>)>,
+    /// A time series (`voxmix view --series`): its steps, models and player.
+    pub series: Option<SeriesView>,
     hover_since: Option<(usize, Instant)>,
     highlighted: Option<Model>,
     gesture: Option<Gesture>,
@@ -223,6 +231,7 @@ impl Explorer {
             highlight: false,
             measure_visibility: false,
             visibility: None,
+            series: None,
             hover_since: None,
             highlighted: None,
             gesture: None,
@@ -241,7 +250,22 @@ impl Explorer {
         self.history = History::from_edits(&s.fitted, &s.edits).map_err(|e| e.to_string())?;
         self.camera = s.camera.clone();
         self.render = s.render.clone();
+        self.restore_series(s);
         Ok(())
+    }
+
+    /// A series session's step (as a position of this window's series) and transfer rule;
+    /// the window loop loads that step's data.
+    fn restore_series(&mut self, s: &Session) {
+        let Some(sv) = self.series.as_mut() else {
+            return;
+        };
+        if let Some(ss) = &s.series {
+            sv.transfer = ss.transfer;
+        }
+        let pos = s.step.and_then(|t| sv.position_of(t)).unwrap_or(sv.current);
+        self.history.step = pos;
+        self.follow_history_step();
     }
 
     /// Opens the session at `path` in this window (Ctrl+O): it must be of this window's
@@ -274,6 +298,7 @@ impl Explorer {
         self.refits = Refits::default();
         self.camera = s.camera.clone();
         self.render = s.render.clone();
+        self.restore_series(&s);
         self.session_path = Some(path.to_path_buf());
         self.after_refit_step();
         self.status.work = format!("opened {}", path.display());
@@ -291,7 +316,12 @@ impl Explorer {
             model: self.history.model().clone(),
             camera: self.camera.clone(),
             render: self.render.clone(),
-            step: None,
+            step: self.series.as_ref().map(|_| self.history.step),
+            series: self.series.as_ref().map(|sv| SessionSeries {
+                models: sv.models_dir.clone(),
+                transfer: sv.transfer,
+                steps: sv.steps.clone(),
+            }),
         }
     }
 
@@ -399,8 +429,10 @@ impl Explorer {
         self.clamp_selection();
     }
 
-    /// After undo or redo crossed a refit: the other model's components.
+    /// After undo or redo crossed a refit (or a step change of a series): the other model's
+    /// components, and its step's data.
     fn after_refit_step(&mut self) {
+        self.follow_history_step();
         self.selected = None;
         self.highlighted = None;
         self.hover_since = None;
@@ -461,6 +493,9 @@ impl Explorer {
         self.keys(ui, &mut out);
         egui::Panel::top("voxmix-toolbar").show(ui, |ui| self.toolbar(ui, &mut out));
         egui::Panel::bottom("voxmix-status").show(ui, |ui| self.status_line(ui, view));
+        if self.series.is_some() {
+            egui::Panel::bottom("voxmix-time").show(ui, |ui| self.time_panel(ui));
+        }
         let mut hframe = None;
         egui::Panel::right("voxmix-side")
             .default_size(440.0)
@@ -613,6 +648,7 @@ impl Explorer {
             self.selected = None;
             self.show_help = false;
         }
+        self.series_keys(ui);
         if pressed(Key::Tab) {
             let k = self.history.model().components.len();
             if k > 0 {
@@ -1311,6 +1347,10 @@ pub const HELP: &[(&str, &str)] = &[
     (
         "R / X Y Z",
         "reset camera / view along an axis (Shift: opposite)",
+    ),
+    (
+        ", / . / Space",
+        "time series: previous / next step, play or pause",
     ),
     ("F1", "this help"),
     ("Ctrl+Q", "quit"),

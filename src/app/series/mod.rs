@@ -1,7 +1,7 @@
 //! `voxmix series fit | render | score`: time-varying volumes (`docs/series.md`).
 
 mod fit;
-mod render;
+pub(crate) mod render;
 mod score;
 
 use anyhow::Result;
