@@ -70,9 +70,16 @@ layout(std430, binding = 4) readonly buffer FrameBlock {
 
 // Texture coordinates of a world point (the image's extent maps onto [0, 1]³).
 vec3 g_inv_img;
+// The ray in texture coordinates, tex_o + t·tex_d, and the frame values the march reads at
+// every step, in registers: llvmpipe would otherwise load them from the frame buffer at
+// every use.
+vec3 g_tex_o, g_tex_d;
+vec3 g_dims;
+vec3 g_grid;
+float g_edge;
 float g_valid;  // MASKED: the valid-corner weight of the last sample
-vec2 sample_features(vec3 p) {
-    vec4 s = textureLod(features, (p - frame.image_origin.xyz) * g_inv_img, 0.0);
+vec2 sample_features(float t) {
+    vec4 s = textureLod(features, g_tex_o + t * g_tex_d, 0.0);
     if (!MASKED) return s.xy;
     g_valid = s.z;
     return s.z > 0.0 ? s.xy / s.z : vec2(0.0);
@@ -88,14 +95,15 @@ float hash(uvec2 p, float seed) {
 // which the ray ov + t·dv leaves it (inv_dv = 1/dv, 0 components mapped to a huge value).
 // Float arithmetic only: the brick edge is a power of two, so v / edge is exact.
 uint brick_at(vec3 v, vec3 ov, vec3 inv_dv, bvec3 pos, out float t_exit) {
-    float edge = float(frame.grid.w);
-    vec3 b = floor(clamp(floor(v), vec3(0.0), frame.dims.xyz - 1.0) / edge);
+    float edge = g_edge;
+    vec3 b = floor(clamp(floor(v), vec3(0.0), g_dims - 1.0) / edge);
     vec3 lo = b * edge;
-    vec3 hi = min(lo + edge, frame.dims.xyz);
+    vec3 hi = min(lo + edge, g_dims);
     vec3 tf = (mix(lo, hi, pos) - ov) * inv_dv;
     t_exit = min(min(tf.x, tf.y), tf.z);
     uvec3 u = uvec3(b);
-    return u.x + frame.grid.x * (u.y + frame.grid.y * u.z);
+    uvec3 g = uvec3(g_grid);
+    return u.x + g.x * (u.y + g.y * u.z);
 }
 
 // The first point at or after x of the step grid t0, t1, t1 + dt, t1 + 2·dt, …
@@ -136,6 +144,12 @@ void main() {
     if (span.x < span.y) {
         if (COUNTERS) counters.w = 0.0;
         g_inv_img = 1.0 / frame.image_extent.xyz;
+        g_tex_o = (o - frame.image_origin.xyz) * g_inv_img;
+        g_tex_d = dir * g_inv_img;
+        g_dims = frame.dims.xyz;
+        g_grid = vec3(frame.grid.xyz);
+        g_edge = float(frame.grid.w);
+        float t_min = frame.march.y;              // early termination below this T
         float unit = frame.box.w;
         float dt = frame.march.x * unit;          // world length of one step
         float t_end = span.y;
@@ -206,7 +220,7 @@ void main() {
             bool culled = last || (CULL && mask == 0u) || flat_here;
             if (open_seg || !culled) {
                 // sample
-                vec2 xb = sample_features(o + t * dir);
+                vec2 xb = sample_features(t);
                 vec2 zb[NUM_ETF > 0u ? NUM_ETF : 1u];
                 if (MODE == VX_RAYCAST_MODE_ANALYTIC) {
                     for (uint j = 0u; j < NUM_ETF; ++j) zb[j] = etf_whiten(E[j], xb);
@@ -245,7 +259,7 @@ void main() {
                         T *= exp(-depth);
                     }
                     // terminate
-                    if (T < frame.march.y) {
+                    if (T < t_min) {
                         if (COUNTERS) counters.w = 1.0;
                         break;
                     }
@@ -282,7 +296,7 @@ void main() {
                     color += T * etf_segment_emission(depth, flat_rec.rgb * d);
                     T *= exp(-depth);
                 }
-                if (T < frame.march.y) {
+                if (T < t_min) {
                     if (COUNTERS) counters.w = 1.0;
                     break;
                 }

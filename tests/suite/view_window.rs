@@ -810,3 +810,148 @@ fn ctrl_o_opens_a_session_and_ctrl_s_saves_to_it() {
     assert!(delta[0] > 0.0 && delta[1] == 0.0, "{delta:?}");
     assert!(!missing.exists());
 }
+
+/// A time series in the window: step to t = 1 (`.`), nudge c1 there, save; reopen that
+/// session, step to t = 2 and save again. The step-1 session holds step 1's suggestive model
+/// with the edit; the step-2 session's model is that edit propagated coherently from step 1,
+/// exactly as `voxmix series render --edits … --at 1 --write-models` propagates it; and the
+/// window's 3D view equals `voxmix render --session` of the step-2 session within 2/255.
+#[test]
+fn a_series_steps_and_carries_an_edit_to_the_next_step() {
+    let _one_window = serial();
+    let x = Xvfb::start();
+    let d = tempfile::tempdir().expect("tempdir");
+    let p = d.path();
+    let run = |cmd: &mut Command| {
+        let out = cmd.output().expect("run");
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    };
+    run(Command::new(env!("CARGO_BIN_EXE_voxmix-make-shells"))
+        .args(["--size", "24", "--steps", "3", "--seed", "3", "-o"])
+        .arg(p.join("shells")));
+    let pattern = p.join("shells/shells_t*.nrrd");
+    run(voxmix()
+        .args(["--device", "cpu", "series", "fit"])
+        .arg(&pattern)
+        .args(["-k", "4", "--bins", "64", "-o"])
+        .arg(p.join("models")));
+    let window = |session: &Path, script: &str, shot: &Path| -> String {
+        let sp = p.join("script.json");
+        std::fs::write(&sp, script).expect("write script");
+        let out = voxmix()
+            .env("DISPLAY", &x.display)
+            .env_remove("WAYLAND_DISPLAY")
+            .args(["--validation", "view", "--window", "900x560", "--series"])
+            .arg(&pattern)
+            .arg("--models")
+            .arg(p.join("models"))
+            .arg("--session")
+            .arg(session)
+            .arg("--script")
+            .arg(&sp)
+            .arg("--screenshot")
+            .arg(shot)
+            .output()
+            .expect("run view");
+        let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+        assert!(
+            out.status.success(),
+            "view failed: {}\n{stdout}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(stdout.contains(CLEAN), "{stdout}");
+        stdout
+    };
+    // Run 1: step 0 → 1, select c1 (Tab Tab), nudge it right, save at step 1.
+    let s1 = p.join("s1.json");
+    window(
+        &s1,
+        r#"{"format": "voxmix-script", "version": 1, "events": [
+          {"kind": "key", "at_ms": 300, "key": "Period"},
+          {"kind": "key", "at_ms": 1200, "key": "Tab"},
+          {"kind": "key", "at_ms": 1400, "key": "Tab"},
+          {"kind": "key", "at_ms": 1600, "key": "ArrowRight"},
+          {"kind": "key", "at_ms": 2000, "key": "S", "ctrl": true},
+          {"kind": "key", "at_ms": 2200, "key": "Escape"}
+        ]}"#,
+        &p.join("shot1.png"),
+    );
+    let a = Session::load(&s1).expect("step-1 session saved by Ctrl+S");
+    assert_eq!(a.step, Some(1));
+    let ss = a.series.as_ref().expect("a series session");
+    assert_eq!(ss.steps, vec![0, 1, 2]);
+    let step1 = Model::load(&p.join("models/step_001.json")).expect("step 1 model");
+    assert_same_mixture(&a.fitted, &step1, 1e-15, "the step-1 session's fitted model");
+    let [Edit::Translate { component, delta }] = a.edits.edits.as_slice() else {
+        panic!("expected one translate, got {:?}", a.edits.edits)
+    };
+    assert_eq!(component, "c1");
+    assert!(delta[0] > 0.0 && delta[1] == 0.0, "one bin right: {delta:?}");
+    // Run 2: reopen at step 1 with its edit, step to 2, save there.
+    let s2 = p.join("s2.json");
+    std::fs::copy(&s1, &s2).expect("copy session");
+    let shot = p.join("shot2.png");
+    let stdout = window(
+        &s2,
+        r#"{"format": "voxmix-script", "version": 1, "events": [
+          {"kind": "key", "at_ms": 300, "key": "Period"},
+          {"kind": "key", "at_ms": 1500, "key": "S", "ctrl": true},
+          {"kind": "key", "at_ms": 1700, "key": "Escape"}
+        ]}"#,
+        &shot,
+    );
+    let b = Session::load(&s2).expect("step-2 session");
+    assert_eq!(b.step, Some(2));
+    // The same edit propagated by the command line.
+    let edits = p.join("e.json");
+    EditList::new(a.edits.edits.clone())
+        .save(&edits)
+        .expect("write edits");
+    run(voxmix()
+        .args(["series", "render"])
+        .arg(&pattern)
+        .arg("--models")
+        .arg(p.join("models"))
+        .arg("--edits")
+        .arg(&edits)
+        .args(["--at", "1", "--width", "16", "--height", "12", "--write-models", "-o"])
+        .arg(p.join("cli")));
+    let cli2 = Model::load(&p.join("cli/models/step_002.json")).expect("propagated model");
+    assert_same_mixture(&b.model, &cli2, 1e-12, "step 2 propagated in the window");
+    let step2 = Model::load(&p.join("models/step_002.json")).expect("step 2 model");
+    let i = voxmix::explore::find_component(&b.model, "c1").expect("c1");
+    assert_ne!(
+        b.model.components[i].mean, step2.components[i].mean,
+        "the edit reached step 2"
+    );
+    // The window's 3D view is the headless render of the step-2 session.
+    let reference = p.join("ref.png");
+    run(voxmix()
+        .args(["--validation", "render", "--session"])
+        .arg(&s2)
+        .arg("-o")
+        .arg(&reference));
+    let img = image::open(&shot).expect("screenshot").to_rgb8();
+    let r = image::open(&reference).expect("reference").to_rgb8();
+    let view_min = numbers_after(&stdout, "view at");
+    let (x0, y0) = (view_min[0] as u32, view_min[1] as u32);
+    let mut worst = 0u8;
+    let mut lit = 0usize;
+    for y in 0..r.height() {
+        for xx in 0..r.width() {
+            let a = img.get_pixel(x0 + xx, y0 + y).0;
+            let b = r.get_pixel(xx, y).0;
+            for k in 0..3 {
+                worst = worst.max(a[k].abs_diff(b[k]));
+            }
+            lit += usize::from(b.iter().any(|&v| v > 8));
+        }
+    }
+    assert!(worst <= 2, "largest 3D-view difference {worst}/255");
+    assert!(lit > 500, "the rendering shows the volume ({lit} lit pixels)");
+}
