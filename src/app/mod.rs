@@ -61,14 +61,23 @@ pub enum Command {
 
 /// Runs the command line; returns the process exit code.
 pub(crate) fn main() -> i32 {
-    // `voxmix render --session S.json` takes the volume from the session.
-    let cmd = <Cli as clap::CommandFactory>::command().mut_subcommand("render", |c| {
-        c.mut_arg("volume", |a| {
-            a.required(false)
-                .required_unless_present("session")
-                .default_value("-")
+    // `voxmix render --session S.json` takes the volume from the session, `voxmix view
+    // --series GLOB` its steps from the pattern.
+    let cmd = <Cli as clap::CommandFactory>::command()
+        .mut_subcommand("render", |c| {
+            c.mut_arg("volume", |a| {
+                a.required(false)
+                    .required_unless_present("session")
+                    .default_value("-")
+            })
         })
-    });
+        .mut_subcommand("view", |c| {
+            c.mut_arg("volume", |a| {
+                a.required(false)
+                    .required_unless_present("series")
+                    .default_value("-")
+            })
+        });
     let cli = match <Cli as clap::FromArgMatches>::from_arg_matches(&cmd.get_matches()) {
         Ok(c) => c,
         Err(e) => e.exit(),

@@ -886,12 +886,20 @@ fn a_series_steps_and_carries_an_edit_to_the_next_step() {
     let ss = a.series.as_ref().expect("a series session");
     assert_eq!(ss.steps, vec![0, 1, 2]);
     let step1 = Model::load(&p.join("models/step_001.json")).expect("step 1 model");
-    assert_same_mixture(&a.fitted, &step1, 1e-15, "the step-1 session's fitted model");
+    assert_same_mixture(
+        &a.fitted,
+        &step1,
+        1e-15,
+        "the step-1 session's fitted model",
+    );
     let [Edit::Translate { component, delta }] = a.edits.edits.as_slice() else {
         panic!("expected one translate, got {:?}", a.edits.edits)
     };
     assert_eq!(component, "c1");
-    assert!(delta[0] > 0.0 && delta[1] == 0.0, "one bin right: {delta:?}");
+    assert!(
+        delta[0] > 0.0 && delta[1] == 0.0,
+        "one bin right: {delta:?}"
+    );
     // Run 2: reopen at step 1 with its edit, step to 2, save there.
     let s2 = p.join("s2.json");
     std::fs::copy(&s1, &s2).expect("copy session");
@@ -919,7 +927,16 @@ fn a_series_steps_and_carries_an_edit_to_the_next_step() {
         .arg(p.join("models"))
         .arg("--edits")
         .arg(&edits)
-        .args(["--at", "1", "--width", "16", "--height", "12", "--write-models", "-o"])
+        .args([
+            "--at",
+            "1",
+            "--width",
+            "16",
+            "--height",
+            "12",
+            "--write-models",
+            "-o",
+        ])
         .arg(p.join("cli")));
     let cli2 = Model::load(&p.join("cli/models/step_002.json")).expect("propagated model");
     assert_same_mixture(&b.model, &cli2, 1e-12, "step 2 propagated in the window");
@@ -953,5 +970,8 @@ fn a_series_steps_and_carries_an_edit_to_the_next_step() {
         }
     }
     assert!(worst <= 2, "largest 3D-view difference {worst}/255");
-    assert!(lit > 500, "the rendering shows the volume ({lit} lit pixels)");
+    assert!(
+        lit > 500,
+        "the rendering shows the volume ({lit} lit pixels)"
+    );
 }
