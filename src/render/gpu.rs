@@ -406,10 +406,10 @@ pub fn brick_records(
     eps: f64,
     flat: Option<FlatBudget>,
 ) -> (Vec<u32>, Vec<[f32; 4]>) {
-    let prepared: Vec<([f64; 2], [f64; 3], f64, [f64; 3])> = etfs
+    let prepared: Vec<(&Etf, [f64; 3])> = etfs
         .iter()
         .filter(|e| e.visible)
-        .map(|e| (e.mean, e.precision(), e.opacity, e.color))
+        .map(|e| (e, e.precision()))
         .collect();
     let n = prepared.len().max(1) as f64;
     let share = eps / n;
@@ -421,16 +421,17 @@ pub fn brick_records(
         let mut mask = 0u32;
         let mut spread = 0.0f64;
         let mut rec = [0.0f64; 4];
-        for (j, (m, p, a, c)) in prepared.iter().enumerate() {
-            if !(*a > 0.0) {
+        for (j, (e, p)) in prepared.iter().enumerate() {
+            let (m, p, a, c) = (e.mean, *p, e.opacity, &e.color);
+            if a.is_nan() || a <= 0.0 {
                 continue;
             }
-            let top = a * (-0.5 * quad_form_min_over_box(*m, *p, lo, hi)).exp();
+            let top = a * (-0.5 * quad_form_min_over_box(m, p, lo, hi)).exp();
             if top >= share {
                 mask |= if j < 32 { 1 << j } else { u32::MAX };
             }
             if flat.is_some() {
-                let bottom = a * (-0.5 * quad_form_max_over_box(*m, *p, lo, hi)).exp();
+                let bottom = a * (-0.5 * quad_form_max_over_box(m, p, lo, hi)).exp();
                 spread += top - bottom;
                 let mid = 0.5 * (top + bottom);
                 for (r, ci) in rec.iter_mut().zip(c) {
