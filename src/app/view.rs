@@ -136,9 +136,26 @@ fn series_step_scene<'c>(
     bins: [usize; 2],
 ) -> Result<(RenderJob<'c>, voxmix::features::Histogram2D)> {
     let vol = series.load(step)?;
+    let (job, hist, _) = value_gradient_scene(ctx, &vol, norm, bins)?;
+    Ok((job, hist))
+}
+
+/// A value × gradient volume as the explorer shows it, in the normalization `norm` (vmin,
+/// vmax, gmax): the render job, the histogram of `bins` and the normalization it is drawn in.
+/// The per-voxel features are not kept (the window does not need them).
+fn value_gradient_scene<'c>(
+    ctx: &'c Context,
+    vol: &voxmix::volume::Volume,
+    norm: (f64, f64, f64),
+    bins: [usize; 2],
+) -> Result<(
+    RenderJob<'c>,
+    voxmix::features::Histogram2D,
+    voxmix::features::Normalization,
+)> {
     let mut prep = fitting::prepare(
         Some(ctx),
-        &vol,
+        vol,
         &PrepareOptions {
             bins,
             image: None,
@@ -147,9 +164,10 @@ fn series_step_scene<'c>(
         },
     )?;
     let hist = std::mem::replace(&mut prep.hist, voxmix::features::Histogram2D::new([1, 1]));
+    let n = prep.norm;
     drop(prep);
-    let job = RenderJob::new(ctx, &vol, Format::Rg16Unorm, Some(norm))?;
-    Ok((job, hist))
+    let job = RenderJob::new(ctx, vol, Format::Rg16Unorm, Some(norm))?;
+    Ok((job, hist, n))
 }
 
 fn parse_size(s: &str) -> Result<[u32; 2]> {
@@ -1177,27 +1195,12 @@ pub(crate) fn explore_scene<'c>(
                     [&names[0], &names[1]],
                 )?,
             };
-            let fs = model.feature_space.clone();
-            let mut prep = fitting::prepare(
-                Some(ctx),
-                &vol,
-                &PrepareOptions {
-                    bins,
-                    image: None,
-                    value_range: Some((fs.value_range[0], fs.value_range[1])),
-                    gradient_max: Some(fs.gradient_max),
-                },
-            )?;
-            let hist =
-                std::mem::replace(&mut prep.hist, voxmix::features::Histogram2D::new([1, 1]));
-            let norm = prep.norm;
-            // The per-voxel features are not needed in the window; free them before it opens.
-            drop(prep);
-            let job = RenderJob::new(
+            let fs = &model.feature_space;
+            let (job, hist, norm) = value_gradient_scene(
                 ctx,
                 &vol,
-                Format::Rg16Unorm,
-                Some((fs.value_range[0], fs.value_range[1], fs.gradient_max)),
+                (fs.value_range[0], fs.value_range[1], fs.gradient_max),
+                bins,
             )?;
             let axes = [names[0].clone(), names[1].clone()];
             (model, hist, norm, job, Some(FitSource { vol, axes }))

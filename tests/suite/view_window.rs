@@ -254,12 +254,18 @@ fn scripted_drag_saves_a_session_that_replays_and_renders_identically() {
         String::from_utf8_lossy(&out.stderr)
     );
     let r = image::open(&reference).expect("reference").to_rgb8();
-    let view_min = numbers_after(&stdout, "view at");
     assert_eq!(
         [r.width(), r.height()],
         [s.camera.width, s.camera.height],
         "the session's camera is the view's size"
     );
+    assert_view_is(&img, &r, &stdout, 1000);
+}
+
+/// The screenshot's 3D view (placed where the window's stdout says) equals `reference`
+/// within 2/255, and the reference shows the volume (more than `min_lit` lit pixels).
+fn assert_view_is(img: &image::RgbImage, r: &image::RgbImage, stdout: &str, min_lit: usize) {
+    let view_min = numbers_after(stdout, "view at");
     let (x0, y0) = (view_min[0] as u32, view_min[1] as u32);
     let mut worst = 0u8;
     let mut lit = 0usize;
@@ -275,7 +281,7 @@ fn scripted_drag_saves_a_session_that_replays_and_renders_identically() {
     }
     assert!(worst <= 2, "largest 3D-view difference {worst}/255");
     assert!(
-        lit > 1000,
+        lit > min_lit,
         "the rendering shows the volume ({lit} lit pixels)"
     );
 }
@@ -955,23 +961,5 @@ fn a_series_steps_and_carries_an_edit_to_the_next_step() {
         .arg(&reference));
     let img = image::open(&shot).expect("screenshot").to_rgb8();
     let r = image::open(&reference).expect("reference").to_rgb8();
-    let view_min = numbers_after(&stdout, "view at");
-    let (x0, y0) = (view_min[0] as u32, view_min[1] as u32);
-    let mut worst = 0u8;
-    let mut lit = 0usize;
-    for y in 0..r.height() {
-        for xx in 0..r.width() {
-            let a = img.get_pixel(x0 + xx, y0 + y).0;
-            let b = r.get_pixel(xx, y).0;
-            for k in 0..3 {
-                worst = worst.max(a[k].abs_diff(b[k]));
-            }
-            lit += usize::from(b.iter().any(|&v| v > 8));
-        }
-    }
-    assert!(worst <= 2, "largest 3D-view difference {worst}/255");
-    assert!(
-        lit > 500,
-        "the rendering shows the volume ({lit} lit pixels)"
-    );
+    assert_view_is(&img, &r, &stdout, 500);
 }

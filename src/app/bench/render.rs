@@ -436,21 +436,9 @@ pub(crate) fn run(cli: &Global, a: &BenchRenderArgs) -> Result<()> {
                     [("analytic, no constant bricks", ms_plain), ("analytic", ms)]
                 {
                     rows.push(RenderRow {
-                        table: "peer".into(),
                         scene: scene.clone(),
-                        volume: name.clone(),
-                        dims: vol.dims,
-                        width: w,
-                        height: h,
                         integration: integration.into(),
-                        step: 1.0,
-                        etfs: ne,
-                        renderer: "voxmix".into(),
-                        device: device.clone(),
-                        ms_per_frame: ms,
-                        fps: 1e3 / ms,
-                        rmse: None,
-                        max_err: None,
+                        ..frame_row("peer", name.clone(), vol.dims, w, h, ne, &device, ms)
                     });
                 }
                 if a.vtk {

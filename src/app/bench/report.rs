@@ -132,24 +132,39 @@ pub(super) fn write_em_outputs(rows: &[EmRow], dir: &Path, device: &str) -> Resu
     Ok(())
 }
 
-/// The accuracy comparison of the error table: analytic at step d against numeric at
-/// d/4 (RMSE), and analytic's cost at d against numeric's at d.
-fn t2_summary(rows: &[RenderRow]) -> String {
-    let find = |v: &str, sc: &str, m: &str, step: f64| {
-        rows.iter().find(|r| {
-            r.table == "error_vs_time"
-                && r.volume == v
-                && r.scene == sc
-                && r.integration == m
-                && (r.step - step).abs() < 1e-9
-        })
-    };
+/// The error study's row of (volume, scene, integration, step).
+fn error_row<'r>(
+    rows: &'r [RenderRow],
+    v: &str,
+    sc: &str,
+    m: &str,
+    step: f64,
+) -> Option<&'r RenderRow> {
+    rows.iter().find(|r| {
+        r.table == "error_vs_time"
+            && r.volume == v
+            && r.scene == sc
+            && r.integration == m
+            && (r.step - step).abs() < 1e-9
+    })
+}
+
+/// The (volume, scene) pairs of the error study, in table order.
+fn error_scenes(rows: &[RenderRow]) -> Vec<(String, String)> {
     let mut keys: Vec<(String, String)> = rows
         .iter()
         .filter(|r| r.table == "error_vs_time")
         .map(|r| (r.volume.clone(), r.scene.clone()))
         .collect();
     keys.dedup();
+    keys
+}
+
+/// The accuracy comparison of the error table: analytic at step d against numeric at
+/// d/4 (RMSE), and analytic's cost at d against numeric's at d.
+fn t2_summary(rows: &[RenderRow]) -> String {
+    let find = |v: &str, sc: &str, m: &str, step: f64| error_row(rows, v, sc, m, step);
+    let keys = error_scenes(rows);
     let mut out = String::from("## accuracy target: analytic at d vs numeric at d/4\n\nMet when RMSE(analytic, d) < RMSE(numeric, d/4) (accuracy) and ms(analytic, d) ≤ 1.5 × ms(numeric, d) (cost). Also: RMSE of numeric at the same step d.\n\n| volume | scene | d | RMSE analytic d | RMSE numeric d | RMSE numeric d/4 | ms analytic d / ms numeric d | accuracy | cost | met |\n|---|---|---|---|---|---|---|---|---|---|\n");
     for (v, sc) in &keys {
         for d in [2.0, 1.0, 0.5] {
@@ -179,21 +194,8 @@ fn t2_summary(rows: &[RenderRow]) -> String {
 /// The paper's Fig. 3 claim in the issue's form: analytic at step d against numeric at d/2,
 /// lower RMSE at no more cost.
 fn half_step_summary(rows: &[RenderRow]) -> String {
-    let find = |v: &str, sc: &str, m: &str, step: f64| {
-        rows.iter().find(|r| {
-            r.table == "error_vs_time"
-                && r.volume == v
-                && r.scene == sc
-                && r.integration == m
-                && (r.step - step).abs() < 1e-9
-        })
-    };
-    let mut keys: Vec<(String, String)> = rows
-        .iter()
-        .filter(|r| r.table == "error_vs_time")
-        .map(|r| (r.volume.clone(), r.scene.clone()))
-        .collect();
-    keys.dedup();
+    let find = |v: &str, sc: &str, m: &str, step: f64| error_row(rows, v, sc, m, step);
+    let keys = error_scenes(rows);
     let mut out = String::from("## Fig. 3 target: analytic at d vs numeric at d/2
 
 Met when RMSE(analytic, d) < RMSE(numeric, d/2) and ms(analytic, d) ≤ ms(numeric, d/2) (same run, skipping and termination off).
