@@ -123,14 +123,21 @@ fn fit_model(dir: &Path) -> PathBuf {
     model
 }
 
-/// Runs `voxmix --validation view …` on `display` and returns stdout.
+/// Runs `voxmix --validation view HEAD …` on `display` and returns stdout.
 fn view(display: &str, args: &[&std::ffi::OsStr]) -> String {
+    let mut all: Vec<&std::ffi::OsStr> = vec![HEAD.as_ref()];
+    all.extend_from_slice(args);
+    view_args(display, &all)
+}
+
+/// Runs `voxmix --validation view --window 900x560 ARGS` on `display`, asserts a clean exit
+/// (success, no validation message, no leak) and returns stdout.
+fn view_args(display: &str, args: &[&std::ffi::OsStr]) -> String {
     let out = voxmix()
         .env("DISPLAY", display)
         .env_remove("WAYLAND_DISPLAY")
         .arg("--validation")
         .arg("view")
-        .arg(HEAD)
         .args(["--window", "900x560"])
         .args(args)
         .output()
@@ -849,29 +856,22 @@ fn a_series_steps_and_carries_an_edit_to_the_next_step() {
     let window = |session: &Path, script: &str, shot: &Path| -> String {
         let sp = p.join("script.json");
         std::fs::write(&sp, script).expect("write script");
-        let out = voxmix()
-            .env("DISPLAY", &x.display)
-            .env_remove("WAYLAND_DISPLAY")
-            .args(["--validation", "view", "--window", "900x560", "--series"])
-            .arg(&pattern)
-            .arg("--models")
-            .arg(p.join("models"))
-            .arg("--session")
-            .arg(session)
-            .arg("--script")
-            .arg(&sp)
-            .arg("--screenshot")
-            .arg(shot)
-            .output()
-            .expect("run view");
-        let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
-        assert!(
-            out.status.success(),
-            "view failed: {}\n{stdout}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        assert!(stdout.contains(CLEAN), "{stdout}");
-        stdout
+        let models = p.join("models");
+        view_args(
+            &x.display,
+            &[
+                "--series".as_ref(),
+                pattern.as_os_str(),
+                "--models".as_ref(),
+                models.as_os_str(),
+                "--session".as_ref(),
+                session.as_os_str(),
+                "--script".as_ref(),
+                sp.as_os_str(),
+                "--screenshot".as_ref(),
+                shot.as_os_str(),
+            ],
+        )
     };
     // Run 1: step 0 → 1, select c1 (Tab Tab), nudge it right, save at step 1.
     let s1 = p.join("s1.json");
