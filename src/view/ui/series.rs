@@ -246,10 +246,10 @@ impl Explorer {
         })
     }
 
-    /// Advances the player when it is due and the last step has been loaded; wraps around at
-    /// the end.
+    /// Advances the player when it is due, the last step has been loaded and no gesture is
+    /// live (a drag keeps its step); wraps around at the end.
     pub fn advance_player(&mut self, now: Instant) {
-        if self.player_wait(now) != Some(Duration::ZERO) {
+        if self.player_wait(now) != Some(Duration::ZERO) || self.gesture.is_some() {
             return;
         }
         let Some(sv) = self.series.as_mut() else {
