@@ -919,15 +919,11 @@ impl App<'_> {
         self.explorer.fitting = false;
         let Some(src) = &self.fit_source else {
             self.explorer.status.work.clear();
-            self.explorer.message = Some(if self.series.is_some() {
-                "fitting from the window is off for a time series; refit the series with \
-                 `voxmix series fit` and open its models"
-                    .into()
-            } else {
+            self.explorer.message = Some(
                 "fitting from the window works in value (or derived quantity) × gradient spaces; \
                  fit a two-variable space with `voxmix fit` and open its model"
-                    .into()
-            });
+                    .into(),
+            );
             return;
         };
         let t = Instant::now();

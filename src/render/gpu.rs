@@ -366,6 +366,9 @@ pub struct FlatBudget {
     /// Per-unit-length budget: a brick is constant when Σ_j (τ_j,max − τ_j,min) over its
     /// feature box stays below it.
     pub eps: f64,
+    /// The per-unit-length budget of dropping ETFs that goes with it (the rest of the skip
+    /// budget).
+    pub drop_eps: f64,
     /// Only bricks whose value' range is empty (shading: the gradient the shading takes from
     /// value' is then exactly 0 in the brick, so the unshaded constant colour is exact).
     pub exact_value: bool,
@@ -392,20 +395,32 @@ pub fn quad_form_max_over_box(mean: [f64; 2], p: [f64; 3], lo: [f64; 2], hi: [f6
     best
 }
 
-/// Per-brick ETF masks (as [`brick_masks`]) and, with a [`FlatBudget`], constant-extinction
-/// records: a brick whose feature box keeps every visible ETF's extinction τ_j within
+/// A scene's constant-extinction bricks ([`brick_records`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ConstantBricks {
+    /// ETF masks for the dropping budget [`FlatBudget::drop_eps`], with
+    /// [`ids::RAYCAST_FLAT_BIT`] set on the constant bricks.
+    pub masks: Vec<u32>,
+    /// Per brick `[Σ_j τ̂_j c_j, Σ_j τ̂_j]`, or [`NOT_FLAT`].
+    pub records: Vec<[f32; 4]>,
+    /// How many bricks are constant.
+    pub count: usize,
+}
+
+/// Per-brick ETF masks for the dropping budget `eps` (as [`brick_masks`]) and, with a
+/// [`FlatBudget`], in the same pass over the bricks, the scene's constant-extinction bricks: a
+/// brick whose feature box keeps every visible ETF's extinction τ_j within
 /// [τ_j,min, τ_j,max] with Σ_j (τ_j,max − τ_j,min) ≤ `flat.eps` gets
 /// `[Σ_j τ̂_j c_j, Σ_j τ̂_j]` with τ̂_j the midpoint of each range; the ray caster then
 /// integrates the ray's chord through the brick as one segment of constant extinction and
-/// colour, with no feature fetch (module docs: the error bound); its mask also carries
-/// [`ids::RAYCAST_FLAT_BIT`] (only with fewer than 32 visible ETFs, so the bit is no ETF's).
-/// Other bricks get [`NOT_FLAT`].
+/// colour, with no feature fetch (module docs: the error bound). Only with fewer than 32
+/// visible ETFs (so [`ids::RAYCAST_FLAT_BIT`] is no ETF's bit).
 pub fn brick_records(
     bounds: &[[f32; 4]],
     etfs: &[Etf],
     eps: f64,
     flat: Option<FlatBudget>,
-) -> (Vec<u32>, Vec<[f32; 4]>) {
+) -> (Vec<u32>, Option<ConstantBricks>) {
     let prepared: Vec<(&Etf, [f64; 3])> = etfs
         .iter()
         .filter(|e| e.visible)
@@ -413,12 +428,18 @@ pub fn brick_records(
         .collect();
     let n = prepared.len().max(1) as f64;
     let share = eps / n;
+    let flat = flat.filter(|_| prepared.len() < 32);
+    let flat_share = flat.map_or(0.0, |f| f.drop_eps / n);
     let mut masks = Vec::with_capacity(bounds.len());
-    let mut records = Vec::with_capacity(if flat.is_some() { bounds.len() } else { 0 });
+    let mut constant = flat.map(|_| ConstantBricks {
+        masks: Vec::with_capacity(bounds.len()),
+        records: Vec::with_capacity(bounds.len()),
+        count: 0,
+    });
     for b in bounds {
         let lo = [b[0] as f64, b[1] as f64];
         let hi = [b[2] as f64, b[3] as f64];
-        let mut mask = 0u32;
+        let (mut mask, mut flat_mask) = (0u32, 0u32);
         let mut spread = 0.0f64;
         let mut rec = [0.0f64; 4];
         for (j, (e, p)) in prepared.iter().enumerate() {
@@ -426,11 +447,15 @@ pub fn brick_records(
             if a.is_nan() || a <= 0.0 {
                 continue;
             }
+            let bit = if j < 32 { 1 << j } else { u32::MAX };
             let top = a * (-0.5 * quad_form_min_over_box(m, p, lo, hi)).exp();
             if top >= share {
-                mask |= if j < 32 { 1 << j } else { u32::MAX };
+                mask |= bit;
             }
             if flat.is_some() {
+                if top >= flat_share {
+                    flat_mask |= bit;
+                }
                 let bottom = a * (-0.5 * quad_form_max_over_box(m, p, lo, hi)).exp();
                 spread += top - bottom;
                 let mid = 0.5 * (top + bottom);
@@ -444,20 +469,18 @@ pub fn brick_records(
             mask = u32::MAX;
         }
         masks.push(mask);
-        if let Some(f) = flat {
-            let constant = prepared.len() < 32
-                && mask != 0
-                && spread <= f.eps
-                && (!f.exact_value || b[0] == b[2]);
-            if constant {
-                *masks.last_mut().expect("pushed above") |= ids::RAYCAST_FLAT_BIT;
-                records.push(rec.map(|x| x as f32));
+        if let (Some(f), Some(cb)) = (flat, constant.as_mut()) {
+            if flat_mask != 0 && spread <= f.eps && (!f.exact_value || b[0] == b[2]) {
+                cb.masks.push(flat_mask | ids::RAYCAST_FLAT_BIT);
+                cb.records.push(rec.map(|x| x as f32));
+                cb.count += 1;
             } else {
-                records.push(NOT_FLAT);
+                cb.masks.push(flat_mask);
+                cb.records.push(NOT_FLAT);
             }
         }
     }
-    (masks, records)
+    (masks, constant)
 }
 
 fn visible_len(etfs: &[Etf]) -> usize {
@@ -661,19 +684,19 @@ impl GpuRenderer {
                 let eps = frame_epsilon(tol, scene, s.domain.as_ref());
                 // Half the budget for dropping ETFs, half for constant bricks; a scene with
                 // few constant bricks leaves them out (the march's extra branch costs more
-                // than they save) and gives dropping the whole budget.
+                // than they save) and gives dropping the whole budget. One pass over the
+                // bricks gives the masks for both.
                 let flat = flat_on.then_some(FlatBudget {
                     eps: 0.5 * eps,
+                    drop_eps: 0.5 * eps,
                     exact_value: s.shading,
                 });
-                let mut drop_eps = 0.5 * eps;
-                let (mut m, mut f) = brick_records(&scene.bounds, etfs, drop_eps, flat);
-                let mut count = f.iter().filter(|r| r[3] >= 0.0).count();
-                if (count as f64) < FLAT_MIN_SHARE * nb as f64 {
-                    drop_eps = eps;
-                    (m, f) = brick_records(&scene.bounds, etfs, drop_eps, None);
-                    count = 0;
-                }
+                let (plain, constant) = brick_records(&scene.bounds, etfs, eps, flat);
+                let (m, f, drop_eps, count) =
+                    match constant.filter(|c| c.count as f64 >= FLAT_MIN_SHARE * nb as f64) {
+                        Some(c) => (c.masks, c.records, 0.5 * eps, c.count),
+                        None => (plain, Vec::new(), eps, 0),
+                    };
                 for (g, e) in visible.iter_mut().zip(etfs.iter().filter(|e| e.visible)) {
                     g.cull_q = cull_q(e.opacity, visible_len(etfs), drop_eps);
                 }

@@ -385,6 +385,12 @@ impl Explorer {
         self.fit_k = fitted.components.len().max(1);
     }
 
+    /// Whether Fit and Add are available: no fit running, and not a time series (refitted
+    /// with `voxmix series fit`).
+    fn can_fit(&self) -> bool {
+        !self.fitting && self.series.is_none()
+    }
+
     /// Whether undo has something to undo (an edit, or a refit).
     pub fn can_undo(&self) -> bool {
         self.history.can_undo() || self.refits.can_undo(&self.history)
@@ -667,7 +673,7 @@ impl Explorer {
         if pressed(Key::O) {
             self.measure_visibility = !self.measure_visibility;
         }
-        if !self.fitting {
+        if self.can_fit() {
             if pressed(Key::F) {
                 out.fit = Some(FitRequest::Components(self.fit_k));
             }
@@ -751,7 +757,7 @@ impl Explorer {
             ui.add(egui::DragValue::new(&mut self.fit_k).range(1..=16).prefix("K "))
                 .on_hover_text("components of a fit anew");
             if ui
-                .add_enabled(!self.fitting, egui::Button::new("Fit"))
+                .add_enabled(self.can_fit(), egui::Button::new("Fit"))
                 .on_hover_text("fit K components anew by greedy EM on this volume's histogram (F); undo returns to the model before")
                 .clicked()
             {
@@ -760,7 +766,7 @@ impl Explorer {
             ui.add(egui::DragValue::new(&mut self.add_n).range(1..=8).prefix("N "))
                 .on_hover_text("components to add");
             if ui
-                .add_enabled(!self.fitting, egui::Button::new("Add"))
+                .add_enabled(self.can_fit(), egui::Button::new("Add"))
                 .on_hover_text("add N components to the current model by greedy EM, keeping the others' colours and opacities (A)")
                 .clicked()
             {

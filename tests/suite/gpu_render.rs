@@ -585,9 +585,20 @@ fn brick_records_bound_the_extinction_over_the_box() {
         .collect();
     let budget = FlatBudget {
         eps: 5e-3,
+        drop_eps: 1e-6,
         exact_value: false,
     };
-    let (masks, recs) = brick_records(&bounds, &etfs, 1e-6, Some(budget));
+    let (plain, cb) = brick_records(&bounds, &etfs, 1e-6, Some(budget));
+    let cb = cb.expect("constant bricks with 3 ETFs");
+    assert_eq!(
+        cb.count,
+        cb.records.iter().filter(|r| **r != NOT_FLAT).count()
+    );
+    // The same dropping budget: the masks differ only by the constant-brick bit.
+    for (p, m) in plain.iter().zip(&cb.masks) {
+        assert_eq!(*p, m & !voxmix::gpu::shader_ids::RAYCAST_FLAT_BIT);
+    }
+    let (masks, recs) = (cb.masks, cb.records);
     let mut constant = 0;
     for ((b, m), rec) in bounds.iter().zip(&masks).zip(&recs) {
         let (lo, hi) = ([b[0] as f64, b[1] as f64], [b[2] as f64, b[3] as f64]);

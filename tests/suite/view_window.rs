@@ -38,6 +38,13 @@ fn serial() -> MutexGuard<'static, ()> {
         .unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
+/// A window test's start: the window lock, its own Xvfb and a temporary folder (dropped in
+/// the reverse order: folder, server, lock).
+fn window_test() -> (MutexGuard<'static, ()>, Xvfb, tempfile::TempDir) {
+    let lock = serial();
+    (lock, Xvfb::start(), tempfile::tempdir().expect("tempdir"))
+}
+
 /// An Xvfb server on a display it chose itself, killed on drop.
 struct Xvfb {
     child: Child,
@@ -168,9 +175,7 @@ fn numbers_after(text: &str, key: &str) -> Vec<f64> {
 
 #[test]
 fn scripted_drag_saves_a_session_that_replays_and_renders_identically() {
-    let _one_window = serial();
-    let x = Xvfb::start();
-    let d = tempfile::tempdir().expect("tempdir");
+    let (_one_window, x, d) = window_test();
     let model = fit_model(d.path());
     let session = d.path().join("s.json");
     let shot = d.path().join("shot.png");
@@ -295,9 +300,7 @@ fn assert_view_is(img: &image::RgbImage, r: &image::RgbImage, stdout: &str, min_
 
 #[test]
 fn a_damaged_session_opens_with_a_message_and_nothing_is_overwritten() {
-    let _one_window = serial();
-    let x = Xvfb::start();
-    let d = tempfile::tempdir().expect("tempdir");
+    let (_one_window, x, d) = window_test();
     let model = fit_model(d.path());
     let session = d.path().join("s.json");
     std::fs::write(
@@ -364,9 +367,7 @@ fn wait_for_write(path: &Path, since: std::time::SystemTime, child: &mut Child) 
 
 #[test]
 fn real_x_events_resize_minimize_restore_and_save() {
-    let _one_window = serial();
-    let x = Xvfb::start();
-    let d = tempfile::tempdir().expect("tempdir");
+    let (_one_window, x, d) = window_test();
     let model = fit_model(d.path());
     let session = d.path().join("s.json");
     let mut child = voxmix()
@@ -474,9 +475,7 @@ fn real_x_events_resize_minimize_restore_and_save() {
 /// validation messages.
 #[test]
 fn a_two_variable_space_opens_in_the_window() {
-    let _one_window = serial();
-    let x = Xvfb::start();
-    let d = tempfile::tempdir().expect("tempdir");
+    let (_one_window, x, d) = window_test();
     let (_, _, pa, pb) = crate::pair_spaces::two_files(d.path());
     let shot = d.path().join("pair.png");
     let out = voxmix()
@@ -505,9 +504,7 @@ fn a_two_variable_space_opens_in_the_window() {
 /// longer than the dwell dims the red one tenfold in the 3D view; without L the view keeps it.
 #[test]
 fn hovering_an_etf_with_highlight_on_dims_the_others() {
-    let _one_window = serial();
-    let x = Xvfb::start();
-    let d = tempfile::tempdir().expect("tempdir");
+    let (_one_window, x, d) = window_test();
     let fitted = Model::load(&fit_model(d.path())).expect("model");
     let mut m = fitted.clone();
     for (j, c) in m.components.iter_mut().enumerate() {
@@ -579,9 +576,7 @@ fn hovering_an_etf_with_highlight_on_dims_the_others() {
 /// are fractions of the image's opacity (sum in (0, 1]).
 #[test]
 fn visibility_bars_follow_what_the_view_shows() {
-    let _one_window = serial();
-    let x = Xvfb::start();
-    let d = tempfile::tempdir().expect("tempdir");
+    let (_one_window, x, d) = window_test();
     let mut m = Model::load(&fit_model(d.path())).expect("model");
     for c in &mut m.components {
         c.visible = true;
@@ -658,9 +653,7 @@ fn fit_traces(trace: &Path) -> Vec<serde_json::Value> {
 /// history the fit replaced exactly: the model as fitted and the edit made before (a removal).
 #[test]
 fn fit_and_add_from_the_window_with_undo_across_the_refit() {
-    let _one_window = serial();
-    let x = Xvfb::start();
-    let d = tempfile::tempdir().expect("tempdir");
+    let (_one_window, x, d) = window_test();
     let model = fit_model(d.path());
     let m4 = Model::load(&model).expect("model");
     let added = d.path().join("added.json");
@@ -762,9 +755,7 @@ fn fit_and_add_from_the_window_with_undo_across_the_refit() {
 /// nudge followed by the one made after opening.
 #[test]
 fn ctrl_o_opens_a_session_and_ctrl_s_saves_to_it() {
-    let _one_window = serial();
-    let x = Xvfb::start();
-    let d = tempfile::tempdir().expect("tempdir");
+    let (_one_window, x, d) = window_test();
     let model = fit_model(d.path());
     let session = d.path().join("s.json");
     let run = |name: &str, with_session: bool, events: &str| {
@@ -831,9 +822,7 @@ fn ctrl_o_opens_a_session_and_ctrl_s_saves_to_it() {
 /// window's 3D view equals `voxmix render --session` of the step-2 session within 2/255.
 #[test]
 fn a_series_steps_and_carries_an_edit_to_the_next_step() {
-    let _one_window = serial();
-    let x = Xvfb::start();
-    let d = tempfile::tempdir().expect("tempdir");
+    let (_one_window, x, d) = window_test();
     let p = d.path();
     let run = |cmd: &mut Command| {
         let out = cmd.output().expect("run");

@@ -199,13 +199,6 @@ fn rmse_8bit(img: &[u8], channels: usize, reference: &[[f32; 4]]) -> f64 {
     (se / (3.0 * reference.len() as f64)).sqrt()
 }
 
-/// A float image rounded to 8 bits per channel, as the PNG writer rounds it.
-fn to_8bit(px: &[[f32; 4]]) -> Vec<u8> {
-    px.iter()
-        .flat_map(|p| p.map(|x| (x.clamp(0.0, 1.0) * 255.0).round() as u8))
-        .collect()
-}
-
 /// The equal-error rows of one scene: the step-1/32 reference, voxmix analytic and numeric
 /// at [`EQUAL_STEPS`] with the default skipping and termination, and (with `--vtk`) VTK at
 /// step 1 in its like-for-like mode, each with its GPU (VTK: wall) time and the RMSE of its
@@ -254,7 +247,12 @@ fn equal_error_rows(
             st.step = s;
             st.integration = integ;
             let (ms, px) = time_frames(sc, etfs, &st, 3)?;
-            let rmse = rmse_8bit(&to_8bit(&px), 4, &reference);
+            // Rounded to 8 bits as the PNG writer rounds it.
+            let px8: Vec<u8> = px
+                .iter()
+                .flat_map(|p| p.map(voxmix::render::image::to_u8))
+                .collect();
+            let rmse = rmse_8bit(&px8, 4, &reference);
             rows.push(row(
                 format!("{integ:?}").to_lowercase(),
                 s,
