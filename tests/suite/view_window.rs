@@ -38,6 +38,17 @@ fn serial() -> MutexGuard<'static, ()> {
         .unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
+/// Runs `cmd`, asserts that it succeeded (its stderr otherwise) and returns its stdout.
+fn run_ok(cmd: &mut Command) -> String {
+    let out = cmd.output().expect("run");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
 /// A window test's start: the window lock, its own Xvfb and a temporary folder (dropped in
 /// the reverse order: folder, server, lock).
 fn window_test() -> (MutexGuard<'static, ()>, Xvfb, tempfile::TempDir) {
@@ -117,16 +128,7 @@ impl Drop for Xvfb {
 
 fn fit_model(dir: &Path) -> PathBuf {
     let model = dir.join("m.json");
-    let out = voxmix()
-        .args(["fit", HEAD, "-k", "4", "-o"])
-        .arg(&model)
-        .output()
-        .expect("run fit");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    run_ok(voxmix().args(["fit", HEAD, "-k", "4", "-o"]).arg(&model));
     model
 }
 
@@ -220,18 +222,13 @@ fn scripted_drag_saves_a_session_that_replays_and_renders_identically() {
         .save(&edits)
         .expect("write edits");
     let edited = d.path().join("edited.json");
-    let out = voxmix()
-        .arg("edit")
-        .arg(&model)
-        .arg(&edits)
-        .arg("-o")
-        .arg(&edited)
-        .output()
-        .expect("run edit");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    run_ok(
+        voxmix()
+            .arg("edit")
+            .arg(&model)
+            .arg(&edits)
+            .arg("-o")
+            .arg(&edited),
     );
     let by_cli = Model::load(&edited).expect("edited model");
     assert_eq!(by_cli.components, s.model.components);
@@ -253,17 +250,12 @@ fn scripted_drag_saves_a_session_that_replays_and_renders_identically() {
     );
     // (c) The 3D view equals the headless render of the session within 2/255.
     let reference = d.path().join("ref.png");
-    let out = voxmix()
-        .args(["--validation", "render", "--session"])
-        .arg(&session)
-        .arg("-o")
-        .arg(&reference)
-        .output()
-        .expect("run render");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    run_ok(
+        voxmix()
+            .args(["--validation", "render", "--session"])
+            .arg(&session)
+            .arg("-o")
+            .arg(&reference),
     );
     let r = image::open(&reference).expect("reference").to_rgb8();
     assert_eq!(
@@ -657,17 +649,12 @@ fn fit_and_add_from_the_window_with_undo_across_the_refit() {
     let model = fit_model(d.path());
     let m4 = Model::load(&model).expect("model");
     let added = d.path().join("added.json");
-    let out = voxmix()
-        .args(["fit", HEAD, "--add", "1", "--model"])
-        .arg(&model)
-        .arg("-o")
-        .arg(&added)
-        .output()
-        .expect("run fit --add");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    run_ok(
+        voxmix()
+            .args(["fit", HEAD, "--add", "1", "--model"])
+            .arg(&model)
+            .arg("-o")
+            .arg(&added),
     );
     let m5 = Model::load(&added).expect("added model");
     assert_eq!(m5.components.len(), 5);
@@ -824,24 +811,19 @@ fn ctrl_o_opens_a_session_and_ctrl_s_saves_to_it() {
 fn a_series_steps_and_carries_an_edit_to_the_next_step() {
     let (_one_window, x, d) = window_test();
     let p = d.path();
-    let run = |cmd: &mut Command| {
-        let out = cmd.output().expect("run");
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        String::from_utf8_lossy(&out.stdout).into_owned()
-    };
-    run(Command::new(env!("CARGO_BIN_EXE_voxmix-make-shells"))
-        .args(["--size", "24", "--steps", "3", "--seed", "3", "-o"])
-        .arg(p.join("shells")));
+    run_ok(
+        Command::new(env!("CARGO_BIN_EXE_voxmix-make-shells"))
+            .args(["--size", "24", "--steps", "3", "--seed", "3", "-o"])
+            .arg(p.join("shells")),
+    );
     let pattern = p.join("shells/shells_t*.nrrd");
-    run(voxmix()
-        .args(["--device", "cpu", "series", "fit"])
-        .arg(&pattern)
-        .args(["-k", "4", "--bins", "64", "-o"])
-        .arg(p.join("models")));
+    run_ok(
+        voxmix()
+            .args(["--device", "cpu", "series", "fit"])
+            .arg(&pattern)
+            .args(["-k", "4", "--bins", "64", "-o"])
+            .arg(p.join("models")),
+    );
     let window = |session: &Path, script: &str, shot: &Path| -> String {
         let sp = p.join("script.json");
         std::fs::write(&sp, script).expect("write script");
@@ -915,24 +897,26 @@ fn a_series_steps_and_carries_an_edit_to_the_next_step() {
     EditList::new(a.edits.edits.clone())
         .save(&edits)
         .expect("write edits");
-    run(voxmix()
-        .args(["series", "render"])
-        .arg(&pattern)
-        .arg("--models")
-        .arg(p.join("models"))
-        .arg("--edits")
-        .arg(&edits)
-        .args([
-            "--at",
-            "1",
-            "--width",
-            "16",
-            "--height",
-            "12",
-            "--write-models",
-            "-o",
-        ])
-        .arg(p.join("cli")));
+    run_ok(
+        voxmix()
+            .args(["series", "render"])
+            .arg(&pattern)
+            .arg("--models")
+            .arg(p.join("models"))
+            .arg("--edits")
+            .arg(&edits)
+            .args([
+                "--at",
+                "1",
+                "--width",
+                "16",
+                "--height",
+                "12",
+                "--write-models",
+                "-o",
+            ])
+            .arg(p.join("cli")),
+    );
     let cli2 = Model::load(&p.join("cli/models/step_002.json")).expect("propagated model");
     assert_same_mixture(&b.model, &cli2, 1e-12, "step 2 propagated in the window");
     let step2 = Model::load(&p.join("models/step_002.json")).expect("step 2 model");
@@ -943,11 +927,13 @@ fn a_series_steps_and_carries_an_edit_to_the_next_step() {
     );
     // The window's 3D view is the headless render of the step-2 session.
     let reference = p.join("ref.png");
-    run(voxmix()
-        .args(["--validation", "render", "--session"])
-        .arg(&s2)
-        .arg("-o")
-        .arg(&reference));
+    run_ok(
+        voxmix()
+            .args(["--validation", "render", "--session"])
+            .arg(&s2)
+            .arg("-o")
+            .arg(&reference),
+    );
     let img = image::open(&shot).expect("screenshot").to_rgb8();
     let r = image::open(&reference).expect("reference").to_rgb8();
     assert_view_is(&img, &r, &stdout, 500);
