@@ -34,6 +34,12 @@ line("UI-only frame (no ray cast), total", [f["frame_ms"] for f in ui_only], "<=
 line("  of which egui pass", [f["ui_ms"] for f in ui_only])
 line("  of which tessellation", [f["tessellate_ms"] for f in ui_only])
 line("  of which draw + present", [f["draw_ms"] for f in ui_only])
+for part, name in [("wait_ms", "waiting for the previous frame's draw"),
+                   ("acquire_ms", "acquiring the swapchain image"),
+                   ("record_ms", "recording the draw"), ("submit_ms", "submitting"),
+                   ("present_ms", "presenting")]:
+    if all(part in f for f in ui_only):
+        line(f"    {name}", [f[part] for f in ui_only])
 line("preview ray cast + upload", [r["render_ms"] + r["upload_ms"] for r in preview])
 print("preview divisors:", sorted({r["downscale"] for r in preview}))
 last = refined[-1] if refined else None

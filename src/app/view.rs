@@ -71,6 +71,10 @@ pub struct ViewArgs {
     /// Window size in pixels: W,H (or WxH).
     #[arg(long, default_value = "1280x800", value_name = "WxH")]
     pub window: String,
+    /// Draw the 3D view as an egui texture instead of copying it into the framebuffer under
+    /// egui's frame (what devices without transfers to the swapchain get).
+    #[arg(long)]
+    pub view_in_egui: bool,
     /// Histogram bins: B or BXxBY.
     #[arg(long, default_value = "256")]
     pub bins: String,
@@ -84,6 +88,22 @@ pub struct ViewArgs {
     /// With --series: how edits made on one step travel to the others.
     #[arg(long, value_enum, default_value = "coherent")]
     pub propagate: crate::app::series::render::PropagateArg,
+}
+
+/// The framebuffer's clear colour: the panels' fill of egui's current theme (linear, for the
+/// sRGB framebuffer). The panels themselves are transparent ([`transparent_panels`]), so a
+/// software rasterizer does not shade and blend their area every frame.
+fn panel_clear(ctx: &egui::Context) -> [f32; 4] {
+    let fill = match ctx.theme() {
+        egui::Theme::Dark => egui::Visuals::dark().panel_fill,
+        egui::Theme::Light => egui::Visuals::light().panel_fill,
+    };
+    egui::Rgba::from(fill).to_array()
+}
+
+/// Makes egui's panels transparent in both themes (their fill is the clear colour).
+fn transparent_panels(ctx: &egui::Context) {
+    ctx.all_styles_mut(|s| s.visuals.panel_fill = egui::Color32::TRANSPARENT);
 }
 
 /// A time series in the window: its files, the shared normalization, and the loaded steps.
@@ -302,6 +322,9 @@ struct App<'c> {
     last: Option<LastFrame>,
     player: Option<Player>,
     screenshot: Option<PathBuf>,
+    view_in_egui: bool,
+    /// The 3D view's corner in the window (physical pixels), from the last UI pass.
+    view_origin: [i32; 2],
     frames_since_event: u32,
     recreate: bool,
     error: Option<anyhow::Error>,
@@ -622,6 +645,7 @@ impl App<'_> {
             out = explorer.ui(ui, view);
         });
         self.view_size = out.view_size;
+        self.view_origin = out.view_origin;
         (full, out)
     }
 
@@ -738,12 +762,18 @@ impl App<'_> {
         let t_draw = Instant::now();
         let painter = self.painter.as_mut().context("no painter")?;
         let set = painter.set_textures(&mut delta);
+        let under = self
+            .view
+            .and_then(|v| painter.view_copy(self.view_origin, self.view_size, v.downscale));
         let outcome = match set {
             Ok(()) => {
                 let presenter = self.presenter.as_mut().context("no presenter")?;
-                presenter.frame([0.0, 0.0, 0.0, 1.0], ready_for_shot, |cmd, ext| {
-                    painter.draw(cmd, ext, ppp, &primitives)
-                })
+                presenter.frame(
+                    panel_clear(&self.egui_ctx),
+                    ready_for_shot,
+                    under.as_ref(),
+                    |cmd, ext| painter.draw(cmd, ext, ppp, &primitives),
+                )
             }
             Err(e) => Err(e),
         };
@@ -773,6 +803,9 @@ impl App<'_> {
             "t_ms": t_ms, "kind": "frame", "frame_ms": frame_ms, "rendered": rendered,
             "ui_ms": ui_ms + ui2_ms, "render_ms": render_ms, "tessellate_ms": tess_ms,
             "draw_ms": draw_ms, "extent": [extent[0], extent[1]],
+            "wait_ms": outcome.phases.wait_ms, "acquire_ms": outcome.phases.acquire_ms,
+            "record_ms": outcome.phases.record_ms, "submit_ms": outcome.phases.submit_ms,
+            "present_ms": outcome.phases.present_ms,
             "input_to_screen_ms": latency,
             "downscale": self.view.map(|v| v.downscale),
             "interacting": self.explorer.interacting(),
@@ -1021,12 +1054,15 @@ impl App<'_> {
             handle,
             [s.width, s.height],
             self.allocator.clone(),
+            !self.view_in_egui,
         )
         .map_err(gpu_line)?;
         let painter = EguiPainter::new(
             self.ctx.clone(),
             self.allocator.clone(),
             presenter.render_pass(),
+            presenter.format(),
+            presenter.copies_under(),
         )
         .map_err(gpu_line)?;
         let state = egui_winit::State::new(
@@ -1439,7 +1475,11 @@ pub(crate) fn run(cli: &Global, a: &ViewArgs) -> Result<()> {
         size,
         title: format!("voxmix — {name}"),
         window: None,
-        egui_ctx: egui::Context::default(),
+        egui_ctx: {
+            let c = egui::Context::default();
+            transparent_panels(&c);
+            c
+        },
         egui_state: None,
         allocator,
         presenter: None,
@@ -1457,6 +1497,8 @@ pub(crate) fn run(cli: &Global, a: &ViewArgs) -> Result<()> {
             key_up: None,
         }),
         screenshot: a.screenshot.clone(),
+        view_in_egui: a.view_in_egui,
+        view_origin: [0, 0],
         frames_since_event: 0,
         recreate: false,
         error: None,

@@ -6,10 +6,12 @@
 //! allocations still alive in it ([`EguiPainter::live_allocations`]) so the window can check
 //! for leaks at exit.
 //!
-//! **The 3D view texture.** The renderer's fragment shader outputs pow(texel, 1/2.2) to a UNORM
-//! framebuffer. To show exactly the 8-bit levels `voxmix render` writes (b = round(255·x)),
-//! the view image is RGBA32F holding (b/255)^2.2: the shader gives back b/255 and the
-//! framebuffer stores b. It is sampled with a nearest sampler in `SHADER_READ_ONLY_OPTIMAL`.
+//! **The 3D view texture.** It holds the 8-bit levels `voxmix render` writes (b = round(255·x))
+//! in the swapchain's sRGB format and channel order. Where the presenter copies the view under
+//! egui's frame (`Presenter::copies_under`) it stays in `TRANSFER_SRC_OPTIMAL` and the copy
+//! moves the bytes unchanged; otherwise it is an egui user texture in
+//! `SHADER_READ_ONLY_OPTIMAL`, sampled nearest: the sRGB decode gives egui's shader the linear
+//! value, and the sRGB framebuffer (egui-ash-renderer's `srgb_framebuffer`) encodes it back to b.
 //!
 //! [`Presenter`]: super::present::Presenter
 
@@ -53,11 +55,6 @@ pub fn window_allocator(ctx: &Context) -> Result<Arc<Mutex<Allocator>>> {
     Ok(Arc::new(Mutex::new(a)))
 }
 
-/// The 8-bit-exact texel of a linear colour channel (module docs).
-pub fn display_texel(v: f32) -> f32 {
-    (f32::from(to_u8(v)) / 255.0).powf(2.2)
-}
-
 struct ViewTexture {
     size: [u32; 2],
     image: vk::Image,
@@ -79,18 +76,32 @@ pub struct EguiPainter {
     set_pool: vk::DescriptorPool,
     sampler: vk::Sampler,
     view: Option<ViewTexture>,
+    view_format: vk::Format,
+    copy_under: bool,
 }
 
 impl EguiPainter {
-    /// A painter drawing in `render_pass` (one frame in flight).
+    /// A painter drawing in `render_pass` (one frame in flight), whose view texture has
+    /// `view_format` (the swapchain's sRGB format) and is copied under egui's frame when
+    /// `copy_under` (module docs).
     ///
     /// # Errors
-    /// Pipeline or object creation.
+    /// Pipeline or object creation; a view format other than 8-bit sRGB RGBA or BGRA.
     pub fn new(
         ctx: Arc<Context>,
         allocator: Arc<Mutex<Allocator>>,
         render_pass: vk::RenderPass,
+        view_format: vk::Format,
+        copy_under: bool,
     ) -> Result<Self> {
+        if !matches!(
+            view_format,
+            vk::Format::B8G8R8A8_SRGB | vk::Format::R8G8B8A8_SRGB
+        ) {
+            return Err(GpuError::Usage(format!(
+                "view texture format {view_format:?} is not 8-bit sRGB"
+            )));
+        }
         let d = ctx.device().clone();
         let mut p = Self {
             ctx,
@@ -101,6 +112,8 @@ impl EguiPainter {
             set_pool: vk::DescriptorPool::null(),
             sampler: vk::Sampler::null(),
             view: None,
+            view_format,
+            copy_under,
         };
         let pool_info = vk::CommandPoolCreateInfo::default()
             .queue_family_index(p.ctx.queue_family())
@@ -128,7 +141,7 @@ impl EguiPainter {
                 RenderMode::RenderPass(render_pass),
                 Options {
                     in_flight_frames: 1,
-                    srgb_framebuffer: false,
+                    srgb_framebuffer: true,
                     ..Default::default()
                 },
             )
@@ -208,11 +221,16 @@ impl EguiPainter {
     }
 
     /// Uploads the ray-cast image (`size` pixels of linear RGBA, row 0 at the top) as the 3D
-    /// view's user texture and returns its id (stable while the size stays).
+    /// view's texture and returns its egui id (stable while the size stays), or `None` when
+    /// the view is copied under egui's frame ([`EguiPainter::view_copy`]).
     ///
     /// # Errors
     /// Allocation and upload failures; a pixel count that does not match `size`.
-    pub fn upload_view(&mut self, pixels: &[[f32; 4]], size: [u32; 2]) -> Result<egui::TextureId> {
+    pub fn upload_view(
+        &mut self,
+        pixels: &[[f32; 4]],
+        size: [u32; 2],
+    ) -> Result<Option<egui::TextureId>> {
         if pixels.len() != size[0] as usize * size[1] as usize {
             return Err(GpuError::Usage(format!(
                 "view image of {} pixels for a {}x{} texture",
@@ -230,19 +248,20 @@ impl EguiPainter {
             let v = self.create_view(size)?;
             self.view = Some(v);
         }
+        let bgra = self.view_format == vk::Format::B8G8R8A8_SRGB;
         let v = self.view.as_mut().expect("created above");
-        let texels: Vec<f32> = pixels
+        let texels: Vec<u8> = pixels
             .iter()
             .flat_map(|p| {
-                [
-                    display_texel(p[0]),
-                    display_texel(p[1]),
-                    display_texel(p[2]),
-                    1.0,
-                ]
+                let (r, g, b) = (to_u8(p[0]), to_u8(p[1]), to_u8(p[2]));
+                if bgra {
+                    [b, g, r, 255]
+                } else {
+                    [r, g, b, 255]
+                }
             })
             .collect();
-        let bytes: &[u8] = bytemuck::cast_slice(&texels);
+        let bytes: &[u8] = &texels;
         let mapped = v
             .staging_memory
             .as_mut()
@@ -251,7 +270,28 @@ impl EguiPainter {
         mapped[..bytes.len()].copy_from_slice(bytes);
         let (image, staging, id) = (v.image, v.staging, v.id);
         self.copy_to_image(staging, image, size)?;
-        Ok(id)
+        Ok((!self.copy_under).then_some(id))
+    }
+
+    /// The view texture placed at `origin` (physical pixels) over `size` pixels, showing
+    /// `size / downscale` texels, for [`Presenter::frame`]; `None` without a view texture or
+    /// when egui draws the view.
+    ///
+    /// [`Presenter::frame`]: super::present::Presenter::frame
+    pub fn view_copy(
+        &self,
+        origin: [i32; 2],
+        size: [u32; 2],
+        downscale: u32,
+    ) -> Option<super::present::ViewCopy> {
+        let v = self.view.as_ref().filter(|_| self.copy_under)?;
+        Some(super::present::ViewCopy {
+            image: v.image,
+            texels: v.size,
+            origin,
+            size,
+            downscale,
+        })
     }
 
     fn copy_to_image(&self, staging: vk::Buffer, image: vk::Image, size: [u32; 2]) -> Result<()> {
@@ -264,7 +304,7 @@ impl EguiPainter {
         let cmd = unsafe { d.allocate_command_buffers(&alloc) }.vk("vkAllocateCommandBuffers")?[0];
         let range = super::resource::color_range();
         let to_dst = vk::ImageMemoryBarrier::default()
-            .src_access_mask(vk::AccessFlags::SHADER_READ)
+            .src_access_mask(vk::AccessFlags::empty())
             .dst_access_mask(vk::AccessFlags::TRANSFER_WRITE)
             .old_layout(vk::ImageLayout::UNDEFINED)
             .new_layout(vk::ImageLayout::TRANSFER_DST_OPTIMAL)
@@ -272,11 +312,24 @@ impl EguiPainter {
             .dst_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
             .image(image)
             .subresource_range(range);
+        let (read_access, read_layout, read_stage) = if self.copy_under {
+            (
+                vk::AccessFlags::TRANSFER_READ,
+                vk::ImageLayout::TRANSFER_SRC_OPTIMAL,
+                vk::PipelineStageFlags::TRANSFER,
+            )
+        } else {
+            (
+                vk::AccessFlags::SHADER_READ,
+                vk::ImageLayout::SHADER_READ_ONLY_OPTIMAL,
+                vk::PipelineStageFlags::FRAGMENT_SHADER,
+            )
+        };
         let to_read = vk::ImageMemoryBarrier::default()
             .src_access_mask(vk::AccessFlags::TRANSFER_WRITE)
-            .dst_access_mask(vk::AccessFlags::SHADER_READ)
+            .dst_access_mask(read_access)
             .old_layout(vk::ImageLayout::TRANSFER_DST_OPTIMAL)
-            .new_layout(vk::ImageLayout::SHADER_READ_ONLY_OPTIMAL)
+            .new_layout(read_layout)
             .src_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
             .dst_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
             .image(image)
@@ -309,7 +362,9 @@ impl EguiPainter {
                 )?;
                 d.cmd_pipeline_barrier(
                     cmd,
-                    vk::PipelineStageFlags::FRAGMENT_SHADER | vk::PipelineStageFlags::HOST,
+                    vk::PipelineStageFlags::FRAGMENT_SHADER
+                        | vk::PipelineStageFlags::TRANSFER
+                        | vk::PipelineStageFlags::HOST,
                     vk::PipelineStageFlags::TRANSFER,
                     vk::DependencyFlags::empty(),
                     &[],
@@ -326,7 +381,7 @@ impl EguiPainter {
                 d.cmd_pipeline_barrier(
                     cmd,
                     vk::PipelineStageFlags::TRANSFER,
-                    vk::PipelineStageFlags::FRAGMENT_SHADER,
+                    read_stage,
                     vk::DependencyFlags::empty(),
                     &[],
                     &[],
@@ -359,7 +414,7 @@ impl EguiPainter {
         let res = (|| -> Result<()> {
             let info = vk::ImageCreateInfo::default()
                 .image_type(vk::ImageType::TYPE_2D)
-                .format(vk::Format::R32G32B32A32_SFLOAT)
+                .format(self.view_format)
                 .extent(vk::Extent3D {
                     width: size[0],
                     height: size[1],
@@ -369,7 +424,11 @@ impl EguiPainter {
                 .array_layers(1)
                 .samples(vk::SampleCountFlags::TYPE_1)
                 .tiling(vk::ImageTiling::OPTIMAL)
-                .usage(vk::ImageUsageFlags::SAMPLED | vk::ImageUsageFlags::TRANSFER_DST)
+                .usage(
+                    vk::ImageUsageFlags::SAMPLED
+                        | vk::ImageUsageFlags::TRANSFER_DST
+                        | vk::ImageUsageFlags::TRANSFER_SRC,
+                )
                 .sharing_mode(vk::SharingMode::EXCLUSIVE)
                 .initial_layout(vk::ImageLayout::UNDEFINED);
             // SAFETY: valid device.
@@ -384,11 +443,11 @@ impl EguiPainter {
             let view_info = vk::ImageViewCreateInfo::default()
                 .image(v.image)
                 .view_type(vk::ImageViewType::TYPE_2D)
-                .format(vk::Format::R32G32B32A32_SFLOAT)
+                .format(self.view_format)
                 .subresource_range(super::resource::color_range());
             // SAFETY: valid image with bound memory.
             v.view = unsafe { d.create_image_view(&view_info, None) }.vk("vkCreateImageView")?;
-            let bytes = 16 * u64::from(size[0]) * u64::from(size[1]);
+            let bytes = 4 * u64::from(size[0]) * u64::from(size[1]);
             let binfo = vk::BufferCreateInfo::default()
                 .size(bytes)
                 .usage(vk::BufferUsageFlags::TRANSFER_SRC)
@@ -494,20 +553,6 @@ impl Drop for EguiPainter {
             d.destroy_descriptor_pool(self.set_pool, None);
             d.destroy_descriptor_set_layout(self.set_layout, None);
             d.destroy_command_pool(self.pool, None);
-        }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn display_texel_round_trips_every_8_bit_level_through_the_shader_gamma() {
-        for b in 0..=255u8 {
-            let x = f32::from(b) / 255.0;
-            let out = display_texel(x).powf(1.0 / 2.2);
-            assert_eq!((out * 255.0).round() as u8, b, "level {b}");
         }
     }
 }

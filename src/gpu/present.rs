@@ -3,8 +3,17 @@
 //! owns in `Drop`, holding an `Arc<Context>` so the device outlives it.
 //!
 //! How a frame goes ([`Presenter::frame`]): wait for the previous frame's fence, acquire an
-//! image, record the caller's draw commands inside the render pass, optionally copy the image
-//! into a host buffer (screenshots), submit on the context's queue, present. An out-of-date or
+//! image, clear it and copy the 3D view into it ([`ViewCopy`]), record the caller's draw
+//! commands inside the render pass (which loads what the copy left), optionally copy the image
+//! into a host buffer (screenshots), submit on the context's queue, present.
+//!
+//! **The view under egui.** The ray-cast image reaches the framebuffer by a transfer (a copy
+//! at full resolution, a nearest-filter blit for previews) before egui draws, instead of as a
+//! textured quad that a software rasterizer shades and blends per pixel; egui then draws only
+//! the panels and overlays. The swapchain is sRGB and the view texture has its format, so the
+//! copy moves the 8-bit levels `voxmix render` writes unchanged. Where the surface or format
+//! cannot take transfers, the render pass clears instead and egui draws the view
+//! ([`Presenter::copies_under`] says which). An out-of-date or
 //! suboptimal swapchain is reported so the window recreates it at the new size; a zero-sized
 //! window (minimized) presents nothing.
 //!
@@ -13,6 +22,7 @@
 //! nothing when frames are rendered on demand.
 
 use std::sync::{Arc, Mutex};
+use std::time::Instant;
 
 use ash::vk;
 use gpu_allocator::vulkan::{Allocation, AllocationCreateDesc, AllocationScheme, Allocator};
@@ -28,6 +38,38 @@ pub struct FrameOutcome {
     pub recreate: bool,
     /// RGBA8 pixels of the presented image (row 0 at the top), when a screenshot was asked.
     pub screenshot: Option<(u32, u32, Vec<u8>)>,
+    /// Where the frame's host time went.
+    pub phases: FramePhases,
+}
+
+/// The 3D view texture placed in the framebuffer under egui's frame ([`Presenter::frame`]).
+#[derive(Clone, Copy, Debug)]
+pub struct ViewCopy {
+    /// The view texture (the swapchain's format, in `TRANSFER_SRC_OPTIMAL`).
+    pub image: vk::Image,
+    /// Its size in texels.
+    pub texels: [u32; 2],
+    /// The view's top-left corner in the framebuffer, in pixels.
+    pub origin: [i32; 2],
+    /// The view's size in pixels (it shows `size / downscale` texels).
+    pub size: [u32; 2],
+    /// Pixels per texel along each axis (1: a copy; more: a nearest blit).
+    pub downscale: u32,
+}
+
+/// Host milliseconds of one [`Presenter::frame`] by phase (the explorer's frame log).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct FramePhases {
+    /// Waiting for the previous frame's commands (its draw) to finish.
+    pub wait_ms: f64,
+    /// `vkAcquireNextImageKHR`.
+    pub acquire_ms: f64,
+    /// Recording the draw commands.
+    pub record_ms: f64,
+    /// `vkQueueSubmit`.
+    pub submit_ms: f64,
+    /// `vkQueuePresentKHR`.
+    pub present_ms: f64,
 }
 
 struct Swapchain {
@@ -53,6 +95,7 @@ pub struct Presenter {
     image_available: vk::Semaphore,
     in_flight: vk::Fence,
     allocator: Arc<Mutex<Allocator>>,
+    copy_under: bool,
 }
 
 /// The surface extensions a window on `display` needs (pass them to
@@ -80,6 +123,7 @@ impl Presenter {
         window: raw_window_handle::RawWindowHandle,
         size: [u32; 2],
         allocator: Arc<Mutex<Allocator>>,
+        allow_copy_under: bool,
     ) -> Result<Self> {
         // SAFETY: the handles come from a live winit window that outlives the presenter (the
         // window loop drops the presenter before the window).
@@ -113,22 +157,45 @@ impl Presenter {
             unsafe { surface_loader.get_physical_device_surface_formats(ctx.physical(), surface) }
                 .vk("vkGetPhysicalDeviceSurfaceFormatsKHR")
                 .map_err(destroy_surface)?;
-        // UNORM (not sRGB): egui's shader encodes its output itself.
+        // sRGB: the framebuffer encodes egui's linear output (module docs).
         let format = formats
             .iter()
             .copied()
             .find(|f| {
                 matches!(
                     f.format,
-                    vk::Format::B8G8R8A8_UNORM | vk::Format::R8G8B8A8_UNORM
+                    vk::Format::B8G8R8A8_SRGB | vk::Format::R8G8B8A8_SRGB
                 )
             })
             .ok_or_else(|| {
                 destroy_surface(GpuError::Usage(format!(
-                    "the window offers no 8-bit UNORM surface format (only {:?})",
+                    "the window offers no 8-bit sRGB surface format (only {:?})",
                     formats.iter().map(|f| f.format).collect::<Vec<_>>()
                 )))
             })?;
+        // SAFETY: valid physical device and surface.
+        let caps = unsafe {
+            surface_loader.get_physical_device_surface_capabilities(ctx.physical(), surface)
+        }
+        .vk("vkGetPhysicalDeviceSurfaceCapabilitiesKHR")
+        .map_err(destroy_surface)?;
+        // SAFETY: valid physical device.
+        let features = unsafe {
+            ctx.instance()
+                .get_physical_device_format_properties(ctx.physical(), format.format)
+        }
+        .optimal_tiling_features;
+        let copy_under = allow_copy_under
+            && caps
+                .supported_usage_flags
+                .contains(vk::ImageUsageFlags::TRANSFER_DST)
+            && features.contains(
+                vk::FormatFeatureFlags::TRANSFER_SRC
+                    | vk::FormatFeatureFlags::TRANSFER_DST
+                    | vk::FormatFeatureFlags::BLIT_SRC
+                    | vk::FormatFeatureFlags::BLIT_DST
+                    | vk::FormatFeatureFlags::SAMPLED_IMAGE,
+            );
         let swapchain_loader = ash::khr::swapchain::Device::new(ctx.instance(), ctx.device());
         let mut p = Self {
             surface_loader,
@@ -143,6 +210,7 @@ impl Presenter {
             in_flight: vk::Fence::null(),
             allocator,
             ctx,
+            copy_under,
         };
         // From here on Drop cleans up whatever was created.
         p.create_objects()?;
@@ -152,14 +220,30 @@ impl Presenter {
 
     fn create_objects(&mut self) -> Result<()> {
         let d = self.ctx.device();
+        // With the view copied under egui the pass loads what the transfers wrote.
+        let (load, initial, src_stage, src_access) = if self.copy_under {
+            (
+                vk::AttachmentLoadOp::LOAD,
+                vk::ImageLayout::TRANSFER_DST_OPTIMAL,
+                vk::PipelineStageFlags::TRANSFER,
+                vk::AccessFlags::TRANSFER_WRITE,
+            )
+        } else {
+            (
+                vk::AttachmentLoadOp::CLEAR,
+                vk::ImageLayout::UNDEFINED,
+                vk::PipelineStageFlags::COLOR_ATTACHMENT_OUTPUT,
+                vk::AccessFlags::empty(),
+            )
+        };
         let attachment = vk::AttachmentDescription::default()
             .format(self.format.format)
             .samples(vk::SampleCountFlags::TYPE_1)
-            .load_op(vk::AttachmentLoadOp::CLEAR)
+            .load_op(load)
             .store_op(vk::AttachmentStoreOp::STORE)
             .stencil_load_op(vk::AttachmentLoadOp::DONT_CARE)
             .stencil_store_op(vk::AttachmentStoreOp::DONT_CARE)
-            .initial_layout(vk::ImageLayout::UNDEFINED)
+            .initial_layout(initial)
             .final_layout(vk::ImageLayout::PRESENT_SRC_KHR);
         let color_ref = [vk::AttachmentReference::default()
             .attachment(0)
@@ -170,10 +254,12 @@ impl Presenter {
         let dependency = vk::SubpassDependency::default()
             .src_subpass(vk::SUBPASS_EXTERNAL)
             .dst_subpass(0)
-            .src_stage_mask(vk::PipelineStageFlags::COLOR_ATTACHMENT_OUTPUT)
-            .src_access_mask(vk::AccessFlags::empty())
+            .src_stage_mask(src_stage)
+            .src_access_mask(src_access)
             .dst_stage_mask(vk::PipelineStageFlags::COLOR_ATTACHMENT_OUTPUT)
-            .dst_access_mask(vk::AccessFlags::COLOR_ATTACHMENT_WRITE);
+            .dst_access_mask(
+                vk::AccessFlags::COLOR_ATTACHMENT_READ | vk::AccessFlags::COLOR_ATTACHMENT_WRITE,
+            );
         let attachments = [attachment];
         let subpasses = [subpass];
         let dependencies = [dependency];
@@ -212,6 +298,17 @@ impl Presenter {
     /// The render pass egui draws in.
     pub fn render_pass(&self) -> vk::RenderPass {
         self.render_pass
+    }
+
+    /// The swapchain's format (the view texture's, for [`ViewCopy`]).
+    pub fn format(&self) -> vk::Format {
+        self.format.format
+    }
+
+    /// Whether frames take the 3D view as a [`ViewCopy`] under egui (module docs); if not,
+    /// egui draws it.
+    pub fn copies_under(&self) -> bool {
+        self.copy_under
     }
 
     /// The swapchain's extent, `None` while minimized.
@@ -289,8 +386,11 @@ impl Presenter {
         if caps.max_image_count > 0 {
             count = count.min(caps.max_image_count);
         }
-        let usage = vk::ImageUsageFlags::COLOR_ATTACHMENT
+        let mut usage = vk::ImageUsageFlags::COLOR_ATTACHMENT
             | (caps.supported_usage_flags & vk::ImageUsageFlags::TRANSFER_SRC);
+        if self.copy_under {
+            usage |= vk::ImageUsageFlags::TRANSFER_DST;
+        }
         let info = vk::SwapchainCreateInfoKHR::default()
             .surface(self.surface)
             .min_image_count(count)
@@ -355,9 +455,9 @@ impl Presenter {
         Ok(())
     }
 
-    /// Renders and presents one frame (module docs). `record` records draw commands inside
-    /// the render pass for the given extent. Returns at once with nothing done while
-    /// minimized.
+    /// Renders and presents one frame (module docs): `view` is copied into the cleared image
+    /// (when [`Presenter::copies_under`]), then `record` records draw commands inside the
+    /// render pass for the given extent. Returns at once with nothing done while minimized.
     ///
     /// # Errors
     /// Device loss, surface loss and other Vulkan failures.
@@ -365,14 +465,23 @@ impl Presenter {
         &mut self,
         clear: [f32; 4],
         screenshot: bool,
+        view: Option<&ViewCopy>,
         record: impl FnOnce(vk::CommandBuffer, vk::Extent2D) -> Result<()>,
     ) -> Result<FrameOutcome> {
         let Some(sc) = self.swapchain.as_ref() else {
             return Ok(FrameOutcome::default());
         };
         let d = self.ctx.device();
+        let mut phases = FramePhases::default();
+        let mut t = Instant::now();
+        let mut lap = |slot: &mut f64| {
+            let now = Instant::now();
+            *slot = (now - t).as_secs_f64() * 1e3;
+            t = now;
+        };
         // SAFETY: the fence belongs to this device.
         unsafe { d.wait_for_fences(&[self.in_flight], true, u64::MAX) }.vk("vkWaitForFences")?;
+        lap(&mut phases.wait_ms);
         // SAFETY: valid swapchain and semaphore (unsignaled: the last frame waited on it).
         let acquired = unsafe {
             self.swapchain_loader.acquire_next_image(
@@ -388,10 +497,12 @@ impl Presenter {
                 return Ok(FrameOutcome {
                     recreate: true,
                     screenshot: None,
+                    phases,
                 })
             }
             Err(e) => return Err(e).vk("vkAcquireNextImageKHR"),
         };
+        lap(&mut phases.acquire_ms);
         let i = index as usize;
         let (image, framebuffer, done, extent) = (
             sc.images[i],
@@ -421,6 +532,9 @@ impl Presenter {
                     .flags(vk::CommandBufferUsageFlags::ONE_TIME_SUBMIT),
             )
             .vk("vkBeginCommandBuffer")?;
+            if self.copy_under {
+                self.record_under(self.cmd, image, extent, clear, view);
+            }
             let clear_values = [vk::ClearValue {
                 color: vk::ClearColorValue { float32: clear },
             }];
@@ -443,8 +557,13 @@ impl Presenter {
         // SAFETY: recording state.
         unsafe { d.end_command_buffer(self.cmd) }.vk("vkEndCommandBuffer")?;
         recorded?;
+        lap(&mut phases.record_ms);
         let waits = [self.image_available];
-        let stages = [vk::PipelineStageFlags::COLOR_ATTACHMENT_OUTPUT];
+        let stages = [if self.copy_under {
+            vk::PipelineStageFlags::TRANSFER
+        } else {
+            vk::PipelineStageFlags::COLOR_ATTACHMENT_OUTPUT
+        }];
         let cmds = [self.cmd];
         let signals = [done];
         let submit = vk::SubmitInfo::default()
@@ -456,6 +575,7 @@ impl Presenter {
         // from this thread only.
         unsafe { d.queue_submit(self.ctx.queue(), &[submit], self.in_flight) }
             .vk("vkQueueSubmit (frame)")?;
+        lap(&mut phases.submit_ms);
         let swapchains = [sc.raw];
         let indices = [index];
         let present = vk::PresentInfoKHR::default()
@@ -467,6 +587,7 @@ impl Presenter {
             self.swapchain_loader
                 .queue_present(self.ctx.queue(), &present)
         };
+        lap(&mut phases.present_ms);
         let recreate = match presented {
             Ok(sub) => sub || suboptimal,
             Err(vk::Result::ERROR_OUT_OF_DATE_KHR) => true,
@@ -477,7 +598,7 @@ impl Presenter {
                 // SAFETY: the fence belongs to this device.
                 unsafe { d.wait_for_fences(&[self.in_flight], true, u64::MAX) }
                     .vk("vkWaitForFences")?;
-                let bgra = matches!(self.format.format, vk::Format::B8G8R8A8_UNORM);
+                let bgra = matches!(self.format.format, vk::Format::B8G8R8A8_SRGB);
                 Some((extent.width, extent.height, b.rgba(bgra)))
             }
             None => None,
@@ -485,8 +606,236 @@ impl Presenter {
         Ok(FrameOutcome {
             recreate,
             screenshot,
+            phases,
         })
     }
+}
+
+impl Presenter {
+    /// Records the clear of `image` and the view's copy into it (module docs), leaving it in
+    /// `TRANSFER_DST_OPTIMAL` for the render pass.
+    fn record_under(
+        &self,
+        cmd: vk::CommandBuffer,
+        image: vk::Image,
+        extent: vk::Extent2D,
+        clear: [f32; 4],
+        view: Option<&ViewCopy>,
+    ) {
+        let d = self.ctx.device();
+        let range = super::resource::color_range();
+        let to_dst = vk::ImageMemoryBarrier::default()
+            .src_access_mask(vk::AccessFlags::empty())
+            .dst_access_mask(vk::AccessFlags::TRANSFER_WRITE)
+            .old_layout(vk::ImageLayout::UNDEFINED)
+            .new_layout(vk::ImageLayout::TRANSFER_DST_OPTIMAL)
+            .src_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
+            .dst_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
+            .image(image)
+            .subresource_range(range);
+        // SAFETY: recording state; the image is this frame's acquired swapchain image.
+        unsafe {
+            d.cmd_pipeline_barrier(
+                cmd,
+                vk::PipelineStageFlags::TRANSFER,
+                vk::PipelineStageFlags::TRANSFER,
+                vk::DependencyFlags::empty(),
+                &[],
+                &[],
+                &[to_dst],
+            );
+            d.cmd_clear_color_image(
+                cmd,
+                image,
+                vk::ImageLayout::TRANSFER_DST_OPTIMAL,
+                &vk::ClearColorValue { float32: clear },
+                &[range],
+            );
+        }
+        let Some(v) = view else { return };
+        let regions = view_regions(v, [extent.width, extent.height]);
+        if regions.is_empty() {
+            return;
+        }
+        // The copy writes over part of the clear: order the two.
+        let after_clear = vk::ImageMemoryBarrier::default()
+            .src_access_mask(vk::AccessFlags::TRANSFER_WRITE)
+            .dst_access_mask(vk::AccessFlags::TRANSFER_WRITE)
+            .old_layout(vk::ImageLayout::TRANSFER_DST_OPTIMAL)
+            .new_layout(vk::ImageLayout::TRANSFER_DST_OPTIMAL)
+            .src_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
+            .dst_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
+            .image(image)
+            .subresource_range(range);
+        let layers = vk::ImageSubresourceLayers {
+            aspect_mask: vk::ImageAspectFlags::COLOR,
+            mip_level: 0,
+            base_array_layer: 0,
+            layer_count: 1,
+        };
+        // SAFETY: recording state; the view texture is alive and in TRANSFER_SRC_OPTIMAL
+        // (the painter keeps it so), the swapchain image in TRANSFER_DST_OPTIMAL.
+        unsafe {
+            d.cmd_pipeline_barrier(
+                cmd,
+                vk::PipelineStageFlags::TRANSFER,
+                vk::PipelineStageFlags::TRANSFER,
+                vk::DependencyFlags::empty(),
+                &[],
+                &[],
+                &[after_clear],
+            );
+            if v.downscale <= 1 {
+                let copies: Vec<vk::ImageCopy> = regions
+                    .iter()
+                    .map(|r| vk::ImageCopy {
+                        src_subresource: layers,
+                        src_offset: vk::Offset3D {
+                            x: r.src[0] as i32,
+                            y: r.src[1] as i32,
+                            z: 0,
+                        },
+                        dst_subresource: layers,
+                        dst_offset: vk::Offset3D {
+                            x: r.dst[0],
+                            y: r.dst[1],
+                            z: 0,
+                        },
+                        extent: vk::Extent3D {
+                            width: r.src_size[0],
+                            height: r.src_size[1],
+                            depth: 1,
+                        },
+                    })
+                    .collect();
+                d.cmd_copy_image(
+                    cmd,
+                    v.image,
+                    vk::ImageLayout::TRANSFER_SRC_OPTIMAL,
+                    image,
+                    vk::ImageLayout::TRANSFER_DST_OPTIMAL,
+                    &copies,
+                );
+            } else {
+                let blits: Vec<vk::ImageBlit> = regions
+                    .iter()
+                    .map(|r| {
+                        let corner = |x: i64, y: i64| vk::Offset3D {
+                            x: x as i32,
+                            y: y as i32,
+                            z: 0,
+                        };
+                        let (sx, sy) = (i64::from(r.src[0]), i64::from(r.src[1]));
+                        let (dx, dy) = (i64::from(r.dst[0]), i64::from(r.dst[1]));
+                        vk::ImageBlit {
+                            src_subresource: layers,
+                            src_offsets: [
+                                corner(sx, sy),
+                                corner(
+                                    sx + i64::from(r.src_size[0]),
+                                    sy + i64::from(r.src_size[1]),
+                                )
+                                .with_z(1),
+                            ],
+                            dst_subresource: layers,
+                            dst_offsets: [
+                                corner(dx, dy),
+                                corner(
+                                    dx + i64::from(r.dst_size[0]),
+                                    dy + i64::from(r.dst_size[1]),
+                                )
+                                .with_z(1),
+                            ],
+                        }
+                    })
+                    .collect();
+                d.cmd_blit_image(
+                    cmd,
+                    v.image,
+                    vk::ImageLayout::TRANSFER_SRC_OPTIMAL,
+                    image,
+                    vk::ImageLayout::TRANSFER_DST_OPTIMAL,
+                    &blits,
+                    vk::Filter::NEAREST,
+                );
+            }
+        }
+    }
+}
+
+trait WithZ {
+    fn with_z(self, z: i32) -> Self;
+}
+
+impl WithZ for vk::Offset3D {
+    fn with_z(mut self, z: i32) -> Self {
+        self.z = z;
+        self
+    }
+}
+
+/// One rectangle of a [`ViewCopy`]: `src_size` texels at `src` go to `dst_size` pixels at
+/// `dst` (equal sizes for a copy, `downscale` times larger, or the partial last texel, for a
+/// blit).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct ViewRegion {
+    src: [u32; 2],
+    src_size: [u32; 2],
+    dst: [i32; 2],
+    dst_size: [u32; 2],
+}
+
+/// The rectangles that put the view's texels where egui's nearest-sampled quad would (pixel
+/// `p` of the view shows texel `p / downscale`), clipped to the view, its texture and the
+/// framebuffer `extent`. Per axis: the whole texels, then the part of one more texel that the
+/// view's last pixels show.
+fn view_regions(v: &ViewCopy, extent: [u32; 2]) -> Vec<ViewRegion> {
+    let d = v.downscale.max(1);
+    // Pixels of the view inside the framebuffer, per axis (from the view's corner).
+    let mut spans: [Vec<(u32, u32, u32, u32)>; 2] = [Vec::new(), Vec::new()];
+    for a in 0..2 {
+        let origin = i64::from(v.origin[a]);
+        let first = (-origin).max(0) as u64; // first visible view pixel
+        let end = (u64::from(v.size[a]))
+            .min((i64::from(extent[a]) - origin).max(0) as u64)
+            .min(u64::from(v.texels[a]) * u64::from(d));
+        if first >= end {
+            return Vec::new();
+        }
+        // Texel-aligned start: the first texel whose pixels are all visible.
+        let mut p = first.div_ceil(u64::from(d)) * u64::from(d);
+        if p > first {
+            // A partial texel at the start (the view hangs over the framebuffer's edge).
+            let t = first / u64::from(d);
+            let stop = p.min(end);
+            spans[a].push((t as u32, 1, first as u32, (stop - first) as u32));
+        }
+        let whole = (end.saturating_sub(p)) / u64::from(d);
+        if whole > 0 {
+            spans[a].push((
+                (p / u64::from(d)) as u32,
+                whole as u32,
+                p as u32,
+                (whole * u64::from(d)) as u32,
+            ));
+            p += whole * u64::from(d);
+        }
+        if p < end {
+            spans[a].push(((p / u64::from(d)) as u32, 1, p as u32, (end - p) as u32));
+        }
+    }
+    let mut out = Vec::new();
+    for &(tx, nx, px, wx) in &spans[0] {
+        for &(ty, ny, py, wy) in &spans[1] {
+            out.push(ViewRegion {
+                src: [tx, ty],
+                src_size: [nx, ny],
+                dst: [v.origin[0] + px as i32, v.origin[1] + py as i32],
+                dst_size: [wx, wy],
+            });
+        }
+    }
+    out
 }
 
 impl Drop for Presenter {
@@ -665,6 +1014,76 @@ impl Drop for ReadbackBuffer {
         unsafe { self.ctx.device().destroy_buffer(self.raw, None) };
         if let (Some(a), Ok(mut al)) = (self.allocation.take(), self.allocator.lock()) {
             let _ = al.free(a);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every framebuffer pixel of the view gets, exactly once, the texel a nearest-sampled
+    /// quad shows (`(p − origin) / downscale`), through the blit's own nearest mapping (the
+    /// texel under the destination pixel's centre); pixels outside the view, the texture or
+    /// the framebuffer get nothing.
+    #[test]
+    fn view_regions_put_each_texel_where_the_nearest_quad_does() {
+        let cases = [
+            ([0, 44], [757, 733], [757, 733], 1, [1280, 800]),
+            ([0, 44], [757, 733], [95, 92], 8, [1280, 800]),
+            ([0, 44], [757, 733], [64, 62], 12, [1280, 800]),
+            ([-13, -7], [100, 90], [13, 12], 8, [60, 50]),
+            ([5, 3], [100, 90], [9, 9], 8, [1000, 1000]),
+            ([5, 3], [40, 30], [100, 100], 1, [30, 20]),
+            ([200, 0], [40, 30], [10, 10], 4, [100, 100]),
+        ];
+        for (origin, size, texels, downscale, extent) in cases {
+            let v = ViewCopy {
+                image: vk::Image::null(),
+                texels,
+                origin,
+                size,
+                downscale,
+            };
+            let mut got = vec![None; (extent[0] * extent[1]) as usize];
+            for r in view_regions(&v, extent) {
+                if downscale == 1 {
+                    assert_eq!(r.src_size, r.dst_size, "a copy has equal sizes");
+                }
+                for j in 0..r.dst_size[1] {
+                    for i in 0..r.dst_size[0] {
+                        let (x, y) = (r.dst[0] + i as i32, r.dst[1] + j as i32);
+                        assert!(x >= 0 && y >= 0 && x < extent[0] as i32 && y < extent[1] as i32);
+                        let tx = r.src[0]
+                            + ((f64::from(i) + 0.5) * f64::from(r.src_size[0])
+                                / f64::from(r.dst_size[0])) as u32;
+                        let ty = r.src[1]
+                            + ((f64::from(j) + 0.5) * f64::from(r.src_size[1])
+                                / f64::from(r.dst_size[1])) as u32;
+                        let slot = &mut got[(y as u32 * extent[0] + x as u32) as usize];
+                        assert!(slot.is_none(), "pixel ({x}, {y}) written twice");
+                        *slot = Some([tx, ty]);
+                    }
+                }
+            }
+            for y in 0..extent[1] as i32 {
+                for x in 0..extent[0] as i32 {
+                    let (px, py) = (x - origin[0], y - origin[1]);
+                    let d = downscale as i32;
+                    let want = (px >= 0
+                        && py >= 0
+                        && px < size[0] as i32
+                        && py < size[1] as i32
+                        && px / d < texels[0] as i32
+                        && py / d < texels[1] as i32)
+                        .then(|| [(px / d) as u32, (py / d) as u32]);
+                    assert_eq!(
+                        got[(y * extent[0] as i32 + x) as usize],
+                        want,
+                        "pixel ({x}, {y}) of case {origin:?} {size:?} {texels:?} /{downscale}"
+                    );
+                }
+            }
         }
     }
 }

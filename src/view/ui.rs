@@ -41,8 +41,9 @@ const OPACITY_RANGE: std::ops::RangeInclusive<f64> = 1e-4..=100.0;
 /// The ray-cast image the window loop shows in the 3D view.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ViewImage {
-    /// The egui texture.
-    pub texture: egui::TextureId,
+    /// The egui texture to paint, or `None` when the window copies the image into the
+    /// framebuffer under egui's frame itself (the UI then leaves the view unpainted).
+    pub texture: Option<egui::TextureId>,
     /// Its size in pixels.
     pub size: [u32; 2],
     /// Its divisor of the view's resolution (1 = refined).
@@ -54,6 +55,8 @@ pub struct ViewImage {
 pub struct UiOutput {
     /// The 3D view's size in physical pixels.
     pub view_size: [u32; 2],
+    /// The 3D view's top-left corner in physical pixels.
+    pub view_origin: [i32; 2],
     /// Write the session to its path.
     pub save: bool,
     /// Close the window.
@@ -1226,10 +1229,34 @@ impl Explorer {
             ((rect.height() * ppp).floor() as u32).max(1),
         ];
         out.view_size = size_px;
+        out.view_origin = [
+            (rect.min.x * ppp).round() as i32,
+            (rect.min.y * ppp).round() as i32,
+        ];
         let resp = ui.interact(rect, ui.id().with("view3d"), Sense::click_and_drag());
         let painter = ui.painter_at(rect);
-        painter.rect_filled(rect, 0.0, Color32::BLACK);
-        if let Some(v) = view {
+        // The view is black where its image does not reach (the window clears to the panels'
+        // colour).
+        let covered = view.map_or([0.0, 0.0], |v| {
+            let d = v.downscale.max(1) as f32;
+            [
+                (v.size[0] as f32 * d / ppp).min(rect.width()),
+                (v.size[1] as f32 * d / ppp).min(rect.height()),
+            ]
+        });
+        if covered[0] < rect.width() {
+            let strip =
+                Rect::from_min_max(Pos2::new(rect.min.x + covered[0], rect.min.y), rect.max);
+            painter.rect_filled(strip, 0.0, Color32::BLACK);
+        }
+        if covered[1] < rect.height() {
+            let strip = Rect::from_min_max(
+                Pos2::new(rect.min.x, rect.min.y + covered[1]),
+                Pos2::new(rect.min.x + covered[0], rect.max.y),
+            );
+            painter.rect_filled(strip, 0.0, Color32::BLACK);
+        }
+        if let Some((v, texture)) = view.and_then(|v| v.texture.map(|t| (v, t))) {
             // Exactly the view's pixels: the image covers size_px / downscale texels.
             let d = v.downscale.max(1) as f32;
             let shown = Vec2::new(size_px[0] as f32 / ppp, size_px[1] as f32 / ppp);
@@ -1241,7 +1268,7 @@ impl Explorer {
                 ),
             );
             painter.image(
-                v.texture,
+                texture,
                 Rect::from_min_size(rect.min, shown),
                 uv,
                 Color32::WHITE,

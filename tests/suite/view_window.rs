@@ -266,6 +266,43 @@ fn scripted_drag_saves_a_session_that_replays_and_renders_identically() {
     assert_view_is(&img, &r, &stdout, 1000);
 }
 
+/// The 3D view copied into the framebuffer under egui's frame (the default) shows exactly the
+/// pixels that egui's textured quad shows (`--view-in-egui`, the path for devices without
+/// transfers to the swapchain), and both are clean under validation.
+#[test]
+fn the_view_copied_under_egui_equals_the_view_egui_draws() {
+    let (_one_window, x, d) = window_test();
+    let model = fit_model(d.path());
+    let shot = |name: &str, extra: &[&str]| {
+        let path = d.path().join(name);
+        let mut args: Vec<&std::ffi::OsStr> = vec![
+            "--model".as_ref(),
+            model.as_os_str(),
+            "--screenshot".as_ref(),
+            path.as_os_str(),
+        ];
+        args.extend(extra.iter().map(std::ffi::OsStr::new));
+        let stdout = view(&x.display, &args);
+        (image::open(&path).expect("screenshot").to_rgb8(), stdout)
+    };
+    let (copied, stdout) = shot("copied.png", &[]);
+    let (drawn, stdout_drawn) = shot("drawn.png", &["--view-in-egui"]);
+    let at = numbers_after(&stdout, "view at");
+    let size = numbers_after(&stdout, "] size");
+    assert_eq!(at, numbers_after(&stdout_drawn, "view at"));
+    let (x0, y0) = (at[0] as u32, at[1] as u32);
+    let (mut worst, mut lit) = (0u8, 0usize);
+    for y in y0..y0 + size[1] as u32 {
+        for x in x0..x0 + size[0] as u32 {
+            let (a, b) = (copied.get_pixel(x, y).0, drawn.get_pixel(x, y).0);
+            worst = (0..3).fold(worst, |w, k| w.max(a[k].abs_diff(b[k])));
+            lit += usize::from(a.iter().any(|&v| v > 8));
+        }
+    }
+    assert_eq!(worst, 0, "largest difference between the two 3D views");
+    assert!(lit > 1000, "the view shows the volume ({lit} lit pixels)");
+}
+
 /// The screenshot's 3D view (placed where the window's stdout says) equals `reference`
 /// within 2/255, and the reference shows the volume (more than `min_lit` lit pixels).
 fn assert_view_is(img: &image::RgbImage, r: &image::RgbImage, stdout: &str, min_lit: usize) {
