@@ -67,6 +67,10 @@ layout(std430, binding = 4) readonly buffer FrameBlock {
     vec4 image_origin;
     vec4 image_extent;
 } frame;
+// The blocks of rows this dispatch renders (render::gpu::render_blocks): invocation row gy
+// is image row blocks[gy / H]·H + gy mod H, H the workgroup's height; the target's first
+// rows hold these blocks' rows, block after block.
+layout(std430, binding = 7) readonly buffer Blocks { uint blocks[]; };
 
 // Texture coordinates of a world point (the image's extent maps onto [0, 1]³).
 vec3 g_inv_img;
@@ -128,7 +132,10 @@ vec3 shade(vec3 p, vec3 dir, vec3 c) {
 
 void main() {
     // ---- setup
-    uvec2 pix = gl_GlobalInvocationID.xy;
+    uint gy = gl_GlobalInvocationID.y;
+    uint bh = gl_WorkGroupSize.y;
+    if (gy / bh >= uint(blocks.length())) return;
+    uvec2 pix = uvec2(gl_GlobalInvocationID.x, blocks[gy / bh] * bh + gy % bh);
     if (pix.x >= uint(frame.camera.image_size.x) || pix.y >= uint(frame.camera.image_size.y)) return;
     vec3 o, dir;
     camera_ray(frame.camera, vec2(pix) + 0.5, o, dir);
@@ -316,9 +323,9 @@ void main() {
     // ---- finalize
     vec3 rgb = color + T * frame.background.a * frame.background.rgb;
     float alpha = 1.0 - T * (1.0 - frame.background.a);
-    imageStore(target, ivec2(pix), COUNTERS ? counters : vec4(rgb, alpha));
+    imageStore(target, ivec2(gl_GlobalInvocationID.xy), COUNTERS ? counters : vec4(rgb, alpha));
     if (VISIBILITY) {
-        uint base = (pix.y * uint(frame.camera.image_size.x) + pix.x) * NUM_ETF;
+        uint base = (gl_GlobalInvocationID.y * uint(frame.camera.image_size.x) + pix.x) * NUM_ETF;
         for (uint j = 0u; j < NUM_ETF; ++j) vis[base + j] = V[j];
     }
 }

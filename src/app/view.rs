@@ -30,11 +30,12 @@ use voxmix::gmm::model::Model;
 use voxmix::gpu::egui::{window_allocator, EguiPainter};
 use voxmix::gpu::present::{required_extensions, Presenter};
 use voxmix::gpu::{Context, Format, GpuError};
-use voxmix::render::gpu::RenderSettings;
+use voxmix::render::gpu::{spread_order, RenderSettings, BLOCK_ROWS};
 use voxmix::render::image::FloatImage;
 use voxmix::render::job::RenderJob;
 use voxmix::view::schedule::{
-    needs_refine, next_downscale, scaled_size, LastFrame, DEFAULT_BUDGET_MS,
+    band_blocks, needs_refine, next_downscale, scaled_size, LastFrame, BAND_BUDGET_MS,
+    DEFAULT_BUDGET_MS,
 };
 use voxmix::view::script::{Button, Event as ScriptEvent, Script, Target};
 use voxmix::view::session::Session;
@@ -280,6 +281,55 @@ pub(crate) fn render_session(cli: &Global, session: &Path, output: &Path) -> Res
     finish_gpu(&ctx)
 }
 
+/// A refinement under way: the full-resolution frame of `model` and `settings`, cast in
+/// bands of rows over window frames (`view::schedule`).
+struct Refine {
+    model: Model,
+    settings: RenderSettings,
+    /// The frame so far: the refined rows, the preview's pixels between them.
+    pixels: Vec<[f32; 4]>,
+    /// The frame's blocks of rows in the order they are cast.
+    order: Vec<u32>,
+    /// Blocks of `order` cast so far.
+    next: usize,
+    /// Blocks the next band casts.
+    per_band: u32,
+    started: Instant,
+    render_ms: f64,
+    gpu_ms: f64,
+    bands: u32,
+    /// The bands' visibility shares, weighted by their rows.
+    visibility: Option<Vec<f64>>,
+}
+
+/// A preview's pixels, size and divisor.
+struct Preview {
+    pixels: Vec<[f32; 4]>,
+    size: [u32; 2],
+    downscale: u32,
+}
+
+/// The full-resolution start of a refinement: the preview's pixels (each covering d × d),
+/// or transparent black without a preview of this view.
+fn upscaled_preview(preview: Option<&Preview>, size: [u32; 2]) -> Vec<[f32; 4]> {
+    let [w, h] = size;
+    match preview {
+        Some(Preview {
+            pixels: px,
+            size: ps,
+            downscale: d,
+        }) if *ps == scaled_size(size, *d) => {
+            let mut out = Vec::with_capacity((w * h) as usize);
+            for y in 0..h {
+                let row = (y / d) * ps[0];
+                out.extend((0..w).map(|x| px[(row + x / d) as usize]));
+            }
+            out
+        }
+        _ => vec![[0.0; 4]; (w * h) as usize],
+    }
+}
+
 /// What the shown image was rendered from.
 #[derive(Clone, Debug, PartialEq)]
 struct Shown {
@@ -318,6 +368,10 @@ struct App<'c> {
     painter: Option<EguiPainter>,
     view: Option<ViewImage>,
     shown: Option<Shown>,
+    /// The refinement under way.
+    refine: Option<Refine>,
+    /// The last preview (the start of its refinement).
+    preview: Option<Preview>,
     view_size: [u32; 2],
     last: Option<LastFrame>,
     player: Option<Player>,
@@ -420,7 +474,9 @@ impl App<'_> {
         }
     }
 
-    /// Renders the document if the shown image is stale or a preview to refine.
+    /// Renders the document if the shown image is stale (a preview within the interaction
+    /// budget, or the whole frame where it fits that budget) or a preview to refine (one band
+    /// of rows per call, `view::schedule`).
     fn render_if_needed(&mut self) -> Result<bool> {
         let interacting = self.explorer.interacting();
         let mut cam = self.explorer.camera.clone();
@@ -428,29 +484,42 @@ impl App<'_> {
         cam.height = self.view_size[1].max(1);
         self.explorer.camera = cam.clone();
         let settings = self.view_settings(cam.clone());
-        let model = self.explorer.display_model();
+        let model = self.explorer.display_model().clone();
         let stale = self
             .shown
             .as_ref()
-            .is_none_or(|s| s.model != *model || s.settings != settings);
+            .is_none_or(|s| s.model != model || s.settings != settings);
+        if stale {
+            // An edit cancels the refinement of what it replaces.
+            self.refine = None;
+            return self.render_preview(model, settings, interacting);
+        }
         let refine = self
             .shown
             .as_ref()
             .is_some_and(|s| needs_refine(s.downscale, interacting));
-        if !(stale || refine) {
+        // While the panel layout is still changing (the first frames, a resize) a refinement
+        // would be thrown away at the next frame: refine once the layout holds.
+        if !refine || self.stable_layout == 0 {
             return Ok(false);
         }
-        // While the panel layout is still changing (the first frames, a resize) a full-resolution
-        // cast would be thrown away at the next frame and would delay the input that comes
-        // meanwhile: cast a preview, and refine once the layout holds.
-        let settling = self.stable_layout == 0;
-        let downscale = next_downscale(self.last, interacting || settling, DEFAULT_BUDGET_MS);
+        self.refine_band(model, settings)
+    }
+
+    /// Casts the document at the divisor the interaction budget allows (the whole frame when
+    /// it fits) and shows it.
+    fn render_preview(
+        &mut self,
+        model: Model,
+        settings: RenderSettings,
+        interacting: bool,
+    ) -> Result<bool> {
+        let downscale = next_downscale(self.last, true, DEFAULT_BUDGET_MS);
         let [w, h] = scaled_size(self.view_size, downscale);
         let mut st = settings.clone();
         st.camera.width = w;
         st.camera.height = h;
-        let etfs = voxmix::tf::etfs_from_model(model)?;
-        let model = model.clone();
+        let etfs = voxmix::tf::etfs_from_model(&model)?;
         let Some(job) = self.job.as_mut() else {
             return Ok(false);
         };
@@ -470,12 +539,18 @@ impl App<'_> {
             texture,
             size: [w, h],
             downscale,
+            refining: None,
         });
         self.last = Some(LastFrame { downscale, ms });
         self.explorer.status.frame_ms = ms;
         self.shown = Some(Shown {
             model,
             settings,
+            downscale,
+        });
+        self.preview = (downscale > 1).then_some(Preview {
+            pixels: px,
+            size: [w, h],
             downscale,
         });
         let t_ms = self.started.elapsed().as_secs_f64() * 1e3;
@@ -487,12 +562,129 @@ impl App<'_> {
         Ok(true)
     }
 
+    /// Casts the next band of the full-resolution frame (blocks of rows in
+    /// `view::schedule::spread_order`, as many as the band budget allows), shows the refined
+    /// rows over the preview, and completes the refinement with the last band.
+    fn refine_band(&mut self, model: Model, settings: RenderSettings) -> Result<bool> {
+        let [w, h] = [settings.camera.width, settings.camera.height];
+        if self
+            .refine
+            .as_ref()
+            .is_none_or(|r| r.model != model || r.settings != settings)
+        {
+            // The first band's cost per block as the preview predicts it.
+            let block_ms = self.last.map_or(f64::NAN, |l| {
+                voxmix::view::schedule::row_ms(l, h) * f64::from(BLOCK_ROWS)
+            });
+            let order = spread_order(h.div_ceil(BLOCK_ROWS));
+            self.refine = Some(Refine {
+                pixels: upscaled_preview(self.preview.as_ref(), [w, h]),
+                next: 0,
+                per_band: band_blocks(block_ms, BAND_BUDGET_MS, order.len() as u32),
+                order,
+                started: Instant::now(),
+                render_ms: 0.0,
+                gpu_ms: 0.0,
+                bands: 0,
+                visibility: None,
+                model: model.clone(),
+                settings: settings.clone(),
+            });
+        }
+        let etfs = voxmix::tf::etfs_from_model(&model)?;
+        let Some(job) = self.job.as_mut() else {
+            return Ok(false);
+        };
+        let r = self.refine.as_mut().expect("set above");
+        let end = (r.next + r.per_band as usize).min(r.order.len());
+        let blocks = &r.order[r.next..end];
+        let t = Instant::now();
+        let (px, stats) = job
+            .renderer
+            .render_blocks(self.ctx, &job.scene, &etfs, &settings, blocks)
+            .map_err(gpu_line)?;
+        let band_ms = t.elapsed().as_secs_f64() * 1e3;
+        let rows: Vec<u32> = blocks
+            .iter()
+            .flat_map(|&b| b * BLOCK_ROWS..((b + 1) * BLOCK_ROWS).min(h))
+            .collect();
+        let wu = w as usize;
+        for (i, &y) in rows.iter().enumerate() {
+            let dst = y as usize * wu;
+            r.pixels[dst..dst + wu].copy_from_slice(&px[i * wu..(i + 1) * wu]);
+        }
+        r.render_ms += band_ms;
+        r.gpu_ms += stats.timings.total_ms();
+        r.bands += 1;
+        if let Some(v) = stats.visibility {
+            let acc = r.visibility.get_or_insert_with(|| vec![0.0; v.len()]);
+            for (a, x) in acc.iter_mut().zip(v) {
+                *a += x * rows.len() as f64 / f64::from(h);
+            }
+        }
+        let cast = (end - r.next) as u32;
+        r.next = end;
+        // The next band: as many blocks as the budget allows at the cost per block so far
+        // (at most twice as many as this band's, should its blocks have missed costly rows).
+        let block_ms = r.render_ms / r.next as f64;
+        r.per_band = band_blocks(block_ms, BAND_BUDGET_MS, 2 * cast);
+        let done = r.next >= r.order.len();
+        let progress = r.next as f32 / r.order.len() as f32;
+        // The first band uploads the whole frame (the preview under it), later ones their rows.
+        let changed: &[u32] = if r.bands == 1 { &[] } else { &rows };
+        let painter = self.painter.as_mut().context("no painter")?;
+        let t_up = Instant::now();
+        let texture = painter
+            .upload_view_rows(&r.pixels, [w, h], changed)
+            .map_err(gpu_line)?;
+        let upload_ms = t_up.elapsed().as_secs_f64() * 1e3;
+        self.view = Some(ViewImage {
+            texture,
+            size: [w, h],
+            downscale: 1,
+            refining: (!done).then_some(progress),
+        });
+        let t_ms = self.started.elapsed().as_secs_f64() * 1e3;
+        let mut line = serde_json::json!({
+            "t_ms": t_ms, "kind": "render", "downscale": 1, "width": w, "height": h,
+            "band_blocks": cast, "render_ms": band_ms, "upload_ms": upload_ms,
+            "gpu_ms": stats.timings.total_ms(), "interacting": false,
+        });
+        if done {
+            let r = self.refine.take().expect("refining");
+            let wall_ms = r.started.elapsed().as_secs_f64() * 1e3;
+            if let Some(v) = r.visibility {
+                self.explorer.visibility = Some((model.clone(), v));
+            }
+            self.last = Some(LastFrame {
+                downscale: 1,
+                ms: r.render_ms,
+            });
+            self.explorer.status.frame_ms = r.render_ms;
+            self.shown = Some(Shown {
+                model,
+                settings,
+                downscale: 1,
+            });
+            self.preview = None;
+            line["refined"] = serde_json::json!({
+                "bands": r.bands, "wall_ms": wall_ms, "render_ms": r.render_ms,
+                "gpu_ms": r.gpu_ms,
+                "visibility": self.explorer.visibility.as_ref().filter(|_| r.settings.visibility).map(|v| &v.1),
+            });
+        }
+        self.trace(line);
+        Ok(true)
+    }
+
     /// Scripted events due now, as egui events (at most one button or key event per frame,
     /// so egui sees presses and releases in separate passes). Returns the due time of the
     /// earliest event injected.
     fn scripted_events(&mut self, raw: &mut egui::RawInput) -> Result<Option<Instant>> {
         // Scripts start once a refined image of the laid-out window is shown.
-        let refined = self.view.is_some_and(|v| v.downscale == 1)
+        let refined = self
+            .view
+            .is_some_and(|v| v.downscale == 1 && v.refining.is_none())
             && self.stable_layout >= 3
             && self.shown.as_ref().is_some_and(|s| {
                 s.settings.camera.width == self.view_size[0]
@@ -749,7 +941,9 @@ impl App<'_> {
         let ready_for_shot = self.screenshot.is_some()
             && self.player.as_ref().is_none_or(Player::done)
             && self.frames_since_event >= 3
-            && self.view.is_some_and(|v| v.downscale == 1)
+            && self
+                .view
+                .is_some_and(|v| v.downscale == 1 && v.refining.is_none())
             && !self.explorer.interacting()
             && !rendered
             && !self.document_changed()
@@ -1486,6 +1680,8 @@ pub(crate) fn run(cli: &Global, a: &ViewArgs) -> Result<()> {
         painter: None,
         view: None,
         shown: None,
+        refine: None,
+        preview: None,
         view_size: [size[0] / 2, size[1] / 2],
         last: None,
         player: script.map(|s| Player {

@@ -231,6 +231,21 @@ impl EguiPainter {
         pixels: &[[f32; 4]],
         size: [u32; 2],
     ) -> Result<Option<egui::TextureId>> {
+        self.upload_view_rows(pixels, size, &[])
+    }
+
+    /// As [`EguiPainter::upload_view`], converting only the listed `rows` of `pixels` when
+    /// the texture already has this size (the rest of it keeps what the last upload gave);
+    /// all rows otherwise, or when `rows` is empty.
+    ///
+    /// # Errors
+    /// As [`EguiPainter::upload_view`]; a row outside the image.
+    pub fn upload_view_rows(
+        &mut self,
+        pixels: &[[f32; 4]],
+        size: [u32; 2],
+        rows: &[u32],
+    ) -> Result<Option<egui::TextureId>> {
         if pixels.len() != size[0] as usize * size[1] as usize {
             return Err(GpuError::Usage(format!(
                 "view image of {} pixels for a {}x{} texture",
@@ -239,8 +254,15 @@ impl EguiPainter {
                 size[1]
             )));
         }
+        if let Some(y) = rows.iter().find(|&&y| y >= size[1]) {
+            return Err(GpuError::Usage(format!(
+                "view row {y} outside a {}-row image",
+                size[1]
+            )));
+        }
         // The frame in flight may still sample the texture.
         self.ctx.wait_idle()?;
+        let partial = !rows.is_empty() && self.view.as_ref().is_some_and(|v| v.size == size);
         if self.view.as_ref().is_some_and(|v| v.size != size) {
             self.drop_view();
         }
@@ -250,24 +272,26 @@ impl EguiPainter {
         }
         let bgra = self.view_format == vk::Format::B8G8R8A8_SRGB;
         let v = self.view.as_mut().expect("created above");
-        let texels: Vec<u8> = pixels
-            .iter()
-            .flat_map(|p| {
-                let (r, g, b) = (to_u8(p[0]), to_u8(p[1]), to_u8(p[2]));
-                if bgra {
-                    [b, g, r, 255]
-                } else {
-                    [r, g, b, 255]
-                }
-            })
-            .collect();
-        let bytes: &[u8] = &texels;
         let mapped = v
             .staging_memory
             .as_mut()
             .and_then(|a| a.mapped_slice_mut())
             .ok_or_else(|| GpuError::Usage("view staging buffer is not mapped".into()))?;
-        mapped[..bytes.len()].copy_from_slice(bytes);
+        let w = size[0] as usize;
+        let mut put_row = |y: usize| {
+            for (texel, p) in mapped[4 * w * y..4 * w * (y + 1)]
+                .chunks_exact_mut(4)
+                .zip(&pixels[w * y..w * (y + 1)])
+            {
+                let (r, g, b) = (to_u8(p[0]), to_u8(p[1]), to_u8(p[2]));
+                texel.copy_from_slice(&if bgra { [b, g, r, 255] } else { [r, g, b, 255] });
+            }
+        };
+        if partial {
+            rows.iter().for_each(|&y| put_row(y as usize));
+        } else {
+            (0..size[1] as usize).for_each(&mut put_row);
+        }
         let (image, staging, id) = (v.image, v.staging, v.id);
         self.copy_to_image(staging, image, size)?;
         Ok((!self.copy_under).then_some(id))

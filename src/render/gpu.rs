@@ -116,6 +116,43 @@ pub struct FrameGpu {
     pub image_extent: [f32; 4],
 }
 
+/// The order in which a whole frame's `n` blocks of rows are cast on `ctx`. A CPU device
+/// (lavapipe) splits a dispatch's workgroups into one contiguous run per thread, so rows in
+/// image order give one thread the top of the image and another the bottom, and the frame
+/// takes as long as the costlier part: there the blocks go in [`spread_order`], where every
+/// contiguous share (a half, a quarter, …) is spread over the whole image and the threads get
+/// alike work. GPUs schedule workgroups dynamically and keep image order (neighbouring
+/// workgroups share texture cache lines).
+pub fn frame_order(ctx: &Context, n: u32) -> Vec<u32> {
+    if ctx.info().kind == crate::gpu::DeviceKind::Cpu {
+        spread_order(n)
+    } else {
+        (0..n).collect()
+    }
+}
+
+/// The `n` blocks of rows of an image in an order whose every prefix is spread evenly over
+/// the image (bit-reversed indices, the van der Corput sequence); its halves, quarters, …
+/// are the blocks of each residue modulo 2, 4, … (for n a power of two).
+pub fn spread_order(n: u32) -> Vec<u32> {
+    let bits = u32::BITS - n.saturating_sub(1).leading_zeros();
+    (0..1u64 << bits)
+        .map(|i| {
+            if bits == 0 {
+                0
+            } else {
+                (i as u32).reverse_bits() >> (32 - bits)
+            }
+        })
+        .filter(|&b| b < n)
+        .collect()
+}
+
+/// Rows per block of a frame's rows (the ray cast's workgroup height): a frame can be cast a
+/// few blocks at a time ([`GpuRenderer::render_blocks`]), for a refinement spread over window
+/// frames.
+pub const BLOCK_ROWS: u32 = WORKGROUP[1];
+
 /// The part of a frame one process of a distributed render draws (sort-last, `dist`): its
 /// feature image covers a z-slab of the volume with ghost layers, and it integrates only
 /// the segments of the whole volume's step grid whose start lies in its own z range, so
@@ -621,6 +658,7 @@ impl GpuRenderer {
                     BindingKind::StorageBuffer,
                     BindingKind::StorageBuffer,
                     BindingKind::StorageBuffer,
+                    BindingKind::StorageBuffer,
                 ],
                 push_constant_bytes: 0,
                 spec: &[
@@ -664,9 +702,67 @@ impl GpuRenderer {
         s: &RenderSettings,
     ) -> Result<(Vec<[f32; 4]>, FrameStats), GpuError> {
         let (width, height) = (s.camera.width, s.camera.height);
-        if width == 0 || height == 0 {
+        let order = frame_order(ctx, height.div_ceil(BLOCK_ROWS));
+        let (px, stats) = self.render_blocks(ctx, scene, etfs, s, &order)?;
+        if order.windows(2).all(|w| w[0] < w[1]) {
+            return Ok((px, stats));
+        }
+        // Back into image order.
+        let (w, b) = (width as usize, BLOCK_ROWS as usize);
+        let mut image = vec![[0.0f32; 4]; w * height as usize];
+        let mut at = 0;
+        for &blk in &order {
+            let first = blk as usize * b;
+            let n = w * (height as usize - first).min(b);
+            image[w * first..w * first + n].copy_from_slice(&px[at..at + n]);
+            at += n;
+        }
+        Ok((image, stats))
+    }
+
+    /// Renders the rows of the listed blocks ([`BLOCK_ROWS`] rows each; block b holds rows
+    /// `b·BLOCK_ROWS ..`, the last one as many as the image has) of the frame `s` describes,
+    /// in any order, and returns their pixels block after block. Every pixel is computed as in
+    /// the whole frame, so a frame's blocks put together are the frame; the visibility shares
+    /// are the means over these rows.
+    ///
+    /// # Errors
+    /// Bad settings, no blocks, a block outside the image or listed twice, GPU failures.
+    pub fn render_blocks(
+        &mut self,
+        ctx: &Context,
+        scene: &GpuScene,
+        etfs: &[Etf],
+        s: &RenderSettings,
+        blocks: &[u32],
+    ) -> Result<(Vec<[f32; 4]>, FrameStats), GpuError> {
+        let (width, full_height) = (s.camera.width, s.camera.height);
+        if width == 0 || full_height == 0 {
             return Err(GpuError::Usage("image size must be positive".into()));
         }
+        let n_blocks = full_height.div_ceil(BLOCK_ROWS);
+        let mut seen = vec![false; n_blocks as usize];
+        for &b in blocks {
+            match seen.get_mut(b as usize) {
+                Some(s) if !*s => *s = true,
+                Some(_) => {
+                    return Err(GpuError::Usage(format!("block {b} listed twice")));
+                }
+                None => {
+                    return Err(GpuError::Usage(format!(
+                        "block {b} outside a {full_height}-row image ({n_blocks} blocks)"
+                    )));
+                }
+            }
+        }
+        if blocks.is_empty() {
+            return Err(GpuError::Usage("no blocks of rows to render".into()));
+        }
+        // The target holds whole blocks; rows past the image's last one stay unwritten and
+        // are left out of what is returned.
+        let height = BLOCK_ROWS * blocks.len() as u32;
+        let rows_of = |b: u32| (full_height - b * BLOCK_ROWS).min(BLOCK_ROWS);
+        let real_rows: u32 = blocks.iter().map(|&b| rows_of(b)).sum();
         if !(s.step.is_finite() && s.step > 0.0) {
             return Err(GpuError::Usage(format!(
                 "step must be a positive number of voxels, got {}",
@@ -717,11 +813,12 @@ impl GpuRenderer {
         } else {
             0
         };
-        // Target image (reused while the size stays).
+        // Target image (reused while the width stays and it has the rows: a refinement's
+        // bands differ in their number of blocks).
         let need_new = self
             .target
             .as_ref()
-            .map(|t| t.extent() != [width, height, 1])
+            .map(|t| t.extent()[0] != width || t.extent()[1] < height)
             .unwrap_or(true);
         if need_new {
             self.target = None;
@@ -794,6 +891,8 @@ impl GpuRenderer {
             bytemuck::cast_slice(&flats),
             "render: constant bricks",
         )?);
+        self.buffers
+            .push(mk(ctx, bytemuck::cast_slice(blocks), "render: row blocks")?);
         let key = Key {
             etfs: visible.len() as u32,
             mode: match s.integration {
@@ -814,7 +913,7 @@ impl GpuRenderer {
         let p = &self.pipelines[&key];
         let target = self.target.as_ref().expect("created above");
         let out = ctx.create_buffer(
-            BufferDesc::readback(16 * width as u64 * height as u64),
+            BufferDesc::readback(16 * width as u64 * u64::from(target.extent()[1])),
             "render: readback",
         )?;
         let vis_bytes = if key.visibility {
@@ -841,6 +940,7 @@ impl GpuRenderer {
                 Bind::Buffer(&self.buffers[2]),
                 Bind::Buffer(&vis),
                 Bind::Buffer(&self.buffers[3]),
+                Bind::Buffer(&self.buffers[4]),
             ],
             &[],
             [
@@ -854,7 +954,15 @@ impl GpuRenderer {
         let t = rec.submit()?;
         let px = out
             .mapped()
-            .map(|m| bytemuck::cast_slice::<u8, [f32; 4]>(m).to_vec())
+            .map(|m| {
+                let all = bytemuck::cast_slice::<u8, [f32; 4]>(m);
+                let row = width as usize * BLOCK_ROWS as usize;
+                let mut px = Vec::with_capacity(width as usize * real_rows as usize);
+                for (i, &b) in blocks.iter().enumerate() {
+                    px.extend_from_slice(&all[i * row..i * row + (rows_of(b) * width) as usize]);
+                }
+                px
+            })
             .ok_or_else(|| GpuError::Usage("readback buffer is not mapped".into()))?;
         let visibility = if key.visibility {
             let m = vis
@@ -863,13 +971,18 @@ impl GpuRenderer {
             let v: &[f32] = bytemuck::cast_slice(m);
             let k = key.etfs as usize;
             // Summed in f64 per visible ETF, then spread back onto the given list.
+            // (the rows of the image only: past its last row nothing was written).
             let mut sums = vec![0.0f64; k];
-            for px in v.chunks_exact(k) {
-                for (s, &x) in sums.iter_mut().zip(px) {
-                    *s += f64::from(x);
+            let row = k * width as usize * BLOCK_ROWS as usize;
+            for (i, &b) in blocks.iter().enumerate() {
+                let real = &v[i * row..i * row + k * (rows_of(b) * width) as usize];
+                for px in real.chunks_exact(k) {
+                    for (s, &x) in sums.iter_mut().zip(px) {
+                        *s += f64::from(x);
+                    }
                 }
             }
-            let n = f64::from(width) * f64::from(height);
+            let n = f64::from(width) * f64::from(real_rows);
             let mut it = sums.into_iter();
             Some(
                 etfs.iter()

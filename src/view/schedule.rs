@@ -6,6 +6,14 @@
 //! prediction scales the last frame's time by the pixel count (ray casting costs about the
 //! same per pixel at one step size): t(d) = t_last · (d_last / d)². The decision is a pure
 //! function of the last frame's time and divisor and of whether the user is interacting.
+//!
+//! Refinement to full resolution is spread over window frames: each frame casts a band of
+//! blocks of rows (`render::gpu::render_blocks`), taken in `render::gpu::spread_order` so that every
+//! band is spread over the image and costs what its blocks did on average so far, as many
+//! as fit [`BAND_BUDGET_MS`] at that cost ([`band_blocks`]; the first band's cost comes
+//! from the preview). The view shows the refined rows over the preview as they arrive, and
+//! an edit cancels what is left (an input waits at most about one budget). The blocks put
+//! together are the full-resolution frame, pixel for pixel.
 
 /// Divisors tried while interacting, finest first.
 pub const DOWNSCALES: [u32; 7] = [1, 2, 3, 4, 6, 8, 12];
@@ -48,6 +56,32 @@ pub fn next_downscale(last: Option<LastFrame>, interacting: bool, budget_ms: f64
 /// needs a full-resolution refinement: yes when it was a preview and the user stopped.
 pub fn needs_refine(shown_downscale: u32, interacting: bool) -> bool {
     !interacting && shown_downscale != 1
+}
+
+/// What one band of a refinement may take: an input that arrives during refinement waits
+/// about this long for the band in progress. Each band also costs one window frame (UI pass,
+/// upload, present), so longer bands lose less to those.
+pub const BAND_BUDGET_MS: f64 = 100.0;
+
+/// The predicted cost of one full-resolution row of a `height`-row view from a frame at
+/// divisor `last.downscale` (the same per-pixel cost: that frame had `height / d` rows of
+/// `1 / d` the pixels).
+pub fn row_ms(last: LastFrame, height: u32) -> f64 {
+    let d = f64::from(last.downscale.max(1));
+    last.ms * d * d / f64::from(height.max(1))
+}
+
+/// Blocks of the next band at `block_ms` per block: what `budget_ms` allows, at least 1, at
+/// most `max` (an unknown or non-finite cost gives 1).
+pub fn band_blocks(block_ms: f64, budget_ms: f64, max: u32) -> u32 {
+    let max = max.max(1);
+    if !(block_ms.is_finite() && block_ms >= 0.0) {
+        return 1;
+    }
+    if block_ms == 0.0 {
+        return max;
+    }
+    (budget_ms / block_ms).floor().clamp(1.0, f64::from(max)) as u32
 }
 
 /// The size of a frame at divisor `d` for a view of `size` pixels (at least 1×1).
@@ -105,6 +139,56 @@ mod tests {
             assert!(d >= prev, "{ms} ms: {d} after {prev}");
             prev = d;
         }
+    }
+
+    #[test]
+    fn spread_order_is_a_permutation_whose_prefixes_cover_the_image() {
+        use crate::render::gpu::spread_order;
+        for n in [0u32, 1, 2, 3, 7, 8, 92, 100, 513] {
+            let o = spread_order(n);
+            let mut sorted = o.clone();
+            sorted.sort_unstable();
+            assert_eq!(sorted, (0..n).collect::<Vec<_>>(), "n = {n}");
+            // Every prefix of k blocks leaves no gap much wider than n / k.
+            for k in 1..=n as usize {
+                let mut p: Vec<u32> = o[..k].to_vec();
+                p.sort_unstable();
+                p.push(n);
+                let gap = p
+                    .windows(2)
+                    .map(|w| w[1] - w[0])
+                    .max()
+                    .unwrap_or(0)
+                    .max(p[0]);
+                assert!(
+                    f64::from(gap) <= 4.0 * f64::from(n) / k as f64 + 1.0,
+                    "n = {n}, first {k}: gap {gap}"
+                );
+            }
+        }
+        assert_eq!(spread_order(8), vec![0, 4, 2, 6, 1, 5, 3, 7]);
+    }
+
+    #[test]
+    fn bands_fill_the_budget() {
+        // A 1/8 preview of 733 rows took 30 ms: 30·64/733 ms per full row.
+        let r = row_ms(
+            LastFrame {
+                downscale: 8,
+                ms: 30.0,
+            },
+            733,
+        );
+        assert!((r - 30.0 * 64.0 / 733.0).abs() < 1e-12);
+        assert_eq!(band_blocks(8.0 * r, 100.0, 92), 4);
+        assert_eq!(band_blocks(0.5, 100.0, 92), 92, "a cheap frame is one band");
+        assert_eq!(band_blocks(0.0, 100.0, 92), 92);
+        assert_eq!(band_blocks(30.0, 100.0, 2), 2, "capped");
+        assert_eq!(band_blocks(1e6, 100.0, 92), 1, "at least one block");
+        assert_eq!(band_blocks(f64::NAN, 100.0, 92), 1);
+        assert_eq!(band_blocks(f64::INFINITY, 100.0, 92), 1);
+        assert_eq!(band_blocks(-1.0, 100.0, 92), 1);
+        assert_eq!(band_blocks(3.0, 100.0, 0), 1);
     }
 
     #[test]

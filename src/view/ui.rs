@@ -46,8 +46,11 @@ pub struct ViewImage {
     pub texture: Option<egui::TextureId>,
     /// Its size in pixels.
     pub size: [u32; 2],
-    /// Its divisor of the view's resolution (1 = refined).
+    /// Its divisor of the view's resolution (1 = full resolution).
     pub downscale: u32,
+    /// While a refinement is under way: the share of its rows refined so far (the texture
+    /// shows them over the preview).
+    pub refining: Option<f32>,
 }
 
 /// What the window loop should do after a UI pass.
@@ -856,6 +859,9 @@ impl Explorer {
                 self.status.work.clone()
             } else {
                 match view {
+                    Some(ViewImage {
+                        refining: Some(f), ..
+                    }) => format!("refining {:.0} %", 100.0 * f),
                     Some(v) if v.downscale > 1 => format!("preview 1/{}", v.downscale),
                     Some(_) => "refined".into(),
                     None => "rendering".into(),

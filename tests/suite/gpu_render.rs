@@ -636,3 +636,97 @@ fn brick_records_bound_the_extinction_over_the_box() {
         "{constant} constant records"
     );
 }
+
+/// A frame rendered a few blocks of rows at a time (the explorer's refinement spread over
+/// window frames) is the whole frame, bit for bit, for several ways of cutting it (the spread
+/// order in bands of 1, 2 and 3 blocks, blocks in reverse, the partial last block alone), with
+/// jitter, shading, constant bricks and the visibility shares (the bands' means weighted by
+/// their rows give the frame's); and the renderer reuses a taller target for fewer rows.
+#[test]
+fn gpu_render_blocks_put_together_are_the_frame() {
+    use voxmix::render::gpu::spread_order;
+    use voxmix::render::gpu::BLOCK_ROWS;
+    let ctx = support::gpu();
+    let vol = padded_ball(40);
+    let s = setup(&ctx, &vol, Format::Rg16Unorm);
+    let e = vec![
+        Etf::new([0.1, 0.05], [0.09, 0.0, 0.09], [0.3, 0.5, 1.0], 0.02, true).expect("etf"),
+        Etf::new([0.85, 0.2], [0.004, 0.0, 0.02], [1.0, 0.7, 0.2], 1.5, true).expect("etf"),
+    ];
+    let mut r = GpuRenderer::new();
+    let (w, h) = (45u32, 61u32); // 8 blocks of 8 rows, the last of 5
+    let n = h.div_ceil(BLOCK_ROWS);
+    let spread = spread_order(n);
+    let reverse: Vec<u32> = (0..n).rev().collect();
+    let cuts: Vec<Vec<Vec<u32>>> = vec![
+        spread.chunks(1).map(<[u32]>::to_vec).collect(),
+        spread.chunks(3).map(<[u32]>::to_vec).collect(),
+        vec![reverse[..2].to_vec(), reverse[2..].to_vec()],
+        vec![vec![n - 1], (0..n - 1).collect()],
+    ];
+    for (jitter, shading, visibility) in [
+        (true, false, false),
+        (false, true, false),
+        (false, false, true),
+    ] {
+        let mut st = RenderSettings::new(Camera::default_for_box(s.scene.extent, w, h));
+        st.jitter = jitter.then_some(3);
+        st.shading = shading;
+        st.visibility = visibility;
+        let (full, fs) = r.render(&ctx, &s.scene, &e, &st).expect("frame");
+        let lit = full.iter().filter(|p| p[3] > 0.01).count();
+        assert!(lit > 200, "the frame shows the ball ({lit} lit pixels)");
+        // `render` casts in the device's frame order (spread on a CPU device) and gives the
+        // image in row order: the blocks in row order in one dispatch are the same frame.
+        let in_rows: Vec<u32> = (0..n).collect();
+        let (rows_px, _) = r
+            .render_blocks(&ctx, &s.scene, &e, &st, &in_rows)
+            .expect("rows");
+        assert!(rows_px == full, "the frame order changes no pixel");
+        for cut in &cuts {
+            let mut joined = vec![[f32::NAN; 4]; full.len()];
+            let mut vis = [0.0f64; 2];
+            for blocks in cut {
+                let rows: Vec<u32> = blocks
+                    .iter()
+                    .flat_map(|&b| b * BLOCK_ROWS..((b + 1) * BLOCK_ROWS).min(h))
+                    .collect();
+                let (px, bs) = r
+                    .render_blocks(&ctx, &s.scene, &e, &st, blocks)
+                    .expect("band");
+                assert_eq!(px.len(), rows.len() * w as usize);
+                for (i, &y) in rows.iter().enumerate() {
+                    let dst = (y * w) as usize;
+                    joined[dst..dst + w as usize]
+                        .copy_from_slice(&px[i * w as usize..(i + 1) * w as usize]);
+                }
+                if let Some(v) = bs.visibility {
+                    for (acc, x) in vis.iter_mut().zip(v) {
+                        *acc += x * rows.len() as f64 / f64::from(h);
+                    }
+                }
+            }
+            let differing = full.iter().zip(&joined).filter(|(a, b)| a != b).count();
+            assert_eq!(
+                differing, 0,
+                "cut {cut:?}: pixels differ (jitter {jitter}, shading {shading})"
+            );
+            if let Some(v) = &fs.visibility {
+                for (a, b) in v.iter().zip(vis) {
+                    assert!(
+                        (a - b).abs() <= 1e-6 * a.abs().max(1e-3),
+                        "visibility {a} vs bands {b}"
+                    );
+                }
+                assert!(v.iter().all(|&x| x > 0.0), "both ETFs are visible: {v:?}");
+            }
+        }
+    }
+    let st = RenderSettings::new(Camera::default_for_box(s.scene.extent, w, h));
+    for bad in [vec![], vec![n], vec![2, 5, 2]] {
+        assert!(
+            r.render_blocks(&ctx, &s.scene, &e, &st, &bad).is_err(),
+            "{bad:?}"
+        );
+    }
+}
