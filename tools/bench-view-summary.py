@@ -26,7 +26,6 @@ def line(name, xs, target=""):
 lat = [f["input_to_screen_ms"] for f in frames if f.get("input_to_screen_ms") is not None]
 ui_only = [f for f in frames if not f["rendered"]]
 preview = [r for r in renders if r["interacting"]]
-refined = [r for r in renders if not r["interacting"] and r["downscale"] == 1]
 print("| quantity | n | p50 ms | p95 ms | max ms | target |")
 print("|---|---:|---:|---:|---:|---|")
 line("edit -> updated preview on screen", lat, "p95 <= 100 ms")
@@ -41,18 +40,24 @@ for part, name in [("wait_ms", "waiting for the previous frame's draw"),
     if all(part in f for f in ui_only):
         line(f"    {name}", [f[part] for f in ui_only])
 line("preview ray cast + upload", [r["render_ms"] + r["upload_ms"] for r in preview])
+bands = [r for r in renders if "band_blocks" in r]
+band_frames = [f for f in frames if f["rendered"] and not f["interacting"] and f.get("downscale") == 1]
+line("refinement band (ray cast + upload)", [r["render_ms"] + r["upload_ms"] for r in bands])
+line("frame while refining (the UI stays live)", [f["frame_ms"] for f in band_frames])
 print("preview divisors:", sorted({r["downscale"] for r in preview}))
-last = refined[-1] if refined else None
+done = [r for r in renders if r.get("refined")]
+last = done[-1]["refined"] if done else None
 if last:
-    print(f"refined frame ({last['width']}x{last['height']}): ray cast {last['render_ms']:.1f} ms "
-          f"(GPU {last['gpu_ms']:.1f} ms), upload {last['upload_ms']:.1f} ms, "
-          f"total {last['render_ms'] + last['upload_ms']:.1f} ms")
+    print(f"last refinement ({done[-1]['width']}x{done[-1]['height']}): {last['bands']} bands, "
+          f"{last['wall_ms']:.1f} ms from its start to its last band on screen, ray casts "
+          f"{last['render_ms']:.1f} ms (GPU {last['gpu_ms']:.1f} ms)")
 log = open(f"{out}/render.log").read()
 m = re.search(r"([0-9.]+) ms GPU", log)
 w = re.search(r"([0-9.]+) s wall", log)
 if m and w and last:
-    print(f"voxmix render --session: {m.group(1)} ms GPU, {w.group(1)} s wall; refined/render GPU = "
-          f"{(last['render_ms'] + last['upload_ms']) / float(m.group(1)):.2f}")
+    print(f"voxmix render --session: {m.group(1)} ms GPU, {w.group(1)} s wall; refinement wall / "
+          f"render GPU = {last['wall_ms'] / float(m.group(1)):.2f} (target <= 1.3), "
+          f"/ render wall = {last['wall_ms'] / 1e3 / float(w.group(1)):.2f}")
 view_log = open(f"{out}/view.log").read()
 vm = re.search(r"view at \[([0-9.]+), ([0-9.]+)\]", view_log)
 shot = np.asarray(Image.open(f"{out}/shot.png").convert("RGB")).astype(int)

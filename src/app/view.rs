@@ -597,11 +597,12 @@ impl App<'_> {
         };
         let r = self.refine.as_mut().expect("set above");
         let end = (r.next + r.per_band as usize).min(r.order.len());
-        let blocks = &r.order[r.next..end];
+        let mut blocks = r.order[r.next..end].to_vec();
+        blocks.sort_unstable();
         let t = Instant::now();
         let (px, stats) = job
             .renderer
-            .render_blocks(self.ctx, &job.scene, &etfs, &settings, blocks)
+            .render_blocks(self.ctx, &job.scene, &etfs, &settings, &blocks)
             .map_err(gpu_line)?;
         let band_ms = t.elapsed().as_secs_f64() * 1e3;
         let rows: Vec<u32> = blocks

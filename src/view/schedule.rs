@@ -61,7 +61,7 @@ pub fn needs_refine(shown_downscale: u32, interacting: bool) -> bool {
 /// What one band of a refinement may take: an input that arrives during refinement waits
 /// about this long for the band in progress. Each band also costs one window frame (UI pass,
 /// upload, present), so longer bands lose less to those.
-pub const BAND_BUDGET_MS: f64 = 100.0;
+pub const BAND_BUDGET_MS: f64 = 150.0;
 
 /// The predicted cost of one full-resolution row of a `height`-row view from a frame at
 /// divisor `last.downscale` (the same per-pixel cost: that frame had `height / d` rows of

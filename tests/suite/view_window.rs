@@ -975,3 +975,100 @@ fn a_series_steps_and_carries_an_edit_to_the_next_step() {
     let r = image::open(&reference).expect("reference").to_rgb8();
     assert_view_is(&img, &r, &stdout, 500);
 }
+
+/// Refinement in bands is cancelled by the next edit: with a small step the full-resolution
+/// frame takes many band budgets, two nudges 300 ms apart land while it refines, the trace
+/// shows bands of a refinement followed by a preview before that refinement completed, and
+/// the final refined view still equals `voxmix render --session` of the saved session.
+#[test]
+fn an_edit_during_refinement_cancels_it_and_the_view_still_refines_exactly() {
+    let (_one_window, x, d) = window_test();
+    let model = fit_model(d.path());
+    let session = d.path().join("s.json");
+    let script = |name: &str, events: &str| {
+        let p = d.path().join(format!("{name}.json"));
+        std::fs::write(
+            &p,
+            format!(r#"{{"format": "voxmix-script", "version": 1, "events": [{events}]}}"#),
+        )
+        .expect("write script");
+        p
+    };
+    // A session to start from, then its step made small (a slow full-resolution frame).
+    let save = script("save", r#"{"kind": "key", "at_ms": 0, "key": "S", "ctrl": true}"#);
+    let shot0 = d.path().join("first.png");
+    view(
+        &x.display,
+        &[
+            "--model".as_ref(),
+            model.as_os_str(),
+            "--session".as_ref(),
+            session.as_os_str(),
+            "--script".as_ref(),
+            save.as_os_str(),
+            "--screenshot".as_ref(),
+            shot0.as_os_str(),
+        ],
+    );
+    let mut json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&session).expect("session")).expect("json");
+    json["render"]["step"] = serde_json::json!(0.05);
+    std::fs::write(&session, json.to_string()).expect("write session");
+    let nudges = script(
+        "nudges",
+        r#"{"kind": "key", "at_ms": 0, "key": "Tab"},
+           {"kind": "key", "at_ms": 100, "key": "ArrowUp"},
+           {"kind": "key", "at_ms": 400, "key": "ArrowUp"},
+           {"kind": "key", "at_ms": 500, "key": "S", "ctrl": true}"#,
+    );
+    let shot = d.path().join("shot.png");
+    let trace = d.path().join("trace.jsonl");
+    let stdout = view(
+        &x.display,
+        &[
+            "--session".as_ref(),
+            session.as_os_str(),
+            "--script".as_ref(),
+            nudges.as_os_str(),
+            "--trace".as_ref(),
+            trace.as_os_str(),
+            "--screenshot".as_ref(),
+            shot.as_os_str(),
+        ],
+    );
+    let renders: Vec<serde_json::Value> = std::fs::read_to_string(&trace)
+        .expect("trace")
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).expect("trace line"))
+        .filter(|r| r["kind"] == "render")
+        .collect();
+    // Refinements: bands until one completes; a preview in between cancels the one under way.
+    let (mut cancelled, mut completed, mut in_bands) = (0, 0, false);
+    for r in &renders {
+        if r.get("band_blocks").is_some() {
+            in_bands = true;
+            if r.get("refined").is_some() {
+                completed += 1;
+                in_bands = false;
+            }
+        } else if in_bands {
+            cancelled += 1;
+            in_bands = false;
+        }
+    }
+    assert!(cancelled >= 1, "no refinement was cancelled: {renders:?}");
+    assert!(completed >= 2, "the first view and the last edit both refine: {renders:?}");
+    let s = Session::load(&session).expect("session");
+    assert_eq!(s.edits.edits.len(), 2, "two nudges: {:?}", s.edits.edits);
+    let reference = d.path().join("ref.png");
+    run_ok(
+        voxmix()
+            .args(["--validation", "render", "--session"])
+            .arg(&session)
+            .arg("-o")
+            .arg(&reference),
+    );
+    let img = image::open(&shot).expect("screenshot").to_rgb8();
+    let r = image::open(&reference).expect("reference").to_rgb8();
+    assert_view_is(&img, &r, &stdout, 1000);
+}
