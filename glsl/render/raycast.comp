@@ -49,7 +49,7 @@ layout(binding = 2, rgba32f) uniform writeonly image2D target;
 // Per brick: bit j set when ETF j may reach its share of the skip bound inside the brick;
 // 0 marks a brick every ETF leaves below it (skipped whole when SKIP).
 layout(std430, binding = 3) readonly buffer Bricks { uint brick_active[]; };
-// VISIBILITY: NUM_ETF floats per pixel, row-major pixels (a 1-float dummy otherwise).
+// VISIBILITY: NUM_ETF floats per pixel, in the target's row order (a 1-float dummy otherwise).
 layout(std430, binding = 5) writeonly buffer Visibility { float vis[]; };
 // FLAT: per brick vec4(Σ τ̂_j c_j, Σ τ̂_j) where its mask has VX_RAYCAST_FLAT_BIT (which
 // then is no ETF's bit: FLAT needs fewer than 32 visible ETFs).

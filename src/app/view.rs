@@ -91,15 +91,16 @@ pub struct ViewArgs {
     pub propagate: crate::app::series::render::PropagateArg,
 }
 
-/// The framebuffer's clear colour: the panels' fill of egui's current theme (linear, for the
-/// sRGB framebuffer). The panels themselves are transparent ([`transparent_panels`]), so a
-/// software rasterizer does not shade and blend their area every frame.
+/// The framebuffer's clear colour: the panels' fill of egui's current theme (gamma-encoded,
+/// as the UNORM framebuffer stores egui's colours). The panels themselves are transparent
+/// ([`transparent_panels`]), so a software rasterizer does not shade and blend their area
+/// every frame.
 fn panel_clear(ctx: &egui::Context) -> [f32; 4] {
     let fill = match ctx.theme() {
         egui::Theme::Dark => egui::Visuals::dark().panel_fill,
         egui::Theme::Light => egui::Visuals::light().panel_fill,
     };
-    egui::Rgba::from(fill).to_array()
+    fill.to_normalized_gamma_f32()
 }
 
 /// Makes egui's panels transparent in both themes (their fill is the clear colour).
@@ -563,7 +564,7 @@ impl App<'_> {
     }
 
     /// Casts the next band of the full-resolution frame (blocks of rows in
-    /// `view::schedule::spread_order`, as many as the band budget allows), shows the refined
+    /// `render::gpu::spread_order`, as many as the band budget allows), shows the refined
     /// rows over the preview, and completes the refinement with the last band.
     fn refine_band(&mut self, model: Model, settings: RenderSettings) -> Result<bool> {
         let [w, h] = [settings.camera.width, settings.camera.height];
@@ -1252,6 +1253,14 @@ impl App<'_> {
             !self.view_in_egui,
         )
         .map_err(gpu_line)?;
+        println!(
+            "view: the 3D view is {}",
+            if presenter.copies_under() {
+                "copied into the framebuffer under egui's frame"
+            } else {
+                "drawn by egui"
+            }
+        );
         let painter = EguiPainter::new(
             self.ctx.clone(),
             self.allocator.clone(),

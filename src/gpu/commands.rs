@@ -641,9 +641,16 @@ impl<'c> Recorder<'c> {
 
     /// Records a copy of a whole image into `dst` (tightly packed texels).
     pub fn copy_image_to_buffer(&mut self, img: &Image, dst: &Buffer) {
+        self.copy_image_rows_to_buffer(img, dst, img.desc.extent[1]);
+    }
+
+    /// As [`Recorder::copy_image_to_buffer`], the first `rows` rows (at most the image's) of
+    /// every layer only.
+    pub fn copy_image_rows_to_buffer(&mut self, img: &Image, dst: &Buffer, rows: u32) {
         self.transition(img, vk::ImageLayout::TRANSFER_SRC_OPTIMAL);
         let layout = vk::ImageLayout::TRANSFER_SRC_OPTIMAL;
         let [w, h, d] = img.desc.extent;
+        let h = h.min(rows);
         let region = vk::BufferImageCopy {
             buffer_offset: 0,
             buffer_row_length: 0,

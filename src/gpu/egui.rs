@@ -6,12 +6,13 @@
 //! allocations still alive in it ([`EguiPainter::live_allocations`]) so the window can check
 //! for leaks at exit.
 //!
-//! **The 3D view texture.** It holds the 8-bit levels `voxmix render` writes (b = round(255·x))
-//! in the swapchain's sRGB format and channel order. Where the presenter copies the view under
-//! egui's frame (`Presenter::copies_under`) it stays in `TRANSFER_SRC_OPTIMAL` and the copy
-//! moves the bytes unchanged; otherwise it is an egui user texture in
-//! `SHADER_READ_ONLY_OPTIMAL`, sampled nearest: the sRGB decode gives egui's shader the linear
-//! value, and the sRGB framebuffer (egui-ash-renderer's `srgb_framebuffer`) encodes it back to b.
+//! **The 3D view texture.** It shows the 8-bit levels `voxmix render` writes (b = round(255·x)).
+//! Where the presenter copies the view under egui's frame (`Presenter::copies_under`) it holds
+//! b in the swapchain's UNORM format and channel order, in `TRANSFER_SRC_OPTIMAL`, and the copy
+//! moves the bytes unchanged. Otherwise it is an egui user texture: the renderer's fragment
+//! shader outputs pow(texel, 1/2.2) to the UNORM framebuffer, so the texture is RGBA32F holding
+//! (b/255)^2.2 ([`display_texel`]), sampled nearest in `SHADER_READ_ONLY_OPTIMAL`: the shader
+//! gives back b/255 and the framebuffer stores b.
 //!
 //! [`Presenter`]: super::present::Presenter
 
@@ -55,6 +56,12 @@ pub fn window_allocator(ctx: &Context) -> Result<Arc<Mutex<Allocator>>> {
     Ok(Arc::new(Mutex::new(a)))
 }
 
+/// The texel of a linear colour channel that egui's shader turns into the 8-bit level
+/// `voxmix render` writes (module docs).
+pub fn display_texel(v: f32) -> f32 {
+    (f32::from(to_u8(v)) / 255.0).powf(2.2)
+}
+
 struct ViewTexture {
     size: [u32; 2],
     image: vk::Image,
@@ -81,12 +88,12 @@ pub struct EguiPainter {
 }
 
 impl EguiPainter {
-    /// A painter drawing in `render_pass` (one frame in flight), whose view texture has
-    /// `view_format` (the swapchain's sRGB format) and is copied under egui's frame when
-    /// `copy_under` (module docs).
+    /// A painter drawing in `render_pass` (one frame in flight) whose view texture is copied
+    /// under egui's frame when `copy_under`, then in `view_format` (the swapchain's UNORM
+    /// format), else drawn by egui (module docs).
     ///
     /// # Errors
-    /// Pipeline or object creation; a view format other than 8-bit sRGB RGBA or BGRA.
+    /// Pipeline or object creation; a view format other than 8-bit UNORM RGBA or BGRA.
     pub fn new(
         ctx: Arc<Context>,
         allocator: Arc<Mutex<Allocator>>,
@@ -96,10 +103,10 @@ impl EguiPainter {
     ) -> Result<Self> {
         if !matches!(
             view_format,
-            vk::Format::B8G8R8A8_SRGB | vk::Format::R8G8B8A8_SRGB
+            vk::Format::B8G8R8A8_UNORM | vk::Format::R8G8B8A8_UNORM
         ) {
             return Err(GpuError::Usage(format!(
-                "view texture format {view_format:?} is not 8-bit sRGB"
+                "view texture format {view_format:?} is not 8-bit UNORM"
             )));
         }
         let d = ctx.device().clone();
@@ -112,7 +119,11 @@ impl EguiPainter {
             set_pool: vk::DescriptorPool::null(),
             sampler: vk::Sampler::null(),
             view: None,
-            view_format,
+            view_format: if copy_under {
+                view_format
+            } else {
+                vk::Format::R32G32B32A32_SFLOAT
+            },
             copy_under,
         };
         let pool_info = vk::CommandPoolCreateInfo::default()
@@ -141,7 +152,7 @@ impl EguiPainter {
                 RenderMode::RenderPass(render_pass),
                 Options {
                     in_flight_frames: 1,
-                    srgb_framebuffer: true,
+                    srgb_framebuffer: false,
                     ..Default::default()
                 },
             )
@@ -270,7 +281,10 @@ impl EguiPainter {
             let v = self.create_view(size)?;
             self.view = Some(v);
         }
-        let bgra = self.view_format == vk::Format::B8G8R8A8_SRGB;
+        let (bgra, float) = (
+            self.view_format == vk::Format::B8G8R8A8_UNORM,
+            self.view_format == vk::Format::R32G32B32A32_SFLOAT,
+        );
         let v = self.view.as_mut().expect("created above");
         let mapped = v
             .staging_memory
@@ -278,13 +292,25 @@ impl EguiPainter {
             .and_then(|a| a.mapped_slice_mut())
             .ok_or_else(|| GpuError::Usage("view staging buffer is not mapped".into()))?;
         let w = size[0] as usize;
+        let texel_bytes = if float { 16 } else { 4 };
         let mut put_row = |y: usize| {
-            for (texel, p) in mapped[4 * w * y..4 * w * (y + 1)]
-                .chunks_exact_mut(4)
+            let row = &mut mapped[texel_bytes * w * y..texel_bytes * w * (y + 1)];
+            for (texel, p) in row
+                .chunks_exact_mut(texel_bytes)
                 .zip(&pixels[w * y..w * (y + 1)])
             {
-                let (r, g, b) = (to_u8(p[0]), to_u8(p[1]), to_u8(p[2]));
-                texel.copy_from_slice(&if bgra { [b, g, r, 255] } else { [r, g, b, 255] });
+                if float {
+                    let t = [
+                        display_texel(p[0]),
+                        display_texel(p[1]),
+                        display_texel(p[2]),
+                        1.0f32,
+                    ];
+                    texel.copy_from_slice(bytemuck::cast_slice(&t));
+                } else {
+                    let (r, g, b) = (to_u8(p[0]), to_u8(p[1]), to_u8(p[2]));
+                    texel.copy_from_slice(&if bgra { [b, g, r, 255] } else { [r, g, b, 255] });
+                }
             }
         };
         if partial {
@@ -293,7 +319,11 @@ impl EguiPainter {
             (0..size[1] as usize).for_each(&mut put_row);
         }
         let (image, staging, id) = (v.image, v.staging, v.id);
-        self.copy_to_image(staging, image, size)?;
+        if let Err(e) = self.copy_to_image(staging, image, size) {
+            // Its layout is unknown now: the next upload starts afresh.
+            self.drop_view();
+            return Err(e);
+        }
         Ok((!self.copy_under).then_some(id))
     }
 
@@ -471,7 +501,12 @@ impl EguiPainter {
                 .subresource_range(super::resource::color_range());
             // SAFETY: valid image with bound memory.
             v.view = unsafe { d.create_image_view(&view_info, None) }.vk("vkCreateImageView")?;
-            let bytes = 4 * u64::from(size[0]) * u64::from(size[1]);
+            let texel = if self.view_format == vk::Format::R32G32B32A32_SFLOAT {
+                16
+            } else {
+                4
+            };
+            let bytes = texel * u64::from(size[0]) * u64::from(size[1]);
             let binfo = vk::BufferCreateInfo::default()
                 .size(bytes)
                 .usage(vk::BufferUsageFlags::TRANSFER_SRC)
@@ -577,6 +612,20 @@ impl Drop for EguiPainter {
             d.destroy_descriptor_pool(self.set_pool, None);
             d.destroy_descriptor_set_layout(self.set_layout, None);
             d.destroy_command_pool(self.pool, None);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn display_texel_round_trips_every_8_bit_level_through_the_shader_gamma() {
+        for b in 0..=255u8 {
+            let x = f32::from(b) / 255.0;
+            let out = display_texel(x).powf(1.0 / 2.2);
+            assert_eq!((out * 255.0).round() as u8, b, "level {b}");
         }
     }
 }

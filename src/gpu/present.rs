@@ -10,10 +10,10 @@
 //! **The view under egui.** The ray-cast image reaches the framebuffer by a transfer (a copy
 //! at full resolution, a nearest-filter blit for previews) before egui draws, instead of as a
 //! textured quad that a software rasterizer shades and blends per pixel; egui then draws only
-//! the panels and overlays. The swapchain is sRGB and the view texture has its format, so the
-//! copy moves the 8-bit levels `voxmix render` writes unchanged. Where the surface or format
-//! cannot take transfers, the render pass clears instead and egui draws the view
-//! ([`Presenter::copies_under`] says which). An out-of-date or
+//! the panels and overlays. The view texture has the swapchain's UNORM format, so the copy
+//! (and the nearest blit) moves the 8-bit levels `voxmix render` writes unchanged. Where the
+//! surface or format cannot take transfers, the render pass clears instead and egui draws the
+//! view ([`Presenter::copies_under`] says which). An out-of-date or
 //! suboptimal swapchain is reported so the window recreates it at the new size; a zero-sized
 //! window (minimized) presents nothing.
 //!
@@ -157,19 +157,19 @@ impl Presenter {
             unsafe { surface_loader.get_physical_device_surface_formats(ctx.physical(), surface) }
                 .vk("vkGetPhysicalDeviceSurfaceFormatsKHR")
                 .map_err(destroy_surface)?;
-        // sRGB: the framebuffer encodes egui's linear output (module docs).
+        // UNORM (not sRGB): egui's shader encodes its output itself.
         let format = formats
             .iter()
             .copied()
             .find(|f| {
                 matches!(
                     f.format,
-                    vk::Format::B8G8R8A8_SRGB | vk::Format::R8G8B8A8_SRGB
+                    vk::Format::B8G8R8A8_UNORM | vk::Format::R8G8B8A8_UNORM
                 )
             })
             .ok_or_else(|| {
                 destroy_surface(GpuError::Usage(format!(
-                    "the window offers no 8-bit sRGB surface format (only {:?})",
+                    "the window offers no 8-bit UNORM surface format (only {:?})",
                     formats.iter().map(|f| f.format).collect::<Vec<_>>()
                 )))
             })?;
@@ -193,8 +193,7 @@ impl Presenter {
                 vk::FormatFeatureFlags::TRANSFER_SRC
                     | vk::FormatFeatureFlags::TRANSFER_DST
                     | vk::FormatFeatureFlags::BLIT_SRC
-                    | vk::FormatFeatureFlags::BLIT_DST
-                    | vk::FormatFeatureFlags::SAMPLED_IMAGE,
+                    | vk::FormatFeatureFlags::BLIT_DST,
             );
         let swapchain_loader = ash::khr::swapchain::Device::new(ctx.instance(), ctx.device());
         let mut p = Self {
@@ -598,7 +597,7 @@ impl Presenter {
                 // SAFETY: the fence belongs to this device.
                 unsafe { d.wait_for_fences(&[self.in_flight], true, u64::MAX) }
                     .vk("vkWaitForFences")?;
-                let bgra = matches!(self.format.format, vk::Format::B8G8R8A8_SRGB);
+                let bgra = matches!(self.format.format, vk::Format::B8G8R8A8_UNORM);
                 Some((extent.width, extent.height, b.rgba(bgra)))
             }
             None => None,

@@ -913,7 +913,7 @@ impl GpuRenderer {
         let p = &self.pipelines[&key];
         let target = self.target.as_ref().expect("created above");
         let out = ctx.create_buffer(
-            BufferDesc::readback(16 * width as u64 * u64::from(target.extent()[1])),
+            BufferDesc::readback(16 * width as u64 * u64::from(height)),
             "render: readback",
         )?;
         let vis_bytes = if key.visibility {
@@ -950,7 +950,7 @@ impl GpuRenderer {
             ],
         )?;
         rec.end_pass();
-        rec.copy_image_to_buffer(target, &out);
+        rec.copy_image_rows_to_buffer(target, &out, height);
         let t = rec.submit()?;
         let px = out
             .mapped()

@@ -639,9 +639,9 @@ fn brick_records_bound_the_extinction_over_the_box() {
 
 /// A frame rendered a few blocks of rows at a time (the explorer's refinement spread over
 /// window frames) is the whole frame, bit for bit, for several ways of cutting it (the spread
-/// order in bands of 1, 2 and 3 blocks, blocks in reverse, the partial last block alone), with
-/// jitter, shading, constant bricks and the visibility shares (the bands' means weighted by
-/// their rows give the frame's); and the renderer reuses a taller target for fewer rows.
+/// order in bands of 1 and 3 blocks, blocks in reverse, the partial last block alone), with
+/// jitter, shading and the visibility shares (the bands' means weighted by their rows give the
+/// frame's); the bands after a whole frame reuse its taller target.
 #[test]
 fn gpu_render_blocks_put_together_are_the_frame() {
     use voxmix::render::gpu::spread_order;
@@ -711,7 +711,9 @@ fn gpu_render_blocks_put_together_are_the_frame() {
                 differing, 0,
                 "cut {cut:?}: pixels differ (jitter {jitter}, shading {shading})"
             );
+            assert_eq!(fs.visibility.is_some(), visibility);
             if let Some(v) = &fs.visibility {
+                assert_eq!(v.len(), vis.len());
                 for (a, b) in v.iter().zip(vis) {
                     assert!(
                         (a - b).abs() <= 1e-6 * a.abs().max(1e-3),

@@ -287,6 +287,25 @@ fn the_view_copied_under_egui_equals_the_view_egui_draws() {
     };
     let (copied, stdout) = shot("copied.png", &[]);
     let (drawn, stdout_drawn) = shot("drawn.png", &["--view-in-egui"]);
+    assert!(
+        stdout.contains("the 3D view is copied into the framebuffer"),
+        "{stdout}"
+    );
+    assert!(
+        stdout_drawn.contains("the 3D view is drawn by egui"),
+        "{stdout_drawn}"
+    );
+    // The panels (cleared to their fill) and egui's own widgets look the same both ways:
+    // the whole window but the status line's frame time.
+    let status_top = copied.height() - 30;
+    let ui_diff = (0..status_top)
+        .flat_map(|y| (0..copied.width()).map(move |x| (x, y)))
+        .filter(|&(x, y)| copied.get_pixel(x, y) != drawn.get_pixel(x, y))
+        .count();
+    assert_eq!(
+        ui_diff, 0,
+        "pixels of the window that differ between the two paths"
+    );
     let at = numbers_after(&stdout, "view at");
     let size = numbers_after(&stdout, "] size");
     assert_eq!(at, numbers_after(&stdout_drawn, "view at"));
@@ -995,7 +1014,10 @@ fn an_edit_during_refinement_cancels_it_and_the_view_still_refines_exactly() {
         p
     };
     // A session to start from, then its step made small (a slow full-resolution frame).
-    let save = script("save", r#"{"kind": "key", "at_ms": 0, "key": "S", "ctrl": true}"#);
+    let save = script(
+        "save",
+        r#"{"kind": "key", "at_ms": 0, "key": "S", "ctrl": true}"#,
+    );
     let shot0 = d.path().join("first.png");
     view(
         &x.display,
@@ -1057,7 +1079,10 @@ fn an_edit_during_refinement_cancels_it_and_the_view_still_refines_exactly() {
         }
     }
     assert!(cancelled >= 1, "no refinement was cancelled: {renders:?}");
-    assert!(completed >= 2, "the first view and the last edit both refine: {renders:?}");
+    assert!(
+        completed >= 2,
+        "the first view and the last edit both refine: {renders:?}"
+    );
     let s = Session::load(&session).expect("session");
     assert_eq!(s.edits.edits.len(), 2, "two nudges: {:?}", s.edits.edits);
     let reference = d.path().join("ref.png");
