@@ -356,16 +356,14 @@ impl EguiPainter {
             .command_buffer_count(1);
         // SAFETY: valid pool; the command buffer is freed below after the queue is idle.
         let cmd = unsafe { d.allocate_command_buffers(&alloc) }.vk("vkAllocateCommandBuffers")?[0];
-        let range = super::resource::color_range();
-        let to_dst = vk::ImageMemoryBarrier::default()
-            .src_access_mask(vk::AccessFlags::empty())
-            .dst_access_mask(vk::AccessFlags::TRANSFER_WRITE)
-            .old_layout(vk::ImageLayout::UNDEFINED)
-            .new_layout(vk::ImageLayout::TRANSFER_DST_OPTIMAL)
-            .src_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
-            .dst_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
-            .image(image)
-            .subresource_range(range);
+        let to_dst = super::resource::color_barrier(
+            image,
+            (vk::ImageLayout::UNDEFINED, vk::AccessFlags::empty()),
+            (
+                vk::ImageLayout::TRANSFER_DST_OPTIMAL,
+                vk::AccessFlags::TRANSFER_WRITE,
+            ),
+        );
         let (read_access, read_layout, read_stage) = if self.copy_under {
             (
                 vk::AccessFlags::TRANSFER_READ,
@@ -379,15 +377,14 @@ impl EguiPainter {
                 vk::PipelineStageFlags::FRAGMENT_SHADER,
             )
         };
-        let to_read = vk::ImageMemoryBarrier::default()
-            .src_access_mask(vk::AccessFlags::TRANSFER_WRITE)
-            .dst_access_mask(read_access)
-            .old_layout(vk::ImageLayout::TRANSFER_DST_OPTIMAL)
-            .new_layout(read_layout)
-            .src_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
-            .dst_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
-            .image(image)
-            .subresource_range(range);
+        let to_read = super::resource::color_barrier(
+            image,
+            (
+                vk::ImageLayout::TRANSFER_DST_OPTIMAL,
+                vk::AccessFlags::TRANSFER_WRITE,
+            ),
+            (read_layout, read_access),
+        );
         let region = vk::BufferImageCopy {
             buffer_offset: 0,
             buffer_row_length: 0,

@@ -249,15 +249,7 @@ fn scripted_drag_saves_a_session_that_replays_and_renders_identically() {
         "centre dot at ({px}, {py}) is {p:?}, ETF colour {want:?}"
     );
     // (c) The 3D view equals the headless render of the session within 2/255.
-    let reference = d.path().join("ref.png");
-    run_ok(
-        voxmix()
-            .args(["--validation", "render", "--session"])
-            .arg(&session)
-            .arg("-o")
-            .arg(&reference),
-    );
-    let r = image::open(&reference).expect("reference").to_rgb8();
+    let r = render_session(&session, d.path());
     assert_eq!(
         [r.width(), r.height()],
         [s.camera.width, s.camera.height],
@@ -320,6 +312,19 @@ fn the_view_copied_under_egui_equals_the_view_egui_draws() {
     }
     assert_eq!(worst, 0, "largest difference between the two 3D views");
     assert!(lit > 1000, "the view shows the volume ({lit} lit pixels)");
+}
+
+/// `voxmix --validation render --session SESSION` into `dir`, as an image.
+fn render_session(session: &Path, dir: &Path) -> image::RgbImage {
+    let reference = dir.join("ref.png");
+    run_ok(
+        voxmix()
+            .args(["--validation", "render", "--session"])
+            .arg(session)
+            .arg("-o")
+            .arg(&reference),
+    );
+    image::open(&reference).expect("reference").to_rgb8()
 }
 
 /// The screenshot's 3D view (placed where the window's stdout says) equals `reference`
@@ -982,16 +987,8 @@ fn a_series_steps_and_carries_an_edit_to_the_next_step() {
         "the edit reached step 2"
     );
     // The window's 3D view is the headless render of the step-2 session.
-    let reference = p.join("ref.png");
-    run_ok(
-        voxmix()
-            .args(["--validation", "render", "--session"])
-            .arg(&s2)
-            .arg("-o")
-            .arg(&reference),
-    );
+    let r = render_session(&s2, p);
     let img = image::open(&shot).expect("screenshot").to_rgb8();
-    let r = image::open(&reference).expect("reference").to_rgb8();
     assert_view_is(&img, &r, &stdout, 500);
 }
 
@@ -1085,15 +1082,7 @@ fn an_edit_during_refinement_cancels_it_and_the_view_still_refines_exactly() {
     );
     let s = Session::load(&session).expect("session");
     assert_eq!(s.edits.edits.len(), 2, "two nudges: {:?}", s.edits.edits);
-    let reference = d.path().join("ref.png");
-    run_ok(
-        voxmix()
-            .args(["--validation", "render", "--session"])
-            .arg(&session)
-            .arg("-o")
-            .arg(&reference),
-    );
+    let r = render_session(&session, d.path());
     let img = image::open(&shot).expect("screenshot").to_rgb8();
-    let r = image::open(&reference).expect("reference").to_rgb8();
     assert_view_is(&img, &r, &stdout, 1000);
 }
