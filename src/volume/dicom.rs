@@ -1474,6 +1474,17 @@ pub(crate) fn load(h: &VolumeHeader, opts: &OpenOptions) -> Result<VoxelData> {
                 ),
             )
         })?;
+        // dicom-pixeldata asserts on these instead of returning an error.
+        let bits = decoded.bits_stored();
+        if bits == 0 || bits > 32 || bits > decoded.bits_allocated() {
+            return Err(fmt_err(
+                f,
+                format!(
+                    "Bits Stored (0028,0101) is {bits} with Bits Allocated {}; it must be 1 to 32 and at most Bits Allocated: the file is damaged",
+                    decoded.bits_allocated()
+                ),
+            ));
+        }
         let v: Vec<f64> = decoded.to_vec().map_err(|e| {
             fmt_err(
                 f,
