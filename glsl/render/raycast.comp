@@ -15,6 +15,7 @@
 #include "etf.glsl"
 #include "camera.glsl"
 #include "shader_ids.glsl"
+#include "fixed64.glsl"
 
 // VX_RAYCAST_WORKGROUP_X × VX_RAYCAST_WORKGROUP_Y pixels per workgroup.
 layout(local_size_x_id = VX_RAYCAST_SPEC_WORKGROUP_X, local_size_y_id = VX_RAYCAST_SPEC_WORKGROUP_Y) in;
@@ -37,6 +38,12 @@ layout(constant_id = VX_RAYCAST_SPEC_MASKED) const bool MASKED = false;
 // visible ETF j, the share of the ray's opacity the ETF gives, Σ_segments T·(1 − e^{−R})·R_j/R
 // (the shares of a pixel sum to its opacity 1 − T_end).
 layout(constant_id = VX_RAYCAST_SPEC_VISIBILITY) const bool VISIBILITY = false;
+// Visibility per feature bin (the overlay on the histogram): each segment's opacity
+// T·(1 − e^{−R}) goes to the histogram bin of its mid features (the mean of its two samples;
+// numeric: its front sample), the bins' grid being frame.vis_grid. A ray adds runs of
+// segments in one bin at once, in 64-bit fixed point (VX_RAYCAST_BIN_SCALE per unit of
+// opacity, fixed64.glsl), so the sums are exact and independent of the order.
+layout(constant_id = VX_RAYCAST_SPEC_BIN_VISIBILITY) const bool BIN_VISIBILITY = false;
 // Constant-extinction bricks (with SKIP): a brick whose mask has VX_RAYCAST_FLAT_BIT keeps every ETF's
 // extinction within its per-brick budget of the constant Σ τ̂_j (w) with colour weight
 // Σ τ̂_j c_j (rgb), so the ray's chord through it is one exactly integrated constant segment
@@ -66,11 +73,37 @@ layout(std430, binding = 4) readonly buffer FrameBlock {
     // (±3e38: all). The step grid is the whole box's, so slabs' images composite exactly.
     vec4 image_origin;
     vec4 image_extent;
+    uvec4 vis_grid;    // BIN_VISIBILITY: bins along value' and gradient'; zw unused
 } frame;
 // The blocks of rows this dispatch renders (render::gpu::render_blocks): invocation row gy
 // is image row blocks[gy / H]·H + gy mod H, H the workgroup's height; the target's first
 // rows hold these blocks' rows, block after block.
 layout(std430, binding = 7) readonly buffer Blocks { uint blocks[]; };
+// BIN_VISIBILITY: per bin (x + bins_x·y), a (lo, hi) pair of 64-bit fixed-point sums (a
+// 2-word dummy otherwise).
+layout(std430, binding = 8) buffer BinVisibility { uint vis_bins[]; };
+
+// The run of segments in one bin that a ray has not added yet (BIN_VISIBILITY).
+uint g_run_bin = 0xFFFFFFFFu;
+float g_run = 0.0;
+void flush_bin_run() {
+    if (g_run_bin != 0xFFFFFFFFu) {
+        int q = int(g_run * float(VX_RAYCAST_BIN_SCALE) + 0.5);
+        if (q > 0) ACC64_ADD(vis_bins, 2u * g_run_bin, q);
+    }
+    g_run_bin = 0xFFFFFFFFu;
+    g_run = 0.0;
+}
+void add_bin_visibility(vec2 x, float opacity) {
+    uvec2 n = frame.vis_grid.xy;
+    uvec2 b = min(uvec2(max(x * vec2(n), vec2(0.0))), n - 1u);
+    uint bin = b.x + n.x * b.y;
+    if (bin != g_run_bin) {
+        flush_bin_run();
+        g_run_bin = bin;
+    }
+    g_run += opacity;
+}
 
 // Texture coordinates of a world point (the image's extent maps onto [0, 1]³).
 vec3 g_inv_img;
@@ -256,9 +289,14 @@ void main() {
                     }
                     // composite
                     if (depth > 0.0) {
-                        if (VISIBILITY) {
+                        if (VISIBILITY || BIN_VISIBILITY) {
                             float a = T * vx_one_minus_exp_neg_over(depth);
-                            for (uint j = 0u; j < NUM_ETF; ++j) V[j] += a * R[j];
+                            if (VISIBILITY) {
+                                for (uint j = 0u; j < NUM_ETF; ++j) V[j] += a * R[j];
+                            }
+                            if (BIN_VISIBILITY) {
+                                add_bin_visibility(MODE == VX_RAYCAST_MODE_ANALYTIC ? 0.5 * (xf + xb) : xf, a * depth);
+                            }
                         }
                         vec3 e = etf_segment_emission(depth, wc);
                         if (SHADING) e = shade(o + (0.5 * (t_prev + t)) * dir, dir, e);
@@ -321,6 +359,7 @@ void main() {
         }
     }
     // ---- finalize
+    if (BIN_VISIBILITY) flush_bin_run();
     vec3 rgb = color + T * frame.background.a * frame.background.rgb;
     float alpha = 1.0 - T * (1.0 - frame.background.a);
     imageStore(target, ivec2(gl_GlobalInvocationID.xy), COUNTERS ? counters : vec4(rgb, alpha));

@@ -89,6 +89,12 @@ pub const RAYCAST_SPEC_WORKGROUP_Y: u32 = 8;
 pub const RAYCAST_SPEC_VISIBILITY: u32 = 10;
 /// Specialization constant: `FLAT` (constant-extinction bricks integrated as one chord).
 pub const RAYCAST_SPEC_FLAT: u32 = 11;
+/// Specialization constant: `BIN_VISIBILITY` (each segment's opacity added to the feature
+/// bin of its mid features).
+pub const RAYCAST_SPEC_BIN_VISIBILITY: u32 = 12;
+/// `BIN_VISIBILITY`: fixed-point units per unit of opacity (2^24: a ray's opacity is at most
+/// 1, so one run fits an int, and 2^40 pixels' opacity fits the 64-bit sums).
+pub const RAYCAST_BIN_SCALE: u32 = 16777216;
 /// The brick-mask bit of a constant-extinction brick (`FLAT` renders at most 31 ETFs, so no
 /// ETF has this bit).
 pub const RAYCAST_FLAT_BIT: u32 = 2147483648;

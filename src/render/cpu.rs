@@ -30,6 +30,7 @@
 
 use super::camera::{intersect_box, Camera, Ray};
 use super::image::FloatImage;
+use crate::features::Histogram2D;
 use crate::tf::etf::{one_minus_exp_neg_over, segment, segment_optical_depth, Etf};
 
 /// Errors of the CPU renderer, naming the offending input.
@@ -315,7 +316,7 @@ fn point(ray: &Ray, t: f64) -> [f64; 3] {
 
 /// Integrates one ray with [`render`]'s method; returns premultiplied RGBA.
 pub fn render_ray(vol: &FeatureVolume<'_>, etfs: &[Etf], ray: &Ray, p: &CpuParams) -> [f64; 4] {
-    march(vol, etfs, ray, p, None, None)
+    march(vol, etfs, ray, p, None, Sink::default())
 }
 
 /// A slab of a distributed frame (the twin of `render::gpu::SlabDomain`): `vol` holds the
@@ -341,19 +342,36 @@ pub fn render_ray_slab(
     p: &CpuParams,
     slab: &CpuSlab,
 ) -> [f64; 4] {
-    march(vol, etfs, ray, p, Some(slab), None)
+    march(vol, etfs, ray, p, Some(slab), Sink::default())
 }
 
-/// Marches one ray; with `vis` (one entry per ETF of `etfs`) it also adds each visible ETF's
-/// share of the ray's opacity, Σ_segments T·(1 − e^{−R})·R_j/R (the GPU's `VISIBILITY`).
+/// Where a march adds the ray's visibility: per ETF (one entry per ETF of the list) and
+/// per feature bin (the sums and the grid).
+#[derive(Default)]
+struct Sink<'a> {
+    etfs: Option<&'a mut [f64]>,
+    bins: Option<(&'a mut [f64], [usize; 2])>,
+}
+
+/// Marches one ray; with the sink's per-ETF sums it also adds each visible ETF's share of
+/// the ray's opacity, Σ_segments T·(1 − e^{−R})·R_j/R (the GPU's `VISIBILITY`), and with its
+/// bins each segment's opacity to the bin of its mid features (`BIN_VISIBILITY`).
 fn march(
     vol: &FeatureVolume<'_>,
     etfs: &[Etf],
     ray: &Ray,
     p: &CpuParams,
     slab: Option<&CpuSlab>,
-    mut vis: Option<&mut [f64]>,
+    sink: Sink<'_>,
 ) -> [f64; 4] {
+    let Sink { etfs: mut vis, mut bins } = sink;
+    // The per-bin visibility: a segment's opacity goes to the bin of its mid features.
+    let mut add_bin = |x: [f64; 2], opacity: f64| {
+        if let Some((b, [nx, ny])) = bins.as_mut() {
+            let i = Histogram2D::axis_bin(x[0], *nx) + *nx * Histogram2D::axis_bin(x[1], *ny);
+            b[i] += opacity;
+        }
+    };
     let extent = slab.map(|s| s.box_extent).unwrap_or_else(|| vol.extent());
     let Some((t0, t1)) = intersect_box(ray.origin, ray.direction, [0.0; 3], extent) else {
         return finish([0.0; 3], 1.0, p.background);
@@ -401,13 +419,19 @@ fn march(
                 for (acc, em) in e.iter_mut().zip(seg.emission) {
                     *acc += trans * em;
                 }
+                let a = trans * one_minus_exp_neg_over(seg.optical_depth);
                 if let Some(v) = vis.as_deref_mut() {
-                    let a = trans * one_minus_exp_neg_over(seg.optical_depth);
                     for (vj, etf) in v.iter_mut().zip(etfs) {
                         if etf.visible {
                             *vj += a * segment_optical_depth(etf, xf, xb, d);
                         }
                     }
+                }
+                if seg.optical_depth > 0.0 {
+                    add_bin(
+                        [0.5 * (xf[0] + xb[0]), 0.5 * (xf[1] + xb[1])],
+                        a * seg.optical_depth,
+                    );
                 }
                 trans *= (-seg.optical_depth).exp();
                 if trans < p.termination {
@@ -449,6 +473,7 @@ fn march(
                             }
                         }
                     }
+                    add_bin(x, trans * a);
                     trans *= 1.0 - a;
                 }
                 if trans < p.termination {
@@ -493,7 +518,47 @@ pub fn visibility(
     let mut sums = vec![0.0; etfs.len()];
     for v in 0..camera.height {
         for u in 0..camera.width {
-            march(vol, etfs, &camera.ray(u, v), p, None, Some(&mut sums));
+            let sink = Sink {
+                etfs: Some(&mut sums),
+                bins: None,
+            };
+            march(vol, etfs, &camera.ray(u, v), p, None, sink);
+        }
+    }
+    let n = f64::from(camera.width) * f64::from(camera.height);
+    Ok(sums.into_iter().map(|x| x / n).collect())
+}
+
+/// The f64 twin of the GPU's visibility per feature bin
+/// ([`crate::render::gpu::FrameStats::bin_visibility`]): per bin of the `bins` grid over
+/// [0, 1]² (index x + bins_x·y, as [`Histogram2D::bin_of`]), the opacity of the segments
+/// whose mid features fall in it (analytic: the mean of the segment's two samples; numeric:
+/// the step's sample), summed over the image and divided by the pixel count.
+///
+/// # Errors
+/// [`RenderError::Param`] for an out-of-range parameter or an empty grid.
+pub fn bin_visibility(
+    vol: &FeatureVolume<'_>,
+    etfs: &[Etf],
+    camera: &Camera,
+    p: &CpuParams,
+    bins: [usize; 2],
+) -> Result<Vec<f64>, RenderError> {
+    p.check()?;
+    if bins[0] == 0 || bins[1] == 0 {
+        return Err(RenderError::Param {
+            field: "bins",
+            message: format!("must be positive, got {}×{}", bins[0], bins[1]),
+        });
+    }
+    let mut sums = vec![0.0; bins[0] * bins[1]];
+    for v in 0..camera.height {
+        for u in 0..camera.width {
+            let sink = Sink {
+                etfs: None,
+                bins: Some((&mut sums, bins)),
+            };
+            march(vol, etfs, &camera.ray(u, v), p, None, sink);
         }
     }
     let n = f64::from(camera.width) * f64::from(camera.height);

@@ -114,6 +114,8 @@ pub struct FrameGpu {
     pub image_origin: [f32; 4],
     /// xyz: world extent of the feature image; w: end of that z range.
     pub image_extent: [f32; 4],
+    /// x, y: the bins of the per-bin visibility along value' and gradient' (0 without it).
+    pub vis_grid: [u32; 4],
 }
 
 /// The order in which a whole frame's `n` blocks of rows are cast on `ctx`. A CPU device
@@ -201,6 +203,9 @@ pub struct RenderSettings {
     /// Also measure each ETF's visibility: its share of the image's opacity
     /// ([`FrameStats::visibility`], docs/image-model.md#visibility).
     pub visibility: bool,
+    /// Also measure the visibility per feature bin on this grid of bins along value' and
+    /// gradient' (the explorer's histogram): [`FrameStats::bin_visibility`].
+    pub bin_visibility: Option<[u32; 2]>,
     /// With skipping: integrate constant-extinction bricks as single chords where the scene
     /// has enough of them (module docs; the pixel bound stays `skip_tolerance`).
     pub constant_bricks: bool,
@@ -223,6 +228,7 @@ impl RenderSettings {
             counters: false,
             domain: None,
             visibility: false,
+            bin_visibility: None,
             constant_bricks: true,
         }
     }
@@ -571,6 +577,7 @@ struct Key {
     masked: bool,
     visibility: bool,
     flat: bool,
+    bin_visibility: bool,
 }
 
 /// Statistics of one rendered frame.
@@ -590,6 +597,11 @@ pub struct FrameStats {
     /// hidden ones), the sum over the image's pixels of its share of the pixel's opacity,
     /// divided by the pixel count: the ETFs' values add up to the image's mean opacity.
     pub visibility: Option<Vec<f64>>,
+    /// With [`RenderSettings::bin_visibility`]: per feature bin (index x + bins_x·y), the
+    /// opacity of the segments whose mid features fall in it (docs/image-model.md#visibility),
+    /// summed over the pixels and divided by the pixel count: the bins add up to the image's
+    /// mean opacity.
+    pub bin_visibility: Option<Vec<f64>>,
 }
 
 /// Where a frame's work goes, summed from a [`RenderSettings::counters`] image.
@@ -659,6 +671,7 @@ impl GpuRenderer {
                     BindingKind::StorageBuffer,
                     BindingKind::StorageBuffer,
                     BindingKind::StorageBuffer,
+                    BindingKind::StorageBuffer,
                 ],
                 push_constant_bytes: 0,
                 spec: &[
@@ -683,6 +696,10 @@ impl GpuRenderer {
                     ),
                     (ids::RAYCAST_SPEC_MASKED, SpecValue::Bool(key.masked)),
                     (ids::RAYCAST_SPEC_FLAT, SpecValue::Bool(key.flat)),
+                    (
+                        ids::RAYCAST_SPEC_BIN_VISIBILITY,
+                        SpecValue::Bool(key.bin_visibility),
+                    ),
                 ],
             })?;
             slot.insert(p);
@@ -773,8 +790,11 @@ impl GpuRenderer {
         let nb = scene.bounds.len();
         // Constant-extinction bricks: not where the extinction is scaled per sample (missing
         // voxels) or split per ETF (visibility); with shading only where value' is constant.
-        let flat_on =
-            s.skip_tolerance.is_some() && !scene.masked() && !s.visibility && s.constant_bricks;
+        let flat_on = s.skip_tolerance.is_some()
+            && !scene.masked()
+            && !s.visibility
+            && s.bin_visibility.is_none()
+            && s.constant_bricks;
         let (active, flats, skip, flat_bricks) = match s.skip_tolerance {
             Some(tol) if !visible.is_empty() => {
                 let eps = frame_epsilon(tol, scene, s.domain.as_ref());
@@ -872,6 +892,10 @@ impl GpuRenderer {
             ],
             image_origin,
             image_extent,
+            vis_grid: {
+                let [bx, by] = s.bin_visibility.unwrap_or([0, 0]);
+                [bx, by, 0, 0]
+            },
         };
         let mk = |ctx: &Context, bytes: &[u8], name: &str| -> Result<Buffer, GpuError> {
             let mut b = ctx.create_buffer(BufferDesc::gpu_only(bytes.len() as u64), name)?;
@@ -908,6 +932,7 @@ impl GpuRenderer {
             masked: scene.masked(),
             visibility: s.visibility && !visible.is_empty() && !s.counters,
             flat,
+            bin_visibility: s.bin_visibility.is_some() && !visible.is_empty() && !s.counters,
         };
         self.pipeline(ctx, key)?;
         let p = &self.pipelines[&key];
@@ -928,7 +953,24 @@ impl GpuRenderer {
             )));
         }
         let vis = ctx.create_buffer(BufferDesc::readback(vis_bytes), "render: visibility")?;
+        let n_bins = match s.bin_visibility {
+            Some([bx, by]) if bx == 0 || by == 0 => {
+                return Err(GpuError::Usage(format!(
+                    "visibility bins must be positive, got {bx}×{by}"
+                )));
+            }
+            Some([bx, by]) if key.bin_visibility => u64::from(bx) * u64::from(by),
+            _ => 1,
+        };
+        if 8 * n_bins > ctx.info().max_storage_buffer_range {
+            return Err(GpuError::Usage(format!(
+                "visibility over {n_bins} bins needs {} bytes, more than one storage binding",
+                8 * n_bins
+            )));
+        }
+        let bins = ctx.create_buffer(BufferDesc::readback(8 * n_bins), "render: bin visibility")?;
         let mut rec = ctx.begin()?;
+        rec.fill_buffer(&bins, 0, None, 0);
         rec.begin_pass("render: ray cast");
         rec.dispatch(
             p,
@@ -941,6 +983,7 @@ impl GpuRenderer {
                 Bind::Buffer(&vis),
                 Bind::Buffer(&self.buffers[3]),
                 Bind::Buffer(&self.buffers[4]),
+                Bind::Buffer(&bins),
             ],
             &[],
             [
@@ -998,6 +1041,21 @@ impl GpuRenderer {
         } else {
             None
         };
+        let bin_visibility = if key.bin_visibility {
+            let m = bins
+                .mapped()
+                .ok_or_else(|| GpuError::Usage("bin visibility buffer is not mapped".into()))?;
+            let words: &[u32] = bytemuck::cast_slice(m);
+            let n = f64::from(width) * f64::from(real_rows) * f64::from(ids::RAYCAST_BIN_SCALE);
+            Some(
+                words
+                    .chunks_exact(2)
+                    .map(|w| (u64::from(w[0]) | (u64::from(w[1]) << 32)) as f64 / n)
+                    .collect(),
+            )
+        } else {
+            None
+        };
         Ok((
             px,
             FrameStats {
@@ -1007,6 +1065,7 @@ impl GpuRenderer {
                 bricks: nb,
                 etfs: visible.len(),
                 visibility,
+                bin_visibility,
             },
         ))
     }

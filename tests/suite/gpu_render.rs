@@ -640,8 +640,8 @@ fn brick_records_bound_the_extinction_over_the_box() {
 /// A frame rendered a few blocks of rows at a time (the explorer's refinement spread over
 /// window frames) is the whole frame, bit for bit, for several ways of cutting it (the spread
 /// order in bands of 1 and 3 blocks, blocks in reverse, the partial last block alone), with
-/// jitter, shading and the visibility shares (the bands' means weighted by their rows give the
-/// frame's); the bands after a whole frame reuse its taller target.
+/// jitter, shading and the visibility shares per ETF and per feature bin (the bands' means
+/// weighted by their rows give the frame's); the bands after a whole frame reuse its taller target.
 #[test]
 fn gpu_render_blocks_put_together_are_the_frame() {
     use voxmix::render::gpu::spread_order;
@@ -673,6 +673,7 @@ fn gpu_render_blocks_put_together_are_the_frame() {
         st.jitter = jitter.then_some(3);
         st.shading = shading;
         st.visibility = visibility;
+        st.bin_visibility = visibility.then_some([7, 5]);
         let (full, fs) = r.render(&ctx, &s.scene, &e, &st).expect("frame");
         let lit = full.iter().filter(|p| p[3] > 0.01).count();
         assert!(lit > 200, "the frame shows the ball ({lit} lit pixels)");
@@ -686,6 +687,7 @@ fn gpu_render_blocks_put_together_are_the_frame() {
         for cut in &cuts {
             let mut joined = vec![[f32::NAN; 4]; full.len()];
             let mut vis = [0.0f64; 2];
+            let mut bins = [0.0f64; 35];
             for blocks in cut {
                 let rows: Vec<u32> = blocks
                     .iter()
@@ -705,6 +707,12 @@ fn gpu_render_blocks_put_together_are_the_frame() {
                         *acc += x * rows.len() as f64 / f64::from(h);
                     }
                 }
+                if let Some(v) = bs.bin_visibility {
+                    assert_eq!(v.len(), bins.len());
+                    for (acc, x) in bins.iter_mut().zip(v) {
+                        *acc += x * rows.len() as f64 / f64::from(h);
+                    }
+                }
             }
             let differing = full.iter().zip(&joined).filter(|(a, b)| a != b).count();
             assert_eq!(
@@ -721,6 +729,15 @@ fn gpu_render_blocks_put_together_are_the_frame() {
                     );
                 }
                 assert!(v.iter().all(|&x| x > 0.0), "both ETFs are visible: {v:?}");
+            }
+            assert_eq!(fs.bin_visibility.is_some(), visibility);
+            if let Some(v) = &fs.bin_visibility {
+                // Fixed-point sums: exact per band, so the bands' rows give the frame's
+                // sums up to the f64 rescaling.
+                for (i, (a, b)) in v.iter().zip(bins).enumerate() {
+                    assert!((a - b).abs() <= 1e-12, "bin {i}: {a} vs bands {b}");
+                }
+                assert!(v.iter().filter(|&&x| x > 0.0).count() >= 2, "{v:?}");
             }
         }
     }

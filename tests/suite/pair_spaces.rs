@@ -383,6 +383,70 @@ fn series_fit_of_a_two_variable_series() {
     assert!(!d.path().join("bad").exists(), "nothing written on error");
 }
 
+/// Visibility per feature bin (the ray caster's `BIN_VISIBILITY` variant, the explorer's
+/// histogram overlay) against its f64 twin (`render::cpu::bin_visibility`), both
+/// integrations, on a non-square grid of bins (an index mix-up of the two axes shows): the
+/// bins' L1 distance within 0.1 % of their total (a segment whose mid features lie within
+/// f32 rounding of a bin edge may land in the neighbour), the totals within 1e-3 relative, and
+/// the GPU's bins add up to the image's mean opacity and to the per-ETF shares within 1e-4
+/// (fixed-point sums); the colour image is the one rendered without it.
+#[test]
+fn bin_visibility_matches_the_cpu_twin() {
+    let ctx = support::gpu();
+    let e = support::models::test_etfs();
+    let a = blob_volume([26, 22, 20], [1.0, 1.25, 1.5], 4);
+    let f = voxmix::features::compute_features_f64(&a, None, None).expect("features");
+    let pts: Vec<[f32; 2]> = f.data.iter().map(|p| [p[0] as f32, p[1] as f32]).collect();
+    let fv = FeatureVolume::new(a.dims, a.spacing, &pts).expect("feature volume");
+    let mut job = RenderJob::from_texels(&ctx, a.dims, a.spacing, &texels(&f), Format::Rg32Float)
+        .expect("job");
+    let grid = [16usize, 12];
+    for integration in [Integration::Analytic, Integration::Numeric] {
+        let cam = Camera::default_for_box(job.scene.extent, 48, 40);
+        let mut st = RenderSettings::new(cam.clone());
+        st.integration = integration;
+        st.skip_tolerance = None;
+        st.background = [0.0; 4];
+        let (plain, _) = job.render(&e, &st).expect("render");
+        st.visibility = true;
+        st.bin_visibility = Some([grid[0] as u32, grid[1] as u32]);
+        let (px, stats) = job.render(&e, &st).expect("render with bin visibility");
+        assert_eq!(px, plain, "bin visibility does not change the image");
+        let gpu = stats.bin_visibility.expect("bin visibility");
+        let shares: f64 = stats.visibility.expect("visibility").iter().sum();
+        let p = CpuParams {
+            integration,
+            background: [0.0; 4],
+            ..CpuParams::default()
+        };
+        let cpu = cpu::bin_visibility(&fv, &e, &cam, &p, grid).expect("cpu bin visibility");
+        assert_eq!(gpu.len(), grid[0] * grid[1]);
+        assert_eq!(cpu.len(), gpu.len());
+        let alpha = px.iter().map(|q| f64::from(q[3])).sum::<f64>() / px.len() as f64;
+        let (tg, tc) = (gpu.iter().sum::<f64>(), cpu.iter().sum::<f64>());
+        let l1: f64 = gpu.iter().zip(&cpu).map(|(g, c)| (g - c).abs()).sum();
+        let filled = cpu.iter().filter(|&&c| c > 1e-4 * tc).count();
+        eprintln!(
+            "{integration:?}: gpu total {tg} cpu total {tc} alpha {alpha} shares {shares} L1 {l1} bins over 1e-4: {filled}"
+        );
+        assert!(filled >= 4, "the scene spreads over several bins: {filled}");
+        assert!(tg > 0.01, "the scene must not be empty");
+        assert!((tg - alpha).abs() <= 1e-4, "bins {tg} vs mean opacity {alpha}");
+        assert!((tg - shares).abs() <= 1e-4, "bins {tg} vs ETF shares {shares}");
+        assert!((tg - tc).abs() <= 1e-3 * tc, "totals: gpu {tg} cpu {tc}");
+        assert!(l1 <= 1e-3 * tc, "bins differ: L1 {l1} of {tc}");
+        // The transpose of the grid puts the mass elsewhere (the check above can fail).
+        let transposed: f64 = (0..grid[1])
+            .flat_map(|y| (0..grid[0]).map(move |x| (x, y)))
+            .filter(|&(x, y)| y < grid[0] && x < grid[1])
+            .map(|(x, y)| (gpu[x + grid[0] * y] - cpu[y + grid[0] * x]).abs())
+            .sum();
+        assert!(transposed > 0.1 * tc, "the scene is symmetric in the bins: {transposed}");
+    }
+    drop(job);
+    support::assert_clean(&ctx);
+}
+
 /// Per-ETF visibility (the ray caster's `VISIBILITY` variant) against its f64 twin
 /// (`render::cpu::visibility`) on the same features, both integrations: within 1e-6 + 1e-3
 /// relative per ETF (f32 marching against f64); the shares add up to the image's mean opacity; a hidden ETF has none; the colour

@@ -260,7 +260,8 @@ fn raycast_frame_block_matches_its_mirror() {
             grid,
             dims,
             image_origin,
-            image_extent
+            image_extent,
+            vis_grid
         ),
         std::mem::size_of::<FrameGpu>(),
     );
