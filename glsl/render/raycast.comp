@@ -94,10 +94,13 @@ void flush_bin_run() {
     g_run_bin = 0xFFFFFFFFu;
     g_run = 0.0;
 }
+// The grid of bins as floats, in registers (set at the ray's start: llvmpipe would otherwise
+// load it from the frame buffer at every segment). Bin indices are computed in float, exact
+// below 2^24 bins.
+vec2 g_bins;
 void add_bin_visibility(vec2 x, float opacity) {
-    uvec2 n = frame.vis_grid.xy;
-    uvec2 b = min(uvec2(max(x * vec2(n), vec2(0.0))), n - 1u);
-    uint bin = b.x + n.x * b.y;
+    vec2 b = min(floor(max(x * g_bins, vec2(0.0))), g_bins - 1.0);
+    uint bin = uint(int(b.x + g_bins.x * b.y));
     if (bin != g_run_bin) {
         flush_bin_run();
         g_run_bin = bin;
@@ -189,6 +192,7 @@ void main() {
         g_dims = frame.dims.xyz;
         g_grid = vec3(frame.grid.xyz);
         g_edge = float(frame.grid.w);
+        if (BIN_VISIBILITY) g_bins = vec2(frame.vis_grid.xy);
         float t_min = frame.march.y;              // early termination below this T
         float unit = frame.box.w;
         float dt = frame.march.x * unit;          // world length of one step

@@ -205,6 +205,23 @@ fn parse_size(s: &str) -> Result<[u32; 2]> {
 }
 
 /// One clear line for the failures a window can meet.
+/// A frame's visibility per histogram bin in the `--trace` log: the bins' total (the image's
+/// mean opacity), how many bins show anything, and the ten most visible bins as
+/// [bin x, bin y, value], most visible first.
+fn bin_summary(v: &[f64], bins: [usize; 2]) -> serde_json::Value {
+    let mut order: Vec<usize> = (0..v.len()).filter(|&i| v[i] > 0.0).collect();
+    order.sort_by(|&a, &b| v[b].total_cmp(&v[a]).then(a.cmp(&b)));
+    let bx = bins[0].max(1);
+    let top: Vec<serde_json::Value> = order
+        .iter()
+        .take(10)
+        .map(|&i| serde_json::json!([i % bx, i / bx, v[i]]))
+        .collect();
+    serde_json::json!({
+        "total": v.iter().sum::<f64>(), "bins": bins, "lit": order.len(), "top": top,
+    })
+}
+
 fn gpu_line(e: GpuError) -> anyhow::Error {
     match e {
         GpuError::Vk {
@@ -301,6 +318,8 @@ struct Refine {
     bands: u32,
     /// The bands' visibility shares, weighted by their rows.
     visibility: Option<Vec<f64>>,
+    /// The bands' visibility per histogram bin, weighted by their rows.
+    bin_visibility: Option<Vec<f64>>,
 }
 
 /// A preview's pixels, size and divisor.
@@ -533,6 +552,11 @@ impl App<'_> {
         if let Some(v) = stats.visibility {
             self.explorer.visibility = Some((model.clone(), v));
         }
+        let bins = stats.bin_visibility.map(|v| {
+            let summary = bin_summary(&v, self.explorer.hist.bins);
+            self.explorer.set_bin_visibility(&model, v);
+            summary
+        });
         let painter = self.painter.as_mut().context("no painter")?;
         let texture = painter.upload_view(&px, [w, h]).map_err(gpu_line)?;
         let ms = t.elapsed().as_secs_f64() * 1e3;
@@ -559,6 +583,7 @@ impl App<'_> {
             "t_ms": t_ms, "kind": "render", "downscale": downscale, "width": w, "height": h,
             "render_ms": render_ms, "upload_ms": ms - render_ms, "gpu_ms": stats.timings.total_ms(),
             "interacting": interacting, "visibility": self.explorer.visibility.as_ref().filter(|_| st.visibility).map(|v| &v.1),
+            "bin_visibility": bins,
         }));
         Ok(true)
     }
@@ -588,6 +613,7 @@ impl App<'_> {
                 gpu_ms: 0.0,
                 bands: 0,
                 visibility: None,
+                bin_visibility: None,
                 model: model.clone(),
                 settings: settings.clone(),
             });
@@ -618,10 +644,15 @@ impl App<'_> {
         r.render_ms += band_ms;
         r.gpu_ms += stats.timings.total_ms();
         r.bands += 1;
-        if let Some(v) = stats.visibility {
-            let acc = r.visibility.get_or_insert_with(|| vec![0.0; v.len()]);
-            for (a, x) in acc.iter_mut().zip(v) {
-                *a += x * rows.len() as f64 / f64::from(h);
+        for (sum, band) in [
+            (&mut r.visibility, stats.visibility),
+            (&mut r.bin_visibility, stats.bin_visibility),
+        ] {
+            if let Some(v) = band {
+                let acc = sum.get_or_insert_with(|| vec![0.0; v.len()]);
+                for (a, x) in acc.iter_mut().zip(v) {
+                    *a += x * rows.len() as f64 / f64::from(h);
+                }
             }
         }
         let cast = (end - r.next) as u32;
@@ -658,6 +689,11 @@ impl App<'_> {
             if let Some(v) = r.visibility {
                 self.explorer.visibility = Some((model.clone(), v));
             }
+            let bins = r.bin_visibility.map(|v| {
+                let summary = bin_summary(&v, self.explorer.hist.bins);
+                self.explorer.set_bin_visibility(&model, v);
+                summary
+            });
             self.last = Some(LastFrame {
                 downscale: 1,
                 ms: r.render_ms,
@@ -673,6 +709,7 @@ impl App<'_> {
                 "bands": r.bands, "wall_ms": wall_ms, "render_ms": r.render_ms,
                 "gpu_ms": r.gpu_ms,
                 "visibility": self.explorer.visibility.as_ref().filter(|_| r.settings.visibility).map(|v| &v.1),
+                "bin_visibility": bins,
             });
         }
         self.trace(line);
@@ -1139,6 +1176,11 @@ impl App<'_> {
     fn view_settings(&self, camera: voxmix::render::camera::Camera) -> RenderSettings {
         let mut s = self.explorer.render.settings(camera);
         s.visibility = self.explorer.measure_visibility;
+        let [bx, by] = self.explorer.hist.bins;
+        s.bin_visibility = self
+            .explorer
+            .measure_visibility
+            .then(|| [bx, by].map(|b| u32::try_from(b).unwrap_or(u32::MAX)));
         s
     }
 

@@ -364,7 +364,10 @@ fn march(
     slab: Option<&CpuSlab>,
     sink: Sink<'_>,
 ) -> [f64; 4] {
-    let Sink { etfs: mut vis, mut bins } = sink;
+    let Sink {
+        etfs: mut vis,
+        mut bins,
+    } = sink;
     // The per-bin visibility: a segment's opacity goes to the bin of its mid features.
     let mut add_bin = |x: [f64; 2], opacity: f64| {
         if let Some((b, [nx, ny])) = bins.as_mut() {

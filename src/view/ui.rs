@@ -152,6 +152,11 @@ pub struct Explorer {
     /// The last measured visibility: the model it was rendered from and one share per
     /// component (image-mean opacity contributed by that ETF).
     pub visibility: Option<(Model, Vec<f64>)>,
+    /// The last measured visibility per histogram bin (the overlay): the model it was
+    /// rendered from and one value per bin of [`Explorer::hist`] (image-mean opacity of the
+    /// segments whose mid features fall in the bin). Set through
+    /// [`Explorer::set_bin_visibility`].
+    pub bin_visibility: Option<(Model, Vec<f64>)>,
     /// A time series (`voxmix view --series`): its steps, models and player.
     pub series: Option<SeriesView>,
     hover_since: Option<(usize, Instant)>,
@@ -161,6 +166,8 @@ pub struct Explorer {
     camera_drag: bool,
     last_wheel: Option<Instant>,
     hist_texture: Option<egui::TextureHandle>,
+    hist_grey_texture: Option<egui::TextureHandle>,
+    bin_vis_texture: Option<egui::TextureHandle>,
 }
 
 fn log_norm(count: f64, max: f64) -> f64 {
@@ -171,9 +178,10 @@ fn log_norm(count: f64, max: f64) -> f64 {
     }
 }
 
-/// The histogram as an image: log(1 + count) through viridis, empty bins dark; row 0 is the
-/// highest gradient bin (y up on screen).
-pub fn histogram_image(h: &Histogram2D) -> egui::ColorImage {
+/// The histogram as an image: log(1 + count) through viridis (`grey`: as grey levels, under
+/// the visibility overlay), empty bins dark; row 0 is the highest gradient bin (y up on
+/// screen).
+pub fn histogram_image(h: &Histogram2D, grey: bool) -> egui::ColorImage {
     let [bx, by] = h.bins;
     let max = h.count.iter().copied().fold(0.0, f64::max);
     let mut px = Vec::with_capacity(bx * by);
@@ -181,12 +189,44 @@ pub fn histogram_image(h: &Histogram2D) -> egui::ColorImage {
         let y = by - 1 - row;
         for x in 0..bx {
             let c = h.count[x + bx * y];
-            px.push(if c > 0.0 {
+            px.push(if c <= 0.0 {
+                Color32::from_rgb(12, 12, 16)
+            } else if grey {
+                Color32::from_gray((40.0 + 150.0 * log_norm(c, max)).round() as u8)
+            } else {
                 let [r, g, b] = crate::plot::viridis(log_norm(c, max));
                 Color32::from_rgb(r, g, b)
-            } else {
-                Color32::from_rgb(12, 12, 16)
             });
+        }
+    }
+    egui::ColorImage::new([bx, by], px)
+}
+
+/// The colour of the visibility overlay on the histogram, drawn over the counts in grey.
+pub const VISIBILITY_OVERLAY: [u8; 3] = [255, 0, 255];
+
+/// The visibility per bin as an overlay for the histogram: [`VISIBILITY_OVERLAY`] over every
+/// bin the view shows anything of, alpha from 0.25 (the faintest) to 0.9 (the peak) on a log
+/// scale spanning three decades below the peak (as the counts are shown on a log scale),
+/// transparent where nothing is visible; row 0 is the highest gradient bin, as in
+/// [`histogram_image`].
+pub fn bin_visibility_image(v: &[f64], bins: [usize; 2]) -> egui::ColorImage {
+    let [bx, by] = bins;
+    let max = v.iter().copied().fold(0.0, f64::max);
+    let floor = 1e-3 * max;
+    let [r, g, b] = VISIBILITY_OVERLAY;
+    let mut px = Vec::with_capacity(bx * by);
+    for row in 0..by {
+        let y = by - 1 - row;
+        for x in 0..bx {
+            let t = v.get(x + bx * y).copied().unwrap_or(0.0);
+            let a = if t > 0.0 && max > 0.0 {
+                let l = (1.0 + t / floor).ln() / (1.0 + max / floor).ln();
+                ((0.25 + 0.65 * l) * 255.0).round() as u8
+            } else {
+                0
+            };
+            px.push(Color32::from_rgba_unmultiplied(r, g, b, a));
         }
     }
     egui::ColorImage::new([bx, by], px)
@@ -237,6 +277,7 @@ impl Explorer {
             highlight: false,
             measure_visibility: false,
             visibility: None,
+            bin_visibility: None,
             series: None,
             hover_since: None,
             highlighted: None,
@@ -245,6 +286,8 @@ impl Explorer {
             camera_drag: false,
             last_wheel: None,
             hist_texture: None,
+            hist_grey_texture: None,
+            bin_vis_texture: None,
         }
     }
 
@@ -387,7 +430,7 @@ impl Explorer {
         self.hover = None;
         self.hover_since = None;
         self.highlighted = None;
-        self.visibility = None;
+        self.clear_visibility();
         self.fit_k = fitted.components.len().max(1);
     }
 
@@ -448,7 +491,7 @@ impl Explorer {
         self.selected = None;
         self.highlighted = None;
         self.hover_since = None;
-        self.visibility = None;
+        self.clear_visibility();
         self.fit_k = self.history.model().components.len().max(1);
     }
 
@@ -882,17 +925,26 @@ impl Explorer {
     }
 
     fn histogram(&mut self, ui: &mut egui::Ui) -> HistFrame {
-        let tex = self
-            .hist_texture
+        let overlay = self.shown_bin_visibility().is_some();
+        let slot = if overlay {
+            &mut self.hist_grey_texture
+        } else {
+            &mut self.hist_texture
+        };
+        let tex = slot
             .get_or_insert_with(|| {
                 ui.ctx().load_texture(
                     "voxmix-histogram",
-                    histogram_image(&self.hist),
+                    histogram_image(&self.hist, overlay),
                     egui::TextureOptions::NEAREST,
                 )
             })
             .id();
-        ui.label("feature histogram (log count)");
+        ui.label(if overlay {
+            "feature histogram (log count, grey); magenta: how much of the view each bin makes"
+        } else {
+            "feature histogram (log count)"
+        });
         let w = ui.available_width().max(64.0);
         let h = (w * 0.7).min(ui.available_height() * 0.6).max(64.0);
         let (outer, _) = ui.allocate_exact_size(Vec2::new(w, h), Sense::hover());
@@ -917,10 +969,68 @@ impl Explorer {
             Rect::from_min_max(Pos2::ZERO, Pos2::new(1.0, 1.0)),
             Color32::WHITE,
         );
+        if overlay {
+            let bins = self.hist.bins;
+            let v = self.shown_bin_visibility().unwrap_or_default();
+            let img = self
+                .bin_vis_texture
+                .is_none()
+                .then(|| bin_visibility_image(v, bins));
+            if let Some(img) = img {
+                self.bin_vis_texture = Some(ui.ctx().load_texture(
+                    "voxmix-bin-visibility",
+                    img,
+                    egui::TextureOptions::NEAREST,
+                ));
+            }
+            if let Some(t) = &self.bin_vis_texture {
+                painter.image(
+                    t.id(),
+                    rect,
+                    Rect::from_min_max(Pos2::ZERO, Pos2::new(1.0, 1.0)),
+                    Color32::WHITE,
+                );
+            }
+            if let Some(p) = resp.hover_pos() {
+                self.bin_readout(&painter, outer, &frame, p);
+            }
+        }
         self.axes(&painter, rect);
         self.hist_interaction(ui, &resp, &frame);
         self.draw_etfs(&painter, &frame);
         frame
+    }
+
+    /// The bin under the pointer: its raw feature range, voxel count and share of the view's
+    /// opacity, written in the histogram's top-right corner.
+    fn bin_readout(&self, painter: &egui::Painter, outer: Rect, frame: &HistFrame, p: Pos2) {
+        let f = frame.to_feature(arr(p));
+        if !(0.0..=1.0).contains(&f[0]) || !(0.0..=1.0).contains(&f[1]) {
+            return;
+        }
+        let i = self.hist.bin_of(f);
+        let Some(v) = self.shown_bin_visibility() else {
+            return;
+        };
+        let total: f64 = v.iter().sum();
+        let share = if total > 0.0 { v[i] / total } else { 0.0 };
+        let text = format!(
+            "{} {}, {} {}: {} voxels, {:.2} % of the view",
+            crate::plot::axis_label(&self.history.model().feature_space.axes[0]),
+            crate::plot::fmt_num(self.norm.raw_x(f[0])),
+            crate::plot::axis_label(&self.history.model().feature_space.axes[1]),
+            crate::plot::fmt_num(self.norm.raw_y(f[1])),
+            crate::plot::fmt_num(self.hist.count[i]),
+            100.0 * share
+        );
+        let at = Pos2::new(outer.max.x - 10.0, outer.min.y + 6.0);
+        let font = egui::FontId::proportional(11.0);
+        let galley = painter.layout_no_wrap(text, font, Color32::WHITE);
+        let r = egui::Align2::RIGHT_TOP
+            .anchor_size(at, galley.size())
+            .expand(3.0);
+        painter.rect_filled(r, 2.0, Color32::from_black_alpha(190));
+        painter.galley(r.min + Vec2::splat(3.0), galley, Color32::WHITE);
     }
 
     fn axes(&self, painter: &egui::Painter, rect: Rect) {
@@ -1203,6 +1313,29 @@ impl Explorer {
         }
     }
 
+    /// Forgets the measured visibility (per ETF and per bin), e.g. for another model or step.
+    pub fn clear_visibility(&mut self) {
+        self.visibility = None;
+        self.bin_visibility = None;
+        self.bin_vis_texture = None;
+    }
+
+    /// Keeps the visibility per histogram bin measured for `model` (the overlay is redrawn
+    /// from it); values of another length than the histogram's bins are dropped.
+    pub fn set_bin_visibility(&mut self, model: &Model, bins: Vec<f64>) {
+        self.bin_vis_texture = None;
+        self.bin_visibility = (bins.len() == self.hist.count.len()).then(|| (model.clone(), bins));
+    }
+
+    /// The visibility per histogram bin when it was measured for the model on screen.
+    pub fn shown_bin_visibility(&self) -> Option<&[f64]> {
+        if !self.measure_visibility {
+            return None;
+        }
+        let (m, v) = self.bin_visibility.as_ref()?;
+        (m == self.display_model()).then_some(v.as_slice())
+    }
+
     /// Each component's share of the visible image, from the last measured visibility when
     /// it was rendered from the model on screen: fractions of the summed visibility (0 for
     /// every ETF of an empty image).
@@ -1372,7 +1505,7 @@ pub const HELP: &[(&str, &str)] = &[
     ),
     (
         "O",
-        "measure each ETF's share of the 3D view (bars in the ETF list)",
+        "visibility: each ETF's share of the 3D view (bars in the ETF list) and each bin's (magenta over the histogram)",
     ),
     (
         "L",
@@ -1435,6 +1568,28 @@ mod tests {
                 c("c", [0.8, 0.2], false),
             ],
             fit: None,
+        }
+    }
+
+    /// The overlay: transparent where nothing is visible, alpha 0.9 at the peak and 0.25 at
+    /// the faintest lit bin (rising with the visibility in between), row 0 the highest
+    /// gradient bin; the grey counts have r = g = b.
+    #[test]
+    fn the_visibility_overlay_marks_every_lit_bin_and_peaks_at_the_most_visible() {
+        // 3 × 2 bins, x + 3·y: the top row (y = 1) is image row 0.
+        let v = [0.0, 1e-9, 0.5, 1e-3, 0.0, 0.05];
+        let img = bin_visibility_image(&v, [3, 2]);
+        let a = |x: usize, y: usize| img.pixels[x + 3 * (1 - y)].a();
+        assert_eq!(a(0, 0), 0);
+        assert_eq!(a(1, 1), 0);
+        assert_eq!(a(2, 0), (0.9f64 * 255.0).round() as u8);
+        assert!((64..=66).contains(&a(1, 0)), "faintest {}", a(1, 0));
+        assert!(a(1, 0) < a(0, 1) && a(0, 1) < a(2, 1) && a(2, 1) < a(2, 0));
+        let c = img.pixels[2 + 3];
+        assert!(c.r() > c.g() && c.b() > c.g(), "magenta: {c:?}");
+        let h = Histogram2D::from_points(&[[0.1, 0.1], [0.1, 0.1], [0.9, 0.9]], [2, 2]);
+        for p in histogram_image(&h, true).pixels {
+            assert!(p.r() == p.g() && p.g() == p.b() || p == Color32::from_rgb(12, 12, 16));
         }
     }
 

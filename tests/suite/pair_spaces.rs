@@ -431,8 +431,14 @@ fn bin_visibility_matches_the_cpu_twin() {
         );
         assert!(filled >= 4, "the scene spreads over several bins: {filled}");
         assert!(tg > 0.01, "the scene must not be empty");
-        assert!((tg - alpha).abs() <= 1e-4, "bins {tg} vs mean opacity {alpha}");
-        assert!((tg - shares).abs() <= 1e-4, "bins {tg} vs ETF shares {shares}");
+        assert!(
+            (tg - alpha).abs() <= 1e-4,
+            "bins {tg} vs mean opacity {alpha}"
+        );
+        assert!(
+            (tg - shares).abs() <= 1e-4,
+            "bins {tg} vs ETF shares {shares}"
+        );
         assert!((tg - tc).abs() <= 1e-3 * tc, "totals: gpu {tg} cpu {tc}");
         assert!(l1 <= 1e-3 * tc, "bins differ: L1 {l1} of {tc}");
         // The transpose of the grid puts the mass elsewhere (the check above can fail).
@@ -441,7 +447,10 @@ fn bin_visibility_matches_the_cpu_twin() {
             .filter(|&(x, y)| y < grid[0] && x < grid[1])
             .map(|(x, y)| (gpu[x + grid[0] * y] - cpu[y + grid[0] * x]).abs())
             .sum();
-        assert!(transposed > 0.1 * tc, "the scene is symmetric in the bins: {transposed}");
+        assert!(
+            transposed > 0.1 * tc,
+            "the scene is symmetric in the bins: {transposed}"
+        );
     }
     drop(job);
     support::assert_clean(&ctx);

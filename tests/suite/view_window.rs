@@ -623,12 +623,16 @@ fn hovering_an_etf_with_highlight_on_dims_the_others() {
     );
 }
 
-/// Per-ETF visibility in the window (O): every frame rendered with it on traces one share
-/// per component; the first frame shows every ETF, and after the red ETF is selected and
-/// hidden (click, V) the last frame gives it none while the others still show; the shares
-/// are fractions of the image's opacity (sum in (0, 1]).
+/// Visibility in the window (O): every frame rendered with it on traces one share per
+/// component; the first frame shows every ETF, and after the red ETF is selected and hidden
+/// (click, V) the last frame gives it none while the others still show; the shares are
+/// fractions of the image's opacity (sum in (0, 1]). The refined frame's visibility per
+/// histogram bin adds up to the same opacity (within 1e-4: fixed-point sums against f32
+/// shares) and the overlay shows on the histogram: the screenshot has magenta pixels (the
+/// overlay over the counts, which are grey while it shows) in the histogram, some of them
+/// within 12 pixels of the ten most visible bins.
 #[test]
-fn visibility_bars_follow_what_the_view_shows() {
+fn visibility_bars_and_overlay_follow_what_the_view_shows() {
     let (_one_window, x, d) = window_test();
     let mut m = Model::load(&fit_model(d.path())).expect("model");
     for c in &mut m.components {
@@ -650,7 +654,7 @@ fn visibility_bars_follow_what_the_view_shows() {
     .expect("write script");
     let trace = d.path().join("trace.jsonl");
     let shot = d.path().join("vis.png");
-    view(
+    let stdout = view(
         &x.display,
         &[
             "--model".as_ref(),
@@ -664,6 +668,70 @@ fn visibility_bars_follow_what_the_view_shows() {
         ],
     );
     let text = std::fs::read_to_string(&trace).expect("trace");
+    let refined: Vec<serde_json::Value> = text
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|v| v["kind"] == "render" && v["refined"].is_object())
+        .map(|v| v["refined"].clone())
+        .collect();
+    let last_refined = refined.last().expect("a refined frame");
+    let bins = &last_refined["bin_visibility"];
+    let shares_sum: f64 = last_refined["visibility"]
+        .as_array()
+        .expect("per-ETF shares of the refined frame")
+        .iter()
+        .filter_map(serde_json::Value::as_f64)
+        .sum();
+    let total = bins["total"].as_f64().expect("bin visibility total");
+    eprintln!("bin visibility: {bins}");
+    assert!(
+        (total - shares_sum).abs() <= 1e-4,
+        "bins {total} vs ETF shares {shares_sum}"
+    );
+    assert!(bins["lit"].as_u64().expect("lit") >= 10, "{bins}");
+    let [bx, by] = [0, 1].map(|k| bins["bins"][k].as_f64().expect("bins"));
+    let top: Vec<[f64; 3]> = bins["top"]
+        .as_array()
+        .expect("top bins")
+        .iter()
+        .map(|t| [0, 1, 2].map(|k| t[k].as_f64().expect("top entry")))
+        .collect();
+    let img = image::open(&shot).expect("screenshot").to_rgb8();
+    let hist_min = numbers_after(&stdout, "histogram at");
+    let hist_size = numbers_after(&stdout, "histogram size");
+    // Overlay pixels: magenta over the grey counts (grey has r = g = b; no ETF of this
+    // four-component model is magenta), inside the histogram, near the most visible bins.
+    let (x0, y0) = (hist_min[0].ceil() as u32, hist_min[1].ceil() as u32);
+    let (x1, y1) = (
+        (hist_min[0] + hist_size[0]).floor() as u32,
+        (hist_min[1] + hist_size[1]).floor() as u32,
+    );
+    let mut magenta = Vec::new();
+    for y in y0..y1 {
+        for x in x0..x1 {
+            let [r, g, b] = img.get_pixel(x, y).0.map(i32::from);
+            if r > 150 && b > 150 && g < r.min(b) - 70 {
+                magenta.push([f64::from(x), f64::from(y)]);
+            }
+        }
+    }
+    let near_top = |p: &[f64; 2]| {
+        top.iter().any(|t| {
+            let cx = hist_min[0] + (t[0] + 0.5) / bx * hist_size[0];
+            let cy = hist_min[1] + (1.0 - (t[1] + 0.5) / by) * hist_size[1];
+            (p[0] - cx).abs() <= 12.0 && (p[1] - cy).abs() <= 12.0
+        })
+    };
+    let close = magenta.iter().filter(|p| near_top(p)).count();
+    eprintln!(
+        "overlay: {} magenta pixels, {close} near the top bins",
+        magenta.len()
+    );
+    assert!(
+        magenta.len() >= 20 && close >= 5,
+        "overlay: {} magenta pixels in the histogram, {close} near the most visible bins {top:?}",
+        magenta.len()
+    );
     let shares: Vec<Vec<f64>> = text
         .lines()
         .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())

@@ -184,7 +184,8 @@ impl Explorer {
         let label = format!("step t = {}", sv.steps[sv.current]);
         self.hist = hist;
         self.hist_texture = None;
-        self.visibility = None;
+        self.hist_grey_texture = None;
+        self.clear_visibility();
         self.highlighted = None;
         self.hover_since = None;
         self.clamp_selection();
