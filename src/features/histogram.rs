@@ -182,6 +182,16 @@ impl FixedHistogram {
             *acc = acc.wrapping_add(x.round() as i64 as u64);
         }
     }
+    /// The bins.
+    pub fn bins(&self) -> [usize; 2] {
+        self.bins
+    }
+    /// Adds another histogram's sums (exact: wrapping 64-bit integer sums).
+    pub fn merge(&mut self, other: &Self) {
+        for (a, b) in self.q.iter_mut().zip(&other.q) {
+            *a = a.wrapping_add(*b);
+        }
+    }
     /// The GPU kernel's words: 12 u32 per bin, low word first.
     pub fn words(&self) -> Vec<u32> {
         self.q

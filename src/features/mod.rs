@@ -262,6 +262,9 @@ pub fn raw_layers_f64(
     let [nx, ny, _] = slab.dims;
     let h = unit_spacing(slab);
     let inv = 1.0 / (hi - lo);
+    if valid.is_none() {
+        return raw_layers_all_valid(slab, bz0, z0, z1, nz, lo, inv, h);
+    }
     let ok = |idx: usize| valid.is_none_or(|m| m[idx]);
     // value' of voxel (i, j, k) (k global) when it exists and is valid.
     let v = |i: usize, j: usize, k: usize| {
@@ -303,6 +306,85 @@ pub fn raw_layers_f64(
                 grad.push(g);
                 vals.push(f0);
             }
+        }
+    }
+    (vals, grad, m)
+}
+
+/// [`raw_layers_f64`] of a slab whose voxels are all valid: value' of the slab once, then
+/// row by row with the interior's central differences in a loop of their own (no per-voxel
+/// validity or border tests there). The arithmetic of every voxel is [`deriv`]'s, in the same
+/// order, so the features are bit-identical to the general path's.
+#[allow(clippy::too_many_arguments)]
+fn raw_layers_all_valid(
+    slab: &Volume,
+    bz0: usize,
+    z0: usize,
+    z1: usize,
+    nz: usize,
+    lo: f64,
+    inv: f64,
+    h: [f64; 3],
+) -> (Vec<f64>, Vec<f64>, f64) {
+    let [nx, ny, _] = slab.dims;
+    let layer = nx * ny;
+    let vp: Vec<f64> = (0..slab.len())
+        .map(|idx| (slab.value_f64(idx) - lo) * inv)
+        .collect();
+    let n = (z1 - z0) * layer;
+    let mut grad = vec![0.0; n];
+    let mut vals = vec![0.0; n];
+    let mut m = 0.0f64;
+    let h2 = [2.0 * h[0], 2.0 * h[1], 2.0 * h[2]];
+    for k in z0..z1 {
+        let base = (k - bz0) * layer;
+        let (km, kp) = (k > 0, k + 1 < nz);
+        for j in 0..ny {
+            let row = base + j * nx;
+            let (jm, jp) = (j > 0, j + 1 < ny);
+            let out = (k - z0) * layer + j * nx;
+            let dy = |idx: usize, f0: f64| match (jm, jp) {
+                (true, true) => (vp[idx + nx] - vp[idx - nx]) / h2[1],
+                (false, true) => (vp[idx + nx] - f0) / h[1],
+                (true, false) => (f0 - vp[idx - nx]) / h[1],
+                (false, false) => 0.0,
+            };
+            let dz = |idx: usize, f0: f64| match (km, kp) {
+                (true, true) => (vp[idx + layer] - vp[idx - layer]) / h2[2],
+                (false, true) => (vp[idx + layer] - f0) / h[2],
+                (true, false) => (f0 - vp[idx - layer]) / h[2],
+                (false, false) => 0.0,
+            };
+            let dx = |i: usize, idx: usize, f0: f64| {
+                deriv(
+                    (i > 0).then(|| vp[idx - 1]),
+                    f0,
+                    (i + 1 < nx).then(|| vp[idx + 1]),
+                    h[0],
+                )
+            };
+            let mut put = |i: usize, fx: f64, m: &mut f64| {
+                let idx = row + i;
+                let f0 = vp[idx];
+                let (fy, fz) = (dy(idx, f0), dz(idx, f0));
+                let g = (fx * fx + fy * fy + fz * fz).sqrt();
+                *m = m.max(g);
+                grad[out + i] = g;
+                vals[out + i] = f0;
+            };
+            if nx < 3 {
+                for i in 0..nx {
+                    let fx = dx(i, row + i, vp[row + i]);
+                    put(i, fx, &mut m);
+                }
+                continue;
+            }
+            put(0, dx(0, row, vp[row]), &mut m);
+            for i in 1..nx - 1 {
+                let idx = row + i;
+                put(i, (vp[idx + 1] - vp[idx - 1]) / h2[0], &mut m);
+            }
+            put(nx - 1, dx(nx - 1, row + nx - 1, vp[row + nx - 1]), &mut m);
         }
     }
     (vals, grad, m)
@@ -351,5 +433,66 @@ impl Features64 {
             .filter(|&(i, _)| self.is_valid(i))
             .map(|(_, x)| *x)
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::volume::VoxelData;
+
+    /// The all-valid fast path gives exactly the general path's features and maximum (the
+    /// general path runs when a validity mask is given, here one with every voxel valid) for
+    /// whole volumes and for slabs with and without ghost layers, thin volumes (1 and 2
+    /// voxels along an axis: the borders' one-sided and zero differences) included.
+    #[test]
+    fn the_all_valid_path_is_bit_identical_to_the_general_one() {
+        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            seed
+        };
+        for dims in [[7usize, 5, 6], [1, 4, 3], [2, 1, 5], [9, 2, 1]] {
+            let n = dims[0] * dims[1] * dims[2];
+            let data: Vec<f32> = (0..n)
+                .map(|_| (next() % 10_000) as f32 * 0.37 - 900.0)
+                .collect();
+            let vol = Volume {
+                dims,
+                spacing: [1.0, 1.25, 0.8],
+                data: VoxelData::F32(data),
+                source: "test".into(),
+            };
+            let (lo, hi) = vol.value_range();
+            let nz = dims[2];
+            let all = vec![true; n];
+            // (bz0, z0, z1): the whole volume, and an inner slab held with its ghosts.
+            let mut cuts = vec![(0, 0, nz)];
+            if nz >= 4 {
+                cuts.push((1, 2, nz - 1));
+            }
+            for (bz0, z0, z1) in cuts {
+                let bz1 = (z1 + 1).min(nz);
+                let layer = dims[0] * dims[1];
+                let slab = Volume {
+                    dims: [dims[0], dims[1], bz1 - bz0],
+                    spacing: vol.spacing,
+                    data: match &vol.data {
+                        VoxelData::F32(v) => VoxelData::F32(v[bz0 * layer..bz1 * layer].to_vec()),
+                        _ => unreachable!(),
+                    },
+                    source: "test slab".into(),
+                };
+                let mask = &all[..slab.len()];
+                let fast = raw_layers_f64(&slab, None, bz0, z0, z1, nz, lo, hi);
+                let general = raw_layers_f64(&slab, Some(mask), bz0, z0, z1, nz, lo, hi);
+                assert_eq!(fast.0, general.0, "values, {dims:?} {z0}..{z1}");
+                assert_eq!(fast.1, general.1, "gradients, {dims:?} {z0}..{z1}");
+                assert_eq!(fast.2.to_bits(), general.2.to_bits(), "maximum");
+                assert!(fast.1.iter().any(|&g| g > 0.0) || n < 3);
+            }
+        }
     }
 }

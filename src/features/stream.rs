@@ -345,9 +345,105 @@ pub(crate) fn cpu_slabs(
     Ok(n)
 }
 
-/// The valid voxels' features of layers `[z0, z1)` of a slab (see [`raw_layers_f64`]), as f64
-/// and as f32 (the in-core host copy).
+/// `f` over the layers `[z0, z1)` cut into contiguous runs, one per CPU thread (one run when
+/// there is one thread or one layer), results in layer order. Every voxel's arithmetic is
+/// independent of the cut, so the streamed CPU passes give the same bits on any machine.
+pub(crate) fn par_layers<T: Send>(
+    z0: usize,
+    z1: usize,
+    f: impl Fn(usize, usize) -> T + Sync,
+) -> Vec<T> {
+    let threads = std::thread::available_parallelism()
+        .map_or(1, usize::from)
+        .min(z1.saturating_sub(z0))
+        .max(1);
+    if threads == 1 {
+        return vec![f(z0, z1)];
+    }
+    let n = z1 - z0;
+    let cut = |t: usize| z0 + n * t / threads;
+    std::thread::scope(|sc| {
+        let f = &f;
+        let runs: Vec<_> = (0..threads)
+            .map(|t| sc.spawn(move || f(cut(t), cut(t + 1))))
+            .collect();
+        runs.into_iter()
+            .map(|h| h.join().expect("a feature thread panicked"))
+            .collect()
+    })
+}
+
+/// max |∇value'| over the valid voxels of layers `[z0, z1)` of a slab ([`raw_layers_f64`]),
+/// on every CPU thread.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn slab_gradient_max(
+    s: &Volume,
+    valid: Option<&[bool]>,
+    bz0: usize,
+    z0: usize,
+    z1: usize,
+    nz: usize,
+    lo: f64,
+    hi: f64,
+) -> f64 {
+    par_layers(z0, z1, |a, b| {
+        raw_layers_f64(s, valid, bz0, a, b, nz, lo, hi).2
+    })
+    .into_iter()
+    .fold(0.0, f64::max)
+}
+
+/// [`slab_features`], also added to the fixed-point histogram `h` (each thread fills a
+/// histogram of its own; the exact integer sums are then added).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn slab_features_into(
+    s: &Volume,
+    valid: Option<&[bool]>,
+    bz0: usize,
+    z0: usize,
+    z1: usize,
+    nz: usize,
+    norm: &Normalization,
+    h: &mut FixedHistogram,
+) -> Vec<[f64; 2]> {
+    let bins = h.bins();
+    let parts = par_layers(z0, z1, |a, b| {
+        let f = slab_features_serial(s, valid, bz0, a, b, nz, norm);
+        let mut hh = FixedHistogram::new(bins);
+        for x in &f {
+            hh.add(*x);
+        }
+        (f, hh)
+    });
+    let mut out = Vec::with_capacity(parts.iter().map(|p| p.0.len()).sum());
+    for (f, hh) in parts {
+        h.merge(&hh);
+        out.extend_from_slice(&f);
+    }
+    out
+}
+
+/// The valid voxels' features of layers `[z0, z1)` of a slab (see [`raw_layers_f64`]), as f64,
+/// computed on every CPU thread ([`par_layers`]).
 pub(crate) fn slab_features(
+    s: &Volume,
+    valid: Option<&[bool]>,
+    bz0: usize,
+    z0: usize,
+    z1: usize,
+    nz: usize,
+    norm: &Normalization,
+) -> Vec<[f64; 2]> {
+    let parts = par_layers(z0, z1, |a, b| {
+        slab_features_serial(s, valid, bz0, a, b, nz, norm)
+    });
+    if parts.len() == 1 {
+        return parts.into_iter().next().unwrap_or_default();
+    }
+    parts.concat()
+}
+
+fn slab_features_serial(
     s: &Volume,
     valid: Option<&[bool]>,
     bz0: usize,
@@ -585,7 +681,7 @@ pub fn stream_histogram_reduced(
                 None => {
                     let mut m = 0.0f64;
                     cpu_slabs(&mut src, layers, span, |s, v, bz0, z0, z1| {
-                        m = m.max(raw_layers_f64(s, v, bz0, z0, z1, nz, lo, hi).2);
+                        m = m.max(slab_gradient_max(s, v, bz0, z0, z1, nz, lo, hi));
                         Ok(())
                     })?;
                     times.passes += 1;
@@ -605,10 +701,7 @@ pub fn stream_histogram_reduced(
             let mut h = FixedHistogram::new(o.bins);
             let mut atom_s = 0.0;
             slabs = cpu_slabs(&mut src, layers, span, |s, v, bz0, z0, z1| {
-                let f = slab_features(s, v, bz0, z0, z1, nz, &norm);
-                for x in &f {
-                    h.add(*x);
-                }
+                let f = slab_features_into(s, v, bz0, z0, z1, nz, &norm, &mut h);
                 if let Some(a) = atoms.as_mut() {
                     let t = Instant::now();
                     summarize(a, &to_f32(&f));
