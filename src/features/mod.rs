@@ -311,7 +311,7 @@ pub fn raw_layers_f64(
     (vals, grad, m)
 }
 
-/// [`raw_layers_f64`] of a slab whose voxels are all valid: value' of the slab once, then
+/// [`raw_layers_f64`] of a slab whose voxels are all valid: value' of the layers once, then
 /// row by row with the interior's central differences in a loop of their own (no per-voxel
 /// validity or border tests there). The arithmetic of every voxel is [`deriv`]'s, in the same
 /// order, so the features are bit-identical to the general path's.
@@ -326,9 +326,12 @@ fn raw_layers_all_valid(
     inv: f64,
     h: [f64; 3],
 ) -> (Vec<f64>, Vec<f64>, f64) {
-    let [nx, ny, _] = slab.dims;
+    let [nx, ny, sz] = slab.dims;
     let layer = nx * ny;
-    let vp: Vec<f64> = (0..slab.len())
+    // value' of the layers [first, last) of the volume: [z0, z1) and their neighbours.
+    let first = z0.saturating_sub(1).max(bz0);
+    let last = (z1 + 1).min(bz0 + sz);
+    let vp: Vec<f64> = ((first - bz0) * layer..(last - bz0) * layer)
         .map(|idx| (slab.value_f64(idx) - lo) * inv)
         .collect();
     let n = (z1 - z0) * layer;
@@ -337,7 +340,7 @@ fn raw_layers_all_valid(
     let mut m = 0.0f64;
     let h2 = [2.0 * h[0], 2.0 * h[1], 2.0 * h[2]];
     for k in z0..z1 {
-        let base = (k - bz0) * layer;
+        let base = (k - first) * layer;
         let (km, kp) = (k > 0, k + 1 < nz);
         for j in 0..ny {
             let row = base + j * nx;
