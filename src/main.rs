@@ -11,5 +11,17 @@ fn main() {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
+    // The streamed passes allocate and free slab-sized buffers (tens of MiB) once per slab
+    // on every thread. glibc serves blocks that large with fresh mmaps, and their page
+    // faults and zeroing then cost as much as the passes' arithmetic: keep such blocks in
+    // the heap and freed memory in the process for reuse (large whole-volume buffers of
+    // the in-core paths still get their own mappings).
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only tunes the allocator; called before any thread exists.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+        libc::mallopt(libc::M_TOP_PAD, 256 << 20);
+    }
     std::process::exit(app::main());
 }

@@ -205,6 +205,9 @@ pub(crate) fn voxel_em_host_bytes(n: u64, voxel_bytes: u64, gpu: bool) -> u64 {
 /// (the feature kernels' plan), or on the CPU path the volume and its f64 + f32 features in
 /// half the available host memory. The in-core path reads the volume once; streaming reads it
 /// once per pass.
+/// Voxels from which a CPU fit of raw data streams by default (`--read auto`).
+const STREAM_ON_CPU_VOXELS: u64 = 1 << 24;
+
 fn in_core_fits(
     ctx: Option<&voxmix::gpu::Context>,
     vol: &VolumeArgs,
@@ -218,7 +221,10 @@ fn in_core_fits(
     }
     Ok(match ctx {
         Some(c) => voxmix::features::gpu::features_fit(c, h.dims),
-        None => true,
+        // On the CPU the streamed passes run on every thread and, from 256³ voxels of raw
+        // data on, take no longer than loading the volume and its features (and need a
+        // fraction of the memory); compressed data would be decompressed once per pass.
+        None => n < STREAM_ON_CPU_VOXELS || h.encoding != volume::Encoding::Raw,
     })
 }
 

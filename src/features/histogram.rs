@@ -578,14 +578,50 @@ impl AtomStream {
             Histogram2D::axis_bin(f64::from(p[0]), bins[0])
                 + bins[0] * Histogram2D::axis_bin(f64::from(p[1]), bins[1])
         };
-        count_kept(
-            points,
-            &bin,
-            &self.first,
-            &self.kept,
-            &mut self.exact,
-            &mut self.total,
-        );
+        // On every CPU thread, a contiguous part of the points each, with counts of its own
+        // (integer counts: their sum is the same whatever the cut).
+        let threads = std::thread::available_parallelism()
+            .map_or(1, usize::from)
+            .min(points.len() / (1 << 16))
+            .max(1);
+        if threads == 1 {
+            count_kept(
+                points,
+                &bin,
+                &self.first,
+                &self.kept,
+                &mut self.exact,
+                &mut self.total,
+            );
+            return;
+        }
+        let (first, kept) = (&self.first, &self.kept);
+        let part = points.len().div_ceil(threads);
+        let parts: Vec<(Vec<u64>, Vec<u64>)> = std::thread::scope(|sc| {
+            let runs: Vec<_> = points
+                .chunks(part)
+                .map(|pts| {
+                    let bin = &bin;
+                    sc.spawn(move || {
+                        let mut exact = vec![0u64; kept.len()];
+                        let mut total = vec![0u64; kept.len()];
+                        count_kept(pts, bin, first, kept, &mut exact, &mut total);
+                        (exact, total)
+                    })
+                })
+                .collect();
+            runs.into_iter()
+                .map(|h| h.join().expect("a counting thread panicked"))
+                .collect()
+        });
+        for (exact, total) in parts {
+            for (a, b) in self.exact.iter_mut().zip(exact) {
+                *a += b;
+            }
+            for (a, b) in self.total.iter_mut().zip(total) {
+                *a += b;
+            }
+        }
     }
     /// The candidates nominated by pass 1, as (bin, key) pairs (after
     /// [`AtomStream::end_summary`]).
