@@ -309,19 +309,21 @@ pub(crate) fn run(cli: &Global, a: &RenderArgs) -> Result<()> {
             );
             pb.set_prefix("level of detail");
             let tl = Instant::now();
+            let site = voxmix::render::lod::FeatureSite::for_device(&ctx);
             let lod = voxmix::render::lod::build_lod_scene(
                 &ctx,
                 src.as_mut(),
                 format,
                 norm,
                 f,
+                site,
                 &mut |done, _| pb.set_position(done as u64),
             );
             pb.finish_and_clear();
             let lod = lod?;
             let c = lod.scene.dims;
             eprintln!(
-                "voxmix: {}: {}×{}×{} voxels rendered at level of detail {f}: a {}×{}×{} feature image ({}, {}), built in {:.2} s ({:.1} ms GPU)",
+                "voxmix: {}: {}×{}×{} voxels rendered at level of detail {f}: a {}×{}×{} feature image ({}, {}), built in {:.2} s ({})",
                 a.vol.volume.display(),
                 dims[0],
                 dims[1],
@@ -332,7 +334,12 @@ pub(crate) fn run(cli: &Global, a: &RenderArgs) -> Result<()> {
                 format_name(lod.scene.image.desc().format),
                 voxmix::volume::human_bytes(lod.scene.image_bytes()),
                 tl.elapsed().as_secs_f64(),
-                lod.timings.total_ms()
+                match site {
+                    voxmix::render::lod::FeatureSite::Device =>
+                        format!("{:.1} ms GPU", lod.timings.total_ms()),
+                    voxmix::render::lod::FeatureSite::Host(_) =>
+                        "fine features on the host: the device is a CPU".to_string(),
+                }
             );
             (model, RenderJob::from_scene(&ctx, lod.scene))
         }

@@ -443,6 +443,24 @@ pub(crate) fn slab_features(
     parts.concat()
 }
 
+/// The features of every voxel of layers `[z0, z1)` of a slab, (0, 0) for missing ones
+/// (the layout of a device feature slab), on every CPU thread.
+pub(crate) fn slab_features_all(
+    s: &Volume,
+    valid: Option<&[bool]>,
+    bz0: usize,
+    z0: usize,
+    z1: usize,
+    nz: usize,
+    norm: &Normalization,
+) -> Vec<[f64; 2]> {
+    par_layers(z0, z1, |a, b| {
+        let (vals, grad, _) = raw_layers_f64(s, valid, bz0, a, b, nz, norm.vmin, norm.vmax);
+        scale_features(&vals, &grad, norm)
+    })
+    .concat()
+}
+
 fn slab_features_serial(
     s: &Volume,
     valid: Option<&[bool]>,

@@ -3,7 +3,8 @@
 //!
 //! How it works: the full-resolution features are computed slab by slab by the same kernels
 //! and with the same normalization as the in-core image ([`stream_features_gpu`] over a
-//! [`SlabSource`], ghost layers included, so gradients are those of the full grid). Each
+//! [`SlabSource`], ghost layers included, so gradients are those of the full grid), or on a
+//! CPU device by the host's f64 features on every thread ([`FeatureSite::Host`]). Each
 //! slab is read back and box-filtered by an integer factor `f` on the host ([`BoxFilter`]),
 //! one coarse z-layer at a time; finished coarse layers are uploaded into the sampled 3D
 //! image that [`GpuScene`] ray-casts. Host memory is one feature slab plus one coarse layer;
@@ -24,7 +25,9 @@
 //! and the device's 3D image limit.
 
 use crate::features::gpu::{stream_features_gpu, FeatureOptions, OnSlab};
-use crate::features::stream::read_slab;
+use crate::features::stream::{
+    cpu_slab_layers, cpu_slabs, read_slab, slab_features_all, to_f32, Timed,
+};
 use crate::features::{FeatureError, Normalization};
 use crate::gpu::{Buffer, BufferDesc, Context, Format, ImageDesc, ImageUsage, Timings};
 use crate::render::gpu::GpuScene;
@@ -239,10 +242,33 @@ pub struct LodScene {
     pub timings: Timings,
 }
 
+/// Where the fine features of a level-of-detail image are computed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FeatureSite {
+    /// On the device, by `glsl/features/features.comp` (the kernels of the in-core image).
+    Device,
+    /// On the host, by the f64 CPU features on every thread (`features::stream`), rounded
+    /// to f32, in slabs of this many layers (`None`: `features::stream::SLAB_VOXELS`
+    /// voxels' worth): for a CPU device (lavapipe), whose compute runs on the same cores
+    /// with slower code.
+    Host(Option<usize>),
+}
+
+impl FeatureSite {
+    /// The host for a CPU device, the device otherwise.
+    pub fn for_device(ctx: &Context) -> Self {
+        if ctx.info().kind == crate::gpu::DeviceKind::Cpu {
+            Self::Host(None)
+        } else {
+            Self::Device
+        }
+    }
+}
+
 /// Builds the coarse feature image of `src` at factor `factor`, normalized by `norm` (the
 /// model's feature space), in `format` (RGBA16 unorm with a validity channel when the
-/// source's type can hold missing voxels). `progress(done_layers, layers)` follows the
-/// fine layers.
+/// source's type can hold missing voxels), its fine features computed at `site`.
+/// `progress(done_layers, layers)` follows the fine layers.
 ///
 /// # Errors
 /// Read errors, a layer too large for one storage binding, device errors.
@@ -252,6 +278,7 @@ pub fn build_lod_scene(
     format: Format,
     norm: Normalization,
     factor: usize,
+    site: FeatureSite,
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<LodScene, FeatureError> {
     let dims = src.dims();
@@ -302,42 +329,68 @@ pub fn build_lod_scene(
         Ok(())
     };
     let nz = dims[2];
-    let mut on_slab = |c: &Context,
-                       b: &Buffer,
-                       _first: u64,
-                       n: u64,
-                       valid: Option<&[bool]>|
-     -> Result<(), FeatureError> {
-        let feats = read_slab(c, b, n)?;
-        let mut emit = |cz: usize, texels: &[[f32; 3]]| -> Result<(), FeatureError> {
-            if pending.is_empty() {
-                first_pending = cz;
-            }
-            pending.extend(pack_texels(texels, format)?);
-            if pending.len() as u64 >= layer_bytes * batch_layers as u64 {
-                flush(c, &mut pending, first_pending, &mut staging)?;
-            }
+    let mut on_feats =
+        |c: &Context, feats: &[[f32; 2]], valid: Option<&[bool]>| -> Result<(), FeatureError> {
+            let mut emit = |cz: usize, texels: &[[f32; 3]]| -> Result<(), FeatureError> {
+                if pending.is_empty() {
+                    first_pending = cz;
+                }
+                pending.extend(pack_texels(texels, format)?);
+                if pending.len() as u64 >= layer_bytes * batch_layers as u64 {
+                    flush(c, &mut pending, first_pending, &mut staging)?;
+                }
+                Ok(())
+            };
+            filter.push(feats, valid, &mut emit)?;
+            progress(filter.layers_done(), nz);
             Ok(())
         };
-        filter.push(&feats, valid, &mut emit)?;
-        progress(filter.layers_done(), nz);
-        Ok(())
+    let timings = match site {
+        FeatureSite::Device => {
+            let mut on_slab = |c: &Context,
+                               b: &Buffer,
+                               _first: u64,
+                               n: u64,
+                               valid: Option<&[bool]>|
+             -> Result<(), FeatureError> {
+                on_feats(c, &read_slab(c, b, n)?, valid)
+            };
+            stream_features_gpu(
+                ctx,
+                src,
+                &FeatureOptions {
+                    bins: None,
+                    image: None,
+                    keep_features: false,
+                    value_range: Some((norm.vmin, norm.vmax)),
+                    gradient_max: Some(norm.gmax),
+                    ..Default::default()
+                },
+                norm.vmin,
+                norm.vmax,
+                Some(&mut on_slab as &mut OnSlab<'_>),
+            )?
+            .timings
+        }
+        FeatureSite::Host(slab_layers) => {
+            let mut timed = Timed {
+                inner: src,
+                seconds: 0.0,
+            };
+            let layer = dims[0] * dims[1];
+            cpu_slabs(
+                &mut timed,
+                cpu_slab_layers(dims, slab_layers),
+                (0, nz),
+                |s, v, bz0, z0, z1| {
+                    let f = slab_features_all(s, v, bz0, z0, z1, nz, &norm);
+                    let own = v.map(|m| &m[(z0 - bz0) * layer..(z1 - bz0) * layer]);
+                    on_feats(ctx, &to_f32(&f), own)
+                },
+            )?;
+            Timings::default()
+        }
     };
-    let g = stream_features_gpu(
-        ctx,
-        src,
-        &FeatureOptions {
-            bins: None,
-            image: None,
-            keep_features: false,
-            value_range: Some((norm.vmin, norm.vmax)),
-            gradient_max: Some(norm.gmax),
-            ..Default::default()
-        },
-        norm.vmin,
-        norm.vmax,
-        Some(&mut on_slab as &mut OnSlab<'_>),
-    )?;
     flush(ctx, &mut pending, first_pending, &mut staging)?;
     drop(staging);
     let coarse_spacing = [
@@ -350,6 +403,6 @@ pub fn build_lod_scene(
         scene,
         factor,
         fine_dims: dims,
-        timings: g.timings,
+        timings,
     })
 }

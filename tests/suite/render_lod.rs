@@ -17,7 +17,9 @@ use voxmix::render::camera::Camera;
 use voxmix::render::cpu::{self, CpuParams, FeatureVolume, Integration};
 use voxmix::render::gpu::{GpuRenderer, RenderSettings};
 use voxmix::render::job::RenderJob;
-use voxmix::render::lod::{build_lod_scene, coarse_dims, lod_factor, pack_texels, BoxFilter};
+use voxmix::render::lod::{
+    build_lod_scene, coarse_dims, lod_factor, pack_texels, BoxFilter, FeatureSite,
+};
 use voxmix::tf::Etf;
 use voxmix::volume::{MemorySource, Volume, VoxelData};
 
@@ -177,14 +179,29 @@ fn max_diff(a: &[[f32; 4]], b: &[[f32; 4]]) -> f64 {
 
 /// Factor 1 streamed through the box filter gives the in-core image (integer volume, RG16
 /// both ways; a float volume goes through the RGBA16 image with validity 1), analytic and
-/// numeric, and with slabs forced small so that several slabs and their ghost layers feed it.
+/// numeric, and with slabs forced small so that several slabs and their ghost layers feed it;
+/// with the fine features computed on the device and on the host (7-layer slabs).
 #[test]
 fn lod_one_equals_the_in_core_render() {
     let ctx = support::gpu();
     let e = etfs();
-    for vol in [
-        u16_blobs([40, 36, 30], [1.0, 1.2, 1.5]),
-        blob_volume([40, 36, 30], [1.0, 1.2, 1.5], 3),
+    for (vol, site) in [
+        (
+            u16_blobs([40, 36, 30], [1.0, 1.2, 1.5]),
+            FeatureSite::Device,
+        ),
+        (
+            blob_volume([40, 36, 30], [1.0, 1.2, 1.5], 3),
+            FeatureSite::Device,
+        ),
+        (
+            u16_blobs([40, 36, 30], [1.0, 1.2, 1.5]),
+            FeatureSite::Host(Some(7)),
+        ),
+        (
+            blob_volume([40, 36, 30], [1.0, 1.2, 1.5], 3),
+            FeatureSite::Host(Some(7)),
+        ),
     ] {
         let norm = compute_features_f64(&vol, None, None)
             .expect("features")
@@ -202,6 +219,7 @@ fn lod_one_equals_the_in_core_render() {
             Format::Rg16Unorm,
             norm,
             1,
+            site,
             &mut |_, _| {},
         )
         .expect("lod scene");
@@ -227,7 +245,7 @@ fn lod_one_equals_the_in_core_render() {
             assert!(bright > 0.05, "the test scene must not be black");
             let err = max_diff(&a, &b);
             eprintln!(
-                "{} {integration:?}: max |lod1 − in-core| {err:.2e}",
+                "{} {site:?} {integration:?}: max |lod1 − in-core| {err:.2e}",
                 vol.source
             );
             assert!(err <= 1.0 / 255.0, "factor 1 differs from in core by {err}");
@@ -240,9 +258,16 @@ fn lod_one_equals_the_in_core_render() {
 
 /// Factor 2 (dims not divisible by 2: partial blocks at the far faces) against the f64 CPU
 /// renderer on the block means of the f64 features at twice the spacing, within the GPU/CPU
-/// tolerance of the full-resolution renderer (2/255).
+/// tolerance of the full-resolution renderer (2/255), with the fine features computed on the
+/// device and on the host.
 #[test]
 fn lod_two_matches_the_cpu_twin_of_block_means() {
+    for site in [FeatureSite::Device, FeatureSite::Host(Some(4))] {
+        lod_two_at(site);
+    }
+}
+
+fn lod_two_at(site: FeatureSite) {
     let ctx = support::gpu();
     let e = etfs();
     let vol = u16_blobs([41, 37, 30], [1.0, 1.2, 1.5]);
@@ -264,6 +289,7 @@ fn lod_two_matches_the_cpu_twin_of_block_means() {
         Format::Rg32Float,
         norm,
         2,
+        site,
         &mut |_, _| {},
     )
     .expect("lod scene");
@@ -284,7 +310,7 @@ fn lod_two_matches_the_cpu_twin_of_block_means() {
         };
         let reference = cpu::render(&fv, &e, &cam, &p).expect("cpu");
         let err = max_diff(&px, &reference.rgba);
-        eprintln!("lod 2 {integration:?}: max |gpu − cpu| {err:.2e}");
+        eprintln!("lod 2 {site:?} {integration:?}: max |gpu − cpu| {err:.2e}");
         assert!(err <= 2.0 / 255.0, "LOD 2 GPU vs CPU twin differ by {err}");
     }
     drop(r);
