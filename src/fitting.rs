@@ -893,6 +893,7 @@ pub fn stream_loglik_reduced(
     r: &dyn Reduce,
 ) -> Result<(f64, f64, f64), FeatureError> {
     let own = r.layers(src.dims()[2]);
+    let ctx = ctx.filter(|_| !o.host_passes);
     let (sum, n, read, ms) = stream_loglik_parts(ctx, src, norm, mix, o, own)?;
     let mut v = [sum, n];
     r.sum_f64(&mut v)?;

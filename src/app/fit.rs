@@ -280,6 +280,10 @@ pub(crate) fn run(cli: &Global, a: &FitArgs) -> Result<()> {
         let open_s = tr.elapsed().as_secs_f64();
         let o = StreamOptions {
             bins,
+            // `--read streamed` keeps the device's passes, so that the read paths give the
+            // same model on any device; streaming chosen because the volume does not fit
+            // takes the faster passes.
+            host_passes: a.read == ReadArg::Auto && host_passes(ctx.as_ref()),
             ..Default::default()
         };
         let (mut out, st) = fit_on_stream(ctx.as_ref(), src.as_mut(), &o, &spec)?;
@@ -471,6 +475,19 @@ pub(crate) fn write_fit(
 
 /// The streamed histogram of `src` and the value × gradient fit of `spec` on it, with a
 /// progress spinner.
+/// Whether a streamed fit on `ctx` runs its passes over the volume on the host's threads: on
+/// a CPU device (lavapipe) they run on the same cores with slower code and slow atomics; the
+/// EM still runs on the device. Said once on stderr.
+fn host_passes(ctx: Option<&voxmix::gpu::Context>) -> bool {
+    let cpu = ctx.is_some_and(|c| c.info().kind == voxmix::gpu::DeviceKind::Cpu);
+    if cpu {
+        eprintln!(
+            "voxmix: the device is a CPU: the streamed passes over the volume run on the host's threads, EM on the device"
+        );
+    }
+    cpu
+}
+
 fn fit_on_stream(
     ctx: Option<&voxmix::gpu::Context>,
     src: &mut dyn voxmix::volume::SlabSource,
@@ -502,7 +519,10 @@ pub(crate) fn fit_default_streamed(
     opacity: OpacityArg,
 ) -> Result<Model> {
     let spec = default_spec(k)?;
-    let o = StreamOptions::default();
+    let o = StreamOptions {
+        host_passes: host_passes(Some(ctx)),
+        ..Default::default()
+    };
     let (mut out, st) = fit_on_stream(Some(ctx), src, &o, &spec)?;
     apply_opacity_grid(&mut out.model, &st.hist, src.dims(), src.spacing(), opacity);
     eprintln!(

@@ -284,6 +284,7 @@ pub(crate) fn run(cli: &Global, a: &RenderArgs) -> Result<()> {
                             value_range: Some((fs.value_range[0], fs.value_range[1])),
                             gradient_max: Some(fs.gradient_max),
                             atoms: false,
+                            host_passes: ctx.info().kind == voxmix::gpu::DeviceKind::Cpu,
                             ..Default::default()
                         };
                         let st = voxmix::fitting::prepare_streamed(Some(&ctx), src.as_mut(), &o)?;

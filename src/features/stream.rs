@@ -65,6 +65,10 @@ pub struct StreamOptions {
     pub max_slab_bytes: Option<u64>,
     /// Workgroups of the GPU feature passes.
     pub workgroups: u32,
+    /// Run the streamed passes (normalization, histogram, atoms, exact log-likelihood) on
+    /// the host's threads even when a device is given, which then does only the EM: for a
+    /// CPU device, whose compute runs on the same cores with slower code and slow atomics.
+    pub host_passes: bool,
 }
 
 impl Default for StreamOptions {
@@ -77,6 +81,7 @@ impl Default for StreamOptions {
             slab_layers: None,
             max_slab_bytes: None,
             workgroups: FeatureOptions::default().workgroups,
+            host_passes: false,
         }
     }
 }
@@ -559,6 +564,7 @@ pub fn stream_histogram_reduced(
     o: &StreamOptions,
     r: &dyn Reduce,
 ) -> Result<Streamed, FeatureError> {
+    let ctx = ctx.filter(|_| !o.host_passes);
     let mut src = Timed {
         inner: src,
         seconds: 0.0,

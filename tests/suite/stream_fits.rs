@@ -118,6 +118,43 @@ fn cpu_streamed_equals_in_core() {
     assert!(!s.atoms.is_empty(), "test volume has atoms");
 }
 
+/// `host_passes` with a device given: the streamed passes are the CPU path's exactly (the same
+/// normalization, fixed-point histogram, atoms and log-likelihood bits as without a device)
+/// and the device runs none of them (no GPU time); validation clean, nothing leaked.
+#[test]
+fn host_passes_with_a_device_are_the_cpu_passes() {
+    let ctx = support::gpu();
+    let vol = support::volumes::atom_volume([40, 33, 29], 1);
+    let o = StreamOptions {
+        bins: [32, 24],
+        slab_layers: Some(3),
+        ..Default::default()
+    };
+    let host = StreamOptions {
+        host_passes: true,
+        ..o.clone()
+    };
+    let cpu = stream_histogram(None, &mut MemorySource(&vol), &o).expect("cpu stream");
+    let dev = stream_histogram(Some(&ctx), &mut MemorySource(&vol), &o).expect("gpu stream");
+    let hp = stream_histogram(Some(&ctx), &mut MemorySource(&vol), &host).expect("host passes");
+    assert_eq!(hp.norm, cpu.norm);
+    assert_eq!(hp.hist, cpu.hist, "the CPU path's fixed-point histogram");
+    assert_eq!(hp.atoms, cpu.atoms);
+    assert_eq!(hp.times.gpu_ms, 0.0, "no device pass");
+    assert!(
+        dev.times.gpu_ms > 0.0,
+        "without the option the device streams"
+    );
+    let mix = mixture();
+    let (lc, _, _) =
+        stream_loglik(None, &mut MemorySource(&vol), &cpu.norm, &mix, &o).expect("cpu ll");
+    let (lh, _, ms) = stream_loglik(Some(&ctx), &mut MemorySource(&vol), &cpu.norm, &mix, &host)
+        .expect("host-pass ll");
+    assert_eq!(lh.to_bits(), lc.to_bits(), "loglik {lh} vs {lc}");
+    assert_eq!(ms, 0.0);
+    support::assert_clean(&ctx);
+}
+
 /// GPU: the streamed slabs give the in-core GPU histogram exactly, the same atoms and the same
 /// exact log-likelihood; validation clean, nothing leaked.
 #[test]
