@@ -17,8 +17,9 @@ use std::time::Instant;
 use crate::features::gpu::{compute_features_gpu, slab_layers, FeatureOptions, GpuFeatures};
 use crate::features::gpu::{stream_features_gpu, stream_features_gpu_layers};
 use crate::features::stream::{
-    cpu_slab_layers, cpu_slabs, gpu_opts, keep_valid, read_slab, slab_features, stream_histogram,
-    stream_histogram_reduced, to_f32, Local, Reduce, StreamOptions, Streamed, Timed, SPLIT_LAYERS,
+    cpu_slab_layers, cpu_slabs, gpu_opts, keep_valid, read_slab, stream_histogram,
+    stream_histogram_reduced, to_f32, CpuSlab, Local, Reduce, StreamOptions, Streamed, Timed,
+    SPLIT_LAYERS,
 };
 use crate::features::{
     compute_features_f64, find_atoms, Atom, FeatureError, Features64, Histogram2D, Normalization,
@@ -1007,7 +1008,15 @@ fn stream_loglik_parts(
                 layers,
                 own.unwrap_or((0, nz)),
                 |s, v, bz0, z0, z1| {
-                    let pts = to_f32(&slab_features(s, v, bz0, z0, z1, nz, norm));
+                    let pts = to_f32(
+                        &CpuSlab {
+                            s,
+                            valid: v,
+                            bz0,
+                            nz,
+                        }
+                        .features(z0, z1, norm),
+                    );
                     if !pts.is_empty() {
                         sum += PointData::new(&pts, None)
                             .map_err(gmm)?

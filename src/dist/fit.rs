@@ -113,7 +113,7 @@ fn own_points(
     o: &StreamOptions,
 ) -> std::result::Result<Vec<[f32; 2]>, FeatureError> {
     use crate::features::stream::{cpu_slab_layers, cpu_slabs, gpu_opts, keep_valid, read_slab};
-    use crate::features::stream::{slab_features, to_f32, Timed};
+    use crate::features::stream::{to_f32, CpuSlab, Timed};
     let mut pts: Vec<[f32; 2]> = Vec::new();
     match ctx {
         Some(c) => {
@@ -140,7 +140,13 @@ fn own_points(
                 seconds: 0.0,
             };
             cpu_slabs(&mut t, layers, own, |s, v, bz0, z0, z1| {
-                pts.extend(to_f32(&slab_features(s, v, bz0, z0, z1, dims[2], norm)));
+                let slab = CpuSlab {
+                    s,
+                    valid: v,
+                    bz0,
+                    nz: dims[2],
+                };
+                pts.extend(to_f32(&slab.features(z0, z1, norm)));
                 Ok(())
             })?;
         }

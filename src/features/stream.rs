@@ -378,116 +378,91 @@ pub(crate) fn par_layers<T: Send>(
     })
 }
 
-/// max |∇value'| over the valid voxels of layers `[z0, z1)` of a slab ([`raw_layers_f64`]),
-/// on every CPU thread.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn slab_gradient_max(
-    s: &Volume,
-    valid: Option<&[bool]>,
-    bz0: usize,
-    z0: usize,
-    z1: usize,
-    nz: usize,
-    lo: f64,
-    hi: f64,
-) -> f64 {
-    par_layers(z0, z1, |a, b| {
-        raw_layers_f64(s, valid, bz0, a, b, nz, lo, hi).2
-    })
-    .into_iter()
-    .fold(0.0, f64::max)
+/// One slab as the CPU passes see it: its voxels (layers `bz0 ..` of an `nz`-layer volume,
+/// ghost layers included) and which are valid.
+#[derive(Clone, Copy)]
+pub(crate) struct CpuSlab<'a> {
+    pub(crate) s: &'a Volume,
+    pub(crate) valid: Option<&'a [bool]>,
+    pub(crate) bz0: usize,
+    pub(crate) nz: usize,
 }
 
-/// [`slab_features`], also added to the fixed-point histogram `h` (each thread fills a
-/// histogram of its own; the exact integer sums are then added).
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn slab_features_into(
-    s: &Volume,
-    valid: Option<&[bool]>,
-    bz0: usize,
-    z0: usize,
-    z1: usize,
-    nz: usize,
-    norm: &Normalization,
-    h: &mut FixedHistogram,
-) -> Vec<[f64; 2]> {
-    let bins = h.bins();
-    let parts = par_layers(z0, z1, |a, b| {
-        let f = slab_features_serial(s, valid, bz0, a, b, nz, norm);
-        let mut hh = FixedHistogram::new(bins);
-        for x in &f {
-            hh.add(*x);
-        }
-        (f, hh)
-    });
-    let mut out = Vec::with_capacity(parts.iter().map(|p| p.0.len()).sum());
-    for (f, hh) in parts {
-        h.merge(&hh);
-        out.extend_from_slice(&f);
-    }
-    out
-}
-
-/// The valid voxels' features of layers `[z0, z1)` of a slab (see [`raw_layers_f64`]), as f64,
-/// computed on every CPU thread ([`par_layers`]).
-pub(crate) fn slab_features(
-    s: &Volume,
-    valid: Option<&[bool]>,
-    bz0: usize,
-    z0: usize,
-    z1: usize,
-    nz: usize,
-    norm: &Normalization,
-) -> Vec<[f64; 2]> {
-    let parts = par_layers(z0, z1, |a, b| {
-        slab_features_serial(s, valid, bz0, a, b, nz, norm)
-    });
-    if parts.len() == 1 {
-        return parts.into_iter().next().unwrap_or_default();
-    }
-    parts.concat()
-}
-
-/// The features of every voxel of layers `[z0, z1)` of a slab, (0, 0) for missing ones
-/// (the layout of a device feature slab), on every CPU thread.
-pub(crate) fn slab_features_all(
-    s: &Volume,
-    valid: Option<&[bool]>,
-    bz0: usize,
-    z0: usize,
-    z1: usize,
-    nz: usize,
-    norm: &Normalization,
-) -> Vec<[f64; 2]> {
-    par_layers(z0, z1, |a, b| {
-        let (vals, grad, _) = raw_layers_f64(s, valid, bz0, a, b, nz, norm.vmin, norm.vmax);
+impl CpuSlab<'_> {
+    /// value' and |∇value'| of layers `[z0, z1)` ([`raw_layers_f64`]) in `norm`'s features,
+    /// every voxel ((0, 0) for missing ones), on one thread.
+    fn features_serial(&self, z0: usize, z1: usize, norm: &Normalization) -> Vec<[f64; 2]> {
+        let (vals, grad, _) = raw_layers_f64(
+            self.s, self.valid, self.bz0, z0, z1, self.nz, norm.vmin, norm.vmax,
+        );
         scale_features(&vals, &grad, norm)
-    })
-    .concat()
-}
+    }
 
-fn slab_features_serial(
-    s: &Volume,
-    valid: Option<&[bool]>,
-    bz0: usize,
-    z0: usize,
-    z1: usize,
-    nz: usize,
-    norm: &Normalization,
-) -> Vec<[f64; 2]> {
-    let (vals, grad, _) = raw_layers_f64(s, valid, bz0, z0, z1, nz, norm.vmin, norm.vmax);
-    let feats = scale_features(&vals, &grad, norm);
-    match valid {
-        None => feats,
-        Some(m) => {
-            let off = (z0 - bz0) * s.dims[0] * s.dims[1];
-            feats
-                .into_iter()
-                .enumerate()
-                .filter(|(i, _)| m[off + i])
-                .map(|(_, x)| x)
-                .collect()
+    /// The valid voxels of `f`, the features of layers `[z0, ..)`.
+    fn keep_valid(&self, z0: usize, f: Vec<[f64; 2]>) -> Vec<[f64; 2]> {
+        match self.valid {
+            None => f,
+            Some(m) => {
+                let off = (z0 - self.bz0) * self.s.dims[0] * self.s.dims[1];
+                f.into_iter()
+                    .enumerate()
+                    .filter(|(i, _)| m[off + i])
+                    .map(|(_, x)| x)
+                    .collect()
+            }
         }
+    }
+
+    /// max |∇value'| over the valid voxels of layers `[z0, z1)`, on every CPU thread.
+    pub(crate) fn gradient_max(&self, z0: usize, z1: usize, lo: f64, hi: f64) -> f64 {
+        par_layers(z0, z1, |a, b| {
+            raw_layers_f64(self.s, self.valid, self.bz0, a, b, self.nz, lo, hi).2
+        })
+        .into_iter()
+        .fold(0.0, f64::max)
+    }
+
+    /// The features of every voxel of layers `[z0, z1)`, (0, 0) for missing ones (the
+    /// layout of a device feature slab), on every CPU thread.
+    pub(crate) fn features_all(&self, z0: usize, z1: usize, norm: &Normalization) -> Vec<[f64; 2]> {
+        par_layers(z0, z1, |a, b| self.features_serial(a, b, norm)).concat()
+    }
+
+    /// The valid voxels' features of layers `[z0, z1)`, on every CPU thread.
+    pub(crate) fn features(&self, z0: usize, z1: usize, norm: &Normalization) -> Vec<[f64; 2]> {
+        let mut parts = par_layers(z0, z1, |a, b| {
+            self.keep_valid(a, self.features_serial(a, b, norm))
+        });
+        if parts.len() == 1 {
+            return parts.pop().unwrap_or_default();
+        }
+        parts.concat()
+    }
+
+    /// [`CpuSlab::features`], also added to the fixed-point histogram `h` (each thread fills
+    /// a histogram of its own; the exact integer sums are then added).
+    pub(crate) fn features_into(
+        &self,
+        z0: usize,
+        z1: usize,
+        norm: &Normalization,
+        h: &mut FixedHistogram,
+    ) -> Vec<[f64; 2]> {
+        let bins = h.bins();
+        let parts = par_layers(z0, z1, |a, b| {
+            let f = self.keep_valid(a, self.features_serial(a, b, norm));
+            let mut hh = FixedHistogram::new(bins);
+            for x in &f {
+                hh.add(*x);
+            }
+            (f, hh)
+        });
+        let mut out = Vec::with_capacity(parts.iter().map(|p| p.0.len()).sum());
+        for (f, hh) in parts {
+            h.merge(&hh);
+            out.extend_from_slice(&f);
+        }
+        out
     }
 }
 
@@ -705,7 +680,13 @@ pub fn stream_histogram_reduced(
                 None => {
                     let mut m = 0.0f64;
                     cpu_slabs(&mut src, layers, span, |s, v, bz0, z0, z1| {
-                        m = m.max(slab_gradient_max(s, v, bz0, z0, z1, nz, lo, hi));
+                        let slab = CpuSlab {
+                            s,
+                            valid: v,
+                            bz0,
+                            nz,
+                        };
+                        m = m.max(slab.gradient_max(z0, z1, lo, hi));
                         Ok(())
                     })?;
                     times.passes += 1;
@@ -725,7 +706,13 @@ pub fn stream_histogram_reduced(
             let mut h = FixedHistogram::new(o.bins);
             let mut atom_s = 0.0;
             slabs = cpu_slabs(&mut src, layers, span, |s, v, bz0, z0, z1| {
-                let f = slab_features_into(s, v, bz0, z0, z1, nz, &norm, &mut h);
+                let slab = CpuSlab {
+                    s,
+                    valid: v,
+                    bz0,
+                    nz,
+                };
+                let f = slab.features_into(z0, z1, &norm, &mut h);
                 if let Some(a) = atoms.as_mut() {
                     let t = Instant::now();
                     summarize(a, &to_f32(&f));
@@ -745,7 +732,13 @@ pub fn stream_histogram_reduced(
                 }
                 let t = Instant::now();
                 cpu_slabs(&mut src, layers, span, |s, v, bz0, z0, z1| {
-                    a.count(&to_f32(&slab_features(s, v, bz0, z0, z1, nz, &norm)));
+                    let slab = CpuSlab {
+                        s,
+                        valid: v,
+                        bz0,
+                        nz,
+                    };
+                    a.count(&to_f32(&slab.features(z0, z1, &norm)));
                     Ok(())
                 })?;
                 times.passes += 1;

@@ -25,9 +25,7 @@
 //! and the device's 3D image limit.
 
 use crate::features::gpu::{stream_features_gpu, FeatureOptions, OnSlab};
-use crate::features::stream::{
-    cpu_slab_layers, cpu_slabs, read_slab, slab_features_all, to_f32, Timed,
-};
+use crate::features::stream::{cpu_slab_layers, cpu_slabs, read_slab, to_f32, CpuSlab, Timed};
 use crate::features::{FeatureError, Normalization};
 use crate::gpu::{Buffer, BufferDesc, Context, Format, ImageDesc, ImageUsage, Timings};
 use crate::render::gpu::GpuScene;
@@ -383,7 +381,13 @@ pub fn build_lod_scene(
                 cpu_slab_layers(dims, slab_layers),
                 (0, nz),
                 |s, v, bz0, z0, z1| {
-                    let f = slab_features_all(s, v, bz0, z0, z1, nz, &norm);
+                    let f = CpuSlab {
+                        s,
+                        valid: v,
+                        bz0,
+                        nz,
+                    }
+                    .features_all(z0, z1, &norm);
                     let own = v.map(|m| &m[(z0 - bz0) * layer..(z1 - bz0) * layer]);
                     on_feats(ctx, &to_f32(&f), own)
                 },

@@ -383,6 +383,26 @@ fn series_fit_of_a_two_variable_series() {
     assert!(!d.path().join("bad").exists(), "nothing written on error");
 }
 
+/// The scene of the visibility twins: a seeded blob volume, its f64 features as f32 points
+/// (for the CPU twin) and its render job on those features.
+fn visibility_scene(ctx: &voxmix::gpu::Context) -> (Volume, Vec<[f32; 2]>, RenderJob<'_>) {
+    let a = blob_volume([26, 22, 20], [1.0, 1.25, 1.5], 4);
+    let f = voxmix::features::compute_features_f64(&a, None, None).expect("features");
+    let pts: Vec<[f32; 2]> = f.data.iter().map(|p| [p[0] as f32, p[1] as f32]).collect();
+    let job = RenderJob::from_texels(ctx, a.dims, a.spacing, &texels(&f), Format::Rg32Float)
+        .expect("job");
+    (a, pts, job)
+}
+
+/// A 48×40 frame of `job` in `integration`, without skipping, over a transparent background.
+fn twin_settings(job: &RenderJob<'_>, integration: Integration) -> RenderSettings {
+    let mut st = RenderSettings::new(Camera::default_for_box(job.scene.extent, 48, 40));
+    st.integration = integration;
+    st.skip_tolerance = None;
+    st.background = [0.0; 4];
+    st
+}
+
 /// Visibility per feature bin (the ray caster's `BIN_VISIBILITY` variant, the explorer's
 /// histogram overlay) against its f64 twin (`render::cpu::bin_visibility`), both
 /// integrations, on a non-square grid of bins (an index mix-up of the two axes shows): the
@@ -394,19 +414,12 @@ fn series_fit_of_a_two_variable_series() {
 fn bin_visibility_matches_the_cpu_twin() {
     let ctx = support::gpu();
     let e = support::models::test_etfs();
-    let a = blob_volume([26, 22, 20], [1.0, 1.25, 1.5], 4);
-    let f = voxmix::features::compute_features_f64(&a, None, None).expect("features");
-    let pts: Vec<[f32; 2]> = f.data.iter().map(|p| [p[0] as f32, p[1] as f32]).collect();
+    let (a, pts, mut job) = visibility_scene(&ctx);
     let fv = FeatureVolume::new(a.dims, a.spacing, &pts).expect("feature volume");
-    let mut job = RenderJob::from_texels(&ctx, a.dims, a.spacing, &texels(&f), Format::Rg32Float)
-        .expect("job");
     let grid = [16usize, 12];
     for integration in [Integration::Analytic, Integration::Numeric] {
-        let cam = Camera::default_for_box(job.scene.extent, 48, 40);
-        let mut st = RenderSettings::new(cam.clone());
-        st.integration = integration;
-        st.skip_tolerance = None;
-        st.background = [0.0; 4];
+        let mut st = twin_settings(&job, integration);
+        let cam = st.camera.clone();
         let (plain, _) = job.render(&e, &st).expect("render");
         st.visibility = true;
         st.bin_visibility = Some([grid[0] as u32, grid[1] as u32]);
@@ -468,18 +481,11 @@ fn etf_visibility_matches_the_cpu_twin() {
         e.iter().any(|x| !x.visible),
         "the test ETFs include a hidden one"
     );
-    let a = blob_volume([26, 22, 20], [1.0, 1.25, 1.5], 4);
-    let f = voxmix::features::compute_features_f64(&a, None, None).expect("features");
-    let pts: Vec<[f32; 2]> = f.data.iter().map(|p| [p[0] as f32, p[1] as f32]).collect();
+    let (a, pts, mut job) = visibility_scene(&ctx);
     let fv = FeatureVolume::new(a.dims, a.spacing, &pts).expect("feature volume");
-    let mut job = RenderJob::from_texels(&ctx, a.dims, a.spacing, &texels(&f), Format::Rg32Float)
-        .expect("job");
     for integration in [Integration::Analytic, Integration::Numeric] {
-        let cam = Camera::default_for_box(job.scene.extent, 48, 40);
-        let mut st = RenderSettings::new(cam.clone());
-        st.integration = integration;
-        st.skip_tolerance = None;
-        st.background = [0.0; 4];
+        let mut st = twin_settings(&job, integration);
+        let cam = st.camera.clone();
         let (plain, _) = job.render(&e, &st).expect("render");
         st.visibility = true;
         let (px, stats) = job.render(&e, &st).expect("render with visibility");
