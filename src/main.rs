@@ -19,9 +19,14 @@ fn main() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only tunes the allocator; called before any thread exists.
     unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
-        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
-        libc::mallopt(libc::M_TOP_PAD, 256 << 20);
+        // glibc caps the threshold at half its arena heap size (32 MiB on 64-bit) in some
+        // versions and refuses larger values: fall back to the cap then.
+        if libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30) != 0
+            || libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20) != 0
+        {
+            libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+            libc::mallopt(libc::M_TOP_PAD, 256 << 20);
+        }
     }
     std::process::exit(app::main());
 }

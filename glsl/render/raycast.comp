@@ -42,7 +42,8 @@ layout(constant_id = VX_RAYCAST_SPEC_VISIBILITY) const bool VISIBILITY = false;
 // T·(1 − e^{−R}) goes to the histogram bin of its mid features (the mean of its two samples;
 // numeric: its front sample), the bins' grid being frame.vis_grid. A ray adds runs of
 // segments in one bin at once, in 64-bit fixed point (VX_RAYCAST_BIN_SCALE per unit of
-// opacity, fixed64.glsl), so the sums are exact and independent of the order.
+// opacity, each run rounded to a unit, fixed64.glsl): the integer sums of the runs are exact
+// and independent of the order.
 layout(constant_id = VX_RAYCAST_SPEC_BIN_VISIBILITY) const bool BIN_VISIBILITY = false;
 // Constant-extinction bricks (with SKIP): a brick whose mask has VX_RAYCAST_FLAT_BIT keeps every ETF's
 // extinction within its per-brick budget of the constant Σ τ̂_j (w) with colour weight

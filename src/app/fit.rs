@@ -201,13 +201,14 @@ pub(crate) fn voxel_em_host_bytes(n: u64, voxel_bytes: u64, gpu: bool) -> u64 {
     n * (voxel_bytes + 8 + 8 + if gpu { 0 } else { 16 })
 }
 
-/// Whether an in-core histogram fit of the volume fits: every voxel's features on the device
-/// (the feature kernels' plan), or on the CPU path the volume and its f64 + f32 features in
-/// half the available host memory. The in-core path reads the volume once; streaming reads it
-/// once per pass.
 /// Voxels from which a CPU fit of raw data streams by default (`--read auto`).
 const STREAM_ON_CPU_VOXELS: u64 = 1 << 24;
 
+/// Whether an in-core histogram fit of the volume fits: every voxel's features on the device
+/// (the feature kernels' plan), or on the CPU path the volume and its f64 + f32 features in
+/// half the available host memory, and the data is compressed or has fewer than
+/// [`STREAM_ON_CPU_VOXELS`] voxels. The in-core path reads the volume once; streaming reads it
+/// once per pass.
 fn in_core_fits(
     ctx: Option<&voxmix::gpu::Context>,
     vol: &VolumeArgs,
@@ -473,8 +474,6 @@ pub(crate) fn write_fit(
     Ok(())
 }
 
-/// The streamed histogram of `src` and the value × gradient fit of `spec` on it, with a
-/// progress spinner.
 /// Whether a streamed fit on `ctx` runs its passes over the volume on the host's threads: on
 /// a CPU device (lavapipe) they run on the same cores with slower code and slow atomics; the
 /// EM still runs on the device. Said once on stderr.
@@ -488,6 +487,8 @@ fn host_passes(ctx: Option<&voxmix::gpu::Context>) -> bool {
     cpu
 }
 
+/// The streamed histogram of `src` and the value × gradient fit of `spec` on it, with a
+/// progress spinner.
 fn fit_on_stream(
     ctx: Option<&voxmix::gpu::Context>,
     src: &mut dyn voxmix::volume::SlabSource,

@@ -53,7 +53,8 @@ fn needs(h: &VolumeHeader) -> Vec<Need> {
     let gpu_host = (gpu_slab + 2 * layer) * (vb + 4) + gpu_slab * 8 + hist_host;
     let gpu_device = (gpu_slab + 2 * layer) * 4 + gpu_slab * 8 + bins * 48 + (1 << 20);
     // CPU slab: raw values, value' and |∇| in f64, features in f64 and f32.
-    let cpu_slab = (SLAB_VOXELS as u64).max(layer);
+    let threads = std::thread::available_parallelism().map_or(1, usize::from) as u64;
+    let cpu_slab = (SLAB_VOXELS as u64).max(threads * layer);
     let cpu_host = (cpu_slab + 2 * layer) * vb + cpu_slab * (8 + 8 + 16 + 8) + hist_host;
     let device_voxels = 8 * n;
     vec![

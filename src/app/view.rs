@@ -204,7 +204,6 @@ fn parse_size(s: &str) -> Result<[u32; 2]> {
     }
 }
 
-/// One clear line for the failures a window can meet.
 /// A frame's visibility per histogram bin in the `--trace` log: the bins' total (the image's
 /// mean opacity), how many bins show anything, and the ten most visible bins as
 /// [bin x, bin y, value], most visible first.
@@ -222,6 +221,7 @@ fn bin_summary(v: &[f64], bins: [usize; 2]) -> serde_json::Value {
     })
 }
 
+/// One clear line for the failures a window can meet.
 fn gpu_line(e: GpuError) -> anyhow::Error {
     match e {
         GpuError::Vk {

@@ -299,11 +299,13 @@ impl SlabSource for Timed<'_> {
     }
 }
 
-/// Layers per CPU slab for `dims`.
+/// Layers per CPU slab for `dims`: [`SLAB_VOXELS`] voxels' worth, and at least one layer per
+/// CPU thread (the passes split a slab's layers among the threads).
 pub fn cpu_slab_layers(dims: [usize; 3], forced: Option<usize>) -> usize {
     let layer = (dims[0] * dims[1]).max(1);
+    let threads = std::thread::available_parallelism().map_or(1, usize::from);
     forced
-        .unwrap_or(SLAB_VOXELS / layer)
+        .unwrap_or((SLAB_VOXELS / layer).max(threads))
         .clamp(1, dims[2].max(1))
 }
 

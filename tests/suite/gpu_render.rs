@@ -460,7 +460,7 @@ fn padded_ball(n: usize) -> Volume {
 /// Constant-extinction bricks: the fog-filled padding's bricks are integrated as constant
 /// chords, every pixel stays within the skip tolerance of the unskipped image (steps 0.5, 1
 /// and 3, jitter, shading), fewer segments are integrated, and a looser tolerance makes the
-/// ramp's bricks constant too, still within its bound.
+/// ramp's bricks constant too, still within its bound; visibility per bin turns them off.
 #[test]
 fn gpu_render_constant_bricks_within_bound() {
     use voxmix::render::gpu::RayCounters;
@@ -545,6 +545,23 @@ fn gpu_render_constant_bricks_within_bound() {
             cn.segments
         );
     }
+    // Visibility per bin alone (no per-ETF shares) turns the constant chords off, which add
+    // nothing to the bins: the bins then hold the whole image's opacity.
+    let mut st = RenderSettings::new(cam.clone());
+    st.bin_visibility = Some([8, 8]);
+    st.background = [0.0; 4];
+    let (px, stats) = r.render(&ctx, &s.scene, &e, &st).expect("render with bins");
+    assert_eq!(
+        stats.bricks_flat, 0,
+        "no constant chords with bin visibility"
+    );
+    let alpha = px.iter().map(|p| f64::from(p[3])).sum::<f64>() / px.len() as f64;
+    let bins: f64 = stats.bin_visibility.expect("bins").iter().sum();
+    assert!(stats.visibility.is_none());
+    assert!(
+        (bins - alpha).abs() <= 1e-4,
+        "bins {bins} vs mean opacity {alpha}"
+    );
     drop(s);
     drop(r);
     support::assert_clean(&ctx);

@@ -177,10 +177,22 @@ fn max_diff(a: &[[f32; 4]], b: &[[f32; 4]]) -> f64 {
         .fold(0.0, f64::max)
 }
 
+/// `vol` with every 37th voxel missing (NaN): the validity masks of the slabs matter.
+fn with_holes(mut vol: Volume) -> Volume {
+    if let VoxelData::F32(v) = &mut vol.data {
+        for x in v.iter_mut().step_by(37) {
+            *x = f32::NAN;
+        }
+    }
+    vol.source = format!("{} with holes", vol.source);
+    vol
+}
+
 /// Factor 1 streamed through the box filter gives the in-core image (integer volume, RG16
 /// both ways; a float volume goes through the RGBA16 image with validity 1), analytic and
 /// numeric, and with slabs forced small so that several slabs and their ghost layers feed it;
-/// with the fine features computed on the device and on the host (7-layer slabs).
+/// with the fine features computed on the device and on the host (7-layer slabs), also with
+/// missing voxels.
 #[test]
 fn lod_one_equals_the_in_core_render() {
     let ctx = support::gpu();
@@ -200,6 +212,14 @@ fn lod_one_equals_the_in_core_render() {
         ),
         (
             blob_volume([40, 36, 30], [1.0, 1.2, 1.5], 3),
+            FeatureSite::Host(Some(7)),
+        ),
+        (
+            with_holes(blob_volume([40, 36, 30], [1.0, 1.2, 1.5], 3)),
+            FeatureSite::Device,
+        ),
+        (
+            with_holes(blob_volume([40, 36, 30], [1.0, 1.2, 1.5], 3)),
             FeatureSite::Host(Some(7)),
         ),
     ] {
