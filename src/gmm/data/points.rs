@@ -106,6 +106,68 @@ impl<'a, P: FeaturePoint> PointData<'a, P> {
         }
     }
 
+    /// The mean log-likelihood of the points under `mix` (each point's term kept for
+    /// `worst_explained`), on `workers` threads: the blocks are dealt out round-robin, each
+    /// worker with buffers of its own, and each block's weighted sum is then added in block
+    /// order, as one thread adds them, so the result is bit-identical for any number of
+    /// workers.
+    pub(super) fn loglik_with(&mut self, mix: &Mixture, workers: usize) -> f64 {
+        let terms = Terms::of(mix);
+        let mut lold = self.lold.take().unwrap_or_default();
+        lold.resize(self.len(), 0.0);
+        let mut sums = vec![0.0f64; self.len().div_ceil(BLOCK)];
+        let nt = workers.min(sums.len()).max(1);
+        let mut deal: Vec<Vec<(usize, &mut [f64], &mut f64)>> =
+            (0..nt).map(|_| Vec::new()).collect();
+        for (b, (out, sum)) in lold.chunks_mut(BLOCK).zip(sums.iter_mut()).enumerate() {
+            deal[b % nt].push((b * BLOCK, out, sum));
+        }
+        let (points, weights, terms) = (self.points, self.weights, &terms);
+        let work = move |job: Vec<(usize, &mut [f64], &mut f64)>| {
+            let (mut xs, mut ys, mut ws) = (Vec::new(), Vec::new(), Vec::new());
+            let mut sc = Scratch::default();
+            for (lo, out, sum) in job {
+                let hi = lo + out.len();
+                xs.clear();
+                ys.clear();
+                ws.clear();
+                for p in &points[lo..hi] {
+                    let [x, y] = p.xy();
+                    xs.push(x);
+                    ys.push(y);
+                }
+                match weights {
+                    Some(w) => ws.extend_from_slice(&w[lo..hi]),
+                    None => ws.resize(hi - lo, 1.0),
+                }
+                let bl = Block {
+                    x: &xs,
+                    y: &ys,
+                    w: &ws,
+                    c: None,
+                };
+                logp_block(terms, &bl, None, &mut sc, out);
+                *sum = out.iter().zip(&ws).map(|(l, w)| l * w).sum::<f64>();
+            }
+        };
+        std::thread::scope(|s| {
+            let mut jobs = deal.into_iter();
+            let first = jobs.next();
+            for job in jobs {
+                s.spawn(move || work(job));
+            }
+            if let Some(job) = first {
+                work(job);
+            }
+        });
+        let mut sum = 0.0;
+        for b in sums {
+            sum += b;
+        }
+        self.lold = Some(lold);
+        sum / self.total
+    }
+
     pub(super) fn blocks(&self) -> impl Iterator<Item = (usize, usize)> {
         let n = self.points.len();
         (0..n.div_ceil(BLOCK)).map(move |b| (b * BLOCK, ((b + 1) * BLOCK).min(n)))
@@ -185,29 +247,9 @@ impl<P: FeaturePoint> EmData for PointData<'_, P> {
         ))
     }
     fn set_fixed(&mut self, mix: &Mixture) -> Result<f64> {
-        let terms = Terms::of(mix);
-        let mut lold = self.lold.take().unwrap_or_default();
-        lold.resize(self.len(), 0.0);
-        let blocks: Vec<_> = self.blocks().collect();
-        let mut sum = 0.0;
-        for (lo, hi) in blocks {
-            self.load(lo, hi);
-            let bl = Block {
-                x: &self.xs,
-                y: &self.ys,
-                w: &self.ws,
-                c: None,
-            };
-            logp_block(&terms, &bl, None, &mut self.sc, &mut lold[lo..hi]);
-            sum += lold[lo..hi]
-                .iter()
-                .zip(&self.ws)
-                .map(|(l, w)| l * w)
-                .sum::<f64>();
-        }
-        self.lold = Some(lold);
-        Ok(sum / self.total)
+        Ok(self.loglik_with(mix, pool::workers()))
     }
+
     fn worst_explained(&mut self, count: usize, min_sep: f64) -> Result<Vec<[f64; 2]>> {
         let lold = self
             .lold

@@ -125,6 +125,47 @@ fn threaded_blocks_are_deterministic() {
     assert_eq!(got, want);
 }
 
+/// The points' log-likelihood (`set_fixed`) is bit-identical for 1, 2, 3 and 7 workers,
+/// and equals the mixture's density summed in f64 point by point within 1e-12 relative.
+#[test]
+fn threaded_point_loglik_is_deterministic() {
+    let mix = Mixture::new(
+        vec![0.5, 0.3, 0.2],
+        vec![
+            Gaussian2::new([0.3, 0.3], [0.02, 0.004, 0.02]).unwrap(),
+            Gaussian2::new([0.7, 0.6], [0.01, -0.002, 0.02]).unwrap(),
+            Gaussian2::new([0.5, 0.8], [0.001, 0.0, 0.001]).unwrap(),
+        ],
+    )
+    .unwrap();
+    let (pts, _) = sample_mixture(&mix, 50_001, 5);
+    let weights: Vec<f64> = (0..pts.len()).map(|i| 0.5 + (i % 7) as f64).collect();
+    for w in [None, Some(weights.as_slice())] {
+        let mut d = PointData::new(&pts, w).unwrap();
+        assert!(d.len().div_ceil(points::BLOCK) >= 8, "several blocks");
+        let want = d.loglik_with(&mix, 1);
+        for nt in [2, 3, 7] {
+            let got = d.loglik_with(&mix, nt);
+            assert_eq!(
+                got.to_bits(),
+                want.to_bits(),
+                "{nt} workers: {got} vs {want}"
+            );
+        }
+        let (mut num, mut den) = (0.0, 0.0);
+        for (i, p) in pts.iter().enumerate() {
+            let wi = w.map_or(1.0, |w| w[i]);
+            num += wi * mix.log_pdf(*p);
+            den += wi;
+        }
+        let direct = num / den;
+        assert!(
+            ((want - direct) / direct).abs() <= 1e-12,
+            "{want} vs direct {direct}"
+        );
+    }
+}
+
 /// Skipping sub-blocks by bounds gives the same statistics as evaluating everything.
 #[test]
 fn grouped_skipping_is_exact() {
