@@ -66,11 +66,9 @@ fn dispatched_kernels_match_baseline() {
     }
 }
 
-/// The threaded kernels give bit-identical statistics for 1, 2 and 3 workers, equal to
-/// the serial block loop.
-#[test]
-fn threaded_blocks_are_deterministic() {
-    let mix = Mixture::new(
+/// A mixture of a broad, a tilted and a narrow component.
+fn three_components() -> Mixture {
+    Mixture::new(
         vec![0.5, 0.3, 0.2],
         vec![
             Gaussian2::new([0.3, 0.3], [0.02, 0.004, 0.02]).unwrap(),
@@ -78,7 +76,14 @@ fn threaded_blocks_are_deterministic() {
             Gaussian2::new([0.5, 0.8], [0.001, 0.0, 0.001]).unwrap(),
         ],
     )
-    .unwrap();
+    .unwrap()
+}
+
+/// The threaded kernels give bit-identical statistics for 1, 2 and 3 workers, equal to
+/// the serial block loop.
+#[test]
+fn threaded_blocks_are_deterministic() {
+    let mix = three_components();
     let (pts, _) = sample_mixture(&mix, 200_000, 9);
     let mut h = Histogram2D::new([256, 256]);
     for p in &pts {
@@ -129,15 +134,7 @@ fn threaded_blocks_are_deterministic() {
 /// and equals the mixture's density summed in f64 point by point within 1e-12 relative.
 #[test]
 fn threaded_point_loglik_is_deterministic() {
-    let mix = Mixture::new(
-        vec![0.5, 0.3, 0.2],
-        vec![
-            Gaussian2::new([0.3, 0.3], [0.02, 0.004, 0.02]).unwrap(),
-            Gaussian2::new([0.7, 0.6], [0.01, -0.002, 0.02]).unwrap(),
-            Gaussian2::new([0.5, 0.8], [0.001, 0.0, 0.001]).unwrap(),
-        ],
-    )
-    .unwrap();
+    let mix = three_components();
     let (pts, _) = sample_mixture(&mix, 50_001, 5);
     let weights: Vec<f64> = (0..pts.len()).map(|i| 0.5 + (i % 7) as f64).collect();
     for w in [None, Some(weights.as_slice())] {
