@@ -526,6 +526,24 @@ impl App<'_> {
         self.refine_band(model, settings)
     }
 
+    /// Keeps a frame's measured visibility (per ETF, per bin) for `model`; returns the bins'
+    /// `--trace` summary.
+    fn keep_visibility(
+        &mut self,
+        model: &Model,
+        shares: Option<Vec<f64>>,
+        bins: Option<Vec<f64>>,
+    ) -> Option<serde_json::Value> {
+        if let Some(v) = shares {
+            self.explorer.visibility = Some((model.clone(), v));
+        }
+        bins.map(|v| {
+            let summary = bin_summary(&v, self.explorer.hist.bins);
+            self.explorer.set_bin_visibility(model, v);
+            summary
+        })
+    }
+
     /// Casts the document at the divisor the interaction budget allows (the whole frame when
     /// it fits) and shows it.
     fn render_preview(
@@ -549,14 +567,7 @@ impl App<'_> {
             .render(self.ctx, &job.scene, &etfs, &st)
             .map_err(gpu_line)?;
         let render_ms = t.elapsed().as_secs_f64() * 1e3;
-        if let Some(v) = stats.visibility {
-            self.explorer.visibility = Some((model.clone(), v));
-        }
-        let bins = stats.bin_visibility.map(|v| {
-            let summary = bin_summary(&v, self.explorer.hist.bins);
-            self.explorer.set_bin_visibility(&model, v);
-            summary
-        });
+        let bins = self.keep_visibility(&model, stats.visibility, stats.bin_visibility);
         let painter = self.painter.as_mut().context("no painter")?;
         let texture = painter.upload_view(&px, [w, h]).map_err(gpu_line)?;
         let ms = t.elapsed().as_secs_f64() * 1e3;
@@ -686,14 +697,7 @@ impl App<'_> {
         if done {
             let r = self.refine.take().expect("refining");
             let wall_ms = r.started.elapsed().as_secs_f64() * 1e3;
-            if let Some(v) = r.visibility {
-                self.explorer.visibility = Some((model.clone(), v));
-            }
-            let bins = r.bin_visibility.map(|v| {
-                let summary = bin_summary(&v, self.explorer.hist.bins);
-                self.explorer.set_bin_visibility(&model, v);
-                summary
-            });
+            let bins = self.keep_visibility(&model, r.visibility, r.bin_visibility);
             self.last = Some(LastFrame {
                 downscale: 1,
                 ms: r.render_ms,

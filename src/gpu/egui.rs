@@ -411,16 +411,14 @@ impl EguiPainter {
                     &vk::CommandBufferBeginInfo::default()
                         .flags(vk::CommandBufferUsageFlags::ONE_TIME_SUBMIT),
                 )?;
-                d.cmd_pipeline_barrier(
+                super::resource::image_barrier(
+                    d,
                     cmd,
                     vk::PipelineStageFlags::FRAGMENT_SHADER
                         | vk::PipelineStageFlags::TRANSFER
                         | vk::PipelineStageFlags::HOST,
                     vk::PipelineStageFlags::TRANSFER,
-                    vk::DependencyFlags::empty(),
-                    &[],
-                    &[],
-                    &[to_dst],
+                    to_dst,
                 );
                 d.cmd_copy_buffer_to_image(
                     cmd,
@@ -429,14 +427,12 @@ impl EguiPainter {
                     vk::ImageLayout::TRANSFER_DST_OPTIMAL,
                     &[region],
                 );
-                d.cmd_pipeline_barrier(
+                super::resource::image_barrier(
+                    d,
                     cmd,
                     vk::PipelineStageFlags::TRANSFER,
                     read_stage,
-                    vk::DependencyFlags::empty(),
-                    &[],
-                    &[],
-                    &[to_read],
+                    to_read,
                 );
                 d.end_command_buffer(cmd)?;
                 let cmds = [cmd];

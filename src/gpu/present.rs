@@ -633,14 +633,12 @@ impl Presenter {
         );
         // SAFETY: recording state; the image is this frame's acquired swapchain image.
         unsafe {
-            d.cmd_pipeline_barrier(
+            super::resource::image_barrier(
+                d,
                 cmd,
                 vk::PipelineStageFlags::TRANSFER,
                 vk::PipelineStageFlags::TRANSFER,
-                vk::DependencyFlags::empty(),
-                &[],
-                &[],
-                &[to_dst],
+                to_dst,
             );
             d.cmd_clear_color_image(
                 cmd,
@@ -676,14 +674,12 @@ impl Presenter {
         // SAFETY: recording state; the view texture is alive and in TRANSFER_SRC_OPTIMAL
         // (the painter keeps it so), the swapchain image in TRANSFER_DST_OPTIMAL.
         unsafe {
-            d.cmd_pipeline_barrier(
+            super::resource::image_barrier(
+                d,
                 cmd,
                 vk::PipelineStageFlags::TRANSFER,
                 vk::PipelineStageFlags::TRANSFER,
-                vk::DependencyFlags::empty(),
-                &[],
-                &[],
-                &[after_clear],
+                after_clear,
             );
             if v.downscale <= 1 {
                 let copies: Vec<vk::ImageCopy> = regions
@@ -959,14 +955,12 @@ impl ReadbackBuffer {
         // SAFETY: recording state outside a render pass; the image was left in PRESENT_SRC by
         // the render pass and goes back to it.
         unsafe {
-            d.cmd_pipeline_barrier(
+            super::resource::image_barrier(
+                d,
                 cmd,
                 vk::PipelineStageFlags::COLOR_ATTACHMENT_OUTPUT,
                 vk::PipelineStageFlags::TRANSFER,
-                vk::DependencyFlags::empty(),
-                &[],
-                &[],
-                &[to_src],
+                to_src,
             );
             d.cmd_copy_image_to_buffer(
                 cmd,

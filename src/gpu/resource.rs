@@ -483,6 +483,32 @@ pub(crate) fn color_barrier(
         .subresource_range(color_range())
 }
 
+/// Records one image memory barrier from `src` stages to `dst` stages.
+///
+/// # Safety
+/// `cmd` is a command buffer of `d` in the recording state, outside a render pass, and the
+/// barrier's image is alive.
+pub(crate) unsafe fn image_barrier(
+    d: &ash::Device,
+    cmd: vk::CommandBuffer,
+    src: vk::PipelineStageFlags,
+    dst: vk::PipelineStageFlags,
+    barrier: vk::ImageMemoryBarrier<'_>,
+) {
+    // SAFETY: the caller's contract.
+    unsafe {
+        d.cmd_pipeline_barrier(
+            cmd,
+            src,
+            dst,
+            vk::DependencyFlags::empty(),
+            &[],
+            &[],
+            &[barrier],
+        );
+    }
+}
+
 pub(crate) fn color_range() -> vk::ImageSubresourceRange {
     vk::ImageSubresourceRange {
         aspect_mask: vk::ImageAspectFlags::COLOR,
