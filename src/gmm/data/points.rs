@@ -92,18 +92,14 @@ impl<'a, P: FeaturePoint> PointData<'a, P> {
 
     /// Fills the SoA buffers with block `[lo, hi)`.
     pub(super) fn load(&mut self, lo: usize, hi: usize) {
-        self.xs.clear();
-        self.ys.clear();
-        self.ws.clear();
-        for p in &self.points[lo..hi] {
-            let [x, y] = p.xy();
-            self.xs.push(x);
-            self.ys.push(y);
-        }
-        match self.weights {
-            Some(w) => self.ws.extend_from_slice(&w[lo..hi]),
-            None => self.ws.resize(hi - lo, 1.0),
-        }
+        let (points, weights) = (self.points, self.weights);
+        fill_block(
+            points,
+            weights,
+            lo,
+            hi,
+            [&mut self.xs, &mut self.ys, &mut self.ws],
+        );
     }
 
     /// The mean log-likelihood of the points under `mix` (each point's term kept for
@@ -127,19 +123,13 @@ impl<'a, P: FeaturePoint> PointData<'a, P> {
             let (mut xs, mut ys, mut ws) = (Vec::new(), Vec::new(), Vec::new());
             let mut sc = Scratch::default();
             for (lo, out, sum) in job {
-                let hi = lo + out.len();
-                xs.clear();
-                ys.clear();
-                ws.clear();
-                for p in &points[lo..hi] {
-                    let [x, y] = p.xy();
-                    xs.push(x);
-                    ys.push(y);
-                }
-                match weights {
-                    Some(w) => ws.extend_from_slice(&w[lo..hi]),
-                    None => ws.resize(hi - lo, 1.0),
-                }
+                fill_block(
+                    points,
+                    weights,
+                    lo,
+                    lo + out.len(),
+                    [&mut xs, &mut ys, &mut ws],
+                );
                 let bl = Block {
                     x: &xs,
                     y: &ys,
@@ -299,5 +289,27 @@ fn d2(centres: &[[f64; 2]], p: [f64; 2]) -> f64 {
             .iter()
             .map(|c| (p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2))
             .fold(f64::INFINITY, f64::min)
+    }
+}
+
+/// Fills the SoA buffers (x, y, weight) with points `[lo, hi)`.
+fn fill_block<P: FeaturePoint>(
+    points: &[P],
+    weights: Option<&[f64]>,
+    lo: usize,
+    hi: usize,
+    [xs, ys, ws]: [&mut Vec<f64>; 3],
+) {
+    xs.clear();
+    ys.clear();
+    ws.clear();
+    for p in &points[lo..hi] {
+        let [x, y] = p.xy();
+        xs.push(x);
+        ys.push(y);
+    }
+    match weights {
+        Some(w) => ws.extend_from_slice(&w[lo..hi]),
+        None => ws.resize(hi - lo, 1.0),
     }
 }
